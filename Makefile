@@ -1,0 +1,37 @@
+# make demo / make test create .venv on first use and install the project into it (editable).
+PY ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+DEMO_OUT ?= out/demo
+
+.PHONY: demo test lint bench clean mc
+
+$(STAMP): pyproject.toml
+	test -x $(BIN)/python || $(PY) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade pip
+	$(BIN)/python -m pip install -q -e '.[test]'
+	touch $(STAMP)
+
+demo: $(STAMP)
+	$(BIN)/companion experiment paper --out $(DEMO_OUT)/no_vision --no-vision
+	$(BIN)/companion experiment paper --out $(DEMO_OUT)/vision
+	@echo
+	@echo "Figures: $(DEMO_OUT)/no_vision/fig6.png  $(DEMO_OUT)/vision/fig7.png"
+	@echo "Metrics: $(DEMO_OUT)/no_vision/metrics.json  $(DEMO_OUT)/vision/metrics.json"
+
+test: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/python -m pytest -q -n 2 $(PYTEST_ARGS)
+
+mc: $(STAMP)
+	$(BIN)/companion experiment paper --out out/mc50 --runs 50
+
+bench: $(STAMP)
+	$(BIN)/python bench/run.py
+
+lint: $(STAMP)
+	$(BIN)/ruff check .
+
+clean:
+	rm -rf $(VENV) out .pytest_cache

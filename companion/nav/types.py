@@ -1,0 +1,107 @@
+"""Typed records that cross the boundary of the navigation core (live, replay and simulation alike)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+Vec3 = NDArray[np.float64]
+
+
+@dataclass(frozen=True, slots=True)
+class ImuSample:
+    """One IMU interval ending at ``time_s``, as increments over ``dt_s``.
+
+    ``dtheta_b_rad`` = ∫ω_ib^b dt and ``dvel_b_mps`` = ∫f^b dt in body axes. ``from_rates`` marks samples
+    made from instantaneous rates (rate × dt, e.g. RAW_IMU), for which coning/sculling is not applied.
+    """
+
+    time_s: float
+    dt_s: float
+    dtheta_b_rad: Vec3
+    dvel_b_mps: Vec3
+    from_rates: bool = False
+
+    @staticmethod
+    def from_rate_sample(time_s: float, dt_s: float, gyro_rps: Vec3, accel_mps2: Vec3) -> ImuSample:
+        """Increments from one rate sample taken as the mean over the interval."""
+        return ImuSample(time_s, dt_s, np.asarray(gyro_rps, float) * dt_s, np.asarray(accel_mps2, float) * dt_s, True)
+
+
+@dataclass(frozen=True, slots=True)
+class GpsFix:
+    """A GPS fix valid at ``time_s`` (antenna position, WGS-84; velocity in NED).
+
+    ``vel_n_mps[2]`` is NaN when the receiver reports no vertical velocity (GPS_RAW_INT has none).
+    Accuracies are 1σ as the receiver reports them, or None when it does not.
+    """
+
+    time_s: float
+    lat_rad: float
+    lon_rad: float
+    alt_m: float
+    vel_n_mps: Vec3
+    fix_type: int = 3
+    h_acc_m: float | None = None
+    v_acc_m: float | None = None
+    vel_acc_mps: float | None = None
+    num_sats: int = 0
+
+    @property
+    def has_vel_d(self) -> bool:
+        return bool(np.isfinite(self.vel_n_mps[2]))
+
+
+@dataclass(frozen=True, slots=True)
+class TrackFrame:
+    """Feature tracks of one camera frame: ids and undistorted normalized coordinates (u = x/z, v = y/z)."""
+
+    time_s: float
+    ids: NDArray[np.int64]
+    uv: NDArray[np.float64]  # (N, 2)
+    sigma_norm: float  # 1σ of u and v on the normalized image plane (pixel σ / focal length)
+    camera_id: int = 0
+    seq: int = 0
+
+
+@dataclass(frozen=True, slots=True)
+class AidStatus:
+    """One record per aid-source measurement considered (PX4 EKF2 style): fused, or rejected and why."""
+
+    source: str  # "gps_pos" | "gps_vel" | "vision"
+    time_s: float
+    fused: bool
+    reason: str  # "fused" or why not
+    innovation: NDArray[np.float64] = field(default_factory=lambda: np.zeros(0))
+    innovation_var: NDArray[np.float64] = field(default_factory=lambda: np.zeros(0))  # diag of S
+    nis: float = float("nan")  # yᵀ S⁻¹ y
+    test_ratio: float = float("nan")  # nis / gate; > 1 is rejected
+    extra: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass(slots=True)
+class NavState:
+    """Nominal (whole-state) navigation solution of the strapdown INS."""
+
+    time_s: float
+    lat_rad: float
+    lon_rad: float
+    alt_m: float
+    vel_n_mps: Vec3
+    C_b_n: NDArray[np.float64]
+    bias_gyro_rps: Vec3 = field(default_factory=lambda: np.zeros(3))
+    bias_accel_mps2: Vec3 = field(default_factory=lambda: np.zeros(3))
+
+    def copy(self) -> NavState:
+        return NavState(
+            self.time_s,
+            self.lat_rad,
+            self.lon_rad,
+            self.alt_m,
+            self.vel_n_mps.copy(),
+            self.C_b_n.copy(),
+            self.bias_gyro_rps.copy(),
+            self.bias_accel_mps2.copy(),
+        )

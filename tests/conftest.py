@@ -1,0 +1,37 @@
+"""Shared fixtures and helpers for the test-suite."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from companion.nav.rotation import euler_to_dcm
+from companion.nav.types import NavState
+
+DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+
+
+def random_state(rng: np.random.Generator, pitch_deg: float | None = None, speed: float | None = None) -> NavState:
+    """A random but plausible navigation state."""
+    lat = math.radians(rng.uniform(-70, 70))
+    lon = math.radians(rng.uniform(-180, 180))
+    alt = rng.uniform(-100, 3000)
+    v = rng.normal(0, 15, 3) if speed is None else speed * np.array([1.0, 0.3, -0.1]) / 1.0484
+    pitch = math.radians(rng.uniform(-60, 60) if pitch_deg is None else pitch_deg)
+    C = euler_to_dcm(rng.uniform(-math.pi, math.pi), pitch, rng.uniform(-math.pi, math.pi))
+    return NavState(0.0, lat, lon, alt, v, C, rng.normal(0, 1e-3, 3), rng.normal(0, 1e-2, 3))
+
+
+@pytest.fixture
+def rng() -> np.random.Generator:
+    return np.random.default_rng(1234)
+
+
+def shared_data(*parts: str) -> Path:
+    p = DATA.joinpath(*parts)
+    if not p.exists():
+        pytest.skip(f"shared data not available: {p}")
+    return p
