@@ -1,0 +1,77 @@
+"""Settings of the navigation core (plain dataclasses; the TOML loader lives outside the core)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .rotation import C_B_C_NOSE
+
+G0 = 9.80665
+
+
+@dataclass
+class ImuNoiseConfig:
+    """Continuous-time IMU noise densities. The paper's 0.01 rad/s and 0.1 mg per 100 Hz sample are σ·√dt."""
+
+    gyro_noise_rps_per_sqrt_hz: float = 0.01 / math.sqrt(100.0)
+    accel_noise_mps2_per_sqrt_hz: float = 0.1e-3 * G0 / math.sqrt(100.0)
+    gyro_bias_rw_rps_per_sqrt_s: float = 1e-6
+    accel_bias_rw_mps2_per_sqrt_s: float = 1e-5
+
+
+@dataclass
+class InitialSigmaConfig:
+    """1σ of the initial errors (the paper's P0, reordered per DESIGN §3.5)."""
+
+    pos_ne_m: float = 18.5  # 0.01' of latitude
+    pos_d_m: float = 2.0
+    vel_mps: float = 2.0
+    roll_pitch_rad: float = 0.2
+    yaw_rad: float = 0.2
+    gyro_bias_rps: float = 1.5e-3
+    accel_bias_mps2: float = 1.5e-2
+
+
+@dataclass
+class GpsConfig:
+    lever_arm_b_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    sigma_pos_ne_m: float = 3.7  # used when the receiver reports no accuracy
+    sigma_pos_d_m: float = 1.0
+    sigma_vel_mps: float = 0.1
+    min_sigma_pos_m: float = 0.3  # floor on reported accuracies (receivers are optimistic)
+    min_sigma_vel_mps: float = 0.05
+    gate_prob: float = 0.9999  # χ² gate probability for position and velocity
+    max_delay_s: float = 0.5  # older fixes are rejected as stale
+
+
+@dataclass
+class VisionConfig:
+    enabled: bool = True
+    C_b_c: np.ndarray = field(default_factory=lambda: C_B_C_NOSE.copy())
+    lever_arm_b_m: tuple[float, float, float] = (0.3, 0.0, 0.0)
+    min_tracks: int = 10
+    min_inliers: int = 8
+    min_baseline_m: float = 0.5  # below this the translation direction is meaningless (hover)
+    target_baseline_m: float = 6.0  # fuse once the keyframe baseline reaches this
+    max_interval_s: float = 1.5  # ... or once the keyframe is this old
+    max_off_axis_deg: float = 60.0  # refuse when the translation is this far from the optical axis (T_z ≈ 0)
+    min_parallax: float = 1e-3
+    min_parallax_sigmas: float = 3.0
+    ransac_iters: int = 64
+    inlier_chi2: float = 9.0
+    gate_prob: float = 0.999
+    sigma_scale: float = 1.0  # inflate the reported pixel noise (real trackers)
+    max_delay_s: float = 0.5
+
+
+@dataclass
+class FilterConfig:
+    imu: ImuNoiseConfig = field(default_factory=ImuNoiseConfig)
+    init: InitialSigmaConfig = field(default_factory=InitialSigmaConfig)
+    gps: GpsConfig = field(default_factory=GpsConfig)
+    vision: VisionConfig = field(default_factory=VisionConfig)
+    cov_interval_s: float = 0.02  # covariance propagated at most this far in one step
+    max_imu_gap_s: float = 0.5  # a longer gap is reported and the strapdown history dropped

@@ -1,0 +1,149 @@
+"""Translation direction from two views with a known rotation (the paper's eqs. 2–6, DESIGN §3.2–3.3).
+
+Convention (proved by tests on noiseless tracks): frame 1 is the earlier image, frame 2 the later one.
+``R_c = C_c2^c1`` maps camera-2 vectors into camera-1 axes (eq. 4 multiplies the gyro increments on the right),
+and ``T`` is the camera displacement from frame 1 to frame 2 expressed in camera-1 axes. A landmark seen at
+normalized ``m1`` (frame 1) and ``m2`` (frame 2) then satisfies x1 = R_c x2 + T, so
+
+    m1ᵀ [T×] R_c m2 = 0                                      (eq. 2, with m' = m1 and m = m2)
+
+and with T = T_z [u_T, v_T, 1] each track gives one linear equation in (u_T, v_T) (eq. 3).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .rotation import rotvec_to_dcm
+
+Array = NDArray[np.float64]
+
+
+def camera_rotation_from_gyro(dtheta_b_rad: Array, C_b_c: Array) -> Array:
+    """R_c = C_c2^c1 from the bias-corrected body angle increments between the frames (eqs. 4–6).
+
+    Eq. 5 truncates the exponential at second order; the exact exponential is used here.
+    """
+    R = np.eye(3)
+    for dth in np.atleast_2d(dtheta_b_rad):
+        R = R @ rotvec_to_dcm(C_b_c @ dth)  # eq. 4: R_{k+1} = R_k A_k, eq. 6: σ = C_b^c ω dt
+    return R
+
+
+@dataclass(frozen=True, slots=True)
+class EpipolarSolution:
+    """Result of :func:`solve_translation`."""
+
+    ok: bool
+    reason: str  # "ok" or why not
+    uv_T: Array  # (u_T, v_T)
+    cov: Array  # 2×2 covariance of uv_T from the pixel noise
+    inliers: NDArray[np.bool_]
+    parallax: float  # median rotation-compensated flow of the inliers [normalized units]
+    J_rot: Array  # 2×3: d(uv_T)/dδθ for R_c ← (I + [δθ×]) R_c
+    cond: float
+
+
+def _rows(m1: Array, b: Array) -> Array:
+    """c_i = b_i × a_i with a_i = [m1_i, 1]; the residual of track i is c_i · [u, v, 1]."""
+    a = np.column_stack([m1, np.ones(len(m1))])
+    return np.cross(b, a)
+
+
+def _residual_var(m1: Array, b: Array, R_c: Array, t: Array, sigma: float) -> Array:
+    """Variance of each residual r_i = a_i·(t×b_i) from σ on both image points (first-order propagation)."""
+    a = np.column_stack([m1, np.ones(len(m1))])
+    d_a = np.cross(t, b)[:, :2]  # ∂r/∂a (a's third entry is fixed at 1)
+    d_m2 = (np.cross(a, t) @ R_c)[:, :2]  # ∂r/∂m2 = R_cᵀ (a × t)
+    return sigma**2 * (np.sum(d_a**2, axis=1) + np.sum(d_m2**2, axis=1))
+
+
+def _wls(C: Array, w: Array) -> tuple[Array, Array]:
+    A = C[:, :2]
+    AtW = A.T * w
+    N = AtW @ A
+    return np.linalg.solve(N, -AtW @ C[:, 2]), N
+
+
+def solve_translation(
+    m1: Array,
+    m2: Array,
+    R_c: Array,
+    sigma_norm: float,
+    rng: np.random.Generator,
+    *,
+    ransac_iters: int = 64,
+    inlier_chi2: float = 9.0,
+    min_inliers: int = 8,
+    min_parallax: float = 1e-3,
+    min_parallax_sigmas: float = 3.0,
+    max_cond: float = 1e8,
+) -> EpipolarSolution:
+    """(u_T, v_T) by RANSAC over 2-point minimal sets, then weighted least squares on the inliers (eq. 3).
+
+    ``m1``/``m2`` are (N, 2) normalized coordinates of the same tracks in frames 1 and 2. Refuses with a reason
+    when there are too few tracks or inliers, too little parallax (median rotation-compensated flow below
+    ``min_parallax`` or ``min_parallax_sigmas`` × σ), or the normal equations are ill-conditioned.
+    """
+    n = len(m1)
+    nan2 = np.full(2, np.nan)
+    empty = np.zeros(n, dtype=bool)
+
+    def fail(reason: str, parallax: float = float("nan"), cond: float = float("nan")) -> EpipolarSolution:
+        return EpipolarSolution(False, reason, nan2, np.full((2, 2), np.nan), empty, parallax, np.zeros((2, 3)), cond)
+
+    if n < max(2, min_inliers):
+        return fail("too_few_tracks")
+    h2 = np.column_stack([m2, np.ones(n)])
+    b = h2 @ R_c.T  # R_c m2 in camera-1 axes
+    C = _rows(m1, b)
+    flow = np.linalg.norm(b[:, :2] / b[:, 2:3] - m1, axis=1)
+
+    # RANSAC: each hypothesis from two tracks; score by the count of residuals inside the χ² gate.
+    best_count, best_t = -1, None
+    for _ in range(ransac_iters):
+        i, j = rng.choice(n, 2, replace=False)
+        A2 = C[[i, j], :2]
+        det = A2[0, 0] * A2[1, 1] - A2[0, 1] * A2[1, 0]
+        if abs(det) < 1e-15:
+            continue
+        uv = np.linalg.solve(A2, -C[[i, j], 2])
+        t = np.array([uv[0], uv[1], 1.0])
+        var = _residual_var(m1, b, R_c, t, sigma_norm)
+        count = int(np.sum((C @ t) ** 2 < inlier_chi2 * var))
+        if count > best_count:
+            best_count, best_t = count, t
+    if best_t is None:
+        return fail("degenerate_geometry")
+
+    t = best_t
+    inl = np.zeros(n, dtype=bool)
+    for _ in range(3):  # re-weighted LS, inliers re-selected with the refined direction
+        var = _residual_var(m1, b, R_c, t, sigma_norm)
+        inl = (C @ t) ** 2 < inlier_chi2 * var
+        if inl.sum() < min_inliers:
+            return fail("too_few_inliers", float(np.median(flow)))
+        uv, N = _wls(C[inl], 1.0 / var[inl])
+        t = np.array([uv[0], uv[1], 1.0])
+    parallax = float(np.median(flow[inl]))
+    # Under zero translation the derotated flow is pure noise, with a median of about 1.7σ.
+    if parallax < max(min_parallax, min_parallax_sigmas * sigma_norm):
+        return fail("low_parallax", parallax)
+    ev = np.linalg.eigvalsh(N)
+    cond = float(ev[-1] / max(ev[0], 1e-300))
+    if not np.isfinite(cond) or cond > max_cond:
+        return fail("ill_conditioned", parallax, cond)
+
+    var = _residual_var(m1, b, R_c, t, sigma_norm)
+    uv, N = _wls(C[inl], 1.0 / var[inl])
+    t = np.array([uv[0], uv[1], 1.0])
+    cov = np.linalg.inv(N)
+    # Sensitivity of the solution to a rotation error: ∂r_i/∂δθ = b_i × (a_i × t).
+    a = np.column_stack([m1, np.ones(n)])[inl]
+    D = np.cross(b[inl], np.cross(a, t))
+    A = C[inl, :2]
+    J_rot = -cov @ ((A.T / var[inl]) @ D)
+    return EpipolarSolution(True, "ok", uv, cov, inl, parallax, J_rot, cond)

@@ -1,0 +1,200 @@
+"""Error-state Kalman filter over the strapdown INS, on filterpy (the one owner of the covariance).
+
+The nominal state is integrated by :class:`companion.nav.strapdown.Strapdown` at the IMU rate. The error
+covariance is propagated in steps of at most ``cov_interval_s`` with Φ = I + FΔt + ½(FΔt)² and the
+discrete process noise Q_d = ½(Φ G Q_c Gᵀ Φᵀ + G Q_c Gᵀ)Δt (trapezoidal), where Q_c holds the IMU noise
+densities and bias random walks. After every fused measurement the estimated error is removed from the
+nominal state (closed loop) and the error state is reset to zero with the attitude reset Jacobian.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+import numpy as np
+from filterpy.kalman import KalmanFilter
+from numpy.typing import NDArray
+from scipy.stats import chi2
+
+from . import earth
+from . import state as st
+from .config import FilterConfig
+from .gps import Measurement
+from .rotation import rotvec_to_dcm
+from .strapdown import Strapdown
+from .types import AidStatus, ImuSample, NavState
+
+Array = NDArray[np.float64]
+
+
+@lru_cache(maxsize=64)
+def chi2_gate(prob: float, dof: int) -> float:
+    return float(chi2.ppf(prob, dof))
+
+
+def initial_covariance(cfg: FilterConfig) -> Array:
+    s = cfg.init
+    sig = np.array(
+        [s.pos_ne_m, s.pos_ne_m, s.pos_d_m]
+        + [s.vel_mps] * 3
+        + [s.roll_pitch_rad, s.roll_pitch_rad, s.yaw_rad]
+        + [s.gyro_bias_rps] * 3
+        + [s.accel_bias_mps2] * 3
+    )
+    return np.diag(sig**2)
+
+
+class ErrorStateFilter:
+    """15-state ESKF plus a 6-state clone (position and attitude at the vision keyframe)."""
+
+    def __init__(self, cfg: FilterConfig, nav: NavState, P0: Array | None = None) -> None:
+        self.cfg = cfg
+        self.ins = Strapdown(nav)
+        kf = KalmanFilter(dim_x=st.N_STATE, dim_z=2)
+        kf.x = np.zeros((st.N_STATE, 1))
+        P = np.zeros((st.N_STATE, st.N_STATE))
+        P[: st.N_CORE, : st.N_CORE] = initial_covariance(cfg) if P0 is None else P0
+        kf.P = P
+        self.kf = kf
+        n = cfg.imu
+        self._Qc = np.diag(
+            [n.gyro_noise_rps_per_sqrt_hz**2] * 3
+            + [n.accel_noise_mps2_per_sqrt_hz**2] * 3
+            + [n.gyro_bias_rw_rps_per_sqrt_s**2] * 3
+            + [n.accel_bias_rw_mps2_per_sqrt_s**2] * 3
+        )
+        self._acc_dt = 0.0
+        self._acc_dth = np.zeros(3)
+        self._acc_dv = np.zeros(3)
+        self.clone_nav: NavState | None = None
+        self.clone_time_s = float("nan")
+        self.last_f_b_mps2 = np.zeros(3)
+        self.last_omega_ib_b_rps = np.zeros(3)
+
+    # -- state access ----------------------------------------------------------------------------------
+    @property
+    def nav(self) -> NavState:
+        return self.ins.state
+
+    @property
+    def time_s(self) -> float:
+        return self.ins.state.time_s
+
+    @property
+    def P(self) -> Array:
+        return self.kf.P
+
+    def accel_n_mps2(self) -> Array:
+        """Kinematic acceleration in n (specific force plus gravity), for extrapolating back in time."""
+        g = np.array([0.0, 0.0, earth.gravity(self.nav.lat_rad, self.nav.alt_m)])
+        return self.nav.C_b_n @ self.last_f_b_mps2 + g
+
+    def state_at(self, dt_back: float) -> NavState:
+        """Nominal state ``dt_back`` seconds ago by first-order back-extrapolation (for late measurements)."""
+        s = self.nav
+        if dt_back == 0.0:
+            return s.copy()
+        lat, lon, alt = earth.displace(s.lat_rad, s.lon_rad, s.alt_m, -s.vel_n_mps * dt_back)
+        out = s.copy()
+        out.time_s = s.time_s - dt_back
+        out.lat_rad, out.lon_rad, out.alt_m = lat, lon, alt
+        out.vel_n_mps = s.vel_n_mps - self.accel_n_mps2() * dt_back
+        out.C_b_n = s.C_b_n @ rotvec_to_dcm(-self.last_omega_ib_b_rps * dt_back)
+        return out
+
+    # -- propagation -------------------------------------------------------------------------------------
+    def propagate(self, imu: ImuSample) -> None:
+        ins = self.ins
+        s = ins.state
+        self._acc_dth += imu.dtheta_b_rad - s.bias_gyro_rps * imu.dt_s
+        self._acc_dv += imu.dvel_b_mps - s.bias_accel_mps2 * imu.dt_s
+        self._acc_dt += imu.dt_s
+        ins.step(imu)
+        self.last_f_b_mps2 = ins.f_b_mps2
+        self.last_omega_ib_b_rps = ins.omega_ib_b_rps
+        if self._acc_dt >= self.cfg.cov_interval_s - 1e-9:
+            self.flush()
+
+    def flush(self) -> None:
+        """Propagate the covariance over the IMU intervals integrated since the last call."""
+        dt = self._acc_dt
+        if dt <= 0.0:
+            return
+        f_b = self._acc_dv / dt
+        w_b = self._acc_dth / dt
+        F = st.error_dynamics(self.nav, f_b, w_b) * dt
+        Phi15 = np.eye(st.N_CORE) + F + 0.5 * (F @ F)
+        G = st.noise_input(self.nav)
+        GQG = G @ self._Qc @ G.T
+        Qd15 = 0.5 * (Phi15 @ GQG @ Phi15.T + GQG) * dt
+        P = self.kf.P
+        # Only the core block evolves; clones are constant. Block products avoid 21×21 work.
+        Pcc = P[: st.N_CORE, : st.N_CORE]
+        Pcx = P[: st.N_CORE, st.N_CORE :]
+        P[: st.N_CORE, : st.N_CORE] = Phi15 @ Pcc @ Phi15.T + Qd15
+        P[: st.N_CORE, st.N_CORE :] = Phi15 @ Pcx
+        P[st.N_CORE :, : st.N_CORE] = P[: st.N_CORE, st.N_CORE :].T
+        self._acc_dt = 0.0
+        self._acc_dth = np.zeros(3)
+        self._acc_dv = np.zeros(3)
+
+    # -- cloning -----------------------------------------------------------------------------------------
+    def clone(self, dt_back: float = 0.0) -> NavState:
+        """Clone position and attitude errors at ``dt_back`` before now (the vision keyframe)."""
+        self.flush()
+        J = np.eye(st.N_STATE)
+        J[st.N_CORE :, :] = 0.0
+        J[st.CPOS, st.POS] = np.eye(3)
+        J[st.CPOS, st.VEL] = -dt_back * np.eye(3)
+        J[st.CATT, st.ATT] = np.eye(3)
+        self.kf.P = J @ self.kf.P @ J.T
+        self.clone_nav = self.state_at(dt_back)
+        self.clone_time_s = self.time_s - dt_back
+        return self.clone_nav
+
+    def drop_clone(self) -> None:
+        self.clone_nav = None
+        self.kf.P[st.N_CORE :, :] = 0.0
+        self.kf.P[:, st.N_CORE :] = 0.0
+
+    # -- measurement update ---------------------------------------------------------------------------
+    def fuse(self, meas: Measurement, gate_prob: float) -> AidStatus:
+        """χ²-gated Kalman update, closed-loop correction and reset. Returns the aid-source status record."""
+        self.flush()
+        P, H, R, y = self.kf.P, meas.H, meas.R, meas.y
+        S = H @ P @ H.T + R
+        dof = len(y)
+        try:
+            nis = float(y @ np.linalg.solve(S, y))
+        except np.linalg.LinAlgError:
+            nis = float("inf")
+        ratio = nis / chi2_gate(gate_prob, dof)
+        status = dict(innovation=y.copy(), innovation_var=np.diag(S).copy(), nis=nis, test_ratio=ratio)
+        if not np.isfinite(nis) or not np.all(np.isfinite(H)):
+            return AidStatus(meas.source, meas.time_s, False, "invalid", **status)
+        if ratio > 1.0:
+            return AidStatus(meas.source, meas.time_s, False, "gated", **status)
+        kf = self.kf
+        kf.x = np.zeros((st.N_STATE, 1))
+        kf.update(y.reshape(-1, 1), R=R, H=H)
+        self._inject(kf.x.ravel())
+        return AidStatus(meas.source, meas.time_s, True, "fused", **status)
+
+    def _inject(self, dx: Array) -> None:
+        st.correct(self.nav, dx[: st.N_CORE])
+        G = np.eye(st.N_STATE)
+        G[st.ATT, st.ATT] = st.reset_jacobian(dx[st.ATT])
+        if self.clone_nav is not None:
+            cdx = np.zeros(st.N_CORE)
+            cdx[st.POS] = dx[st.CPOS]
+            cdx[st.ATT] = dx[st.CATT]
+            st.correct(self.clone_nav, cdx)
+            G[st.CATT, st.CATT] = st.reset_jacobian(dx[st.CATT])
+        P = G @ self.kf.P @ G.T
+        self.kf.P = 0.5 * (P + P.T)
+        self.kf.x = np.zeros((st.N_STATE, 1))
+
+    def healthy(self) -> bool:
+        P = self.kf.P
+        d = np.diag(P)
+        return bool(np.all(np.isfinite(P)) and np.all(d >= 0.0) and np.isfinite(self.nav.alt_m))

@@ -1,0 +1,62 @@
+"""GPS position and velocity measurements as pure (y, H, R) functions, with antenna lever arm.
+
+y is predicted minus measured, so y ≈ H δx + noise with δx the filter's error (estimate minus truth).
+A fix valid ``dt_back`` seconds before the current state is predicted by extrapolating back along the velocity.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from . import earth
+from .config import GpsConfig
+from .rotation import skew
+from .state import ATT, BG, N_STATE, POS, VEL
+from .types import GpsFix, NavState
+
+Array = NDArray[np.float64]
+
+
+@dataclass(frozen=True, slots=True)
+class Measurement:
+    source: str
+    time_s: float
+    y: Array
+    H: Array
+    R: Array
+
+
+def gps_position(nav: NavState, fix: GpsFix, cfg: GpsConfig, dt_back: float) -> Measurement:
+    """Antenna position: p̂_ant = p̂ − v̂·dt_back + Ĉ l_b, compared in NED metres at the estimate."""
+    C = nav.C_b_n
+    lever_n = C @ np.asarray(cfg.lever_arm_b_m, float)
+    pred_minus_nav = lever_n - nav.vel_n_mps * dt_back
+    y = pred_minus_nav - earth.ned_offset(fix.lat_rad, fix.lon_rad, fix.alt_m, nav.lat_rad, nav.lon_rad, nav.alt_m)
+    H = np.zeros((3, N_STATE))
+    H[:, POS] = np.eye(3)
+    H[:, VEL] = -dt_back * np.eye(3)
+    H[:, ATT] = skew(lever_n)  # (Ĉ − C) l = [(C l)×] φ
+    s_ne = cfg.sigma_pos_ne_m if fix.h_acc_m is None else max(fix.h_acc_m, cfg.min_sigma_pos_m)
+    s_d = cfg.sigma_pos_d_m if fix.v_acc_m is None else max(fix.v_acc_m, cfg.min_sigma_pos_m)
+    return Measurement("gps_pos", fix.time_s, y, H, np.diag([s_ne**2, s_ne**2, s_d**2]))
+
+
+def gps_velocity(
+    nav: NavState, fix: GpsFix, cfg: GpsConfig, dt_back: float, omega_ib_b_rps: Array, accel_n_mps2: Array
+) -> Measurement:
+    """Antenna velocity v̂ + Ĉ(ω̂×l) (horizontal only when the receiver gives no vertical velocity)."""
+    C = nav.C_b_n
+    lever = np.asarray(cfg.lever_arm_b_m, float)
+    rot_n = C @ np.cross(omega_ib_b_rps, lever)
+    pred = nav.vel_n_mps - accel_n_mps2 * dt_back + rot_n
+    H = np.zeros((3, N_STATE))
+    H[:, VEL] = np.eye(3)
+    H[:, ATT] = skew(rot_n)
+    H[:, BG] = C @ skew(lever)  # ω̂ = ω − δb_g ⇒ C(−δb_g × l) = C[l×] δb_g
+    s = cfg.sigma_vel_mps if fix.vel_acc_mps is None else max(fix.vel_acc_mps, cfg.min_sigma_vel_mps)
+    y = pred - fix.vel_n_mps
+    rows = [0, 1, 2] if fix.has_vel_d else [0, 1]
+    return Measurement("gps_vel", fix.time_s, y[rows], H[rows], np.eye(len(rows)) * s**2)

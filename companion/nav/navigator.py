@@ -1,0 +1,271 @@
+"""The navigation pipeline as one pure object: time checks, initialization, filter, aid sources, estimates.
+
+Live service, replay and simulation all feed it the same typed samples in arrival order, so a recorded flight
+replays to the same numbers. Bad input is counted and dropped, never raised: see :attr:`Navigator.counters`.
+"""
+
+from __future__ import annotations
+
+import bisect
+import math
+from collections import Counter, deque
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from . import earth
+from . import state as st
+from .config import FilterConfig
+from .filter import ErrorStateFilter, initial_covariance
+from .gps import gps_position, gps_velocity
+from .rotation import dcm_to_euler, euler_jacobian_phi, euler_to_dcm
+from .types import AidStatus, GpsFix, ImuSample, NavState, TrackFrame
+from .vision import VisionAid
+
+Array = NDArray[np.float64]
+
+
+@dataclass(frozen=True, slots=True)
+class Estimate:
+    """One output epoch: the corrected solution and its 1σ."""
+
+    time_s: float
+    lat_rad: float
+    lon_rad: float
+    alt_m: float
+    vel_n_mps: Array
+    C_b_n: Array
+    euler_rad: Array  # roll, pitch, yaw
+    omega_b_rps: Array  # bias-corrected body rate
+    sd_pos_n_m: Array
+    sd_vel_n_mps: Array
+    sd_euler_rad: Array
+    bias_gyro_rps: Array
+    bias_accel_mps2: Array
+    reset_counter: int
+
+
+class Navigator:
+    """Feeds the :class:`ErrorStateFilter` from a stream of samples and keeps per-input counters."""
+
+    MAX_PENDING = 64
+    REBOOT_BACKWARD_S = 1.0  # a backward IMU time step larger than this is an autopilot reboot
+
+    def __init__(self, cfg: FilterConfig | None = None, initial: NavState | None = None, P0: Array | None = None):
+        self.cfg = cfg or FilterConfig()
+        self.counters: Counter[str] = Counter()
+        self.statuses: deque[AidStatus] = deque(maxlen=1024)
+        self.events: deque[str] = deque(maxlen=256)  # state changes worth a STATUSTEXT
+        self.reset_counter = 0
+        self.filter: ErrorStateFilter | None = None
+        self.vision = VisionAid(self.cfg.vision)
+        self._pending: list[tuple[float, int, object]] = []
+        self._seq = 0
+        self._last_imu_t: float | None = None
+        self._accel_hist: deque[Array] = deque(maxlen=50)
+        self._initial, self._P0 = initial, P0
+        if initial is not None:
+            self.filter = ErrorStateFilter(self.cfg, initial.copy(), P0)
+            self._last_imu_t = initial.time_s
+
+    @property
+    def initialized(self) -> bool:
+        return self.filter is not None
+
+    # -- inputs ----------------------------------------------------------------------------------------
+    def imu(self, s: ImuSample) -> bool:
+        """Integrate one IMU interval; returns True when it advanced the filter."""
+        c = self.counters
+        c["imu.received"] += 1
+        if not (math.isfinite(s.time_s) and math.isfinite(s.dt_s) and s.dt_s > 0.0) or not (
+            np.all(np.isfinite(s.dtheta_b_rad)) and np.all(np.isfinite(s.dvel_b_mps))
+        ):
+            c["imu.malformed"] += 1
+            return False
+        last = self._last_imu_t
+        if last is not None:
+            step = s.time_s - last
+            if step == 0.0:
+                c["imu.duplicate"] += 1
+                return False
+            if step < 0.0:
+                if -step > self.REBOOT_BACKWARD_S:
+                    c["imu.time_backward"] += 1
+                    self.reset(f"IMU time jumped back {-step:.1f} s (autopilot reboot?)")
+                    self._last_imu_t = s.time_s
+                else:
+                    c["imu.out_of_order"] += 1
+                return False
+            if step > self.cfg.max_imu_gap_s:
+                c["imu.gap"] += 1
+                if self.filter is not None:
+                    self.events.append(f"IMU gap {step:.2f} s")
+                    self.filter.ins.reset_history()
+            if abs(step - s.dt_s) > 1e-6:
+                # The interval the filter integrates is the one between timestamps; scale the increments.
+                k = step / s.dt_s
+                s = ImuSample(s.time_s, step, s.dtheta_b_rad * k, s.dvel_b_mps * k, True)
+        self._last_imu_t = s.time_s
+        self._accel_hist.append(s.dvel_b_mps / s.dt_s)
+        f = self.filter
+        if f is None:
+            self._drain(s.time_s)
+            return False
+        f.propagate(s)
+        if not f.healthy():
+            c["filter.diverged"] += 1
+            self.reset("filter diverged")
+            return False
+        self._drain(s.time_s)
+        return True
+
+    def gps(self, fix: GpsFix) -> None:
+        c = self.counters
+        c["gps.received"] += 1
+        vals = (fix.time_s, fix.lat_rad, fix.lon_rad, fix.alt_m, fix.vel_n_mps[0], fix.vel_n_mps[1])
+        if not all(math.isfinite(v) for v in vals) or abs(fix.lat_rad) > math.pi / 2:
+            c["gps.malformed"] += 1
+            return
+        if fix.fix_type < 3:
+            c["gps.no_3d_fix"] += 1
+            return
+        self._queue(fix.time_s, fix)
+
+    def frame(self, fr: TrackFrame) -> None:
+        c = self.counters
+        c["frame.received"] += 1
+        if not self.cfg.vision.enabled:
+            c["frame.ignored"] += 1
+            return
+        if (
+            not math.isfinite(fr.time_s)
+            or fr.uv.ndim != 2
+            or fr.uv.shape != (len(fr.ids), 2)
+            or not np.all(np.isfinite(fr.uv))
+            or not (math.isfinite(fr.sigma_norm) and fr.sigma_norm > 0)
+            or len(np.unique(fr.ids)) != len(fr.ids)
+        ):
+            c["frame.malformed"] += 1
+            return
+        self._queue(fr.time_s, fr)
+
+    # -- internals -------------------------------------------------------------------------------------
+    def _queue(self, t: float, item: object) -> None:
+        last = self._last_imu_t
+        if last is not None and t <= last:
+            self._apply(item)
+            return
+        if len(self._pending) >= self.MAX_PENDING:
+            self._pending.pop(0)
+            self.counters["pending.overflow"] += 1
+        self._seq += 1
+        bisect.insort(self._pending, (t, self._seq, item), key=lambda e: (e[0], e[1]))
+
+    def _drain(self, t_now: float) -> None:
+        while self._pending and self._pending[0][0] <= t_now:
+            self._apply(self._pending.pop(0)[2])
+
+    def _apply(self, item: object) -> None:
+        if isinstance(item, GpsFix):
+            self._apply_gps(item)
+        elif isinstance(item, TrackFrame):
+            self._apply_frame(item)
+
+    def _apply_gps(self, fix: GpsFix) -> None:
+        c = self.counters
+        f = self.filter
+        if f is None:
+            self._initialize(fix)
+            return
+        dt_back = f.time_s - fix.time_s
+        if dt_back > self.cfg.gps.max_delay_s:
+            c["gps.stale"] += 1
+            self.statuses.append(AidStatus("gps_pos", fix.time_s, False, "stale"))
+            return
+        dt_back = max(dt_back, 0.0)
+        nav_t = f.nav
+        for meas in (
+            gps_position(nav_t, fix, self.cfg.gps, dt_back),
+            gps_velocity(nav_t, fix, self.cfg.gps, dt_back, f.last_omega_ib_b_rps, f.accel_n_mps2()),
+        ):
+            status = f.fuse(meas, self.cfg.gps.gate_prob)
+            self.statuses.append(status)
+            c[f"{meas.source}.{status.reason}"] += 1
+
+    def _apply_frame(self, fr: TrackFrame) -> None:
+        f = self.filter
+        if f is None:
+            self.counters["frame.before_init"] += 1
+            return
+        status = self.vision.on_frame(f, fr)
+        self.statuses.append(status)
+        self.counters[f"vision.{status.reason}"] += 1
+
+    def _initialize(self, fix: GpsFix) -> None:
+        """Start from a GPS fix: roll/pitch from the mean specific force, yaw from course over ground."""
+        cfg = self.cfg
+        if self._accel_hist:
+            f_b = np.mean(np.array(self._accel_hist), axis=0)
+            roll = math.atan2(-f_b[1], -f_b[2])
+            pitch = math.atan2(f_b[0], math.hypot(f_b[1], f_b[2]))
+        else:
+            roll = pitch = 0.0
+        v = np.array(fix.vel_n_mps, float)
+        if not np.isfinite(v[2]):
+            v[2] = 0.0
+        speed = math.hypot(v[0], v[1])
+        yaw = math.atan2(v[1], v[0]) if speed > 3.0 else 0.0
+        C = euler_to_dcm(roll, pitch, yaw)
+        lever_n = C @ np.asarray(cfg.gps.lever_arm_b_m, float)
+        lat, lon, alt = earth.displace(fix.lat_rad, fix.lon_rad, fix.alt_m, -lever_n)
+        t0 = self._last_imu_t if self._last_imu_t is not None else fix.time_s
+        nav = NavState(t0, lat, lon, alt, v, C)
+        P0 = initial_covariance(cfg)
+        if speed <= 3.0:
+            P0[8, 8] = math.pi**2  # heading unknown until the vehicle moves or vision sees it
+        self.filter = ErrorStateFilter(cfg, nav, P0)
+        self.vision.reset()
+        self.counters["filter.initialized"] += 1
+        self.events.append("initialized from GPS (yaw from " + ("course)" if speed > 3.0 else "default)"))
+
+    def reset(self, reason: str) -> None:
+        """Drop the solution; it re-initializes from the next good GPS fix. Bumps ``reset_counter``."""
+        self.filter = None
+        self.vision.reset()
+        self._pending.clear()
+        self._accel_hist.clear()
+        self.reset_counter += 1
+        self.counters["filter.reset"] += 1
+        self.events.append("reset: " + reason)
+
+    # -- outputs ---------------------------------------------------------------------------------------
+    def estimate(self) -> Estimate | None:
+        f = self.filter
+        if f is None:
+            return None
+        nav = f.nav
+        P = f.P
+        J = euler_jacobian_phi(nav.C_b_n)
+        P_eul = J @ P[st.ATT, st.ATT] @ J.T
+        return Estimate(
+            nav.time_s,
+            nav.lat_rad,
+            nav.lon_rad,
+            nav.alt_m,
+            nav.vel_n_mps.copy(),
+            nav.C_b_n.copy(),
+            np.array(dcm_to_euler(nav.C_b_n)),
+            f.last_omega_ib_b_rps.copy(),
+            np.sqrt(np.diag(P)[st.POS]),
+            np.sqrt(np.diag(P)[st.VEL]),
+            np.sqrt(np.diag(P_eul)),
+            nav.bias_gyro_rps.copy(),
+            nav.bias_accel_mps2.copy(),
+            self.reset_counter,
+        )
+
+    def pop_statuses(self) -> list[AidStatus]:
+        out = list(self.statuses)
+        self.statuses.clear()
+        return out

@@ -1,0 +1,173 @@
+"""Vision measurement: the camera's translation direction on the image plane (paper eqs. 7–11, 16–23).
+
+Measured (u_T, v_T) comes from the tracks by :func:`companion.nav.epipolar.solve_translation`; predicted
+(û_T, v̂_T) from the filter's own solution at the two frame times: the clone at the keyframe and the current
+state (DESIGN §3.6), not from two raw GPS fixes. R_c is the camera rotation between the frames from the
+filter's two attitudes, which is the bias-corrected gyro integral of eqs. 4–6 (see
+:func:`companion.nav.epipolar.camera_rotation_from_gyro`) with Earth-rate compensation and the filter's
+corrections; its error therefore appears in H through the two attitude errors.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from . import earth
+from .config import VisionConfig
+from .epipolar import EpipolarSolution, solve_translation
+from .gps import Measurement
+from .rotation import skew
+from .state import ATT, CATT, CPOS, N_STATE, POS, VEL
+from .types import AidStatus, NavState, TrackFrame
+
+Array = NDArray[np.float64]
+
+
+@dataclass(frozen=True, slots=True)
+class VisionGeometry:
+    """Predicted quantities between keyframe (1) and current frame (2)."""
+
+    T_n1: Array  # camera displacement 1 → 2, NED at the keyframe [m]
+    T_c1: Array  # the same in camera-1 axes (eq. 9, with C_e^n = (C_n^e)ᵀ)
+    R_c: Array  # C_c2^c1
+    C_n_c1: Array
+
+
+def predict_geometry(key: NavState, cur: NavState, cfg: VisionConfig) -> VisionGeometry:
+    """Camera positions by eq. 7 in ECEF, their difference mapped to the keyframe's NED and camera axes."""
+    lever = np.asarray(cfg.lever_arm_b_m, float)
+    Cne1 = earth.C_n_e(key.lat_rad, key.lon_rad)
+    Cne2 = earth.C_n_e(cur.lat_rad, cur.lon_rad)
+    p1 = earth.geodetic_to_ecef(key.lat_rad, key.lon_rad, key.alt_m) + Cne1 @ (key.C_b_n @ lever)
+    p2 = earth.geodetic_to_ecef(cur.lat_rad, cur.lon_rad, cur.alt_m) + Cne2 @ (cur.C_b_n @ lever)
+    T_n1 = Cne1.T @ (p2 - p1)
+    C_n_c1 = cfg.C_b_c @ key.C_b_n.T
+    # n moves with the vehicle: the rotation relative to the Earth-fixed scene includes C_n2^n1.
+    R_c = C_n_c1 @ (Cne1.T @ Cne2) @ cur.C_b_n @ cfg.C_b_c.T
+    return VisionGeometry(T_n1, C_n_c1 @ T_n1, R_c, C_n_c1)
+
+
+def vision_measurement(
+    key: NavState,
+    cur: NavState,
+    key_frame: TrackFrame,
+    frame: TrackFrame,
+    dt_back: float,
+    cfg: VisionConfig,
+    rng: np.random.Generator,
+) -> tuple[Measurement | None, str, EpipolarSolution | None, VisionGeometry]:
+    """(y, H, R) of the translation-direction measurement, or None and the reason it is refused.
+
+    ``key`` is the clone's nominal state at the keyframe time, ``cur`` the nominal state at the frame time
+    (``dt_back`` before the filter's current time, which sets the velocity column of H).
+    """
+    geo = predict_geometry(key, cur, cfg)
+    T_n, T_c = geo.T_n1, geo.T_c1
+    baseline = float(np.linalg.norm(T_n))
+    if baseline < cfg.min_baseline_m:
+        return None, "low_baseline", None, geo
+    if T_c[2] < baseline * math.cos(math.radians(cfg.max_off_axis_deg)):
+        return None, "translation_off_axis", None, geo
+    _, i1, i2 = np.intersect1d(key_frame.ids, frame.ids, assume_unique=True, return_indices=True)
+    if len(i1) < cfg.min_tracks:
+        return None, "too_few_tracks", None, geo
+    sigma = frame.sigma_norm * cfg.sigma_scale
+    sol = solve_translation(
+        key_frame.uv[i1],
+        frame.uv[i2],
+        geo.R_c,
+        sigma,
+        rng,
+        ransac_iters=cfg.ransac_iters,
+        inlier_chi2=cfg.inlier_chi2,
+        min_inliers=cfg.min_inliers,
+        min_parallax=cfg.min_parallax,
+        min_parallax_sigmas=cfg.min_parallax_sigmas,
+    )
+    if not sol.ok:
+        return None, sol.reason, sol, geo
+
+    Tx, Ty, Tz = T_c
+    z_pred = np.array([Tx / Tz, Ty / Tz])  # eq. 10
+    y = z_pred - sol.uv_T  # eq. 11
+    M = np.array([[1.0 / Tz, 0.0, -Tx / Tz**2], [0.0, 1.0 / Tz, -Ty / Tz**2]])  # eq. 17
+    MC = M @ geo.C_n_c1
+    lever = np.asarray(cfg.lever_arm_b_m, float)
+    JC = sol.J_rot @ geo.C_n_c1  # R_c error δθ = C_n^c1 (φ1 − φ2)
+    H = np.zeros((2, N_STATE))
+    H[:, POS] = MC
+    H[:, VEL] = -dt_back * MC
+    H[:, ATT] = MC @ skew(cur.C_b_n @ lever) + JC
+    H[:, CPOS] = -MC
+    # eq. 22's attitude term, −M C_b^c C_n^b [T^n×], plus the keyframe lever arm and rotation terms.
+    H[:, CATT] = -MC @ (skew(T_n) + skew(key.C_b_n @ lever)) - JC
+    return Measurement("vision", frame.time_s, y, H, sol.cov), "ok", sol, geo
+
+
+class VisionAid:
+    """Keyframe logic around :func:`vision_measurement`: clone at a keyframe, fuse once the baseline is long
+    enough, then start a new keyframe at the next frame so that no two fused measurements share a frame's
+    pixel noise."""
+
+    def __init__(self, cfg: VisionConfig) -> None:
+        self.cfg = cfg
+        self.key_frame: TrackFrame | None = None
+
+    def reset(self) -> None:
+        self.key_frame = None
+
+    def on_frame(self, filt, frame: TrackFrame) -> AidStatus:  # filt: ErrorStateFilter (import cycle)
+        cfg = self.cfg
+        dt_back = filt.time_s - frame.time_s
+        if dt_back < -1e-9 or dt_back > cfg.max_delay_s:
+            return AidStatus("vision", frame.time_s, False, "stale" if dt_back > 0 else "future")
+        dt_back = max(dt_back, 0.0)
+        key = self.key_frame
+        if key is None or filt.clone_nav is None:
+            return self._new_key(filt, frame, dt_back, "keyframe")
+        cur = filt.state_at(dt_back)
+        baseline = float(
+            np.linalg.norm(
+                earth.ned_offset(
+                    cur.lat_rad,
+                    cur.lon_rad,
+                    cur.alt_m,
+                    filt.clone_nav.lat_rad,
+                    filt.clone_nav.lon_rad,
+                    filt.clone_nav.alt_m,
+                )
+            )
+        )
+        age = frame.time_s - key.time_s
+        n_common = len(np.intersect1d(key.ids, frame.ids, assume_unique=True))
+        if baseline < cfg.target_baseline_m and age < cfg.max_interval_s and n_common >= 2 * cfg.min_tracks:
+            return AidStatus("vision", frame.time_s, False, "waiting_baseline", extra={"baseline_m": baseline})
+        rng = np.random.default_rng((key.seq * 1_000_003 + frame.seq) & 0xFFFFFFFF)
+        meas, reason, sol, _ = vision_measurement(filt.clone_nav, cur, key, frame, dt_back, cfg, rng)
+        extra = {"baseline_m": baseline, "tracks": float(n_common)}
+        if sol is not None:
+            extra["inliers"] = float(sol.inliers.sum())
+            extra["parallax"] = sol.parallax
+        if meas is None:
+            status = AidStatus("vision", frame.time_s, False, reason, extra=extra)
+            self._new_key(filt, frame, dt_back, reason)
+            return status
+        status = filt.fuse(meas, cfg.gate_prob)
+        status.extra.update(extra)
+        # Next frame starts a fresh keyframe (no shared pixel noise between fused pairs).
+        self.key_frame = None
+        filt.drop_clone()
+        return status
+
+    def _new_key(self, filt, frame: TrackFrame, dt_back: float, reason: str) -> AidStatus:
+        if len(frame.ids) < self.cfg.min_tracks:
+            self.key_frame = None
+            filt.drop_clone()
+            return AidStatus("vision", frame.time_s, False, "too_few_tracks")
+        filt.clone(dt_back)
+        self.key_frame = frame
+        return AidStatus("vision", frame.time_s, False, reason)

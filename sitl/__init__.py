@@ -1,0 +1,1 @@
+"""Mock autopilot: truth trajectories, IMU/GPS/camera error models and scenarios (DESIGN.md §1, §4)."""

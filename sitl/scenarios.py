@@ -1,0 +1,76 @@
+"""Named scenarios (trajectory + sensor models, DESIGN §4 values) and a one-call simulation of all sensors."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from companion.nav.types import GpsFix, ImuSample, TrackFrame
+
+from .sensors import CameraModel, CameraSim, GpsModel, GpsSim, ImuErrorModel, ImuSim, make_landmarks
+from .trajectory import Trajectory, Truth, make_trajectory
+
+MG_MPS2 = 9.80665e-3
+# Generator index per sensor: SeedSequence([seed, index]) keeps each stream independent of the others' use.
+_IMU, _GPS, _CAMERA, _LANDMARKS = range(4)
+
+
+@dataclass
+class Scenario:
+    name: str
+    trajectory: Trajectory
+    imu: ImuErrorModel
+    gps: GpsModel
+    camera: CameraModel
+
+
+def make_scenario(name: str, **overrides: Any) -> Scenario:
+    """Scenario for one of the four trajectories with the paper's sensors.
+
+    ``overrides``: ``duration_s``, or a field of :class:`Scenario` given either as a whole object or as a dict
+    of field changes, e.g. ``make_scenario("turn", imu={"rate_hz": 400.0})``. In "paper" the IMU biases are the
+    paper's deterministic +0.001 rad/s and +1 mg on every axis; elsewhere they are drawn.
+    """
+    fixed = {"gyro_bias_rps": (1e-3,) * 3, "accel_bias_mps2": (MG_MPS2,) * 3} if name == "paper" else {}
+    sc = Scenario(
+        name,
+        make_trajectory(name, overrides.pop("duration_s", None)),
+        ImuErrorModel(rate_hz=100.0, gyro_noise_rps=0.01, accel_noise_mps2=0.1 * MG_MPS2, **fixed),
+        GpsModel(rate_hz=1.0, sigma_ne_m=3.7, sigma_d_m=1.0, sigma_vel_mps=0.1),
+        CameraModel(rate_hz=10.0, width_px=640, height_px=480, hfov_deg=40.0, pixel_sigma=2.0),
+    )
+    for key, value in overrides.items():
+        if key not in {f.name for f in dataclasses.fields(Scenario)} - {"name"}:
+            raise TypeError(f"unknown scenario override {key!r}")
+        current = getattr(sc, key)
+        setattr(sc, key, dataclasses.replace(current, **value) if isinstance(value, dict) else value)
+    return sc
+
+
+@dataclass
+class SimRun:
+    truth: Truth
+    imu: list[ImuSample]
+    gps: list[tuple[float, GpsFix]]  # (arrival time, fix)
+    frames: list[TrackFrame]
+    landmarks_ecef: NDArray[np.float64]
+    imu_sim: ImuSim  # holds the biases actually used
+
+
+def simulate(scenario: Scenario, seed: int, camera: bool = True, t_end_s: float | None = None) -> SimRun:
+    """All sensor outputs over [0, t_end] (default: the whole trajectory); the same seed gives the same run."""
+    truth = Truth(scenario.trajectory)
+    t_end = scenario.trajectory.duration_s if t_end_s is None else float(t_end_s)
+    rng = [np.random.default_rng(np.random.SeedSequence([seed, i])) for i in range(4)]
+    imu_sim = ImuSim(scenario.imu, rng[_IMU])
+    imu = imu_sim.samples(truth, 0.0, t_end)
+    gps = GpsSim(scenario.gps, rng[_GPS]).fixes(truth, 0.0, t_end)
+    landmarks, frames = np.zeros((0, 3)), []
+    if camera:
+        landmarks = make_landmarks(truth, rng[_LANDMARKS])
+        frames = CameraSim(scenario.camera, landmarks, rng[_CAMERA]).frames(truth, 0.0, t_end)
+    return SimRun(truth, imu, gps, frames, landmarks, imu_sim)

@@ -1,0 +1,102 @@
+"""The epipolar solver recovers T^c/T^c_z on synthetic tracks, survives outliers, refuses degenerate geometry."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from companion.nav.epipolar import camera_rotation_from_gyro, solve_translation
+from companion.nav.rotation import C_B_C_NOSE, rotvec_to_dcm
+
+
+def _scene(rng: np.random.Generator, T: np.ndarray, rv: np.ndarray, n: int = 60):
+    """Points in front of camera 1; camera 2 displaced by T (camera-1 axes) and rotated by R_c = exp(rv)."""
+    X1 = np.column_stack([rng.uniform(-20, 20, n), rng.uniform(-10, 10, n), rng.uniform(15, 80, n)])
+    R_c = rotvec_to_dcm(rv)  # C_c2^c1
+    X2 = (X1 - T) @ R_c  # x2 = R_cᵀ (x1 − T)
+    return X1[:, :2] / X1[:, 2:], X2[:, :2] / X2[:, 2:], R_c
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_noiseless_recovers_direction(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    T = np.array([rng.normal(0, 0.5), rng.normal(0, 0.3), 3.0 + rng.uniform(0, 3)])
+    m1, m2, R_c = _scene(rng, T, rng.normal(0, 0.05, 3))
+    sol = solve_translation(m1, m2, R_c, 1e-3, np.random.default_rng(0))
+    assert sol.ok
+    np.testing.assert_allclose(sol.uv_T, T[:2] / T[2], atol=1e-9)
+    assert sol.inliers.all()
+
+
+def test_twenty_percent_outliers() -> None:
+    rng = np.random.default_rng(11)
+    T = np.array([0.4, -0.2, 4.0])
+    m1, m2, R_c = _scene(rng, T, np.array([0.01, -0.03, 0.02]), n=100)
+    bad = rng.choice(100, 20, replace=False)
+    m2 = m2.copy()
+    m2[bad] = rng.uniform(-0.3, 0.3, (20, 2))
+    sol = solve_translation(m1, m2, R_c, 1e-3, np.random.default_rng(0))
+    assert sol.ok
+    np.testing.assert_allclose(sol.uv_T, T[:2] / T[2], atol=1e-9)
+    assert not sol.inliers[bad].any() and sol.inliers.sum() == 80
+
+
+def test_noise_and_covariance_consistent() -> None:
+    """With pixel noise the reported covariance matches the scatter of the solution (NEES ≈ 2)."""
+    rng = np.random.default_rng(5)
+    T = np.array([0.3, 0.1, 5.0])
+    m1, m2, R_c = _scene(rng, T, np.array([0.0, 0.02, 0.0]), n=80)
+    sigma = 2.0 / 879.0
+    nees = []
+    for k in range(300):
+        n1 = m1 + rng.normal(0, sigma, m1.shape)
+        n2 = m2 + rng.normal(0, sigma, m2.shape)
+        sol = solve_translation(n1, n2, R_c, sigma, np.random.default_rng(k))
+        assert sol.ok
+        e = sol.uv_T - T[:2] / T[2]
+        nees.append(e @ np.linalg.solve(sol.cov, e))
+    assert 1.6 < np.mean(nees) < 2.5
+
+
+def test_rotation_sensitivity_matches_finite_difference() -> None:
+    rng = np.random.default_rng(9)
+    T = np.array([0.3, -0.4, 4.0])
+    m1, m2, R_c = _scene(rng, T, np.array([0.02, 0.01, -0.01]))
+    sol = solve_translation(m1, m2, R_c, 1e-3, np.random.default_rng(0))
+    eps = 1e-7
+    for k in range(3):
+        d = np.zeros(3)
+        d[k] = eps
+        sp = solve_translation(m1, m2, rotvec_to_dcm(d) @ R_c, 1e-3, np.random.default_rng(0))
+        sm = solve_translation(m1, m2, rotvec_to_dcm(-d) @ R_c, 1e-3, np.random.default_rng(0))
+        np.testing.assert_allclose((sp.uv_T - sm.uv_T) / (2 * eps), sol.J_rot[:, k], rtol=1e-5, atol=1e-6)
+
+
+def test_zero_baseline_refused() -> None:
+    rng = np.random.default_rng(2)
+    m1, m2, R_c = _scene(rng, np.array([0.0, 0.0, 1e-6]), np.array([0.0, 0.01, 0.0]))
+    sigma = 1.0 / 450
+    m1 = m1 + rng.normal(0, sigma, m1.shape)
+    m2 = m2 + rng.normal(0, sigma, m2.shape)
+    sol = solve_translation(m1, m2, R_c, sigma, np.random.default_rng(0))
+    assert not sol.ok and sol.reason in {"low_parallax", "too_few_inliers"}
+
+
+def test_too_few_tracks_and_lateral_translation() -> None:
+    rng = np.random.default_rng(3)
+    m1, m2, R_c = _scene(rng, np.array([0.0, 0.0, 3.0]), np.zeros(3), n=3)
+    assert solve_translation(m1, m2, R_c, 1e-3, rng).reason == "too_few_tracks"
+    # Sideways translation (T_z = 0): the FOE is at infinity; the (u, v) parametrisation is singular.
+    m1, m2, R_c = _scene(rng, np.array([3.0, 0.0, 0.0]), np.zeros(3))
+    sol = solve_translation(m1, m2, R_c, 1e-3, rng)
+    assert not sol.ok or np.hypot(*sol.uv_T) > 1e6
+
+
+def test_gyro_rotation_integration_matches_convention() -> None:
+    """Eqs. 4–6: integrated body increments give C_c2^c1 for a nose camera."""
+    rate_b = np.array([0.01, -0.02, 0.3])
+    dt, k = 0.01, 50
+    R_c = camera_rotation_from_gyro(np.tile(rate_b * dt, (k, 1)), C_B_C_NOSE)
+    # Constant body rate: C_b2^b1 = exp([ω t×]); camera: C_b_c C_b2^b1 C_b_cᵀ.
+    expected = C_B_C_NOSE @ rotvec_to_dcm(rate_b * dt * k) @ C_B_C_NOSE.T
+    np.testing.assert_allclose(R_c, expected, atol=1e-12)
