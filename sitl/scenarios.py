@@ -20,12 +20,23 @@ _IMU, _GPS, _CAMERA, _LANDMARKS = range(4)
 
 
 @dataclass
+class LandmarkModel:
+    """Layout of the two landmark walls flanking the path (the paper's Fig. 5), see :func:`make_landmarks`."""
+
+    lateral_offset_m: float = 10.0
+    spacing_m: float = 12.0
+    heights_agl_m: tuple[float, ...] = tuple(range(20, 81, 6))
+    ahead_m: float = 200.0
+
+
+@dataclass
 class Scenario:
     name: str
     trajectory: Trajectory
     imu: ImuErrorModel
     gps: GpsModel
     camera: CameraModel
+    landmarks: LandmarkModel = dataclasses.field(default_factory=LandmarkModel)
 
 
 def make_scenario(name: str, **overrides: Any) -> Scenario:
@@ -41,7 +52,7 @@ def make_scenario(name: str, **overrides: Any) -> Scenario:
         make_trajectory(name, overrides.pop("duration_s", None)),
         ImuErrorModel(rate_hz=100.0, gyro_noise_rps=0.01, accel_noise_mps2=0.1 * MG_MPS2, **fixed),
         GpsModel(rate_hz=1.0, sigma_ne_m=3.7, sigma_d_m=1.0, sigma_vel_mps=0.1),
-        CameraModel(rate_hz=10.0, width_px=640, height_px=480, hfov_deg=40.0, pixel_sigma=2.0),
+        CameraModel(rate_hz=10.0, width_px=640, height_px=480, hfov_deg=40.0, pixel_sigma=2.0, max_range_m=150.0),
     )
     for key, value in overrides.items():
         if key not in {f.name for f in dataclasses.fields(Scenario)} - {"name"}:
@@ -71,6 +82,6 @@ def simulate(scenario: Scenario, seed: int, camera: bool = True, t_end_s: float 
     gps = GpsSim(scenario.gps, rng[_GPS]).fixes(truth, 0.0, t_end)
     landmarks, frames = np.zeros((0, 3)), []
     if camera:
-        landmarks = make_landmarks(truth, rng[_LANDMARKS])
+        landmarks = make_landmarks(truth, rng[_LANDMARKS], **dataclasses.asdict(scenario.landmarks))
         frames = CameraSim(scenario.camera, landmarks, rng[_CAMERA]).frames(truth, 0.0, t_end)
     return SimRun(truth, imu, gps, frames, landmarks, imu_sim)

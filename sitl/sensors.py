@@ -208,9 +208,8 @@ class CameraSim:
         if self._tree is None:
             return np.zeros(0, np.int64), np.zeros((0, 2))
         lat, lon, alt = float(state.lat_rad[0]), float(state.lon_rad[0]), float(state.alt_m[0])
-        near = np.array(self._tree.query_ball_point(earth.geodetic_to_ecef(lat, lon, alt),
-                                                    self.model.max_range_m + 10.0), dtype=np.int64)
-        near.sort()
+        radius = self.model.max_range_m + float(np.linalg.norm(self.model.lever_arm_b_m)) + 1.0
+        near = np.sort(np.array(self._tree.query_ball_point(earth.geodetic_to_ecef(lat, lon, alt), radius), np.int64))
         idx, uv = project(state, self.landmarks_ecef[near], self.model)
         return near[idx], uv
 

@@ -22,7 +22,7 @@ def test_noiseless_recovers_direction(seed: int) -> None:
     rng = np.random.default_rng(seed)
     T = np.array([rng.normal(0, 0.5), rng.normal(0, 0.3), 3.0 + rng.uniform(0, 3)])
     m1, m2, R_c = _scene(rng, T, rng.normal(0, 0.05, 3))
-    sol = solve_translation(m1, m2, R_c, 1e-3, np.random.default_rng(0))
+    sol = solve_translation(m1, m2, R_c, 1e-5, np.random.default_rng(0))
     assert sol.ok
     np.testing.assert_allclose(sol.uv_T, T[:2] / T[2], atol=1e-9)
     assert sol.inliers.all()
@@ -35,16 +35,18 @@ def test_twenty_percent_outliers() -> None:
     bad = rng.choice(100, 20, replace=False)
     m2 = m2.copy()
     m2[bad] = rng.uniform(-0.3, 0.3, (20, 2))
-    sol = solve_translation(m1, m2, R_c, 1e-3, np.random.default_rng(0))
+    sol = solve_translation(m1, m2, R_c, 1e-5, np.random.default_rng(0))
     assert sol.ok
     np.testing.assert_allclose(sol.uv_T, T[:2] / T[2], atol=1e-9)
     assert not sol.inliers[bad].any() and sol.inliers.sum() == 80
 
 
-def test_noise_and_covariance_consistent() -> None:
-    """With pixel noise the reported covariance matches the scatter of the solution (NEES ≈ 2)."""
+@pytest.mark.parametrize("baseline", [5.0, 1.5])
+def test_noise_and_covariance_consistent(baseline: float) -> None:
+    """With pixel noise the reported covariance matches the scatter of the solution (NEES ≈ 2), also at low
+    parallax where many tracks move by only a few noise σ."""
     rng = np.random.default_rng(5)
-    T = np.array([0.3, 0.1, 5.0])
+    T = np.array([0.3, 0.1, 5.0]) * baseline / 5.0
     m1, m2, R_c = _scene(rng, T, np.array([0.0, 0.02, 0.0]), n=80)
     sigma = 2.0 / 879.0
     nees = []
@@ -62,13 +64,13 @@ def test_rotation_sensitivity_matches_finite_difference() -> None:
     rng = np.random.default_rng(9)
     T = np.array([0.3, -0.4, 4.0])
     m1, m2, R_c = _scene(rng, T, np.array([0.02, 0.01, -0.01]))
-    sol = solve_translation(m1, m2, R_c, 1e-3, np.random.default_rng(0))
+    sol = solve_translation(m1, m2, R_c, 1e-5, np.random.default_rng(0))
     eps = 1e-7
     for k in range(3):
         d = np.zeros(3)
         d[k] = eps
-        sp = solve_translation(m1, m2, rotvec_to_dcm(d) @ R_c, 1e-3, np.random.default_rng(0))
-        sm = solve_translation(m1, m2, rotvec_to_dcm(-d) @ R_c, 1e-3, np.random.default_rng(0))
+        sp = solve_translation(m1, m2, rotvec_to_dcm(d) @ R_c, 1e-5, np.random.default_rng(0))
+        sm = solve_translation(m1, m2, rotvec_to_dcm(-d) @ R_c, 1e-5, np.random.default_rng(0))
         np.testing.assert_allclose((sp.uv_T - sm.uv_T) / (2 * eps), sol.J_rot[:, k], rtol=1e-5, atol=1e-6)
 
 
@@ -79,7 +81,7 @@ def test_zero_baseline_refused() -> None:
     m1 = m1 + rng.normal(0, sigma, m1.shape)
     m2 = m2 + rng.normal(0, sigma, m2.shape)
     sol = solve_translation(m1, m2, R_c, sigma, np.random.default_rng(0))
-    assert not sol.ok and sol.reason in {"low_parallax", "too_few_inliers"}
+    assert not sol.ok and sol.reason == "low_parallax"
 
 
 def test_too_few_tracks_and_lateral_translation() -> None:

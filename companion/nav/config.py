@@ -31,8 +31,8 @@ class InitialSigmaConfig:
     vel_mps: float = 2.0
     roll_pitch_rad: float = 0.2
     yaw_rad: float = 0.2
-    gyro_bias_rps: float = 1.5e-3
-    accel_bias_mps2: float = 1.5e-2
+    gyro_bias_rps: float = 1.0e-3
+    accel_bias_mps2: float = 1.0e-3 * G0
 
 
 @dataclass
@@ -55,11 +55,11 @@ class VisionConfig:
     min_tracks: int = 10
     min_inliers: int = 8
     min_baseline_m: float = 0.5  # below this the translation direction is meaningless (hover)
-    target_baseline_m: float = 6.0  # fuse once the keyframe baseline reaches this
+    target_baseline_m: float = 11.0  # fuse once the keyframe baseline reaches this
     max_interval_s: float = 1.5  # ... or once the keyframe is this old
     max_off_axis_deg: float = 60.0  # refuse when the translation is this far from the optical axis (T_z ≈ 0)
     min_parallax: float = 1e-3
-    min_parallax_sigmas: float = 3.0
+    min_flow_sigmas: float = 5.0  # tracks whose flow is below this many noise σ carry no direction
     ransac_iters: int = 64
     inlier_chi2: float = 9.0
     gate_prob: float = 0.999

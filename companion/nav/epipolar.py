@@ -79,14 +79,16 @@ def solve_translation(
     inlier_chi2: float = 9.0,
     min_inliers: int = 8,
     min_parallax: float = 1e-3,
-    min_parallax_sigmas: float = 3.0,
+    min_flow_sigmas: float = 5.0,
     max_cond: float = 1e8,
 ) -> EpipolarSolution:
     """(u_T, v_T) by RANSAC over 2-point minimal sets, then weighted least squares on the inliers (eq. 3).
 
-    ``m1``/``m2`` are (N, 2) normalized coordinates of the same tracks in frames 1 and 2. Refuses with a reason
-    when there are too few tracks or inliers, too little parallax (median rotation-compensated flow below
-    ``min_parallax`` or ``min_parallax_sigmas`` × σ), or the normal equations are ill-conditioned.
+    ``m1``/``m2`` are (N, 2) normalized coordinates of the same tracks in frames 1 and 2. Only tracks whose
+    rotation-compensated flow exceeds ``min_flow_sigmas`` times its noise (σ√2) and ``min_parallax`` take part:
+    where the flow is comparable to the noise the coefficients of eq. 3 are themselves noise (errors in
+    variables), which biases the solution and makes its covariance overconfident. Refuses with a reason when
+    there are too few tracks or inliers, too little parallax, or the normal equations are ill-conditioned.
     """
     n = len(m1)
     nan2 = np.full(2, np.nan)
@@ -99,8 +101,14 @@ def solve_translation(
         return fail("too_few_tracks")
     h2 = np.column_stack([m2, np.ones(n)])
     b = h2 @ R_c.T  # R_c m2 in camera-1 axes
-    C = _rows(m1, b)
     flow = np.linalg.norm(b[:, :2] / b[:, 2:3] - m1, axis=1)
+    moving = flow > max(min_parallax, min_flow_sigmas * np.sqrt(2.0) * sigma_norm)
+    if moving.sum() < min_inliers:
+        return fail("low_parallax", float(np.median(flow)))
+    # From here on only the tracks with significant parallax are considered.
+    idx = np.flatnonzero(moving)
+    m1, b, flow, n = m1[idx], b[idx], flow[idx], len(idx)
+    C = _rows(m1, b)
 
     # RANSAC: each hypothesis from two tracks; score by the count of residuals inside the χ² gate.
     best_count, best_t = -1, None
@@ -129,9 +137,6 @@ def solve_translation(
         uv, N = _wls(C[inl], 1.0 / var[inl])
         t = np.array([uv[0], uv[1], 1.0])
     parallax = float(np.median(flow[inl]))
-    # Under zero translation the derotated flow is pure noise, with a median of about 1.7σ.
-    if parallax < max(min_parallax, min_parallax_sigmas * sigma_norm):
-        return fail("low_parallax", parallax)
     ev = np.linalg.eigvalsh(N)
     cond = float(ev[-1] / max(ev[0], 1e-300))
     if not np.isfinite(cond) or cond > max_cond:
@@ -146,4 +151,6 @@ def solve_translation(
     D = np.cross(b[inl], np.cross(a, t))
     A = C[inl, :2]
     J_rot = -cov @ ((A.T / var[inl]) @ D)
-    return EpipolarSolution(True, "ok", uv, cov, inl, parallax, J_rot, cond)
+    inliers = np.zeros(len(moving), dtype=bool)
+    inliers[idx[inl]] = True
+    return EpipolarSolution(True, "ok", uv, cov, inliers, parallax, J_rot, cond)

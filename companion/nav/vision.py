@@ -86,7 +86,7 @@ def vision_measurement(
         inlier_chi2=cfg.inlier_chi2,
         min_inliers=cfg.min_inliers,
         min_parallax=cfg.min_parallax,
-        min_parallax_sigmas=cfg.min_parallax_sigmas,
+        min_flow_sigmas=cfg.min_flow_sigmas,
     )
     if not sol.ok:
         return None, sol.reason, sol, geo
