@@ -102,3 +102,38 @@ def test_gyro_rotation_integration_matches_convention() -> None:
     # Constant body rate: C_b2^b1 = exp([ω t×]); camera: C_b_c C_b2^b1 C_b_cᵀ.
     expected = C_B_C_NOSE @ rotvec_to_dcm(rate_b * dt * k) @ C_B_C_NOSE.T
     np.testing.assert_allclose(R_c, expected, atol=1e-12)
+
+
+def test_joint_refinement_recovers_rotation_error() -> None:
+    """With a wrong R_c (gyro error), the 5-DOF refinement recovers the direction and the rotation correction."""
+    from companion.nav.epipolar import refine_motion
+
+    rng = np.random.default_rng(21)
+    T = np.array([0.2, -0.1, 6.0])
+    m1, m2, R_true = _scene(rng, T, np.array([0.01, 0.02, -0.01]), n=80)
+    dtheta = np.array([2e-3, -3e-3, 1e-3])
+    R_given = rotvec_to_dcm(dtheta) @ R_true  # R̂ = exp(δθ) R
+    start = solve_translation(m1, m2, R_given, 1e-5, np.random.default_rng(0), inlier_chi2=1e12)
+    sol = refine_motion(m1, m2, R_given, 1e-5, start)
+    assert sol.ok
+    np.testing.assert_allclose(sol.uv_T, T[:2] / T[2], atol=1e-9)
+    np.testing.assert_allclose(sol.theta, -dtheta, atol=1e-9)
+
+
+def test_joint_refinement_covariance_consistent() -> None:
+    from companion.nav.epipolar import refine_motion
+
+    rng = np.random.default_rng(8)
+    T = np.array([0.3, 0.1, 5.0])
+    m1, m2, R_c = _scene(rng, T, np.array([0.0, 0.02, 0.0]), n=100)
+    sigma = 2.0 / 879.0
+    nees = []
+    for k in range(200):
+        n1 = m1 + rng.normal(0, sigma, m1.shape)
+        n2 = m2 + rng.normal(0, sigma, m2.shape)
+        start = solve_translation(n1, n2, R_c, sigma, np.random.default_rng(k))
+        sol = refine_motion(n1, n2, R_c, sigma, start)
+        assert sol.ok
+        e = np.concatenate([sol.uv_T - T[:2] / T[2], sol.theta])
+        nees.append(e @ np.linalg.solve(sol.cov, e))
+    assert 4.2 < np.mean(nees) < 6.0  # χ² with 5 degrees of freedom

@@ -61,18 +61,22 @@ def _y(key, cur, f1, f2, cfg, dt_back, dx):
     return meas
 
 
+@pytest.mark.parametrize("joint", [True, False], ids=["5dof", "paper_eq3"])
 @pytest.mark.parametrize(
     ("yaw", "pitch", "speed", "dt_back"),
     [(0.5, 0.0, 11.0, 0.0), (math.pi - 1e-7, 0.1, 11.0, 0.05), (-2.0, -0.3, 25.0, 0.0), (1.0, 0.2, 3.0, 0.1)],
 )
-def test_vision_H_matches_finite_differences(yaw: float, pitch: float, speed: float, dt_back: float) -> None:
+def test_vision_H_matches_finite_differences(
+    yaw: float, pitch: float, speed: float, dt_back: float, joint: bool
+) -> None:
     rng = np.random.default_rng(42)
     key, cur, f1, f2, cfg = _pair(rng, yaw, pitch, speed)
+    cfg.estimate_rotation = joint
     base = _y(key, cur, f1, f2, cfg, dt_back, np.zeros(21))
     np.testing.assert_allclose(base.y, 0.0, atol=1e-9)  # noiseless tracks and true states: zero innovation
     H = base.H
     for k in range(21):
-        eps = 1e-3 if k in (0, 1, 2, 15, 16, 17) else 1e-6  # metres vs radians
+        eps = 1e-3 if k in (0, 1, 2, 15, 16, 17) else 1e-5  # metres vs radians (GN round-off below 1e-5)
         if 3 <= k < 6:
             eps = 1e-4
         if 9 <= k < 15:
@@ -84,9 +88,11 @@ def test_vision_H_matches_finite_differences(yaw: float, pitch: float, speed: fl
 
 
 def test_paper_H_alone_is_not_enough() -> None:
-    """Dropping the R_c and position terms (eq. 23 as printed) is visibly wrong: the test above can fail."""
+    """With R_c from the gyros (eq. 3) a current-frame yaw error moves the measured direction through R_c alone:
+    dropping that term (eq. 23 as printed) is visibly wrong, so the test above can fail."""
     rng = np.random.default_rng(1)
     key, cur, f1, f2, cfg = _pair(rng, 0.3, 0.0, 11.0)
+    cfg.estimate_rotation = False
     H = _y(key, cur, f1, f2, cfg, 0.0, np.zeros(21)).H
     eps = 1e-6
     d = np.zeros(21)

@@ -45,6 +45,7 @@ class GpsConfig:
     min_sigma_vel_mps: float = 0.05
     gate_prob: float = 0.9999  # χ² gate probability for position and velocity
     max_delay_s: float = 0.5  # older fixes are rejected as stale
+    gate_timeout_s: float = 3.0  # after this long rejected, fuse with inflated noise
 
 
 @dataclass
@@ -60,9 +61,11 @@ class VisionConfig:
     max_off_axis_deg: float = 60.0  # refuse when the translation is this far from the optical axis (T_z ≈ 0)
     min_parallax: float = 1e-3
     min_flow_sigmas: float = 5.0  # tracks whose flow is below this many noise σ carry no direction
+    estimate_rotation: bool = True  # 5-DOF joint solve (beyond the paper); False: eq. 3 with the gyro R_c
     ransac_iters: int = 64
     inlier_chi2: float = 9.0
     gate_prob: float = 0.999
+    iterations: int = 4  # iterated update (IEKF) for large initial heading errors
     sigma_scale: float = 1.0  # inflate the reported pixel noise (real trackers)
     max_delay_s: float = 0.5
 

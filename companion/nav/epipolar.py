@@ -154,3 +154,62 @@ def solve_translation(
     inliers = np.zeros(len(moving), dtype=bool)
     inliers[idx[inl]] = True
     return EpipolarSolution(True, "ok", uv, cov, inliers, parallax, J_rot, cond)
+
+
+@dataclass(frozen=True, slots=True)
+class MotionSolution:
+    """Result of :func:`refine_motion`: translation direction and a rotation correction, jointly."""
+
+    ok: bool
+    reason: str
+    uv_T: Array
+    theta: Array  # rotation correction: R_c,true ≈ exp([θ×]) R_c,given
+    cov: Array  # 5×5 covariance of [u_T, v_T, θ]
+    cond: float
+
+
+def refine_motion(
+    m1: Array,
+    m2: Array,
+    R_c: Array,
+    sigma_norm: float,
+    start: EpipolarSolution,
+    *,
+    iterations: int = 12,
+    max_cond: float = 1e10,
+) -> MotionSolution:
+    """Gauss–Newton on the epipolar residuals of the inliers over (u_T, v_T, θ), from the 2-DOF solution.
+
+    Beyond the paper: eq. 3 takes R_c from the gyros as exact, so gyro noise between the frames moves the
+    focus of expansion by the rotation error times depth/baseline. Estimating a small rotation correction as
+    well (five parameters, the essential matrix's degrees of freedom) lets the filter weigh the gyro-derived
+    rotation against the image evidence through the joint covariance.
+    """
+    inl = start.inliers
+    a = np.column_stack([m1[inl], np.ones(int(inl.sum()))])
+    h2 = np.column_stack([m2[inl], np.ones(int(inl.sum()))])
+    uv = start.uv_T.copy()
+    theta = np.zeros(3)
+    N = np.eye(5)
+    for _ in range(iterations):
+        R = rotvec_to_dcm(theta) @ R_c
+        b = h2 @ R.T
+        t = np.array([uv[0], uv[1], 1.0])
+        c = np.cross(b, a)
+        r = c @ t
+        J = np.column_stack([c[:, :2], np.cross(b, np.cross(a, t))])
+        w = 1.0 / _residual_var(a[:, :2], b, R, t, sigma_norm)
+        N = (J.T * w) @ J
+        try:
+            step = -np.linalg.solve(N, (J.T * w) @ r)
+        except np.linalg.LinAlgError:
+            return MotionSolution(False, "ill_conditioned", uv, theta, np.full((5, 5), np.nan), float("inf"))
+        uv = uv + step[:2]
+        theta = theta + step[2:]
+        if np.max(np.abs(step)) < 1e-15:
+            break
+    ev = np.linalg.eigvalsh(N)
+    cond = float(ev[-1] / max(ev[0], 1e-300))
+    if not np.isfinite(cond) or cond > max_cond or ev[0] <= 0:
+        return MotionSolution(False, "ill_conditioned", uv, theta, np.full((5, 5), np.nan), cond)
+    return MotionSolution(True, "ok", uv, theta, np.linalg.inv(N), cond)

@@ -9,6 +9,7 @@ nominal state (closed loop) and the error state is reset to zero with the attitu
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from functools import lru_cache
 
 import numpy as np
@@ -89,9 +90,11 @@ class ErrorStateFilter:
         g = np.array([0.0, 0.0, earth.gravity(self.nav.lat_rad, self.nav.alt_m)])
         return self.nav.C_b_n @ self.last_f_b_mps2 + g
 
-    def state_at(self, dt_back: float) -> NavState:
-        """Nominal state ``dt_back`` seconds ago by first-order back-extrapolation (for late measurements)."""
-        s = self.nav
+    def state_at(self, dt_back: float, nav: NavState | None = None) -> NavState:
+        """Nominal state ``dt_back`` seconds ago by first-order back-extrapolation (for late measurements).
+
+        ``nav`` replaces the current nominal state (an iterate of the iterated update)."""
+        s = self.nav if nav is None else nav
         if dt_back == 0.0:
             return s.copy()
         lat, lon, alt = earth.displace(s.lat_rad, s.lon_rad, s.alt_m, -s.vel_n_mps * dt_back)
@@ -158,8 +161,22 @@ class ErrorStateFilter:
         self.kf.P[:, st.N_CORE :] = 0.0
 
     # -- measurement update ---------------------------------------------------------------------------
-    def fuse(self, meas: Measurement, gate_prob: float) -> AidStatus:
-        """χ²-gated Kalman update, closed-loop correction and reset. Returns the aid-source status record."""
+    def fuse(
+        self,
+        meas: Measurement,
+        gate_prob: float,
+        relinearize: Callable[[NavState, NavState | None], Measurement | None] | None = None,
+        iterations: int = 1,
+        force: bool = False,
+    ) -> AidStatus:
+        """χ²-gated Kalman update, closed-loop correction and reset. Returns the aid-source status record.
+
+        With ``relinearize`` (the measurement function of the current and clone nominal states) the update is
+        iterated (IEKF in error-state form): at iterate e_i the model is re-linearized about x̂ ⊖ e_i and
+        e_{i+1} = K_i (y_i + H_i e_i). This matters for vision while the heading error is still tens of degrees.
+        ``force`` fuses a measurement that fails the gate with R inflated until it passes (used after a gate
+        timeout, when the filter rather than the sensor is likely wrong); the status says "fused_inflated".
+        """
         self.flush()
         P, H, R, y = self.kf.P, meas.H, meas.R, meas.y
         S = H @ P @ H.T + R
@@ -172,13 +189,50 @@ class ErrorStateFilter:
         status = dict(innovation=y.copy(), innovation_var=np.diag(S).copy(), nis=nis, test_ratio=ratio)
         if not np.isfinite(nis) or not np.all(np.isfinite(H)):
             return AidStatus(meas.source, meas.time_s, False, "invalid", **status)
+        reason = "fused"
         if ratio > 1.0:
-            return AidStatus(meas.source, meas.time_s, False, "gated", **status)
+            if not force:
+                return AidStatus(meas.source, meas.time_s, False, "gated", **status)
+            # Inflate R (and so S) until the innovation sits on the gate: a conservative, bounded correction.
+            HPH = S - R
+            k = 1.0
+            while ratio > 1.0 and k < 1e6:
+                k *= 2.0
+                S = HPH + k * R
+                ratio = float(y @ np.linalg.solve(S, y)) / chi2_gate(gate_prob, dof)
+            R = k * R
+            reason = "fused_inflated"
+        y_lin = y
+        if relinearize is not None and iterations > 1:
+            e = np.zeros(st.N_STATE)
+            for _ in range(iterations - 1):
+                e_new = P @ H.T @ np.linalg.solve(H @ P @ H.T + R, y_lin)
+                if np.max(np.abs(e_new - e)) < 1e-9:
+                    break
+                e = e_new
+                cur, key = self._iterate_states(e)
+                m_i = relinearize(cur, key)
+                if m_i is None:
+                    break
+                H, R = m_i.H, m_i.R
+                y_lin = m_i.y + H @ e
         kf = self.kf
         kf.x = np.zeros((st.N_STATE, 1))
-        kf.update(y.reshape(-1, 1), R=R, H=H)
+        kf.update(y_lin.reshape(-1, 1), R=R, H=H)
         self._inject(kf.x.ravel())
-        return AidStatus(meas.source, meas.time_s, True, "fused", **status)
+        return AidStatus(meas.source, meas.time_s, True, reason, **status)
+
+    def _iterate_states(self, e: Array) -> tuple[NavState, NavState | None]:
+        cur = self.nav.copy()
+        st.correct(cur, e[: st.N_CORE])
+        key = None
+        if self.clone_nav is not None:
+            key = self.clone_nav.copy()
+            cdx = np.zeros(st.N_CORE)
+            cdx[st.POS] = e[st.CPOS]
+            cdx[st.ATT] = e[st.CATT]
+            st.correct(key, cdx)
+        return cur, key
 
     def _inject(self, dx: Array) -> None:
         st.correct(self.nav, dx[: st.N_CORE])

@@ -65,6 +65,7 @@ class Navigator:
         self._last_imu_t: float | None = None
         self._accel_hist: deque[Array] = deque(maxlen=50)
         self._initial, self._P0 = initial, P0
+        self._gps_rejected_since: dict[str, float] = {}
         if initial is not None:
             self.filter = ErrorStateFilter(self.cfg, initial.copy(), P0)
             self._last_imu_t = initial.time_s
@@ -189,7 +190,16 @@ class Navigator:
             gps_position(nav_t, fix, self.cfg.gps, dt_back),
             gps_velocity(nav_t, fix, self.cfg.gps, dt_back, f.last_omega_ib_b_rps, f.accel_n_mps2()),
         ):
-            status = f.fuse(meas, self.cfg.gps.gate_prob)
+            # After a gate timeout the filter, not the receiver, is the likely culprit (as EKF2 decides).
+            first_reject = self._gps_rejected_since.get(meas.source)
+            force = first_reject is not None and fix.time_s - first_reject > self.cfg.gps.gate_timeout_s
+            status = f.fuse(meas, self.cfg.gps.gate_prob, force=force)
+            if status.fused:
+                self._gps_rejected_since.pop(meas.source, None)
+            elif first_reject is None:
+                self._gps_rejected_since[meas.source] = fix.time_s
+            if status.reason == "fused_inflated":
+                self.events.append(f"{meas.source}: gate timeout, fused with inflated noise")
             self.statuses.append(status)
             c[f"{meas.source}.{status.reason}"] += 1
 
@@ -233,6 +243,7 @@ class Navigator:
         """Drop the solution; it re-initializes from the next good GPS fix. Bumps ``reset_counter``."""
         self.filter = None
         self.vision.reset()
+        self._gps_rejected_since.clear()
         self._pending.clear()
         self._accel_hist.clear()
         self.reset_counter += 1

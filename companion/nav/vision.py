@@ -18,7 +18,7 @@ from numpy.typing import NDArray
 
 from . import earth
 from .config import VisionConfig
-from .epipolar import EpipolarSolution, solve_translation
+from .epipolar import EpipolarSolution, refine_motion, solve_translation
 from .gps import Measurement
 from .rotation import skew
 from .state import ATT, CATT, CPOS, N_STATE, POS, VEL
@@ -90,22 +90,38 @@ def vision_measurement(
     )
     if not sol.ok:
         return None, sol.reason, sol, geo
+    motion = None
+    if cfg.estimate_rotation:
+        motion = refine_motion(key_frame.uv[i1], frame.uv[i2], geo.R_c, sigma, sol)
+        if not motion.ok:
+            return None, motion.reason, sol, geo
 
     Tx, Ty, Tz = T_c
     z_pred = np.array([Tx / Tz, Ty / Tz])  # eq. 10
-    y = z_pred - sol.uv_T  # eq. 11
     M = np.array([[1.0 / Tz, 0.0, -Tx / Tz**2], [0.0, 1.0 / Tz, -Ty / Tz**2]])  # eq. 17
     MC = M @ geo.C_n_c1
     lever = np.asarray(cfg.lever_arm_b_m, float)
-    JC = sol.J_rot @ geo.C_n_c1  # R_c error δθ = C_n^c1 (φ1 − φ2)
     H = np.zeros((2, N_STATE))
     H[:, POS] = MC
     H[:, VEL] = -dt_back * MC
-    H[:, ATT] = MC @ skew(cur.C_b_n @ lever) + JC
+    H[:, ATT] = MC @ skew(cur.C_b_n @ lever)
     H[:, CPOS] = -MC
-    # eq. 22's attitude term, −M C_b^c C_n^b [T^n×], plus the keyframe lever arm and rotation terms.
-    H[:, CATT] = -MC @ (skew(T_n) + skew(key.C_b_n @ lever)) - JC
-    return Measurement("vision", frame.time_s, y, H, sol.cov), "ok", sol, geo
+    # eq. 22's attitude term, −M C_b^c C_n^b [T^n×], plus the keyframe lever arm term.
+    H[:, CATT] = -MC @ (skew(T_n) + skew(key.C_b_n @ lever))
+    # The filter's R_c is off by δθ = C_n^c1 (φ1 − φ2): R̂_c = (I + [δθ×]) R_c.
+    if motion is None:
+        # Paper method: R_c taken as given; its error moves the measured direction by J_rot δθ.
+        JC = sol.J_rot @ geo.C_n_c1
+        H[:, ATT] += JC
+        H[:, CATT] -= JC
+        y = z_pred - sol.uv_T  # eq. 11
+        return Measurement("vision", frame.time_s, y, H, sol.cov), "ok", sol, geo
+    # Joint solution: the direction no longer depends on R̂_c, and θ measures −δθ.
+    H_rot = np.zeros((3, N_STATE))
+    H_rot[:, CATT] = geo.C_n_c1
+    H_rot[:, ATT] = -geo.C_n_c1
+    y = np.concatenate([z_pred - motion.uv_T, -motion.theta])
+    return Measurement("vision", frame.time_s, y, np.vstack([H, H_rot]), motion.cov), "ok", sol, geo
 
 
 class VisionAid:
@@ -156,7 +172,16 @@ class VisionAid:
             status = AidStatus("vision", frame.time_s, False, reason, extra=extra)
             self._new_key(filt, frame, dt_back, reason)
             return status
-        status = filt.fuse(meas, cfg.gate_prob)
+
+        def relinearize(cur_i: NavState, key_i: NavState | None) -> Measurement | None:
+            if key_i is None:
+                return None
+            m_i, _, _, _ = vision_measurement(
+                key_i, filt.state_at(dt_back, cur_i), key, frame, dt_back, cfg, np.random.default_rng(0)
+            )
+            return m_i
+
+        status = filt.fuse(meas, cfg.gate_prob, relinearize, cfg.iterations)
         status.extra.update(extra)
         # Next frame starts a fresh keyframe (no shared pixel noise between fused pairs).
         self.key_frame = None
