@@ -2,8 +2,7 @@
 
 Writes ``metrics.json`` (summary and per-run figures), ``errors.csv`` (first run) and ``fig6.png`` (vision
 off) or ``fig7.png`` (vision on). Run 0 is the paper's case: +10° error on each attitude axis and the paper's
-fixed sensor biases; further runs (Monte Carlo) draw position/velocity errors from P0, ±10° attitude errors
-with random signs, and biases from their σ.
+fixed sensor biases; further runs (Monte Carlo) draw all initial errors from P0 and the biases from their σ.
 """
 
 from __future__ import annotations
@@ -60,9 +59,9 @@ def run_once(seed: int, vision: bool, paper_case: bool, cfg: FilterConfig | None
     rng = np.random.default_rng(np.random.SeedSequence([seed, 101]))
     P0 = initial_covariance(cfg)
     dx0 = rng.multivariate_normal(np.zeros(st.N_CORE), P0)
-    # The paper's initial attitude error is about 10° on each axis: run 0 takes +10° everywhere, Monte Carlo
-    # runs random signs (inside P0's 0.2 rad; larger tilt errors are beyond the paper's case, see README).
-    dx0[st.ATT] = np.radians(10.0) * (np.ones(3) if paper_case else rng.choice([-1.0, 1.0], 3))
+    # The paper's initial attitude error is about 10° on each axis; Monte Carlo runs draw it from P0 (0.2 rad).
+    if paper_case:
+        dx0[st.ATT] = np.radians([10.0, 10.0, 10.0])
     # The filter starts with zero bias estimates, so its bias error is minus the true bias.
     dx0[st.BG] = -sim.imu_sim.gyro_bias_rps
     dx0[st.BA] = -sim.imu_sim.accel_bias_mps2

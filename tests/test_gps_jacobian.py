@@ -179,17 +179,11 @@ def test_gps_position_H_matches_finite_differences(case: str, dt_back: float) ->
         _assert_linear(_y_pos(truth, fix, eps * dx, dt_back) / eps, meas.H, dx)
 
 
-_DELAY_BUG = (
-    "gps_velocity predicts v̂ − â·dt_back, but â = Ĉ f̂ + g (ErrorStateFilter.accel_n_mps2, what the Navigator "
-    "passes) depends on the attitude and accelerometer-bias errors; H omits −dt_back·[f_n×] in the φ columns and "
-    "+dt_back·Ĉ in the δb_a columns (≈ g·dt_back m/s per rad of tilt, 2 m/s/rad at dt_back = 0.2 s)"
-)
-
 
 @pytest.mark.parametrize("case", CASES)
 @pytest.mark.parametrize("vertical", [True, False])
 @pytest.mark.parametrize(
-    "dt_back", [0.0, pytest.param(0.2, marks=pytest.mark.xfail(strict=True, reason=_DELAY_BUG), id="0.2")]
+    "dt_back", [0.0, 0.2]
 )
 def test_gps_velocity_H_matches_finite_differences(case: str, vertical: bool, dt_back: float) -> None:
     rng = np.random.default_rng(zlib.crc32(f"vel/{case}/{vertical}/{dt_back}".encode()))

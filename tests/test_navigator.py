@@ -17,6 +17,7 @@ import pytest
 
 from companion.nav import earth
 from companion.nav import state as st
+from companion.nav.config import FilterConfig, VisionConfig
 from companion.nav.filter import ErrorStateFilter
 from companion.nav.gps import gps_velocity
 from companion.nav.navigator import Estimate, Navigator
@@ -50,9 +51,14 @@ def _feed(nav: Navigator, stream: Iterable[Event]) -> Navigator:
     return nav
 
 
-@lru_cache(maxsize=1)
-def _clean_run() -> Navigator:
-    return _feed(Navigator(), _clean_stream())
+def _cfg(vision: bool) -> FilterConfig:
+    """Vision on where frames matter; off elsewhere (several times faster, and independent of the vision aid)."""
+    return FilterConfig(vision=VisionConfig(enabled=vision))
+
+
+@lru_cache(maxsize=2)
+def _clean_run(vision: bool = True) -> Navigator:
+    return _feed(Navigator(_cfg(vision)), _clean_stream())
 
 
 def _index_after_imu(stream: tuple[Event, ...], t: float) -> int:
@@ -61,12 +67,6 @@ def _index_after_imu(stream: tuple[Event, ...], t: float) -> int:
         if kind == "imu" and abs(item.time_s - t) < 1e-9:
             return k + 1
     raise AssertionError(f"no IMU sample at {t}")
-
-
-def _inject(items: list[Event], t: float = T_INJECT) -> list[Event]:
-    s = _clean_stream()
-    k = _index_after_imu(s, t)
-    return [*s[:k], *items, *s[k:]]
 
 
 def _imu_at(t: float) -> ImuSample:
@@ -168,7 +168,7 @@ def test_initial_yaw_is_course_over_ground() -> None:
 
 def test_same_stream_gives_bit_identical_estimates() -> None:
     a = _clean_run()
-    b = _feed(Navigator(), _clean_stream())
+    b = _feed(Navigator(_cfg(True)), _clean_stream())
     _assert_same_estimate(a.estimate(), b.estimate())
     assert np.array_equal(a.filter.P, b.filter.P)
     assert a.counters == b.counters
@@ -244,9 +244,10 @@ def _bad_frames() -> list[tuple[TrackFrame, str]]:
 )
 def test_bad_input_is_counted_and_dropped(kind: str, make: Callable[[], list[tuple[object, str]]]) -> None:
     bad = make()
-    nav = Navigator()
-    stream = _inject([(kind, item) for item, _ in bad])
-    k = _index_after_imu(_clean_stream(), T_INJECT)
+    vision = kind == "frame"
+    nav = Navigator(_cfg(vision))
+    stream = _clean_stream()
+    k = _index_after_imu(stream, T_INJECT)
     _feed(nav, stream[:k])
     before = dict(nav.counters)
     for item, counter in bad:
@@ -257,16 +258,16 @@ def test_bad_input_is_counted_and_dropped(kind: str, make: Callable[[], list[tup
     expected = {c: sum(1 for _, cc in bad if cc == c) for _, c in bad}
     for c, n in expected.items():
         assert nav.counters[c] - before.get(c, 0) == n, c
-    _feed(nav, stream[k + len(bad) :])
+    _feed(nav, stream[k:])
     _assert_finite(nav)
     assert nav.counters["filter.initialized"] == 1 and nav.reset_counter == 0
     # Dropped without side effects: the solution is exactly the clean run's.
-    _assert_same_estimate(nav.estimate(), _clean_run().estimate())
+    _assert_same_estimate(nav.estimate(), _clean_run(vision).estimate())
 
 
 def test_bad_input_before_initialization() -> None:
     """Garbage before the first sample neither initializes nor breaks anything."""
-    nav = Navigator()
+    nav = Navigator(_cfg(True))
     good_imu, fix, fr = _sim().imu[0], _sim().gps[0][1], _frame_at(0.0)
     nav.imu(ImuSample(good_imu.time_s, good_imu.dt_s, good_imu.dtheta_b_rad * np.nan, good_imu.dvel_b_mps))
     nav.gps(dataclasses.replace(fix, lat_rad=2.0))
@@ -275,9 +276,11 @@ def test_bad_input_before_initialization() -> None:
     assert not nav.initialized and nav.estimate() is None
     assert nav.counters["imu.malformed"] == 1
     assert nav.counters["gps.malformed"] == 1 and nav.counters["gps.no_3d_fix"] == 1
-    assert nav.counters["frame.before_init"] + nav.counters["frame.received"] >= 1
+    assert nav.counters["frame.before_init"] == 0  # queued: no IMU time yet to compare it with
+    assert not nav.initialized
     _feed(nav, _clean_stream())
     assert nav.counters["filter.initialized"] == 1
+    assert nav.counters["frame.before_init"] == 1  # drained at the first IMU sample, ahead of the GPS fix at t = 0
     _assert_finite(nav)
     _assert_within_bounds(nav.estimate())
 
@@ -313,7 +316,7 @@ def test_backward_time_jump_resets_and_reinitializes() -> None:
     k = _index_after_imu(stream, 10.01) - 1  # reboot before the IMU sample at 10.01 s (after all of t = 10 s)
     # The rest of the flight on a clock restarted 8 s earlier (GPS fixes, frames and IMU alike).
     rebooted = [(kind, dataclasses.replace(item, time_s=item.time_s - shift)) for kind, item in stream[k:]]
-    nav = Navigator()
+    nav = Navigator(_cfg(False))
     _feed(nav, stream[:k])
     assert nav.initialized
     kind, first = rebooted[0]
@@ -337,7 +340,7 @@ def test_future_gps_fix_is_queued_and_the_queue_is_bounded() -> None:
     fix = _gps_at(T_INJECT)
     extra = 5
     future = [dataclasses.replace(fix, time_s=1000.0 + j) for j in range(Navigator.MAX_PENDING + extra)]
-    nav = Navigator()
+    nav = Navigator(_cfg(False))
     stream = _clean_stream()
     k = _index_after_imu(stream, T_INJECT)
     _feed(nav, stream[:k])
@@ -353,7 +356,7 @@ def test_future_gps_fix_is_queued_and_the_queue_is_bounded() -> None:
     assert len(nav._pending) == Navigator.MAX_PENDING  # still in the future at the end of the flight
     _assert_finite(nav)
     # Real fixes arrive at or before the IMU time and are applied at once: the queue did not get in their way.
-    _assert_same_estimate(nav.estimate(), _clean_run().estimate())
+    _assert_same_estimate(nav.estimate(), _clean_run(False).estimate())
 
 
 def test_gps_position_jump_is_gated() -> None:
@@ -363,7 +366,7 @@ def test_gps_position_jump_is_gated() -> None:
     jumped = dataclasses.replace(good, lat_rad=lat, lon_rad=lon, alt_m=alt)
     stream = list(_clean_stream())
     k = next(i for i, (kind, item) in enumerate(stream) if kind == "gps" and item is good)
-    nav = Navigator()
+    nav = Navigator(_cfg(False))
     _feed(nav, stream[:k])
     before = nav.estimate()
     gated0 = nav.counters["gps_pos.gated"]
@@ -375,7 +378,7 @@ def test_gps_position_jump_is_gated() -> None:
     step = earth.ned_offset(after.lat_rad, after.lon_rad, after.alt_m, before.lat_rad, before.lon_rad, before.alt_m)
     assert np.linalg.norm(step) < 3.0
     _feed(nav, stream[k + 1 :])
-    clean = _clean_run().counters
+    clean = _clean_run(False).counters
     assert nav.counters["gps_pos.gated"] == clean["gps_pos.gated"] + 1
     _assert_finite(nav)
     _assert_within_bounds(nav.estimate())
@@ -384,11 +387,9 @@ def test_gps_position_jump_is_gated() -> None:
 def test_imu_gap_is_counted_and_the_filter_continues() -> None:
     t0, t1 = 10.0, 10.6
     stream = [
-        (kind, item)
-        for kind, item in _clean_stream()
-        if not (kind == "imu" and t0 + 1e-9 < item.time_s < t1 - 1e-9)
+        (kind, item) for kind, item in _clean_stream() if not (kind == "imu" and t0 + 1e-9 < item.time_s < t1 - 1e-9)
     ]
-    nav = _feed(Navigator(), stream)
+    nav = _feed(Navigator(_cfg(False)), stream)
     c = nav.counters
     assert c["imu.gap"] == 1
     assert any("IMU gap 0.60 s" in ev for ev in nav.events)
@@ -399,15 +400,7 @@ def test_imu_gap_is_counted_and_the_filter_continues() -> None:
 
 
 # -- GPS update ordering ----------------------------------------------------------------------------------------
-_STALE_VEL_BUG = (
-    "Navigator._apply_gps builds both gps_position and gps_velocity from the pre-update state before fusing "
-    "either (a tuple evaluated up front); after the position update corrects the nominal state in closed loop "
-    "(e.g. +0.7 m/s down at t = 1 s), the velocity innovation is stale, the velocity error it should remove "
-    "stays, and the next velocity fixes are gated for seconds"
-)
 
-
-@pytest.mark.xfail(strict=True, reason=_STALE_VEL_BUG)
 def test_gps_velocity_innovation_is_taken_after_the_position_update(monkeypatch: pytest.MonkeyPatch) -> None:
     """The innovation fused must be the one of the state it corrects (the error state is reset to 0 after
     every closed-loop update, so a measurement built before an earlier update no longer applies)."""
@@ -419,22 +412,21 @@ def test_gps_velocity_innovation_is_taken_after_the_position_update(monkeypatch:
         current["fix"] = fix
         orig_apply(self, fix)
 
-    def fuse(self: ErrorStateFilter, meas, gate_prob: float):
+    def fuse(self: ErrorStateFilter, meas, *args, **kwargs):
         if meas.source == "gps_vel":
             fix = current["fix"]
             dt_back = max(self.time_s - fix.time_s, 0.0)
             fresh = gps_velocity(self.nav, fix, self.cfg.gps, dt_back, self.last_omega_ib_b_rps, self.accel_n_mps2())
             worst[0] = max(worst[0], float(np.abs(fresh.y - meas.y).max()))
-        return orig_fuse(self, meas, gate_prob)
+        return orig_fuse(self, meas, *args, **kwargs)
 
     monkeypatch.setattr(Navigator, "_apply_gps", apply_gps)
     monkeypatch.setattr(ErrorStateFilter, "fuse", fuse)
-    _feed(Navigator(), _clean_stream())
+    _feed(Navigator(_cfg(False)), _clean_stream())
     assert worst[0] < 1e-9, f"velocity innovation stale by up to {worst[0]:.3f} m/s"
 
 
-@pytest.mark.xfail(strict=True, reason=_STALE_VEL_BUG)
 def test_clean_stream_has_no_gated_gps() -> None:
     """Consistent noise (σ as the receiver reports it) at a 0.9999 gate: no clean fix should be rejected."""
-    c = _clean_run().counters
+    c = _clean_run(False).counters
     assert c["gps_vel.gated"] == 0 and c["gps_pos.gated"] == 0, dict(c)

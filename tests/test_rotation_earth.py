@@ -90,7 +90,9 @@ def test_quaternion_round_trips_and_convention() -> None:
     # Every branch of dcm_to_quat (trace ≤ 0 with each diagonal element largest), including exactly π.
     for axis in np.eye(3):
         for a in (math.pi, math.pi - 1e-3, 2.5):
-            C = rot.rotvec_to_dcm(a * (axis + 0.05 * _unit(rng)) / np.linalg.norm(axis + 0.05 * _unit(rng)))
+            k = axis + 0.05 * _unit(rng)
+            C = rot.rotvec_to_dcm(a * k / np.linalg.norm(k))
+            assert np.trace(C) <= 0.0 and int(np.argmax(np.diag(C))) == int(np.argmax(axis))
             np.testing.assert_allclose(rot.quat_to_dcm(rot.dcm_to_quat(C)), C, atol=1e-14)
 
 
@@ -107,14 +109,6 @@ def test_rotvec_round_trip(angle: float) -> None:
 
 
 @pytest.mark.parametrize("gap", [1e-3, 1e-4, 1e-5, 1e-6, 1e-7])
-@pytest.mark.xfail(
-    strict=True,
-    reason=(
-        "dcm_to_rotvec takes the angle from acos((tr C − 1)/2), which is ill-conditioned near π, and its π "
-        "branch (π − a < 1e-6) ignores the sign given by the antisymmetric part: at angles π − 1e-3 … π − 1e-7 "
-        "the round trip exp(log C) is off by 1e-9 … 1e-3 (worst just above the branch switch)"
-    ),
-)
 def test_rotvec_round_trip_near_pi(gap: float) -> None:
     rng = np.random.default_rng(int(-math.log10(gap)))
     worst_C = worst_rv = 0.0

@@ -14,7 +14,7 @@ from numpy.typing import NDArray
 from . import earth
 from .config import GpsConfig
 from .rotation import skew
-from .state import ATT, BG, N_STATE, POS, VEL
+from .state import ATT, BA, BG, N_STATE, POS, VEL
 from .types import GpsFix, NavState
 
 Array = NDArray[np.float64]
@@ -52,10 +52,13 @@ def gps_velocity(
     lever = np.asarray(cfg.lever_arm_b_m, float)
     rot_n = C @ np.cross(omega_ib_b_rps, lever)
     pred = nav.vel_n_mps - accel_n_mps2 * dt_back + rot_n
+    # â = Ĉ f̂ + g: its attitude and accelerometer-bias errors enter through the back-extrapolation.
+    f_n = accel_n_mps2 - np.array([0.0, 0.0, earth.gravity(nav.lat_rad, nav.alt_m)])
     H = np.zeros((3, N_STATE))
     H[:, VEL] = np.eye(3)
-    H[:, ATT] = skew(rot_n)
+    H[:, ATT] = skew(rot_n) - dt_back * skew(f_n)
     H[:, BG] = C @ skew(lever)  # ω̂ = ω − δb_g ⇒ C(−δb_g × l) = C[l×] δb_g
+    H[:, BA] = dt_back * C
     s = cfg.sigma_vel_mps if fix.vel_acc_mps is None else max(fix.vel_acc_mps, cfg.min_sigma_vel_mps)
     y = pred - fix.vel_n_mps
     rows = [0, 1, 2] if fix.has_vel_d else [0, 1]

@@ -158,7 +158,8 @@ class Navigator:
             self._apply(item)
             return
         if len(self._pending) >= self.MAX_PENDING:
-            self._pending.pop(0)
+            # Keep what is due soonest; the furthest-future item is the likeliest garbage.
+            self._pending.pop()
             self.counters["pending.overflow"] += 1
         self._seq += 1
         bisect.insort(self._pending, (t, self._seq, item), key=lambda e: (e[0], e[1]))
@@ -185,11 +186,13 @@ class Navigator:
             self.statuses.append(AidStatus("gps_pos", fix.time_s, False, "stale"))
             return
         dt_back = max(dt_back, 0.0)
-        nav_t = f.nav
-        for meas in (
-            gps_position(nav_t, fix, self.cfg.gps, dt_back),
-            gps_velocity(nav_t, fix, self.cfg.gps, dt_back, f.last_omega_ib_b_rps, f.accel_n_mps2()),
-        ):
+        # Each measurement is built just before it is fused: the position update corrects the state first.
+        builders = (
+            lambda: gps_position(f.nav, fix, self.cfg.gps, dt_back),
+            lambda: gps_velocity(f.nav, fix, self.cfg.gps, dt_back, f.last_omega_ib_b_rps, f.accel_n_mps2()),
+        )
+        for build in builders:
+            meas = build()
             # After a gate timeout the filter, not the receiver, is the likely culprit (as EKF2 decides).
             first_reject = self._gps_rejected_since.get(meas.source)
             force = first_reject is not None and fix.time_s - first_reject > self.cfg.gps.gate_timeout_s

@@ -42,20 +42,22 @@ def rotvec_to_dcm(rv: Vec3) -> Mat3:
 
 
 def dcm_to_rotvec(C: Mat3) -> Vec3:
-    """log of a rotation matrix as a rotation vector (inverse of :func:`rotvec_to_dcm`)."""
-    cos_a = max(-1.0, min(1.0, 0.5 * (float(np.trace(C)) - 1.0)))
+    """log of a rotation matrix as a rotation vector (inverse of :func:`rotvec_to_dcm`), accurate up to π."""
     w = np.array([C[2, 1] - C[1, 2], C[0, 2] - C[2, 0], C[1, 0] - C[0, 1]])
-    a = math.acos(cos_a)
+    s = 0.5 * math.sqrt(float(w @ w))
+    c = 0.5 * (float(np.trace(C)) - 1.0)
+    a = math.atan2(s, c)  # well conditioned everywhere, unlike acos near π
     if a < 1e-6:
         return 0.5 * (1.0 + a * a / 6.0) * w
-    if math.pi - a < 1e-6:
-        # Near π the antisymmetric part vanishes; take the axis from the symmetric part.
-        B = 0.5 * (C + np.eye(3))
-        axis = np.sqrt(np.clip(np.diag(B), 0.0, None))
-        k = int(np.argmax(axis))
-        axis = B[:, k] / math.sqrt(B[k, k])
-        return a * axis / np.linalg.norm(axis)
-    return (a / (2.0 * math.sin(a))) * w
+    if c > 0.0:
+        return (a / (2.0 * s)) * w
+    # Beyond π/2 take the axis from the symmetric part, (1 − cos a) k kᵀ, and its sign from the antisymmetric.
+    B = 0.5 * (C + C.T) - c * np.eye(3)
+    k = int(np.argmax(np.diag(B)))
+    axis = B[:, k] / np.linalg.norm(B[:, k])
+    if axis @ w < 0.0:
+        axis = -axis
+    return a * axis
 
 
 def euler_to_dcm(roll: float, pitch: float, yaw: float) -> Mat3:
