@@ -9,6 +9,7 @@ nominal state (closed loop) and the error state is reset to zero with the attitu
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from functools import lru_cache
 
@@ -71,6 +72,8 @@ class ErrorStateFilter:
         self.clone_time_s = float("nan")
         self.last_f_b_mps2 = np.zeros(3)
         self.last_omega_ib_b_rps = np.zeros(3)
+        self._P_ok = True
+        self._P_checked_at: Array | None = None
 
     # -- state access ----------------------------------------------------------------------------------
     @property
@@ -140,6 +143,8 @@ class ErrorStateFilter:
         self._acc_dt = 0.0
         self._acc_dth = np.zeros(3)
         self._acc_dv = np.zeros(3)
+        self._P_ok = self._check_P()
+        self._P_checked_at = P
 
     # -- cloning -----------------------------------------------------------------------------------------
     def clone(self, dt_back: float = 0.0) -> NavState:
@@ -249,6 +254,15 @@ class ErrorStateFilter:
         self.kf.x = np.zeros((st.N_STATE, 1))
 
     def healthy(self) -> bool:
+        """Finite nominal state and a finite covariance with a non-negative diagonal (cheap: the IMU path)."""
+        s = self.nav
+        if not (math.isfinite(s.lat_rad) and math.isfinite(s.alt_m) and math.isfinite(float(s.vel_n_mps.sum()))):
+            return False
+        if self._P_checked_at is not self.kf.P:  # P is replaced, not mutated in place, except by flush()
+            self._P_ok = self._check_P()
+            self._P_checked_at = self.kf.P
+        return self._P_ok
+
+    def _check_P(self) -> bool:
         P = self.kf.P
-        d = np.diag(P)
-        return bool(np.all(np.isfinite(P)) and np.all(d >= 0.0) and np.isfinite(self.nav.alt_m))
+        return bool(math.isfinite(float(P.sum())) and float(np.diag(P).min()) >= 0.0)

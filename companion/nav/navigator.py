@@ -79,8 +79,9 @@ class Navigator:
         """Integrate one IMU interval; returns True when it advanced the filter."""
         c = self.counters
         c["imu.received"] += 1
-        if not (math.isfinite(s.time_s) and math.isfinite(s.dt_s) and s.dt_s > 0.0) or not (
-            np.all(np.isfinite(s.dtheta_b_rad)) and np.all(np.isfinite(s.dvel_b_mps))
+        # A sum is finite only if every element is (inf − inf is NaN): one check instead of six.
+        if not (math.isfinite(s.time_s) and math.isfinite(s.dt_s) and s.dt_s > 0.0) or not math.isfinite(
+            float(s.dtheta_b_rad.sum() + s.dvel_b_mps.sum())
         ):
             c["imu.malformed"] += 1
             return False

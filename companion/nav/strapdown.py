@@ -16,11 +16,6 @@ from .rotation import orthonormalize, rotvec_to_dcm
 from .types import ImuSample, NavState
 
 
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    # np.cross has a large fixed overhead for 3-vectors; this is the hot path.
-    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
-
-
 class Strapdown:
     """Nominal-state integrator. Holds the previous increments needed by coning/sculling.
 
@@ -31,9 +26,9 @@ class Strapdown:
 
     def __init__(self, state: NavState) -> None:
         self.state = state
-        self._prev_dtheta: np.ndarray | None = None
-        self._prev_dvel: np.ndarray | None = None
-        self._prev_vel: np.ndarray | None = None
+        self._prev_dtheta: tuple[float, float, float] | None = None
+        self._prev_dvel: tuple[float, float, float] = (0.0, 0.0, 0.0)
+        self._prev_vel: tuple[float, float, float] | None = None
         self._count = 0
         self.omega_ib_b_rps = np.zeros(3)  #: last bias-corrected angular rate
         self.f_b_mps2 = np.zeros(3)  #: last bias-corrected specific force
@@ -41,73 +36,97 @@ class Strapdown:
     def reset_history(self) -> None:
         """Forget the previous interval (after a gap or a state jump)."""
         self._prev_dtheta = None
-        self._prev_dvel = None
         self._prev_vel = None
 
     def step(self, imu: ImuSample) -> None:
-        """Advance the nominal state to ``imu.time_s``."""
+        """Advance the nominal state to ``imu.time_s``.
+
+        Written on Python floats: on 3-vectors numpy's per-call overhead is most of the cost.
+        """
         s = self.state
         dt = imu.dt_s
-        dth = imu.dtheta_b_rad - s.bias_gyro_rps * dt
-        dv = imu.dvel_b_mps - s.bias_accel_mps2 * dt
-        self.omega_ib_b_rps = dth / dt
-        self.f_b_mps2 = dv / dt
+        bg, ba = s.bias_gyro_rps, s.bias_accel_mps2
+        t0, t1, t2 = imu.dtheta_b_rad.tolist()
+        a0, a1, a2 = imu.dvel_b_mps.tolist()
+        g0, g1, g2 = bg.tolist()
+        b0, b1, b2 = ba.tolist()
+        t0, t1, t2 = t0 - g0 * dt, t1 - g1 * dt, t2 - g2 * dt
+        a0, a1, a2 = a0 - b0 * dt, a1 - b1 * dt, a2 - b2 * dt
+        self.omega_ib_b_rps = np.array([t0 / dt, t1 / dt, t2 / dt])
+        self.f_b_mps2 = np.array([a0 / dt, a1 / dt, a2 / dt])
 
-        # Body-frame corrections (two-sample coning and sculling, Savage).
-        dv_b = dv + 0.5 * _cross(dth, dv)
-        dth_c = dth
-        if not imu.from_rates and self._prev_dtheta is not None:
-            pth, pdv = self._prev_dtheta, self._prev_dvel
-            dth_c = dth + _cross(pth, dth) / 12.0
-            dv_b = dv_b + (_cross(pth, dv) + _cross(pdv, dth)) / 12.0
-        self._prev_dtheta, self._prev_dvel = dth, dv
+        # Body-frame corrections: rotation of Δv, and two-sample coning and sculling (Savage).
+        v0_ = a0 + 0.5 * (t1 * a2 - t2 * a1)
+        v1_ = a1 + 0.5 * (t2 * a0 - t0 * a2)
+        v2_ = a2 + 0.5 * (t0 * a1 - t1 * a0)
+        c0, c1, c2 = t0, t1, t2
+        prev = self._prev_dtheta
+        if not imu.from_rates and prev is not None:
+            p0, p1, p2 = prev
+            q0, q1, q2 = self._prev_dvel
+            c0 += (p1 * t2 - p2 * t1) / 12.0
+            c1 += (p2 * t0 - p0 * t2) / 12.0
+            c2 += (p0 * t1 - p1 * t0) / 12.0
+            v0_ += ((p1 * a2 - p2 * a1) + (q1 * t2 - q2 * t1)) / 12.0
+            v1_ += ((p2 * a0 - p0 * a2) + (q2 * t0 - q0 * t2)) / 12.0
+            v2_ += ((p0 * a1 - p1 * a0) + (q0 * t1 - q1 * t0)) / 12.0
+        self._prev_dtheta = (t0, t1, t2)
+        self._prev_dvel = (a0, a1, a2)
 
         lat, lon, h = s.lat_rad, s.lon_rad, s.alt_m
-        v0 = s.vel_n_mps
+        vn, ve, vd = s.vel_n_mps.tolist()
         # Earth terms at the interval midpoint, velocity extrapolated from the previous interval.
-        v_mid = v0 if self._prev_vel is None else 1.5 * v0 - 0.5 * self._prev_vel
-        h_mid = h - 0.5 * v_mid[2] * dt
+        if self._prev_vel is None:
+            mn, me, md = vn, ve, vd
+        else:
+            pn, pe, pd = self._prev_vel
+            mn, me, md = 1.5 * vn - 0.5 * pn, 1.5 * ve - 0.5 * pe, 1.5 * vd - 0.5 * pd
+        h_mid = h - 0.5 * md * dt
         R_M, R_N = earth.radii(lat)
         sL, cL = math.sin(lat), math.cos(lat)
         Om = earth.OMEGA_IE_RPS
-        w_ie = np.array([Om * cL, 0.0, -Om * sL])
         rn, rm = R_N + h_mid, R_M + h_mid
-        w_en = np.array([v_mid[1] / rn, -v_mid[0] / rm, -v_mid[1] * sL / cL / rn])
-        w_in = w_ie + w_en
-        C = s.C_b_n
+        wie0, wie2 = Om * cL, -Om * sL
+        wen0, wen1, wen2 = me / rn, -mn / rm, -me * sL / cL / rn
+        w0, w1, w2 = (wie0 + wen0) * dt, wen1 * dt, (wie2 + wen2) * dt
 
-        dv_sf_n = C @ dv_b - 0.5 * _cross(w_in * dt, C @ dv_b)
+        C = s.C_b_n
+        (C00, C01, C02), (C10, C11, C12), (C20, C21, C22) = C.tolist()
+        f0 = C00 * v0_ + C01 * v1_ + C02 * v2_
+        f1 = C10 * v0_ + C11 * v1_ + C12 * v2_
+        f2 = C20 * v0_ + C21 * v1_ + C22 * v2_
+        # Δv_sf^n = (I − ½[ω_in dt×]) C Δv_b
+        d0 = f0 - 0.5 * (w1 * f2 - w2 * f1)
+        d1 = f1 - 0.5 * (w2 * f0 - w0 * f2)
+        d2 = f2 - 0.5 * (w0 * f1 - w1 * f0)
         g = earth.gravity(lat, h_mid)
-        cor = _cross(2.0 * w_ie + w_en, v_mid)
-        v1 = v0 + dv_sf_n + np.array([-cor[0], -cor[1], g - cor[2]]) * dt
+        k0, k1, k2 = 2.0 * wie0 + wen0, wen1, 2.0 * wie2 + wen2  # 2ω_ie + ω_en
+        n0 = vn + d0 - (k1 * md - k2 * me) * dt
+        n1 = ve + d1 - (k2 * mn - k0 * md) * dt
+        n2 = vd + d2 + (g - (k0 * me - k1 * mn)) * dt
 
         # Position: trapezoidal velocity, height first, then latitude, then longitude (Groves §5.4).
-        h1 = h - 0.5 * (v0[2] + v1[2]) * dt
+        h1 = h - 0.5 * (vd + n2) * dt
         h_avg = 0.5 * (h + h1)
-        lat1 = lat + 0.5 * (v0[0] + v1[0]) * dt / (R_M + h_avg)
+        lat1 = lat + 0.5 * (vn + n0) * dt / (R_M + h_avg)
         lat_avg = 0.5 * (lat + lat1)
         R_M1, R_N1 = earth.radii(lat_avg)
-        lon1 = lon + 0.5 * (v0[1] + v1[1]) * dt / ((R_N1 + h_avg) * math.cos(lat_avg))
+        cLa, sLa = math.cos(lat_avg), math.sin(lat_avg)
+        lon1 = lon + 0.5 * (ve + n1) * dt / ((R_N1 + h_avg) * cLa)
 
         # Attitude: body rotation on the right, navigation-frame rotation (at the true midpoint) on the left.
-        v_avg = 0.5 * (v0 + v1)
-        sLa, cLa = math.sin(lat_avg), math.cos(lat_avg)
-        w_in_mid = np.array(
-            [
-                Om * cLa + v_avg[1] / (R_N1 + h_avg),
-                -v_avg[0] / (R_M1 + h_avg),
-                -Om * sLa - v_avg[1] * sLa / cLa / (R_N1 + h_avg),
-            ]
-        )
-        C1 = rotvec_to_dcm(-w_in_mid * dt) @ C @ rotvec_to_dcm(dth_c)
+        va_n, va_e = 0.5 * (vn + n0), 0.5 * (ve + n1)
+        rn1 = R_N1 + h_avg
+        w_in_mid = np.array([Om * cLa + va_e / rn1, -va_n / (R_M1 + h_avg), -Om * sLa - va_e * sLa / cLa / rn1])
+        C1 = rotvec_to_dcm(-w_in_mid * dt) @ C @ rotvec_to_dcm(np.array([c0, c1, c2]))
         self._count += 1
         if self._count % 256 == 0:
             C1 = orthonormalize(C1)
 
-        self._prev_vel = v0
+        self._prev_vel = (vn, ve, vd)
         s.time_s = imu.time_s
         s.lat_rad, s.lon_rad, s.alt_m = lat1, lon1, h1
-        s.vel_n_mps = v1
+        s.vel_n_mps = np.array([n0, n1, n2])
         s.C_b_n = C1
 
 
