@@ -1,4 +1,4 @@
-"""Command line: ``companion experiment paper`` (more subcommands arrive with the service)."""
+"""Command line: ``companion run`` (the service) and ``companion experiment paper``."""
 
 from __future__ import annotations
 
@@ -24,11 +24,48 @@ def _parser() -> argparse.ArgumentParser:
     pe.add_argument("--no-vision", action="store_true", help="GPS/INS only (the paper's Fig. 6)")
     pe.add_argument("--seed", type=int, default=0, help="seed of the first run (default 0)")
     pe.add_argument("--runs", type=int, default=1, help="Monte Carlo runs (default 1)")
+    rn = sub.add_parser("run", help="the service: MAVLink in, estimates out")
+    rn.add_argument("--config", type=Path, default=None, help="TOML configuration (defaults built in)")
+    rn.add_argument("--link", default=None, help="override link.url, e.g. udpin:127.0.0.1:14550")
+    rn.add_argument("--baud", type=int, default=None, help="override link.baud for serial links")
+    rn.add_argument("--imu-message", default=None, help="override imu.message (RAW_IMU, HIGHRES_IMU, ...)")
+    rn.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     return p
+
+
+def _run(args: argparse.Namespace) -> int:
+    import logging
+    import os
+
+    from companion.config import ConfigError, load_config
+
+    try:
+        cfg = load_config(args.config)
+    except ConfigError as e:
+        print(f"companion: error: {e}", file=sys.stderr)
+        return 2
+    url = args.link or os.environ.get("COMPANION_LINK")
+    if url:
+        cfg.link.url = url
+    if args.baud is not None:
+        cfg.link.baud = args.baud
+    if args.imu_message:
+        from companion.adapters.mavlink_ingest import IMU_MESSAGES
+
+        if args.imu_message not in IMU_MESSAGES:
+            print(f"companion: error: --imu-message must be one of {', '.join(IMU_MESSAGES)}", file=sys.stderr)
+            return 2
+        cfg.imu.message = args.imu_message
+    logging.basicConfig(level=args.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    from companion.service import run_service
+
+    return run_service(cfg)
 
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
+    if args.cmd == "run":
+        return _run(args)
     if args.cmd == "experiment" and args.which == "paper":
         if args.runs < 1:
             print("companion: error: --runs must be at least 1", file=sys.stderr)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -85,3 +86,15 @@ def simulate(scenario: Scenario, seed: int, camera: bool = True, t_end_s: float 
         landmarks = make_landmarks(truth, rng[_LANDMARKS], **dataclasses.asdict(scenario.landmarks))
         frames = CameraSim(scenario.camera, landmarks, rng[_CAMERA]).frames(truth, 0.0, t_end)
     return SimRun(truth, imu, gps, frames, landmarks, imu_sim)
+
+
+def sensor_streams(
+    scenario: Scenario, seed: int, t_end_s: float | None = None
+) -> tuple[Truth, ImuSim, Iterator[ImuSample], list[tuple[float, GpsFix]]]:
+    """:func:`simulate` without the camera for live streaming: the IMU samples as a lazy iterator (the same
+    values, generators and chunking as ``simulate``), so a long flight never holds all its samples at once."""
+    truth = Truth(scenario.trajectory)
+    t_end = scenario.trajectory.duration_s if t_end_s is None else float(t_end_s)
+    imu_sim = ImuSim(scenario.imu, np.random.default_rng(np.random.SeedSequence([seed, _IMU])))
+    gps = GpsSim(scenario.gps, np.random.default_rng(np.random.SeedSequence([seed, _GPS]))).fixes(truth, 0.0, t_end)
+    return truth, imu_sim, imu_sim.iter_samples(truth, 0.0, t_end), gps

@@ -1,0 +1,117 @@
+"""MAVLink → core types: the one place where autopilot units become SI.
+
+RAW_IMU (ArduPilot): accel mG, gyro mrad/s, ``time_usec`` since boot. SCALED_IMU/2/3: the same units,
+``time_boot_ms``. HIGHRES_IMU (PX4): SI floats, ``time_usec``; PX4 has already removed its own bias estimate,
+so our bias states only absorb the residual (and see a step when PX4 re-estimates). GPS_RAW_INT: degE7,
+altitude mm above MSL (used as the height coordinate throughout: gravity and the origin are consistent with it),
+ground speed cm/s and course cdeg (no vertical velocity: the fix says so with NaN), accuracies in mm.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from companion.nav.types import GpsFix, ImuSample
+
+G0 = 9.80665
+MG_TO_MPS2 = G0 / 1000.0
+MRAD_TO_RAD = 1e-3
+DEGE7_TO_RAD = math.radians(1e-7)
+UINT16_UNKNOWN = 65535
+MAX_ACCEL_MPS2 = 16 * G0  # beyond the range of any flight IMU setting: a corrupt sample
+MAX_GYRO_RPS = math.radians(2000.0)
+EPOCH_LIKE_US = 10**15  # ≈ 2001 in UNIX µs; boot times are far smaller
+
+IMU_MESSAGES = ("RAW_IMU", "SCALED_IMU", "SCALED_IMU2", "SCALED_IMU3", "HIGHRES_IMU")
+
+
+@dataclass
+class IngestResult:
+    sample: ImuSample | GpsFix | None
+    reason: str  # "ok" or why the message was dropped
+
+
+class ImuIngest:
+    """Converts the configured IMU message into :class:`ImuSample` (rates × interval from the timestamps)."""
+
+    def __init__(self, message: str = "RAW_IMU", instance: int = 0, nominal_rate_hz: float = 100.0) -> None:
+        if message not in IMU_MESSAGES:
+            raise ValueError(f"unknown IMU message {message!r}; choose from {', '.join(IMU_MESSAGES)}")
+        self.message = message
+        self.instance = instance
+        self.nominal_dt_s = 1.0 / nominal_rate_hz
+        self._last_t: float | None = None
+
+    def reset(self) -> None:
+        self._last_t = None
+
+    def accepts(self, msg) -> bool:
+        if msg.get_type() != self.message:
+            return False
+        # RAW_IMU and HIGHRES_IMU carry an instance id; SCALED_IMU2/3 are instances by name.
+        return getattr(msg, "id", 0) == self.instance or self.message.startswith("SCALED")
+
+    def convert(self, msg) -> IngestResult:
+        kind = self.message
+        if kind == "HIGHRES_IMU":
+            t = msg.time_usec * 1e-6
+            acc = (msg.xacc, msg.yacc, msg.zacc)
+            gyr = (msg.xgyro, msg.ygyro, msg.zgyro)
+        else:
+            t = msg.time_usec * 1e-6 if kind == "RAW_IMU" else msg.time_boot_ms * 1e-3
+            acc = (msg.xacc * MG_TO_MPS2, msg.yacc * MG_TO_MPS2, msg.zacc * MG_TO_MPS2)
+            gyr = (msg.xgyro * MRAD_TO_RAD, msg.ygyro * MRAD_TO_RAD, msg.zgyro * MRAD_TO_RAD)
+        if not all(math.isfinite(v) for v in (*acc, *gyr)):
+            return IngestResult(None, "malformed")
+        if max(abs(v) for v in acc) > MAX_ACCEL_MPS2 or max(abs(v) for v in gyr) > MAX_GYRO_RPS:
+            return IngestResult(None, "absurd")
+        last = self._last_t
+        dt = t - last if last is not None else self.nominal_dt_s
+        if not 0.0 < dt <= 0.5:
+            dt = self.nominal_dt_s  # the navigator sees the timestamp and decides (gap, duplicate, reboot)
+        if last is None or t > last or t < last - 1.0:
+            self._last_t = t
+        return IngestResult(ImuSample.from_rate_sample(t, dt, np.array(gyr), np.array(acc)), "ok")
+
+
+def gps_fix(msg, imu_time_s: float | None, epoch_delay_s: float = 0.2) -> IngestResult:
+    """GPS_RAW_INT → :class:`GpsFix`. ArduPilot stamps GPS_RAW_INT with UNIX time: such fixes are put on the
+    autopilot clock at the latest IMU time minus ``epoch_delay_s`` (the receiver's typical latency)."""
+    if msg.fix_type < 3:
+        return IngestResult(
+            GpsFix(float("nan"), float("nan"), float("nan"), float("nan"), np.full(3, np.nan), int(msg.fix_type)),
+            "no_3d_fix",
+        )
+    if msg.time_usec >= EPOCH_LIKE_US:
+        if imu_time_s is None:
+            return IngestResult(None, "no_time_reference")
+        t = imu_time_s - epoch_delay_s
+    else:
+        t = msg.time_usec * 1e-6
+    if msg.vel == UINT16_UNKNOWN or msg.cog == UINT16_UNKNOWN:
+        vel = np.array([np.nan, np.nan, np.nan])
+    else:
+        v = msg.vel * 0.01
+        cog = math.radians(msg.cog * 0.01)
+        vel = np.array([v * math.cos(cog), v * math.sin(cog), np.nan])
+
+    def acc(field: str) -> float | None:
+        x = getattr(msg, field, 0)
+        return x * 1e-3 if x and x != 0xFFFFFFFF else None
+
+    fix = GpsFix(
+        t,
+        msg.lat * DEGE7_TO_RAD,
+        msg.lon * DEGE7_TO_RAD,
+        msg.alt * 1e-3,
+        vel,
+        int(msg.fix_type),
+        acc("h_acc"),
+        acc("v_acc"),
+        acc("vel_acc"),
+        int(msg.satellites_visible),
+    )
+    return IngestResult(fix, "ok")

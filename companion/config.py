@@ -1,0 +1,156 @@
+"""Service configuration: TOML onto dataclasses, validated (unknown keys, wrong types and ranges name the key)."""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from companion.nav.config import FilterConfig
+
+
+class ConfigError(ValueError):
+    """A configuration problem, with the offending key in the message."""
+
+
+@dataclass
+class LinkConfig:
+    url: str = "udpin:127.0.0.1:14550"  # pymavlink spelling: udpin:, udpout:, tcp:, tcpin:, or a serial device
+    baud: int = 921600  # serial only [bit/s]
+
+
+@dataclass
+class ImuInputConfig:
+    message: str = "RAW_IMU"  # RAW_IMU | SCALED_IMU | SCALED_IMU2 | SCALED_IMU3 | HIGHRES_IMU
+    instance: int = 0
+    rate_hz: float = 100.0  # requested with SET_MESSAGE_INTERVAL
+    min_rate_hz: float = 40.0  # warn below this
+
+
+@dataclass
+class GpsInputConfig:
+    rate_hz: float = 5.0  # requested GPS_RAW_INT rate
+    epoch_delay_s: float = 0.2  # for fixes stamped in UNIX time (ArduPilot): assumed age at arrival [s]
+
+
+@dataclass
+class OutputConfig:
+    attitude_hz: float = 50.0
+    vision_position_hz: float = 30.0  # VISION_POSITION_ESTIMATE and VISION_SPEED_ESTIMATE
+    odometry: bool = False
+    heartbeat_hz: float = 1.0
+    component_id: int = 197  # MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY
+
+
+@dataclass
+class ServiceConfig:
+    vehicle: str = "uav1"
+    link: LinkConfig = field(default_factory=LinkConfig)
+    imu: ImuInputConfig = field(default_factory=ImuInputConfig)
+    gps: GpsInputConfig = field(default_factory=GpsInputConfig)
+    outputs: OutputConfig = field(default_factory=OutputConfig)
+    filter: FilterConfig = field(default_factory=FilterConfig)
+    request_interval_s: float = 5.0  # how often message rates and the origin are (re-)requested
+    summary_interval_s: float = 5.0
+
+
+def _apply(obj: Any, table: dict[str, Any], path: str) -> None:
+    hints = typing.get_type_hints(type(obj))
+    names = {f.name for f in dataclasses.fields(obj)}
+    for key, value in table.items():
+        name = f"{path}{key}"
+        if key not in names:
+            raise ConfigError(f"unknown key {name!r}")
+        current = getattr(obj, key)
+        if dataclasses.is_dataclass(current):
+            if not isinstance(value, dict):
+                raise ConfigError(f"{name!r} must be a table")
+            _apply(current, value, name + ".")
+            continue
+        setattr(obj, key, _coerce(value, hints[key], current, name))
+
+
+def _coerce(value: Any, hint: Any, current: Any, name: str) -> Any:
+    if isinstance(current, np.ndarray):
+        arr = np.asarray(value, dtype=float)
+        if arr.shape != current.shape:
+            raise ConfigError(f"{name!r} must have shape {current.shape}")
+        return arr
+    origin = typing.get_origin(hint)
+    if origin is tuple:
+        if not isinstance(value, list) or len(value) != len(current):
+            raise ConfigError(f"{name!r} must be a list of {len(current)} numbers")
+        return tuple(float(v) for v in value)
+    if hint is bool or isinstance(current, bool):
+        if not isinstance(value, bool):
+            raise ConfigError(f"{name!r} must be true or false")
+        return value
+    if hint is float or isinstance(current, float):
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ConfigError(f"{name!r} must be a number")
+        return float(value)
+    if hint is int or isinstance(current, int):
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{name!r} must be an integer")
+        return value
+    if hint is str or isinstance(current, str):
+        if not isinstance(value, str):
+            raise ConfigError(f"{name!r} must be a string")
+        return value
+    if isinstance(hint, types.UnionType):
+        return value
+    return value
+
+
+def _validate(cfg: ServiceConfig) -> None:
+    positive = {
+        "imu.rate_hz": cfg.imu.rate_hz,
+        "gps.rate_hz": cfg.gps.rate_hz,
+        "outputs.attitude_hz": cfg.outputs.attitude_hz,
+        "outputs.vision_position_hz": cfg.outputs.vision_position_hz,
+        "outputs.heartbeat_hz": cfg.outputs.heartbeat_hz,
+        "request_interval_s": cfg.request_interval_s,
+        "summary_interval_s": cfg.summary_interval_s,
+        "filter.cov_interval_s": cfg.filter.cov_interval_s,
+    }
+    for k, v in positive.items():
+        if not v > 0:
+            raise ConfigError(f"{k!r} must be positive (got {v})")
+    if not 1 <= cfg.outputs.component_id <= 255:
+        raise ConfigError("'outputs.component_id' must be 1..255")
+    from companion.adapters.mavlink_ingest import IMU_MESSAGES
+
+    if cfg.imu.message not in IMU_MESSAGES:
+        raise ConfigError(f"'imu.message' must be one of {', '.join(IMU_MESSAGES)} (got {cfg.imu.message!r})")
+
+
+def load_config(path: Path | None) -> ServiceConfig:
+    """Defaults, overlaid with the TOML file when given. Raises :class:`ConfigError` naming the key."""
+    cfg = ServiceConfig()
+    if path is not None:
+        try:
+            table = tomllib.loads(Path(path).read_text())
+        except FileNotFoundError:
+            raise ConfigError(f"config file not found: {path}") from None
+        except tomllib.TOMLDecodeError as e:
+            raise ConfigError(f"{path}: {e}") from None
+        _apply(cfg, table, "")
+    _validate(cfg)
+    return cfg
+
+
+def as_dict(cfg: ServiceConfig) -> dict[str, Any]:
+    """The resolved configuration, for logging once at start."""
+
+    def conv(v: Any) -> Any:
+        if isinstance(v, np.ndarray):
+            return v.tolist()
+        return v
+
+    return {k: conv(v) for k, v in dataclasses.asdict(cfg).items()}

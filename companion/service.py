@@ -1,0 +1,380 @@
+"""`companion run`: the asyncio service between the autopilot and the navigation core.
+
+One I/O owner per link: the link's socket or serial port is read by a reader callback on the event loop and
+written only from the loop. Every input is converted once (``adapters.mavlink_ingest``) and fed to the pure
+:class:`~companion.nav.navigator.Navigator`; outputs are produced on sensor time, so their rates hold at any
+simulation speed-up. Bad input is counted and dropped.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import math
+import signal
+import time
+from collections import Counter, deque
+
+import numpy as np
+
+from companion.adapters.mavlink_ingest import ImuIngest, gps_fix
+from companion.adapters.mavlink_io import mavlink, open_link
+from companion.config import ServiceConfig, as_dict
+from companion.nav import earth
+from companion.nav.navigator import Navigator
+
+log = logging.getLogger("companion")
+
+IMU_MSG_IDS = {
+    "RAW_IMU": mavlink.MAVLINK_MSG_ID_RAW_IMU,
+    "SCALED_IMU": mavlink.MAVLINK_MSG_ID_SCALED_IMU,
+    "SCALED_IMU2": mavlink.MAVLINK_MSG_ID_SCALED_IMU2,
+    "SCALED_IMU3": mavlink.MAVLINK_MSG_ID_SCALED_IMU3,
+    "HIGHRES_IMU": mavlink.MAVLINK_MSG_ID_HIGHRES_IMU,
+}
+
+
+class RateMeter:
+    """Messages per second of sensor time over a sliding window."""
+
+    def __init__(self, window: int = 200) -> None:
+        self._t: deque[float] = deque(maxlen=window)
+
+    def add(self, t: float) -> None:
+        self._t.append(t)
+
+    def rate(self) -> float:
+        if len(self._t) < 2 or self._t[-1] <= self._t[0]:
+            return 0.0
+        return (len(self._t) - 1) / (self._t[-1] - self._t[0])
+
+
+class CompanionService:
+    """Reads the autopilot, runs the navigator, writes estimates. See the module docstring."""
+
+    def __init__(self, cfg: ServiceConfig, conn=None) -> None:
+        self.cfg = cfg
+        self.conn = conn
+        self.nav = Navigator(cfg.filter)
+        self.ingest = ImuIngest(cfg.imu.message, cfg.imu.instance, cfg.imu.rate_hz)
+        self.counters: Counter[str] = Counter()
+        self.target_system: int | None = None
+        self.origin: tuple[float, float, float] | None = None  # lat_rad, lon_rad, alt_m
+        self._origin_from_fix_after: float | None = None
+        self.imu_rate = RateMeter()
+        self.out_rate = {"ATTITUDE": RateMeter(), "VISION_POSITION_ESTIMATE": RateMeter()}
+        self._next_att = -math.inf
+        self._next_vpe = -math.inf
+        self._last_imu_wall = -math.inf
+        self._imu_rx_wall: dict[int, float] = {}
+        self.latency_ms: deque[float] = deque(maxlen=2000)
+        self._last_reset_counter = 0
+        self._rate_warned = False
+
+    # -- input ------------------------------------------------------------------------------------------
+    def handle(self, msg) -> None:
+        """Dispatch one received message (or BAD_DATA)."""
+        c = self.counters
+        mtype = msg.get_type()
+        if mtype == "BAD_DATA":
+            c["mavlink.bad_data"] += 1
+            return
+        c[f"rx.{mtype}"] += 1
+        src = msg.get_srcSystem()
+        if mtype == "HEARTBEAT":
+            if msg.autopilot != mavlink.MAV_AUTOPILOT_INVALID and msg.get_srcComponent() == 1:
+                if self.target_system is None:
+                    log.info("autopilot heard: system %d", src)
+                self.target_system = src
+                self.conn.mav.srcSystem = src  # we speak under the vehicle's system id
+            return
+        if self.target_system is not None and src != self.target_system:
+            c["rx.other_system"] += 1
+            return
+        if mtype == "TIMESYNC":
+            if msg.tc1 == 0:  # a request: answer with our clock (PX4 stamps by arrival until answered)
+                self._send(self.conn.mav.timesync_encode(time.monotonic_ns(), msg.ts1))
+            return
+        if mtype == "GPS_GLOBAL_ORIGIN":
+            self._adopt_origin(msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3, "autopilot")
+            return
+        if mtype == "GPS_RAW_INT":
+            self._on_gps(msg)
+            return
+        if self.ingest.accepts(msg):
+            self._on_imu(msg)
+
+    def _on_imu(self, msg) -> None:
+        res = self.ingest.convert(msg)
+        if res.sample is None:
+            self.counters[f"imu.{res.reason}"] += 1
+            return
+        s = res.sample
+        wall = time.monotonic()
+        self._last_imu_wall = wall
+        self.imu_rate.add(s.time_s)
+        advanced = self.nav.imu(s)
+        self._drain_events()
+        if advanced:
+            self._imu_rx_wall[round(s.time_s * 1e6)] = wall
+            if len(self._imu_rx_wall) > 512:
+                self._imu_rx_wall.pop(next(iter(self._imu_rx_wall)))
+            self._emit(s.time_s)
+
+    def _on_gps(self, msg) -> None:
+        res = gps_fix(msg, self.nav.filter.time_s if self.nav.filter else None, self.cfg.gps.epoch_delay_s)
+        if res.sample is None:
+            self.counters[f"gps.{res.reason}"] += 1
+            return
+        fix = res.sample
+        self.nav.gps(fix)  # the navigator counts no-fix and malformed fixes itself
+        if res.reason == "ok" and self.origin is None and self.nav.initialized:
+            # Give the autopilot's own origin 3 s (sensor time, so replay and speed-up behave alike).
+            if self._origin_from_fix_after is None:
+                self._origin_from_fix_after = fix.time_s + 3.0
+            elif fix.time_s >= self._origin_from_fix_after:
+                self._adopt_origin(math.degrees(fix.lat_rad), math.degrees(fix.lon_rad), fix.alt_m, "first fix")
+                if self.target_system is not None:
+                    self._send(
+                        self.conn.mav.set_gps_global_origin_encode(
+                            self.target_system, msg.lat, msg.lon, msg.alt, round(fix.time_s * 1e6)
+                        )
+                    )
+        self._drain_events()
+
+    def _adopt_origin(self, lat_deg: float, lon_deg: float, alt_m: float, how: str) -> None:
+        new = (math.radians(lat_deg), math.radians(lon_deg), alt_m)
+        if self.origin == new:
+            return
+        self.origin = new
+        self._statustext(f"origin {lat_deg:.7f} {lon_deg:.7f} {alt_m:.1f} m ({how})")
+
+    # -- output -----------------------------------------------------------------------------------------
+    def _emit(self, t: float) -> None:
+        out = self.cfg.outputs
+        if t < self._next_att and t < self._next_vpe:
+            return
+        est = self.nav.estimate()
+        if est is None:
+            return
+        mav = self.conn.mav
+        if t >= self._next_att:
+            self._next_att = max(self._next_att + 1.0 / out.attitude_hz, t - 0.5 / out.attitude_hz)
+            r, p, y = est.euler_rad.tolist()
+            w = est.omega_b_rps.tolist()
+            self._send(mav.attitude_encode(round(t * 1e3) & 0xFFFFFFFF, r, p, y, w[0], w[1], w[2]))
+            self.out_rate["ATTITUDE"].add(t)
+            self._latency(t)
+        if t >= self._next_vpe and self.origin is not None:
+            self._next_vpe = max(self._next_vpe + 1.0 / out.vision_position_hz, t - 0.5 / out.vision_position_hz)
+            ned = earth.geodetic_to_ned(est.lat_rad, est.lon_rad, est.alt_m, *self.origin)
+            r, p, y = est.euler_rad.tolist()
+            sp, se = est.sd_pos_n_m**2, est.sd_euler_rad**2
+            cov = [0.0] * 21
+            cov[0], cov[6], cov[11], cov[15], cov[18], cov[20] = (*sp.tolist(), *se.tolist())
+            usec = round(t * 1e6)
+            rc = est.reset_counter & 0xFF
+            self._send(mav.vision_position_estimate_encode(usec, *ned.tolist(), r, p, y, cov, rc))
+            sv = (est.sd_vel_n_mps**2).tolist()
+            vcov = [sv[0], 0.0, 0.0, 0.0, sv[1], 0.0, 0.0, 0.0, sv[2]]
+            self._send(mav.vision_speed_estimate_encode(usec, *est.vel_n_mps.tolist(), vcov, rc))
+            if out.odometry:
+                self._send_odometry(est, ned, usec, rc)
+            self.out_rate["VISION_POSITION_ESTIMATE"].add(t)
+
+    def _send_odometry(self, est, ned, usec: int, rc: int) -> None:
+        from companion.nav.rotation import dcm_to_quat
+
+        # ArduPilot accepts only frame LOCAL_FRD with child BODY_FRD; PX4 wants estimator_type VIO, never GPS_INS.
+        q = dcm_to_quat(est.C_b_n).tolist()
+        v_b = (est.C_b_n.T @ est.vel_n_mps).tolist()
+        w = est.omega_b_rps.tolist()
+        nan21 = [float("nan")] * 21
+        self._send(
+            self.conn.mav.odometry_encode(
+                usec,
+                mavlink.MAV_FRAME_LOCAL_FRD,
+                mavlink.MAV_FRAME_BODY_FRD,
+                *ned.tolist(),
+                q,
+                *v_b,
+                *w,
+                nan21,
+                nan21,
+                rc,
+                mavlink.MAV_ESTIMATOR_TYPE_VIO,
+                0,
+            )
+        )
+
+    def _latency(self, t: float) -> None:
+        rx = self._imu_rx_wall.get(round(t * 1e6))
+        if rx is not None:
+            self.latency_ms.append((time.monotonic() - rx) * 1e3)
+
+    def _send(self, msg) -> None:
+        try:
+            self.conn.mav.send(msg)
+            self.counters[f"tx.{msg.get_type()}"] += 1
+        except OSError as e:  # a vanished peer must not stop the pipeline
+            self.counters["tx.error"] += 1
+            log.debug("send failed: %s", e)
+
+    def _statustext(self, text: str, severity: int = mavlink.MAV_SEVERITY_INFO) -> None:
+        log.info("%s", text)
+        if self.conn is not None:
+            self._send(self.conn.mav.statustext_encode(severity, ("companion: " + text)[:50].encode()))
+
+    def _drain_events(self) -> None:
+        while self.nav.events:
+            self._statustext(self.nav.events.popleft())
+        if self.nav.reset_counter != self._last_reset_counter:
+            self._last_reset_counter = self.nav.reset_counter
+            self.ingest.reset()
+            self._next_att = self._next_vpe = -math.inf
+
+    # -- periodic tasks ---------------------------------------------------------------------------------
+    def healthy(self) -> bool:
+        f = self.nav.filter
+        return f is not None and f.healthy() and time.monotonic() - self._last_imu_wall < 1.0
+
+    def heartbeat(self) -> None:
+        if not self.healthy():
+            return
+        f = self.nav.filter
+        sd_yaw = float(self.nav.estimate().sd_euler_rad[2]) if f is not None else math.inf
+        status = mavlink.MAV_STATE_ACTIVE if sd_yaw < math.radians(5.0) else mavlink.MAV_STATE_STANDBY
+        self._send(
+            self.conn.mav.heartbeat_encode(
+                mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, status
+            )
+        )
+
+    def request_streams(self) -> None:
+        if self.target_system is None:
+            return
+        mav = self.conn.mav
+        for msg_id, rate in (
+            (IMU_MSG_IDS[self.cfg.imu.message], self.cfg.imu.rate_hz),
+            (mavlink.MAVLINK_MSG_ID_GPS_RAW_INT, self.cfg.gps.rate_hz),
+        ):
+            self._send(
+                mav.command_long_encode(
+                    self.target_system, 1, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0, msg_id, 1e6 / rate, 0, 0, 0, 0, 0
+                )
+            )
+        if self.origin is None:
+            self._send(
+                mav.command_long_encode(
+                    self.target_system,
+                    1,
+                    mavlink.MAV_CMD_REQUEST_MESSAGE,
+                    0,
+                    mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN,
+                    0,
+                    0,
+                    0,
+                    0,
+                    0,
+                    0,
+                )
+            )
+        rate = self.imu_rate.rate()
+        if rate and rate < self.cfg.imu.min_rate_hz and not self._rate_warned:
+            self._rate_warned = True
+            log.warning("IMU arrives at %.1f Hz, below %.1f Hz: working with it", rate, self.cfg.imu.min_rate_hz)
+
+    def summary(self) -> str:
+        nc = self.nav.counters
+        c = self.counters
+        est = self.nav.estimate()
+        lat = np.array(self.latency_ms) if self.latency_ms else np.array([np.nan])
+        dropped = sum(v for k, v in nc.items() if k.startswith("imu.") and k != "imu.received")
+        parts = [
+            f"imu {self.imu_rate.rate():.0f}Hz rx {nc['imu.received']} drop {dropped + c['imu.absurd']}",
+            f"gps fused {nc['gps_pos.fused']} rej {nc['gps_pos.gated'] + nc['gps.no_3d_fix']}",
+            f"bad {c['mavlink.bad_data']}",
+            f"att {self.out_rate['ATTITUDE'].rate():.0f}Hz",
+            f"vpe {self.out_rate['VISION_POSITION_ESTIMATE'].rate():.0f}Hz",
+            f"lat {np.median(lat):.1f}ms",
+            f"resets {self.nav.reset_counter}",
+        ]
+        if est is not None:
+            parts.append(f"yaw {math.degrees(est.euler_rad[2]):.1f}±{math.degrees(est.sd_euler_rad[2]):.2f}°")
+        return " | ".join(parts)
+
+    # -- the loop ---------------------------------------------------------------------------------------
+    def _read_available(self) -> None:
+        conn = self.conn
+        for _ in range(1000):  # bounded: never starve the loop
+            try:
+                msg = conn.recv_msg()
+            except Exception as e:  # pymavlink raises on some corrupt input; count it and go on
+                self.counters["mavlink.parse_error"] += 1
+                log.debug("parse error: %s", e)
+                continue
+            if msg is None:
+                return
+            self.handle(msg)
+
+    async def run(self, stop: asyncio.Event) -> None:
+        loop = asyncio.get_running_loop()
+        cfg = self.cfg
+        log.info("configuration: %s", as_dict(cfg))
+        fd = getattr(self.conn, "fd", None)
+        reader = False
+        if isinstance(fd, int) and fd >= 0:
+            with contextlib.suppress(OSError, ValueError, NotImplementedError):
+                loop.add_reader(fd, self._read_available)
+                reader = True
+        next_hb = next_req = next_sum = time.monotonic()
+        try:
+            while not stop.is_set():
+                now = time.monotonic()
+                if not reader:
+                    self._read_available()
+                if now >= next_hb:
+                    self.heartbeat()
+                    next_hb = now + 1.0 / cfg.outputs.heartbeat_hz
+                if now >= next_req:
+                    self.request_streams()
+                    next_req = now + (1.0 if self.target_system is None else cfg.request_interval_s)
+                if now >= next_sum:
+                    log.info("%s", self.summary())
+                    next_sum = now + cfg.summary_interval_s
+                # The reader callback does the work; this loop only wakes for periodic tasks (and polls links
+                # without a file descriptor).
+                with contextlib.suppress(TimeoutError):
+                    await asyncio.wait_for(stop.wait(), 0.002 if not reader else 0.05)
+                if reader:
+                    self._read_available()  # in case a reconnect replaced the socket
+        finally:
+            if reader:
+                with contextlib.suppress(Exception):
+                    loop.remove_reader(fd)
+            log.info("stopping: %s", self.summary())
+
+
+def run_service(cfg: ServiceConfig) -> int:
+    """Open the link and run until SIGINT/SIGTERM. Returns the exit status."""
+    try:
+        conn = open_link(cfg.link.url, source_system=1, source_component=cfg.outputs.component_id, baud=cfg.link.baud)
+    except ValueError as e:
+        print(f"companion: error: {e}", flush=True)
+        return 2
+    svc = CompanionService(cfg, conn)
+
+    async def main() -> None:
+        stop = asyncio.Event()
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.add_signal_handler(sig, stop.set)
+        await svc.run(stop)
+
+    try:
+        asyncio.run(main())
+    finally:
+        with contextlib.suppress(Exception):
+            conn.close()
+    return 0
