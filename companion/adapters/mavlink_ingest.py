@@ -22,7 +22,7 @@ MRAD_TO_RAD = 1e-3
 DEGE7_TO_RAD = math.radians(1e-7)
 UINT16_UNKNOWN = 65535
 MAX_ACCEL_MPS2 = 16 * G0  # beyond the range of any flight IMU setting: a corrupt sample
-MAX_GYRO_RPS = math.radians(2000.0)
+MAX_GYRO_RPS = 30.0  # rad/s: RAW_IMU saturates at 32.8; real rates beyond 1700 deg/s are corrupt samples
 EPOCH_LIKE_US = 10**15  # ≈ 2001 in UNIX µs; boot times are far smaller
 
 IMU_MESSAGES = ("RAW_IMU", "SCALED_IMU", "SCALED_IMU2", "SCALED_IMU3", "HIGHRES_IMU")
