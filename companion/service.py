@@ -124,11 +124,11 @@ class CompanionService:
 
     def _on_gps(self, msg) -> None:
         res = gps_fix(msg, self.nav.filter.time_s if self.nav.filter else None, self.cfg.gps.epoch_delay_s)
-        if res.sample is None:
+        if res.reason != "ok":
             self.counters[f"gps.{res.reason}"] += 1
             return
         fix = res.sample
-        self.nav.gps(fix)  # the navigator counts no-fix and malformed fixes itself
+        self.nav.gps(fix)  # the navigator counts malformed fixes itself
         if res.reason == "ok" and self.origin is None and self.nav.initialized:
             # Give the autopilot's own origin 3 s (sensor time, so replay and speed-up behave alike).
             if self._origin_from_fix_after is None:

@@ -81,10 +81,7 @@ def gps_fix(msg, imu_time_s: float | None, epoch_delay_s: float = 0.2) -> Ingest
     """GPS_RAW_INT → :class:`GpsFix`. ArduPilot stamps GPS_RAW_INT with UNIX time: such fixes are put on the
     autopilot clock at the latest IMU time minus ``epoch_delay_s`` (the receiver's typical latency)."""
     if msg.fix_type < 3:
-        return IngestResult(
-            GpsFix(float("nan"), float("nan"), float("nan"), float("nan"), np.full(3, np.nan), int(msg.fix_type)),
-            "no_3d_fix",
-        )
+        return IngestResult(None, "no_3d_fix")
     if msg.time_usec >= EPOCH_LIKE_US:
         if imu_time_s is None:
             return IngestResult(None, "no_time_reference")

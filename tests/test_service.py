@@ -1,0 +1,183 @@
+"""The service's MAVLink pipeline in process: encoded frames in, ATTITUDE/VPE out, bad input counted."""
+
+from __future__ import annotations
+
+import math
+import random
+from collections import Counter
+
+import numpy as np
+import pytest
+
+from companion.adapters.mavlink_io import mavlink
+from companion.config import load_config
+from companion.service import CompanionService
+from sitl.scenarios import make_scenario, simulate
+
+
+class _Sink:
+    def __init__(self) -> None:
+        self.buf = bytearray()
+
+    def write(self, b: bytes) -> None:
+        self.buf += b
+
+
+class _Conn:
+    """What the service needs of a pymavlink connection: an encoder that writes somewhere."""
+
+    def __init__(self) -> None:
+        self.sink = _Sink()
+        self.mav = mavlink.MAVLink(self.sink, srcSystem=1, srcComponent=197)
+
+
+class _Autopilot:
+    """Encodes the simulator's samples as ArduPilot would and hands the parsed frames to the service."""
+
+    def __init__(self, svc: CompanionService) -> None:
+        self.svc = svc
+        self.enc = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+        self.parser = mavlink.MAVLink(None)
+        self.parser.robust_parsing = True
+
+    def frame(self, m) -> bytes:
+        return m.pack(self.enc)
+
+    def feed_bytes(self, b: bytes) -> None:
+        for msg in self.parser.parse_buffer(b) or []:
+            self.svc.handle(msg)
+
+    def raw_imu(self, s, t_us: int | None = None) -> bytes:
+        w, f = s.dtheta_b_rad / s.dt_s, s.dvel_b_mps / s.dt_s
+        acc = [round(v / 9.80665 * 1000) for v in f]
+        gyr = [round(v * 1000) for v in w]
+        t = round(s.time_s * 1e6) if t_us is None else t_us
+        return self.frame(mavlink.MAVLink_raw_imu_message(t, *acc, *gyr, 0, 0, 0, 0, 0))
+
+    def gps(self, fix, fix_type: int = 3) -> bytes:
+        v = math.hypot(fix.vel_n_mps[0], fix.vel_n_mps[1])
+        cog = math.degrees(math.atan2(fix.vel_n_mps[1], fix.vel_n_mps[0])) % 360.0
+        m = mavlink.MAVLink_gps_raw_int_message(
+            round(fix.time_s * 1e6),
+            fix_type,
+            round(math.degrees(fix.lat_rad) * 1e7),
+            round(math.degrees(fix.lon_rad) * 1e7),
+            round(fix.alt_m * 1e3),
+            100,
+            100,
+            round(v * 100),
+            round(cog * 100) % 36000,
+            12,
+            round(fix.alt_m * 1e3),
+            3700,
+            1000,
+            100,
+            0,
+            0,
+        )
+        return self.frame(m)
+
+
+def _run(faults: bool, duration: float = 40.0):
+    cfg = load_config(None)
+    cfg.filter.vision.enabled = False
+    conn = _Conn()
+    svc = CompanionService(cfg, conn)
+    ap = _Autopilot(svc)
+    sim = simulate(make_scenario("paper", duration_s=duration), 0, camera=False)
+    hb = mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_FIXED_WING, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0, 4, 3)
+    ap.feed_bytes(ap.frame(hb))
+    ev = sorted([(s.time_s, 0, s) for s in sim.imu] + [(a, 1, f) for a, f in sim.gps], key=lambda e: (e[0], e[1]))
+    rnd = random.Random(5)
+    held = None
+    for t, kind, x in ev:
+        b = ap.raw_imu(x) if kind == 0 else ap.gps(x)
+        if faults and kind == 0 and 10.0 <= t < 10.5:
+            b = bytes(rnd.getrandbits(8) for _ in range(40)) + b  # random bytes before a good frame
+        if faults and kind == 0 and 12.0 <= t < 12.2:
+            bad = bytearray(b)
+            bad[-1] ^= 0xFF  # CRC corrupted
+            b = bytes(bad) + b
+        if faults and kind == 0 and t == pytest.approx(14.0):
+            ap.feed_bytes(
+                ap.frame(mavlink.MAVLink_raw_imu_message(round(t * 1e6) + 1, 32000, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0))
+            )
+        if faults and kind == 1 and 16.0 <= t < 18.5:
+            b = ap.gps(x, fix_type=0)
+        if faults and kind == 0 and 20.0 <= t < 20.1:
+            b = b + b  # duplicated
+        if faults and kind == 0 and 22.0 <= t < 22.1:  # swap each pair of IMU frames
+            if held is None:
+                held = b
+                continue
+            b, held = b + held, None
+        ap.feed_bytes(b)
+    out = mavlink.MAVLink(None)
+    msgs = out.parse_buffer(bytes(conn.sink.buf)) or []
+    return svc, sim, msgs
+
+
+def _att_errors(sim, msgs, t_min: float = 20.0) -> np.ndarray:
+    errs = []
+    for m in msgs:
+        if m.get_type() != "ATTITUDE" or m.time_boot_ms / 1e3 < t_min:
+            continue
+        s = sim.truth.state([m.time_boot_ms / 1e3])
+        d = np.array([m.roll, m.pitch, m.yaw]) - s.euler_rad[0]
+        d[2] = (d[2] + math.pi) % (2 * math.pi) - math.pi
+        errs.append(np.degrees(d))
+    return np.array(errs)
+
+
+def test_outputs_rates_and_accuracy() -> None:
+    _, sim, msgs = _run(faults=False)
+    count = Counter(m.get_type() for m in msgs)
+    dur = 40.0
+    assert count["ATTITUDE"] == pytest.approx(50 * dur, rel=0.02)
+    assert count["VISION_POSITION_ESTIMATE"] == pytest.approx(30 * (dur - 4.0), rel=0.05)  # origin after 3 s
+    assert count["SET_GPS_GLOBAL_ORIGIN"] == 1
+    rms = np.sqrt(np.mean(_att_errors(sim, msgs) ** 2, axis=0))
+    assert rms[0] < 0.5 and rms[1] < 0.5
+    vpe = [m for m in msgs if m.get_type() == "VISION_POSITION_ESTIMATE"]
+    assert all(m.covariance[0] > 0 and m.covariance[20] > 0 for m in vpe)
+    assert all(m.get_srcComponent() == 197 for m in msgs)
+
+
+def test_bad_input_counted_not_fatal() -> None:
+    svc, sim, msgs = _run(faults=True)
+    c, nc = svc.counters, svc.nav.counters
+    assert c["mavlink.bad_data"] > 0  # random bytes and CRC errors
+    assert c["imu.absurd"] == 1
+    assert c["gps.no_3d_fix"] >= 2
+    assert nc["imu.duplicate"] >= 5
+    assert nc["imu.out_of_order"] >= 1
+    assert svc.nav.reset_counter == 0 and svc.nav.filter.healthy()
+    rms = np.sqrt(np.mean(_att_errors(sim, msgs, 25.0) ** 2, axis=0))
+    assert rms[0] < 0.5 and rms[1] < 0.5
+
+
+def test_backward_time_jump_resets() -> None:
+    cfg = load_config(None)
+    svc = CompanionService(cfg, _Conn())
+    ap = _Autopilot(svc)
+    sim = simulate(make_scenario("paper", duration_s=12.0), 1, camera=False)
+    ev = sorted([(s.time_s, 0, s) for s in sim.imu] + [(a, 1, f) for a, f in sim.gps], key=lambda e: (e[0], e[1]))
+    for _, kind, x in ev:
+        ap.feed_bytes(ap.raw_imu(x) if kind == 0 else ap.gps(x))
+    assert svc.nav.initialized
+    # Reboot: boot time starts again near zero.
+    for k, s in enumerate(sim.imu[:300]):
+        ap.feed_bytes(ap.raw_imu(s, t_us=(k + 1) * 10_000))
+    assert svc.nav.reset_counter == 1 and svc.nav.counters["imu.time_backward"] == 1
+    texts = [
+        m.text for m in mavlink.MAVLink(None).parse_buffer(bytes(svc.conn.sink.buf)) if m.get_type() == "STATUSTEXT"
+    ]
+    assert any("reset" in t for t in texts)
+
+
+def test_timesync_answered() -> None:
+    svc = CompanionService(load_config(None), _Conn())
+    ap = _Autopilot(svc)
+    ap.feed_bytes(ap.frame(mavlink.MAVLink_timesync_message(0, 123456789)))
+    replies = [m for m in mavlink.MAVLink(None).parse_buffer(bytes(svc.conn.sink.buf)) if m.get_type() == "TIMESYNC"]
+    assert len(replies) == 1 and replies[0].ts1 == 123456789 and replies[0].tc1 > 0
