@@ -48,6 +48,14 @@ class OutputConfig:
     component_id: int = 197  # MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY
 
 
+def _service_filter() -> FilterConfig:
+    """The paper's IMU noise plus RAW_IMU's quantization (1 mG, 1 mrad/s at 100 Hz), as in config/companion.toml."""
+    f = FilterConfig()
+    f.imu.gyro_noise_rps_per_sqrt_hz = 1e-3
+    f.imu.accel_noise_mps2_per_sqrt_hz = 3e-4
+    return f
+
+
 @dataclass
 class ServiceConfig:
     vehicle: str = "uav1"
@@ -55,7 +63,7 @@ class ServiceConfig:
     imu: ImuInputConfig = field(default_factory=ImuInputConfig)
     gps: GpsInputConfig = field(default_factory=GpsInputConfig)
     outputs: OutputConfig = field(default_factory=OutputConfig)
-    filter: FilterConfig = field(default_factory=FilterConfig)
+    filter: FilterConfig = field(default_factory=_service_filter)
     request_interval_s: float = 5.0  # how often message rates and the origin are (re-)requested
     summary_interval_s: float = 5.0
 
@@ -145,12 +153,8 @@ def load_config(path: Path | None) -> ServiceConfig:
     return cfg
 
 
-def as_dict(cfg: ServiceConfig) -> dict[str, Any]:
-    """The resolved configuration, for logging once at start."""
+def as_json(cfg: ServiceConfig) -> str:
+    """The resolved configuration as one JSON line, for logging once at start."""
+    import json
 
-    def conv(v: Any) -> Any:
-        if isinstance(v, np.ndarray):
-            return v.tolist()
-        return v
-
-    return {k: conv(v) for k, v in dataclasses.asdict(cfg).items()}
+    return json.dumps(dataclasses.asdict(cfg), default=lambda o: o.tolist() if isinstance(o, np.ndarray) else str(o))

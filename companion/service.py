@@ -20,7 +20,7 @@ import numpy as np
 
 from companion.adapters.mavlink_ingest import ImuIngest, gps_fix
 from companion.adapters.mavlink_io import mavlink, open_link
-from companion.config import ServiceConfig, as_dict
+from companion.config import ServiceConfig, as_json
 from companion.nav import earth
 from companion.nav.navigator import Navigator
 
@@ -289,7 +289,7 @@ class CompanionService:
         nc = self.nav.counters
         c = self.counters
         est = self.nav.estimate()
-        lat = np.array(self.latency_ms) if self.latency_ms else np.array([np.nan])
+        lat = f"{np.median(self.latency_ms):.1f}ms" if self.latency_ms else "-"
         dropped = sum(v for k, v in nc.items() if k.startswith("imu.") and k != "imu.received")
         parts = [
             f"imu {self.imu_rate.rate():.0f}Hz rx {nc['imu.received']} drop {dropped + c['imu.absurd']}",
@@ -297,7 +297,7 @@ class CompanionService:
             f"bad {c['mavlink.bad_data']}",
             f"att {self.out_rate['ATTITUDE'].rate():.0f}Hz",
             f"vpe {self.out_rate['VISION_POSITION_ESTIMATE'].rate():.0f}Hz",
-            f"lat {np.median(lat):.1f}ms",
+            f"latency {lat}",
             f"resets {self.nav.reset_counter}",
         ]
         if est is not None:
@@ -321,7 +321,7 @@ class CompanionService:
     async def run(self, stop: asyncio.Event) -> None:
         loop = asyncio.get_running_loop()
         cfg = self.cfg
-        log.info("configuration: %s", as_dict(cfg))
+        log.info("configuration: %s", as_json(cfg))
         fd = getattr(self.conn, "fd", None)
         reader = False
         if isinstance(fd, int) and fd >= 0:
