@@ -30,6 +30,7 @@ def _parser() -> argparse.ArgumentParser:
     rn.add_argument("--baud", type=int, default=None, help="override link.baud for serial links")
     rn.add_argument("--imu-message", default=None, help="override imu.message (RAW_IMU, HIGHRES_IMU, ...)")
     rn.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+    rn.add_argument("--health-file", default=None, help="write counters and rates as JSON here on exit")
     return p
 
 
@@ -59,7 +60,7 @@ def _run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=args.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     from companion.service import run_service
 
-    return run_service(cfg)
+    return run_service(cfg, args.health_file)
 
 
 def main(argv: list[str] | None = None) -> int:

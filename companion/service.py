@@ -13,8 +13,10 @@ import contextlib
 import logging
 import math
 import signal
+import sys
 import time
 from collections import Counter, deque
+from pathlib import Path
 
 import numpy as np
 
@@ -71,6 +73,9 @@ class CompanionService:
         self.latency_ms: deque[float] = deque(maxlen=2000)
         self._last_reset_counter = 0
         self._rate_warned = False
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._reader_fd: int | None = None
+        self._link_up = conn is not None
 
     # -- input ------------------------------------------------------------------------------------------
     def handle(self, msg) -> None:
@@ -214,6 +219,9 @@ class CompanionService:
             self.latency_ms.append((time.monotonic() - rx) * 1e3)
 
     def _send(self, msg) -> None:
+        if not self._link_up:
+            self.counters["tx.link_down"] += 1
+            return
         try:
             self.conn.mav.send(msg)
             self.counters[f"tx.{msg.get_type()}"] += 1
@@ -285,6 +293,24 @@ class CompanionService:
             self._rate_warned = True
             log.warning("IMU arrives at %.1f Hz, below %.1f Hz: working with it", rate, self.cfg.imu.min_rate_hz)
 
+    def health(self) -> dict:
+        """Counters of every input and output, rates, latency and filter state, as plain data."""
+        lat = np.array(self.latency_ms) if self.latency_ms else None
+        est = self.nav.estimate()
+        return {
+            "service": dict(self.counters),
+            "navigator": dict(self.nav.counters),
+            "imu_rate_hz": self.imu_rate.rate(),
+            "output_rates_hz": {k: v.rate() for k, v in self.out_rate.items()},
+            "latency_ms": None
+            if lat is None
+            else {"median": float(np.median(lat)), "p99": float(np.percentile(lat, 99))},
+            "reset_counter": self.nav.reset_counter,
+            "initialized": self.nav.initialized,
+            "healthy": self.healthy(),
+            "sd_yaw_deg": None if est is None else math.degrees(float(est.sd_euler_rad[2])),
+        }
+
     def summary(self) -> str:
         nc = self.nav.counters
         c = self.counters
@@ -306,10 +332,14 @@ class CompanionService:
 
     # -- the loop ---------------------------------------------------------------------------------------
     def _read_available(self) -> None:
-        conn = self.conn
         for _ in range(1000):  # bounded: never starve the loop
+            if not self._link_up:
+                return
             try:
-                msg = conn.recv_msg()
+                msg = self.conn.recv_msg()
+            except OSError as e:  # serial device gone, socket error
+                self._link_lost(str(e))
+                return
             except Exception as e:  # pymavlink raises on some corrupt input; count it and go on
                 self.counters["mavlink.parse_error"] += 1
                 log.debug("parse error: %s", e)
@@ -318,51 +348,101 @@ class CompanionService:
                 return
             self.handle(msg)
 
+    # -- link ownership ---------------------------------------------------------------------------------
+    def _attach(self, conn) -> None:
+        """Take a freshly opened connection: watch its descriptor and learn of EOF/resets ourselves."""
+        self.conn = conn
+        self._link_up = True
+        conn.mav.srcSystem = self.target_system or conn.mav.srcSystem
+        # pymavlink reports a closed TCP peer through these hooks; by default they would try to reconnect
+        # inside recv (blocking). Here they only mark the link down; the loop reopens it.
+        conn.handle_eof = lambda: self._link_lost("EOF")
+        conn.handle_disconnect = lambda: self._link_lost("connection reset")
+        self._reader_fd = None
+        fd = getattr(conn, "fd", None)
+        if self._loop is not None and isinstance(fd, int) and fd >= 0:
+            with contextlib.suppress(OSError, ValueError, NotImplementedError):
+                self._loop.add_reader(fd, self._read_available)
+                self._reader_fd = fd
+
+    def _detach(self) -> None:
+        if self._reader_fd is not None and self._loop is not None:
+            with contextlib.suppress(Exception):
+                self._loop.remove_reader(self._reader_fd)
+        self._reader_fd = None
+
+    def _link_lost(self, why: str) -> None:
+        if not self._link_up:
+            return
+        self._link_up = False
+        self.counters["link.lost"] += 1
+        log.warning("link %s lost (%s); reconnecting", self.cfg.link.url, why)
+        self._detach()
+        with contextlib.suppress(Exception):
+            self.conn.close()
+
+    def _try_reopen(self) -> None:
+        try:
+            conn = open_link(
+                self.cfg.link.url,
+                source_system=1,
+                source_component=self.cfg.outputs.component_id,
+                baud=self.cfg.link.baud,
+            )
+        except ValueError as e:
+            self.counters["link.reopen_failed"] += 1
+            log.debug("%s", e)
+            return
+        self._attach(conn)
+        self.counters["link.reopened"] += 1
+        log.info("link %s up again", self.cfg.link.url)
+
     async def run(self, stop: asyncio.Event) -> None:
-        loop = asyncio.get_running_loop()
+        self._loop = asyncio.get_running_loop()
         cfg = self.cfg
         log.info("configuration: %s", as_json(cfg))
-        fd = getattr(self.conn, "fd", None)
-        reader = False
-        if isinstance(fd, int) and fd >= 0:
-            with contextlib.suppress(OSError, ValueError, NotImplementedError):
-                loop.add_reader(fd, self._read_available)
-                reader = True
-        next_hb = next_req = next_sum = time.monotonic()
+        if self.conn is not None:
+            self._attach(self.conn)
+        next_hb = next_req = next_sum = next_reopen = time.monotonic()
         try:
             while not stop.is_set():
                 now = time.monotonic()
-                if not reader:
+                if not self._link_up:
+                    if now >= next_reopen:
+                        self._try_reopen()
+                        next_reopen = now + 1.0
+                elif self._reader_fd is None:
                     self._read_available()
-                if now >= next_hb:
+                if self._link_up and now >= next_hb:
                     self.heartbeat()
                     next_hb = now + 1.0 / cfg.outputs.heartbeat_hz
-                if now >= next_req:
+                if self._link_up and now >= next_req:
                     self.request_streams()
                     next_req = now + (1.0 if self.target_system is None else cfg.request_interval_s)
                 if now >= next_sum:
                     log.info("%s", self.summary())
                     next_sum = now + cfg.summary_interval_s
-                # The reader callback does the work; this loop only wakes for periodic tasks (and polls links
+                # The reader callback does the work; this loop wakes for periodic tasks (and polls links
                 # without a file descriptor).
                 with contextlib.suppress(TimeoutError):
-                    await asyncio.wait_for(stop.wait(), 0.002 if not reader else 0.05)
-                if reader:
-                    self._read_available()  # in case a reconnect replaced the socket
+                    await asyncio.wait_for(stop.wait(), 0.05 if self._reader_fd is not None else 0.002)
         finally:
-            if reader:
-                with contextlib.suppress(Exception):
-                    loop.remove_reader(fd)
+            self._detach()
             log.info("stopping: %s", self.summary())
 
 
-def run_service(cfg: ServiceConfig) -> int:
-    """Open the link and run until SIGINT/SIGTERM. Returns the exit status."""
+def run_service(cfg: ServiceConfig, health_file: str | None = None) -> int:
+    """Open the link and run until SIGINT/SIGTERM. Returns the exit status. ``health_file`` receives the
+    final :meth:`CompanionService.health` as JSON."""
+    conn = None
     try:
         conn = open_link(cfg.link.url, source_system=1, source_component=cfg.outputs.component_id, baud=cfg.link.baud)
     except ValueError as e:
-        print(f"companion: error: {e}", flush=True)
-        return 2
+        if not cfg.link.url.startswith(("tcp:", "/dev/")):
+            print(f"companion: error: {e}", file=sys.stderr, flush=True)
+            return 2
+        # A TCP server or serial device that is not there yet: a daemon waits for it.
+        log.warning("%s; retrying every second", e)
     svc = CompanionService(cfg, conn)
 
     async def main() -> None:
@@ -375,6 +455,11 @@ def run_service(cfg: ServiceConfig) -> int:
     try:
         asyncio.run(main())
     finally:
+        if health_file:
+            import json
+
+            with contextlib.suppress(OSError):
+                Path(health_file).write_text(json.dumps(svc.health(), indent=2))
         with contextlib.suppress(Exception):
-            conn.close()
+            svc.conn.close()
     return 0

@@ -1,14 +1,20 @@
-"""`companion-sitl`: the mock autopilot. This version simulates a scenario's sensors offline and summarises
-them; streaming them as MAVLink and scoring the companion's answers is the service issue's work."""
+"""`companion-sitl`: the mock autopilot. Streams a simulated flight over MAVLink 2 like ArduPilot and scores the
+companion's estimates against truth; ``--describe`` summarises a scenario's sensors offline instead."""
 
 from __future__ import annotations
 
 import argparse
+import math
+import os
 import sys
 
-import numpy as np
-
 SCENARIOS = ("paper", "turn", "climb", "crosswind")
+_EPILOG = """\
+faults (repeatable, seconds of sim time, default START 30 DURATION 1): garbage (random bytes every 0.2 s),
+crc (RAW_IMU frames with inverted CRC every 0.2 s), absurd_imu (one IMU message of ±32000 at START),
+gps_nofix (fix_type 0 instead of the fixes), duplicate (IMU and GPS sent twice), reorder (IMU pairs swapped),
+time_jump (reboot: boot time = sim − START from START on).
+exit status: 0 estimates came back, 1 none did, 2 bad arguments or link."""
 
 
 class _Parser(argparse.ArgumentParser):
@@ -16,14 +22,42 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message}\n")
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = _Parser(prog="companion-sitl", description="Mock autopilot: simulated flights with sensor error models.")
+def _fault(text: str) -> object:
+    from .autopilot import Fault
+
+    try:
+        return Fault.parse(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+
+
+def _parser() -> _Parser:
+    p = _Parser(
+        prog="companion-sitl",
+        description="Mock autopilot: streams a simulated flight over MAVLink 2 and scores the companion's answers.",
+        epilog=_EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     p.add_argument("--scenario", choices=SCENARIOS, default="paper", help="flight to simulate (default paper)")
-    p.add_argument("--duration", type=float, default=None, help="seconds (default: the scenario's own)")
+    p.add_argument("--link", default="udpout:127.0.0.1:14550", help="pymavlink URL: udpout:, udpin:, tcp:, tcpin:, "
+                   "or a serial device (default udpout:127.0.0.1:14550)")  # fmt: skip
+    p.add_argument("--baud", type=int, default=921600, help="serial baud rate (default 921600)")
+    p.add_argument("--speedup", type=float, default=1.0, help="sim seconds per wall second (default 1; 0 = unpaced)")
+    p.add_argument("--duration", type=float, default=None, help="seconds of flight (default: the scenario's own)")
     p.add_argument("--seed", type=int, default=0)
-    args = p.parse_args(argv)
-    if args.duration is not None and not args.duration > 0:
-        p.error("--duration must be positive")
+    p.add_argument("--score", metavar="FILE", help="write the score as JSON")
+    p.add_argument("--score-after", type=float, default=20.0, metavar="S", help="score sim time ≥ S (default 20)")
+    p.add_argument("--imu-msg", choices=("raw", "scaled", "highres"), default="raw",
+                   help="RAW_IMU or SCALED_IMU (ArduPilot units) or HIGHRES_IMU (PX4, SI); default raw")  # fmt: skip
+    p.add_argument("--imu-rate", type=float, default=100.0, metavar="HZ", help="simulated IMU rate (default 100)")
+    p.add_argument("--fault", type=_fault, action="append", metavar="KIND[:START[:DURATION]]", help="see below")
+    p.add_argument("--describe", action="store_true", help="summarise the scenario's sensors offline and exit")
+    return p
+
+
+def _describe(args: argparse.Namespace) -> int:
+    import numpy as np
+
     from .scenarios import make_scenario, simulate
 
     kw = {} if args.duration is None else {"duration_s": args.duration}
@@ -36,6 +70,31 @@ def main(argv: list[str] | None = None) -> int:
     print(f"  IMU samples {len(sim.imu)}, gyro bias {sim.imu_sim.gyro_bias_rps} rad/s")
     print(f"  GPS fixes {len(sim.gps)}, camera frames {len(sim.frames)}, tracks/frame {min(n_tracks)}–{max(n_tracks)}")
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = _parser()
+    args = p.parse_args(argv)
+    if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
+        p.error("--duration must be positive")
+    if not (math.isfinite(args.speedup) and args.speedup >= 0):
+        p.error("--speedup must be ≥ 0")
+    if not (math.isfinite(args.imu_rate) and 0 < args.imu_rate <= 10000):
+        p.error("--imu-rate must be in (0, 10000] Hz")
+    if not math.isfinite(args.score_after):
+        p.error("--score-after must be finite")
+    if args.baud <= 0:
+        p.error("--baud must be positive")
+    if args.score and not os.path.isdir(os.path.dirname(os.path.abspath(args.score))):
+        p.error(f"--score: no such directory for {args.score!r}")
+    try:
+        if args.describe:
+            return _describe(args)
+        from .autopilot import run
+
+        return run(args)
+    except KeyboardInterrupt:  # before the stream's own handlers are installed
+        return 130
 
 
 if __name__ == "__main__":

@@ -12,7 +12,7 @@ from collections.abc import Callable
 from typing import Any
 
 os.environ["MAVLINK20"] = "1"  # pymavlink picks its wire protocol from the environment when the dialect loads
-from pymavlink import mavutil  # noqa: E402
+from pymavlink import mavutil
 
 mavutil.set_dialect("ardupilotmega")  # reloads the v2 module if mavutil was imported earlier without MAVLINK20
 mavlink: Any = mavutil.mavlink
@@ -50,7 +50,7 @@ def open_link(url: str, baud: int = 921600) -> Link:
         )
     except Exception as e:  # socket, serial or pymavlink errors: all are the user's link
         raise LinkError(f"cannot open link {url!r}: {str(e).splitlines()[0] if str(e) else type(e).__name__}") from None
-    if getattr(conn.mav, "WIRE_PROTOCOL_VERSION", "") != "2.0":
+    if getattr(conn, "WIRE_PROTOCOL_VERSION", "") != "2.0":
         raise LinkError("pymavlink did not load its MAVLink 2 dialect")
     if hasattr(conn, "port") and isinstance(conn.port, socket.socket) and conn.port.type == socket.SOCK_DGRAM:
         conn.port.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 1 << 20)
@@ -63,7 +63,9 @@ def needs_peer(url: str) -> bool:
 
 def has_peer(conn: Link) -> bool:
     """A udpin/tcpin link has heard from (or accepted) a peer, so writes reach someone."""
-    return bool(getattr(conn, "clients", None)) or getattr(conn, "listen", None) is not None and conn.port is not None
+    if getattr(conn, "listen", None) is not None:
+        return conn.port is not None
+    return bool(getattr(conn, "clients", None))
 
 
 def stream_closed(conn: Link) -> str | None:
@@ -121,10 +123,11 @@ class Writer:
         self.conn, self.mav = conn, conn.mav
         self.sent: dict[str, int] = {}
 
-    def pack(self, msg: Any) -> bytes:
+    def pack(self, msg: Any, count: bool = True) -> bytes:
         buf = bytes(msg.pack(self.mav))
         self.mav.seq = (self.mav.seq + 1) % 256  # what MAVLink.send would do
-        self.sent[msg.get_type()] = self.sent.get(msg.get_type(), 0) + 1
+        if count:
+            self.sent[msg.get_type()] = self.sent.get(msg.get_type(), 0) + 1
         return buf
 
     def write(self, buf: bytes, copies: int = 1) -> None:
@@ -166,12 +169,12 @@ def gps_raw_int(mav: Any, boot_us: int, fix: Any) -> Any:
     vn, ve = float(fix.vel_n_mps[0]), float(fix.vel_n_mps[1])
     cog = round(math.degrees(math.atan2(ve, vn)) * 100.0) % 36000
     alt_mm = round(fix.alt_m * 1000.0)  # the sim has no geoid: MSL and ellipsoid heights coincide
-    h, v, s = fix.h_acc_m, fix.v_acc_m, fix.vel_acc_mps
+    acc = (fix.h_acc_m, fix.v_acc_m, fix.vel_acc_mps)
+    eph, epv = (65535 if a is None else min(65534, round(a * 100.0)) for a in acc[:2])  # cm; UINT16_MAX: unknown
+    h_acc, v_acc, vel_acc = (0 if a is None else round(a * 1000.0) for a in acc)  # mm, mm/s; 0: unknown
     return mav.gps_raw_int_encode(
-        boot_us, fix.fix_type, _deg_e7(fix.lat_rad), _deg_e7(fix.lon_rad), alt_mm,
-        65535 if h is None else min(65534, round(h * 100.0)), 65535 if v is None else min(65534, round(v * 100.0)),
-        min(65534, round(math.hypot(vn, ve) * 100.0)), cog, fix.num_sats, alt_mm,
-        0 if h is None else round(h * 1000.0), 0 if v is None else round(v * 1000.0), 0 if s is None else round(s * 1000.0),
+        boot_us, fix.fix_type, _deg_e7(fix.lat_rad), _deg_e7(fix.lon_rad), alt_mm, eph, epv,
+        min(65534, round(math.hypot(vn, ve) * 100.0)), cog, fix.num_sats, alt_mm, h_acc, v_acc, vel_acc,
     )  # fmt: skip
 
 

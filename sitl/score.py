@@ -53,7 +53,9 @@ def norm_rms(t: ArrayLike, est: ArrayLike, truth: ArrayLike, after_s: float) -> 
 def rates_hz(times: Mapping[str, Sequence[float]], after_s: float, end_s: float) -> dict[str, float | None]:
     """Messages per sim second of each name over [after, end]."""
     span = end_s - after_s
-    return {k: (float(np.count_nonzero(in_window(v, after_s, end_s))) / span if span > 0 else None) for k, v in times.items()}
+    if span <= 0:
+        return dict.fromkeys(times)
+    return {k: float(np.count_nonzero(in_window(v, after_s, end_s))) / span for k, v in times.items()}
 
 
 def latency_summary(ms: Sequence[float]) -> dict[str, float | int | None]:

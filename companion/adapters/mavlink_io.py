@@ -22,8 +22,15 @@ def open_link(url: str, source_system: int, source_component: int, baud: int = 9
         except ValueError:
             raise ValueError(f"bad baud rate in link {url},{b}") from None
     try:
+        # One connection attempt and no pymavlink auto-reconnect: its reconnect loop blocks (sleeps) inside recv.
+        # The service owns reconnection instead, from its event loop.
         conn = mavutil.mavlink_connection(
-            url, source_system=source_system, source_component=source_component, baud=baud, autoreconnect=True
+            url,
+            source_system=source_system,
+            source_component=source_component,
+            baud=baud,
+            autoreconnect=False,
+            retries=0,
         )
     except Exception as e:  # pymavlink raises a variety of OSError/serial exceptions
         raise ValueError(f"cannot open link {url!r}: {e}") from None

@@ -33,6 +33,9 @@ class InitialSigmaConfig:
     yaw_rad: float = 0.2
     gyro_bias_rps: float = 1.0e-3
     accel_bias_mps2: float = 1.0e-3 * G0
+    # Initialization from a GPS fix (not used when the initial state is given, as in the experiment):
+    vel_d_unmeasured_mps: float = 1.0  # vertical velocity when the receiver gives none (taken as 0)
+    from_fix_sigma_scale: float = 1.5  # position/velocity σ = this × the fix's accuracy
 
 
 @dataclass

@@ -66,6 +66,7 @@ class Navigator:
         self._accel_hist: deque[Array] = deque(maxlen=50)
         self._initial, self._P0 = initial, P0
         self._gps_rejected_since: dict[str, float] = {}
+        self._bias_prior: tuple[Array, Array, Array, Array] | None = None
         if initial is not None:
             self.filter = ErrorStateFilter(self.cfg, initial.copy(), P0)
             self._last_imu_t = initial.time_s
@@ -236,15 +237,38 @@ class Navigator:
         t0 = self._last_imu_t if self._last_imu_t is not None else fix.time_s
         nav = NavState(t0, lat, lon, alt, v, C)
         P0 = initial_covariance(cfg)
+        g, k = cfg.gps, cfg.init.from_fix_sigma_scale
+        s_ne = k * (fix.h_acc_m or g.sigma_pos_ne_m)
+        s_d = k * (fix.v_acc_m or g.sigma_pos_d_m)
+        s_v = k * (fix.vel_acc_mps or g.sigma_vel_mps)
+        s_vd = s_v if fix.has_vel_d else cfg.init.vel_d_unmeasured_mps
+        P0[st.POS, st.POS] = np.diag([s_ne**2, s_ne**2, s_d**2])
+        P0[st.VEL, st.VEL] = np.diag([s_v**2, s_v**2, s_vd**2])
         if speed <= 3.0:
             P0[8, 8] = math.pi**2  # heading unknown until the vehicle moves or vision sees it
+        if self._bias_prior is not None:
+            nav.bias_gyro_rps, nav.bias_accel_mps2, P0[st.BG, st.BG], P0[st.BA, st.BA] = (
+                x.copy() for x in self._bias_prior
+            )
         self.filter = ErrorStateFilter(cfg, nav, P0)
         self.vision.reset()
         self.counters["filter.initialized"] += 1
         self.events.append("initialized from GPS (yaw from " + ("course)" if speed > 3.0 else "default)"))
 
     def reset(self, reason: str) -> None:
-        """Drop the solution; it re-initializes from the next good GPS fix. Bumps ``reset_counter``."""
+        """Drop the solution; it re-initializes from the next good GPS fix. Bumps ``reset_counter``.
+
+        The IMU bias estimates and their covariance survive: they belong to the sensor, not to the autopilot's
+        boot, and they make the re-initialized attitude converge in seconds instead of tens of seconds."""
+        f = self.filter
+        if f is not None and f.healthy():
+            P = f.P
+            self._bias_prior = (
+                f.nav.bias_gyro_rps.copy(),
+                f.nav.bias_accel_mps2.copy(),
+                P[st.BG, st.BG].copy(),
+                P[st.BA, st.BA].copy(),
+            )
         self.filter = None
         self.vision.reset()
         self._gps_rejected_since.clear()

@@ -1,0 +1,488 @@
+"""The mock autopilot: streams a simulated flight over MAVLink 2 as ArduPilot would, answers the few commands a
+companion sends, injects link faults, and scores the estimates that come back against truth."""
+
+from __future__ import annotations
+
+import argparse
+import bisect
+import json
+import math
+import signal
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any, TextIO
+
+import numpy as np
+
+from companion.nav import earth
+from companion.nav.rotation import quat_to_dcm
+from companion.nav.types import GpsFix, ImuSample
+
+from . import mavlink_io as mio
+from . import score as sc
+from .mavlink_io import mavlink
+from .scenarios import Scenario, make_scenario, sensor_streams
+
+FAULT_KINDS = ("garbage", "crc", "absurd_imu", "gps_nofix", "duplicate", "reorder", "time_jump")
+IMU_MSGS = {"raw": "RAW_IMU", "scaled": "SCALED_IMU", "highres": "HIGHRES_IMU"}
+ESTIMATES = ("ATTITUDE", "VISION_POSITION_ESTIMATE", "VISION_SPEED_ESTIMATE", "ODOMETRY")
+SOURCE = {"VSE": "VISION_SPEED_ESTIMATE", "ODO": "ODOMETRY"}
+SHORT = {"ATTITUDE": "ATT", "VISION_POSITION_ESTIMATE": "VPE", "VISION_SPEED_ESTIMATE": "VSE", "ODOMETRY": "ODO"}
+DEFAULT_IMU_HZ = 50.0  # ArduPilot's default stream rate for the IMU group
+TELEMETRY_S = {"HEARTBEAT": 1.0, "SYSTEM_TIME": 1.0, "ATTITUDE": 0.1, "SIMSTATE": 0.1}
+_TICK_US = 200_000  # cadence of garbage and crc frames
+_STREAM_ATT, _STREAM_FAULT = 10, 20  # SeedSequence indices, clear of the scenario's sensors (0–3)
+_ATT_ERR_RAD, _ATT_ERR_TAU_S = math.radians(1.0), 30.0
+_SENT_KEEP = 4096  # IMU send times kept for latency matching
+
+
+@dataclass(frozen=True)
+class Fault:
+    """Bad input on the link from ``start_s`` for ``duration_s`` of sim time."""
+
+    kind: str
+    start_s: float = 30.0
+    duration_s: float = 1.0
+
+    @classmethod
+    def parse(cls, text: str) -> Fault:
+        """``KIND[:START[:DURATION]]``; raises ValueError with a one-line reason."""
+        kind, *rest = text.split(":")
+        if kind not in FAULT_KINDS:
+            raise ValueError(f"unknown fault {kind!r}; choose from {', '.join(FAULT_KINDS)}")
+        try:
+            nums = [float(x) for x in rest]
+        except ValueError:
+            nums = []
+        if len(rest) > 2 or len(nums) != len(rest) or any(not (math.isfinite(x) and x >= 0) for x in nums):
+            raise ValueError(f"bad fault {text!r}: expected KIND[:START[:DURATION]] with seconds ≥ 0")
+        return cls(kind, *nums)
+
+    def active(self, t_s: float) -> bool:
+        start_us = round(self.start_s * 1e6)  # in µs like the epochs, so window ends are exact
+        return start_us <= round(t_s * 1e6) < start_us + round(self.duration_s * 1e6)
+
+
+class _FaultState:
+    def __init__(self, fault: Fault, rng: np.random.Generator) -> None:
+        self.fault, self.rng = fault, rng
+        self.tick_us = round(fault.start_s * 1e6)
+        self.end_us = round((fault.start_s + fault.duration_s) * 1e6)
+        self.count = 0  # frames injected (garbage, crc) or fired (absurd_imu, time_jump)
+
+
+class MockAutopilot:
+    """Streams ``scenario`` on a pymavlink link in lockstep with sim time, paced at ``speedup`` × wall clock.
+
+    ``run()`` streams to the end of the flight or until ``stop()`` (safe from a signal handler) and returns
+    :meth:`score`. Everything sent is a function of the seed and of the commands received.
+    """
+
+    def __init__(
+        self,
+        conn: mio.Link,
+        scenario: Scenario,
+        seed: int,
+        *,
+        speedup: float = 1.0,
+        imu_msg: str = "raw",
+        faults: Sequence[Fault] = (),
+        score_after_s: float = 20.0,
+        wait_for_peer: bool = False,
+        out: TextIO | None = None,
+    ) -> None:
+        self.conn, self.mav, self.scenario, self.seed = conn, conn.mav, scenario, seed
+        self.w, self.pacer, self.out = mio.Writer(conn), mio.Pacer(speedup), out or sys.stdout
+        self.imu_msg, self.imu_name = imu_msg, IMU_MSGS[imu_msg]
+        self.score_after_s, self.wait_for_peer = score_after_s, wait_for_peer
+        self.truth, self.imu_sim, self._imu_iter, self._gps = sensor_streams(scenario, seed)
+        self.imu_rate_hz, self.gps_rate_hz = scenario.imu.rate_hz, scenario.gps.rate_hz
+        self.imu_k, self.gps_k = self._decimation(DEFAULT_IMU_HZ), 1  # k = 0: stream disabled
+        self.periods_s, self._due = dict(TELEMETRY_S), dict.fromkeys(TELEMETRY_S, 0.0)
+        traj = scenario.trajectory
+        self.start_e7 = mio.origin_e7(traj.lat0_rad, traj.lon0_rad, traj.alt0_m)
+        self.origin_e7 = self.start_e7  # scoring origin: the companion's once it sets a different one
+        self.faults = [
+            _FaultState(f, np.random.default_rng(np.random.SeedSequence([seed, _STREAM_FAULT, i])))
+            for i, f in enumerate(faults)
+        ]
+        self._att_rng = np.random.default_rng(np.random.SeedSequence([seed, _STREAM_ATT]))
+        self._att_err, self._att_err_t = self._att_rng.normal(0.0, _ATT_ERR_RAD, 3), 0.0
+        self.now = 0.0  # sim time of the last epoch
+        self.jump_s: float | None = None  # sim time of a time_jump reboot
+        self._stopped, self._imu_j, self._gi = False, 0, 0
+        self._acc = np.zeros(7)  # Σdθ (3), Σdv (3), Σdt since the last IMU message
+        self._held: tuple[bytes, int] | None = None  # reorder: the first of a pair
+        self._sent_keys: list[int] = []  # boot µs of sent IMU messages, sorted
+        self._sent_at: dict[int, float] = {}
+        self.received: dict[str, int] = {}
+        self._rx_times: dict[str, list[float]] = {}
+        self._att: list[tuple[float, float, float, float]] = []
+        self._pos: list[tuple[float, ...]] = []  # t, x, y, z, origin lat, lon, alt
+        self._vel: dict[str, list[tuple[float, float, float, float]]] = {"VSE": [], "ODO": []}
+        self._lat_ms: list[float] = []
+        self.rx_bad = 0
+        self._noted: set[str] = set()
+        self._wall0 = time.monotonic()
+        self._wall_end: float | None = None
+        self._st = (self._wall0, 0.0, 0)  # wall, sim, IMU count at the last status line
+
+    # ---- control --------------------------------------------------------------------------------------------
+    def stop(self) -> None:
+        self._stopped = True
+
+    def run(self) -> dict[str, Any]:
+        if self.wait_for_peer:
+            self._say(f"waiting for a peer on {self.conn.address}")
+            while not mio.has_peer(self.conn) and not self._stopped:
+                self._poll()
+                time.sleep(0.02)
+        self.pacer.start()
+        self._wall0 = time.monotonic()
+        self._st = (self._wall0, 0.0, 0)
+        for s in self._imu_iter:
+            self.pacer.wait(s.time_s, self.conn, self._poll, lambda: self._stopped)
+            if self._stopped:
+                break
+            self._epoch(s)
+            self._status()
+        self._flush_held()
+        self._wall_end = time.monotonic()
+        end = time.monotonic() + 0.3  # answers to the last samples are still on their way
+        while time.monotonic() < end and not self._stopped:
+            self._poll()
+            time.sleep(0.01)
+        return self.score()
+
+    # ---- streaming ------------------------------------------------------------------------------------------
+    def _decimation(self, hz: float) -> int:
+        return max(1, round(self.imu_rate_hz / hz))
+
+    def _boot_us(self, t_s: float) -> int:
+        return round(t_s * 1e6) - (0 if self.jump_s is None else round(self.jump_s * 1e6))
+
+    def _active(self, kind: str, t_s: float) -> bool:
+        return any(f.fault.kind == kind and f.fault.active(t_s) for f in self.faults)
+
+    def _epoch(self, s: ImuSample) -> None:
+        t = self.now = s.time_s
+        for f in self.faults:
+            if f.fault.kind == "time_jump" and not f.count and t >= f.fault.start_s:
+                f.count, self.jump_s = 1, f.fault.start_s
+                self._sent_keys.clear()
+                self._sent_at.clear()
+                self._say(f"fault time_jump: autopilot reboot at sim {t:.3f} s, boot time restarts at 0")
+        boot_us = self._boot_us(t)
+        self._acc += np.concatenate([s.dtheta_b_rad, s.dvel_b_mps, [s.dt_s]])
+        self._imu_j += 1
+        if self.imu_k and self._imu_j % self.imu_k == 0:
+            self._send_imu(t, boot_us)
+        while self._gi < len(self._gps) and self._gps[self._gi][0] <= t + 1e-9:
+            if self.gps_k and self._gi % self.gps_k == 0:
+                self._send_gps(t, self._gps[self._gi][1])
+            self._gi += 1
+        due = [n for n, d in self._due.items() if t + 1e-9 >= d]
+        if due:
+            self._telemetry(t, boot_us, due)
+        self._inject(s, t, boot_us)
+
+    def _send_imu(self, t: float, boot_us: int) -> None:
+        acc, self._acc = self._acc, np.zeros(7)
+        gyro, accel = acc[0:3] / acc[6], acc[3:6] / acc[6]  # the mean over the k intervals
+        for f in self.faults:
+            if f.fault.kind == "absurd_imu" and not f.count and t >= f.fault.start_s:
+                f.count = 1
+                sign = f.rng.choice([-1.0, 1.0], 6)
+                unit_a, unit_g = (1.0, 1.0) if self.imu_msg == "highres" else (mio.G0_MPS2 / 1000.0, 1e-3)
+                accel, gyro = 32000.0 * sign[:3] * unit_a, 32000.0 * sign[3:] * unit_g
+        buf = self.w.pack(mio.imu_message(self.mav, self.imu_msg, boot_us, accel, gyro))
+        if self._active("reorder", t):
+            if self._held is None:
+                self._held = (buf, boot_us)
+                return
+            held, self._held = self._held, None
+            self._write_imu(buf, boot_us)
+            self._write_imu(*held)
+            return
+        self._flush_held()
+        self._write_imu(buf, boot_us, 2 if self._active("duplicate", t) else 1)
+
+    def _write_imu(self, buf: bytes, boot_us: int, copies: int = 1) -> None:
+        self.w.write(buf, copies)
+        if boot_us not in self._sent_at:
+            bisect.insort(self._sent_keys, boot_us)
+            self._sent_at[boot_us] = time.monotonic()
+            if len(self._sent_keys) > _SENT_KEEP:
+                del self._sent_at[self._sent_keys.pop(0)]
+
+    def _flush_held(self) -> None:
+        if self._held is not None:
+            held, self._held = self._held, None
+            self._write_imu(*held)
+
+    def _send_gps(self, t: float, fix: GpsFix) -> None:
+        boot_us = self._boot_us(fix.time_s)
+        if boot_us < 0:  # valid before a reboot, arriving after it
+            return
+        nofix = self._active("gps_nofix", t)
+        msg = mio.gps_nofix(self.mav, boot_us) if nofix else mio.gps_raw_int(self.mav, boot_us, fix)
+        self.w.send(msg, 2 if self._active("duplicate", t) else 1)
+
+    def _telemetry(self, t: float, boot_us: int, due: list[str]) -> None:
+        st = self.truth.state([t]) if {"ATTITUDE", "SIMSTATE"} & set(due) else None
+        for name in due:
+            self._due[name] = math.inf if math.isinf(self.periods_s[name]) else self._due[name] + self.periods_s[name]
+            if self._due[name] <= t:  # after a rate change: restart the grid here
+                self._due[name] = t + self.periods_s[name]
+            if name == "HEARTBEAT":
+                self.w.send(mio.heartbeat(self.mav))
+            elif name == "SYSTEM_TIME":
+                self.w.send(mio.system_time(self.mav, round(t * 1e6), boot_us))
+            elif name == "ATTITUDE" and st is not None:
+                a = math.exp(-(t - self._att_err_t) / _ATT_ERR_TAU_S)  # Gauss–Markov: the EKF's slow wander
+                self._att_err = a * self._att_err + math.sqrt(1.0 - a * a) * self._att_rng.normal(0.0, _ATT_ERR_RAD, 3)
+                self._att_err_t = t
+                eul = st.euler_rad[0] + self._att_err
+                eul[2] = (eul[2] + math.pi) % (2.0 * math.pi) - math.pi
+                self.w.send(mio.attitude(self.mav, boot_us, eul, st.omega_ib_b_rps[0]))
+            elif name == "SIMSTATE" and st is not None:
+                msg = mio.simstate(
+                    self.mav, st.euler_rad[0], st.f_b_mps2[0], st.omega_ib_b_rps[0], st.lat_rad[0], st.lon_rad[0]
+                )
+                self.w.send(msg)
+
+    def _inject(self, s: ImuSample, t: float, boot_us: int) -> None:
+        t_us = round(t * 1e6)
+        for f in self.faults:
+            if f.fault.kind not in ("garbage", "crc"):
+                continue
+            while f.tick_us <= t_us and f.tick_us < f.end_us:
+                f.tick_us += _TICK_US
+                f.count += 1
+                if f.fault.kind == "garbage":
+                    self.w.write(f.rng.integers(0, 256, int(f.rng.integers(8, 64)), dtype=np.uint8).tobytes())
+                else:  # this epoch's sample, so a parser that skips the CRC check would even believe it
+                    msg = mio.imu_message(self.mav, "raw", boot_us, s.dvel_b_mps / s.dt_s, s.dtheta_b_rad / s.dt_s)
+                    self.w.write(mio.flip_crc(self.w.pack(msg, count=False)))
+
+    # ---- receiving ------------------------------------------------------------------------------------------
+    def _poll(self) -> int:
+        n = 0
+        while (m := self.conn.recv_msg()) is not None:
+            self.handle(m)
+            n += 1
+        if not n and (closed := mio.stream_closed(self.conn)):
+            self._say("TCP peer closed the link" + ("; waiting for the next one" if closed == "tcpin" else ""))
+            self._stopped |= closed == "tcp"
+        return n
+
+    def handle(self, m: Any) -> None:
+        """One message from the link: commands from anyone addressed to us, estimates from our system."""
+        name = m.get_type()
+        if name == "BAD_DATA":
+            self.rx_bad += 1
+            return
+        src = (m.get_srcSystem(), m.get_srcComponent())
+        if src == (mio.SYSID, mio.COMPID):
+            return  # our own frames echoed back
+        if name == "COMMAND_LONG" and m.target_system in (0, mio.SYSID) and m.target_component in (0, mio.COMPID):
+            self._command(m, src)
+        elif name == "SET_GPS_GLOBAL_ORIGIN" and m.target_system in (0, mio.SYSID):
+            self._set_origin((m.latitude, m.longitude, m.altitude), src)
+        if src[0] != mio.SYSID:
+            self._note(f"sys{src[0]}", f"ignoring estimates from system {src[0]} (ours is {mio.SYSID})")
+            return
+        self.received[name] = self.received.get(name, 0) + 1
+        self._rx_times.setdefault(name, []).append(self.now)
+        if name == "HEARTBEAT":
+            self._note(f"hb{src}", f"heartbeat from {src[0]}:{src[1]} (type {m.type}, autopilot {m.autopilot})")
+        elif name == "STATUSTEXT":
+            self._say(f"STATUSTEXT {src[0]}:{src[1]} severity {m.severity}: {m.text}")
+        elif name == "ATTITUDE":
+            self._att.append((self._sim(m.time_boot_ms * 1e-3), m.roll, m.pitch, m.yaw))
+            self._latency(m.time_boot_ms * 1000)
+        elif name == "VISION_POSITION_ESTIMATE":
+            self._pos.append((self._sim(m.usec * 1e-6), m.x, m.y, m.z, *mio.origin_rad(self.origin_e7)))
+            self._latency(m.usec)
+        elif name == "VISION_SPEED_ESTIMATE":
+            self._vel["VSE"].append((self._sim(m.usec * 1e-6), m.x, m.y, m.z))
+        elif name == "ODOMETRY":
+            v = np.array([m.vx, m.vy, m.vz], float)
+            if m.child_frame_id == mavlink.MAV_FRAME_BODY_FRD:  # else taken as NED already
+                v = quat_to_dcm(np.array(m.q, float)) @ v
+            self._vel["ODO"].append((self._sim(m.time_usec * 1e-6), *v.tolist()))
+
+    def _sim(self, t_boot_s: float) -> float:
+        return sc.boot_to_sim(t_boot_s, self.now, self.jump_s)
+
+    def _latency(self, t_us: int) -> None:
+        now, keys = time.monotonic(), self._sent_keys
+        half = 0.5e6 * max(self.imu_k, 1) / self.imu_rate_hz
+        i = bisect.bisect_left(keys, t_us)
+        near = [keys[j] for j in (i - 1, i) if 0 <= j < len(keys) and abs(keys[j] - t_us) <= half]
+        if near:
+            self._lat_ms.append((now - self._sent_at[min(near, key=lambda k: abs(k - t_us))]) * 1e3)
+
+    def _command(self, m: Any, src: tuple[int, int]) -> None:
+        result, reply = mavlink.MAV_RESULT_UNSUPPORTED, None
+        if m.command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
+            result = self._set_interval(int(m.param1), float(m.param2))
+        elif m.command == mavlink.MAV_CMD_REQUEST_MESSAGE and int(m.param1) == mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN:
+            result = mavlink.MAV_RESULT_ACCEPTED
+            reply = mio.gps_global_origin(self.mav, self.origin_e7, max(self._boot_us(self.now), 0))
+        self.w.send(mio.command_ack(self.mav, m.command, result, src))
+        if reply is not None:
+            self.w.send(reply)
+
+    def _set_interval(self, msg_id: int, interval_us: float) -> int:
+        cls = mavlink.mavlink_map.get(msg_id)
+        name = cls.msgname if cls is not None else str(msg_id)
+        off, default = interval_us < 0, interval_us == 0  # MAVLink: −1 disables, 0 restores the default
+        hz = math.inf if off or default else 1e6 / interval_us
+        if name == self.imu_name:
+            self.imu_k = 0 if off else self._decimation(DEFAULT_IMU_HZ if default else hz)
+            shown = f"{self.imu_rate_hz / self.imu_k:g} Hz" if self.imu_k else "off"
+        elif name == "GPS_RAW_INT":
+            self.gps_k = 0 if off else 1 if default else max(1, round(self.gps_rate_hz / hz))
+            shown = f"{self.gps_rate_hz / self.gps_k:g} Hz" if self.gps_k else "off"
+        elif name in self.periods_s:
+            period = TELEMETRY_S[name] if default else math.inf if off else max(1.0 / hz, 1.0 / self.imu_rate_hz)
+            self.periods_s[name] = period
+            self._due[name] = math.inf if math.isinf(period) else self.now
+            shown = f"{1.0 / period:g} Hz" if not math.isinf(period) else "off"
+        else:
+            return int(mavlink.MAV_RESULT_UNSUPPORTED)
+        self._say(f"SET_MESSAGE_INTERVAL {name}: {shown}")
+        return int(mavlink.MAV_RESULT_ACCEPTED)
+
+    def _set_origin(self, e7: tuple[int, int, int], src: tuple[int, int]) -> None:
+        if tuple(e7) != self.origin_e7:
+            self._say(f"origin set by {src[0]}:{src[1]}: lat {e7[0] * 1e-7:.7f} lon {e7[1] * 1e-7:.7f} alt {e7[2]} mm")
+        self.origin_e7 = (int(e7[0]), int(e7[1]), int(e7[2]))
+        self.w.send(mio.gps_global_origin(self.mav, self.origin_e7, max(self._boot_us(self.now), 0)))
+
+    # ---- reporting ------------------------------------------------------------------------------------------
+    def _say(self, text: str) -> None:
+        print(text, file=self.out, flush=True)
+
+    def _note(self, key: str, text: str) -> None:
+        if key not in self._noted:
+            self._noted.add(key)
+            self._say(text)
+
+    def _errors_now(self) -> str:
+        if not self._att or not 0.0 <= self._att[-1][0] <= self.truth.traj.duration_s:
+            return ""
+        t, *eul = self._att[-1]
+        e = sc.attitude_errors_deg([eul], self.truth.state([t]).euler_rad)[0]
+        return f"  err yaw {e[2]:+.2f} roll {e[0]:+.2f} pitch {e[1]:+.2f} deg"
+
+    def _status(self) -> None:
+        now = time.monotonic()
+        wall0, sim0, n0 = self._st
+        if now - wall0 < 1.0:
+            return
+        n = self.w.sent.get(self.imu_name, 0)
+        self._st = (now, self.now, n)
+        rate = (n - n0) / (self.now - sim0) if self.now > sim0 else 0.0
+        rx = " ".join(f"{SHORT[k]} {self.received.get(k, 0)}" for k in ESTIMATES)
+        self._say(
+            f"sim {self.now:7.1f} s  x{(self.now - sim0) / (now - wall0):.1f}  {self.imu_name} {rate:.1f} Hz"
+            f"  rx {rx}{self._errors_now()}"
+        )
+
+    def score(self) -> dict[str, Any]:
+        """Errors of the estimates over sim time ≥ score_after, counts, rates and latency (see the CLI help)."""
+        dur, after = self.truth.traj.duration_s, self.score_after_s
+
+        def with_truth(rows: Sequence[tuple[float, ...]], width: int) -> tuple[np.ndarray, Any]:
+            a = np.array(rows, float).reshape(-1, width)
+            a = a[(a[:, 0] >= 0.0) & (a[:, 0] <= dur)]
+            return a, (self.truth.state(a[:, 0]) if len(a) else None)
+
+        att, st = with_truth(self._att, 4)
+        err = sc.attitude_errors_deg(att[:, 1:], st.euler_rad) if st is not None else np.zeros((0, 3))
+        pos, sp = with_truth(self._pos, 7)
+        pos_rms = None
+        if sp is not None:
+            ned = earth.geodetic_to_ned(sp.lat_rad, sp.lon_rad, sp.alt_m, pos[:, 4], pos[:, 5], pos[:, 6])  # type: ignore[arg-type]
+            pos_rms = sc.norm_rms(pos[:, 0], pos[:, 1:4], np.asarray(ned).T, after)
+        vel, sv = with_truth(self._vel["VSE"] or self._vel["ODO"], 4)
+        vel_rms = sc.norm_rms(vel[:, 0], vel[:, 1:4], sv.vel_n_mps, after) if sv is not None else None
+        wall = (self._wall_end or time.monotonic()) - self._wall0  # streaming only, without the final drain
+        o, faults = self.origin_e7, self.faults
+        origin = {"lat_e7": o[0], "lon_e7": o[1], "alt_mm": o[2], "set_by_companion": o != self.start_e7}
+        fl = [{"kind": f.fault.kind, "start_s": f.fault.start_s, "duration_s": f.fault.duration_s, "injected": f.count}
+              for f in faults]  # fmt: skip
+        return {
+            "scenario": self.scenario.name,
+            "seed": self.seed,
+            "duration_s": self.now,
+            "score_after_s": after,
+            "wall_s": wall,
+            "speedup": self.now / wall if wall > 0 else None,
+            "attitude": sc.attitude_summary(att[:, 0], err, after),
+            "velocity_rms_mps": vel_rms,
+            "velocity_source": SOURCE["VSE" if self._vel["VSE"] else "ODO"] if vel_rms is not None else None,
+            "position_rms_m": pos_rms,
+            "received": dict(self.received),
+            "rates_hz": sc.rates_hz(self._rx_times, after, self.now),
+            "latency_ms": sc.latency_summary(self._lat_ms),
+            "estimates": sum(self.received.get(k, 0) for k in ESTIMATES),
+            "rx_bad_frames": self.rx_bad,
+            "sent": dict(self.w.sent),
+            "imu": {"message": self.imu_name, "rate_hz": self.imu_rate_hz / self.imu_k if self.imu_k else 0.0},
+            "origin": origin,
+            "faults": fl,
+        }
+
+
+def _fmt(x: float | None, unit: str, digits: int = 2) -> str:
+    return "—" if x is None else f"{x:.{digits}f}{unit}"
+
+
+def summary_lines(r: dict[str, Any]) -> list[str]:
+    a, lat = r["attitude"], r["latency_ms"]
+    rx = ", ".join(f"{k} {v}" for k, v in sorted(r["received"].items())) or "nothing"
+    return [
+        f"{r['scenario']} seed {r['seed']}: {r['duration_s']:.1f} s sim in {r['wall_s']:.1f} s wall; received {rx}",
+        f"  attitude RMS over t ≥ {r['score_after_s']:g} s: roll {_fmt(a['roll_rms_deg'], '°')} "
+        f"pitch {_fmt(a['pitch_rms_deg'], '°')} yaw {_fmt(a['yaw_rms_deg'], '°')} "
+        f"(max |yaw| {_fmt(a['yaw_abs_max_deg'], '°')})",
+        f"  velocity RMS {_fmt(r['velocity_rms_mps'], ' m/s', 3)}, position RMS {_fmt(r['position_rms_m'], ' m')}, "
+        f"latency median {_fmt(lat['median'], ' ms', 1)} p99 {_fmt(lat['p99'], ' ms', 1)}",
+    ]
+
+
+def run(args: argparse.Namespace) -> int:
+    """The ``companion-sitl`` stream: 0 when estimates came back, 1 when none did, 2 for a bad link."""
+    try:
+        conn = mio.open_link(args.link, args.baud)
+    except mio.LinkError as e:
+        print(f"companion-sitl: error: {e}", file=sys.stderr)
+        return 2
+    kw: dict[str, Any] = {"imu": {"rate_hz": float(args.imu_rate)}}
+    if args.duration is not None:
+        kw["duration_s"] = args.duration
+    ap = MockAutopilot(
+        conn, make_scenario(args.scenario, **kw), args.seed, speedup=args.speedup, imu_msg=args.imu_msg,
+        faults=args.fault or (), score_after_s=args.score_after, wait_for_peer=mio.needs_peer(args.link),
+    )  # fmt: skip
+    previous = {sig: signal.signal(sig, lambda *_: ap.stop()) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        result = ap.run()
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+        conn.close()
+    if args.score:
+        with open(args.score, "w", encoding="utf-8") as f:
+            json.dump(result, f, indent=2)
+    for line in summary_lines(result):
+        print(line, flush=True)
+    if not result["estimates"]:
+        print("companion-sitl: no estimate arrived", file=sys.stderr)
+        return 1
+    return 0

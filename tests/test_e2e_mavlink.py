@@ -1,0 +1,100 @@
+"""End to end over real MAVLink: companion-sitl and companion run as separate processes on loopback.
+
+The paper scenario on the GPS/INS path at 6× real time; estimates must arrive at their configured rates and
+score within the bounds against the simulator's truth, while the service survives injected bad input.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import pytest
+
+from .e2e_util import BIN, free_port, process, pty_pair
+
+FAULTS = [
+    "garbage:25:1",
+    "crc:27:1",
+    "absurd_imu:29",
+    "gps_nofix:31:3",
+    "duplicate:35:1",
+    "reorder:37:1",
+    "time_jump:56",
+]
+
+
+def _fly(tmp: Path, sitl_link: str, comp_link: str, duration: float, faults: list[str], tcp: bool = False) -> tuple:
+    score, health = tmp / "score.json", tmp / "health.json"
+    comp = [str(BIN / "companion"), "run", "--link", comp_link, "--health-file", str(health)]
+    sim = [
+        str(BIN / "companion-sitl"),
+        "--scenario",
+        "paper",
+        "--link",
+        sitl_link,
+        "--speedup",
+        "6",
+        "--duration",
+        str(duration),
+        "--score",
+        str(score),
+        "--seed",
+        "3",
+    ]
+    for f in faults:
+        sim += ["--fault", f]
+    first, second = (sim, comp) if tcp else (comp, sim)  # the listening side starts first
+    with process(first, tmp / "first.log") as p1:
+        time.sleep(1.5)
+        with process(second, tmp / "second.log") as p2:
+            sim_proc = p2 if first is comp else p1
+            sim_proc.wait(timeout=duration / 6 + 60)
+            assert sim_proc.returncode == 0, (tmp / "first.log").read_text()[-2000:]
+        p1_log = tmp / "first.log"
+    assert p1.returncode in (0, None) or p1.returncode == 0, p1_log.read_text()[-2000:]
+    s = json.loads(score.read_text())
+    h = json.loads(health.read_text())
+    for log in (tmp / "first.log", tmp / "second.log"):
+        assert "Traceback" not in log.read_text(), log.read_text()[-3000:]
+    return s, h
+
+
+def _check_estimates(s: dict) -> None:
+    assert s["rates_hz"]["ATTITUDE"] == pytest.approx(50.0, rel=0.05)
+    assert s["rates_hz"]["VISION_POSITION_ESTIMATE"] == pytest.approx(30.0, rel=0.05)
+    assert s["attitude"]["roll_rms_deg"] <= 0.5
+    assert s["attitude"]["pitch_rms_deg"] <= 0.5
+    assert s["velocity_rms_mps"] <= 0.2
+
+
+def test_udp_with_bad_input(tmp_path: Path) -> None:
+    port = free_port()
+    s, h = _fly(tmp_path, f"udpout:127.0.0.1:{port}", f"udpin:127.0.0.1:{port}", 60.0, FAULTS)
+    _check_estimates(s)
+    svc, nav = h["service"], h["navigator"]
+    assert svc["mavlink.bad_data"] > 0  # random bytes and CRC-corrupted frames
+    assert svc["imu.absurd"] >= 1
+    assert svc["gps.no_3d_fix"] >= 2
+    assert nav["imu.duplicate"] > 0 and nav["imu.out_of_order"] > 0
+    assert nav["imu.time_backward"] == 1 and h["reset_counter"] == 1 and nav["filter.initialized"] == 2
+    assert h["healthy"] is not None
+
+
+def test_tcp(tmp_path: Path) -> None:
+    port = free_port(socket_kind_tcp())
+    s, _ = _fly(tmp_path, f"tcpin:127.0.0.1:{port}", f"tcp:127.0.0.1:{port}", 40.0, [], tcp=True)
+    _check_estimates(s)
+
+
+def test_serial_pty_921600(tmp_path: Path) -> None:
+    with pty_pair() as (a, b):
+        s, _ = _fly(tmp_path, f"{a}", f"{b}", 40.0, [])
+    _check_estimates(s)
+
+
+def socket_kind_tcp() -> int:
+    import socket
+
+    return socket.SOCK_STREAM
