@@ -19,6 +19,8 @@ demo: $(STAMP)
 	@echo
 	@echo "Figures: $(DEMO_OUT)/no_vision/fig6.png  $(DEMO_OUT)/vision/fig7.png"
 	@echo "Metrics: $(DEMO_OUT)/no_vision/metrics.json  $(DEMO_OUT)/vision/metrics.json"
+	@echo
+	$(BIN)/python -m companion.demo --out $(DEMO_OUT)/live
 
 test: $(STAMP)
 	$(BIN)/ruff check .
