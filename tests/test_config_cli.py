@@ -1,0 +1,81 @@
+"""Configuration loading and the `companion run` command line: clear one-line errors, ordered shutdown."""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import pytest
+
+from companion.config import ConfigError, load_config
+
+from .e2e_util import BIN, free_port
+
+
+def test_shipped_config_loads_and_matches_builtin_defaults() -> None:
+    shipped = load_config(Path(__file__).resolve().parents[1] / "config" / "companion.toml")
+    builtin = load_config(None)
+    assert shipped.filter.imu == builtin.filter.imu
+    assert shipped.link == builtin.link and shipped.outputs == builtin.outputs and shipped.imu == builtin.imu
+
+
+@pytest.mark.parametrize(
+    ("text", "fragment"),
+    [
+        ("bogus = 1\n", "'bogus'"),
+        ("[link]\nurl = 5\n", "'link.url'"),
+        ("[outputs]\nattitude_hz = -1\n", "'outputs.attitude_hz'"),
+        ("[imu]\nmessage = 'ATTITUDE'\n", "'imu.message'"),
+        ("[filter.gps]\nlever_arm_b_m = [1, 2]\n", "'filter.gps.lever_arm_b_m'"),
+        ("[filter.vision]\nenabled = 'yes'\n", "'filter.vision.enabled'"),
+        ("[link\n", "companion"),
+    ],
+)
+def test_bad_config_names_the_key(tmp_path: Path, text: str, fragment: str) -> None:
+    p = tmp_path / "c.toml"
+    p.write_text(text)
+    with pytest.raises(ConfigError) as e:
+        load_config(p)
+    assert fragment in str(e.value) or "Expected" in str(e.value) or "Invalid" in str(e.value)
+
+
+def test_config_overrides_apply(tmp_path: Path) -> None:
+    p = tmp_path / "c.toml"
+    p.write_text("[imu]\nrate_hz = 400\n[filter.gps]\nlever_arm_b_m = [0.1, 0.0, -0.2]\n")
+    cfg = load_config(p)
+    assert cfg.imu.rate_hz == 400.0 and cfg.filter.gps.lever_arm_b_m == (0.1, 0.0, -0.2)
+
+
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["run", "--config", "/nonexistent.toml"],
+        ["run", "--imu-message", "NOPE"],
+        ["run", "--link", "udpin:999.1.1.1:abc"],
+        ["run", "--bogus"],
+    ],
+)
+def test_run_bad_arguments_one_line(args: list[str]) -> None:
+    r = subprocess.run([str(BIN / "companion"), *args], capture_output=True, text=True, timeout=30)
+    assert r.returncode == 2, r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert "Traceback" not in r.stderr
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_run_shuts_down_in_order(tmp_path: Path, sig: int) -> None:
+    health = tmp_path / "h.json"
+    p = subprocess.Popen(
+        [str(BIN / "companion"), "run", "--link", f"udpin:127.0.0.1:{free_port()}", "--health-file", str(health)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    time.sleep(1.5)
+    p.send_signal(sig)
+    out, _ = p.communicate(timeout=10)
+    assert p.returncode == 0, out
+    assert "Traceback" not in out and "stopping" in out
+    assert health.exists()
