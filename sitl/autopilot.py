@@ -70,7 +70,7 @@ class _FaultState:
         self.fault, self.rng = fault, rng
         self.tick_us = round(fault.start_s * 1e6)
         self.end_us = round((fault.start_s + fault.duration_s) * 1e6)
-        self.count = 0  # frames injected (garbage, crc) or fired (absurd_imu, time_jump)
+        self.count = 0  # frames injected, replaced, doubled or held back (1 for absurd_imu, time_jump)
 
 
 class MockAutopilot:
@@ -79,6 +79,8 @@ class MockAutopilot:
     ``run()`` streams to the end of the flight or until ``stop()`` (safe from a signal handler) and returns
     :meth:`score`. Everything sent is a function of the seed and of the commands received.
     """
+
+    drain_s = 0.3  # wall time to keep receiving after the last epoch
 
     def __init__(
         self,
@@ -150,7 +152,7 @@ class MockAutopilot:
             self._status()
         self._flush_held()
         self._wall_end = time.monotonic()
-        end = time.monotonic() + 0.3  # answers to the last samples are still on their way
+        end = time.monotonic() + self.drain_s  # answers to the last samples are still on their way
         while time.monotonic() < end and not self._stopped:
             self._poll()
             time.sleep(0.01)
@@ -164,7 +166,12 @@ class MockAutopilot:
         return round(t_s * 1e6) - (0 if self.jump_s is None else round(self.jump_s * 1e6))
 
     def _active(self, kind: str, t_s: float) -> bool:
-        return any(f.fault.kind == kind and f.fault.active(t_s) for f in self.faults)
+        """A fault of this kind is on at t; counts one use of it."""
+        for f in self.faults:
+            if f.fault.kind == kind and f.fault.active(t_s):
+                f.count += 1
+                return True
+        return False
 
     def _epoch(self, s: ImuSample) -> None:
         t = self.now = s.time_s
@@ -270,9 +277,14 @@ class MockAutopilot:
     # ---- receiving ------------------------------------------------------------------------------------------
     def _poll(self) -> int:
         n = 0
-        while (m := self.conn.recv_msg()) is not None:
-            self.handle(m)
-            n += 1
+        try:
+            while (m := self.conn.recv_msg()) is not None:
+                self.handle(m)
+                n += 1
+        except OSError as e:  # pymavlink re-raises a TCP reset after reporting it
+            self._note(f"oserror{e.errno}", f"link error: {e}")
+            self._stopped |= isinstance(self.conn, mio.mavutil.mavtcp)  # a TCP client link cannot go on
+            return n
         if not n and (closed := mio.stream_closed(self.conn)):
             self._say("TCP peer closed the link" + ("; waiting for the next one" if closed == "tcpin" else ""))
             self._stopped |= closed == "tcp"
@@ -291,8 +303,9 @@ class MockAutopilot:
             self._command(m, src)
         elif name == "SET_GPS_GLOBAL_ORIGIN" and m.target_system in (0, mio.SYSID):
             self._set_origin((m.latitude, m.longitude, m.altitude), src)
-        if src[0] != mio.SYSID:
-            self._note(f"sys{src[0]}", f"ignoring estimates from system {src[0]} (ours is {mio.SYSID})")
+        if src[0] != mio.SYSID:  # a ground station's traffic is not the companion's
+            if name in ESTIMATES:
+                self._note(f"sys{src[0]}", f"ignoring estimates from system {src[0]} (ours is {mio.SYSID})")
             return
         self.received[name] = self.received.get(name, 0) + 1
         self._rx_times.setdefault(name, []).append(self.now)

@@ -63,7 +63,7 @@ def needs_peer(url: str) -> bool:
 
 def has_peer(conn: Link) -> bool:
     """A udpin/tcpin link has heard from (or accepted) a peer, so writes reach someone."""
-    if getattr(conn, "listen", None) is not None:
+    if isinstance(conn, mavutil.mavtcpin):
         return conn.port is not None
     return bool(getattr(conn, "clients", None))
 
@@ -81,7 +81,7 @@ def stream_closed(conn: Link) -> str | None:
         closed = True
     if not closed:
         return None
-    if getattr(conn, "listen", None) is None:
+    if not isinstance(conn, mavutil.mavtcpin):
         return "tcp"
     sock.close()  # back to listening: pymavlink accepts the next client on its next recv
     conn.port, conn.fd = None, conn.listen.fileno()

@@ -25,6 +25,7 @@ import numpy as np
 import pytest
 
 from companion.nav import earth
+from companion.nav.rotation import dcm_to_quat
 from companion.nav.types import GpsFix
 from sitl import mavlink_io as mio
 from sitl import score as sc
@@ -319,12 +320,67 @@ def test_stream_is_deterministic_for_a_seed() -> None:
         faults = [Fault("garbage", 1.0, 0.5), Fault("absurd_imu", 2.0)]
         scn = make_scenario("climb", duration_s=3.0)
         ap = MockAutopilot(link, scn, seed, speedup=0, faults=faults, out=io.StringIO())
+        ap.drain_s = 0.0
         r = ap.run()
         assert r["estimates"] == 0 and r["sent"]["RAW_IMU"] == 150
         return link.frames
 
     a, b, c = frames(7), frames(7), frames(8)
     assert a == b and a != c
+
+
+def _from_companion(build: Any) -> Any:
+    """A message as it arrives from the companion (1:197), header and all."""
+    tx, rx = mav2.MAVLink(None, srcSystem=1, srcComponent=197), mav2.MAVLink(None)
+    return rx.parse_buffer(build(tx).pack(tx))[0]
+
+
+def test_commands_and_odometry_in_process() -> None:
+    link = _Capture()
+    scn = make_scenario("paper", duration_s=10.0)
+    ap = MockAutopilot(link, scn, 0, speedup=0, score_after_s=0.0, out=io.StringIO())
+
+    def interval(msg_id: int, us: float) -> Any:
+        cmd = mav2.MAV_CMD_SET_MESSAGE_INTERVAL
+        return _from_companion(lambda tx: tx.command_long_encode(1, 1, cmd, 0, msg_id, us, 0, 0, 0, 0, 0))
+
+    steps = [(24, 2e6, "gps_k", 2), (24, 1e5, "gps_k", 1), (27, 2500, "imu_k", 1), (27, -1, "imu_k", 0),
+             (27, 0, "imu_k", 2), (27, 1e6 / 30, "imu_k", 3)]  # fmt: skip
+    for msg_id, us, attr, k in steps:  # GPS every k-th fix (≤ 1 Hz); IMU every k-th of 100 Hz, −1 off, 0 default
+        ap.handle(interval(msg_id, us))
+        assert getattr(ap, attr) == k, (msg_id, us)
+    ap.handle(interval(30, 5e5))
+    assert ap.periods_s["ATTITUDE"] == 0.5
+    ap.handle(interval(105, 1e4))  # HIGHRES_IMU: not what this autopilot streams
+    p = mav2.MAVLink(None)
+    acks = [m.result for f in link.frames for m in p.parse_buffer(f) or [] if m.get_type() == "COMMAND_ACK"]
+    assert acks == [0] * 7 + [mav2.MAV_RESULT_UNSUPPORTED]
+    st = ap.truth.state([2.0])
+    C = st.C_b_n[0]
+    q, v_b = dcm_to_quat(C).tolist(), (C.T @ st.vel_n_mps[0]).tolist()
+    ap.now = 2.0
+    frd, ned, nan21 = mav2.MAV_FRAME_BODY_FRD, mav2.MAV_FRAME_LOCAL_NED, [math.nan] * 21
+    odo = (2_000_000, ned, frd, 0, 0, 0, q, *v_b, 0, 0, 0, nan21, nan21)
+    ap.handle(_from_companion(lambda tx: tx.odometry_encode(*odo)))
+    r = ap.score()
+    assert r["velocity_source"] == "ODOMETRY" and r["velocity_rms_mps"] < 1e-5 and r["received"] == {
+        "COMMAND_LONG": 8, "ODOMETRY": 1}  # fmt: skip
+
+
+@pytest.mark.parametrize(("kind", "name"), [("scaled", "SCALED_IMU"), ("highres", "HIGHRES_IMU")])
+def test_imu_message_kinds(kind: str, name: str) -> None:
+    link = _Capture()
+    ap = MockAutopilot(link, make_scenario("paper", duration_s=1.0), 0, speedup=0, imu_msg=kind, out=io.StringIO())
+    ap.drain_s = 0.0
+    ap.run()
+    p = mav2.MAVLink(None)
+    imu = [m for f in link.frames for m in p.parse_buffer(f) or [] if m.get_type() == name]
+    assert len(imu) == 50
+    if kind == "scaled":
+        assert imu[0].time_boot_ms == 20 and abs(imu[0].zacc + 998) < 8
+    else:
+        assert imu[0].time_usec == 20000 and imu[0].fields_updated == 0b111111
+        assert imu[0].zacc == pytest.approx(-9.79, abs=0.01)
 
 
 # ---- (4) faults on the wire ----------------------------------------------------------------------------------
@@ -357,9 +413,12 @@ def test_faults_on_the_wire(tmp_path: Path) -> None:
         faults = ["garbage:0.5:0.5", "crc:1.0:0.5", "absurd_imu:1.6", "gps_nofix:2.5:1", "duplicate:3.9:0.2",
                   "reorder:4.3:0.2", "time_jump:5.0"]  # fmt: skip
         args = ["--duration", "6", "--speedup", "10", "--link", f"udpout:127.0.0.1:{port}"]
+        args += ["--score", str(tmp_path / "s")]
         with sitl(tmp_path, *args, *[x for f in faults for x in ("--fault", f)]) as proc:
             grams = _datagrams(sock, proc)
             assert proc.wait(10) == 1
+    injected = [f["injected"] for f in json.loads((tmp_path / "s").read_text())["faults"]]
+    assert injected == [3, 3, 1, 1, 10 + 1, 10, 1]
     parsed = [(_parse(d), d) for d in grams]
     bad = [d for m, d in parsed if m is None]
     crc = [d for d in bad if d[0] == 0xFD and len(d) == 12 + d[1] and int.from_bytes(d[7:10], "little") == 27]
