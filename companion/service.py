@@ -309,6 +309,10 @@ class CompanionService:
             "initialized": self.nav.initialized,
             "healthy": self.healthy(),
             "sd_yaw_deg": None if est is None else math.degrees(float(est.sd_euler_rad[2])),
+            "aid_sources": {
+                k: {"time_s": v.time_s, "fused": v.fused, "reason": v.reason, "test_ratio": v.test_ratio}
+                for k, v in self.nav.last_status.items()
+            },
         }
 
     def summary(self) -> str:
@@ -328,6 +332,11 @@ class CompanionService:
         ]
         if est is not None:
             parts.append(f"yaw {math.degrees(est.euler_rad[2]):.1f}±{math.degrees(est.sd_euler_rad[2]):.2f}°")
+        tr = " ".join(
+            f"{k} {v.test_ratio:.2f}" for k, v in sorted(self.nav.last_status.items()) if v.test_ratio == v.test_ratio
+        )
+        if tr:
+            parts.append("test ratio " + tr)
         return " | ".join(parts)
 
     # -- the loop ---------------------------------------------------------------------------------------

@@ -181,3 +181,20 @@ def test_timesync_answered() -> None:
     ap.feed_bytes(ap.frame(mavlink.MAVLink_timesync_message(0, 123456789)))
     replies = [m for m in mavlink.MAVLink(None).parse_buffer(bytes(svc.conn.sink.buf)) if m.get_type() == "TIMESYNC"]
     assert len(replies) == 1 and replies[0].ts1 == 123456789 and replies[0].tc1 > 0
+
+
+def test_gps_lost_and_regained_announced() -> None:
+    cfg = load_config(None)
+    svc = CompanionService(cfg, _Conn())
+    ap = _Autopilot(svc)
+    sim = simulate(make_scenario("paper", duration_s=25.0), 2, camera=False)
+    ev = sorted([(s.time_s, 0, s) for s in sim.imu] + [(a, 1, f) for a, f in sim.gps], key=lambda e: (e[0], e[1]))
+    for t, kind, x in ev:
+        if kind == 1 and 8.0 <= t < 14.0:
+            ap.feed_bytes(ap.gps(x, fix_type=0))  # six seconds without a 3D fix
+        else:
+            ap.feed_bytes(ap.raw_imu(x) if kind == 0 else ap.gps(x))
+    msgs = mavlink.MAVLink(None).parse_buffer(bytes(svc.conn.sink.buf)) or []
+    texts = [m.text for m in msgs if m.get_type() == "STATUSTEXT"]
+    assert any("GPS lost" in t for t in texts) and any("GPS regained" in t for t in texts)
+    assert svc.health()["aid_sources"]["gps_pos"]["fused"]

@@ -50,6 +50,7 @@ class Navigator:
     """Feeds the :class:`ErrorStateFilter` from a stream of samples and keeps per-input counters."""
 
     MAX_PENDING = 64
+    GPS_LOST_AFTER_S = 3.0
     REBOOT_BACKWARD_S = 1.0  # a backward IMU time step larger than this is an autopilot reboot
 
     def __init__(self, cfg: FilterConfig | None = None, initial: NavState | None = None, P0: Array | None = None):
@@ -66,6 +67,9 @@ class Navigator:
         self._accel_hist: deque[Array] = deque(maxlen=50)
         self._initial, self._P0 = initial, P0
         self._gps_rejected_since: dict[str, float] = {}
+        self.last_status: dict[str, AidStatus] = {}  # latest record per aid source (health reporting)
+        self._last_gps_fused_t: float | None = None
+        self._gps_lost = False
         self._bias_prior: tuple[Array, Array, Array, Array] | None = None
         if initial is not None:
             self.filter = ErrorStateFilter(self.cfg, initial.copy(), P0)
@@ -116,6 +120,7 @@ class Navigator:
             self._drain(s.time_s)
             return False
         f.propagate(s)
+        self._check_gps_timeout(s.time_s)
         if not f.healthy():
             c["filter.diverged"] += 1
             self.reset("filter diverged")
@@ -205,7 +210,12 @@ class Navigator:
                 self._gps_rejected_since[meas.source] = fix.time_s
             if status.reason == "fused_inflated":
                 self.events.append(f"{meas.source}: gate timeout, fused with inflated noise")
-            self.statuses.append(status)
+            if status.fused and meas.source == "gps_pos":
+                self._last_gps_fused_t = fix.time_s
+                if self._gps_lost:
+                    self._gps_lost = False
+                    self.events.append("GPS regained")
+            self._record(status)
             c[f"{meas.source}.{status.reason}"] += 1
 
     def _apply_frame(self, fr: TrackFrame) -> None:
@@ -214,8 +224,19 @@ class Navigator:
             self.counters["frame.before_init"] += 1
             return
         status = self.vision.on_frame(f, fr)
-        self.statuses.append(status)
+        self._record(status)
         self.counters[f"vision.{status.reason}"] += 1
+
+    def _record(self, status: AidStatus) -> None:
+        self.statuses.append(status)
+        self.last_status[status.source] = status
+
+    def _check_gps_timeout(self, t: float) -> None:
+        last = self._last_gps_fused_t
+        if not self._gps_lost and last is not None and t - last > self.GPS_LOST_AFTER_S:
+            self._gps_lost = True
+            self.counters["gps.lost"] += 1
+            self.events.append(f"GPS lost (no fix fused for {t - last:.0f} s)")
 
     def _initialize(self, fix: GpsFix) -> None:
         """Start from a GPS fix: roll/pitch from the mean specific force, yaw from course over ground."""
@@ -252,6 +273,8 @@ class Navigator:
             )
         self.filter = ErrorStateFilter(cfg, nav, P0)
         self.vision.reset()
+        self._last_gps_fused_t = fix.time_s
+        self._gps_lost = False
         self.counters["filter.initialized"] += 1
         self.events.append("initialized from GPS (yaw from " + ("course)" if speed > 3.0 else "default)"))
 
