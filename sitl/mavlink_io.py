@@ -1,5 +1,5 @@
-"""MAVLink side of the mock autopilot: opening a link, pacing sim time by the wall clock, and the one place where
-SI quantities become MAVLink units (and back for what the companion sends)."""
+"""MAVLink side of the mock autopilot: opening a link, pacing sim time by the wall clock, writing frames, and the
+one place where the simulator's SI quantities become MAVLink units."""
 
 from __future__ import annotations
 
