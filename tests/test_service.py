@@ -198,3 +198,23 @@ def test_gps_lost_and_regained_announced() -> None:
     texts = [m.text for m in msgs if m.get_type() == "STATUSTEXT"]
     assert any("GPS lost" in t for t in texts) and any("GPS regained" in t for t in texts)
     assert svc.health()["aid_sources"]["gps_pos"]["fused"]
+
+
+def test_odometry_by_config() -> None:
+    cfg = load_config(None)
+    cfg.outputs.odometry = True
+    cfg.filter.vision.enabled = False
+    svc = CompanionService(cfg, _Conn())
+    ap = _Autopilot(svc)
+    sim = simulate(make_scenario("paper", duration_s=8.0), 4, camera=False)
+    ev = sorted([(s.time_s, 0, s) for s in sim.imu] + [(a, 1, f) for a, f in sim.gps], key=lambda e: (e[0], e[1]))
+    for _, kind, x in ev:
+        ap.feed_bytes(ap.raw_imu(x) if kind == 0 else ap.gps(x))
+    odo = [m for m in mavlink.MAVLink(None).parse_buffer(bytes(svc.conn.sink.buf)) or [] if m.get_type() == "ODOMETRY"]
+    assert len(odo) > 50
+    m = odo[-1]
+    # ArduPilot accepts only LOCAL_FRD with child BODY_FRD; PX4 wants VIO (never GPS_INS).
+    assert m.frame_id == mavlink.MAV_FRAME_LOCAL_FRD and m.child_frame_id == mavlink.MAV_FRAME_BODY_FRD
+    assert m.estimator_type == mavlink.MAV_ESTIMATOR_TYPE_VIO
+    assert abs(math.hypot(m.vx, m.vy) - 11.0) < 0.5  # body-frame velocity of the 11 m/s flight
+    assert abs(sum(q * q for q in m.q) - 1.0) < 1e-6
