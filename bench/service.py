@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import platform
 import signal
 import subprocess
@@ -31,6 +30,7 @@ def throughput() -> None:
     from companion.config import load_config
     from companion.nav.navigator import Navigator
     from companion.service import CompanionService
+    from sitl.mavlink_io import gps_raw_int, imu_message
     from sitl.scenarios import make_scenario, simulate
 
     class Sink:
@@ -47,32 +47,12 @@ def throughput() -> None:
     ]
     ev = sorted([(s.time_s, 0, s) for s in sim.imu] + [(a, 1, f) for a, f in sim.gps], key=lambda e: (e[0], e[1]))
     for _, kind, x in ev:
-        if kind == 0:
-            w, f = x.dtheta_b_rad / x.dt_s, x.dvel_b_mps / x.dt_s
-            m = mavlink.MAVLink_raw_imu_message(
-                round(x.time_s * 1e6), *[round(v / 9.80665e-3) for v in f], *[round(v * 1e3) for v in w], 0, 0, 0, 0, 0
-            )
-        else:
-            v = math.hypot(x.vel_n_mps[0], x.vel_n_mps[1])
-            cog = math.degrees(math.atan2(x.vel_n_mps[1], x.vel_n_mps[0])) % 360
-            m = mavlink.MAVLink_gps_raw_int_message(
-                round(x.time_s * 1e6),
-                3,
-                round(math.degrees(x.lat_rad) * 1e7),
-                round(math.degrees(x.lon_rad) * 1e7),
-                round(x.alt_m * 1e3),
-                100,
-                100,
-                round(v * 100),
-                round(cog * 100) % 36000,
-                12,
-                0,
-                3700,
-                1000,
-                100,
-                0,
-                0,
-            )
+        t_us = round(x.time_s * 1e6)
+        m = (
+            imu_message(enc, "raw", t_us, x.dvel_b_mps / x.dt_s, x.dtheta_b_rad / x.dt_s)
+            if kind == 0
+            else gps_raw_int(enc, t_us, x)
+        )
         frames.append(m.pack(enc))
     blob = b"".join(frames)
     n = len(sim.imu)

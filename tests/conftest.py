@@ -35,3 +35,16 @@ def shared_data(*parts: str) -> Path:
     if not p.exists():
         pytest.skip(f"shared data not available: {p}")
     return p
+
+
+def random_error(rng: np.random.Generator, clone: bool = False) -> np.ndarray:
+    """A plausible error-state vector (15 core states, plus the 6 clone states when ``clone``)."""
+    core = [
+        rng.normal(0, 5, 3),
+        rng.normal(0, 0.5, 3),
+        rng.normal(0, 0.02, 3),
+        rng.normal(0, 1e-3, 3),
+        rng.normal(0, 0.05, 3),
+    ]
+    extra = [rng.normal(0, 5, 3), rng.normal(0, 0.02, 3)] if clone else []
+    return np.concatenate(core + extra)

@@ -13,7 +13,7 @@ from companion.nav.rotation import rotvec_to_dcm
 from companion.nav.strapdown import nav_rates
 from companion.nav.types import NavState
 
-from .conftest import random_state
+from .conftest import random_error, random_state
 
 
 def _advance(s: NavState, w_ib: np.ndarray, f_b: np.ndarray, dt: float) -> NavState:
@@ -59,15 +59,7 @@ def _fd_error_rate(truth: NavState, dx: np.ndarray, w: np.ndarray, f: np.ndarray
 
 
 def _scaled_dx(rng: np.random.Generator) -> np.ndarray:
-    return np.concatenate(
-        [
-            rng.normal(0, 5, 3),
-            rng.normal(0, 0.5, 3),
-            rng.normal(0, 0.02, 3),
-            rng.normal(0, 1e-3, 3),
-            rng.normal(0, 0.05, 3),
-        ]
-    )
+    return random_error(rng)
 
 
 @pytest.mark.parametrize("case", ["random", "pitch_up_89", "pitch_down_89", "heading_wrap", "zero_velocity"])

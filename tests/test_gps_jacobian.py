@@ -22,7 +22,7 @@ from companion.nav.gps import gps_position, gps_velocity
 from companion.nav.rotation import euler_to_dcm, rotvec_to_dcm, skew
 from companion.nav.types import GpsFix, NavState
 
-from .conftest import random_state
+from .conftest import random_error, random_state
 
 LEVER = (0.5, -0.2, 0.3)
 CFG = GpsConfig(lever_arm_b_m=LEVER)
@@ -144,17 +144,7 @@ def _assert_linear(y_over_eps: np.ndarray, H: np.ndarray, dx: np.ndarray) -> Non
 
 
 def _random_dx(rng: np.random.Generator) -> np.ndarray:
-    return np.concatenate(
-        [
-            rng.normal(0, 5, 3),
-            rng.normal(0, 0.5, 3),
-            rng.normal(0, 0.02, 3),
-            rng.normal(0, 1e-3, 3),
-            rng.normal(0, 0.05, 3),
-            rng.normal(0, 5, 3),
-            rng.normal(0, 0.02, 3),
-        ]
-    )
+    return random_error(rng, clone=True)
 
 
 @pytest.mark.parametrize("case", CASES)
@@ -179,12 +169,9 @@ def test_gps_position_H_matches_finite_differences(case: str, dt_back: float) ->
         _assert_linear(_y_pos(truth, fix, eps * dx, dt_back) / eps, meas.H, dx)
 
 
-
 @pytest.mark.parametrize("case", CASES)
 @pytest.mark.parametrize("vertical", [True, False])
-@pytest.mark.parametrize(
-    "dt_back", [0.0, 0.2]
-)
+@pytest.mark.parametrize("dt_back", [0.0, 0.2])
 def test_gps_velocity_H_matches_finite_differences(case: str, vertical: bool, dt_back: float) -> None:
     rng = np.random.default_rng(zlib.crc32(f"vel/{case}/{vertical}/{dt_back}".encode()))
     rows = 3 if vertical else 2

@@ -401,6 +401,7 @@ def test_imu_gap_is_counted_and_the_filter_continues() -> None:
 
 # -- GPS update ordering ----------------------------------------------------------------------------------------
 
+
 def test_gps_velocity_innovation_is_taken_after_the_position_update(monkeypatch: pytest.MonkeyPatch) -> None:
     """The innovation fused must be the one of the state it corrects (the error state is reset to 0 after
     every closed-loop update, so a measurement built before an earlier update no longer applies)."""

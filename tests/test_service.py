@@ -12,6 +12,7 @@ import pytest
 from companion.adapters.mavlink_io import mavlink
 from companion.config import load_config
 from companion.service import CompanionService
+from sitl.mavlink_io import gps_nofix, gps_raw_int, imu_message
 from sitl.scenarios import make_scenario, simulate
 
 
@@ -48,34 +49,12 @@ class _Autopilot:
             self.svc.handle(msg)
 
     def raw_imu(self, s, t_us: int | None = None) -> bytes:
-        w, f = s.dtheta_b_rad / s.dt_s, s.dvel_b_mps / s.dt_s
-        acc = [round(v / 9.80665 * 1000) for v in f]
-        gyr = [round(v * 1000) for v in w]
         t = round(s.time_s * 1e6) if t_us is None else t_us
-        return self.frame(mavlink.MAVLink_raw_imu_message(t, *acc, *gyr, 0, 0, 0, 0, 0))
+        return self.frame(imu_message(self.enc, "raw", t, s.dvel_b_mps / s.dt_s, s.dtheta_b_rad / s.dt_s))
 
     def gps(self, fix, fix_type: int = 3) -> bytes:
-        v = math.hypot(fix.vel_n_mps[0], fix.vel_n_mps[1])
-        cog = math.degrees(math.atan2(fix.vel_n_mps[1], fix.vel_n_mps[0])) % 360.0
-        m = mavlink.MAVLink_gps_raw_int_message(
-            round(fix.time_s * 1e6),
-            fix_type,
-            round(math.degrees(fix.lat_rad) * 1e7),
-            round(math.degrees(fix.lon_rad) * 1e7),
-            round(fix.alt_m * 1e3),
-            100,
-            100,
-            round(v * 100),
-            round(cog * 100) % 36000,
-            12,
-            round(fix.alt_m * 1e3),
-            3700,
-            1000,
-            100,
-            0,
-            0,
-        )
-        return self.frame(m)
+        t = round(fix.time_s * 1e6)
+        return self.frame(gps_raw_int(self.enc, t, fix) if fix_type >= 3 else gps_nofix(self.enc, t))
 
 
 def _run(faults: bool, duration: float = 40.0):
