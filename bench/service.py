@@ -45,7 +45,7 @@ def throughput() -> None:
     frames = [
         mavlink.MAVLink_heartbeat_message(1, 3, 0, 0, 4, 3).pack(enc),
     ]
-    ev = sorted([(s.time_s, 0, s) for s in sim.imu] + [(a, 1, f) for a, f in sim.gps], key=lambda e: (e[0], e[1]))
+    ev = sim.events()
     for _, kind, x in ev:
         t_us = round(x.time_s * 1e6)
         m = (

@@ -20,7 +20,6 @@ from companion.nav.config import FilterConfig
 from companion.nav.filter import initial_covariance
 from companion.nav.navigator import Navigator
 from companion.nav.rotation import wrap_pi
-from companion.nav.types import GpsFix, ImuSample, TrackFrame
 from sitl.scenarios import make_scenario, simulate
 from sitl.trajectory import Truth
 
@@ -75,7 +74,7 @@ def run_once(seed: int, vision: bool, paper_case: bool, cfg: FilterConfig | None
     period_us = round(1e6 / OUTPUT_RATE_HZ)
     _record(nav, truth, rec, 0.0)
     out_t.append(0.0)
-    for kind, item in _merge(sim.imu, sim.gps, sim.frames):
+    for _, kind, item in sim.events():
         if kind == 0:
             nav.imu(item)
             if round(item.time_s * 1e6) % period_us == 0:
@@ -87,15 +86,6 @@ def run_once(seed: int, vision: bool, paper_case: bool, cfg: FilterConfig | None
             nav.frame(item)
     counts = {k: v for k, v in nav.counters.items() if k.startswith(("vision.", "gps_"))}
     return RunResult(np.array(out_t), np.array(rec["err"]), np.array(rec["sd"]), np.array(rec["nees"]), counts)
-
-
-def _merge(imu: list[ImuSample], gps: list[tuple[float, GpsFix]], frames: list[TrackFrame]) -> list[tuple[int, object]]:
-    """Arrival-ordered event list; at equal times the IMU goes first so measurements meet a current filter."""
-    ev: list[tuple[float, int, object]] = [(s.time_s, 0, s) for s in imu]
-    ev += [(arr, 1, fix) for arr, fix in gps]
-    ev += [(f.time_s, 2, f) for f in frames]
-    ev.sort(key=lambda e: (e[0], e[1]))
-    return [(k, item) for _, k, item in ev]
 
 
 def _record(nav: Navigator, truth: Truth, recs: dict[str, list], t: float) -> None:

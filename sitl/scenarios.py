@@ -72,6 +72,17 @@ class SimRun:
     landmarks_ecef: NDArray[np.float64]
     imu_sim: ImuSim  # holds the biases actually used
 
+    IMU, GPS, FRAME = 0, 1, 2
+
+    def events(self) -> list[tuple[float, int, ImuSample | GpsFix | TrackFrame]]:
+        """All samples in arrival order as (time, kind, sample); at equal times the IMU comes first, so a
+        measurement meets a filter that has reached its time."""
+        ev: list[tuple[float, int, ImuSample | GpsFix | TrackFrame]] = [(s.time_s, self.IMU, s) for s in self.imu]
+        ev += [(arrival, self.GPS, fix) for arrival, fix in self.gps]
+        ev += [(f.time_s, self.FRAME, f) for f in self.frames]
+        ev.sort(key=lambda e: (e[0], e[1]))
+        return ev
+
 
 def simulate(scenario: Scenario, seed: int, camera: bool = True, t_end_s: float | None = None) -> SimRun:
     """All sensor outputs over [0, t_end] (default: the whole trajectory); the same seed gives the same run."""

@@ -66,7 +66,7 @@ def _run(faults: bool, duration: float = 40.0):
     sim = simulate(make_scenario("paper", duration_s=duration), 0, camera=False)
     hb = mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_FIXED_WING, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0, 4, 3)
     ap.feed_bytes(ap.frame(hb))
-    ev = sorted([(s.time_s, 0, s) for s in sim.imu] + [(a, 1, f) for a, f in sim.gps], key=lambda e: (e[0], e[1]))
+    ev = sim.events()
     rnd = random.Random(5)
     held = None
     for t, kind, x in ev:
@@ -140,7 +140,7 @@ def test_backward_time_jump_resets() -> None:
     svc = CompanionService(cfg, _Conn())
     ap = _Autopilot(svc)
     sim = simulate(make_scenario("paper", duration_s=12.0), 1, camera=False)
-    ev = sorted([(s.time_s, 0, s) for s in sim.imu] + [(a, 1, f) for a, f in sim.gps], key=lambda e: (e[0], e[1]))
+    ev = sim.events()
     for _, kind, x in ev:
         ap.feed_bytes(ap.raw_imu(x) if kind == 0 else ap.gps(x))
     assert svc.nav.initialized
@@ -167,7 +167,7 @@ def test_gps_lost_and_regained_announced() -> None:
     svc = CompanionService(cfg, _Conn())
     ap = _Autopilot(svc)
     sim = simulate(make_scenario("paper", duration_s=25.0), 2, camera=False)
-    ev = sorted([(s.time_s, 0, s) for s in sim.imu] + [(a, 1, f) for a, f in sim.gps], key=lambda e: (e[0], e[1]))
+    ev = sim.events()
     for t, kind, x in ev:
         if kind == 1 and 8.0 <= t < 14.0:
             ap.feed_bytes(ap.gps(x, fix_type=0))  # six seconds without a 3D fix
@@ -186,7 +186,7 @@ def test_odometry_by_config() -> None:
     svc = CompanionService(cfg, _Conn())
     ap = _Autopilot(svc)
     sim = simulate(make_scenario("paper", duration_s=8.0), 4, camera=False)
-    ev = sorted([(s.time_s, 0, s) for s in sim.imu] + [(a, 1, f) for a, f in sim.gps], key=lambda e: (e[0], e[1]))
+    ev = sim.events()
     for _, kind, x in ev:
         ap.feed_bytes(ap.raw_imu(x) if kind == 0 else ap.gps(x))
     odo = [m for m in mavlink.MAVLink(None).parse_buffer(bytes(svc.conn.sink.buf)) or [] if m.get_type() == "ODOMETRY"]
