@@ -1,0 +1,114 @@
+"""FeatureTracks / CameraImage protobuf ⇄ core types (schema: companion/proto/tracks.proto).
+
+The one place where track messages become :class:`~companion.nav.types.TrackFrame`: time µs → s, pixel noise
+→ normalized-plane σ. Decoding validates and raises :class:`TrackDecodeError` with a short reason, so callers
+can count and drop.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from companion.nav.types import TrackFrame
+from companion.proto import tracks_pb2
+
+SCHEMA_VERSION = 1
+
+
+class TrackDecodeError(ValueError):
+    """A track message that must be dropped; ``reason`` is a counter name."""
+
+    def __init__(self, reason: str) -> None:
+        super().__init__(reason)
+        self.reason = reason
+
+
+def encode_tracks(
+    time_usec: int,
+    ids: np.ndarray,
+    uv: np.ndarray,
+    sigma_px: float,
+    fx_px: float,
+    fy_px: float,
+    seq: int,
+    camera_id: int = 0,
+    source: str = "",
+    capture_mono_ns: int = 0,
+) -> bytes:
+    m = tracks_pb2.FeatureTracks(
+        version=SCHEMA_VERSION,
+        time_usec=int(time_usec),
+        camera_id=camera_id,
+        seq=seq,
+        sigma_px=sigma_px,
+        fx_px=fx_px,
+        fy_px=fy_px,
+        source=source,
+        capture_mono_ns=capture_mono_ns,
+    )
+    m.track_id.extend(np.asarray(ids, dtype=np.uint64).tolist())
+    uv = np.asarray(uv, dtype=float).reshape(-1, 2)
+    m.u.extend(uv[:, 0].tolist())
+    m.v.extend(uv[:, 1].tolist())
+    return m.SerializeToString()
+
+
+def decode_tracks(payload: bytes) -> TrackFrame:
+    """Bytes → TrackFrame, or :class:`TrackDecodeError` (decode, version, nan, shape, duplicate_ids, sigma)."""
+    try:
+        m = tracks_pb2.FeatureTracks.FromString(payload)
+    except Exception:  # protobuf raises DecodeError and a few others on garbage
+        raise TrackDecodeError("decode") from None
+    if m.version != SCHEMA_VERSION:
+        raise TrackDecodeError("version")
+    n = len(m.track_id)
+    if len(m.u) != n or len(m.v) != n:
+        raise TrackDecodeError("shape")
+    ids = np.array(m.track_id, dtype=np.int64)
+    uv = np.column_stack([np.array(m.u, dtype=float), np.array(m.v, dtype=float)]) if n else np.zeros((0, 2))
+    if not np.all(np.isfinite(uv)):
+        raise TrackDecodeError("nan")
+    if len(np.unique(ids)) != n:
+        raise TrackDecodeError("duplicate_ids")
+    f = 0.5 * (m.fx_px + m.fy_px)
+    if not (m.sigma_px > 0 and f > 0 and np.isfinite(m.sigma_px) and np.isfinite(f)):
+        raise TrackDecodeError("sigma")
+    return TrackFrame(m.time_usec * 1e-6, ids, uv, m.sigma_px / f, int(m.camera_id), int(m.seq))
+
+
+def encode_image(time_usec: int, seq: int, image: np.ndarray) -> bytes:
+    """A mono8 image as raw bytes (lossless, no codec cost on the simulator side)."""
+    img = np.ascontiguousarray(image, dtype=np.uint8)
+    h, w = img.shape[:2]
+    return tracks_pb2.CameraImage(
+        version=SCHEMA_VERSION,
+        time_usec=int(time_usec),
+        seq=seq,
+        encoding="mono8",
+        width=w,
+        height=h,
+        data=img.tobytes(),
+    ).SerializeToString()
+
+
+def decode_image(payload: bytes) -> tuple[int, int, np.ndarray]:
+    """Bytes → (time_usec, seq, image); raises :class:`TrackDecodeError` on a bad message."""
+    try:
+        m = tracks_pb2.CameraImage.FromString(payload)
+    except Exception:
+        raise TrackDecodeError("decode") from None
+    if m.version != SCHEMA_VERSION:
+        raise TrackDecodeError("version")
+    if m.encoding == "mono8":
+        if len(m.data) != m.width * m.height:
+            raise TrackDecodeError("shape")
+        img = np.frombuffer(m.data, dtype=np.uint8).reshape(m.height, m.width)
+    elif m.encoding == "png":
+        import cv2
+
+        img = cv2.imdecode(np.frombuffer(m.data, np.uint8), cv2.IMREAD_GRAYSCALE)
+        if img is None:
+            raise TrackDecodeError("decode")
+    else:
+        raise TrackDecodeError("encoding")
+    return int(m.time_usec), int(m.seq), img

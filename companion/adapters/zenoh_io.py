@@ -1,0 +1,52 @@
+"""Zenoh sessions as DESIGN §5 sets them up: peer mode, explicit endpoints, multicast scouting off by default.
+
+The service listens on ``tcp/127.0.0.1:7447``; workers and the simulator connect to it. A fleet router is a
+configuration change (``connect`` to the router's endpoint), not a code change.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+
+import zenoh
+
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+
+
+def tracks_key(vehicle: str) -> str:
+    return f"companion/{vehicle}/camera/tracks"
+
+
+def image_key(vehicle: str) -> str:
+    return f"sitl/{vehicle}/camera/image"
+
+
+def estimate_key(vehicle: str) -> str:
+    return f"companion/{vehicle}/nav/estimate"
+
+
+@dataclass
+class ZenohConfig:
+    mode: str = "peer"
+    listen: list[str] = field(default_factory=list)
+    connect: list[str] = field(default_factory=list)
+    multicast_scouting: bool = False
+
+
+def open_session(cfg: ZenohConfig) -> zenoh.Session:
+    """Open a session; raises ``ValueError`` with one clear line when Zenoh refuses the configuration."""
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps(cfg.mode))
+    conf.insert_json5("listen/endpoints", json.dumps(cfg.listen))
+    conf.insert_json5("connect/endpoints", json.dumps(cfg.connect))
+    conf.insert_json5("scouting/multicast/enabled", json.dumps(cfg.multicast_scouting))
+    # Keep trying to reach the endpoints we were given: the peer may start later or restart.
+    conf.insert_json5("connect/timeout_ms", "-1")
+    conf.insert_json5("connect/exit_on_failure", "false")
+    try:
+        return zenoh.open(conf)
+    except Exception as e:  # zenoh raises ZError
+        raise ValueError(
+            f"cannot open Zenoh session ({cfg.mode}, listen {cfg.listen}, connect {cfg.connect}): {e}"
+        ) from None
