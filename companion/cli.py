@@ -31,6 +31,9 @@ def _parser() -> argparse.ArgumentParser:
     rn.add_argument("--imu-message", default=None, help="override imu.message (RAW_IMU, HIGHRES_IMU, ...)")
     rn.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     rn.add_argument("--health-file", default=None, help="write counters and rates as JSON here on exit")
+    rn.add_argument("--zenoh-listen", action="append", default=None, help="override zenoh.listen (repeatable)")
+    rn.add_argument("--zenoh-connect", action="append", default=None, help="override zenoh.connect (repeatable)")
+    rn.add_argument("--no-zenoh", action="store_true", help="no camera tracks (GPS/INS only)")
     return p
 
 
@@ -50,6 +53,12 @@ def _run(args: argparse.Namespace) -> int:
         cfg.link.url = url
     if args.baud is not None:
         cfg.link.baud = args.baud
+    if args.zenoh_listen:
+        cfg.zenoh.listen = args.zenoh_listen
+    if args.zenoh_connect:
+        cfg.zenoh.connect = args.zenoh_connect
+    if args.no_zenoh:
+        cfg.zenoh.enabled = False
     if args.imu_message:
         from companion.adapters.mavlink_ingest import IMU_MESSAGES
 

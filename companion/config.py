@@ -40,6 +40,17 @@ class GpsInputConfig:
 
 
 @dataclass
+class ZenohSettings:
+    """Zenoh per DESIGN §5: peer mode, explicit endpoints, multicast scouting off."""
+
+    mode: str = "peer"
+    listen: list[str] = field(default_factory=lambda: ["tcp/127.0.0.1:7447"])  # workers connect here
+    connect: list[str] = field(default_factory=list)  # e.g. a fleet router
+    multicast_scouting: bool = False
+    enabled: bool = True  # off: no camera tracks (GPS/INS only)
+
+
+@dataclass
 class OutputConfig:
     attitude_hz: float = 50.0
     vision_position_hz: float = 30.0  # VISION_POSITION_ESTIMATE and VISION_SPEED_ESTIMATE
@@ -64,6 +75,9 @@ class ServiceConfig:
     gps: GpsInputConfig = field(default_factory=GpsInputConfig)
     outputs: OutputConfig = field(default_factory=OutputConfig)
     filter: FilterConfig = field(default_factory=_service_filter)
+    zenoh: ZenohSettings = field(default_factory=ZenohSettings)
+    time_offset_file: str = ""  # where the camera worker learns autopilot time: e.g. /run/companion/time_offset.json
+    max_track_age_s: float = 2.0  # track frames stamped further than this from IMU time are dropped
     request_interval_s: float = 5.0  # how often message rates and the origin are (re-)requested
     summary_interval_s: float = 5.0
 
@@ -107,6 +121,10 @@ def _coerce(value: Any, hint: Any, current: Any, name: str) -> Any:
         if isinstance(value, bool) or not isinstance(value, int):
             raise ConfigError(f"{name!r} must be an integer")
         return value
+    if isinstance(current, list):
+        if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
+            raise ConfigError(f"{name!r} must be a list of strings")
+        return list(value)
     if hint is str or isinstance(current, str):
         if not isinstance(value, str):
             raise ConfigError(f"{name!r} must be a string")

@@ -22,6 +22,7 @@ import numpy as np
 
 from companion.adapters.mavlink_ingest import ImuIngest, gps_fix
 from companion.adapters.mavlink_io import mavlink, open_link
+from companion.adapters.tracks_codec import TrackDecodeError, decode_tracks
 from companion.config import ServiceConfig, as_json
 from companion.nav import earth
 from companion.nav.navigator import Navigator
@@ -76,6 +77,11 @@ class CompanionService:
         self._loop: asyncio.AbstractEventLoop | None = None
         self._reader_fd: int | None = None
         self._link_up = conn is not None
+        self._tracks_pending: bytes | None = None  # latest-wins slot filled from the Zenoh thread
+        self._tracks_scheduled = False
+        self._warn_next: dict[str, float] = {}
+        self.vision_latency_ms: deque[float] = deque(maxlen=500)
+        self._offset_ns: deque[tuple[float, int]] = deque(maxlen=4096)  # (mono s, boot_ns − mono_ns)
 
     # -- input ------------------------------------------------------------------------------------------
     def handle(self, msg) -> None:
@@ -118,6 +124,7 @@ class CompanionService:
         s = res.sample
         wall = time.monotonic()
         self._last_imu_wall = wall
+        self._offset_ns.append((wall, round(s.time_s * 1e9) - time.monotonic_ns()))
         self.imu_rate.add(s.time_s)
         advanced = self.nav.imu(s)
         self._drain_events()
@@ -154,6 +161,86 @@ class CompanionService:
             return
         self.origin = new
         self._statustext(f"origin {lat_deg:.7f} {lon_deg:.7f} {alt_m:.1f} m ({how})")
+
+    # -- camera tracks (from the Zenoh thread) ------------------------------------------------------------
+    def on_tracks_payload(self, payload: bytes) -> None:
+        """Zenoh callback: no Zenoh calls and no work here, only a hand-over to the loop (latest wins)."""
+        loop = self._loop
+        if loop is None:
+            return
+        superseded = self._tracks_pending is not None
+        self._tracks_pending = payload
+        if superseded:
+            self.counters["tracks.superseded"] += 1
+        if not self._tracks_scheduled:
+            self._tracks_scheduled = True
+            with contextlib.suppress(RuntimeError):  # loop closing
+                loop.call_soon_threadsafe(self._drain_tracks)
+
+    def _drain_tracks(self) -> None:
+        self._tracks_scheduled = False
+        payload, self._tracks_pending = self._tracks_pending, None
+        if payload is not None:
+            self.handle_tracks(payload)
+
+    def handle_tracks(self, payload: bytes) -> None:
+        c = self.counters
+        c["tracks.received"] += 1
+        try:
+            frame = decode_tracks(payload)
+        except TrackDecodeError as e:
+            c[f"tracks.{e.reason}"] += 1
+            self._warn_limited(f"tracks.{e.reason}", "dropped a track message: %s", e.reason)
+            return
+        f = self.nav.filter
+        if f is not None and abs(frame.time_s - f.time_s) > self.cfg.max_track_age_s:
+            c["tracks.time_far"] += 1
+            self._warn_limited(
+                "tracks.time_far", "dropped tracks stamped %.2f s from IMU time", frame.time_s - f.time_s
+            )
+            return
+        before = self.nav.counters["vision.fused"]
+        self.nav.frame(frame)
+        if self.nav.counters["vision.fused"] > before:
+            rx = self._imu_rx_wall.get(round(frame.time_s * 1e6))
+            if rx is not None:
+                self.vision_latency_ms.append((time.monotonic() - rx) * 1e3)
+        self._drain_events()
+
+    def _warn_limited(self, key: str, fmt: str, *args) -> None:
+        now = time.monotonic()
+        if now >= self._warn_next.get(key, 0.0):
+            self._warn_next[key] = now + 10.0
+            log.warning(fmt + " (further ones counted, reported every 10 s)", *args)
+
+    def clock_offset_ns(self) -> int | None:
+        """Autopilot boot time − host monotonic time [ns], from IMU arrivals over the last 10 s.
+
+        Each arrival is later than the sample by the link and scheduling latency, so the largest value is the
+        least-delayed one: the estimate is biased low by the minimum latency (≈ 0.3 ms on loopback)."""
+        if not self._offset_ns:
+            return None
+        now = time.monotonic()
+        recent = [o for t, o in self._offset_ns if now - t < 10.0]
+        return max(recent) if recent else None
+
+    def write_time_offset(self) -> None:
+        path = self.cfg.time_offset_file
+        off = self.clock_offset_ns()
+        if not path or off is None:
+            return
+        import json
+        import os
+
+        tmp = f"{path}.tmp"
+        try:
+            Path(path).parent.mkdir(parents=True, exist_ok=True)
+            Path(tmp).write_text(
+                json.dumps({"offset_ns": off, "updated_mono_ns": time.monotonic_ns(), "source": "IMU"})
+            )
+            os.replace(tmp, path)  # readers never see a half-written file
+        except OSError as e:
+            self._warn_limited("time_offset", "cannot write %s: %s", path, e)
 
     # -- output -----------------------------------------------------------------------------------------
     def _emit(self, t: float) -> None:
@@ -309,6 +396,12 @@ class CompanionService:
             "initialized": self.nav.initialized,
             "healthy": self.healthy(),
             "sd_yaw_deg": None if est is None else math.degrees(float(est.sd_euler_rad[2])),
+            "vision_latency_ms": None
+            if not self.vision_latency_ms
+            else {
+                "median": float(np.median(self.vision_latency_ms)),
+                "p99": float(np.percentile(self.vision_latency_ms, 99)),
+            },
             "aid_sources": {
                 k: {"time_s": v.time_s, "fused": v.fused, "reason": v.reason, "test_ratio": v.test_ratio}
                 for k, v in self.nav.last_status.items()
@@ -329,6 +422,7 @@ class CompanionService:
             f"vpe {self.out_rate['VISION_POSITION_ESTIMATE'].rate():.0f}Hz",
             f"latency {lat}",
             f"resets {self.nav.reset_counter}",
+            f"tracks {c['tracks.received']} vision fused {nc['vision.fused']}",
         ]
         if est is not None:
             parts.append(f"yaw {math.degrees(est.euler_rad[2]):.1f}±{math.degrees(est.sd_euler_rad[2]):.2f}°")
@@ -412,7 +506,10 @@ class CompanionService:
         log.info("configuration: %s", as_json(cfg))
         if self.conn is not None:
             self._attach(self.conn)
-        next_hb = next_req = next_sum = next_reopen = time.monotonic()
+        zsession = zsub = None
+        if cfg.zenoh.enabled:
+            zsession, zsub = self._open_zenoh()
+        next_hb = next_req = next_sum = next_reopen = next_off = time.monotonic()
         try:
             while not stop.is_set():
                 now = time.monotonic()
@@ -431,13 +528,39 @@ class CompanionService:
                 if now >= next_sum:
                     log.info("%s", self.summary())
                     next_sum = now + cfg.summary_interval_s
+                if now >= next_off:
+                    self.write_time_offset()
+                    next_off = now + 1.0
                 # The reader callback does the work; this loop wakes for periodic tasks (and polls links
                 # without a file descriptor).
                 with contextlib.suppress(TimeoutError):
                     await asyncio.wait_for(stop.wait(), 0.05 if self._reader_fd is not None else 0.002)
         finally:
             self._detach()
+            # Undeclare and close before the loop goes: an open callback subscriber otherwise hangs exit.
+            if zsub is not None:
+                with contextlib.suppress(Exception):
+                    zsub.undeclare()
+            if zsession is not None:
+                with contextlib.suppress(Exception):
+                    zsession.close()
+            self._loop = None
             log.info("stopping: %s", self.summary())
+
+    def _open_zenoh(self):
+        from companion.adapters.zenoh_io import ZenohConfig, open_session, tracks_key
+
+        z = self.cfg.zenoh
+        try:
+            session = open_session(ZenohConfig(z.mode, list(z.listen), list(z.connect), z.multicast_scouting))
+        except ValueError as e:
+            log.error("%s; continuing without camera tracks", e)
+            self.counters["zenoh.open_failed"] += 1
+            return None, None
+        key = tracks_key(self.cfg.vehicle)
+        sub = session.declare_subscriber(key, lambda sample: self.on_tracks_payload(sample.payload.to_bytes()))
+        log.info("zenoh: %s, listening %s, connecting %s; tracks on %s", z.mode, z.listen, z.connect, key)
+        return session, sub
 
 
 def run_service(cfg: ServiceConfig, health_file: str | None = None) -> int:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import signal
+import socket
 import subprocess
 import time
 from pathlib import Path
@@ -68,7 +69,16 @@ def test_run_bad_arguments_one_line(args: list[str]) -> None:
 def test_run_shuts_down_in_order(tmp_path: Path, sig: int) -> None:
     health = tmp_path / "h.json"
     p = subprocess.Popen(
-        [str(BIN / "companion"), "run", "--link", f"udpin:127.0.0.1:{free_port()}", "--health-file", str(health)],
+        [
+            str(BIN / "companion"),
+            "run",
+            "--link",
+            f"udpin:127.0.0.1:{free_port()}",
+            "--health-file",
+            str(health),
+            "--zenoh-listen",
+            f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}",
+        ],
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
         text=True,

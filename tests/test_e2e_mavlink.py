@@ -27,7 +27,7 @@ FAULTS = [
 
 def _fly(tmp: Path, sitl_link: str, comp_link: str, duration: float, faults: list[str], tcp: bool = False) -> tuple:
     score, health = tmp / "score.json", tmp / "health.json"
-    comp = [str(BIN / "companion"), "run", "--link", comp_link, "--health-file", str(health)]
+    comp = [str(BIN / "companion"), "run", "--link", comp_link, "--health-file", str(health), "--no-zenoh"]
     sim = [
         str(BIN / "companion-sitl"),
         "--scenario",

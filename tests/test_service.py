@@ -197,3 +197,60 @@ def test_odometry_by_config() -> None:
     assert m.estimator_type == mavlink.MAV_ESTIMATOR_TYPE_VIO
     assert abs(math.hypot(m.vx, m.vy) - 11.0) < 0.5  # body-frame velocity of the 11 m/s flight
     assert abs(sum(q * q for q in m.q) - 1.0) < 1e-6
+
+
+def _fly_with_tracks(seed: int = 0, duration: float = 60.0, mutate=None):
+    """The paper flight through the service with ideal tracks (the simulator's projections + 2 px noise)."""
+    from companion.adapters.tracks_codec import encode_tracks
+
+    cfg = load_config(None)
+    cfg.zenoh.enabled = False
+    svc = CompanionService(cfg, _Conn())
+    ap = _Autopilot(svc)
+    sc = make_scenario("paper", duration_s=duration)
+    sim = simulate(sc, seed, camera=True)
+    fx = sc.camera.fx_px
+    for _, kind, x in sim.events():
+        if kind == sim.FRAME:
+            payload = encode_tracks(
+                round(x.time_s * 1e6), x.ids, x.uv, sc.camera.pixel_sigma, fx, fx, x.seq, source="sim-ideal"
+            )
+            if mutate is not None:
+                payload = mutate(x, payload)
+            if payload is not None:
+                svc.handle_tracks(payload)
+        else:
+            ap.feed_bytes(ap.raw_imu(x) if kind == sim.IMU else ap.gps(x))
+    msgs = mavlink.MAVLink(None).parse_buffer(bytes(svc.conn.sink.buf)) or []
+    return svc, sim, msgs
+
+
+def test_vision_in_the_service_makes_heading_observable() -> None:
+    svc, sim, msgs = _fly_with_tracks()
+    rms = np.sqrt(np.mean(_att_errors(sim, msgs, 20.0) ** 2, axis=0))
+    assert svc.nav.counters["vision.fused"] > 30
+    assert rms[2] <= 0.5, rms  # initialized from course over ground: the heading error starts small
+    assert rms[0] < 0.3 and rms[1] < 0.3
+
+
+def test_bad_track_messages_counted() -> None:
+    def mutate(frame, payload):
+        if frame.seq % 50 == 1:
+            return b"\x00garbage\xff"
+        if frame.seq % 50 == 2:
+            from companion.adapters.tracks_codec import encode_tracks
+
+            uv = frame.uv.copy()
+            if len(uv):
+                uv[0, 0] = float("nan")
+            return encode_tracks(round(frame.time_s * 1e6), frame.ids, uv, 2.0, 879.0, 879.0, frame.seq)
+        if frame.seq == 100:
+            from companion.adapters.tracks_codec import encode_tracks
+
+            return encode_tracks(round((frame.time_s + 30.0) * 1e6), frame.ids, frame.uv, 2.0, 879.0, 879.0, 0)
+        return payload
+
+    svc, _, _ = _fly_with_tracks(seed=1, duration=30.0, mutate=mutate)
+    c = svc.counters
+    assert c["tracks.decode"] >= 5 and c["tracks.nan"] >= 5 and c["tracks.time_far"] == 1
+    assert svc.nav.counters["vision.fused"] > 10 and svc.nav.filter.healthy()
