@@ -91,7 +91,16 @@ def latency(rate_hz: float, seconds: float) -> dict:
         cfgf = Path(d) / "c.toml"
         cfgf.write_text(f"[imu]\nrate_hz = {rate_hz}\n")
         comp = subprocess.Popen(
-            [str(BIN / "companion"), "run", "--config", str(cfgf), "--link", f"udpin:127.0.0.1:{port}", "--no-zenoh"],
+            [
+                str(BIN / "companion"),
+                "run",
+                "--config",
+                str(cfgf),
+                "--link",
+                f"udpin:127.0.0.1:{port}",
+                "--no-zenoh",
+                "--no-record",
+            ],
             stdout=subprocess.DEVNULL,
             stderr=subprocess.DEVNULL,
         )

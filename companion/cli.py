@@ -34,6 +34,17 @@ def _parser() -> argparse.ArgumentParser:
     rn.add_argument("--zenoh-listen", action="append", default=None, help="override zenoh.listen (repeatable)")
     rn.add_argument("--zenoh-connect", action="append", default=None, help="override zenoh.connect (repeatable)")
     rn.add_argument("--no-zenoh", action="store_true", help="no camera tracks (GPS/INS only)")
+    rn.add_argument("--record-dir", default=None, help="override recording.directory")
+    rn.add_argument("--no-record", action="store_true", help="do not record")
+    rn.add_argument(
+        "--foxglove",
+        type=int,
+        nargs="?",
+        const=8765,
+        default=None,
+        metavar="PORT",
+        help="serve the recording's channels on a local Foxglove WebSocket (default port 8765)",
+    )
     return p
 
 
@@ -59,6 +70,12 @@ def _run(args: argparse.Namespace) -> int:
         cfg.zenoh.connect = args.zenoh_connect
     if args.no_zenoh:
         cfg.zenoh.enabled = False
+    if args.record_dir:
+        cfg.recording.directory = args.record_dir
+    if args.no_record:
+        cfg.recording.enabled = False
+    if args.foxglove is not None:
+        cfg.recording.foxglove_port = args.foxglove
     if args.imu_message:
         from companion.adapters.mavlink_ingest import IMU_MESSAGES
 

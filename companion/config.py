@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 
 from companion.nav.config import FilterConfig
+from companion.recording import RecordingConfig
 
 
 class ConfigError(ValueError):
@@ -76,6 +77,7 @@ class ServiceConfig:
     outputs: OutputConfig = field(default_factory=OutputConfig)
     filter: FilterConfig = field(default_factory=_service_filter)
     zenoh: ZenohSettings = field(default_factory=ZenohSettings)
+    recording: RecordingConfig = field(default_factory=RecordingConfig)
     time_offset_file: str = ""  # where the camera worker learns autopilot time: e.g. /run/companion/time_offset.json
     max_track_age_s: float = 2.0  # track frames stamped further than this from IMU time are dropped
     request_interval_s: float = 5.0  # how often message rates and the origin are (re-)requested
@@ -154,6 +156,14 @@ def _validate(cfg: ServiceConfig) -> None:
 
     if cfg.imu.message not in IMU_MESSAGES:
         raise ConfigError(f"'imu.message' must be one of {', '.join(IMU_MESSAGES)} (got {cfg.imu.message!r})")
+
+
+def config_from_dict(table: dict[str, Any]) -> ServiceConfig:
+    """A configuration from a plain table (e.g. the one stored in a recording), validated like a file."""
+    cfg = ServiceConfig()
+    _apply(cfg, table, "")
+    _validate(cfg)
+    return cfg
 
 
 def load_config(path: Path | None) -> ServiceConfig:

@@ -36,7 +36,16 @@ def main(argv: list[str] | None = None) -> int:
     score, health = args.out / "score.json", args.out / "health.json"
     comp_log = (args.out / "companion.log").open("w")
     comp = subprocess.Popen(
-        [str(BIN / "companion"), "run", "--link", f"udpin:127.0.0.1:{port}", "--health-file", str(health)],
+        [
+            str(BIN / "companion"),
+            "run",
+            "--link",
+            f"udpin:127.0.0.1:{port}",
+            "--health-file",
+            str(health),
+            "--record-dir",
+            str(args.out / "recordings"),
+        ],
         stdout=comp_log,
         stderr=subprocess.STDOUT,
     )

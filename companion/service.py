@@ -56,9 +56,11 @@ class RateMeter:
 class CompanionService:
     """Reads the autopilot, runs the navigator, writes estimates. See the module docstring."""
 
-    def __init__(self, cfg: ServiceConfig, conn=None) -> None:
+    def __init__(self, cfg: ServiceConfig, conn=None, recorder=None) -> None:
         self.cfg = cfg
         self.conn = conn
+        self.rec = recorder  # companion.recording.Recorder, or None
+        self.on_estimate = None  # optional callback(t_s, Estimate) at every ATTITUDE epoch (replay)
         self.nav = Navigator(cfg.filter)
         self.ingest = ImuIngest(cfg.imu.message, cfg.imu.instance, cfg.imu.rate_hz)
         self.counters: Counter[str] = Counter()
@@ -87,6 +89,8 @@ class CompanionService:
     def handle(self, msg) -> None:
         """Dispatch one received message (or BAD_DATA)."""
         c = self.counters
+        if self.rec is not None:
+            self.rec.mavlink_in(bytes(msg.get_msgbuf()))
         mtype = msg.get_type()
         if mtype == "BAD_DATA":
             c["mavlink.bad_data"] += 1
@@ -186,6 +190,8 @@ class CompanionService:
     def handle_tracks(self, payload: bytes) -> None:
         c = self.counters
         c["tracks.received"] += 1
+        if self.rec is not None:
+            self.rec.tracks_in(payload)
         try:
             frame = decode_tracks(payload)
         except TrackDecodeError as e:
@@ -258,6 +264,8 @@ class CompanionService:
             self._send(mav.attitude_encode(round(t * 1e3) & 0xFFFFFFFF, r, p, y, w[0], w[1], w[2]))
             self.out_rate["ATTITUDE"].add(t)
             self._latency(t)
+            if self.on_estimate is not None:
+                self.on_estimate(t, est)
         if t >= self._next_vpe and self.origin is not None:
             self._next_vpe = max(self._next_vpe + 1.0 / out.vision_position_hz, t - 0.5 / out.vision_position_hz)
             ned = earth.geodetic_to_ned(est.lat_rad, est.lon_rad, est.alt_m, *self.origin)
@@ -274,6 +282,8 @@ class CompanionService:
             if out.odometry:
                 self._send_odometry(est, ned, usec, rc)
             self.out_rate["VISION_POSITION_ESTIMATE"].add(t)
+            if self.rec is not None:
+                self.rec.estimate(t, est, ned)
 
     def _send_odometry(self, est, ned, usec: int, rc: int) -> None:
         from companion.nav.rotation import dcm_to_quat
@@ -312,6 +322,8 @@ class CompanionService:
         try:
             self.conn.mav.send(msg)
             self.counters[f"tx.{msg.get_type()}"] += 1
+            if self.rec is not None:
+                self.rec.mavlink_out(bytes(msg.get_msgbuf()))
         except OSError as e:  # a vanished peer must not stop the pipeline
             self.counters["tx.error"] += 1
             log.debug("send failed: %s", e)
@@ -322,6 +334,11 @@ class CompanionService:
             self._send(self.conn.mav.statustext_encode(severity, ("companion: " + text)[:50].encode()))
 
     def _drain_events(self) -> None:
+        if self.rec is not None:
+            while self.nav.statuses:
+                self.rec.status(self.nav.statuses.popleft())
+        else:
+            self.nav.statuses.clear()
         while self.nav.events:
             self._statustext(self.nav.events.popleft())
         if self.nav.reset_counter != self._last_reset_counter:
@@ -527,7 +544,11 @@ class CompanionService:
                     next_req = now + (1.0 if self.target_system is None else cfg.request_interval_s)
                 if now >= next_sum:
                     log.info("%s", self.summary())
+                    if self.rec is not None:
+                        self.rec.health(self.health())
                     next_sum = now + cfg.summary_interval_s
+                if self.rec is not None:
+                    self.rec.tick()
                 if now >= next_off:
                     self.write_time_offset()
                     next_off = now + 1.0
@@ -575,7 +596,17 @@ def run_service(cfg: ServiceConfig, health_file: str | None = None) -> int:
             return 2
         # A TCP server or serial device that is not there yet: a daemon waits for it.
         log.warning("%s; retrying every second", e)
-    svc = CompanionService(cfg, conn)
+    rec = None
+    if cfg.recording.enabled:
+        from companion.recording import Recorder, RecorderLogHandler
+
+        try:
+            rec = Recorder(cfg.recording, as_json(cfg))
+        except OSError as e:
+            print(f"companion: error: cannot record to {cfg.recording.directory}: {e.strerror}", file=sys.stderr)
+            return 2
+        logging.getLogger().addHandler(RecorderLogHandler(rec))
+    svc = CompanionService(cfg, conn, rec)
 
     async def main() -> None:
         stop = asyncio.Event()
@@ -594,4 +625,6 @@ def run_service(cfg: ServiceConfig, health_file: str | None = None) -> int:
                 Path(health_file).write_text(json.dumps(svc.health(), indent=2))
         with contextlib.suppress(Exception):
             svc.conn.close()
+        if rec is not None:
+            rec.close()
     return 0

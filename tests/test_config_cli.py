@@ -78,6 +78,8 @@ def test_run_shuts_down_in_order(tmp_path: Path, sig: int) -> None:
             str(health),
             "--zenoh-listen",
             f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}",
+            "--record-dir",
+            str(tmp_path / "rec"),
         ],
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
@@ -89,3 +91,4 @@ def test_run_shuts_down_in_order(tmp_path: Path, sig: int) -> None:
     assert p.returncode == 0, out
     assert "Traceback" not in out and "stopping" in out
     assert health.exists()
+    assert list((tmp_path / "rec").glob("*.mcap"))  # recording is on by default

@@ -27,7 +27,17 @@ FAULTS = [
 
 def _fly(tmp: Path, sitl_link: str, comp_link: str, duration: float, faults: list[str], tcp: bool = False) -> tuple:
     score, health = tmp / "score.json", tmp / "health.json"
-    comp = [str(BIN / "companion"), "run", "--link", comp_link, "--health-file", str(health), "--no-zenoh"]
+    comp = [
+        str(BIN / "companion"),
+        "run",
+        "--link",
+        comp_link,
+        "--health-file",
+        str(health),
+        "--no-zenoh",
+        "--record-dir",
+        str(tmp / "rec"),
+    ]
     sim = [
         str(BIN / "companion-sitl"),
         "--scenario",
