@@ -1,4 +1,5 @@
-"""Command line: ``companion run`` (the service) and ``companion experiment paper``."""
+"""Command line: ``companion run`` (the service), ``companion camera`` (the camera worker) and
+``companion experiment paper``."""
 
 from __future__ import annotations
 
@@ -45,6 +46,44 @@ def _parser() -> argparse.ArgumentParser:
         metavar="PORT",
         help="serve the recording's channels on a local Foxglove WebSocket (default port 8765)",
     )
+    cm = sub.add_parser("camera", help="the camera worker: frames in, feature tracks out on Zenoh")
+    cm.add_argument("--config", type=Path, default=None, help="TOML configuration (default: the simulator camera)")
+    cm.add_argument(
+        "--source", default=None, help="override source: v4l2:/dev/video0, gst:PIPELINE, FILE.mp4, dir:PATH, sim"
+    )
+    cm.add_argument("--vehicle", default=None, help="override vehicle (Zenoh keys companion/<vehicle>/...)")
+    cm.add_argument(
+        "--connect",
+        action="append",
+        default=None,
+        metavar="ENDPOINT",
+        help="Zenoh endpoint to connect to, repeatable (replaces zenoh.connect; default tcp/127.0.0.1:7447)",
+    )
+    cm.add_argument("--max-frames", type=int, default=None, help="stop after publishing this many frames")
+    cm.add_argument("--fps", type=float, default=None, help="override fps: pacing of dir/file sources [frames/s]")
+    cm.add_argument(
+        "--wait-subscriber",
+        type=float,
+        default=None,
+        metavar="SECONDS",
+        help="override wait_subscriber_s: wait for a tracks subscriber before the first frame",
+    )
+    cm.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+    rp = sub.add_parser("replay", help="replay a .tlog, DataFlash .bin or our MCAP recording offline")
+    rp.add_argument("log", help="the log file")
+    rp.add_argument("--tracks", default=None, help="feature tracks from an MCAP recording")
+    rp.add_argument("--config", type=Path, default=None, help="TOML configuration (MCAP: the recorded one)")
+    rp.add_argument("--out", default=None, help="record the replay to this MCAP file")
+    rp.add_argument("--csv", default=None, help="write estimates as CSV (DESIGN §5 columns)")
+    rp.add_argument("--plot", default=None, help="write PNG figures into this directory")
+    rp.add_argument("--imu-message", default=None, help="tlog/MCAP: the IMU message (default from the config)")
+    rp.add_argument("--imu-instance", type=int, default=0, help="DataFlash: IMU instance (0 = IMU, 1 = IMU2, ...)")
+    rp.add_argument("--allow-slow-imu", action="store_true", help="run a too-slow IMU anyway, labelled degraded")
+    rp.add_argument("--compare-after", type=float, default=60.0, help="reference comparison after this many s")
+    rp.add_argument("--quiet", action="store_true", help="no progress bar")
+    rc = sub.add_parser("recover", help="rewrite the readable part of a damaged MCAP recording")
+    rc.add_argument("file")
+    rc.add_argument("out", nargs="?", default=None, help="default: FILE with .recovered.mcap")
     return p
 
 
@@ -89,10 +128,54 @@ def _run(args: argparse.Namespace) -> int:
     return run_service(cfg, args.health_file)
 
 
+def _camera(args: argparse.Namespace) -> int:
+    import logging
+    import signal
+    import threading
+
+    # Signals first: config loading imports OpenCV, and a SIGTERM in that second must still exit cleanly.
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    if args.max_frames is not None and args.max_frames < 1:
+        print("companion: error: --max-frames must be at least 1", file=sys.stderr)
+        return 2
+    from companion.camera.config import load_camera_config, validate
+    from companion.config import ConfigError
+
+    try:
+        cfg = load_camera_config(args.config)
+        for key in ("source", "vehicle", "fps"):
+            if getattr(args, key) is not None:
+                setattr(cfg, key, getattr(args, key))
+        if args.wait_subscriber is not None:
+            cfg.wait_subscriber_s = args.wait_subscriber
+        if args.connect is not None:
+            cfg.zenoh.connect = list(args.connect)
+        validate(cfg)
+    except ConfigError as e:
+        print(f"companion: error: {e}", file=sys.stderr)
+        return 2
+    logging.basicConfig(level=args.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    from companion.camera.worker import run_worker
+
+    return run_worker(cfg, args.max_frames, stop)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     if args.cmd == "run":
         return _run(args)
+    if args.cmd == "replay":
+        from companion.replay import run_replay
+
+        return run_replay(args)
+    if args.cmd == "recover":
+        from companion.recover import run_recover
+
+        return run_recover(args)
+    if args.cmd == "camera":
+        return _camera(args)
     if args.cmd == "experiment" and args.which == "paper":
         if args.runs < 1:
             print("companion: error: --runs must be at least 1", file=sys.stderr)

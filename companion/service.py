@@ -125,7 +125,10 @@ class CompanionService:
         if res.sample is None:
             self.counters[f"imu.{res.reason}"] += 1
             return
-        s = res.sample
+        self.process_imu(res.sample)
+
+    def process_imu(self, s) -> None:
+        """One IMU sample in the core's type: from MAVLink here, from a DataFlash log in replay."""
         wall = time.monotonic()
         self._last_imu_wall = wall
         self._offset_ns.append((wall, round(s.time_s * 1e9) - time.monotonic_ns()))
@@ -143,18 +146,26 @@ class CompanionService:
         if res.reason != "ok":
             self.counters[f"gps.{res.reason}"] += 1
             return
-        fix = res.sample
+        self.process_gps(res.sample)
+
+    def process_gps(self, fix) -> None:
+        """One GPS fix in the core's type (see :meth:`process_imu`)."""
         self.nav.gps(fix)  # the navigator counts malformed fixes itself
-        if res.reason == "ok" and self.origin is None and self.nav.initialized:
+        if self.origin is None and self.nav.initialized and math.isfinite(fix.lat_rad):
             # Give the autopilot's own origin 3 s (sensor time, so replay and speed-up behave alike).
             if self._origin_from_fix_after is None:
                 self._origin_from_fix_after = fix.time_s + 3.0
             elif fix.time_s >= self._origin_from_fix_after:
-                self._adopt_origin(math.degrees(fix.lat_rad), math.degrees(fix.lon_rad), fix.alt_m, "first fix")
+                lat_deg, lon_deg = math.degrees(fix.lat_rad), math.degrees(fix.lon_rad)
+                self._adopt_origin(lat_deg, lon_deg, fix.alt_m, "first fix")
                 if self.target_system is not None:
                     self._send(
                         self.conn.mav.set_gps_global_origin_encode(
-                            self.target_system, msg.lat, msg.lon, msg.alt, round(fix.time_s * 1e6)
+                            self.target_system,
+                            round(lat_deg * 1e7),
+                            round(lon_deg * 1e7),
+                            round(fix.alt_m * 1e3),
+                            round(fix.time_s * 1e6),
                         )
                     )
         self._drain_events()

@@ -30,9 +30,7 @@ class TimeOffset:
 class TimeMap:
     """Maps capture stamps to autopilot time; keeps the last mapping it knew when the file goes away or stale."""
 
-    def __init__(
-        self, path: str | Path, max_age_s: float = 10.0, clock: Callable[[], int] = time.monotonic_ns
-    ) -> None:
+    def __init__(self, path: str | Path, max_age_s: float = 10.0, clock: Callable[[], int] = time.monotonic_ns) -> None:
         self.path = Path(path)
         self.max_age_ns = int(max_age_s * 1e9)
         self._clock = clock

@@ -1,0 +1,80 @@
+"""ArduPilot DataFlash (.bin) records → core types: the one place their units and time fields are handled.
+
+IMU/IMU2/IMU3: GyrX.. [rad/s], AccX.. [m/s²] (SI already), time ``TimeUS`` or (older logs) ``TimeMS`` since
+boot. GPS: ``Status`` ≥ 3 is a 3D fix; Lat/Lng [deg], Alt [m above MSL], Spd [m/s] ground speed, GCrs [deg],
+VZ [m/s, down positive as in ArduPilot's NED]; boot time ``TimeUS`` or (older logs) ``T`` [ms] — in those
+logs ``TimeMS`` is the GPS time of week. ATT/AHR2 Roll/Pitch/Yaw [deg]: the autopilot's own attitude, a peer.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from companion.nav.types import GpsFix, ImuSample
+
+IMU_TYPES = ("IMU", "IMU2", "IMU3")
+
+
+def boot_time_s(msg) -> float | None:
+    d = msg.to_dict() if not isinstance(msg, dict) else msg
+    if "TimeUS" in d:
+        return d["TimeUS"] * 1e-6
+    if msg.get_type() == "GPS":
+        return d["T"] * 1e-3 if "T" in d else None
+    if "TimeMS" in d:
+        return d["TimeMS"] * 1e-3
+    return None
+
+
+class DataflashImu:
+    """IMU records of one instance → :class:`ImuSample` (rates × interval from the timestamps)."""
+
+    def __init__(self, instance: int = 0, nominal_rate_hz: float = 50.0) -> None:
+        self.type = IMU_TYPES[instance] if instance < len(IMU_TYPES) else "IMU"
+        self.instance = instance
+        self._last: float | None = None
+        self._nominal = 1.0 / nominal_rate_hz
+
+    def accepts(self, msg) -> bool:
+        t = msg.get_type()
+        if t != "IMU":
+            return t == self.type
+        # Newer logs put every instance in IMU with an instance field I.
+        return getattr(msg, "I", 0) == self.instance if self.type == "IMU" or hasattr(msg, "I") else False
+
+    def convert(self, msg) -> ImuSample | None:
+        t = boot_time_s(msg)
+        g = (msg.GyrX, msg.GyrY, msg.GyrZ)
+        a = (msg.AccX, msg.AccY, msg.AccZ)
+        if t is None or not all(math.isfinite(v) for v in (*g, *a)):
+            return None
+        dt = t - self._last if self._last is not None else self._nominal
+        if not 0.0 < dt <= 0.5:
+            dt = self._nominal
+        if self._last is None or t > self._last:
+            self._last = t
+        return ImuSample.from_rate_sample(t, dt, np.array(g, float), np.array(a, float))
+
+
+def dataflash_gps(msg) -> GpsFix | None:
+    """A GPS record → GpsFix (None when the record has no boot time)."""
+    t = boot_time_s(msg)
+    if t is None:
+        return None
+    spd, crs = float(msg.Spd), math.radians(float(msg.GCrs))
+    vz = float(getattr(msg, "VZ", float("nan")))
+    hacc = getattr(msg, "HAcc", None)
+    return GpsFix(
+        t,
+        math.radians(float(msg.Lat)),
+        math.radians(float(msg.Lng)),
+        float(msg.Alt),
+        np.array([spd * math.cos(crs), spd * math.sin(crs), vz]),
+        int(msg.Status),
+        float(hacc) if hacc else None,
+        None,
+        None,
+        int(getattr(msg, "NSats", 0)),
+    )
