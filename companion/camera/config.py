@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 import tomllib
 import typing
 from dataclasses import dataclass, field
@@ -185,6 +186,10 @@ def validate(cfg: CameraWorkerConfig) -> None:
     z = cfg.zenoh
     if z.mode not in ("peer", "client"):
         raise ConfigError(f"'zenoh.mode' must be peer or client (got {z.mode!r})")
+    for k, eps in (("zenoh.connect", z.connect), ("zenoh.listen", z.listen)):
+        for ep in eps:
+            if not re.fullmatch(r"[a-z0-9-]+/[^/\s].*", ep):
+                raise ConfigError(f"{k!r}: endpoint {ep!r} must be <protocol>/<address>, e.g. tcp/127.0.0.1:7447")
     if not z.connect and not z.listen:
         raise ConfigError("'zenoh.connect' and 'zenoh.listen' are both empty: the worker would reach nobody")
 

@@ -10,6 +10,8 @@ Sources yield None when nothing arrived for a while, so the caller stays respons
 from __future__ import annotations
 
 import csv
+import os
+import re
 import threading
 import time
 from collections import deque
@@ -122,7 +124,18 @@ class CaptureSource(FrameSource):
 
     def _open(self) -> cv2.VideoCapture | None:
         api = {"v4l2": cv2.CAP_V4L2, "gst": cv2.CAP_GSTREAMER}.get(self.kind, cv2.CAP_ANY)
-        cap = cv2.VideoCapture(self.arg, api)
+        target: str | int = self.arg
+        m = re.fullmatch(r"(?:/dev/video)?(\d+)", self.arg)
+        if self.kind == "v4l2" and m:
+            target = int(m.group(1))  # OpenCV's V4L2 backend opens by index, not by device name
+        # A failed open is reported by us in one line; OpenCV's and FFmpeg's own warnings would add several.
+        os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
+        level = cv2.utils.logging.getLogLevel()
+        cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_ERROR)
+        try:
+            cap = cv2.VideoCapture(target, api)
+        finally:
+            cv2.utils.logging.setLogLevel(level)
         if not cap.isOpened():
             cap.release()
             return None

@@ -141,10 +141,10 @@ def _run(cfg: CameraWorkerConfig, max_frames: int | None, stop: threading.Event)
         return _fail(str(e))
     try:
         session = open_session(cfg.zenoh.session_config())
-    except ValueError as e:
+    except Exception as e:  # ValueError from open_session; zenoh.ZError from a config value it inserts unchecked
         if source is not None:
             source.close()
-        return _fail(str(e))
+        return _fail(str(e).split(" at /")[0].splitlines()[0])
     pub = None
     try:
         # Tracks are latest-wins: a frame that waits behind a congested link is worth less than one dropped,

@@ -1,0 +1,141 @@
+"""Recording, crash recovery and replay: replay of a live recording is that run, byte for byte."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import pytest
+
+from companion.adapters.mavlink_io import mavlink, mavutil
+from companion.config import load_config
+from companion.recover import recover
+from companion.replay import Replayer, ReplayError, write_csv
+
+from .conftest import shared_data
+from .e2e_util import BIN, free_port, process
+
+
+def _attitudes_from_recording(path: Path, topic: str = "/mavlink/out") -> list[tuple]:
+    from mcap.reader import make_reader
+
+    from companion.proto import recording_pb2
+
+    parser = mavlink.MAVLink(None)
+    out = []
+    with path.open("rb") as f:
+        for _, _, m in make_reader(f).iter_messages(topics=[topic], log_time_order=False):
+            for msg in parser.parse_buffer(recording_pb2.RawFrame.FromString(m.data).data) or []:
+                if msg.get_type() in ("ATTITUDE", "VISION_POSITION_ESTIMATE"):
+                    d = msg.to_dict()
+                    d.pop("mavpackettype")
+                    out.append((msg.get_type(), tuple(v if not isinstance(v, list) else tuple(v) for v in d.values())))
+    return out
+
+
+@pytest.fixture(scope="module")
+def live_recording(tmp_path_factory) -> Path:
+    tmp = tmp_path_factory.mktemp("live")
+    port = free_port()
+    comp = [str(BIN / "companion"), "run", "--link", f"udpin:127.0.0.1:{port}", "--no-zenoh",
+            "--record-dir", str(tmp / "rec")]  # fmt: skip
+    sim = [str(BIN / "companion-sitl"), "--link", f"udpout:127.0.0.1:{port}", "--speedup", "8", "--duration", "25",
+           "--seed", "5", "--fault", "garbage:12:0.5", "--fault", "duplicate:14:0.5"]  # fmt: skip
+    with process(comp, tmp / "comp.log"):
+        time.sleep(1.2)
+        assert subprocess.run(sim, capture_output=True, timeout=120).returncode == 0
+        time.sleep(0.5)
+    files = list((tmp / "rec").glob("*.mcap"))
+    assert len(files) == 1
+    return files[0]
+
+
+def test_replay_of_live_recording_is_identical(live_recording: Path, tmp_path: Path) -> None:
+    live = _attitudes_from_recording(live_recording)
+    assert len(live) > 500
+    out = tmp_path / "replay.mcap"
+    r = Replayer(load_config(None), progress=False, out_mcap=out)
+    res = r.run(live_recording)
+    replay = _attitudes_from_recording(out)
+    assert replay == live  # every ATTITUDE and VISION_POSITION_ESTIMATE, every field, bit for bit
+    assert res.service.counters["mavlink.bad_data"] > 0  # the injected garbage is in the recording too
+    write_csv(tmp_path / "e.csv", res)
+    header = (tmp_path / "e.csv").read_text().splitlines()[0]
+    assert header.startswith(
+        "time_s,lat_deg,lon_deg,alt_m,vn_mps,ve_mps,vd_mps,roll_deg,pitch_deg,yaw_deg,sd_roll_deg,sd_pitch_deg,sd_yaw_deg"
+    )
+
+
+def test_replay_cli_on_recording(live_recording: Path, tmp_path: Path) -> None:
+    r = subprocess.run(
+        [str(BIN / "companion"), "replay", str(live_recording), "--quiet", "--csv", str(tmp_path / "o.csv")],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    assert "gps_pos: fused" in r.stdout and (tmp_path / "o.csv").exists()
+
+
+def test_kill_9_then_recover(tmp_path: Path) -> None:
+    """SIGKILL while recording: at least 99% of the messages older than 1 s are recovered."""
+    port = free_port()
+    rec_dir = tmp_path / "rec"
+    p = subprocess.Popen(
+        [str(BIN / "companion"), "run", "--link", f"udpin:127.0.0.1:{port}", "--no-zenoh",
+         "--record-dir", str(rec_dir)],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )  # fmt: skip
+    try:
+        time.sleep(1.5)
+        conn = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=1, source_component=1)
+        sent: list[float] = []
+        for k in range(600):  # 6 s at 100 Hz
+            conn.mav.raw_imu_send(k * 10_000, 0, 0, -1000, 0, 0, 0, 0, 0, 0)
+            sent.append(time.monotonic())
+            time.sleep(0.01)
+        kill_at = time.monotonic()
+        os.kill(p.pid, signal.SIGKILL)
+        p.wait(timeout=5)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    src = next(rec_dir.glob("*.mcap"))
+    n, why = recover(src, tmp_path / "ok.mcap")
+    frames = [f for f in _raw_frames(tmp_path / "ok.mcap") if f[0] == "mavlink"]
+    older = sum(1 for t in sent if t < kill_at - 1.0)
+    got = sum(1 for _, data in frames if data[7:10] == bytes([27, 0, 0]))  # MAVLink 2 msgid of RAW_IMU
+    assert got >= 0.99 * older, (got, older, n, why)
+    with pytest.raises(ReplayError):
+        Replayer(load_config(None), progress=False).run(src)  # the damaged file itself is refused, clearly
+
+
+def _raw_frames(path: Path) -> list[tuple[str, bytes]]:
+    from mcap.reader import make_reader
+
+    from companion.proto import recording_pb2
+
+    out = []
+    with path.open("rb") as f:
+        for _, _, m in make_reader(f).iter_messages(topics=["/mavlink/in"], log_time_order=False):
+            r = recording_pb2.RawFrame.FromString(m.data)
+            out.append((r.link, r.data))
+    return out
+
+
+def test_slow_imu_tlog_refused_or_labelled() -> None:
+    path = shared_data("mavlink", "sitl_vtol.tlog")
+    r = subprocess.run([str(BIN / "companion"), "replay", str(path), "--quiet"], capture_output=True, text=True)
+    assert r.returncode == 2 and "below the 40 Hz" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    r = subprocess.run([str(BIN / "companion"), "replay", str(path), "--quiet", "--allow-slow-imu"],
+                       capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert r.returncode == 0 and "DEGRADED" in r.stdout
+
+
+@pytest.mark.parametrize("content", [b"", b"\x89MCAP0\r\nthis is not mcap", b"\x00\x01garbage"])
+def test_bad_logs_one_line(tmp_path: Path, content: bytes) -> None:
+    p = tmp_path / "x.mcap"
+    p.write_bytes(content)
+    r = subprocess.run([str(BIN / "companion"), "replay", str(p), "--quiet"], capture_output=True, text=True)
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr
