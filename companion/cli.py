@@ -79,7 +79,13 @@ def _parser() -> argparse.ArgumentParser:
     rp.add_argument("--imu-message", default=None, help="tlog/MCAP: the IMU message (default from the config)")
     rp.add_argument("--imu-instance", type=int, default=0, help="DataFlash: IMU instance (0 = IMU, 1 = IMU2, ...)")
     rp.add_argument("--allow-slow-imu", action="store_true", help="run a too-slow IMU anyway, labelled degraded")
-    rp.add_argument("--compare-after", type=float, default=60.0, help="reference comparison after this many s")
+    rp.add_argument(
+        "--compare-after",
+        type=float,
+        default=60.0,
+        help="compare with the log's reference this many s after the first estimate (convergence)",
+    )
+    rp.add_argument("--compare-until", type=float, default=float("inf"), help="... and up to this sensor time [s]")
     rp.add_argument("--quiet", action="store_true", help="no progress bar")
     rc = sub.add_parser("recover", help="rewrite the readable part of a damaged MCAP recording")
     rc.add_argument("file")

@@ -65,6 +65,10 @@ def _service_filter() -> FilterConfig:
     f = FilterConfig()
     f.imu.gyro_noise_rps_per_sqrt_hz = 1e-3
     f.imu.accel_noise_mps2_per_sqrt_hz = 3e-4
+    # For receivers that report no accuracy (DataFlash logs, old GPS_RAW_INT): a real u-blox, not the paper.
+    f.gps.sigma_pos_ne_m = 2.5
+    f.gps.sigma_pos_d_m = 5.0
+    f.gps.sigma_vel_mps = 0.3
     return f
 
 

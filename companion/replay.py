@@ -105,6 +105,7 @@ class Replayer:
             rec = Recorder(RecordingConfig(directory=str(self.out_mcap.parent), budget_mb=1e9), as_json(cfg))
         svc = CompanionService(cfg, _SinkConn(), rec)
         svc.on_estimate = lambda t, est: res.estimates.append((t, est))
+        svc.status_sink = res.statuses.append
         svc.target_system = None
         res.service = svc
         return svc
@@ -277,7 +278,7 @@ class Replayer:
                     self._check_rate(res, s.time_s, imu.type)
                     svc.process_imu(s)
                 elif mtype == "GPS":
-                    fix = dataflash_gps(msg)
+                    fix = dataflash_gps(msg, self.cfg.gps.epoch_delay_s)
                     if fix is None:
                         svc.counters["gps.malformed"] += 1
                     elif fix.fix_type < 3:
@@ -334,24 +335,23 @@ def write_csv(path: Path, res: ReplayResult) -> None:
             )  # fmt: skip
 
 
-def reference_difference(res: ReplayResult, name: str, after_s: float) -> dict[str, float] | None:
-    """Our attitude minus a reference (interpolated at the reference times), RMS and max [deg] after ``after_s``."""
+def reference_difference(
+    res: ReplayResult, name: str, after_s: float, until_s: float = math.inf
+) -> dict[str, float] | None:
+    """Our attitude minus a reference (interpolated at the reference times), RMS and max [deg], from ``after_s``
+    after the first estimate to ``until_s`` of sensor time."""
     ref = res.reference.get(name)
     if not ref or not res.estimates:
         return None
     te = np.array([t for t, _ in res.estimates])
     eul = np.array([e.euler_rad for _, e in res.estimates])
     r = np.array(ref, dtype=float)
-    r = r[np.isfinite(r[:, 0]) & (r[:, 0] >= te[0] + after_s) & (r[:, 0] <= te[-1])]
+    r = r[np.isfinite(r[:, 0]) & (r[:, 0] >= te[0] + after_s) & (r[:, 0] <= min(te[-1], until_s))]
     if len(r) == 0:
         return None
     out = {}
     for k, axis in enumerate(("roll", "pitch", "yaw")):
-        if axis == "yaw":
-            ours = np.unwrap(eul[:, 2])
-            d = wrap_pi(np.interp(r[:, 0], te, ours) - r[:, 3])
-        else:
-            d = np.interp(r[:, 0], te, eul[:, k]) - r[:, k + 1]
+        d = wrap_pi(np.interp(r[:, 0], te, np.unwrap(eul[:, k])) - r[:, k + 1])
         d = np.degrees(d)
         out[f"{axis}_rms_deg"] = float(np.sqrt(np.mean(d**2)))
         out[f"{axis}_max_deg"] = float(np.max(np.abs(d)))
@@ -420,10 +420,15 @@ def run_replay(args) -> int:
                 f"  DEGRADED: IMU at {rate:.1f} Hz is below {cfg.imu.min_rate_hz:.0f} Hz; estimates are not trustworthy"
             )
     for name in res.reference:
-        d = reference_difference(res, name, args.compare_after)
+        d = reference_difference(res, name, args.compare_after, args.compare_until)
         if d:
-            parts = [f"{a} {d[a + '_rms_deg']:.2f}° RMS ({d[a + '_max_deg']:.2f}° max)" for a in ("roll", "pitch", "yaw")]  # noqa: E501
-            print(f"  vs {name} after {args.compare_after:.0f} s: " + ", ".join(parts))
+            parts = [
+                f"{a} {d[a + '_rms_deg']:.2f}° RMS ({d[a + '_max_deg']:.2f}° max)" for a in ("roll", "pitch", "yaw")
+            ]
+            span = f"{args.compare_after:.0f} s after the first estimate" + (
+                f" to t = {args.compare_until:.0f} s" if math.isfinite(args.compare_until) else ""
+            )
+            print(f"  vs {name}, {span}: " + ", ".join(parts))
     if args.csv:
         write_csv(Path(args.csv), res)
         print(f"  wrote {args.csv}")

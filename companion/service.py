@@ -61,6 +61,7 @@ class CompanionService:
         self.conn = conn
         self.rec = recorder  # companion.recording.Recorder, or None
         self.on_estimate = None  # optional callback(t_s, Estimate) at every ATTITUDE epoch (replay)
+        self.status_sink = None  # optional callback(AidStatus) for every aid-source record (replay)
         self.nav = Navigator(cfg.filter)
         self.ingest = ImuIngest(cfg.imu.message, cfg.imu.instance, cfg.imu.rate_hz)
         self.counters: Counter[str] = Counter()
@@ -345,11 +346,12 @@ class CompanionService:
             self._send(self.conn.mav.statustext_encode(severity, ("companion: " + text)[:50].encode()))
 
     def _drain_events(self) -> None:
-        if self.rec is not None:
-            while self.nav.statuses:
-                self.rec.status(self.nav.statuses.popleft())
-        else:
-            self.nav.statuses.clear()
+        while self.nav.statuses:
+            st_ = self.nav.statuses.popleft()
+            if self.rec is not None:
+                self.rec.status(st_)
+            if self.status_sink is not None:
+                self.status_sink(st_)
         while self.nav.events:
             self._statustext(self.nav.events.popleft())
         if self.nav.reset_counter != self._last_reset_counter:

@@ -139,3 +139,20 @@ def test_bad_logs_one_line(tmp_path: Path, content: bytes) -> None:
     p.write_bytes(content)
     r = subprocess.run([str(BIN / "companion"), "replay", str(p), "--quiet"], capture_output=True, text=True)
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr
+
+
+def test_real_arducopter_log_replays_against_its_own_attitude(tmp_path: Path) -> None:
+    """The real 49 Hz ArduCopter flight: completes, CSV and plots written, attitude close to ArduPilot's ATT
+    after convergence (to 238 s: the log ends in a crash at 239 s)."""
+    from companion.replay import reference_difference
+
+    path = shared_data("mavlink", "arducopter_real_log171.bin")
+    cfg = load_config(Path(__file__).resolve().parents[1] / "config" / "arducopter_log.toml")
+    res = Replayer(cfg, progress=False).run(path)
+    d = reference_difference(res, "autopilot ATT", 45.0, 238.0)
+    assert d is not None and d["n"] > 1000
+    assert d["roll_rms_deg"] < 3.0 and d["pitch_rms_deg"] < 3.0 and d["yaw_rms_deg"] < 5.0, d
+    from companion.replay_plots import plot_all
+
+    files = plot_all(res, tmp_path / "plots", 45.0)
+    assert {f.name for f in files} >= {"state.png", "position.png", "innovations.png", "reference_difference.png"}

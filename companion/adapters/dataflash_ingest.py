@@ -58,11 +58,13 @@ class DataflashImu:
         return ImuSample.from_rate_sample(t, dt, np.array(g, float), np.array(a, float))
 
 
-def dataflash_gps(msg) -> GpsFix | None:
-    """A GPS record → GpsFix (None when the record has no boot time)."""
+def dataflash_gps(msg, delay_s: float = 0.2) -> GpsFix | None:
+    """A GPS record → GpsFix (None when the record has no boot time). The record is stamped when the autopilot
+    received it; the fix is ``delay_s`` older (ArduPilot's GPS_DELAY_MS is 220 ms for u-blox receivers)."""
     t = boot_time_s(msg)
     if t is None:
         return None
+    t -= delay_s
     spd, crs = float(msg.Spd), math.radians(float(msg.GCrs))
     vz = float(getattr(msg, "VZ", float("nan")))
     hacc = getattr(msg, "HAcc", None)

@@ -35,6 +35,9 @@ class InitialSigmaConfig:
     accel_bias_mps2: float = 1.0e-3 * G0
     # Initialization from a GPS fix (not used when the initial state is given, as in the experiment):
     vel_d_unmeasured_mps: float = 1.0  # vertical velocity when the receiver gives none (taken as 0)
+    # Heading comes from the course over ground, so initialize only once the vehicle moves this fast [m/s]
+    # (0: initialize at once, heading unknown until it moves).
+    min_speed_mps: float = 3.0
     from_fix_sigma_scale: float = 1.5  # position/velocity σ = this × the fix's accuracy
 
 

@@ -185,6 +185,10 @@ class Navigator:
         c = self.counters
         f = self.filter
         if f is None:
+            speed = math.hypot(fix.vel_n_mps[0], fix.vel_n_mps[1])
+            if not speed >= self.cfg.init.min_speed_mps:  # NaN (no velocity) waits too
+                c["gps.waiting_for_motion"] += 1
+                return
             self._initialize(fix)
             return
         dt_back = f.time_s - fix.time_s
