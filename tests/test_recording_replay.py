@@ -103,15 +103,23 @@ def test_kill_9_then_recover(tmp_path: Path) -> None:
             p.kill()
     src = next(rec_dir.glob("*.mcap"))
     n, why = recover(src, tmp_path / "ok.mcap")
-    frames = [f for f in _raw_frames(tmp_path / "ok.mcap") if f[0] == "mavlink"]
-    older = sum(1 for t in sent if t < kill_at - 1.0)
-    got = sum(1 for _, data in frames if data[7:10] == bytes([27, 0, 0]))  # MAVLink 2 msgid of RAW_IMU
-    assert got >= 0.99 * older, (got, older, n, why)
+    parser = mavlink.MAVLink(None)
+    imu = []  # (sample index, host receive time) of every recovered RAW_IMU
+    for recv_ns, data in _raw_frames(tmp_path / "ok.mcap"):
+        for m in parser.parse_buffer(data) or []:
+            if m.get_type() == "RAW_IMU":
+                imu.append((m.time_usec // 10_000, recv_ns * 1e-9))
+    ks = [k for k, _ in imu]
+    # Nothing the service had received more than a flush interval (1 s) before the kill is missing: the
+    # recovered samples are a gap-free prefix of what was sent, and the newest is younger than kill − 1 s.
+    assert ks == list(range(len(ks))), (n, why)
+    assert imu[-1][1] >= kill_at - 1.0, (imu[-1][1] - kill_at, n, why)
+    assert len(ks) >= 0.5 * len(sent)  # and the recording did run for most of the 6 s
     with pytest.raises(ReplayError):
         Replayer(load_config(None), progress=False).run(src)  # the damaged file itself is refused, clearly
 
 
-def _raw_frames(path: Path) -> list[tuple[str, bytes]]:
+def _raw_frames(path: Path) -> list[tuple[int, bytes]]:
     from mcap.reader import make_reader
 
     from companion.proto import recording_pb2
@@ -120,7 +128,8 @@ def _raw_frames(path: Path) -> list[tuple[str, bytes]]:
     with path.open("rb") as f:
         for _, _, m in make_reader(f).iter_messages(topics=["/mavlink/in"], log_time_order=False):
             r = recording_pb2.RawFrame.FromString(m.data)
-            out.append((r.link, r.data))
+            if r.link == "mavlink":
+                out.append((r.recv_mono_ns, r.data))
     return out
 
 
