@@ -41,10 +41,12 @@ class _Sink:
 
 
 class _SinkConn:
-    """Outputs are encoded exactly as live (so recordings of replays compare), then dropped."""
+    """Outputs are built as live, then dropped; they are packed (the costly part) only when recorded."""
 
-    def __init__(self) -> None:
+    def __init__(self, pack: bool) -> None:
         self.mav = mavlink.MAVLink(_Sink(), srcSystem=1, srcComponent=197)
+        if not pack:
+            self.mav.send = lambda msg, force_mavlink1=False: None
 
     def close(self) -> None:
         pass
@@ -103,7 +105,7 @@ class Replayer:
 
             self.out_mcap.parent.mkdir(parents=True, exist_ok=True)
             rec = Recorder(RecordingConfig(directory=str(self.out_mcap.parent), budget_mb=1e9), as_json(cfg))
-        svc = CompanionService(cfg, _SinkConn(), rec)
+        svc = CompanionService(cfg, _SinkConn(pack=rec is not None), rec)
         svc.on_estimate = lambda t, est: res.estimates.append((t, est))
         svc.status_sink = res.statuses.append
         svc.target_system = None
