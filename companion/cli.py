@@ -121,6 +121,13 @@ def _run(args: argparse.Namespace) -> int:
         cfg.recording.enabled = False
     if args.foxglove is not None:
         cfg.recording.foxglove_port = args.foxglove
+    try:
+        from companion.config import _validate
+
+        _validate(cfg)  # the overrides too
+    except ConfigError as e:
+        print(f"companion: error: {e}", file=sys.stderr)
+        return 2
     if args.imu_message:
         from companion.adapters.mavlink_ingest import IMU_MESSAGES
 

@@ -154,6 +154,12 @@ def _validate(cfg: ServiceConfig) -> None:
     for k, v in positive.items():
         if not v > 0:
             raise ConfigError(f"{k!r} must be positive (got {v})")
+    import re
+
+    for key in ("listen", "connect"):
+        for ep in getattr(cfg.zenoh, key):
+            if not re.fullmatch(r"[a-z0-9]+/[^\s]+", ep):
+                raise ConfigError(f"'zenoh.{key}' endpoint {ep!r} must look like tcp/127.0.0.1:7447")
     if not 1 <= cfg.outputs.component_id <= 255:
         raise ConfigError("'outputs.component_id' must be 1..255")
     from companion.adapters.mavlink_ingest import IMU_MESSAGES

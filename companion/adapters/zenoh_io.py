@@ -36,17 +36,18 @@ class ZenohConfig:
 
 def open_session(cfg: ZenohConfig) -> zenoh.Session:
     """Open a session; raises ``ValueError`` with one clear line when Zenoh refuses the configuration."""
-    conf = zenoh.Config()
-    conf.insert_json5("mode", json.dumps(cfg.mode))
-    conf.insert_json5("listen/endpoints", json.dumps(cfg.listen))
-    conf.insert_json5("connect/endpoints", json.dumps(cfg.connect))
-    conf.insert_json5("scouting/multicast/enabled", json.dumps(cfg.multicast_scouting))
-    # Keep trying to reach the endpoints we were given: the peer may start later or restart.
-    conf.insert_json5("connect/timeout_ms", "-1")
-    conf.insert_json5("connect/exit_on_failure", "false")
     try:
+        conf = zenoh.Config()
+        conf.insert_json5("mode", json.dumps(cfg.mode))
+        conf.insert_json5("listen/endpoints", json.dumps(cfg.listen))
+        conf.insert_json5("connect/endpoints", json.dumps(cfg.connect))
+        conf.insert_json5("scouting/multicast/enabled", json.dumps(cfg.multicast_scouting))
+        # Keep trying to reach the endpoints we were given: the peer may start later or restart.
+        conf.insert_json5("connect/timeout_ms", "-1")
+        conf.insert_json5("connect/exit_on_failure", "false")
         return zenoh.open(conf)
-    except Exception as e:  # zenoh raises ZError
+    except Exception as e:  # zenoh raises ZError, also for a malformed endpoint in insert_json5
+        msg = str(e).split(" at /")[0]
         raise ValueError(
-            f"cannot open Zenoh session ({cfg.mode}, listen {cfg.listen}, connect {cfg.connect}): {e}"
+            f"cannot open Zenoh session ({cfg.mode}, listen {cfg.listen}, connect {cfg.connect}): {msg}"
         ) from None

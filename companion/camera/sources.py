@@ -10,6 +10,7 @@ Sources yield None when nothing arrived for a while, so the caller stays respons
 from __future__ import annotations
 
 import csv
+import logging
 import os
 import re
 import threading
@@ -25,6 +26,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from companion.adapters.tracks_codec import TrackDecodeError, decode_image
+
+log = logging.getLogger("companion.camera")
 
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mkv", ".mov", ".m4v", ".webm")
 IDLE_S = 0.1  # the longest a source blocks without yielding
@@ -151,6 +154,8 @@ class CaptureSource(FrameSource):
                 if stop.wait(1.0):
                     return
                 self._cap = self._open()
+                if self._cap is not None:
+                    log.info("camera: %s %s reopened", self.kind, self.arg)
                 yield None
                 continue
             if not self._pacer.wait(stop):
@@ -163,6 +168,7 @@ class CaptureSource(FrameSource):
                 self.bad += 1
                 self._cap.release()
                 self._cap = None
+                log.warning("camera: %s %s stopped delivering frames; reopening every second", self.kind, self.arg)
                 continue
             t_usec = None if self.live else round(self._cap.get(cv2.CAP_PROP_POS_MSEC) * 1000.0)
             yield Frame(t_usec, mono, _gray(img))

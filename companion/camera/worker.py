@@ -89,16 +89,20 @@ class CameraWorker:
         self.frames_out += 1
         return True
 
-    def status(self, source: FrameSource, fps: float) -> str:
-        ms = statistics.median(self._track_ms) if self._track_ms else float("nan")
+    def status(self, source: FrameSource, fps: float, subscribed: bool | None = None) -> str:
+        ms = f"{statistics.median(self._track_ms):.1f}" if self._track_ms else "-"
         tracks = statistics.median(self._tracks) if self._tracks else 0
         dropped = source.dropped + source.bad + sum(self.skipped.values())
         parts = f"queue {source.dropped}, bad {source.bad}, no_time {self.skipped['no_time']}"
         parts += f", bad_size {self.skipped['bad_size']}"
-        time_state = "" if self.kind in ("dir", "video", "sim") else f", time {self.timemap.state()}"
+        extra = ""
+        if self.kind not in ("dir", "video", "sim"):
+            extra = f", time {self.timemap.state()} ({self.stale_time} frames on a stale mapping)"
+        if subscribed is not None:
+            extra += f", subscriber {'yes' if subscribed else 'none'}"
         return (
             f"camera: frames in {self.frames_in} out {self.frames_out}, {fps:.1f} fps, {tracks:.0f} tracks/frame, "
-            f"dropped {dropped} ({parts}), tracking {ms:.1f} ms/frame (median){time_state}"
+            f"dropped {dropped} ({parts}), tracking {ms} ms/frame (median){extra}"
         )
 
 
@@ -174,7 +178,8 @@ def _run(cfg: CameraWorkerConfig, max_frames: int | None, stop: threading.Event)
                 worker.handle(frame)
             now = time.monotonic()
             if now - last_status >= cfg.status_interval_s:
-                log.info(worker.status(source, (worker.frames_out - last_out) / (now - last_status)))
+                fps_now = (worker.frames_out - last_out) / (now - last_status)
+                log.info(worker.status(source, fps_now, pub.matching_status.matching))
                 last_status, last_out = now, worker.frames_out
             if stop.is_set() or (max_frames is not None and worker.frames_out >= max_frames):
                 break
@@ -189,6 +194,7 @@ def _run(cfg: CameraWorkerConfig, max_frames: int | None, stop: threading.Event)
                 pub.undeclare()
         with contextlib.suppress(Exception):
             session.close()
+    assert source is not None
     log.info("stopping: %s", worker.status(source, fps))
     return 0
 

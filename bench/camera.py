@@ -1,0 +1,176 @@
+"""Camera worker benchmark: tracker frames/s and per-frame latency at 640×480. Prints figures; never asserts.
+
+    python bench/camera.py [--frames 300] [--repeat 3]
+
+The scene is a large seeded multi-scale texture, panned, zoomed and rolled a little by warpAffine each frame
+(forward flight over ground texture, roughly). Per frame the worker's path is timed from having the image to
+the FeatureTracks message handed to Zenoh (tracker step with forward–backward LK, re-detection when needed,
+undistortion, encode_tracks, put on a publisher with a subscriber in another session over loopback TCP); the
+subscriber's receive time gives the latency to the consumer as well. Baselines measured in the same run, on
+the same frames and points: cv2.calcOpticalFlowPyrLK alone (one forward pass), and one full-frame
+goodFeaturesToTrack (what a re-detection costs).
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import socket
+import sys
+import threading
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+W, H = 640, 480
+
+
+def scene(n_frames: int, seed: int = 0) -> list[np.ndarray]:
+    rng = np.random.default_rng(seed)
+    big = np.zeros((1600, 2200), np.float32)
+    for sigma, weight in ((1.5, 0.5), (4.0, 1.0), (12.0, 1.5)):
+        big += weight * cv2.GaussianBlur(rng.normal(size=big.shape).astype(np.float32), (0, 0), sigma) * sigma
+    big = cv2.normalize(big, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
+    frames = []
+    for i in range(n_frames):
+        scale = 1.0 + 0.0015 * i  # approaching the ground: zoom in
+        angle = 2.0 * np.sin(i / 40.0)  # a gentle roll [deg]
+        cx, cy = 500.0 + 3.0 * i, 800.0 + 0.5 * i  # pan 3 px/frame
+        M = cv2.getRotationMatrix2D((cx, cy), angle, scale)
+        M[:, 2] += (W / 2 - cx, H / 2 - cy)
+        frames.append(cv2.warpAffine(big, M, (W, H), flags=cv2.INTER_LINEAR))
+    return frames
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def run_pipeline(frames: list[np.ndarray], pub, received: dict[int, int]) -> dict:
+    from companion.adapters.tracks_codec import encode_tracks
+    from companion.camera.model import CameraModel
+    from companion.camera.tracker import Tracker
+
+    model = CameraModel()
+    tr = Tracker(model)
+    lat_ns, n_tracks, lk_inputs = [], [], []
+    t_start = time.perf_counter()
+    for seq, img in enumerate(frames):
+        t0 = time.monotonic_ns()  # having the image
+        lk_inputs.append(tr._px.copy())  # the points LK gets this frame (for the baseline)
+        res = tr.step(img)
+        msg = encode_tracks(1000 * seq, res.ids, res.uv, model.sigma_px, model.fx_px, model.fy_px, seq,
+                            source="bench", capture_mono_ns=t0)
+        pub.put(msg)
+        lat_ns.append(time.monotonic_ns() - t0)
+        n_tracks.append(len(res.ids))
+    wall = time.perf_counter() - t_start
+    return {"wall": wall, "lat_ns": np.array(lat_ns), "tracks": np.array(n_tracks), "lk_inputs": lk_inputs}
+
+
+def baseline_lk(frames: list[np.ndarray], lk_inputs: list[np.ndarray]) -> float:
+    from companion.camera.tracker import TrackerConfig
+
+    c = TrackerConfig()
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, c.lk_iterations, c.lk_epsilon_px)
+    t0 = time.perf_counter()
+    for i in range(1, len(frames)):
+        p = lk_inputs[i]
+        if len(p):
+            cv2.calcOpticalFlowPyrLK(frames[i - 1], frames[i], p.reshape(-1, 1, 2), None,
+                                     winSize=(c.lk_window_px,) * 2, maxLevel=c.lk_levels, criteria=crit)
+    return time.perf_counter() - t0
+
+
+def baseline_gftt(frames: list[np.ndarray]) -> float:
+    from companion.camera.tracker import TrackerConfig
+
+    c = TrackerConfig()
+    t0 = time.perf_counter()
+    for img in frames[:50]:
+        cv2.goodFeaturesToTrack(img, 0, c.quality_level, c.min_distance_px, blockSize=c.block_size_px)
+    return (time.perf_counter() - t0) / 50
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--frames", type=int, default=300)
+    ap.add_argument("--repeat", type=int, default=3)
+    args = ap.parse_args()
+
+    import zenoh
+
+    from companion.adapters.zenoh_io import ZenohConfig, open_session, tracks_key
+
+    frames = scene(args.frames)
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    pub_s = open_session(ZenohConfig(listen=[ep]))
+    sub_s = open_session(ZenohConfig(connect=[ep]))
+    received: dict[int, int] = {}
+    lock = threading.Lock()
+
+    def on_sample(sample: zenoh.Sample) -> None:
+        from companion.proto import tracks_pb2
+
+        now = time.monotonic_ns()
+        m = tracks_pb2.FeatureTracks.FromString(sample.payload.to_bytes())
+        with lock:
+            received[m.seq] = now - m.capture_mono_ns
+
+    sub = sub_s.declare_subscriber(tracks_key("bench"), on_sample)
+    pub = pub_s.declare_publisher(
+        tracks_key("bench"), congestion_control=zenoh.CongestionControl.DROP, priority=zenoh.Priority.DATA_HIGH
+    )
+    deadline = time.monotonic() + 5
+    while not pub.matching_status.matching and time.monotonic() < deadline:
+        time.sleep(0.01)
+
+    best = None
+    for _ in range(args.repeat):
+        with lock:
+            received.clear()
+        r = run_pipeline(frames, pub, received)
+        time.sleep(0.2)
+        with lock:
+            r["recv_ns"] = np.array(list(received.values()))
+        if best is None or r["wall"] < best["wall"]:
+            best = r
+    assert best is not None
+    lk_s = min(baseline_lk(frames, best["lk_inputs"]) for _ in range(args.repeat))
+    gftt_s = baseline_gftt(frames)
+    sub.undeclare()
+    pub.undeclare()
+    sub_s.close()
+    pub_s.close()
+
+    n = len(frames)
+    lat = best["lat_ns"] / 1e6
+    recv = best["recv_ns"] / 1e6
+    per_frame = best["wall"] / n * 1e3
+    print(f"camera bench: {n} frames {W}x{H}, best of {args.repeat}; {platform.machine()}, "
+          f"{platform.python_implementation()} {platform.python_version()}, OpenCV {cv2.__version__}, "
+          f"{cv2.getNumThreads()} OpenCV threads")
+    t = best["tracks"]
+    print(f"  tracks per frame: median {np.median(t):.0f}, min {t.min()}, max {t.max()}")
+    print(f"  worker path (track + FB + redetect + undistort + encode + put): {n / best['wall']:.0f} frames/s, "
+          f"{per_frame:.2f} ms/frame")
+    print(f"  latency image → published: median {np.median(lat):.2f} ms, p99 {np.percentile(lat, 99):.2f} ms, "
+          f"max {lat.max():.2f} ms")
+    if len(recv):
+        print(f"  latency image → received by a subscriber (other session, loopback TCP): median "
+              f"{np.median(recv):.2f} ms, p99 {np.percentile(recv, 99):.2f} ms ({len(recv)}/{n} received)")
+    lk_ms = lk_s / (n - 1) * 1e3
+    print(f"  baseline, same run: calcOpticalFlowPyrLK alone (forward, same points): {lk_ms:.2f} ms/frame; "
+          f"the whole path is {per_frame / lk_ms:.1f}× that (backward pass, checks, re-detection, undistortion, "
+          f"encoding, publishing)")
+    print(f"  one full-frame goodFeaturesToTrack (a re-detection): {gftt_s * 1e3:.2f} ms")
+
+
+if __name__ == "__main__":
+    main()
