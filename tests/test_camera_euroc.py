@@ -56,8 +56,10 @@ def test_euroc_standstill_tracks_are_stable_and_the_solver_refuses_low_parallax(
         f"\nEuRoC V1_01 cam0, 40 frames: tracks/frame min {min(n_tracks)} median {int(np.median(n_tracks))} "
         f"max {max(n_tracks)}; {len(survivors)}/{len(first.ids)} ids of frame 0 survive all 40 ({survival:.0%}); "
         f"median frame-to-frame motion {med_px:.3f} px ({med_norm:.2e} normalized); "
-        + "; ".join(f"solver 0→{j}: {s.reason}, parallax {s.parallax:.2e} ({s.parallax * 458.654:.2f} px)"
-                    for j, s in sols.items())
+        + "; ".join(
+            f"solver 0→{j}: {s.reason}, parallax {s.parallax:.2e} ({s.parallax * 458.654:.2f} px)"
+            for j, s in sols.items()
+        )
     )
     assert min(n_tracks) >= 60
     assert survival > 0.8
@@ -66,3 +68,39 @@ def test_euroc_standstill_tracks_are_stable_and_the_solver_refuses_low_parallax(
     for s in sols.values():
         assert not s.ok and s.reason == "low_parallax"
         assert s.parallax < 5 * np.sqrt(2) * sigma_norm  # the flow is below the solver's noise floor
+
+
+def test_euroc_frames_refused_by_the_filters_vision_update() -> None:
+    """The same 40 real frames as TrackFrames into the navigator of a vehicle at rest: every vision attempt is
+    refused, with its reason (no baseline / no parallax), and nothing is fused."""
+    import math
+
+    from companion.nav.config import FilterConfig, VisionConfig
+    from companion.nav.navigator import Navigator
+    from companion.nav.rotation import euler_to_dcm
+    from companion.nav.types import ImuSample, NavState, TrackFrame
+
+    cam0 = shared_data("euroc_v1_01", "cam0")
+    src = DirSource(cam0)
+    tracker = Tracker(EUROC_CAM0)
+    frames = []
+    for seq, frame in enumerate(src.frames(threading.Event())):
+        r = tracker.step(frame.image)
+        frames.append(TrackFrame(frame.time_usec * 1e-6, r.ids, r.uv, EUROC_CAM0.sigma_px / EUROC_CAM0.fx_px, 0, seq))
+    t0 = frames[0].time_s
+    cfg = FilterConfig(vision=VisionConfig(max_interval_s=0.5))
+    nav = Navigator(cfg, initial=NavState(t0, math.radians(47.4), math.radians(8.5), 400.0, np.zeros(3),
+                                          euler_to_dcm(0.0, 0.0, 0.3)))  # fmt: skip
+    g = np.array([0.0, 0.0, -9.806])
+    fi = 0
+    for k in range(1, 401):  # 2 s at 200 Hz standing still
+        t = t0 + k * 0.005
+        nav.imu(ImuSample(t, 0.005, np.zeros(3), g * 0.005))
+        while fi < len(frames) and frames[fi].time_s <= t:
+            nav.frame(frames[fi])
+            fi += 1
+    statuses = [s for s in nav.pop_statuses() if s.source == "vision"]
+    tried = [s for s in statuses if s.reason not in ("keyframe", "waiting_baseline")]
+    assert len(tried) >= 2 and not any(s.fused for s in statuses)
+    assert {s.reason for s in tried} <= {"low_baseline", "low_parallax"}, {s.reason for s in tried}
+    assert nav.counters["vision.fused"] == 0
