@@ -12,6 +12,7 @@ and with T = T_z [u_T, v_T, 1] each track gives one linear equation in (u_T, v_T
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -112,7 +113,10 @@ def solve_translation(
 
     # RANSAC: each hypothesis from two tracks; score by the count of residuals inside the χ² gate.
     best_count, best_t = -1, None
-    for _ in range(ransac_iters):
+    needed = ransac_iters
+    it = 0
+    while it < needed:
+        it += 1
         i, j = rng.choice(n, 2, replace=False)
         A2 = C[[i, j], :2]
         det = A2[0, 0] * A2[1, 1] - A2[0, 1] * A2[1, 0]
@@ -124,6 +128,11 @@ def solve_translation(
         count = int(np.sum((C @ t) ** 2 < inlier_chi2 * var))
         if count > best_count:
             best_count, best_t = count, t
+            # Adaptive stopping: enough 2-point samples to draw one all-inlier pair with 99.9% probability.
+            w = count / n
+            if w >= 1.0:
+                break
+            needed = min(ransac_iters, max(8, math.ceil(math.log(1e-3) / math.log(1.0 - w * w))))
     if best_t is None:
         return fail("degenerate_geometry")
 

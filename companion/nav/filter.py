@@ -212,7 +212,8 @@ class ErrorStateFilter:
             e = np.zeros(st.N_STATE)
             for _ in range(iterations - 1):
                 e_new = P @ H.T @ np.linalg.solve(H @ P @ H.T + R, y_lin)
-                if np.max(np.abs(e_new - e)) < 1e-9:
+                # Re-linearize only while the step is large enough to change the model (≈ 0.3° of attitude).
+                if np.max(np.abs(e_new[st.ATT] - e[st.ATT])) < 5e-3:
                     break
                 e = e_new
                 cur, key = self._iterate_states(e)
