@@ -56,6 +56,8 @@ class RateMeter:
 class CompanionService:
     """Reads the autopilot, runs the navigator, writes estimates. See the module docstring."""
 
+    TRACK_GAP_S = 1.0  # a longer silence of the camera worker is counted (tracks.gap) and announced
+
     def __init__(self, cfg: ServiceConfig, conn=None, recorder=None) -> None:
         self.cfg = cfg
         self.conn = conn
@@ -81,6 +83,7 @@ class CompanionService:
         self._reader_fd: int | None = None
         self._link_up = conn is not None
         self._tracks_pending: bytes | None = None  # latest-wins slot filled from the Zenoh thread
+        self._last_track_t: float | None = None
         self._tracks_scheduled = False
         self._warn_next: dict[str, float] = {}
         self.vision_latency_ms: deque[float] = deque(maxlen=500)
@@ -217,6 +220,11 @@ class CompanionService:
                 "tracks.time_far", "dropped tracks stamped %.2f s from IMU time", frame.time_s - f.time_s
             )
             return
+        last = self._last_track_t
+        if last is not None and frame.time_s - last > self.TRACK_GAP_S:
+            c["tracks.gap"] += 1
+            self._statustext(f"camera tracks resumed after {frame.time_s - last:.1f} s")
+        self._last_track_t = frame.time_s if last is None else max(last, frame.time_s)
         before = self.nav.counters["vision.fused"]
         self.nav.frame(frame)
         if self.nav.counters["vision.fused"] > before:
