@@ -88,8 +88,12 @@ def test_kill_9_then_recover(tmp_path: Path) -> None:
         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
     )  # fmt: skip
     try:
-        time.sleep(1.5)
         conn = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=1, source_component=1)
+        deadline = time.monotonic() + 30.0
+        while time.monotonic() < deadline:  # until the service is up: it answers a heartbeat with requests
+            conn.mav.heartbeat_send(1, 3, 0, 0, 4)
+            if conn.recv_match(blocking=True, timeout=0.3) is not None:
+                break
         sent: list[float] = []
         for k in range(600):  # 6 s at 100 Hz
             conn.mav.raw_imu_send(k * 10_000, 0, 0, -1000, 0, 0, 0, 0, 0, 0)
