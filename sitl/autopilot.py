@@ -5,14 +5,15 @@ from __future__ import annotations
 
 import argparse
 import bisect
+import contextlib
 import json
 import math
 import signal
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any, TextIO
+from typing import TYPE_CHECKING, Any, TextIO
 
 import numpy as np
 
@@ -25,6 +26,10 @@ from . import score as sc
 from .mavlink_io import mavlink
 from .scenarios import Scenario, make_scenario, sensor_streams
 
+if TYPE_CHECKING:
+    from .camera_stream import CameraStream
+    from .trajectory import Truth
+
 FAULT_KINDS = ("garbage", "crc", "absurd_imu", "gps_nofix", "duplicate", "reorder", "time_jump")
 IMU_MSGS = {"raw": "RAW_IMU", "scaled": "SCALED_IMU", "highres": "HIGHRES_IMU"}
 ESTIMATES = ("ATTITUDE", "VISION_POSITION_ESTIMATE", "VISION_SPEED_ESTIMATE", "ODOMETRY")
@@ -36,6 +41,9 @@ _TICK_US = 200_000  # cadence of garbage and crc frames
 _STREAM_ATT, _STREAM_FAULT = 10, 20  # SeedSequence indices, clear of the scenario's sensors (0–3)
 _ATT_ERR_RAD, _ATT_ERR_TAU_S = math.radians(1.0), 30.0
 _SENT_KEEP = 4096  # IMU send times kept for latency matching
+# The score's camera entry without a camera (the keys of sitl.camera_stream.CameraStream.summary).
+CAMERA_OFF = {"mode": "off", "key": None, "rate_hz": None, "published": 0, "skipped_before_reboot": 0,
+              "render_ms": None}  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -94,12 +102,14 @@ class MockAutopilot:
         score_after_s: float = 20.0,
         wait_for_peer: bool = False,
         out: TextIO | None = None,
+        camera: Callable[[Truth], CameraStream] | None = None,
     ) -> None:
         self.conn, self.mav, self.scenario, self.seed = conn, conn.mav, scenario, seed
         self.w, self.pacer, self.out = mio.Writer(conn), mio.Pacer(speedup), out or sys.stdout
         self.imu_msg, self.imu_name = imu_msg, IMU_MSGS[imu_msg]
         self.score_after_s, self.wait_for_peer = score_after_s, wait_for_peer
         self.truth, self.imu_sim, self._imu_iter, self._gps = sensor_streams(scenario, seed)
+        self.camera = camera(self.truth) if camera is not None else None  # shares our truth: one integration
         self.imu_rate_hz, self.gps_rate_hz = scenario.imu.rate_hz, scenario.gps.rate_hz
         self.imu_k, self.gps_k = self._decimation(DEFAULT_IMU_HZ), 1  # k = 0: stream disabled
         self.periods_s, self._due = dict(TELEMETRY_S), dict.fromkeys(TELEMETRY_S, 0.0)
@@ -186,6 +196,8 @@ class MockAutopilot:
         self._imu_j += 1
         if self.imu_k and self._imu_j % self.imu_k == 0:
             self._send_imu(t, boot_us)
+        if self.camera is not None:  # lockstep: the frame of epoch t follows the IMU message of t
+            self.camera.on_epoch(t, self._boot_us)
         while self._gi < len(self._gps) and self._gps[self._gi][0] <= t + 1e-9:
             if self.gps_k and self._gi % self.gps_k == 0:
                 self._send_gps(t, self._gps[self._gi][1])
@@ -449,6 +461,7 @@ class MockAutopilot:
             "imu": {"message": self.imu_name, "rate_hz": self.imu_rate_hz / self.imu_k if self.imu_k else 0.0},
             "origin": origin,
             "faults": fl,
+            "camera": self.camera.summary() if self.camera is not None else dict(CAMERA_OFF),
         }
 
 
@@ -459,7 +472,7 @@ def _fmt(x: float | None, unit: str, digits: int = 2) -> str:
 def summary_lines(r: dict[str, Any]) -> list[str]:
     a, lat = r["attitude"], r["latency_ms"]
     rx = ", ".join(f"{k} {v}" for k, v in sorted(r["received"].items())) or "nothing"
-    return [
+    lines = [
         f"{r['scenario']} seed {r['seed']}: {r['duration_s']:.1f} s sim in {r['wall_s']:.1f} s wall; received {rx}",
         f"  attitude RMS over t ≥ {r['score_after_s']:g} s: roll {_fmt(a['roll_rms_deg'], '°')} "
         f"pitch {_fmt(a['pitch_rms_deg'], '°')} yaw {_fmt(a['yaw_rms_deg'], '°')} "
@@ -467,10 +480,17 @@ def summary_lines(r: dict[str, Any]) -> list[str]:
         f"  velocity RMS {_fmt(r['velocity_rms_mps'], ' m/s', 3)}, position RMS {_fmt(r['position_rms_m'], ' m')}, "
         f"latency median {_fmt(lat['median'], ' ms', 1)} p99 {_fmt(lat['p99'], ' ms', 1)}",
     ]
+    cam = r.get("camera") or CAMERA_OFF
+    if cam["mode"] != "off":
+        ms = cam["render_ms"] or {}
+        render = f", render median {_fmt(ms.get('median'), ' ms', 1)} p99 {_fmt(ms.get('p99'), ' ms', 1)}" if ms else ""
+        lines.append(f"  camera {cam['mode']}: {cam['published']} published on {cam['key']} at {cam['rate_hz']:g} Hz"
+                     f"{render}")  # fmt: skip
+    return lines
 
 
 def run(args: argparse.Namespace) -> int:
-    """The ``companion-sitl`` stream: 0 when estimates came back, 1 when none did, 2 for a bad link."""
+    """The ``companion-sitl`` stream: 0 when estimates came back, 1 when none did, 2 for a bad link or Zenoh."""
     try:
         conn = mio.open_link(args.link, args.baud)
     except mio.LinkError as e:
@@ -479,17 +499,38 @@ def run(args: argparse.Namespace) -> int:
     kw: dict[str, Any] = {"imu": {"rate_hz": float(args.imu_rate)}}
     if args.duration is not None:
         kw["duration_s"] = args.duration
-    ap = MockAutopilot(
-        conn, make_scenario(args.scenario, **kw), args.seed, speedup=args.speedup, imu_msg=args.imu_msg,
-        faults=args.fault or (), score_after_s=args.score_after, wait_for_peer=mio.needs_peer(args.link),
-    )  # fmt: skip
-    previous = {sig: signal.signal(sig, lambda *_: ap.stop()) for sig in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        result = ap.run()
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
-        conn.close()
+    scenario = make_scenario(args.scenario, **kw)
+    with contextlib.ExitStack() as stack:
+        stack.callback(conn.close)  # runs last: the link outlives the camera and its session
+        camera: Callable[[Truth], CameraStream] | None = None
+        mode = getattr(args, "camera", "off")
+        if mode != "off":  # no Zenoh at all without a camera
+            from .camera_stream import CameraStream, open_zenoh
+
+            try:
+                session = open_zenoh(args.zenoh_connect, args.zenoh_listen)
+            except ValueError as e:
+                print(f"companion-sitl: error: {e}", file=sys.stderr)
+                return 2
+            stack.callback(session.close)  # an open session with callbacks can hang the exit
+
+            def make_camera(truth: Truth) -> CameraStream:
+                cam = CameraStream(session, scenario, args.seed, truth, mode, args.vehicle, args.camera_rate)
+                stack.callback(cam.close)  # before the session
+                return cam
+
+            camera = make_camera
+
+        ap = MockAutopilot(
+            conn, scenario, args.seed, speedup=args.speedup, imu_msg=args.imu_msg, faults=args.fault or (),
+            score_after_s=args.score_after, wait_for_peer=mio.needs_peer(args.link), camera=camera,
+        )  # fmt: skip
+        previous = {sig: signal.signal(sig, lambda *_: ap.stop()) for sig in (signal.SIGINT, signal.SIGTERM)}
+        try:
+            result = ap.run()
+        finally:
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
     if args.score:
         with open(args.score, "w", encoding="utf-8") as f:
             json.dump(result, f, indent=2)

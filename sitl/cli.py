@@ -6,15 +6,21 @@ from __future__ import annotations
 import argparse
 import math
 import os
+import re
 import sys
 
 SCENARIOS = ("paper", "turn", "climb", "crosswind")
+ZENOH_CONNECT, ZENOH_LISTEN = "tcp/127.0.0.1:7447", "tcp/127.0.0.1:7448"
+CAMERA_RATE_HZ = (10.0, 30.0)  # allowed --camera-rate
+_VEHICLE = re.compile(r"[A-Za-z0-9_-]+")  # one Zenoh key chunk, no wildcards or separators
 _EPILOG = """\
 faults (repeatable, seconds of sim time, default START 30 DURATION 1): garbage (random bytes every 0.2 s),
 crc (RAW_IMU frames with inverted CRC every 0.2 s), absurd_imu (one IMU message of ±32000 at START),
 gps_nofix (fix_type 0 instead of the fixes), duplicate (IMU and GPS sent twice), reorder (IMU pairs swapped),
 time_jump (reboot: boot time = sim − START from START on).
-exit status: 0 estimates came back, 1 none did, 2 bad arguments or link."""
+camera: each frame goes out right after the IMU message of its epoch, stamped with that autopilot boot time
+(the RAW_IMU clock); Zenoh congestion control DROP, since a late frame is worth less than the next one.
+exit status: 0 estimates came back, 1 none did, 2 bad arguments, link or Zenoh endpoint."""
 
 
 class _Parser(argparse.ArgumentParser):
@@ -52,6 +58,25 @@ def _parser() -> _Parser:
     p.add_argument("--imu-rate", type=float, default=100.0, metavar="HZ", help="simulated IMU rate (default 100)")
     p.add_argument("--fault", type=_fault, action="append", metavar="KIND[:START[:DURATION]]", help="see below")
     p.add_argument("--describe", action="store_true", help="summarise the scenario's sensors offline and exit")
+    c = p.add_argument_group("camera (Zenoh)")
+    c.add_argument("--camera", choices=("off", "tracks", "frames"), default="off",
+                   help="off (default; Zenoh is not opened), tracks (ideal feature tracks on companion/VEHICLE/camera/"
+                   "tracks) or frames (rendered 640×480 mono8 images on sitl/VEHICLE/camera/image)")  # fmt: skip
+    c.add_argument("--camera-rate", type=float, default=None, metavar="HZ",
+                   help="frame rate, 10–30 Hz (default: the scenario camera's, 10)")  # fmt: skip
+    c.add_argument("--vehicle", default="uav1", metavar="NAME", help="vehicle name in the Zenoh keys (default uav1)")
+    c.add_argument(
+        "--zenoh-connect",
+        action="append",
+        metavar="ENDPOINT",
+        help=f"endpoint to connect to, repeatable (default {ZENOH_CONNECT}: the companion service)",
+    )
+    c.add_argument(
+        "--zenoh-listen",
+        action="append",
+        metavar="ENDPOINT",
+        help=f"endpoint to listen on, repeatable (default {ZENOH_LISTEN}: for a camera worker)",
+    )
     return p
 
 
@@ -87,6 +112,13 @@ def main(argv: list[str] | None = None) -> int:
         p.error("--baud must be positive")
     if args.score and not os.path.isdir(os.path.dirname(os.path.abspath(args.score))):
         p.error(f"--score: no such directory for {args.score!r}")
+    lo, hi = CAMERA_RATE_HZ
+    if args.camera_rate is not None and not (math.isfinite(args.camera_rate) and lo <= args.camera_rate <= hi):
+        p.error(f"--camera-rate must be in [{lo:g}, {hi:g}] Hz")
+    if not _VEHICLE.fullmatch(args.vehicle):
+        p.error(f"--vehicle {args.vehicle!r}: letters, digits, '_' and '-' only (it is part of a Zenoh key)")
+    args.zenoh_connect = args.zenoh_connect or [ZENOH_CONNECT]
+    args.zenoh_listen = args.zenoh_listen or [ZENOH_LISTEN]
     try:
         if args.describe:
             return _describe(args)

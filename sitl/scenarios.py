@@ -88,15 +88,23 @@ def simulate(scenario: Scenario, seed: int, camera: bool = True, t_end_s: float 
     """All sensor outputs over [0, t_end] (default: the whole trajectory); the same seed gives the same run."""
     truth = Truth(scenario.trajectory)
     t_end = scenario.trajectory.duration_s if t_end_s is None else float(t_end_s)
-    rng = [np.random.default_rng(np.random.SeedSequence([seed, i])) for i in range(4)]
+    rng = [np.random.default_rng(np.random.SeedSequence([seed, i])) for i in (_IMU, _GPS)]
     imu_sim = ImuSim(scenario.imu, rng[_IMU])
     imu = imu_sim.samples(truth, 0.0, t_end)
     gps = GpsSim(scenario.gps, rng[_GPS]).fixes(truth, 0.0, t_end)
     landmarks, frames = np.zeros((0, 3)), []
     if camera:
-        landmarks = make_landmarks(truth, rng[_LANDMARKS], **dataclasses.asdict(scenario.landmarks))
-        frames = CameraSim(scenario.camera, landmarks, rng[_CAMERA]).frames(truth, 0.0, t_end)
+        landmarks, cam_rng = camera_world(scenario, seed, truth)
+        frames = CameraSim(scenario.camera, landmarks, cam_rng).frames(truth, 0.0, t_end)
     return SimRun(truth, imu, gps, frames, landmarks, imu_sim)
+
+
+def camera_world(scenario: Scenario, seed: int, truth: Truth) -> tuple[NDArray[np.float64], np.random.Generator]:
+    """The landmarks (M, 3) ECEF and the camera's noise generator, drawn exactly as :func:`simulate` draws them,
+    so a live camera stream (``sitl.camera_stream``) sees the same world and the same pixel noise."""
+    gen = [np.random.default_rng(np.random.SeedSequence([seed, i])) for i in (_CAMERA, _LANDMARKS)]
+    landmarks = make_landmarks(truth, gen[1], **dataclasses.asdict(scenario.landmarks))
+    return landmarks, gen[0]
 
 
 def sensor_streams(

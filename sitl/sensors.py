@@ -22,6 +22,7 @@ from .trajectory import Truth, TruthSamples
 
 Arr = NDArray[np.float64]
 Tuple3 = tuple[float, float, float]
+GROUND_BELOW_START_M = 50.0  # the ground (landmark bases, rendered ground) lies this far below the start altitude
 
 
 def epochs_us(rate_hz: float, t_start_s: float, t_end_s: float, include_start: bool = True) -> NDArray[np.int64]:
@@ -277,7 +278,7 @@ def make_landmarks(
     dr = across[:, None, None, :] * side[None, :, None, None] + np.zeros((P, S, H, 3))
     dr[..., 2] = -heights[None, None, :]
     dr += rng.uniform(-1.0, 1.0, dr.shape)
-    ground = tr.alt0_m - 50.0
+    ground = tr.alt0_m - GROUND_BELOW_START_M
     b = np.broadcast_to
     la, lo, al = geo.displace(b(lat[:, None, None], (P, S, H)), b(lon[:, None, None], (P, S, H)), ground, dr)
     return geo.geodetic_to_ecef(la, lo, al).reshape(-1, 3)
