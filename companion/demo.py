@@ -1,7 +1,9 @@
-"""`make demo`: the mock autopilot and the service together on loopback, scored live against truth.
+"""`make demo`: the mock autopilot, the camera worker and the service together on loopback, scored live.
 
-Starts ``companion run`` and ``companion-sitl`` as separate processes (UDP on 127.0.0.1), flies the paper
-scenario at the given speed-up, stops both, and prints the score. Nothing else is needed: no hardware, no router.
+Starts ``companion run`` (MAVLink on UDP 127.0.0.1, Zenoh listening on a free port), ``companion camera
+--source sim`` (OpenCV tracking of the simulator's rendered frames) and ``companion-sitl --camera frames`` as
+separate processes, flies the paper scenario, stops everything in order and prints the simulator's score.
+Nothing else is needed: no hardware, no router.
 """
 
 from __future__ import annotations
@@ -18,62 +20,65 @@ from pathlib import Path
 BIN = Path(sys.executable).parent
 
 
-def _free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+def _free_port(kind: int = socket.SOCK_DGRAM) -> int:
+    with socket.socket(socket.AF_INET, kind) as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+def _stop(p: subprocess.Popen) -> None:
+    if p.poll() is None:
+        p.send_signal(signal.SIGTERM)
+        try:
+            p.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            p.kill()
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="companion-demo", description=__doc__)
     p.add_argument("--out", type=Path, default=Path("out/demo/live"))
-    p.add_argument("--speedup", type=float, default=5.0)
+    p.add_argument("--speedup", type=float, default=2.0)
+    p.add_argument("--camera", choices=["frames", "tracks", "off"], default="frames")
     p.add_argument("--duration", type=float, default=60.0)
     p.add_argument("--scenario", default="paper")
     args = p.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
-    port = _free_udp_port()
+    port, zport, sport = _free_port(), _free_port(socket.SOCK_STREAM), _free_port(socket.SOCK_STREAM)
     score, health = args.out / "score.json", args.out / "health.json"
-    comp_log = (args.out / "companion.log").open("w")
+    logs = {name: (args.out / f"{name}.log").open("w") for name in ("companion", "camera")}
     comp = subprocess.Popen(
-        [
-            str(BIN / "companion"),
-            "run",
-            "--link",
-            f"udpin:127.0.0.1:{port}",
-            "--health-file",
-            str(health),
-            "--record-dir",
-            str(args.out / "recordings"),
-        ],
-        stdout=comp_log,
-        stderr=subprocess.STDOUT,
-    )
+        [str(BIN / "companion"), "run", "--link", f"udpin:127.0.0.1:{port}", "--health-file", str(health),
+         "--record-dir", str(args.out / "recordings"), "--zenoh-listen", f"tcp/127.0.0.1:{zport}"],
+        stdout=logs["companion"], stderr=subprocess.STDOUT,
+    )  # fmt: skip
+    cam = None
     try:
         time.sleep(1.0)
-        print(f"companion run listening on udpin:127.0.0.1:{port} (log: {args.out / 'companion.log'})")
+        print(
+            f"companion run: MAVLink udpin:127.0.0.1:{port}, Zenoh tcp/127.0.0.1:{zport} (log {args.out}/companion.log)"
+        )
+        if args.camera == "frames":
+            cam = subprocess.Popen(
+                [str(BIN / "companion"), "camera", "--source", "sim", "--connect", f"tcp/127.0.0.1:{zport}",
+                 "--connect", f"tcp/127.0.0.1:{sport}"],
+                stdout=logs["camera"], stderr=subprocess.STDOUT,
+            )  # fmt: skip
+            print(f"companion camera: tracking the simulator's frames (log {args.out}/camera.log)")
         rc = subprocess.call(
             [
-                str(BIN / "companion-sitl"),
-                "--scenario",
-                args.scenario,
-                "--link",
-                f"udpout:127.0.0.1:{port}",
-                "--speedup",
-                str(args.speedup),
-                "--duration",
-                str(args.duration),
-                "--score",
-                str(score),
+                str(BIN / "companion-sitl"), "--scenario", args.scenario, "--link", f"udpout:127.0.0.1:{port}",
+                "--speedup", str(args.speedup), "--duration", str(args.duration), "--score", str(score),
+                "--camera", args.camera, "--zenoh-connect", f"tcp/127.0.0.1:{zport}",
+                "--zenoh-listen", f"tcp/127.0.0.1:{sport}",
             ]
-        )
+        )  # fmt: skip
     finally:
-        comp.send_signal(signal.SIGTERM)
-        try:
-            comp.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            comp.kill()
-        comp_log.close()
+        if cam is not None:
+            _stop(cam)
+        _stop(comp)
+        for f in logs.values():
+            f.close()
     if rc != 0:
         print(f"companion-sitl exited with {rc}; see {args.out}", file=sys.stderr)
         return rc
@@ -86,8 +91,9 @@ def main(argv: list[str] | None = None) -> int:
         f"VISION_POSITION_ESTIMATE {s['rates_hz'].get('VISION_POSITION_ESTIMATE', 0):.0f} Hz, "
         f"latency median {s['latency_ms']['median']:.1f} ms"
     )
-    print(f"score: {score}   service health: {health}")
-    print("(vision is not yet in the live loop — the camera worker is issue 4 — so yaw is GPS/INS-only here)")
+    h = json.loads(health.read_text())
+    print(f"vision fused {h['navigator'].get('vision.fused', 0)} times; score {score}; service health {health}")
+    print(f"recording: {args.out / 'recordings'} (open in Foxglove, or `companion replay` it)")
     return 0
 
 
