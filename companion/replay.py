@@ -186,19 +186,23 @@ class Replayer:
                 f"{path}: unreadable or truncated MCAP ({type(e).__name__}); "
                 "`companion recover` can save the readable part"
             ) from None
-        if tracks is not None:
-            frames += [(0, "tracks", p) for p in _tracks_from_mcap(tracks)]
         frames.sort(key=lambda x: x[0])
+        extra = _timed(_tracks_from_mcap(tracks)) if tracks is not None else []
         self.cfg = cfg
         svc = self._service(cfg, res)
         parser = mavlink.MAVLink(None)
         parser.robust_parsing = True
         with self._bar(len(frames), "msg") as bar:
+            ti = 0
             for _, link, data in frames:
                 if link == "mavlink":
                     for msg in parser.parse_buffer(data) or []:
                         self._count_imu(msg, res)
                         svc.handle(msg)
+                    t_now = _last_t(svc)
+                    while ti < len(extra) and extra[ti][0] <= t_now:
+                        svc.handle_tracks(extra[ti][1])
+                        ti += 1
                 else:
                     svc.handle_tracks(data)
                 res.inputs[link] += 1
@@ -216,7 +220,7 @@ class Replayer:
             conn = mavutil.mavlink_connection(str(path), dialect="ardupilotmega")
         except Exception as e:
             raise ReplayError(f"{path}: cannot open as a tlog: {e}") from None
-        track_payloads = _tracks_from_mcap(tracks) if tracks is not None else []
+        track_payloads = _timed(_tracks_from_mcap(tracks)) if tracks is not None else []
         ti = 0
         size = path.stat().st_size
         with self._bar(size, "B") as bar:
@@ -241,8 +245,10 @@ class Replayer:
                     t = msg.time_boot_ms * 1e-3 if mtype == "ATTITUDE" else _last_t(svc)
                     res.reference.setdefault(f"autopilot {mtype}", []).append((t, msg.roll, msg.pitch, msg.yaw))
                 svc.handle(msg)
-                while ti < len(track_payloads) and svc.nav.filter is not None:
-                    svc.handle_tracks(track_payloads[ti])
+                # Tracks join the stream at their own frame time, as they would have arrived live.
+                t_now = _last_t(svc)
+                while ti < len(track_payloads) and track_payloads[ti][0] <= t_now:
+                    svc.handle_tracks(track_payloads[ti][1])
                     ti += 1
                 pos = conn.f.tell() if hasattr(conn, "f") else 0
                 if pos - last_pos > 65536:
@@ -306,6 +312,19 @@ def _last_t(svc) -> float:
 def _config_table(d: dict) -> dict:
     """The recorded (asdict) configuration back into a TOML-like table: tuples and arrays as lists."""
     return json.loads(json.dumps(d))
+
+
+def _timed(payloads: list[bytes]) -> list[tuple[float, bytes]]:
+    """(frame time, payload) sorted by time; undecodable payloads keep their place at time 0 (and get counted)."""
+    from companion.adapters.tracks_codec import TrackDecodeError, decode_tracks
+
+    out = []
+    for p in payloads:
+        try:
+            out.append((decode_tracks(p).time_s, p))
+        except TrackDecodeError:
+            out.append((0.0, p))
+    return sorted(out, key=lambda x: x[0])
 
 
 def _tracks_from_mcap(path: Path) -> list[bytes]:

@@ -169,3 +169,40 @@ def test_real_arducopter_log_replays_against_its_own_attitude(tmp_path: Path) ->
 
     files = plot_all(res, tmp_path / "plots", 45.0)
     assert {f.name for f in files} >= {"state.png", "position.png", "innovations.png", "reference_difference.png"}
+
+
+def test_tlog_with_tracks_from_mcap(tmp_path: Path) -> None:
+    """`--tracks FILE`: a tlog (MAVLink only) plus feature tracks from an MCAP, merged by frame time."""
+    import struct
+
+    from companion.adapters.tracks_codec import encode_tracks
+    from companion.recording import Recorder, RecordingConfig
+    from sitl.mavlink_io import gps_raw_int, heartbeat, imu_message
+    from sitl.scenarios import make_scenario, simulate
+
+    sc = make_scenario("paper", duration_s=40.0)
+    sim = simulate(sc, 7, camera=True)
+    enc = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    tlog = tmp_path / "f.tlog"
+    rec = Recorder(RecordingConfig(directory=str(tmp_path / "tr")))
+    with tlog.open("wb") as f:
+        f.write(struct.pack(">Q", 0) + heartbeat(enc).pack(enc))
+        for t, kind, x in sim.events():
+            t_us = round(t * 1e6)
+            if kind == sim.FRAME:
+                rec.tracks_in(encode_tracks(t_us, x.ids, x.uv, 2.0, sc.camera.fx_px, sc.camera.fx_px, x.seq))
+                continue
+            if kind == sim.IMU:
+                m = imu_message(enc, "raw", t_us, x.dvel_b_mps / x.dt_s, x.dtheta_b_rad / x.dt_s)
+            else:
+                m = gps_raw_int(enc, t_us, x)
+            f.write(struct.pack(">Q", t_us) + m.pack(enc))
+    rec.close()
+    res = Replayer(load_config(None), progress=False).run(tlog, rec.path)
+    nav = res.service.nav
+    assert nav.counters["vision.fused"] > 20 and res.service.counters["tracks.received"] > 300
+    truth_yaw = [sim.truth.state([t]).euler_rad[0, 2] for t, _ in res.estimates[-50:]]
+    est_yaw = [e.euler_rad[2] for _, e in res.estimates[-50:]]
+    import numpy as np
+
+    assert np.degrees(np.max(np.abs(np.array(est_yaw) - np.array(truth_yaw)))) < 1.0

@@ -254,3 +254,26 @@ def test_bad_track_messages_counted() -> None:
     c = svc.counters
     assert c["tracks.decode"] >= 5 and c["tracks.nan"] >= 5 and c["tracks.time_far"] == 1
     assert svc.nav.counters["vision.fused"] > 10 and svc.nav.filter.healthy()
+
+
+def test_time_offset_file_for_live_cameras(tmp_path) -> None:
+    """The service publishes autopilot-boot-time − host-monotonic offset for the camera worker."""
+    import json
+    import time as _time
+
+    cfg = load_config(None)
+    cfg.time_offset_file = str(tmp_path / "run" / "time_offset.json")
+    svc = CompanionService(cfg, _Conn())
+    ap = _Autopilot(svc)
+    sim = simulate(make_scenario("paper", duration_s=2.0), 0, camera=False)
+    boot0 = _time.monotonic()
+    for s in sim.imu[:100]:
+        # Send each sample when its boot time comes, as an autopilot would (boot started at boot0).
+        while _time.monotonic() - boot0 < s.time_s:
+            _time.sleep(0.0005)
+        ap.feed_bytes(ap.raw_imu(s))
+    svc.write_time_offset()
+    d = json.loads((tmp_path / "run" / "time_offset.json").read_text())
+    expected = -round(boot0 * 1e9)  # boot time = monotonic − boot0
+    assert abs(d["offset_ns"] - expected) < 5e6  # within 5 ms: the least-delayed arrival
+    assert d["source"] == "IMU" and d["updated_mono_ns"] > 0
