@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import dataclasses
 import tomllib
-import types
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -88,6 +87,8 @@ class ServiceConfig:
     summary_interval_s: float = 5.0
 
 
+# Shared by every TOML configuration of the project (service, camera worker): every key must exist in the
+# dataclass and the value must have the type its annotation says.
 def _apply(obj: Any, table: dict[str, Any], path: str) -> None:
     hints = typing.get_type_hints(type(obj))
     names = {f.name for f in dataclasses.fields(obj)}
@@ -104,40 +105,49 @@ def _apply(obj: Any, table: dict[str, Any], path: str) -> None:
         setattr(obj, key, _coerce(value, hints[key], current, name))
 
 
+def _is_number(v: Any) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool)
+
+
 def _coerce(value: Any, hint: Any, current: Any, name: str) -> Any:
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
     if isinstance(current, np.ndarray):
-        arr = np.asarray(value, dtype=float)
+        try:
+            arr = np.asarray(value, dtype=float)
+        except (TypeError, ValueError):
+            raise ConfigError(f"{name!r} must be numbers of shape {current.shape}") from None
         if arr.shape != current.shape:
             raise ConfigError(f"{name!r} must have shape {current.shape}")
         return arr
-    origin = typing.get_origin(hint)
     if origin is tuple:
-        if not isinstance(value, list) or len(value) != len(current):
+        if not isinstance(value, list) or len(value) != len(current) or not all(map(_is_number, value)):
             raise ConfigError(f"{name!r} must be a list of {len(current)} numbers")
         return tuple(float(v) for v in value)
-    if hint is bool or isinstance(current, bool):
+    if origin is list:
+        if args == (str,):
+            if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
+                raise ConfigError(f"{name!r} must be a list of strings")
+            return list(value)
+        if not isinstance(value, list) or not all(map(_is_number, value)):
+            raise ConfigError(f"{name!r} must be a list of numbers")
+        return [float(v) for v in value]
+    if hint is bool:
         if not isinstance(value, bool):
             raise ConfigError(f"{name!r} must be true or false")
         return value
-    if hint is float or isinstance(current, float):
-        if isinstance(value, bool) or not isinstance(value, int | float):
+    if hint is float:
+        if not _is_number(value):
             raise ConfigError(f"{name!r} must be a number")
         return float(value)
-    if hint is int or isinstance(current, int):
+    if hint is int:
         if isinstance(value, bool) or not isinstance(value, int):
             raise ConfigError(f"{name!r} must be an integer")
         return value
-    if isinstance(current, list):
-        if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
-            raise ConfigError(f"{name!r} must be a list of strings")
-        return list(value)
-    if hint is str or isinstance(current, str):
+    if hint is str:
         if not isinstance(value, str):
             raise ConfigError(f"{name!r} must be a string")
         return value
-    if isinstance(hint, types.UnionType):
-        return value
-    return value
+    raise ConfigError(f"{name!r}: unsupported type {hint}")  # a new field with a type this loader lacks
 
 
 def _validate(cfg: ServiceConfig) -> None:

@@ -2,19 +2,16 @@
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import re
 import tomllib
-import typing
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
 from companion.adapters.zenoh_io import DEFAULT_ENDPOINT, ZenohConfig
-from companion.config import ConfigError
+from companion.config import ConfigError, _apply
 from companion.nav.rotation import C_B_C_NOSE
 
 from .model import DISTORTION_MODELS, CameraModel
@@ -57,69 +54,6 @@ class CameraWorkerConfig:
     tracker: TrackerConfig = field(default_factory=TrackerConfig)
     mount: MountConfig = field(default_factory=MountConfig)
     zenoh: ZenohSection = field(default_factory=ZenohSection)
-
-
-# The pattern of companion/config.py (a copy, so that this worker does not follow the service's loader as it
-# changes): every key must exist in the dataclass and the value must have its type.
-def _apply(obj: Any, table: dict[str, Any], path: str) -> None:
-    hints = typing.get_type_hints(type(obj))
-    names = {f.name for f in dataclasses.fields(obj)}
-    for key, value in table.items():
-        name = f"{path}{key}"
-        if key not in names:
-            raise ConfigError(f"unknown key {name!r}")
-        current = getattr(obj, key)
-        if dataclasses.is_dataclass(current):
-            if not isinstance(value, dict):
-                raise ConfigError(f"{name!r} must be a table")
-            _apply(current, value, name + ".")
-            continue
-        setattr(obj, key, _coerce(value, hints[key], current, name))
-
-
-def _is_number(v: Any) -> bool:
-    return isinstance(v, int | float) and not isinstance(v, bool)
-
-
-def _coerce(value: Any, hint: Any, current: Any, name: str) -> Any:
-    origin, args = typing.get_origin(hint), typing.get_args(hint)
-    if isinstance(current, np.ndarray):
-        try:
-            arr = np.asarray(value, dtype=float)
-        except (TypeError, ValueError):
-            raise ConfigError(f"{name!r} must be numbers of shape {current.shape}") from None
-        if arr.shape != current.shape:
-            raise ConfigError(f"{name!r} must have shape {current.shape}")
-        return arr
-    if origin is tuple:
-        if not isinstance(value, list) or len(value) != len(current) or not all(map(_is_number, value)):
-            raise ConfigError(f"{name!r} must be a list of {len(current)} numbers")
-        return tuple(float(v) for v in value)
-    if origin is list:
-        if args == (str,):
-            if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
-                raise ConfigError(f"{name!r} must be a list of strings")
-            return list(value)
-        if not isinstance(value, list) or not all(map(_is_number, value)):
-            raise ConfigError(f"{name!r} must be a list of numbers")
-        return [float(v) for v in value]
-    if hint is bool:
-        if not isinstance(value, bool):
-            raise ConfigError(f"{name!r} must be true or false")
-        return value
-    if hint is float:
-        if not _is_number(value):
-            raise ConfigError(f"{name!r} must be a number")
-        return float(value)
-    if hint is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"{name!r} must be an integer")
-        return value
-    if hint is str:
-        if not isinstance(value, str):
-            raise ConfigError(f"{name!r} must be a string")
-        return value
-    raise ConfigError(f"{name!r}: unsupported type {hint}")  # a new field with a type this loader lacks
 
 
 def validate(cfg: CameraWorkerConfig) -> None:
