@@ -225,14 +225,7 @@ class Replayer:
         size = path.stat().st_size
         with self._bar(size, "B") as bar:
             last_pos = 0
-            while True:
-                try:
-                    msg = conn.recv_match()
-                except Exception:  # a truncated record at the end
-                    res.inputs["truncated"] += 1
-                    break
-                if msg is None:
-                    break
+            for msg in _messages(conn, res):
                 mtype = msg.get_type()
                 res.inputs[mtype] += 1
                 if mtype == self.cfg.imu.message:
@@ -267,14 +260,7 @@ class Replayer:
         imu = DataflashImu(self.imu_instance, nominal_rate_hz=50.0)
         types = ["IMU", "IMU2", "IMU3", "GPS", "ATT", "AHR2"]
         with self._bar(0, "msg") as bar:
-            while True:
-                try:
-                    msg = conn.recv_match(type=types)
-                except Exception:
-                    res.inputs["truncated"] += 1
-                    break
-                if msg is None:
-                    break
+            for msg in _messages(conn, res, types):
                 mtype = msg.get_type()
                 res.inputs[mtype] += 1
                 bar.update()
@@ -302,6 +288,19 @@ class Replayer:
     @property
     def _config_given(self) -> bool:
         return getattr(self, "_explicit_config", False)
+
+
+def _messages(conn, res: ReplayResult, types: list[str] | None = None):
+    """pymavlink's messages of a log until its end; a truncated record at the end is counted, not raised."""
+    while True:
+        try:
+            msg = conn.recv_match(type=types)
+        except Exception:  # pymavlink raises assorted errors on a cut-off last record
+            res.inputs["truncated"] += 1
+            return
+        if msg is None:
+            return
+        yield msg
 
 
 def _last_t(svc) -> float:

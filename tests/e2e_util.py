@@ -20,7 +20,13 @@ BIN = Path(sys.executable).parent
 def free_port(kind: int = socket.SOCK_DGRAM) -> int:
     with socket.socket(socket.AF_INET, kind) as s:
         s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+        return int(s.getsockname()[1])
+
+
+def sitl_cmd(*args: str) -> list[str]:
+    """The companion-sitl command (the console script, or the module when the script is not installed)."""
+    exe = BIN / "companion-sitl"
+    return [str(exe), *args] if exe.exists() else [sys.executable, "-m", "sitl.cli", *args]
 
 
 @contextlib.contextmanager

@@ -14,7 +14,6 @@ import select
 import signal
 import socket
 import subprocess
-import sys
 import threading
 import time
 from collections.abc import Iterator
@@ -36,6 +35,9 @@ from sitl.scenarios import camera_world, make_scenario, simulate
 from sitl.sensors import project
 from sitl.trajectory import Truth
 
+from .e2e_util import free_port as _free_port
+from .e2e_util import sitl_cmd
+
 mavutil, mav2 = mio.mavutil, mio.mavlink
 ROOT = Path(__file__).resolve().parents[1]
 W, H = 640, 480
@@ -43,14 +45,7 @@ W, H = 640, 480
 
 # ---- helpers -------------------------------------------------------------------------------------------------
 def free_port(kind: int = socket.SOCK_STREAM) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def sitl_cmd(*args: str) -> list[str]:
-    exe = Path(sys.executable).with_name("companion-sitl")
-    return [str(exe), *args] if exe.exists() else [sys.executable, "-m", "sitl.cli", *args]
+    return _free_port(kind)
 
 
 class World:

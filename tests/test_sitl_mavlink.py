@@ -15,7 +15,6 @@ import select
 import signal
 import socket
 import subprocess
-import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -33,20 +32,16 @@ from sitl.autopilot import Fault, MockAutopilot
 from sitl.scenarios import make_scenario, sensor_streams, simulate
 from sitl.trajectory import Truth, make_trajectory
 
+from .e2e_util import free_port as _free_port
+from .e2e_util import sitl_cmd
+
 mavutil, mav2 = mio.mavutil, mio.mavlink
 ROOT = Path(__file__).resolve().parents[1]
 
 
 # ---- helpers -------------------------------------------------------------------------------------------------
 def free_port(kind: int = socket.SOCK_DGRAM) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def sitl_cmd(*args: str) -> list[str]:
-    exe = Path(sys.executable).with_name("companion-sitl")
-    return [str(exe), *args] if exe.exists() else [sys.executable, "-m", "sitl.cli", *args]
+    return _free_port(kind)
 
 
 @contextlib.contextmanager
