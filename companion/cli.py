@@ -208,5 +208,17 @@ def main(argv: list[str] | None = None) -> int:
     return 2
 
 
+def _main_entry() -> int:
+    try:
+        return main()
+    except BrokenPipeError:  # e.g. `companion replay ... | head`: the reader left; not an error of ours
+        import os
+
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
+    except KeyboardInterrupt:
+        return 130
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(_main_entry())

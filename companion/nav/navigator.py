@@ -114,9 +114,9 @@ class Navigator:
                 k = step / s.dt_s
                 s = ImuSample(s.time_s, step, s.dtheta_b_rad * k, s.dvel_b_mps * k, True)
         self._last_imu_t = s.time_s
-        self._accel_hist.append(s.dvel_b_mps / s.dt_s)
         f = self.filter
         if f is None:
+            self._accel_hist.append(s.dvel_b_mps / s.dt_s)  # for levelling at initialization
             self._drain(s.time_s)
             return False
         f.propagate(s)
@@ -312,22 +312,25 @@ class Navigator:
             return None
         nav = f.nav
         P = f.P
-        J = euler_jacobian_phi(nav.C_b_n)
+        eul = dcm_to_euler(nav.C_b_n)
+        J = euler_jacobian_phi(nav.C_b_n, eul)
         P_eul = J @ P[st.ATT, st.ATT] @ J.T
+        d = np.sqrt(np.diag(P)[:6])
+        # No copies: the nominal state's arrays are replaced, never modified in place, so these stay valid.
         return Estimate(
             nav.time_s,
             nav.lat_rad,
             nav.lon_rad,
             nav.alt_m,
-            nav.vel_n_mps.copy(),
-            nav.C_b_n.copy(),
-            np.array(dcm_to_euler(nav.C_b_n)),
-            f.last_omega_ib_b_rps.copy(),
-            np.sqrt(np.diag(P)[st.POS]),
-            np.sqrt(np.diag(P)[st.VEL]),
+            nav.vel_n_mps,
+            nav.C_b_n,
+            np.array(eul),
+            f.last_omega_ib_b_rps,
+            d[st.POS],
+            d[st.VEL],
             np.sqrt(np.diag(P_eul)),
-            nav.bias_gyro_rps.copy(),
-            nav.bias_accel_mps2.copy(),
+            nav.bias_gyro_rps,
+            nav.bias_accel_mps2,
             self.reset_counter,
         )
 

@@ -82,13 +82,13 @@ def dcm_to_euler(C_b_n: Mat3) -> tuple[float, float, float]:
     return roll, pitch, yaw
 
 
-def euler_jacobian_phi(C_b_n: Mat3) -> NDArray[np.float64]:
+def euler_jacobian_phi(C_b_n: Mat3, euler: tuple[float, float, float] | None = None) -> NDArray[np.float64]:
     """J with d[roll, pitch, yaw] ≈ J @ phi for the attitude error phi (C_hat = exp(−[phi×]) C).
 
     Used to turn the filter's phi covariance into Euler-angle sigmas. The estimated Euler angles move by
     −E⁻¹ phi, where E maps Euler rates to the n-frame angular velocity; pitch near ±90° makes this singular.
     """
-    _roll, pitch, yaw = dcm_to_euler(C_b_n)
+    _roll, pitch, yaw = dcm_to_euler(C_b_n) if euler is None else euler
     cp = math.cos(pitch)
     cp = math.copysign(max(abs(cp), 1e-9), cp)
     tp = math.sin(pitch) / cp
