@@ -84,6 +84,7 @@ class CompanionService:
         self._link_up = conn is not None
         self._tracks_pending: bytes | None = None  # latest-wins slot filled from the Zenoh thread
         self._last_track_t: float | None = None
+        self._origin_jumps = 0
         self._tracks_scheduled = False
         self._warn_next: dict[str, float] = {}
         self.vision_latency_ms: deque[float] = deque(maxlen=500)
@@ -176,8 +177,11 @@ class CompanionService:
 
     def _adopt_origin(self, lat_deg: float, lon_deg: float, alt_m: float, how: str) -> None:
         new = (math.radians(lat_deg), math.radians(lon_deg), alt_m)
-        if self.origin == new:
-            return
+        if self.origin is not None:
+            # The autopilot echoes the origin we set, rounded to degE7 and mm: that is the same origin.
+            if float(np.linalg.norm(earth.ned_offset(*new, *self.origin))) < 0.05:
+                return
+            self._origin_jumps += 1  # positions jump with the origin: consumers see it in reset_counter
         self.origin = new
         self._statustext(f"origin {lat_deg:.7f} {lon_deg:.7f} {alt_m:.1f} m ({how})")
 
@@ -294,7 +298,7 @@ class CompanionService:
             cov = [0.0] * 21
             cov[0], cov[6], cov[11], cov[15], cov[18], cov[20] = (*sp.tolist(), *se.tolist())
             usec = round(t * 1e6)
-            rc = est.reset_counter & 0xFF
+            rc = (est.reset_counter + self._origin_jumps) & 0xFF
             self._send(mav.vision_position_estimate_encode(usec, *ned.tolist(), r, p, y, cov, rc))
             sv = (est.sd_vel_n_mps**2).tolist()
             vcov = [sv[0], 0.0, 0.0, 0.0, sv[1], 0.0, 0.0, 0.0, sv[2]]

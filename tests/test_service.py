@@ -277,3 +277,21 @@ def test_time_offset_file_for_live_cameras(tmp_path) -> None:
     expected = -round(boot0 * 1e9)  # boot time = monotonic − boot0
     assert abs(d["offset_ns"] - expected) < 5e6  # within 5 ms: the least-delayed arrival
     assert d["source"] == "IMU" and d["updated_mono_ns"] > 0
+
+
+def test_origin_change_bumps_reset_counter() -> None:
+    """An autopilot origin arriving after ours moves every position: VISION_POSITION_ESTIMATE says so."""
+    cfg = load_config(None)
+    cfg.zenoh.enabled = False
+    svc = CompanionService(cfg, _Conn())
+    ap = _Autopilot(svc)
+    sim = simulate(make_scenario("paper", duration_s=12.0), 3, camera=False)
+    for t, kind, x in sim.events():
+        if kind == sim.GPS and 8.0 <= t < 8.01:
+            ap.feed_bytes(ap.frame(mavlink.MAVLink_gps_global_origin_message(300010000, 1140010000, 60000, 0)))
+        ap.feed_bytes(ap.raw_imu(x) if kind == sim.IMU else ap.gps(x))
+    vpe = [m for m in mavlink.MAVLink(None).parse_buffer(bytes(svc.conn.sink.buf)) or []
+           if m.get_type() == "VISION_POSITION_ESTIMATE"]  # fmt: skip
+    before = [m.reset_counter for m in vpe if m.usec < 8_000_000]
+    after = [m.reset_counter for m in vpe if m.usec > 8_100_000]
+    assert set(before) == {0} and set(after) == {1}
