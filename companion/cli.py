@@ -208,7 +208,16 @@ def main(argv: list[str] | None = None) -> int:
     return 2
 
 
+def _stop_early(signum, frame) -> None:
+    raise KeyboardInterrupt
+
+
 def _main_entry() -> int:
+    import signal
+
+    # Until a command installs its own handlers (the service's event loop does), SIGTERM stops as cleanly as
+    # SIGINT: exit 0, no traceback.
+    signal.signal(signal.SIGTERM, _stop_early)
     try:
         return main()
     except BrokenPipeError:  # e.g. `companion replay ... | head`: the reader left; not an error of ours
@@ -216,8 +225,8 @@ def _main_entry() -> int:
 
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
-    except KeyboardInterrupt:
-        return 130
+    except KeyboardInterrupt:  # a stop request before the service's own handlers were installed
+        return 0
 
 
 if __name__ == "__main__":

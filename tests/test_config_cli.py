@@ -85,10 +85,29 @@ def test_run_shuts_down_in_order(tmp_path: Path, sig: int) -> None:
         stderr=subprocess.STDOUT,
         text=True,
     )
-    time.sleep(1.5)
+    # Wait until the service is up (it logs its Zenoh session), then stop it.
+    lines = []
+    deadline = time.monotonic() + 60.0
+    while time.monotonic() < deadline:
+        line = p.stdout.readline()
+        lines.append(line)
+        if "zenoh:" in line or not line:
+            break
     p.send_signal(sig)
-    out, _ = p.communicate(timeout=10)
+    rest, _ = p.communicate(timeout=10)
+    out = "".join(lines) + rest
     assert p.returncode == 0, out
     assert "Traceback" not in out and "stopping" in out
     assert health.exists()
     assert list((tmp_path / "rec").glob("*.mcap"))  # recording is on by default
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_run_stopped_during_start_up(sig: int) -> None:
+    p = subprocess.Popen([str(BIN / "companion"), "run", "--no-record", "--no-zenoh", "--link",
+                          f"udpin:127.0.0.1:{free_port()}"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                         text=True)  # fmt: skip
+    time.sleep(0.2)
+    p.send_signal(sig)
+    out, _ = p.communicate(timeout=20)
+    assert p.returncode == 0 and "Traceback" not in out, out
