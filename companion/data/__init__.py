@@ -1,0 +1,1 @@
+"""Loaders for the real recordings in ``../shared/data`` (see its README), into plain arrays in SI units."""
