@@ -62,7 +62,7 @@ class CompanionService:
         self.cfg = cfg
         self.conn = conn
         self.rec = recorder  # companion.recording.Recorder, or None
-        self.on_estimate = None  # optional callback(t_s, Estimate) at every ATTITUDE epoch (replay)
+        self.on_estimate = None  # optional callback(t_s, Estimate) at every VISION_POSITION_ESTIMATE epoch (replay)
         self.status_sink = None  # optional callback(AidStatus) for every aid-source record (replay)
         self.nav = Navigator(cfg.filter)
         self.ingest = ImuIngest(cfg.imu.message, cfg.imu.instance, cfg.imu.rate_hz)
@@ -277,21 +277,25 @@ class CompanionService:
         out = self.cfg.outputs
         if t < self._next_att and t < self._next_vpe:
             return
-        est = self.nav.estimate()
-        if est is None:
-            return
         mav = self.conn.mav
         if t >= self._next_att:
+            att = self.nav.attitude()
+            if att is None:
+                return
             self._next_att = max(self._next_att + 1.0 / out.attitude_hz, t - 0.5 / out.attitude_hz)
-            r, p, y = est.euler_rad.tolist()
-            w = est.omega_b_rps.tolist()
+            (r, p, y), w = att
             self._send(mav.attitude_encode(round(t * 1e3) & 0xFFFFFFFF, r, p, y, w[0], w[1], w[2]))
             self.out_rate["ATTITUDE"].add(t)
             self._latency(t)
-            if self.on_estimate is not None:
-                self.on_estimate(t, est)
-        if t >= self._next_vpe and self.origin is not None:
-            self._next_vpe = max(self._next_vpe + 1.0 / out.vision_position_hz, t - 0.5 / out.vision_position_hz)
+        if t < self._next_vpe:
+            return
+        est = self.nav.estimate()
+        if est is None:
+            return
+        self._next_vpe = max(self._next_vpe + 1.0 / out.vision_position_hz, t - 0.5 / out.vision_position_hz)
+        if self.on_estimate is not None:
+            self.on_estimate(t, est)
+        if self.origin is not None:
             ned = earth.geodetic_to_ned(est.lat_rad, est.lon_rad, est.alt_m, *self.origin)
             r, p, y = est.euler_rad.tolist()
             sp, se = est.sd_pos_n_m**2, est.sd_euler_rad**2

@@ -306,6 +306,13 @@ class Navigator:
         self.events.append("reset: " + reason)
 
     # -- outputs ---------------------------------------------------------------------------------------
+    def attitude(self) -> tuple[tuple[float, float, float], Array] | None:
+        """(roll, pitch, yaw) and the bias-corrected body rate: the cheap part of :meth:`estimate` (ATTITUDE)."""
+        f = self.filter
+        if f is None:
+            return None
+        return dcm_to_euler(f.nav.C_b_n), f.last_omega_ib_b_rps
+
     def estimate(self) -> Estimate | None:
         f = self.filter
         if f is None:
