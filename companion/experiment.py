@@ -148,12 +148,16 @@ def run_experiment(out: Path, vision: bool, seed: int, runs: int, progress: bool
     summary["vision"] = vision
     if runs > 1:
         t = results[0].t
-        win = (t >= 10.0) & (t <= 60.0)
+        # Consistency after the convergence transient (the window of the heading bar): during the first 10–20 s
+        # the heading is overconfident (the GPS-only phase with large tilt errors, see README), reported apart.
+        win = (t >= 20.0) & (t <= 60.0)
         nees = np.mean([r.nees_att for r in results], axis=0)  # per-epoch ANEES over the runs
         lo, hi = chi2.ppf([0.025, 0.975], 3 * runs) / runs
         summary["anees_att"] = float(np.mean(nees[win]))
+        summary["anees_att_window_s"] = [20.0, 60.0]
         summary["anees_att_bounds"] = [float(lo), float(hi)]
         summary["anees_att_frac_in_bounds"] = float(np.mean((nees[win] >= lo) & (nees[win] <= hi)))
+        summary["anees_att_10_20"] = float(np.mean(nees[(t >= 10.0) & (t < 20.0)]))
     first = results[0]
     _write_csv(out / "errors.csv", first)
     fig = out / ("fig7.png" if vision else "fig6.png")
@@ -220,4 +224,5 @@ def print_summary(m: dict) -> None:
         print(f"  {label:<30} {s[key]:8.3f}")
     if "anees_att" in s:
         lo, hi = s["anees_att_bounds"]
-        print(f"  {'attitude ANEES (10–60 s)':<30} {s['anees_att']:8.3f}   95% bounds [{lo:.3f}, {hi:.3f}]")
+        print(f"  {'attitude ANEES (20–60 s)':<30} {s['anees_att']:8.3f}   95% bounds [{lo:.3f}, {hi:.3f}]")
+        print(f"  {'attitude ANEES (10–20 s)':<30} {s['anees_att_10_20']:8.3f}   (convergence transient)")

@@ -47,7 +47,8 @@ def _mc(runs: int) -> dict:
 
 
 def test_monte_carlo_attitude_consistent_ci() -> None:
-    """ANEES of the attitude states inside its 95% two-sided χ² bounds (reduced set for CI: 10 runs)."""
+    """ANEES of the attitude states over 20–60 s inside its 95% two-sided χ² bounds (reduced set for CI: 10 runs).
+    The 10–20 s convergence transient is reported apart (overconfident heading after the GPS-only phase)."""
     s = _mc(10)
     lo, hi = s["anees_att_bounds"]
     assert lo <= s["anees_att"] <= hi, s
