@@ -87,12 +87,13 @@ class Replayer:
     """Feeds a log into a :class:`companion.service.CompanionService` and collects what it produced."""
 
     def __init__(self, cfg: ServiceConfig, allow_slow_imu: bool = False, progress: bool = True,
-                 out_mcap: Path | None = None, imu_instance: int = 0) -> None:  # fmt: skip
+                 out_mcap: Path | None = None, imu_instance: int = 0, config_given: bool = False) -> None:  # fmt: skip
         self.cfg = cfg
         self.allow_slow_imu = allow_slow_imu
         self.progress = progress
         self.out_mcap = out_mcap
         self.imu_instance = imu_instance
+        self.config_given = config_given  # an MCAP's recorded configuration is used unless one was given
 
     def _service(self, cfg: ServiceConfig, res: ReplayResult):
         from companion.service import CompanionService
@@ -175,7 +176,7 @@ class Replayer:
             with path.open("rb") as f:
                 reader = make_reader(f)
                 for m in reader.iter_metadata():
-                    if m.name == "companion" and "config" in m.metadata and not self._config_given:
+                    if m.name == "companion" and "config" in m.metadata and not self.config_given:
                         cfg = config_from_dict(_config_table(json.loads(m.metadata["config"])))
                 topics = [TOPIC_MAVLINK_IN, TOPIC_TRACKS_IN]
                 for _, _, msg in reader.iter_messages(topics=topics, log_time_order=False):
@@ -282,10 +283,6 @@ class Replayer:
                     if t is not None:
                         r, p, y = (math.radians(float(v)) for v in (msg.Roll, msg.Pitch, msg.Yaw))
                         res.reference.setdefault(f"autopilot {mtype}", []).append((t, r, p, y))
-
-    @property
-    def _config_given(self) -> bool:
-        return getattr(self, "_explicit_config", False)
 
 
 def _tlog_messages(data: bytes, res: ReplayResult):
@@ -454,8 +451,8 @@ def run_replay(args) -> int:
     if args.imu_message:
         cfg.imu.message = args.imu_message
     r = Replayer(cfg, allow_slow_imu=args.allow_slow_imu, progress=not args.quiet,
-                 out_mcap=Path(args.out) if args.out else None, imu_instance=args.imu_instance)  # fmt: skip
-    r._explicit_config = args.config is not None
+                 out_mcap=Path(args.out) if args.out else None, imu_instance=args.imu_instance,
+                 config_given=args.config is not None)  # fmt: skip
     try:
         res = r.run(path, Path(args.tracks) if args.tracks else None)
     except ReplayError as e:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
 import numpy as np
@@ -46,8 +45,6 @@ def plot_all(res, out: Path, compare_after: float = 60.0) -> list[Path]:
             ax.plot(t, v, lw=0.8)
             if sd is not None:
                 lo, hi = v - 3 * sd[:, k], v + 3 * sd[:, k]
-                if name == "attitude" and k == 2:
-                    lo, hi = v - 3 * sd[:, k], v + 3 * sd[:, k]
                 ax.fill_between(t, lo, hi, alpha=0.2, label="±3σ")
             ax.set_title(f"{name} {labels[k]} [{unit}]", fontsize=9)
     for ax in axes[-1]:
@@ -123,5 +120,4 @@ def plot_all(res, out: Path, compare_after: float = 60.0) -> list[Path]:
         fig.savefig(p, dpi=100)
         plt.close(fig)
         files.append(p)
-    _ = math
     return files

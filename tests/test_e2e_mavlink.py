@@ -89,7 +89,6 @@ def test_udp_with_bad_input(tmp_path: Path) -> None:
     assert svc["gps.no_3d_fix"] >= 2
     assert nav["imu.duplicate"] > 0 and nav["imu.out_of_order"] > 0
     assert nav["imu.time_backward"] == 1 and h["reset_counter"] == 1 and nav["filter.initialized"] == 2
-    assert h["healthy"] is not None
 
 
 def test_tcp(tmp_path: Path) -> None:

@@ -69,7 +69,6 @@ class ErrorStateFilter:
         self._acc_dth = np.zeros(3)
         self._acc_dv = np.zeros(3)
         self.clone_nav: NavState | None = None
-        self.clone_time_s = float("nan")
         self.last_f_b_mps2 = np.zeros(3)
         self.last_omega_ib_b_rps = np.zeros(3)
         self._P_ok = True
@@ -157,7 +156,6 @@ class ErrorStateFilter:
         J[st.CATT, st.ATT] = np.eye(3)
         self.kf.P = J @ self.kf.P @ J.T
         self.clone_nav = self.state_at(dt_back)
-        self.clone_time_s = self.time_s - dt_back
         return self.clone_nav
 
     def drop_clone(self) -> None:

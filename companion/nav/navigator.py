@@ -65,7 +65,6 @@ class Navigator:
         self._seq = 0
         self._last_imu_t: float | None = None
         self._accel_hist: deque[Array] = deque(maxlen=50)
-        self._initial, self._P0 = initial, P0
         self._gps_rejected_since: dict[str, float] = {}
         self.last_status: dict[str, AidStatus] = {}  # latest record per aid source (health reporting)
         self._last_gps_fused_t: float | None = None
