@@ -65,8 +65,17 @@ def run_pipeline(frames: list[np.ndarray], pub, received: dict[int, int]) -> dic
         t0 = time.monotonic_ns()  # having the image
         lk_inputs.append(tr._px.copy())  # the points LK gets this frame (for the baseline)
         res = tr.step(img)
-        msg = encode_tracks(1000 * seq, res.ids, res.uv, model.sigma_px, model.fx_px, model.fy_px, seq,
-                            source="bench", capture_mono_ns=t0)
+        msg = encode_tracks(
+            1000 * seq,
+            res.ids,
+            res.uv,
+            model.sigma_px,
+            model.fx_px,
+            model.fy_px,
+            seq,
+            source="bench",
+            capture_mono_ns=t0,
+        )
         pub.put(msg)
         lat_ns.append(time.monotonic_ns() - t0)
         n_tracks.append(len(res.ids))
@@ -83,8 +92,15 @@ def baseline_lk(frames: list[np.ndarray], lk_inputs: list[np.ndarray]) -> float:
     for i in range(1, len(frames)):
         p = lk_inputs[i]
         if len(p):
-            cv2.calcOpticalFlowPyrLK(frames[i - 1], frames[i], p.reshape(-1, 1, 2), None,
-                                     winSize=(c.lk_window_px,) * 2, maxLevel=c.lk_levels, criteria=crit)
+            cv2.calcOpticalFlowPyrLK(
+                frames[i - 1],
+                frames[i],
+                p.reshape(-1, 1, 2),
+                None,
+                winSize=(c.lk_window_px,) * 2,
+                maxLevel=c.lk_levels,
+                criteria=crit,
+            )
     return time.perf_counter() - t0
 
 
@@ -153,22 +169,32 @@ def main() -> None:
     lat = best["lat_ns"] / 1e6
     recv = best["recv_ns"] / 1e6
     per_frame = best["wall"] / n * 1e3
-    print(f"camera bench: {n} frames {W}x{H}, best of {args.repeat}; {platform.machine()}, "
-          f"{platform.python_implementation()} {platform.python_version()}, OpenCV {cv2.__version__}, "
-          f"{cv2.getNumThreads()} OpenCV threads")
+    print(
+        f"camera bench: {n} frames {W}x{H}, best of {args.repeat}; {platform.machine()}, "
+        f"{platform.python_implementation()} {platform.python_version()}, OpenCV {cv2.__version__}, "
+        f"{cv2.getNumThreads()} OpenCV threads"
+    )
     t = best["tracks"]
     print(f"  tracks per frame: median {np.median(t):.0f}, min {t.min()}, max {t.max()}")
-    print(f"  worker path (track + FB + redetect + undistort + encode + put): {n / best['wall']:.0f} frames/s, "
-          f"{per_frame:.2f} ms/frame")
-    print(f"  latency image → published: median {np.median(lat):.2f} ms, p99 {np.percentile(lat, 99):.2f} ms, "
-          f"max {lat.max():.2f} ms")
+    print(
+        f"  worker path (track + FB + redetect + undistort + encode + put): {n / best['wall']:.0f} frames/s, "
+        f"{per_frame:.2f} ms/frame"
+    )
+    print(
+        f"  latency image → published: median {np.median(lat):.2f} ms, p99 {np.percentile(lat, 99):.2f} ms, "
+        f"max {lat.max():.2f} ms"
+    )
     if len(recv):
-        print(f"  latency image → received by a subscriber (other session, loopback TCP): median "
-              f"{np.median(recv):.2f} ms, p99 {np.percentile(recv, 99):.2f} ms ({len(recv)}/{n} received)")
+        print(
+            f"  latency image → received by a subscriber (other session, loopback TCP): median "
+            f"{np.median(recv):.2f} ms, p99 {np.percentile(recv, 99):.2f} ms ({len(recv)}/{n} received)"
+        )
     lk_ms = lk_s / (n - 1) * 1e3
-    print(f"  baseline, same run: calcOpticalFlowPyrLK alone (forward, same points): {lk_ms:.2f} ms/frame; "
-          f"the whole path is {per_frame / lk_ms:.1f}× that (backward pass, checks, re-detection, undistortion, "
-          f"encoding, publishing)")
+    print(
+        f"  baseline, same run: calcOpticalFlowPyrLK alone (forward, same points): {lk_ms:.2f} ms/frame; "
+        f"the whole path is {per_frame / lk_ms:.1f}× that (backward pass, checks, re-detection, undistortion, "
+        f"encoding, publishing)"
+    )
     print(f"  one full-frame goodFeaturesToTrack (a re-detection): {gftt_s * 1e3:.2f} ms")
 
 

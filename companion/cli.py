@@ -96,7 +96,14 @@ def _parser() -> argparse.ArgumentParser:
 def _run(args: argparse.Namespace) -> int:
     import logging
     import os
+    import signal
+    import threading
 
+    # A stop request during start-up (imports take a second or more on a Pi) is recorded, not raised: an exception
+    # raised inside a C extension's import or the event loop's set-up turns into a traceback or a hang.
+    early_stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: early_stop.set())
     from companion.config import ConfigError, load_config
 
     try:
@@ -138,7 +145,7 @@ def _run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=args.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     from companion.service import run_service
 
-    return run_service(cfg, args.health_file)
+    return run_service(cfg, args.health_file, early_stop)
 
 
 def _camera(args: argparse.Namespace) -> int:

@@ -4,7 +4,8 @@ health snapshots and log lines — self-describing, rotated by size and time, pr
 Inputs are stored byte for byte with a global sequence number (``companion.v1.RawFrame``), so replay feeds the
 service exactly what it handled, in the same order (ArduPilot EKF3's data-abstraction idea: record at the
 boundary). Estimates use Foxglove's well-known schemas (LocationFix, PoseInFrame); log lines use Log.
-The writer is flushed at least every ``flush_interval_s`` so a killed process loses at most that much.
+The writer is flushed every ``flush_interval_s`` (checked each service loop tick, 50 ms), so a killed process
+loses about that much.
 """
 
 from __future__ import annotations

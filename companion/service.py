@@ -14,6 +14,7 @@ import logging
 import math
 import signal
 import sys
+import threading
 import time
 from collections import Counter, deque
 from pathlib import Path
@@ -613,9 +614,13 @@ class CompanionService:
         return session, sub
 
 
-def run_service(cfg: ServiceConfig, health_file: str | None = None) -> int:
+def run_service(cfg: ServiceConfig, health_file: str | None = None, early_stop: threading.Event | None = None) -> int:
     """Open the link and run until SIGINT/SIGTERM. Returns the exit status. ``health_file`` receives the
-    final :meth:`CompanionService.health` as JSON."""
+    final :meth:`CompanionService.health` as JSON; ``early_stop`` is a stop requested before the event loop's
+    own signal handlers exist."""
+    early_stop = early_stop or threading.Event()
+    if early_stop.is_set():
+        return 0
     conn = None
     try:
         conn = open_link(cfg.link.url, source_system=1, source_component=cfg.outputs.component_id, baud=cfg.link.baud)
@@ -642,6 +647,8 @@ def run_service(cfg: ServiceConfig, health_file: str | None = None) -> int:
         loop = asyncio.get_running_loop()
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(sig, stop.set)
+        if early_stop.is_set():
+            stop.set()
         await svc.run(stop)
 
     try:

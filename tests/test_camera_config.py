@@ -19,8 +19,17 @@ def test_shipped_config_is_the_builtin_defaults() -> None:
     assert shipped.camera == builtin.camera and shipped.tracker == builtin.tracker and shipped.zenoh == builtin.zenoh
     assert np.array_equal(shipped.mount.C_b_c, builtin.mount.C_b_c)
     assert shipped.mount.lever_arm_b_m == builtin.mount.lever_arm_b_m
-    for k in ("vehicle", "source", "fps", "sim_queue_size", "time_offset_file", "time_offset_max_age_s",
-              "capture_delay_s", "status_interval_s", "wait_subscriber_s"):
+    for k in (
+        "vehicle",
+        "source",
+        "fps",
+        "sim_queue_size",
+        "time_offset_file",
+        "time_offset_max_age_s",
+        "capture_delay_s",
+        "status_interval_s",
+        "wait_subscriber_s",
+    ):
         assert getattr(shipped, k) == getattr(builtin, k), k
     # The simulator's camera: 640x480, 40° horizontal field of view.
     assert builtin.camera.fx_px == pytest.approx(320 / math.tan(math.radians(20)))

@@ -124,9 +124,10 @@ def camera(*args: str) -> list[str]:
 
 def test_dir_source_publishes_one_valid_message_per_frame(image_dir: Path, tmp_path: Path) -> None:
     log = tmp_path / "camera.log"
-    with listener() as lst, process(
-        camera("--source", f"dir:{image_dir}", "--connect", lst.endpoint, "--wait-subscriber", "10"), log
-    ) as p:
+    with (
+        listener() as lst,
+        process(camera("--source", f"dir:{image_dir}", "--connect", lst.endpoint, "--wait-subscriber", "10"), log) as p,
+    ):
         assert p.wait(timeout=30) == 0  # the source ends, the worker exits by itself
         assert wait_for(lambda: lst.count() == N_FRAMES, 2.0), lst.count()
     text = log.read_text()
@@ -145,10 +146,13 @@ def test_dir_source_publishes_one_valid_message_per_frame(image_dir: Path, tmp_p
 
 def test_reconnects_after_the_service_side_restarts_and_stops_on_sigterm(image_dir: Path, tmp_path: Path) -> None:
     log = tmp_path / "camera.log"
-    with listener() as lst, process(
-        camera("--source", f"dir:{image_dir}", "--fps", "20", "--connect", lst.endpoint, "--wait-subscriber", "10"),
-        log,
-    ) as p:
+    with (
+        listener() as lst,
+        process(
+            camera("--source", f"dir:{image_dir}", "--fps", "20", "--connect", lst.endpoint, "--wait-subscriber", "10"),
+            log,
+        ) as p,
+    ):
         assert wait_for(lambda: lst.count() >= 5, 10.0)
         lst.close()  # the service restarts: its session goes away and comes back on the same port
         time.sleep(0.3)

@@ -102,12 +102,13 @@ def test_run_shuts_down_in_order(tmp_path: Path, sig: int) -> None:
     assert list((tmp_path / "rec").glob("*.mcap"))  # recording is on by default
 
 
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
-def test_run_stopped_during_start_up(sig: int) -> None:
+@pytest.mark.parametrize(("sig", "after_s"), [(signal.SIGINT, 1.0), (signal.SIGTERM, 0.5)])
+def test_run_stopped_during_start_up(sig: int, after_s: float) -> None:
+    """A stop while the service is still importing and opening (1.5 s here) exits 0 without a traceback."""
     p = subprocess.Popen([str(BIN / "companion"), "run", "--no-record", "--no-zenoh", "--link",
                           f"udpin:127.0.0.1:{free_port()}"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                          text=True)  # fmt: skip
-    time.sleep(0.2)
+    time.sleep(after_s)
     p.send_signal(sig)
     out, _ = p.communicate(timeout=20)
     assert p.returncode == 0 and "Traceback" not in out, out
