@@ -48,6 +48,7 @@ def main() -> None:
     from companion.config import load_config
     from companion.nav.navigator import Navigator
     from companion.replay import Replayer
+    from companion.service import CompanionService  # noqa: F401  (imported by replay on first use: start-up)
     from sitl.scenarios import make_scenario, simulate
 
     with tempfile.TemporaryDirectory() as d:

@@ -41,12 +41,12 @@ class _Sink:
 
 
 class _SinkConn:
-    """Outputs are built as live, then dropped; they are packed (the costly part) only when recorded."""
+    """Outputs are built as live and recorded, then dropped; without a recording none are built
+    (``mavlink_out``), only the estimates at their epochs."""
 
     def __init__(self, pack: bool) -> None:
         self.mav = mavlink.MAVLink(_Sink(), srcSystem=1, srcComponent=197)
-        if not pack:
-            self.mav.send = lambda msg, force_mavlink1=False: None
+        self.mavlink_out = pack
 
     def close(self) -> None:
         pass
@@ -223,12 +223,14 @@ class Replayer:
             raise ReplayError(f"{path}: cannot read: {e.strerror}") from None
         track_payloads = _timed(_tracks_from_mcap(tracks)) if tracks is not None else []
         ti = 0
+        imu_type = self.cfg.imu.message
+        inputs = res.inputs
         with self._bar(len(data), "B") as bar:
             last_pos = 0
             for pos, msg in _tlog_messages(data, res):
                 mtype = msg.get_type()
-                res.inputs[mtype] += 1
-                if mtype == self.cfg.imu.message:
+                inputs[mtype] += 1
+                if mtype == imu_type:
                     self._count_imu(msg, res)
                 elif mtype == "SIMSTATE":
                     res.reference.setdefault("SIMSTATE (truth)", []).append(
@@ -239,8 +241,7 @@ class Replayer:
                     res.reference.setdefault(f"autopilot {mtype}", []).append((t, msg.roll, msg.pitch, msg.yaw))
                 svc.handle(msg)
                 # Tracks join the stream at their own frame time, as they would have arrived live.
-                t_now = _last_t(svc)
-                while ti < len(track_payloads) and track_payloads[ti][0] <= t_now:
+                while ti < len(track_payloads) and track_payloads[ti][0] <= _last_t(svc):
                     svc.handle_tracks(track_payloads[ti][1])
                     ti += 1
                 if pos - last_pos > 65536:

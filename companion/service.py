@@ -63,11 +63,14 @@ class CompanionService:
         self.cfg = cfg
         self.conn = conn
         self.rec = recorder  # companion.recording.Recorder, or None
+        # False for a connection that drops what it is given unread (replay without --out): no outputs built
+        self.mavlink_out: bool = getattr(conn, "mavlink_out", True)
         self.on_estimate = None  # optional callback(t_s, Estimate) at every VISION_POSITION_ESTIMATE epoch (replay)
         self.status_sink = None  # optional callback(AidStatus) for every aid-source record (replay)
         self.nav = Navigator(cfg.filter)
         self.ingest = ImuIngest(cfg.imu.message, cfg.imu.instance, cfg.imu.rate_hz)
         self.counters: Counter[str] = Counter()
+        self._rx_keys: dict[str, str] = {}  # message type → its counter name (not formatted per message)
         self.target_system: int | None = None
         self.origin: tuple[float, float, float] | None = None  # lat_rad, lon_rad, alt_m
         self._origin_from_fix_after: float | None = None
@@ -101,7 +104,10 @@ class CompanionService:
         if mtype == "BAD_DATA":
             c["mavlink.bad_data"] += 1
             return
-        c[f"rx.{mtype}"] += 1
+        key = self._rx_keys.get(mtype)
+        if key is None:
+            key = self._rx_keys[mtype] = f"rx.{mtype}"
+        c[key] += 1
         src = msg.get_srcSystem()
         if mtype == "HEARTBEAT":
             if msg.autopilot != mavlink.MAV_AUTOPILOT_INVALID and msg.get_srcComponent() == 1:
@@ -113,6 +119,10 @@ class CompanionService:
         if self.target_system is not None and src != self.target_system:
             c["rx.other_system"] += 1
             return
+        if mtype == self.ingest.message:  # the bulk of the traffic first
+            if self.ingest.accepts(msg):
+                self._on_imu(msg)
+            return
         if mtype == "TIMESYNC":
             if msg.tc1 == 0:  # a request: answer with our clock (PX4 stamps by arrival until answered)
                 self._send(self.conn.mav.timesync_encode(time.monotonic_ns(), msg.ts1))
@@ -122,9 +132,6 @@ class CompanionService:
             return
         if mtype == "GPS_RAW_INT":
             self._on_gps(msg)
-            return
-        if self.ingest.accepts(msg):
-            self._on_imu(msg)
 
     def _on_imu(self, msg) -> None:
         res = self.ingest.convert(msg)
@@ -279,6 +286,12 @@ class CompanionService:
         if t < self._next_att and t < self._next_vpe:
             return
         mav = self.conn.mav
+        if not self.mavlink_out:
+            # Nobody reads the MAVLink outputs (a replay without --out): only the estimate at their epochs.
+            if t >= self._next_vpe and self.on_estimate is not None and (est := self.nav.estimate()) is not None:
+                self._next_vpe = max(self._next_vpe + 1.0 / out.vision_position_hz, t - 0.5 / out.vision_position_hz)
+                self.on_estimate(t, est)
+            return
         if t >= self._next_att:
             att = self.nav.attitude()
             if att is None:

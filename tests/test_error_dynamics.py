@@ -108,3 +108,21 @@ def test_F_catches_a_wrong_term() -> None:
     scale = np.abs(F) @ np.abs(dx) + 1e-12
     assert np.max(np.abs(fd - F @ dx) / scale) < 1e-5
     assert np.max(np.abs(fd - F_bad @ dx) / scale) > 1e-5
+
+
+def test_process_noise_is_attitude_independent() -> None:
+    """The filter takes G Q Gᵀ as a constant diagonal (each sensor's noise is isotropic); it is, at any attitude,
+    and with an anisotropic gyro noise it would not be (so the check can fail)."""
+    from companion.nav.config import FilterConfig
+    from companion.nav.filter import ErrorStateFilter
+
+    rng = np.random.default_rng(11)
+    filt = ErrorStateFilter(FilterConfig(), random_state(rng))
+    for _ in range(20):
+        G = st.noise_input(random_state(rng))
+        assert np.allclose(G @ filt._Qc @ G.T, np.diag(filt._gqg_diag), rtol=0.0, atol=1e-12 * filt._Qc.max())
+    Q_aniso = filt._Qc.copy()
+    Q_aniso[0, 0] *= 4.0
+    G = st.noise_input(random_state(rng))
+    GQG = G @ Q_aniso @ G.T
+    assert not np.allclose(GQG, np.diag(np.diag(GQG)), rtol=0.0, atol=1e-12 * filt._Qc.max())

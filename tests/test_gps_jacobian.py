@@ -98,7 +98,8 @@ def _accel_n(nav: NavState, f_b_hat: np.ndarray) -> np.ndarray:
     """The back-extrapolation acceleration exactly as the Navigator passes it: ``f.accel_n_mps2()``, from the
     estimate's Ĉ and the bias-corrected specific force."""
     filt = ErrorStateFilter(_FILTER_CFG, nav)
-    filt.last_f_b_mps2 = f_b_hat
+    filt.ins.dt_s, filt.ins.dvel_c = 0.01, tuple((f_b_hat * 0.01).tolist())  # as a step would leave them
+    assert np.allclose(filt.last_f_b_mps2, f_b_hat)
     return filt.accel_n_mps2()
 
 

@@ -64,9 +64,9 @@ class ImuIngest:
             t = msg.time_usec * 1e-6 if kind == "RAW_IMU" else msg.time_boot_ms * 1e-3
             acc = (msg.xacc * MG_TO_MPS2, msg.yacc * MG_TO_MPS2, msg.zacc * MG_TO_MPS2)
             gyr = (msg.xgyro * MRAD_TO_RAD, msg.ygyro * MRAD_TO_RAD, msg.zgyro * MRAD_TO_RAD)
-        if not all(math.isfinite(v) for v in (*acc, *gyr)):
+        if not math.isfinite(sum(acc) + sum(gyr)):  # a sum is finite only if every term is (inf − inf is NaN)
             return IngestResult(None, "malformed")
-        if max(abs(v) for v in acc) > MAX_ACCEL_MPS2 or max(abs(v) for v in gyr) > MAX_GYRO_RPS:
+        if max(map(abs, acc)) > MAX_ACCEL_MPS2 or max(map(abs, gyr)) > MAX_GYRO_RPS:
             return IngestResult(None, "absurd")
         last = self._last_t
         dt = t - last if last is not None else self.nominal_dt_s
@@ -74,7 +74,9 @@ class ImuIngest:
             dt = self.nominal_dt_s  # the navigator sees the timestamp and decides (gap, duplicate, reboot)
         if last is None or t > last or t < last - 1.0:
             self._last_t = t
-        return IngestResult(ImuSample.from_rate_sample(t, dt, np.array(gyr), np.array(acc)), "ok")
+        # ImuSample.from_rate_sample, with the products taken on floats
+        sample = ImuSample(t, dt, np.array([g * dt for g in gyr]), np.array([a * dt for a in acc]), True)
+        return IngestResult(sample, "ok")
 
 
 def gps_fix(msg, imu_time_s: float | None, epoch_delay_s: float = 0.2) -> IngestResult:

@@ -65,12 +65,11 @@ class ErrorStateFilter:
             + [n.gyro_bias_rw_rps_per_sqrt_s**2] * 3
             + [n.accel_bias_rw_mps2_per_sqrt_s**2] * 3
         )
+        G = st.noise_input(nav)
+        self._gqg_diag = np.diag(G @ self._Qc @ G.T).copy()  # the same at every attitude (a test checks)
         self._acc_dt = 0.0
-        self._acc_dth = np.zeros(3)
-        self._acc_dv = np.zeros(3)
+        self._acc = (0.0,) * 6  # Σ bias-corrected Δθ (3) and Δv (3) since the last covariance step
         self.clone_nav: NavState | None = None
-        self.last_f_b_mps2 = np.zeros(3)
-        self.last_omega_ib_b_rps = np.zeros(3)
         self._P_ok = True
         self._P_checked_at: Array | None = None
 
@@ -108,15 +107,23 @@ class ErrorStateFilter:
         return out
 
     # -- propagation -------------------------------------------------------------------------------------
+    @property
+    def last_f_b_mps2(self) -> Array:
+        """Bias-corrected specific force of the last IMU interval."""
+        return self.ins.f_b_mps2
+
+    @property
+    def last_omega_ib_b_rps(self) -> Array:
+        """Bias-corrected angular rate of the last IMU interval."""
+        return self.ins.omega_ib_b_rps
+
     def propagate(self, imu: ImuSample) -> None:
         ins = self.ins
-        s = ins.state
-        self._acc_dth += imu.dtheta_b_rad - s.bias_gyro_rps * imu.dt_s
-        self._acc_dv += imu.dvel_b_mps - s.bias_accel_mps2 * imu.dt_s
-        self._acc_dt += imu.dt_s
         ins.step(imu)
-        self.last_f_b_mps2 = ins.f_b_mps2
-        self.last_omega_ib_b_rps = ins.omega_ib_b_rps
+        # Bias-corrected increments summed in floats for the covariance step (numpy costs more on 3-vectors).
+        t, v, a = ins.dtheta_c, ins.dvel_c, self._acc
+        self._acc = (a[0] + t[0], a[1] + t[1], a[2] + t[2], a[3] + v[0], a[4] + v[1], a[5] + v[2])
+        self._acc_dt += imu.dt_s
         if self._acc_dt >= self.cfg.cov_interval_s - 1e-9:
             self.flush()
 
@@ -125,23 +132,30 @@ class ErrorStateFilter:
         dt = self._acc_dt
         if dt <= 0.0:
             return
-        f_b = self._acc_dv / dt
-        w_b = self._acc_dth / dt
+        a = self._acc
+        w_b = np.array(a[0:3]) / dt
+        f_b = np.array(a[3:6]) / dt
         F = st.error_dynamics(self.nav, f_b, w_b) * dt
-        Phi15 = np.eye(st.N_CORE) + F + 0.5 * (F @ F)
-        G = st.noise_input(self.nav)
-        GQG = G @ self._Qc @ G.T
-        Qd15 = 0.5 * (Phi15 @ GQG @ Phi15.T + GQG) * dt
+        Phi = F @ F
+        Phi *= 0.5
+        Phi += F
+        Phi.reshape(-1)[:: st.N_CORE + 1] += 1.0  # Φ = I + FΔt + ½(FΔt)²
+        # Qd = ½(Φ Q Φᵀ + Q)Δt with G Q Gᵀ diagonal and constant (each sensor's noise is isotropic, so
+        # C Q Cᵀ = Q; see noise_input): P⁺ = Φ (P + ½QΔt) Φᵀ + ½QΔt on the core block, Φ P on the clone columns.
+        half_q = (0.5 * dt) * self._gqg_diag
         P = self.kf.P
-        # Only the core block evolves; clones are constant. Block products avoid 21×21 work.
-        Pcc = P[: st.N_CORE, : st.N_CORE]
-        Pcx = P[: st.N_CORE, st.N_CORE :]
-        P[: st.N_CORE, : st.N_CORE] = Phi15 @ Pcc @ Phi15.T + Qd15
-        P[: st.N_CORE, st.N_CORE :] = Phi15 @ Pcx
-        P[st.N_CORE :, : st.N_CORE] = P[: st.N_CORE, st.N_CORE :].T
+        if not P.flags.c_contiguous:  # the diagonal view below needs it (every P we make is)
+            P = self.kf.P = np.ascontiguousarray(P)
+        n = st.N_CORE
+        diag = P.reshape(-1)[: n * (st.N_STATE + 1) : st.N_STATE + 1]  # a view: P is C-contiguous
+        diag += half_q
+        T = Phi @ P[:n]
+        P[:n, :n] = T[:, :n] @ Phi.T
+        P[:n, n:] = T[:, n:]
+        P[n:, :n] = T[:, n:].T
+        diag += half_q
         self._acc_dt = 0.0
-        self._acc_dth = np.zeros(3)
-        self._acc_dv = np.zeros(3)
+        self._acc = (0.0,) * 6
         self._P_ok = self._check_P()
         self._P_checked_at = P
 
@@ -255,7 +269,7 @@ class ErrorStateFilter:
     def healthy(self) -> bool:
         """Finite nominal state and a finite covariance with a non-negative diagonal (cheap: the IMU path)."""
         s = self.nav
-        if not (math.isfinite(s.lat_rad) and math.isfinite(s.alt_m) and math.isfinite(float(s.vel_n_mps.sum()))):
+        if not (math.isfinite(s.lat_rad) and math.isfinite(s.alt_m) and math.isfinite(sum(s.vel_n_mps.tolist()))):
             return False
         if self._P_checked_at is not self.kf.P:  # P is replaced, not mutated in place, except by flush()
             self._P_ok = self._check_P()

@@ -85,7 +85,7 @@ class Navigator:
         c["imu.received"] += 1
         # A sum is finite only if every element is (inf − inf is NaN): one check instead of six.
         if not (math.isfinite(s.time_s) and math.isfinite(s.dt_s) and s.dt_s > 0.0) or not math.isfinite(
-            float(s.dtheta_b_rad.sum() + s.dvel_b_mps.sum())
+            sum(s.dtheta_b_rad.tolist()) + sum(s.dvel_b_mps.tolist())  # builtin sums: a third of numpy's cost here
         ):
             c["imu.malformed"] += 1
             return False

@@ -69,56 +69,61 @@ def error_dynamics(state: NavState, f_b_mps2: Array, omega_ib_b_rps: Array) -> A
 
     Unlike the paper's eq. 13–14 this keeps Earth rate, transport rate, Coriolis, the gravity gradient and the
     IMU biases (DESIGN §3.4). Position errors are metres in NED, so the paper's B of eq. 15 becomes identity.
+
+    Blocks (δlat = dr_N / r_M, δh = −dr_D; D_* are partials of ω_ie, ω_en, g by position and velocity):
+    F_rr, F_rv = I; F_vr = [v×](2 D_ie + D_en,r) + D_g, F_vv = −[(2ω_ie + ω_en)×] + [v×] D_en,v, F_vφ = [f^n×],
+    F_vba = −C; F_φr = D_ie + D_en,r, F_φv = D_en,v, F_φφ = −[ω_in×], F_φbg = C. Written element by element in
+    floats: it runs at the covariance rate and numpy's per-call cost dominates on 3×3 blocks.
     """
-    lat, h, v = state.lat_rad, state.alt_m, state.vel_n_mps
+    lat, h = state.lat_rad, state.alt_m
     C = state.C_b_n
-    vn, ve, vd = float(v[0]), float(v[1]), float(v[2])
+    vn, ve, vd = state.vel_n_mps.tolist()
+    fn, fe, fd = (C @ f_b_mps2).tolist()
     R_M, R_N = earth.radii(lat)
     dRM, dRN = earth.radii_dlat(lat)
     rm, rn = R_M + h, R_N + h
     sL, cL = math.sin(lat), math.cos(lat)
     tL = sL / cL
     Om = earth.OMEGA_IE_RPS
-    w_ie = np.array([Om * cL, 0.0, -Om * sL])
-    w_en = np.array([ve / rn, -vn / rm, -ve * tL / rn])
-    w_in = w_ie + w_en
-    f_n = C @ f_b_mps2
-
-    # Partials of ω_ie, ω_en and g with respect to position error (columns: dr_N, dr_E, dr_D) and velocity.
-    # δlat = dr_N / rm, δh = −dr_D.
-    D_ie = np.zeros((3, 3))
-    D_ie[:, 0] = np.array([-Om * sL, 0.0, -Om * cL]) / rm
-    den_dlat = np.array([-ve * dRN / rn**2, vn * dRM / rm**2, -ve * (1.0 / (cL * cL) / rn - tL * dRN / rn**2)])
-    den_dh = np.array([-ve / rn**2, vn / rm**2, ve * tL / rn**2])
-    D_en_r = np.zeros((3, 3))
-    D_en_r[:, 0] = den_dlat / rm
-    D_en_r[:, 2] = -den_dh
-    D_en_v = np.array([[0.0, 1.0 / rn, 0.0], [-1.0 / rm, 0.0, 0.0], [0.0, -tL / rn, 0.0]])
+    wie0, wie2 = Om * cL, -Om * sL
+    wen0, wen1, wen2 = ve / rn, -vn / rm, -ve * tL / rn
+    # Column 0 (dr_N) and column 2 (dr_D) of D_ie and D_en,r; their column 1 (dr_E) is zero.
+    die0, die2 = (-Om * sL / rm, 0.0, -Om * cL / rm), (0.0, 0.0, 0.0)
+    den0 = (-ve * dRN / rn**2 / rm, vn * dRM / rm**2 / rm, -ve * (1.0 / (cL * cL) / rn - tL * dRN / rn**2) / rm)
+    den2 = (ve / rn**2, -vn / rm**2, -ve * tL / rn**2)  # −∂ω_en/∂h
     dg_dlat, dg_dh = earth.gravity_partials(lat, h)
-    D_g = np.zeros((3, 3))
-    D_g[2, 0] = dg_dlat / rm
-    D_g[2, 2] = -dg_dh
 
-    F = np.zeros((N_CORE, N_CORE))
-    # Position error rate (metric taken at the true position).
-    F[0, 0] = -vd / rm
-    F[0, 2] = vn / rm
-    F[1, 0] = ve * (tL / rm - dRN / (rn * rm))
-    F[1, 1] = vn * (dRN / (rn * rm) - tL / rm) - vd / rn
-    F[1, 2] = ve / rn
-    F[POS, VEL] = np.eye(3)
-    # Velocity error rate.
-    Vx = skew(v)
-    F[VEL, POS] = Vx @ (2.0 * D_ie + D_en_r) + D_g
-    F[VEL, VEL] = -skew(2.0 * w_ie + w_en) + Vx @ D_en_v
-    F[VEL, ATT] = skew(f_n)
-    F[VEL, BA] = -C
-    # Attitude error rate: φ̇ = −ω_in×φ + δω_in + C δb_g.
-    F[ATT, POS] = D_ie + D_en_r
-    F[ATT, VEL] = D_en_v
-    F[ATT, ATT] = -skew(w_in)
-    F[ATT, BG] = C
-    return F
+    def v_cross(a0: float, a1: float, a2: float) -> tuple[float, float, float]:
+        return ve * a2 - vd * a1, vd * a0 - vn * a2, vn * a1 - ve * a0
+
+    (c00, c01, c02), (c10, c11, c12), (c20, c21, c22) = C.tolist()
+    vr0 = v_cross(*(2.0 * a + b for a, b in zip(die0, den0, strict=True)))
+    vr2 = v_cross(*(2.0 * a + b for a, b in zip(die2, den2, strict=True)))
+    k0, k1, k2 = 2.0 * wie0 + wen0, wen1, 2.0 * wie2 + wen2
+    vv0 = v_cross(0.0, -1.0 / rm, 0.0)
+    vv1 = v_cross(1.0 / rn, 0.0, -tL / rn)
+    w0, w1, w2 = wie0 + wen0, wen1, wie2 + wen2
+    ar0 = (die0[0] + den0[0], die0[1] + den0[1], die0[2] + den0[2])
+    z = 0.0
+    # fmt: off
+    return np.array([
+        # dr_N, dr_E, dr_D: position error rate (metric taken at the true position), then F_rv = I
+        [-vd / rm, z, vn / rm, 1.0, z, z, z, z, z, z, z, z, z, z, z],
+        [ve * (tL / rm - dRN / (rn * rm)), vn * (dRN / (rn * rm) - tL / rm) - vd / rn, ve / rn,
+         z, 1.0, z, z, z, z, z, z, z, z, z, z],
+        [z, z, z, z, z, 1.0, z, z, z, z, z, z, z, z, z],
+        # velocity error rate: F_vr, F_vv, F_vφ = [f^n×], F_vba = −C
+        [vr0[0], z, vr2[0], vv0[0], k2 + vv1[0], -k1, z, -fd, fe, z, z, z, -c00, -c01, -c02],
+        [vr0[1], z, vr2[1], -k2 + vv0[1], vv1[1], k0, fd, z, -fn, z, z, z, -c10, -c11, -c12],
+        [vr0[2] + dg_dlat / rm, z, vr2[2] - dg_dh, k1 + vv0[2], -k0 + vv1[2], z, -fe, fn, z, z, z, z, -c20, -c21, -c22],
+        # attitude error rate: φ̇ = −ω_in×φ + δω_in + C δb_g
+        [ar0[0], z, den2[0], z, 1.0 / rn, z, z, w2, -w1, c00, c01, c02, z, z, z],
+        [ar0[1], z, den2[1], -1.0 / rm, z, z, -w2, z, w0, c10, c11, c12, z, z, z],
+        [ar0[2], z, den2[2], z, -tL / rn, z, w1, -w0, z, c20, c21, c22, z, z, z],
+        # biases: random walks
+        [z] * 15, [z] * 15, [z] * 15, [z] * 15, [z] * 15, [z] * 15,
+    ])
+    # fmt: on
 
 
 def noise_input(state: NavState) -> Array:

@@ -12,7 +12,7 @@ import math
 import numpy as np
 
 from . import earth
-from .rotation import orthonormalize, rotvec_to_dcm
+from .rotation import orthonormalize
 from .types import ImuSample, NavState
 
 
@@ -22,7 +22,7 @@ class Strapdown:
     The bias estimates in ``state`` are removed from every sample before integration.
     """
 
-    __slots__ = ("_count", "_prev_dtheta", "_prev_dvel", "_prev_vel", "f_b_mps2", "omega_ib_b_rps", "state")
+    __slots__ = ("_count", "_prev_dtheta", "_prev_dvel", "_prev_vel", "dt_s", "dtheta_c", "dvel_c", "state")
 
     def __init__(self, state: NavState) -> None:
         self.state = state
@@ -30,8 +30,22 @@ class Strapdown:
         self._prev_dvel: tuple[float, float, float] = (0.0, 0.0, 0.0)
         self._prev_vel: tuple[float, float, float] | None = None
         self._count = 0
-        self.omega_ib_b_rps = np.zeros(3)  #: last bias-corrected angular rate
-        self.f_b_mps2 = np.zeros(3)  #: last bias-corrected specific force
+        self.dt_s = 1.0  #: last interval [s]
+        #: last bias-corrected increments Δθ [rad] and Δv [m/s] (floats: the filter accumulates them per sample)
+        self.dtheta_c: tuple[float, float, float] = (0.0, 0.0, 0.0)
+        self.dvel_c: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    @property
+    def omega_ib_b_rps(self) -> np.ndarray:
+        """Last bias-corrected angular rate."""
+        dt = self.dt_s
+        return np.array([self.dtheta_c[0] / dt, self.dtheta_c[1] / dt, self.dtheta_c[2] / dt])
+
+    @property
+    def f_b_mps2(self) -> np.ndarray:
+        """Last bias-corrected specific force."""
+        dt = self.dt_s
+        return np.array([self.dvel_c[0] / dt, self.dvel_c[1] / dt, self.dvel_c[2] / dt])
 
     def reset_history(self) -> None:
         """Forget the previous interval (after a gap or a state jump)."""
@@ -52,8 +66,9 @@ class Strapdown:
         b0, b1, b2 = ba.tolist()
         t0, t1, t2 = t0 - g0 * dt, t1 - g1 * dt, t2 - g2 * dt
         a0, a1, a2 = a0 - b0 * dt, a1 - b1 * dt, a2 - b2 * dt
-        self.omega_ib_b_rps = np.array([t0 / dt, t1 / dt, t2 / dt])
-        self.f_b_mps2 = np.array([a0 / dt, a1 / dt, a2 / dt])
+        self.dt_s = dt
+        self.dtheta_c = (t0, t1, t2)
+        self.dvel_c = (a0, a1, a2)
 
         # Body-frame corrections: rotation of Δv, and two-sample coning and sculling (Savage).
         v0_ = a0 + 0.5 * (t1 * a2 - t2 * a1)
@@ -91,7 +106,8 @@ class Strapdown:
         w0, w1, w2 = (wie0 + wen0) * dt, wen1 * dt, (wie2 + wen2) * dt
 
         C = s.C_b_n
-        (C00, C01, C02), (C10, C11, C12), (C20, C21, C22) = C.tolist()
+        C_rows = C.tolist()
+        (C00, C01, C02), (C10, C11, C12), (C20, C21, C22) = C_rows
         f0 = C00 * v0_ + C01 * v1_ + C02 * v2_
         f1 = C10 * v0_ + C11 * v1_ + C12 * v2_
         f2 = C20 * v0_ + C21 * v1_ + C22 * v2_
@@ -117,8 +133,11 @@ class Strapdown:
         # Attitude: body rotation on the right, navigation-frame rotation (at the true midpoint) on the left.
         va_n, va_e = 0.5 * (vn + n0), 0.5 * (ve + n1)
         rn1 = R_N1 + h_avg
-        w_in_mid = np.array([Om * cLa + va_e / rn1, -va_n / (R_M1 + h_avg), -Om * sLa - va_e * sLa / cLa / rn1])
-        C1 = rotvec_to_dcm(-w_in_mid * dt) @ C @ rotvec_to_dcm(np.array([c0, c1, c2]))
+        r0 = -(Om * cLa + va_e / rn1) * dt
+        r1 = va_n / (R_M1 + h_avg) * dt
+        r2 = (Om * sLa + va_e * sLa / cLa / rn1) * dt
+        # C1 = exp([r×]) C exp([c×]), r = −ω_in(mid) dt: two 3×3 products in floats.
+        C1 = np.array(_matmul3(_matmul3(_rodrigues(r0, r1, r2), C_rows), _rodrigues(c0, c1, c2)))
         self._count += 1
         if self._count % 256 == 0:
             C1 = orthonormalize(C1)
@@ -128,6 +147,35 @@ class Strapdown:
         s.lat_rad, s.lon_rad, s.alt_m = lat1, lon1, h1
         s.vel_n_mps = np.array([n0, n1, n2])
         s.C_b_n = C1
+
+
+def _rodrigues(x: float, y: float, z: float) -> tuple[tuple[float, float, float], ...]:
+    """exp([v×]) as nested float tuples (:func:`rotation.rotvec_to_dcm` without numpy, for the per-sample step)."""
+    a2 = x * x + y * y + z * z
+    if a2 < 1e-12:
+        s = 1.0 - a2 / 6.0
+        c = 0.5 - a2 / 24.0
+    else:
+        a = math.sqrt(a2)
+        s = math.sin(a) / a
+        c = (1.0 - math.cos(a)) / a2
+    cxy, cxz, cyz = c * x * y, c * x * z, c * y * z
+    return (
+        (1.0 - c * (y * y + z * z), cxy - s * z, cxz + s * y),
+        (cxy + s * z, 1.0 - c * (x * x + z * z), cyz - s * x),
+        (cxz - s * y, cyz + s * x, 1.0 - c * (x * x + y * y)),
+    )
+
+
+def _matmul3(A, B) -> tuple[tuple[float, float, float], ...]:
+    """A B for 3×3 matrices given as rows of floats."""
+    (b00, b01, b02), (b10, b11, b12), (b20, b21, b22) = B
+    (a00, a01, a02), (a10, a11, a12), (a20, a21, a22) = A
+    return (
+        (a00 * b00 + a01 * b10 + a02 * b20, a00 * b01 + a01 * b11 + a02 * b21, a00 * b02 + a01 * b12 + a02 * b22),
+        (a10 * b00 + a11 * b10 + a12 * b20, a10 * b01 + a11 * b11 + a12 * b21, a10 * b02 + a11 * b12 + a12 * b22),
+        (a20 * b00 + a21 * b10 + a22 * b20, a20 * b01 + a21 * b11 + a22 * b21, a20 * b02 + a21 * b12 + a22 * b22),
+    )
 
 
 def nav_rates(state: NavState, omega_ib_b_rps: np.ndarray, f_b_mps2: np.ndarray) -> dict[str, np.ndarray | float]:
