@@ -82,5 +82,5 @@ class FilterConfig:
     init: InitialSigmaConfig = field(default_factory=InitialSigmaConfig)
     gps: GpsConfig = field(default_factory=GpsConfig)
     vision: VisionConfig = field(default_factory=VisionConfig)
-    cov_interval_s: float = 0.05  # covariance propagated in steps this long (effect on the paper run: 1e-5 deg)
+    cov_interval_s: float = 0.1  # covariance propagated in steps this long (paper run vs 0.05 s: 1e-5 deg)
     max_imu_gap_s: float = 0.5  # a longer gap is reported and the strapdown history dropped
