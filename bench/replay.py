@@ -4,12 +4,15 @@
 
 The tlog (8-byte timestamp + MAVLink 2 frame, as MAVProxy/QGroundControl write them) carries HEARTBEAT,
 RAW_IMU and GPS_RAW_INT from the paper scenario; the figure is for `companion replay` minus process start-up,
-with the navigator alone on the same samples as the baseline measured in the same run.
+with the navigator alone on the same samples as the baseline measured in the same run. Both wall-clock and
+per-CPU-second rates are printed: on a shared machine the CPU time of the (single-threaded) replay is the
+one-core figure.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import platform
 import struct
 import sys
@@ -18,6 +21,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # as `companion` sets it (companion/cli.py), before numpy loads
 
 
 def write_tlog(path: Path, minutes: float) -> int:
@@ -54,20 +58,22 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as d:
         path = Path(d) / "flight.tlog"
         n = write_tlog(path, a.minutes)
-        t0 = time.perf_counter()
+        c0, t0 = time.process_time(), time.perf_counter()
         res = Replayer(load_config(None), progress=False).run(path)
-        t_replay = time.perf_counter() - t0
+        t_replay, c_replay = time.perf_counter() - t0, time.process_time() - c0
     sim = simulate(make_scenario("paper", duration_s=a.minutes * 60.0), 0, camera=False)
+    events = list(sim.events())
     nav = Navigator(load_config(None).filter)
-    t0 = time.perf_counter()
-    for _, kind, x in sim.events():
+    c0, t0 = time.process_time(), time.perf_counter()
+    for _, kind, x in events:
         nav.imu(x) if kind == sim.IMU else nav.gps(x)
-    t_nav = time.perf_counter() - t0
-    print(f"machine: {platform.machine()} python {platform.python_version()}")
+    t_nav, c_nav = time.perf_counter() - t0, time.process_time() - c0
+    print(f"machine: {platform.machine()} python {platform.python_version()}, load average {os.getloadavg()[0]:.1f}")
     print(f"tlog: {a.minutes:.0f} min, {n} RAW_IMU at 100 Hz, {res.service.nav.counters['gps.received']} GPS fixes")
-    print(f"companion replay (parse, adapters, service, filter):  {n / t_replay:9.0f} IMU samples/s")
-    print(f"navigator alone on the same samples (baseline):      {n / t_nav:9.0f} IMU samples/s "
-          f"(replay / baseline {t_nav / t_replay:.2f})")  # fmt: skip
+    print("IMU samples per second            wall clock   per CPU second (one core: the bar's measure)")
+    print(f"companion replay (parse, adapters, service, filter): {n / t_replay:9.0f}   {n / c_replay:9.0f}")
+    print(f"navigator alone on the same samples (baseline):      {n / t_nav:9.0f}   {n / c_nav:9.0f}"
+          f"   (replay / baseline {c_nav / c_replay:.2f})")  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -220,7 +220,12 @@ def _stop_early(signum, frame) -> None:
 
 
 def _main_entry() -> int:
+    import os
     import signal
+
+    # Our linear algebra is on 15×21 matrices: OpenBLAS worker threads only add synchronisation (and spin on the
+    # other core of a Pi-class computer). Set before numpy loads; an explicit setting in the environment wins.
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
     # Until a command installs its own handlers (the service's event loop does), SIGTERM stops as cleanly as
     # SIGINT: exit 0, no traceback.

@@ -282,16 +282,17 @@ class CompanionService:
 
     # -- output -----------------------------------------------------------------------------------------
     def _emit(self, t: float) -> None:
+        if not self.mavlink_out:
+            # Nobody reads the MAVLink outputs (a replay without --out): only the estimate at their epochs.
+            if t >= self._next_vpe and self.on_estimate is not None and (est := self.nav.estimate()) is not None:
+                hz = self.cfg.outputs.vision_position_hz
+                self._next_vpe = max(self._next_vpe + 1.0 / hz, t - 0.5 / hz)
+                self.on_estimate(t, est)
+            return
         out = self.cfg.outputs
         if t < self._next_att and t < self._next_vpe:
             return
         mav = self.conn.mav
-        if not self.mavlink_out:
-            # Nobody reads the MAVLink outputs (a replay without --out): only the estimate at their epochs.
-            if t >= self._next_vpe and self.on_estimate is not None and (est := self.nav.estimate()) is not None:
-                self._next_vpe = max(self._next_vpe + 1.0 / out.vision_position_hz, t - 0.5 / out.vision_position_hz)
-                self.on_estimate(t, est)
-            return
         if t >= self._next_att:
             att = self.nav.attitude()
             if att is None:

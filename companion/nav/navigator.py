@@ -320,8 +320,8 @@ class Navigator:
         P = f.P
         eul = dcm_to_euler(nav.C_b_n)
         J = euler_jacobian_phi(nav.C_b_n, eul)
-        P_eul = J @ P[st.ATT, st.ATT] @ J.T
-        d = np.sqrt(np.diag(P)[:6])
+        sd_eul = np.sqrt(((J @ P[st.ATT, st.ATT]) * J).sum(axis=1))  # diag(J P Jᵀ)
+        d = np.sqrt(P.diagonal()[:6])
         # No copies: the nominal state's arrays are replaced, never modified in place, so these stay valid.
         return Estimate(
             nav.time_s,
@@ -334,7 +334,7 @@ class Navigator:
             f.last_omega_ib_b_rps,
             d[st.POS],
             d[st.VEL],
-            np.sqrt(np.diag(P_eul)),
+            sd_eul,
             nav.bias_gyro_rps,
             nav.bias_accel_mps2,
             self.reset_counter,

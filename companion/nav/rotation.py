@@ -76,9 +76,10 @@ def euler_to_dcm(roll: float, pitch: float, yaw: float) -> Mat3:
 
 def dcm_to_euler(C_b_n: Mat3) -> tuple[float, float, float]:
     """(roll, pitch, yaw) [rad] of C_b_n; yaw in (−π, π]."""
-    roll = math.atan2(C_b_n[2, 1], C_b_n[2, 2])
-    pitch = -math.asin(max(-1.0, min(1.0, C_b_n[2, 0])))
-    yaw = math.atan2(C_b_n[1, 0], C_b_n[0, 0])
+    (c00, _, _), (c10, _, _), (c20, c21, c22) = C_b_n.tolist()  # floats: numpy scalar indexing costs more
+    roll = math.atan2(c21, c22)
+    pitch = -math.asin(max(-1.0, min(1.0, c20)))
+    yaw = math.atan2(c10, c00)
     return roll, pitch, yaw
 
 
