@@ -25,10 +25,20 @@ def _parser() -> argparse.ArgumentParser:
     pe.add_argument("--no-vision", action="store_true", help="GPS/INS only (the paper's Fig. 6)")
     pe.add_argument("--seed", type=int, default=0, help="seed of the first run (default 0)")
     pe.add_argument("--runs", type=int, default=1, help="Monte Carlo runs (default 1)")
+    va = sub.add_parser("validate", help="validation on the real recordings in ../shared/data")
+    vas = va.add_subparsers(dest="which", required=True, parser_class=_Parser)  # rtk here, euroc next to it
+    # `validate rtk` owns its options (companion.validation.rtk.main): with '+' as its only prefix every argument,
+    # --help included, reaches it untouched, and building this parser imports nothing heavy.
+    vr = vas.add_parser("rtk", help="GPS/INS on the rtklibexplorer car drive, ours and pyins side by side",
+                        prefix_chars="+", add_help=False)  # fmt: skip
+    vr.add_argument("rtk_args", nargs="*", help=argparse.SUPPRESS)
     rn = sub.add_parser("run", help="the service: MAVLink in, estimates out")
     rn.add_argument("--config", type=Path, default=None, help="TOML configuration (defaults built in)")
     rn.add_argument("--link", default=None, help="override link.url, e.g. udpin:127.0.0.1:14550")
     rn.add_argument("--baud", type=int, default=None, help="override link.baud for serial links")
+    rn.add_argument(
+        "--gcs", default=None, metavar="URL", help="ground-station endpoint, enables gcs (e.g. udpout:10.0.0.2:14550)"
+    )
     rn.add_argument("--imu-message", default=None, help="override imu.message (RAW_IMU, HIGHRES_IMU, ...)")
     rn.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     rn.add_argument("--health-file", default=None, help="write counters and rates as JSON here on exit")
@@ -90,11 +100,43 @@ def _parser() -> argparse.ArgumentParser:
     rc = sub.add_parser("recover", help="rewrite the readable part of a damaged MCAP recording")
     rc.add_argument("file")
     rc.add_argument("out", nargs="?", default=None, help="default: FILE with .recovered.mcap")
+    _fleet_parsers(sub)
+    isd = sub.add_parser("install-systemd", help="install the systemd units and /etc/companion/*.toml")
+    isd.add_argument("--dest", default=None, metavar="DIR", help="install under DIR instead of / (staging, tests)")
+    isd.add_argument("--dry-run", action="store_true", help="write nothing, show what would be written")
+    isd.add_argument(
+        "--executable", default=None, metavar="PATH", help="ExecStart= executable (default: this companion script)"
+    )
     return p
 
 
+def _fleet_parsers(sub) -> None:
+    """``companion router`` and ``companion fleet`` (companion/fleet.py)."""
+    ro = sub.add_parser("router", help="a ground-side Zenoh router for a fleet (router-mode session)")
+    ro.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
+                    help="endpoint to listen on, repeatable (default tcp/127.0.0.1:7447; on the ground e.g. "
+                    "tcp/0.0.0.0:7447)")  # fmt: skip
+    ro.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
+                    help="another router to connect to, repeatable")  # fmt: skip
+    ro.add_argument("--status-interval", type=float, default=10.0, metavar="S",
+                    help="log the connected sessions every S seconds (default 10)")  # fmt: skip
+    ro.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+    fl = sub.add_parser("fleet", help="live table of every vehicle's estimate and health over Zenoh")
+    fl.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
+                    help="router (or one vehicle) to connect to, repeatable (default tcp/127.0.0.1:7447)")  # fmt: skip
+    fl.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")
+    fl.add_argument("--once", action="store_true",
+                    help="listen for --duration (default 3 s), print one table and exit")  # fmt: skip
+    fl.add_argument("--json", action="store_true", help="one JSON object per vehicle and refresh, one a line")
+    fl.add_argument("--interval", type=float, default=1.0, metavar="S", help="refresh every S seconds (default 1)")
+    fl.add_argument("--stale-after", type=float, default=3.0, metavar="S",
+                    help="a vehicle silent this long is shown STALE (default 3)")  # fmt: skip
+    fl.add_argument("--forget-after", type=float, default=300.0, metavar="S",
+                    help="... and removed after this long (default 300)")  # fmt: skip
+    fl.add_argument("--log-level", default="WARNING", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+
+
 def _run(args: argparse.Namespace) -> int:
-    import logging
     import os
     import signal
     import threading
@@ -116,6 +158,9 @@ def _run(args: argparse.Namespace) -> int:
         cfg.link.url = url
     if args.baud is not None:
         cfg.link.baud = args.baud
+    gcs_url = args.gcs or os.environ.get("COMPANION_GCS")
+    if gcs_url:
+        cfg.gcs.url, cfg.gcs.enabled = gcs_url, True
     if args.zenoh_listen:
         cfg.zenoh.listen = args.zenoh_listen
     if args.zenoh_connect:
@@ -142,14 +187,15 @@ def _run(args: argparse.Namespace) -> int:
             print(f"companion: error: --imu-message must be one of {', '.join(IMU_MESSAGES)}", file=sys.stderr)
             return 2
         cfg.imu.message = args.imu_message
-    logging.basicConfig(level=args.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    from companion.logsetup import setup_logging
+
+    setup_logging(args.log_level)  # journald-friendly under systemd
     from companion.service import run_service
 
     return run_service(cfg, args.health_file, early_stop)
 
 
 def _camera(args: argparse.Namespace) -> int:
-    import logging
     import signal
     import threading
 
@@ -176,7 +222,9 @@ def _camera(args: argparse.Namespace) -> int:
     except ConfigError as e:
         print(f"companion: error: {e}", file=sys.stderr)
         return 2
-    logging.basicConfig(level=args.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    from companion.logsetup import setup_logging
+
+    setup_logging(args.log_level)  # journald-friendly under systemd
     from companion.camera.worker import run_worker
 
     return run_worker(cfg, args.max_frames, stop)
@@ -194,8 +242,20 @@ def main(argv: list[str] | None = None) -> int:
         from companion.recover import run_recover
 
         return run_recover(args)
+    if args.cmd in ("router", "fleet"):
+        from companion.fleet import run_fleet, run_router
+
+        return run_router(args) if args.cmd == "router" else run_fleet(args)
     if args.cmd == "camera":
         return _camera(args)
+    if args.cmd == "install-systemd":
+        from companion.install_systemd import run_install_systemd
+
+        return run_install_systemd(args)
+    if args.cmd == "validate" and args.which == "rtk":
+        from companion.validation.rtk import main as validate_rtk
+
+        return validate_rtk(args.rtk_args)
     if args.cmd == "experiment" and args.which == "paper":
         if args.runs < 1:
             print("companion: error: --runs must be at least 1", file=sys.stderr)

@@ -11,6 +11,7 @@ from typing import Any
 
 import numpy as np
 
+from companion.gcs_config import DiagnosticsConfig, GcsConfig, SigningConfig
 from companion.nav.config import FilterConfig
 from companion.recording import RecordingConfig
 
@@ -31,6 +32,7 @@ class ImuInputConfig:
     instance: int = 0
     rate_hz: float = 100.0  # requested with SET_MESSAGE_INTERVAL
     min_rate_hz: float = 40.0  # warn below this
+    timeout_s: float = 1.0  # no IMU sample for this long: unhealthy (no HEARTBEAT, no systemd WATCHDOG=1) [s]
 
 
 @dataclass
@@ -48,6 +50,15 @@ class ZenohSettings:
     connect: list[str] = field(default_factory=list)  # e.g. a fleet router
     multicast_scouting: bool = False
     enabled: bool = True  # off: no camera tracks (GPS/INS only)
+
+
+@dataclass
+class FleetConfig:
+    """What the companion publishes for the ground on its Zenoh session (companion/fleet.py)."""
+
+    enabled: bool = True  # needs zenoh.enabled; reach a ground router with zenoh.connect
+    estimate_hz: float = 2.0  # companion/<vehicle>/nav/estimate rate [Hz], 0 < rate ≤ 20
+    health_hz: float = 1.0  # companion/<vehicle>/health rate [Hz], 0 < rate ≤ 20
 
 
 @dataclass
@@ -80,8 +91,17 @@ class ServiceConfig:
     outputs: OutputConfig = field(default_factory=OutputConfig)
     filter: FilterConfig = field(default_factory=_service_filter)
     zenoh: ZenohSettings = field(default_factory=ZenohSettings)
+    fleet: FleetConfig = field(default_factory=FleetConfig)
     recording: RecordingConfig = field(default_factory=RecordingConfig)
-    time_offset_file: str = ""  # where the camera worker learns autopilot time: e.g. /run/companion/time_offset.json
+    gcs: GcsConfig = field(default_factory=GcsConfig)  # ground-station endpoint (companion/gcs.py)
+    signing: SigningConfig = field(default_factory=SigningConfig)  # MAVLink 2 signing
+    diagnostics: DiagnosticsConfig = field(default_factory=DiagnosticsConfig)  # NAMED_VALUE_FLOAT, STATUSTEXT
+    # Persistent state (recordings, persisted parameters): "" = $STATE_DIRECTORY (systemd's StateDirectory=,
+    # /var/lib/companion) when set, else the working directory. load_config resolves it (see resolve_directories).
+    state_directory: str = ""
+    # Where the camera worker learns autopilot time: e.g. /run/companion/time_offset.json; "" = off, or
+    # $RUNTIME_DIRECTORY/time_offset.json when systemd set $RUNTIME_DIRECTORY (RuntimeDirectory=companion).
+    time_offset_file: str = ""
     max_track_age_s: float = 2.0  # track frames stamped further than this from IMU time are dropped
     request_interval_s: float = 5.0  # how often message rates and the origin are (re-)requested
     summary_interval_s: float = 5.0
@@ -102,7 +122,10 @@ def _apply(obj: Any, table: dict[str, Any], path: str) -> None:
                 raise ConfigError(f"{name!r} must be a table")
             _apply(current, value, name + ".")
             continue
-        setattr(obj, key, _coerce(value, hints[key], current, name))
+        try:
+            setattr(obj, key, _coerce(value, hints[key], current, name))
+        except OverflowError:  # TOML integers are unbounded: 1e400 written as digits does not fit a float
+            raise ConfigError(f"{name!r} is out of range (an integer beyond the range of a float)") from None
 
 
 def _is_number(v: Any) -> bool:
@@ -160,6 +183,7 @@ def _validate(cfg: ServiceConfig) -> None:
         "request_interval_s": cfg.request_interval_s,
         "summary_interval_s": cfg.summary_interval_s,
         "filter.cov_interval_s": cfg.filter.cov_interval_s,
+        "imu.timeout_s": cfg.imu.timeout_s,
     }
     for k, v in positive.items():
         if not v > 0:
@@ -170,12 +194,18 @@ def _validate(cfg: ServiceConfig) -> None:
         for ep in getattr(cfg.zenoh, key):
             if not re.fullmatch(r"[a-z0-9]+/[^\s]+", ep):
                 raise ConfigError(f"'zenoh.{key}' endpoint {ep!r} must look like tcp/127.0.0.1:7447")
+    for key in ("estimate_hz", "health_hz"):
+        if not 0 < getattr(cfg.fleet, key) <= 20:
+            raise ConfigError(f"'fleet.{key}' must be in (0, 20] Hz (got {getattr(cfg.fleet, key)})")
     if not 1 <= cfg.outputs.component_id <= 255:
         raise ConfigError("'outputs.component_id' must be 1..255")
     from companion.adapters.mavlink_ingest import IMU_MESSAGES
 
     if cfg.imu.message not in IMU_MESSAGES:
         raise ConfigError(f"'imu.message' must be one of {', '.join(IMU_MESSAGES)} (got {cfg.imu.message!r})")
+    from companion.gcs_config import validate as _validate_gcs
+
+    _validate_gcs(cfg)
 
 
 def config_from_dict(table: dict[str, Any]) -> ServiceConfig:
@@ -196,9 +226,32 @@ def load_config(path: Path | None) -> ServiceConfig:
             raise ConfigError(f"config file not found: {path}") from None
         except tomllib.TOMLDecodeError as e:
             raise ConfigError(f"{path}: {e}") from None
+        except (OSError, UnicodeDecodeError) as e:  # a directory, no permission, not UTF-8
+            raise ConfigError(f"cannot read {path}: {e}") from None
+        except RecursionError:  # tomllib recurses per nesting level: [[[[... a thousand deep
+            raise ConfigError(f"{path}: arrays or tables nested too deeply") from None
+        except ValueError as e:  # tomllib's int() of an integer of more than 4300 digits
+            raise ConfigError(f"{path}: {e}") from None
         _apply(cfg, table, "")
+    resolve_directories(cfg)
     _validate(cfg)
     return cfg
+
+
+def resolve_directories(cfg: ServiceConfig, environ: dict[str, str] | None = None) -> None:
+    """Resolve the systemd-dependent paths in place: ``state_directory`` "" → ``$STATE_DIRECTORY`` (first entry)
+    or "."; a relative ``recording.directory`` → under ``state_directory``; ``time_offset_file`` "" →
+    ``$RUNTIME_DIRECTORY/time_offset.json`` when that is set. Paths given on the command line are not touched."""
+    import os
+
+    env = os.environ if environ is None else environ
+    if not cfg.state_directory:
+        cfg.state_directory = env.get("STATE_DIRECTORY", "").split(":")[0] or "."
+    if not Path(cfg.recording.directory).is_absolute():
+        cfg.recording.directory = str(Path(cfg.state_directory) / cfg.recording.directory)
+    runtime = env.get("RUNTIME_DIRECTORY", "").split(":")[0]
+    if not cfg.time_offset_file and runtime:
+        cfg.time_offset_file = str(Path(runtime) / "time_offset.json")
 
 
 def as_json(cfg: ServiceConfig) -> str:

@@ -25,6 +25,8 @@ from companion.adapters.mavlink_ingest import ImuIngest, gps_fix
 from companion.adapters.mavlink_io import mavlink, open_link
 from companion.adapters.tracks_codec import TrackDecodeError, decode_tracks
 from companion.config import ServiceConfig, as_json
+from companion.fault_watch import FaultWatch
+from companion.gcs import event_severity
 from companion.nav import earth
 from companion.nav.navigator import Navigator
 
@@ -67,6 +69,7 @@ class CompanionService:
         self.mavlink_out: bool = getattr(conn, "mavlink_out", True)
         self.on_estimate = None  # optional callback(t_s, Estimate) at every VISION_POSITION_ESTIMATE epoch (replay)
         self.status_sink = None  # optional callback(AidStatus) for every aid-source record (replay)
+        self.ground = None  # companion.gcs.GroundStation (the daemon): ground station, parameters, commands
         self.nav = Navigator(cfg.filter)
         self.ingest = ImuIngest(cfg.imu.message, cfg.imu.instance, cfg.imu.rate_hz)
         self.counters: Counter[str] = Counter()
@@ -93,6 +96,7 @@ class CompanionService:
         self._warn_next: dict[str, float] = {}
         self.vision_latency_ms: deque[float] = deque(maxlen=500)
         self._offset_ns: deque[tuple[float, int]] = deque(maxlen=4096)  # (mono s, boot_ns − mono_ns)
+        self.fault_watch = FaultWatch(self)  # flags from the loop (companion/fault_watch.py), not per sample
 
     # -- input ------------------------------------------------------------------------------------------
     def handle(self, msg) -> None:
@@ -106,8 +110,15 @@ class CompanionService:
             return
         key = self._rx_keys.get(mtype)
         if key is None:
-            key = self._rx_keys[mtype] = f"rx.{mtype}"
+            if mtype.startswith("UNKNOWN_"):
+                # An id outside the dialect (24 bits, and no CRC to fail without its crc_extra): one counter for
+                # all of them, or line noise grows the counters and this cache without bound.
+                key = "rx.unknown"
+            else:
+                key = self._rx_keys[mtype] = f"rx.{mtype}"
         c[key] += 1
+        if self.ground is not None and self.ground.from_autopilot(msg):  # forwards it; True: a request for us
+            return
         src = msg.get_srcSystem()
         if mtype == "HEARTBEAT":
             if msg.autopilot != mavlink.MAV_AUTOPILOT_INVALID and msg.get_srcComponent() == 1:
@@ -124,8 +135,15 @@ class CompanionService:
                 self._on_imu(msg)
             return
         if mtype == "TIMESYNC":
-            if msg.tc1 == 0:  # a request: answer with our clock (PX4 stamps by arrival until answered)
-                self._send(self.conn.mav.timesync_encode(time.monotonic_ns(), msg.ts1))
+            if msg.tc1 == 0:  # a request
+                # Our outputs are stamped on the autopilot's IMU clock, so answer on that clock: PX4 then finds a
+                # zero offset and leaves our stamps as they are. Until IMU samples give the offset, no answer
+                # (PX4 stamps by arrival meanwhile) rather than a host clock it would shift our stamps by.
+                off = self.clock_offset_ns()
+                if off is None:
+                    c["timesync.no_clock"] += 1
+                else:
+                    self._send(self.conn.mav.timesync_encode(time.monotonic_ns() + off, msg.ts1))
             return
         if mtype == "GPS_GLOBAL_ORIGIN":
             self._adopt_origin(msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3, "autopilot")
@@ -361,6 +379,8 @@ class CompanionService:
     def _send(self, msg) -> None:
         if not self._link_up:
             self.counters["tx.link_down"] += 1
+            if self.ground is not None:
+                self.ground.own(msg, packed=False)  # the ground station still hears us
             return
         try:
             self.conn.mav.send(msg)
@@ -370,6 +390,8 @@ class CompanionService:
         except OSError as e:  # a vanished peer must not stop the pipeline
             self.counters["tx.error"] += 1
             log.debug("send failed: %s", e)
+        if self.ground is not None:
+            self.ground.own(msg)  # the same frame to the ground station
 
     def _statustext(self, text: str, severity: int = mavlink.MAV_SEVERITY_INFO) -> None:
         log.info("%s", text)
@@ -384,7 +406,8 @@ class CompanionService:
             if self.status_sink is not None:
                 self.status_sink(st_)
         while self.nav.events:
-            self._statustext(self.nav.events.popleft())
+            ev = self.nav.events.popleft()
+            self._statustext(ev, event_severity(ev))
         if self.nav.reset_counter != self._last_reset_counter:
             self._last_reset_counter = self.nav.reset_counter
             self.ingest.reset()
@@ -393,7 +416,34 @@ class CompanionService:
     # -- periodic tasks ---------------------------------------------------------------------------------
     def healthy(self) -> bool:
         f = self.nav.filter
-        return f is not None and f.healthy() and time.monotonic() - self._last_imu_wall < 1.0
+        return f is not None and f.healthy() and time.monotonic() - self._last_imu_wall < self.cfg.imu.timeout_s
+
+    def systemd_state(self, now: float) -> tuple[bool, bool, str]:
+        """(ready, healthy, status) for systemd (``adapters.sdnotify.SystemdReporter``). Ready once the autopilot
+        was heard and the Zenoh session is open (or Zenoh is off); healthy (WATCHDOG=1) while IMU samples arrive
+        within ``imu.timeout_s`` and the filter state is finite (not yet initialized counts as finite)."""
+        link = "" if self._link_up else f", link {self.cfg.link.url} lost, reconnecting"
+        if self.target_system is None:
+            return False, True, f"waiting for autopilot on {self.cfg.link.url}{link}"
+        if self.cfg.zenoh.enabled and not getattr(self, "_zenoh_open", False):
+            return False, False, "Zenoh session not open (see the log)"
+        silent = now - self._last_imu_wall
+        if not math.isfinite(silent):
+            return True, False, f"autopilot heard, waiting for {self.cfg.imu.message}{link}"
+        if silent > self.cfg.imu.timeout_s:
+            return True, False, f"IMU stalled: no {self.cfg.imu.message} for {silent:.0f} s{link}"
+        f = self.nav.filter
+        if f is None:
+            return True, True, f"aligning: waiting for a GPS fix and {self.nav.cfg.init.min_speed_mps:g} m/s"
+        if not f.healthy():
+            return True, False, "filter state not finite"
+        vision = "off"
+        if self.nav.cfg.vision.enabled:
+            last = self._last_track_t
+            vision = "on" if last is not None and f.time_s - last <= self.TRACK_GAP_S else "no tracks"
+        est = self.nav.estimate()
+        sd = f", heading σ {math.degrees(float(est.sd_euler_rad[2])):.2f}°" if est is not None else ""
+        return True, True, f"navigating, vision {vision}{sd}"
 
     def heartbeat(self) -> None:
         if not self.healthy():
@@ -528,6 +578,8 @@ class CompanionService:
             with contextlib.suppress(OSError, ValueError, NotImplementedError):
                 self._loop.add_reader(fd, self._read_available)
                 self._reader_fd = fd
+        if self.ground is not None:
+            self.ground.attach_autopilot(conn)  # MAVLink signing on this link when configured
 
     def _detach(self) -> None:
         if self._reader_fd is not None and self._loop is not None:
@@ -544,6 +596,7 @@ class CompanionService:
         self._detach()
         with contextlib.suppress(Exception):
             self.conn.close()
+        self._statustext(f"autopilot link lost ({why})", mavlink.MAV_SEVERITY_ERROR)  # to the ground station
 
     def _try_reopen(self) -> None:
         try:
@@ -560,6 +613,7 @@ class CompanionService:
         self._attach(conn)
         self.counters["link.reopened"] += 1
         log.info("link %s up again", self.cfg.link.url)
+        self._statustext("autopilot link up again", mavlink.MAV_SEVERITY_NOTICE)
 
     async def run(self, stop: asyncio.Event) -> None:
         self._loop = asyncio.get_running_loop()
@@ -567,9 +621,16 @@ class CompanionService:
         log.info("configuration: %s", as_json(cfg))
         if self.conn is not None:
             self._attach(self.conn)
+        if self.ground is not None:
+            self.ground.start(self._loop)
         zsession = zsub = None
         if cfg.zenoh.enabled:
             zsession, zsub = self._open_zenoh()
+        self._zenoh_open = zsession is not None
+        fleet = self._open_fleet(zsession)
+        from companion.adapters.sdnotify import SdNotify, SystemdReporter
+
+        sd = SystemdReporter(SdNotify(), self.systemd_state)  # no-op unless started by systemd (Type=notify)
         next_hb = next_req = next_sum = next_reopen = next_off = time.monotonic()
         try:
             while not stop.is_set():
@@ -596,13 +657,26 @@ class CompanionService:
                 if now >= next_off:
                     self.write_time_offset()
                     next_off = now + 1.0
+                if fleet is not None:
+                    fleet.tick(now)  # estimate and health for the ground: never blocks (Zenoh DROP)
+                sd.tick(now)
+                self.fault_watch.tick(now)
+                if self.ground is not None:
+                    self.ground.tick(now)  # NAMED_VALUE_FLOAT, vision state, ground-station link upkeep
                 # The reader callback does the work; this loop wakes for periodic tasks (and polls links
                 # without a file descriptor).
                 with contextlib.suppress(TimeoutError):
                     await asyncio.wait_for(stop.wait(), 0.05 if self._reader_fd is not None else 0.002)
         finally:
+            sd.stopping()
+            if sd.sd.failures:
+                self.counters["sd_notify.failed"] = sd.sd.failures
             self._detach()
+            if self.ground is not None:
+                self.ground.close()
             # Undeclare and close before the loop goes: an open callback subscriber otherwise hangs exit.
+            if fleet is not None:
+                fleet.close()
             if zsub is not None:
                 with contextlib.suppress(Exception):
                     zsub.undeclare()
@@ -611,6 +685,18 @@ class CompanionService:
                     zsession.close()
             self._loop = None
             log.info("stopping: %s", self.summary())
+
+    def _open_fleet(self, session):
+        """The fleet publisher (companion/fleet.py) on the service's Zenoh session, or None."""
+        if session is None or not self.cfg.fleet.enabled:
+            return None
+        from companion.fleet import FleetPublisher
+
+        try:
+            return FleetPublisher(session, self)
+        except Exception as e:  # zenoh.ZError: the service goes on without the fleet
+            log.error("fleet publisher: %s; continuing without it", e)
+            return None
 
     def _open_zenoh(self):
         from companion.adapters.zenoh_io import ZenohConfig, open_session, tracks_key
@@ -635,6 +721,13 @@ def run_service(cfg: ServiceConfig, health_file: str | None = None, early_stop: 
     early_stop = early_stop or threading.Event()
     if early_stop.is_set():
         return 0
+    from companion.gcs import make_ground_station
+
+    try:
+        ground = make_ground_station(cfg)  # persisted parameters onto cfg first: what runs is what is logged
+    except ValueError as e:
+        print(f"companion: error: {e}", file=sys.stderr, flush=True)
+        return 2
     conn = None
     try:
         conn = open_link(cfg.link.url, source_system=1, source_component=cfg.outputs.component_id, baud=cfg.link.baud)
@@ -655,6 +748,8 @@ def run_service(cfg: ServiceConfig, health_file: str | None = None, early_stop: 
             return 2
         logging.getLogger().addHandler(RecorderLogHandler(rec))
     svc = CompanionService(cfg, conn, rec)
+    svc.ground = ground
+    ground.bind(svc)
 
     async def main() -> None:
         stop = asyncio.Event()

@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import bisect
 import contextlib
+import dataclasses
 import json
 import math
 import signal
@@ -21,6 +22,7 @@ from companion.nav import earth
 from companion.nav.rotation import quat_to_dcm
 from companion.nav.types import GpsFix, ImuSample
 
+from . import geo
 from . import mavlink_io as mio
 from . import score as sc
 from .mavlink_io import mavlink
@@ -30,7 +32,16 @@ if TYPE_CHECKING:
     from .camera_stream import CameraStream
     from .trajectory import Truth
 
-FAULT_KINDS = ("garbage", "crc", "absurd_imu", "gps_nofix", "duplicate", "reorder", "time_jump")
+# Fault kinds and their default DURATION [s of sim time] (START defaults to 30 s); see sitl/cli.py for each one.
+FAULT_DEFAULT_S = {
+    "garbage": 1.0, "crc": 1.0, "absurd_imu": 0.0, "duplicate": 1.0, "reorder": 1.0,
+    "gps_outage": 60.0, "gps_jump": 3.0, "imu_gap": 0.5, "imu_rate": 10.0, "reboot": 0.0,
+    "link_drop": 5.0, "camera_blackout": 10.0, "zenoh_restart": 5.0,
+}  # fmt: skip
+FAULT_KINDS = tuple(FAULT_DEFAULT_S)
+FAULT_ALIASES = {"gps_nofix": "gps_outage", "time_jump": "reboot"}  # earlier names, still accepted
+GPS_JUMP_M = 50.0  # gps_jump: horizontal offset of the reported position (multipath), bearing drawn from the seed
+IMU_RATE_FAULT_HZ = 20.0  # imu_rate: the IMU stream falls to this rate, whatever was requested
 IMU_MSGS = {"raw": "RAW_IMU", "scaled": "SCALED_IMU", "highres": "HIGHRES_IMU"}
 ESTIMATES = ("ATTITUDE", "VISION_POSITION_ESTIMATE", "VISION_SPEED_ESTIMATE", "ODOMETRY")
 SOURCE = {"VSE": "VISION_SPEED_ESTIMATE", "ODO": "ODOMETRY"}
@@ -43,22 +54,33 @@ _ATT_ERR_RAD, _ATT_ERR_TAU_S = math.radians(1.0), 30.0
 _SENT_KEEP = 4096  # IMU send times kept for latency matching
 # The score's camera entry without a camera (the keys of sitl.camera_stream.CameraStream.summary).
 CAMERA_OFF = {"mode": "off", "key": None, "rate_hz": None, "published": 0, "skipped_before_reboot": 0,
-              "render_ms": None}  # fmt: skip
+              "render_ms": None, "dark_frames": 0, "dropped_session_down": 0}  # fmt: skip
 
 
 @dataclass(frozen=True)
 class Fault:
-    """Bad input on the link from ``start_s`` for ``duration_s`` of sim time."""
+    """A fault from ``start_s`` for ``duration_s`` of sim time (default: the kind's, :data:`FAULT_DEFAULT_S`).
+    The earlier names ``gps_nofix`` and ``time_jump`` are taken as ``gps_outage`` and ``reboot``."""
 
     kind: str
     start_s: float = 30.0
-    duration_s: float = 1.0
+    duration_s: float | None = None  # None: the kind's default
+
+    def __post_init__(self) -> None:
+        kind = FAULT_ALIASES.get(self.kind, self.kind)
+        object.__setattr__(self, "kind", kind)
+        if self.duration_s is None:
+            object.__setattr__(self, "duration_s", FAULT_DEFAULT_S.get(kind, 1.0))
+
+    @property
+    def end_s(self) -> float:
+        return self.start_s + float(self.duration_s or 0.0)
 
     @classmethod
     def parse(cls, text: str) -> Fault:
         """``KIND[:START[:DURATION]]``; raises ValueError with a one-line reason."""
         kind, *rest = text.split(":")
-        if kind not in FAULT_KINDS:
+        if kind not in FAULT_KINDS and kind not in FAULT_ALIASES:
             raise ValueError(f"unknown fault {kind!r}; choose from {', '.join(FAULT_KINDS)}")
         try:
             nums = [float(x) for x in rest]
@@ -70,15 +92,17 @@ class Fault:
 
     def active(self, t_s: float) -> bool:
         start_us = round(self.start_s * 1e6)  # in µs like the epochs, so window ends are exact
-        return start_us <= round(t_s * 1e6) < start_us + round(self.duration_s * 1e6)
+        return start_us <= round(t_s * 1e6) < start_us + round(float(self.duration_s or 0.0) * 1e6)
 
 
 class _FaultState:
     def __init__(self, fault: Fault, rng: np.random.Generator) -> None:
         self.fault, self.rng = fault, rng
         self.tick_us = round(fault.start_s * 1e6)
-        self.end_us = round((fault.start_s + fault.duration_s) * 1e6)
-        self.count = 0  # frames injected, replaced, doubled or held back (1 for absurd_imu, time_jump)
+        self.end_us = round(fault.end_s * 1e6)
+        self.count = 0  # frames injected, replaced, doubled, held back or withheld (1 for absurd_imu, reboot, ...)
+        self.started = self.ended = False  # edge-triggered kinds (reboot, link_drop, zenoh_restart)
+        self.bearing: float | None = None  # gps_jump: direction of the offset [rad from north]
 
 
 class MockAutopilot:
@@ -103,8 +127,10 @@ class MockAutopilot:
         wait_for_peer: bool = False,
         out: TextIO | None = None,
         camera: Callable[[Truth], CameraStream] | None = None,
+        reopen: Callable[[], mio.Link] | None = None,
     ) -> None:
         self.conn, self.mav, self.scenario, self.seed = conn, conn.mav, scenario, seed
+        self._reopen = reopen  # link_drop: opens the link again (None: the link stays closed)
         self.w, self.pacer, self.out = mio.Writer(conn), mio.Pacer(speedup), out or sys.stdout
         self.imu_msg, self.imu_name = imu_msg, IMU_MSGS[imu_msg]
         self.score_after_s, self.wait_for_peer = score_after_s, wait_for_peer
@@ -123,7 +149,12 @@ class MockAutopilot:
         self._att_rng = np.random.default_rng(np.random.SeedSequence([seed, _STREAM_ATT]))
         self._att_err, self._att_err_t = self._att_rng.normal(0.0, _ATT_ERR_RAD, 3), 0.0
         self.now = 0.0  # sim time of the last epoch
-        self.jump_s: float | None = None  # sim time of a time_jump reboot
+        self.jump_s: float | None = None  # sim time of a reboot (boot time restarts at 0 there)
+        self.link_down = False  # link_drop: closed, nothing sent or received
+        self._quiet_until = -math.inf  # reboot with a duration: the autopilot sends nothing before this
+        self.statustexts: list[dict[str, Any]] = []  # the companion's STATUSTEXT, stamped with sim time
+        self.fault_log: list[dict[str, Any]] = []  # what the faults did when (sim time)
+        self.error_series: dict[str, tuple[np.ndarray, np.ndarray]] = {}  # set by score(): (t, error) per quantity
         self._stopped, self._imu_j, self._gi = False, 0, 0
         self._acc = np.zeros(7)  # Σdθ (3), Σdv (3), Σdt since the last IMU message
         self._held: tuple[bytes, int] | None = None  # reorder: the first of a pair
@@ -155,7 +186,7 @@ class MockAutopilot:
         self._wall0 = time.monotonic()
         self._st = (self._wall0, 0.0, 0)
         for s in self._imu_iter:
-            self.pacer.wait(s.time_s, self.conn, self._poll, lambda: self._stopped)
+            self.pacer.wait(s.time_s, None if self.link_down else self.conn, self._poll, lambda: self._stopped)
             if self._stopped:
                 break
             self._epoch(s)
@@ -183,29 +214,110 @@ class MockAutopilot:
                 return True
         return False
 
+    def _fault_on(self, kind: str, t_s: float) -> _FaultState | None:
+        """The first fault of this kind active at t (without counting a use)."""
+        return next((f for f in self.faults if f.fault.kind == kind and f.fault.active(t_s)), None)
+
+    def _log(self, f: _FaultState, t: float, what: str) -> None:
+        self.fault_log.append({"t_s": t, "kind": f.fault.kind, "event": what})
+        self._say(f"fault {f.fault.kind}: {what} at sim {t:.3f} s")
+
+    def _fault_edges(self, t: float) -> None:
+        """Faults that act at their start and end: reboot, link_drop, zenoh_restart."""
+        for f in self.faults:
+            kind, flt = f.fault.kind, f.fault
+            if kind not in ("reboot", "link_drop", "zenoh_restart"):
+                continue
+            if not f.started and t >= flt.start_s:
+                f.started = True
+                if kind == "reboot":
+                    self._reboot(f, t)
+                elif kind == "link_drop":
+                    f.count = 1
+                    self.link_down = True
+                    self._flush_held()
+                    with contextlib.suppress(Exception):
+                        self.conn.close()
+                    self._log(f, t, f"link {self.conn.address} closed for {flt.duration_s:g} s")
+                elif self.camera is not None:
+                    f.count = 1
+                    self.camera.suspend()
+                    self._log(f, t, f"Zenoh session closed for {flt.duration_s:g} s")
+            if f.started and not f.ended and t >= flt.end_s:
+                if kind == "link_drop":
+                    if not self._reconnect(f, t):
+                        continue  # tried again at the next epoch
+                elif kind == "zenoh_restart" and self.camera is not None:
+                    try:
+                        self.camera.resume()
+                    except Exception as e:  # zenoh.ZError: try again at the next epoch
+                        self._note(f"zenoh{t:.0f}", f"Zenoh session not reopened yet: {e}")
+                        continue
+                    self._log(f, t, "Zenoh session reopened")
+                f.ended = True
+
+    def _reboot(self, f: _FaultState, t: float) -> None:
+        """Boot time and sequence numbers restart; stream rates fall back to their defaults (ArduPilot forgets
+        SET_MESSAGE_INTERVAL); with a duration the autopilot is silent that long (boot time runs meanwhile)."""
+        f.count, self.jump_s = 1, f.fault.start_s
+        self._quiet_until = f.fault.end_s
+        self.mav.seq = 0
+        self.imu_k, self.gps_k = self._decimation(DEFAULT_IMU_HZ), 1
+        self.periods_s, self._due = dict(TELEMETRY_S), dict.fromkeys(TELEMETRY_S, f.fault.end_s)
+        self._held, self._acc = None, np.zeros(7)
+        self._sent_keys.clear()
+        self._sent_at.clear()
+        self._log(f, t, "autopilot reboot, boot time restarts at 0" + (
+            f", silent for {f.fault.duration_s:g} s" if f.fault.duration_s else ""))  # fmt: skip
+
+    def _reconnect(self, f: _FaultState, t: float) -> bool:
+        if self._reopen is None:
+            return True  # nothing to reopen with: the link stays down
+        try:
+            conn = self._reopen()
+        except mio.LinkError as e:
+            self._note(f"reopen{t:.0f}", f"link not reopened yet: {e}")
+            return False
+        conn.mav.seq = self.mav.seq  # the same autopilot, still counting
+        self.conn, self.mav = conn, conn.mav
+        self.w.conn, self.w.mav = conn, conn.mav
+        self.link_down = False
+        self._log(f, t, f"link {conn.address} reopened")
+        return True
+
     def _epoch(self, s: ImuSample) -> None:
         t = self.now = s.time_s
-        for f in self.faults:
-            if f.fault.kind == "time_jump" and not f.count and t >= f.fault.start_s:
-                f.count, self.jump_s = 1, f.fault.start_s
-                self._sent_keys.clear()
-                self._sent_at.clear()
-                self._say(f"fault time_jump: autopilot reboot at sim {t:.3f} s, boot time restarts at 0")
+        if self.faults:
+            self._fault_edges(t)
         boot_us = self._boot_us(t)
         self._acc += np.concatenate([s.dtheta_b_rad, s.dvel_b_mps, [s.dt_s]])
         self._imu_j += 1
-        if self.imu_k and self._imu_j % self.imu_k == 0:
-            self._send_imu(t, boot_us)
+        quiet = self.link_down or t < self._quiet_until  # nothing goes out (the sim flies on)
+        k, slow = self.imu_k, None
+        if k and (slow := self._fault_on("imu_rate", t)) is not None:
+            k = max(k, self._decimation(IMU_RATE_FAULT_HZ))
+        if k and self._imu_j % k == 0:
+            if quiet or self._active("imu_gap", t):
+                self._acc = np.zeros(7)  # messages not sent are lost, not averaged into the next one
+            else:
+                self._send_imu(t, boot_us)
+                if slow is not None:
+                    slow.count += 1
         if self.camera is not None:  # lockstep: the frame of epoch t follows the IMU message of t
+            dark = self._fault_on("camera_blackout", t)
+            self.camera.dark = dark is not None
+            n = self.camera.dark_frames
             self.camera.on_epoch(t, self._boot_us)
+            if dark is not None:
+                dark.count += self.camera.dark_frames - n
         while self._gi < len(self._gps) and self._gps[self._gi][0] <= t + 1e-9:
-            if self.gps_k and self._gi % self.gps_k == 0:
+            if self.gps_k and self._gi % self.gps_k == 0 and not quiet:
                 self._send_gps(t, self._gps[self._gi][1])
             self._gi += 1
         due = [n for n, d in self._due.items() if t + 1e-9 >= d]
         if due:
-            self._telemetry(t, boot_us, due)
-        self._inject(s, t, boot_us)
+            self._telemetry(t, boot_us, due, quiet)
+        self._inject(s, t, boot_us, quiet)
 
     def _send_imu(self, t: float, boot_us: int) -> None:
         acc, self._acc = self._acc, np.zeros(7)
@@ -229,6 +341,8 @@ class MockAutopilot:
         self._write_imu(buf, boot_us, 2 if self._active("duplicate", t) else 1)
 
     def _write_imu(self, buf: bytes, boot_us: int, copies: int = 1) -> None:
+        if self.link_down:
+            return
         self.w.write(buf, copies)
         if boot_us not in self._sent_at:
             bisect.insort(self._sent_keys, boot_us)
@@ -245,16 +359,26 @@ class MockAutopilot:
         boot_us = self._boot_us(fix.time_s)
         if boot_us < 0:  # valid before a reboot, arriving after it
             return
-        nofix = self._active("gps_nofix", t)
+        nofix = self._active("gps_outage", t)
+        jump = None if nofix else self._fault_on("gps_jump", t)
+        if jump is not None:  # multipath: the position is off, the receiver does not know (same accuracies)
+            jump.count += 1
+            if jump.bearing is None:  # one direction for the whole fault
+                jump.bearing = float(jump.rng.uniform(0.0, 2.0 * math.pi))
+            d = np.array([[GPS_JUMP_M * math.cos(jump.bearing), GPS_JUMP_M * math.sin(jump.bearing), 0.0]])
+            lat, lon, _ = geo.displace(np.array([fix.lat_rad]), np.array([fix.lon_rad]), np.array([fix.alt_m]), d)
+            fix = dataclasses.replace(fix, lat_rad=float(lat[0]), lon_rad=float(lon[0]))
         msg = mio.gps_nofix(self.mav, boot_us) if nofix else mio.gps_raw_int(self.mav, boot_us, fix)
         self.w.send(msg, 2 if self._active("duplicate", t) else 1)
 
-    def _telemetry(self, t: float, boot_us: int, due: list[str]) -> None:
-        st = self.truth.state([t]) if {"ATTITUDE", "SIMSTATE"} & set(due) else None
+    def _telemetry(self, t: float, boot_us: int, due: list[str], quiet: bool = False) -> None:
+        st = self.truth.state([t]) if {"ATTITUDE", "SIMSTATE"} & set(due) and not quiet else None
         for name in due:
             self._due[name] = math.inf if math.isinf(self.periods_s[name]) else self._due[name] + self.periods_s[name]
             if self._due[name] <= t:  # after a rate change: restart the grid here
                 self._due[name] = t + self.periods_s[name]
+            if quiet:
+                continue
             if name == "HEARTBEAT":
                 self.w.send(mio.heartbeat(self.mav))
             elif name == "SYSTEM_TIME":
@@ -272,13 +396,15 @@ class MockAutopilot:
                 )
                 self.w.send(msg)
 
-    def _inject(self, s: ImuSample, t: float, boot_us: int) -> None:
+    def _inject(self, s: ImuSample, t: float, boot_us: int, quiet: bool = False) -> None:
         t_us = round(t * 1e6)
         for f in self.faults:
             if f.fault.kind not in ("garbage", "crc"):
                 continue
             while f.tick_us <= t_us and f.tick_us < f.end_us:
                 f.tick_us += _TICK_US
+                if quiet:
+                    continue
                 f.count += 1
                 if f.fault.kind == "garbage":
                     self.w.write(f.rng.integers(0, 256, int(f.rng.integers(8, 64)), dtype=np.uint8).tobytes())
@@ -289,6 +415,8 @@ class MockAutopilot:
     # ---- receiving ------------------------------------------------------------------------------------------
     def _poll(self) -> int:
         n = 0
+        if self.link_down:
+            return n
         try:
             while (m := self.conn.recv_msg()) is not None:
                 self.handle(m)
@@ -309,21 +437,23 @@ class MockAutopilot:
             self.rx_bad += 1
             return
         src = (m.get_srcSystem(), m.get_srcComponent())
-        if src == (mio.SYSID, mio.COMPID):
+        me = self.mav.srcSystem  # our system id (companion-sitl --sysid)
+        if src == (me, mio.COMPID):
             return  # our own frames echoed back
-        if name == "COMMAND_LONG" and m.target_system in (0, mio.SYSID) and m.target_component in (0, mio.COMPID):
+        if name == "COMMAND_LONG" and m.target_system in (0, me) and m.target_component in (0, mio.COMPID):
             self._command(m, src)
-        elif name == "SET_GPS_GLOBAL_ORIGIN" and m.target_system in (0, mio.SYSID):
+        elif name == "SET_GPS_GLOBAL_ORIGIN" and m.target_system in (0, me):
             self._set_origin((m.latitude, m.longitude, m.altitude), src)
-        if src[0] != mio.SYSID:  # a ground station's traffic is not the companion's
+        if src[0] != me:  # a ground station's traffic is not the companion's
             if name in ESTIMATES:
-                self._note(f"sys{src[0]}", f"ignoring estimates from system {src[0]} (ours is {mio.SYSID})")
+                self._note(f"sys{src[0]}", f"ignoring estimates from system {src[0]} (ours is {me})")
             return
         self.received[name] = self.received.get(name, 0) + 1
         self._rx_times.setdefault(name, []).append(self.now)
         if name == "HEARTBEAT":
             self._note(f"hb{src}", f"heartbeat from {src[0]}:{src[1]} (type {m.type}, autopilot {m.autopilot})")
         elif name == "STATUSTEXT":
+            self.statustexts.append({"t_s": self.now, "severity": int(m.severity), "text": str(m.text)})
             self._say(f"STATUSTEXT {src[0]}:{src[1]} severity {m.severity}: {m.text}")
         elif name == "ATTITUDE":
             self._att.append((self._sim(m.time_boot_ms * 1e-3), m.roll, m.pitch, m.yaw))
@@ -430,17 +560,25 @@ class MockAutopilot:
         att, st = with_truth(self._att, 4)
         err = sc.attitude_errors_deg(att[:, 1:], st.euler_rad) if st is not None else np.zeros((0, 3))
         pos, sp = with_truth(self._pos, 7)
-        pos_rms = None
+        pos_rms, pos_h = None, np.zeros(0)
         if sp is not None:
             ned = earth.geodetic_to_ned(sp.lat_rad, sp.lon_rad, sp.alt_m, pos[:, 4], pos[:, 5], pos[:, 6])  # type: ignore[arg-type]
             pos_rms = sc.norm_rms(pos[:, 0], pos[:, 1:4], np.asarray(ned).T, after)
+            pos_h = np.hypot(pos[:, 1] - ned[0], pos[:, 2] - ned[1])
         vel, sv = with_truth(self._vel["VSE"] or self._vel["ODO"], 4)
         vel_rms = sc.norm_rms(vel[:, 0], vel[:, 1:4], sv.vel_n_mps, after) if sv is not None else None
+        vel_e = np.linalg.norm(vel[:, 1:4] - sv.vel_n_mps, axis=1) if sv is not None else np.zeros(0)
         wall = (self._wall_end or time.monotonic()) - self._wall0  # streaming only, without the final drain
         o, faults = self.origin_e7, self.faults
         origin = {"lat_e7": o[0], "lon_e7": o[1], "alt_mm": o[2], "set_by_companion": o != self.start_e7}
         fl = [{"kind": f.fault.kind, "start_s": f.fault.start_s, "duration_s": f.fault.duration_s, "injected": f.count}
               for f in faults]  # fmt: skip
+        bounds = dict(sc.RECOVERY_BOUNDS)
+        if self.camera is None:
+            bounds["yaw_deg"] = None  # heading is not observable without vision
+        series = {"roll": (att[:, 0], err[:, 0]), "pitch": (att[:, 0], err[:, 1]), "yaw": (att[:, 0], err[:, 2]),
+                  "pos_h": (pos[:, 0], pos_h), "vel": (vel[:, 0], vel_e)}  # fmt: skip
+        self.error_series = series  # for --trace
         return {
             "scenario": self.scenario.name,
             "seed": self.seed,
@@ -461,8 +599,20 @@ class MockAutopilot:
             "imu": {"message": self.imu_name, "rate_hz": self.imu_rate_hz / self.imu_k if self.imu_k else 0.0},
             "origin": origin,
             "faults": fl,
+            "fault_windows": sc.fault_windows(fl, min(self.now, dur), series, bounds),
+            "recovery_bounds": bounds,
+            "fault_log": self.fault_log,
+            "statustext": self.statustexts,
             "camera": self.camera.summary() if self.camera is not None else dict(CAMERA_OFF),
         }
+
+
+def write_trace(path: str, series: dict[str, tuple[np.ndarray, np.ndarray]]) -> None:
+    """``--trace``: every error sample against truth as CSV rows ``quantity,t_s,error`` (deg, m, m/s)."""
+    with open(path, "w", encoding="utf-8") as f:
+        f.write("quantity,t_s,error\n")
+        for name, (t, e) in series.items():
+            f.writelines(f"{name},{ti:.4f},{ei:.5g}\n" for ti, ei in zip(t.tolist(), e.tolist(), strict=True))
 
 
 def _fmt(x: float | None, unit: str, digits: int = 2) -> str:
@@ -491,8 +641,9 @@ def summary_lines(r: dict[str, Any]) -> list[str]:
 
 def run(args: argparse.Namespace) -> int:
     """The ``companion-sitl`` stream: 0 when estimates came back, 1 when none did, 2 for a bad link or Zenoh."""
+    sysid = getattr(args, "sysid", mio.SYSID)
     try:
-        conn = mio.open_link(args.link, args.baud)
+        conn = mio.open_link(args.link, args.baud, sysid)
     except mio.LinkError as e:
         print(f"companion-sitl: error: {e}", file=sys.stderr)
         return 2
@@ -500,8 +651,14 @@ def run(args: argparse.Namespace) -> int:
     if args.duration is not None:
         kw["duration_s"] = args.duration
     scenario = make_scenario(args.scenario, **kw)
+    links = [conn]  # link_drop reopens: the last one is closed at the end
+
+    def reopen() -> mio.Link:
+        links.append(mio.open_link(args.link, args.baud, sysid))
+        return links[-1]
+
     with contextlib.ExitStack() as stack:
-        stack.callback(conn.close)  # runs last: the link outlives the camera and its session
+        stack.callback(lambda: links[-1].close())  # runs last: the link outlives the camera and its session
         camera: Callable[[Truth], CameraStream] | None = None
         mode = getattr(args, "camera", "off")
         if mode != "off":  # no Zenoh at all without a camera
@@ -512,10 +669,14 @@ def run(args: argparse.Namespace) -> int:
             except ValueError as e:
                 print(f"companion-sitl: error: {e}", file=sys.stderr)
                 return 2
-            stack.callback(session.close)  # an open session with callbacks can hang the exit
+            cams: list[CameraStream] = []
+            # An open session with callbacks can hang the exit; zenoh_restart may have replaced the first one.
+            stack.callback(lambda: (cams[0].session if cams else session).close())
 
             def make_camera(truth: Truth) -> CameraStream:
-                cam = CameraStream(session, scenario, args.seed, truth, mode, args.vehicle, args.camera_rate)
+                cam = CameraStream(session, scenario, args.seed, truth, mode, args.vehicle, args.camera_rate,
+                                   reopen=lambda: open_zenoh(args.zenoh_connect, args.zenoh_listen))  # fmt: skip
+                cams.append(cam)
                 stack.callback(cam.close)  # before the session
                 return cam
 
@@ -523,7 +684,7 @@ def run(args: argparse.Namespace) -> int:
 
         ap = MockAutopilot(
             conn, scenario, args.seed, speedup=args.speedup, imu_msg=args.imu_msg, faults=args.fault or (),
-            score_after_s=args.score_after, wait_for_peer=mio.needs_peer(args.link), camera=camera,
+            score_after_s=args.score_after, wait_for_peer=mio.needs_peer(args.link), camera=camera, reopen=reopen,
         )  # fmt: skip
         previous = {sig: signal.signal(sig, lambda *_: ap.stop()) for sig in (signal.SIGINT, signal.SIGTERM)}
         try:
@@ -534,6 +695,8 @@ def run(args: argparse.Namespace) -> int:
     if args.score:
         with open(args.score, "w", encoding="utf-8") as f:
             json.dump(result, f, indent=2)
+    if getattr(args, "trace", None):
+        write_trace(args.trace, ap.error_series)
     for line in summary_lines(result):
         print(line, flush=True)
     if not result["estimates"]:

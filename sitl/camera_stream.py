@@ -7,6 +7,10 @@ IMU rate), stamped with the autopilot boot time of t_j: the RAW_IMU clock, also 
 t_0 = 0 precedes the first IMU sample and is not published (its tracks are still drawn, so the noise of every
 later frame is that of :func:`sitl.scenarios.simulate`). Both keys use congestion control DROP: a late frame is
 worth less than the next one, and the simulator must never block on a slow subscriber.
+
+Faults (driven by :class:`sitl.autopilot.MockAutopilot`): while :attr:`CameraStream.dark` is set (camera_blackout)
+frames are black and tracks empty, still published on time; :meth:`CameraStream.suspend` / :meth:`resume`
+(zenoh_restart) close the Zenoh session and open a new one, publishing nothing in between.
 """
 
 from __future__ import annotations
@@ -46,6 +50,7 @@ class CameraStream:
         mode: str,
         vehicle: str = "uav1",
         rate_hz: float | None = None,
+        reopen: Callable[[], zenoh.Session] | None = None,
     ) -> None:
         if mode not in MODES[1:]:
             raise ValueError(f"camera mode {mode!r} is not one of {MODES[1:]}")
@@ -54,7 +59,8 @@ class CameraStream:
         self._epochs_us = epochs_us(self.model.rate_hz, 0.0, truth.traj.duration_s).tolist()
         landmarks, cam_rng = camera_world(scenario, seed, truth)
         self.key = tracks_key(vehicle) if mode == "tracks" else image_key(vehicle)
-        self._pub = session.declare_publisher(self.key, congestion_control=zenoh.CongestionControl.DROP)
+        self.session, self._reopen = session, reopen
+        self._pub: Any = session.declare_publisher(self.key, congestion_control=zenoh.CongestionControl.DROP)
         self._sim: CameraSim | None = None
         self._renderer: Renderer | None = None
         self._pool: ThreadPoolExecutor | None = None
@@ -68,6 +74,8 @@ class CameraStream:
             self._pool = ThreadPoolExecutor(1, thread_name_prefix="sitl-render")
         self._j = 0  # next epoch index
         self.published, self.skipped = 0, 0
+        self.dark, self.dark_frames = False, 0  # camera_blackout: black frames / empty tracks
+        self.dropped_session_down = 0  # zenoh_restart: frames not published while the session is closed
         self.render_ms: list[float] = []
         self._closed = False
         self._skip_first()
@@ -97,31 +105,52 @@ class CameraStream:
             stamp = boot_us(e_us * 1e-6)
             if self._sim is not None:
                 frame = self._sim.frame(self.truth.state([e_us * 1e-6]), j)  # also when skipped: keeps the noise
+                ids, uv = (frame.ids[:0], frame.uv[:0]) if self.dark else (frame.ids, frame.uv)
                 payload = tracks_codec.encode_tracks(
-                    stamp, frame.ids, frame.uv, self.model.pixel_sigma, self.model.fx_px, self.model.fy_px, j,
+                    stamp, ids, uv, self.model.pixel_sigma, self.model.fx_px, self.model.fy_px, j,
                     camera_id=frame.camera_id, source=SOURCE_IDEAL,
                 )  # fmt: skip
             else:
                 assert self._ahead is not None
                 img, ms = self._ahead.result()
                 self.render_ms.append(ms)
-                payload = tracks_codec.encode_image(stamp, j, img)
+                payload = tracks_codec.encode_image(stamp, j, np.zeros_like(img) if self.dark else img)
+            self.dark_frames += self.dark
             self._j += 1
             self._prefetch()
             if stamp < 0:  # exposed before a reboot that the autopilot has already gone through
                 self.skipped += 1
                 continue
+            if self._pub is None:
+                self.dropped_session_down += 1
+                continue
             self._pub.put(payload)
             self.published += 1
 
+    def suspend(self) -> None:
+        """Zenoh peer restart, first half: undeclare the publisher and close the session."""
+        if self._pub is None or self._closed:
+            return
+        self._pub.undeclare()
+        self._pub = None
+        self.session.close()
+
+    def resume(self) -> None:
+        """Zenoh peer restart, second half: a new session (``reopen``) and publisher; raises what Zenoh raises."""
+        if self._pub is not None or self._closed or self._reopen is None:
+            return
+        self.session = self._reopen()
+        self._pub = self.session.declare_publisher(self.key, congestion_control=zenoh.CongestionControl.DROP)
+
     def close(self) -> None:
-        """Stop rendering and undeclare the publisher (the session's owner closes the session afterwards)."""
+        """Stop rendering and undeclare the publisher (the session's owner closes :attr:`session` afterwards)."""
         if self._closed:
             return
         self._closed = True
         if self._pool is not None:
             self._pool.shutdown(wait=True, cancel_futures=True)
-        self._pub.undeclare()
+        if self._pub is not None:
+            self._pub.undeclare()
 
     def summary(self) -> dict[str, Any]:
         """The score's ``camera`` entry."""
@@ -134,6 +163,8 @@ class CameraStream:
             "published": self.published,
             "skipped_before_reboot": self.skipped,
             "render_ms": render,
+            "dark_frames": self.dark_frames,
+            "dropped_session_down": self.dropped_session_down,
         }
 
 

@@ -14,10 +14,27 @@ ZENOH_CONNECT, ZENOH_LISTEN = "tcp/127.0.0.1:7447", "tcp/127.0.0.1:7448"
 CAMERA_RATE_HZ = (10.0, 30.0)  # allowed --camera-rate
 _VEHICLE = re.compile(r"[A-Za-z0-9_-]+")  # one Zenoh key chunk, no wildcards or separators
 _EPILOG = """\
-faults (repeatable, seconds of sim time, default START 30 DURATION 1): garbage (random bytes every 0.2 s),
-crc (RAW_IMU frames with inverted CRC every 0.2 s), absurd_imu (one IMU message of ±32000 at START),
-gps_nofix (fix_type 0 instead of the fixes), duplicate (IMU and GPS sent twice), reorder (IMU pairs swapped),
-time_jump (reboot: boot time = sim − START from START on).
+faults (--fault KIND[:START[:DURATION]], repeatable; seconds of sim time; START defaults to 30, DURATION to
+the kind's default in brackets):
+  garbage [1]          random bytes every 0.2 s
+  crc [1]              RAW_IMU frames with inverted CRC every 0.2 s
+  absurd_imu           one IMU message of ±32000 at START
+  duplicate [1]        IMU and GPS messages sent twice
+  reorder [1]          IMU messages swapped in pairs
+  gps_outage [60]      GPS_RAW_INT with fix_type 0 instead of the fixes (old name gps_nofix)
+  gps_jump [3]         reported position 50 m off (multipath), bearing drawn from the seed, accuracies unchanged
+  imu_gap [0.5]        no IMU messages (the next one covers only its own interval)
+  imu_rate [10]        IMU stream at 20 Hz whatever was requested
+  reboot [0]           autopilot reboot: boot time = sim − START from START on, sequence numbers restart, stream
+                       rates back to their defaults, HEARTBEAT goes on; DURATION > 0: silent that long (booting)
+                       (old name time_jump)
+  link_drop [5]        the link is closed (nothing sent or received) and opened again after DURATION: udpout
+                       from a new source port, udpin/tcpin listening again, tcp connecting again, serial reopened
+  camera_blackout [10] black frames (--camera frames) or empty track messages (--camera tracks), on time
+  zenoh_restart [5]    the camera's Zenoh session is closed and a new one opened after DURATION
+The score (--score) has one entry per fault in fault_windows: recovered_after_s (from the fault's end until every
+error stays inside recovery_bounds), the largest errors from the start to the recovery and the RMS after it; and
+every STATUSTEXT the companion sent, stamped with sim time (statustext).
 camera: each frame goes out right after the IMU message of its epoch, stamped with that autopilot boot time
 (the RAW_IMU clock); Zenoh congestion control DROP, since a late frame is worth less than the next one.
 exit status: 0 estimates came back, 1 none did, 2 bad arguments, link or Zenoh endpoint."""
@@ -48,11 +65,13 @@ def _parser() -> _Parser:
     p.add_argument("--link", default="udpout:127.0.0.1:14550", help="pymavlink URL: udpout:, udpin:, tcp:, tcpin:, "
                    "or a serial device (default udpout:127.0.0.1:14550)")  # fmt: skip
     p.add_argument("--baud", type=int, default=921600, help="serial baud rate (default 921600)")
+    p.add_argument("--sysid", type=int, default=1, help="MAVLink system id of the vehicle, 1–255 (default 1)")
     p.add_argument("--speedup", type=float, default=1.0, help="sim seconds per wall second (default 1; 0 = unpaced)")
     p.add_argument("--duration", type=float, default=None, help="seconds of flight (default: the scenario's own)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--score", metavar="FILE", help="write the score as JSON")
     p.add_argument("--score-after", type=float, default=20.0, metavar="S", help="score sim time ≥ S (default 20)")
+    p.add_argument("--trace", metavar="FILE", help="write every error against truth as CSV (quantity,t_s,error)")
     p.add_argument("--imu-msg", choices=("raw", "scaled", "highres"), default="raw",
                    help="RAW_IMU or SCALED_IMU (ArduPilot units) or HIGHRES_IMU (PX4, SI); default raw")  # fmt: skip
     p.add_argument("--imu-rate", type=float, default=100.0, metavar="HZ", help="simulated IMU rate (default 100)")
@@ -110,8 +129,12 @@ def main(argv: list[str] | None = None) -> int:
         p.error("--score-after must be finite")
     if args.baud <= 0:
         p.error("--baud must be positive")
-    if args.score and not os.path.isdir(os.path.dirname(os.path.abspath(args.score))):
-        p.error(f"--score: no such directory for {args.score!r}")
+    if not 1 <= args.sysid <= 255:
+        p.error("--sysid must be in 1..255")
+    for opt in ("score", "trace"):
+        path = getattr(args, opt)
+        if path and not os.path.isdir(os.path.dirname(os.path.abspath(path))):
+            p.error(f"--{opt}: no such directory for {path!r}")
     lo, hi = CAMERA_RATE_HZ
     if args.camera_rate is not None and not (math.isfinite(args.camera_rate) and lo <= args.camera_rate <= hi):
         p.error(f"--camera-rate must be in [{lo:g}, {hi:g}] Hz")

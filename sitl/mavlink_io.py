@@ -31,8 +31,9 @@ class LinkError(Exception):
     """A link URL that cannot be opened; the message is one line for the user."""
 
 
-def open_link(url: str, baud: int = 921600) -> Link:
-    """Open a pymavlink link speaking MAVLink 2 as sysid 1 / compid 1; raises LinkError with a one-line reason."""
+def open_link(url: str, baud: int = 921600, sysid: int = SYSID) -> Link:
+    """Open a pymavlink link speaking MAVLink 2 as ``sysid`` (default 1) / compid 1; raises LinkError with a
+    one-line reason."""
     if url.startswith(_NET):
         hostport = url.split(":", 1)[1]
         host, _, port = hostport.rpartition(":")
@@ -46,7 +47,7 @@ def open_link(url: str, baud: int = 921600) -> Link:
         raise LinkError(f"bad link {url!r}: neither udpout:/udpin:/tcp:/tcpin:HOST:PORT nor an existing serial device")
     try:
         conn = mavutil.mavlink_connection(
-            url, source_system=SYSID, source_component=COMPID, baud=baud, dialect="ardupilotmega", retries=3
+            url, source_system=sysid, source_component=COMPID, baud=baud, dialect="ardupilotmega", retries=3
         )
     except Exception as e:  # socket, serial or pymavlink errors: all are the user's link
         raise LinkError(f"cannot open link {url!r}: {str(e).splitlines()[0] if str(e) else type(e).__name__}") from None

@@ -74,3 +74,74 @@ def boot_to_sim(t_boot_s: float, now_sim_s: float, jump_s: float | None) -> floa
     if t_boot_s >= jump_s:
         return after
     return after if abs(after - now_sim_s) <= abs(t_boot_s - now_sim_s) else t_boot_s
+
+
+# Recovery bounds after a fault (paper scenario, DESIGN §4 sensors): an estimate is "recovered" once every error
+# stays inside these until the next fault (or the end of the flight). Yaw is bounded only with vision, since
+# without it heading is not observable in straight flight (the paper's negative result, ≈ 8° off).
+RECOVERY_BOUNDS = {"roll_pitch_deg": 1.0, "yaw_deg": 2.0, "pos_h_m": 5.0, "vel_mps": 0.5}
+_SETTLED_S = 1.0  # a recovery needs at least this much of the window inside the bounds after it
+
+
+def _window_stats(t: Arr, e: Arr, lo: float, hi: float) -> tuple[float | None, float | None]:
+    """(RMS, max |e|) of the samples with lo ≤ t ≤ hi, or (None, None)."""
+    sel = in_window(t, lo, hi)
+    return (rms(e[sel]), float(np.max(np.abs(e[sel])))) if np.any(sel) else (None, None)
+
+
+def fault_windows(
+    faults: Sequence[Mapping[str, float]],
+    end_s: float,
+    series: Mapping[str, tuple[ArrayLike, ArrayLike]],
+    bounds: Mapping[str, float | None],
+) -> list[dict[str, object]]:
+    """Per fault (``start_s``, ``duration_s``): when the estimate recovered and its errors during and after.
+
+    ``series`` maps "roll", "pitch", "yaw" [deg], "pos_h" [m] (horizontal position error norm) and "vel" [m/s] to
+    (t, error) arrays in sim time. The fault's *after* window runs from its end to the start of the next later
+    fault (or ``end_s``); ``recovered_after_s`` is the time from the fault's end after which every bounded error
+    stays inside ``bounds`` (keys of :data:`RECOVERY_BOUNDS`, None = not bounded) for the rest of that window, and
+    at least 1 s of it remains (None: not recovered in the window). *During* runs from the fault's start to the
+    recovery (to the window's end without one); *after* from the recovery to the window's end.
+    """
+    ser = {k: (np.asarray(t, float), np.asarray(e, float)) for k, (t, e) in series.items()}
+    limit = {"roll": bounds.get("roll_pitch_deg"), "pitch": bounds.get("roll_pitch_deg"), "yaw": bounds.get("yaw_deg"),
+             "pos_h": bounds.get("pos_h_m"), "vel": bounds.get("vel_mps")}  # fmt: skip
+    starts = sorted({float(f["start_s"]) for f in faults})
+    out: list[dict[str, object]] = []
+    for f in faults:
+        start, end = float(f["start_s"]), float(f["start_s"]) + float(f["duration_s"])
+        later = [s for s in starts if s > start]
+        w_end = min(later[0] if later else end_s, end_s)
+        recovered: float | None = 0.0
+        for k, (t, e) in ser.items():
+            lim = limit.get(k)
+            if lim is None or recovered is None:
+                continue
+            sel = in_window(t, end, w_end)
+            tw, ew = t[sel], e[sel]
+            bad = np.flatnonzero(np.abs(ew) > lim)
+            if len(tw) == 0 or (len(bad) and bad[-1] == len(tw) - 1):
+                recovered = None  # no estimate in the window, or still outside the bound at its end
+            elif len(bad):
+                recovered = max(recovered, float(tw[bad[-1] + 1]) - end)
+        if recovered is not None and end + recovered > w_end - _SETTLED_S:
+            recovered = None
+        t_rec = w_end if recovered is None else end + recovered
+        during, after = {}, {}
+        for k, (t, e) in ser.items():
+            during[k] = _window_stats(t, e, start, max(t_rec, end))[1]
+            after[k] = _window_stats(t, e, t_rec, w_end)[0] if recovered is not None else None
+        pos_t, pos_e = ser.get("pos_h", (np.zeros(0), np.zeros(0)))
+        before_end = np.flatnonzero(in_window(pos_t, start, end))
+        att_t = ser.get("roll", (np.zeros(0), np.zeros(0)))[0]
+        att_t = att_t[in_window(att_t, start - 0.1, w_end)]
+        out.append({
+            "kind": f.get("kind"), "start_s": start, "end_s": end, "window_end_s": w_end,
+            "recovered_after_s": recovered,
+            "during_max": during,  # max |error| from the start to the recovery
+            "after_rms": after,  # RMS from the recovery to the window's end
+            "pos_h_at_end_m": float(pos_e[before_end[-1]]) if len(before_end) else None,  # drift at the fault's end
+            "estimate_gap_max_s": float(np.max(np.diff(att_t))) if len(att_t) > 1 else None,  # ATTITUDE silence
+        })  # fmt: skip
+    return out

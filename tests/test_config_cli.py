@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+import re
 import signal
 import socket
 import subprocess
@@ -31,6 +33,13 @@ def test_shipped_config_loads_and_matches_builtin_defaults() -> None:
         ("[imu]\nmessage = 'ATTITUDE'\n", "'imu.message'"),
         ("[filter.gps]\nlever_arm_b_m = [1, 2]\n", "'filter.gps.lever_arm_b_m'"),
         ("[filter.vision]\nenabled = 'yes'\n", "'filter.vision.enabled'"),
+        ("[link]\nbogus = 1\n", "'link.bogus'"),
+        ("link = 5\n", "'link' must be a table"),
+        ("[outputs]\ncomponent_id = true\n", "'outputs.component_id' must be an integer"),
+        ("[outputs]\ncomponent_id = 300\n", "'outputs.component_id'"),
+        ("[gps]\nrate_hz = 0\n", "'gps.rate_hz'"),
+        ("[zenoh]\nlisten = ['127.0.0.1:7447']\n", "'zenoh.listen'"),
+        ("[recording]\nmax_file_mb = 'big'\n", "'recording.max_file_mb'"),
         ("[link\n", "companion"),
     ],
 )
@@ -112,3 +121,39 @@ def test_run_stopped_during_start_up(sig: int, after_s: float) -> None:
     p.send_signal(sig)
     out, _ = p.communicate(timeout=20)
     assert p.returncode == 0 and "Traceback" not in out, out
+
+
+UNIT_SUFFIX = re.compile(r"_(s|ms|us|ns|hz|m|mps|mps2|rps|rad|deg|px|mb)$|_per_sqrt_hz$")
+
+
+@pytest.mark.parametrize("name", ["companion.toml", "camera.toml"])
+def test_every_shipped_key_is_documented_with_its_unit(name: str) -> None:
+    """Each key has a comment; a number carries its unit in the name (``_s``, ``_hz``, ``_m``...) or the comment
+    (``[s]``, ``[Hz]``, ``[count]``, ``[dimensionless]``...)."""
+    path = Path(__file__).resolve().parents[1] / "config" / name
+    gaps = []
+    for n, line in enumerate(path.read_text().splitlines(), 1):
+        m = re.match(r"^\s*([A-Za-z_]\w*)\s*=\s*(.*)$", line)
+        if not m:
+            continue
+        key, rest = m.groups()
+        value, _, comment = rest.partition("#")
+        if not comment.strip():
+            gaps.append(f"{name}:{n}: {key}: no comment")
+        elif re.match(r"^[-+]?\d|^\[\s*[-+\d.[]", value.strip()) and not (
+            UNIT_SUFFIX.search(key) or re.search(r"\[[^\]]+\]", comment)
+        ):
+            gaps.append(f"{name}:{n}: {key}: a number without a unit")
+    assert not gaps, "\n".join(gaps)
+
+
+def test_link_override_precedence() -> None:
+    """--link wins over $COMPANION_LINK, which wins over link.url (a bad URL shows which one was used)."""
+    env = {k: v for k, v in os.environ.items() if k not in ("NOTIFY_SOCKET", "INVOCATION_ID", "JOURNAL_STREAM")}
+    cmd = [str(BIN / "companion"), "run", "--no-record", "--no-zenoh"]
+    r = subprocess.run(cmd, env={**env, "COMPANION_LINK": "udpin:999.1.1.1:abc"}, capture_output=True, text=True,
+                       timeout=30)  # fmt: skip
+    assert r.returncode == 2 and "999.1.1.1" in r.stderr, r.stderr
+    r = subprocess.run([*cmd, "--link", "udpin:998.1.1.1:abc"], env={**env, "COMPANION_LINK": "udpin:999.1.1.1:abc"},
+                       capture_output=True, text=True, timeout=30)  # fmt: skip
+    assert r.returncode == 2 and "998.1.1.1" in r.stderr and "999.1.1.1" not in r.stderr, r.stderr

@@ -154,12 +154,29 @@ def test_backward_time_jump_resets() -> None:
     assert any("reset" in t for t in texts)
 
 
-def test_timesync_answered() -> None:
+def test_timesync_answered_on_the_autopilot_clock() -> None:
+    """TIMESYNC is answered in autopilot IMU time (what our outputs are stamped in), and only once IMU samples
+    have given that clock: PX4 would otherwise shift every VISION_POSITION_ESTIMATE by its offset to our host."""
     svc = CompanionService(load_config(None), _Conn())
     ap = _Autopilot(svc)
+
+    def replies() -> list:
+        msgs = mavlink.MAVLink(None).parse_buffer(bytes(svc.conn.sink.buf)) or []
+        return [m for m in msgs if m.get_type() == "TIMESYNC"]
+
     ap.feed_bytes(ap.frame(mavlink.MAVLink_timesync_message(0, 123456789)))
-    replies = [m for m in mavlink.MAVLink(None).parse_buffer(bytes(svc.conn.sink.buf)) if m.get_type() == "TIMESYNC"]
-    assert len(replies) == 1 and replies[0].ts1 == 123456789 and replies[0].tc1 > 0
+    assert replies() == [] and svc.counters["timesync.no_clock"] == 1
+    sim = simulate(make_scenario("paper", duration_s=2.0), 0, camera=False)
+    last_t = 0.0
+    for t, kind, x in sim.events():
+        if kind == 0:
+            ap.feed_bytes(ap.raw_imu(x))
+            last_t = t
+    ap.feed_bytes(ap.frame(mavlink.MAVLink_timesync_message(0, 123456789)))
+    (r,) = replies()
+    # Fed as fast as possible: host time hardly moves while sensor time runs 2 s, so the newest sample sets the
+    # offset and the answer is within the loop's time of the last IMU stamp.
+    assert r.ts1 == 123456789 and abs(r.tc1 * 1e-9 - last_t) < 0.5, (r.tc1 * 1e-9, last_t)
 
 
 def test_gps_lost_and_regained_announced() -> None:

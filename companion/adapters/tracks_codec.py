@@ -71,9 +71,11 @@ def decode_tracks(payload: bytes) -> TrackFrame:
     if len(np.unique(ids)) != n:
         raise TrackDecodeError("duplicate_ids")
     f = 0.5 * (m.fx_px + m.fy_px)
-    if not (m.sigma_px > 0 and f > 0 and np.isfinite(m.sigma_px) and np.isfinite(f)):
+    sigma_norm = m.sigma_px / f if f > 0 else 0.0
+    # The ratio too: a denormal σ over a large focal length underflows to 0, a large σ over a tiny one to inf.
+    if not (m.sigma_px > 0 and f > 0 and np.isfinite(m.sigma_px) and np.isfinite(f) and 0 < sigma_norm < np.inf):
         raise TrackDecodeError("sigma")
-    return TrackFrame(m.time_usec * 1e-6, ids, uv, m.sigma_px / f, int(m.camera_id), int(m.seq))
+    return TrackFrame(m.time_usec * 1e-6, ids, uv, sigma_norm, int(m.camera_id), int(m.seq))
 
 
 def encode_image(time_usec: int, seq: int, image: np.ndarray) -> bytes:

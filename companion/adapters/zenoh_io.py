@@ -26,12 +26,17 @@ def estimate_key(vehicle: str) -> str:
     return f"companion/{vehicle}/nav/estimate"
 
 
+def health_key(vehicle: str) -> str:
+    return f"companion/{vehicle}/health"
+
+
 @dataclass
 class ZenohConfig:
     mode: str = "peer"
     listen: list[str] = field(default_factory=list)
     connect: list[str] = field(default_factory=list)
     multicast_scouting: bool = False
+    connect_timeout_ms: int = -1  # -1: keep trying in the background (peer, router); a client's open blocks so long
 
 
 def open_session(cfg: ZenohConfig) -> zenoh.Session:
@@ -43,7 +48,7 @@ def open_session(cfg: ZenohConfig) -> zenoh.Session:
         conf.insert_json5("connect/endpoints", json.dumps(cfg.connect))
         conf.insert_json5("scouting/multicast/enabled", json.dumps(cfg.multicast_scouting))
         # Keep trying to reach the endpoints we were given: the peer may start later or restart.
-        conf.insert_json5("connect/timeout_ms", "-1")
+        conf.insert_json5("connect/timeout_ms", json.dumps(cfg.connect_timeout_ms))
         conf.insert_json5("connect/exit_on_failure", "false")
         return zenoh.open(conf)
     except Exception as e:  # zenoh raises ZError, also for a malformed endpoint in insert_json5

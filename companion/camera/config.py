@@ -49,6 +49,7 @@ class CameraWorkerConfig:
     time_offset_max_age_s: float = 10.0
     capture_delay_s: float = 0.0  # live cameras: exposure-to-read latency subtracted before mapping [s]
     status_interval_s: float = 5.0
+    frame_timeout_s: float = 2.0  # no frame from the source for this long: stalled (no systemd WATCHDOG=1) [s]
     wait_subscriber_s: float = 0.0  # wait this long for a tracks subscriber before the first frame [s]
     camera: CameraModel = field(default_factory=CameraModel)
     tracker: TrackerConfig = field(default_factory=TrackerConfig)
@@ -66,6 +67,7 @@ def validate(cfg: CameraWorkerConfig) -> None:
     positive = {
         "time_offset_max_age_s": cfg.time_offset_max_age_s,
         "status_interval_s": cfg.status_interval_s,
+        "frame_timeout_s": cfg.frame_timeout_s,
         "camera.fx_px": cfg.camera.fx_px,
         "camera.fy_px": cfg.camera.fy_px,
         "camera.sigma_px": cfg.camera.sigma_px,
@@ -139,6 +141,10 @@ def load_camera_config(path: Path | None) -> CameraWorkerConfig:
         except (OSError, UnicodeDecodeError) as e:
             raise ConfigError(f"cannot read {path}: {e}") from None
         except tomllib.TOMLDecodeError as e:
+            raise ConfigError(f"{path}: {e}") from None
+        except RecursionError:  # tomllib recurses per nesting level: [[[[... a thousand deep
+            raise ConfigError(f"{path}: arrays or tables nested too deeply") from None
+        except ValueError as e:  # tomllib's int() of an integer of more than 4300 digits
             raise ConfigError(f"{path}: {e}") from None
         _apply(cfg, table, "")
     validate(cfg)

@@ -19,6 +19,7 @@ from collections.abc import Callable
 from types import FrameType
 from typing import Any
 
+from companion.adapters.sdnotify import SdNotify, SystemdReporter
 from companion.adapters.tracks_codec import encode_tracks
 from companion.adapters.zenoh_io import image_key, open_session, tracks_key
 
@@ -48,6 +49,7 @@ class CameraWorker:
         self._track_ms: deque[float] = deque(maxlen=200)
         self._tracks: deque[int] = deque(maxlen=200)
         self._warned_size = False
+        self.arrivals: deque[float] = deque(maxlen=30)  # host monotonic times of the last frames from the source
 
     def handle(self, frame: Frame) -> bool:
         """Track and publish one frame; False when it was skipped (and counted)."""
@@ -88,6 +90,24 @@ class CameraWorker:
         self.publish(msg)
         self.frames_out += 1
         return True
+
+    def systemd_state(self, now: float) -> tuple[bool, bool, str]:
+        """(ready, healthy, status) for systemd: ready from the start (the session and the source are open when
+        this is first asked); healthy (WATCHDOG=1) while frames arrive within ``frame_timeout_s``."""
+        if not self.arrivals:
+            return True, False, f"waiting for frames from the {self.kind} source"
+        silent = now - self.arrivals[-1]
+        if silent > self.cfg.frame_timeout_s:
+            return True, False, f"no frames from the {self.kind} source for {silent:.0f} s"
+        a = self.arrivals
+        fps = (len(a) - 1) / (a[-1] - a[0]) if len(a) > 1 and a[-1] > a[0] else 0.0
+        tracks = statistics.median(self._tracks) if self._tracks else 0
+        text = f"tracking, {fps:.0f} fps, {tracks:.0f} tracks/frame"
+        if self.kind not in ("dir", "video", "sim"):
+            text += f", time {self.timemap.state()}"
+        if self.skipped:
+            text += ", skipped " + ", ".join(f"{k} {v}" for k, v in sorted(self.skipped.items()))
+        return True, True, text
 
     def status(self, source: FrameSource, fps: float, subscribed: bool | None = None) -> str:
         ms = f"{statistics.median(self._track_ms):.1f}" if self._track_ms else "-"
@@ -150,6 +170,7 @@ def _run(cfg: CameraWorkerConfig, max_frames: int | None, stop: threading.Event)
             source.close()
         return _fail(str(e).split(" at /")[0].splitlines()[0])
     pub = None
+    sd: SystemdReporter | None = None
     try:
         # Tracks are latest-wins: a frame that waits behind a congested link is worth less than one dropped,
         # so the publisher drops instead of blocking the tracker; high priority keeps them ahead of bulk data.
@@ -170,13 +191,17 @@ def _run(cfg: CameraWorkerConfig, max_frames: int | None, stop: threading.Event)
             tracks_key(cfg.vehicle),
             ", ".join(cfg.zenoh.connect + cfg.zenoh.listen),
         )
+        sd = SystemdReporter(SdNotify(), worker.systemd_state)  # READY=1 now: session and source are open
+        sd.tick(time.monotonic())
         _wait_subscriber(pub, cfg, stop)
         start = last_status = time.monotonic()
         last_out = 0
         for frame in source.frames(stop):
             if frame is not None:
                 worker.handle(frame)
+                worker.arrivals.append(time.monotonic())
             now = time.monotonic()
+            sd.tick(now)
             if now - last_status >= cfg.status_interval_s:
                 fps_now = (worker.frames_out - last_out) / (now - last_status)
                 log.info(worker.status(source, fps_now, pub.matching_status.matching))
@@ -185,6 +210,10 @@ def _run(cfg: CameraWorkerConfig, max_frames: int | None, stop: threading.Event)
                 break
         fps = worker.frames_out / max(time.monotonic() - start, 1e-9)
     finally:
+        if sd is not None:
+            sd.stopping()
+            if sd.sd.failures:
+                log.warning("camera: %d systemd notifications failed", sd.sd.failures)
         # Ordered shutdown: nothing more comes in, then nothing more goes out, then the session.
         if source is not None:
             with contextlib.suppress(Exception):

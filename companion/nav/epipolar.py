@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from .rotation import rotvec_to_dcm
+from .rotation import dcm_to_rotvec, rotvec_to_dcm
 
 Array = NDArray[np.float64]
 
@@ -132,7 +132,8 @@ def solve_translation(
             w = count / n
             if w >= 1.0:
                 break
-            needed = min(ransac_iters, max(8, math.ceil(math.log(1e-3) / math.log(1.0 - w * w))))
+            if w > 0.0:  # no inlier at all (σ or coordinates at the edge of float range): keep drawing
+                needed = min(ransac_iters, max(8, math.ceil(math.log(1e-3) / math.log(1.0 - w * w))))
     if best_t is None:
         return fail("degenerate_geometry")
 
@@ -197,26 +198,52 @@ def refine_motion(
     inl = start.inliers
     a = np.column_stack([m1[inl], np.ones(int(inl.sum()))])
     h2 = np.column_stack([m2[inl], np.ones(int(inl.sum()))])
-    uv = start.uv_T.copy()
-    theta = np.zeros(3)
+
+    def normalized(uv_: Array, R_: Array) -> tuple[Array, Array, Array, Array, Array]:
+        """Residuals divided by their σ (Sampson errors), and the pieces of their Jacobian."""
+        b_ = h2 @ R_.T
+        t_ = np.array([uv_[0], uv_[1], 1.0])
+        c_ = np.cross(b_, a)
+        s_ = np.sqrt(_residual_var(a[:, :2], b_, R_, t_, sigma_norm))
+        return (c_ @ t_) / s_, c_, b_, t_, s_
+
+    # Gauss–Newton on the Sampson errors e_i = r_i/σ_i, rotation as a left perturbation R ← exp([δθ×]) R. σ_i
+    # depends on the parameters: freezing it per iteration (plain reweighting) converges to a point that
+    # is not the minimum and pulls (u_T, v_T) towards the optical axis when the motion is off-axis.
+    uv, R = start.uv_T.copy(), R_c.copy()
+    e, c, b, t, s = normalized(uv, R)
+    cost = float(e @ e)
     N = np.eye(5)
+    h = 1e-7
     for _ in range(iterations):
-        R = rotvec_to_dcm(theta) @ R_c
-        b = h2 @ R.T
-        t = np.array([uv[0], uv[1], 1.0])
-        c = np.cross(b, a)
-        r = c @ t
-        J = np.column_stack([c[:, :2], np.cross(b, np.cross(a, t))])
-        w = 1.0 / _residual_var(a[:, :2], b, R, t, sigma_norm)
-        N = (J.T * w) @ J
+        J_r = np.column_stack([c[:, :2], np.cross(b, np.cross(a, t))])
+        J_s = np.empty_like(J_r)
+        for k in range(5):
+            d = np.zeros(5)
+            d[k] = h
+            s_p = normalized(uv + d[:2], rotvec_to_dcm(d[2:]) @ R)[4]
+            s_m = normalized(uv - d[:2], rotvec_to_dcm(-d[2:]) @ R)[4]
+            J_s[:, k] = (s_p - s_m) / (2.0 * h)
+        J = (J_r - e[:, None] * J_s) / s[:, None]
+        N = J.T @ J
         try:
-            step = -np.linalg.solve(N, (J.T * w) @ r)
+            step = -np.linalg.solve(N, J.T @ e)
         except np.linalg.LinAlgError:
-            return MotionSolution(False, "ill_conditioned", uv, theta, np.full((5, 5), np.nan), float("inf"))
-        uv = uv + step[:2]
-        theta = theta + step[2:]
-        if np.max(np.abs(step)) < 1e-15:
+            nan55 = np.full((5, 5), np.nan)
+            return MotionSolution(False, "ill_conditioned", uv, dcm_to_rotvec(R @ R_c.T), nan55, math.inf)
+        lam = 1.0
+        while lam > 1e-3:  # step halving: never accept a step that increases the cost
+            uv_n, R_n = uv + lam * step[:2], rotvec_to_dcm(lam * step[2:]) @ R
+            e_n, c_n, b_n, t_n, s_n = normalized(uv_n, R_n)
+            if float(e_n @ e_n) <= cost:
+                break
+            lam *= 0.5
+        else:
             break
+        uv, R, e, c, b, t, s, cost = uv_n, R_n, e_n, c_n, b_n, t_n, s_n, float(e_n @ e_n)
+        if np.max(np.abs(lam * step)) < 1e-15:
+            break
+    theta = dcm_to_rotvec(R @ R_c.T)
     ev = np.linalg.eigvalsh(N)
     cond = float(ev[-1] / max(ev[0], 1e-300))
     if not np.isfinite(cond) or cond > max_cond or ev[0] <= 0:

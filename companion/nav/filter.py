@@ -72,6 +72,7 @@ class ErrorStateFilter:
         self.clone_nav: NavState | None = None
         self._P_ok = True
         self._P_checked_at: Array | None = None
+        self._gap: tuple[float, float] | None = None  # an IMU gap the next covariance step bridges (s, sample dt)
 
     # -- state access ----------------------------------------------------------------------------------
     @property
@@ -154,10 +155,32 @@ class ErrorStateFilter:
         P[:n, n:] = T[:, n:]
         P[n:, :n] = T[:, n:].T
         diag += half_q
+        if self._gap is not None:  # this step bridged an IMU gap with one held sample (bridge_gap)
+            P[:9, :9] += self._gap_noise(F * (1.0 / dt), *self._gap)
+            self._gap = None
         self._acc_dt = 0.0
         self._acc = (0.0,) * 6
         self._P_ok = self._check_P()
         self._P_checked_at = P
+
+    def bridge_gap(self, gap_s: float, sample_dt_s: float) -> None:
+        """Call before an IMU gap of ``gap_s`` is bridged by holding one sample of ``sample_dt_s`` (its rates
+        integrated over the whole gap). That sample's white noise, σ = density/√dt, then acts as a constant error
+        for the whole gap instead of averaging out; the covariance step that covers the gap adds it (see
+        :meth:`_gap_noise`)."""
+        self.flush()
+        self._gap = (gap_s, sample_dt_s)
+
+    def _gap_noise(self, F: Array, gap_s: float, sample_dt_s: float) -> Array:
+        """Covariance [pos, vel, att] of a constant rate error w and specific-force error a held for T = gap:
+        φ = −wT, δv = F_vφ·(−w)T²/2 + aT, δr = F_rv F_vφ·(−w)T³/6 + aT²/2 (w, a isotropic, σ² = density²/dt)."""
+        n, T = self.cfg.imu, gap_s
+        F_rv, F_vphi, eye = F[st.POS, st.VEL], F[st.VEL, st.ATT], np.eye(3)
+        J_w = np.vstack([F_rv @ F_vphi * (T**3 / 6.0), F_vphi * (T**2 / 2.0), eye * T])
+        J_a = np.vstack([F_rv * (T**2 / 2.0), eye * T, np.zeros((3, 3))])
+        var_w = n.gyro_noise_rps_per_sqrt_hz**2 / sample_dt_s
+        var_a = n.accel_noise_mps2_per_sqrt_hz**2 / sample_dt_s
+        return var_w * (J_w @ J_w.T) + var_a * (J_a @ J_a.T)
 
     # -- cloning -----------------------------------------------------------------------------------------
     def clone(self, dt_back: float = 0.0) -> NavState:

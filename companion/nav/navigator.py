@@ -52,6 +52,7 @@ class Navigator:
     MAX_PENDING = 64
     GPS_LOST_AFTER_S = 3.0
     REBOOT_BACKWARD_S = 1.0  # a backward IMU time step larger than this is an autopilot reboot
+    MAX_BRIDGED_GAP_S = 60.0  # a forward IMU time step larger than this resets the filter instead of integrating
 
     def __init__(self, cfg: FilterConfig | None = None, initial: NavState | None = None, P0: Array | None = None):
         self.cfg = cfg or FilterConfig()
@@ -68,6 +69,7 @@ class Navigator:
         self._gps_rejected_since: dict[str, float] = {}
         self.last_status: dict[str, AidStatus] = {}  # latest record per aid source (health reporting)
         self._last_gps_fused_t: float | None = None
+        self._last_gps_t: float | None = None  # time of the last fix taken: a second one then is a duplicate
         self._gps_lost = False
         self._bias_prior: tuple[Array, Array, Array, Array] | None = None
         if initial is not None:
@@ -106,8 +108,16 @@ class Navigator:
             if step > self.cfg.max_imu_gap_s:
                 c["imu.gap"] += 1
                 if self.filter is not None:
+                    if step > self.MAX_BRIDGED_GAP_S:
+                        # One sample scaled over the whole gap is no dead reckoning: the state becomes garbage that
+                        # is still finite (beyond float32 after ~10 days). Start again from GPS, as after a reboot.
+                        c["imu.time_forward"] += 1
+                        self.reset(f"IMU time jumped ahead {step:.0f} s")
+                        self._last_imu_t = s.time_s
+                        return False
                     self.events.append(f"IMU gap {step:.2f} s")
                     self.filter.ins.reset_history()
+                    self.filter.bridge_gap(step, s.dt_s)  # the held sample's noise acts for the whole gap
             if abs(step - s.dt_s) > 1e-6:
                 # The interval the filter integrates is the one between timestamps; scale the increments.
                 k = step / s.dt_s
@@ -137,6 +147,10 @@ class Navigator:
         if fix.fix_type < 3:
             c["gps.no_3d_fix"] += 1
             return
+        if fix.time_s == self._last_gps_t:  # the same fix again (a duplicated message): fusing it twice is
+            c["gps.duplicate"] += 1  # double-counting its information
+            return
+        self._last_gps_t = fix.time_s
         self._queue(fix.time_s, fix)
 
     def frame(self, fr: TrackFrame) -> None:
@@ -298,6 +312,7 @@ class Navigator:
         self.filter = None
         self.vision.reset()
         self._gps_rejected_since.clear()
+        self._last_gps_t = None
         self._pending.clear()
         self._accel_hist.clear()
         self.reset_counter += 1

@@ -1,0 +1,457 @@
+"""The companion's MAVLink front to the ground: a ground-station endpoint, the parameter protocol, commands,
+diagnostics and signing. The service calls it from a few thin hooks (``CompanionService.ground``).
+
+Routing, as mavlink-router does it:
+- every frame from the autopilot goes to the ground station as received (system, component, sequence and any
+  signature kept); our own messages go there too;
+- every frame from the ground station goes to the autopilot as received, unless it is addressed to our component
+  alone (``target_system`` ours or 0 and ``target_component`` 197): those we answer and keep. Broadcasts
+  (``target_component`` 0) are answered where they concern us (PARAM_REQUEST_LIST, a PARAM_SET of one of our
+  names) and forwarded too;
+- the same requests reaching us over the autopilot link (a ground station on the autopilot's own radio, routed by
+  ArduPilot) are answered the same way. Replies go out like all our messages: to the autopilot and the ground
+  station.
+
+Commands addressed to component 197: ``MAV_CMD_USER_1`` (31010) with param1 = 1 resets the navigation filter
+(ACCEPTED; any other param1 DENIED); ``MAV_CMD_REQUEST_MESSAGE`` for AUTOPILOT_VERSION (our parameter encoding in
+its capabilities); anything else is answered UNSUPPORTED. MAVLink FTP requests are refused with a NAK (we have no
+files), so a ground station that tries FTP first for parameters (MAVProxy) falls back at once to PARAM_REQUEST_LIST.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import struct
+import time
+from importlib import metadata
+
+from companion.adapters.gcs_endpoint import Endpoint
+from companion.adapters.mavlink_io import mavlink
+from companion.adapters.signing import LinkSigning, load_key, message_ids
+from companion.params import BY_NAME, PARAMS, ParamDef, ParamStore, decode, encode, load_persisted, normalize
+from companion.params import process_noise as _process_noise
+
+log = logging.getLogger("companion.gcs")
+
+M = mavlink
+HANDLED = frozenset(
+    {
+        M.MAVLINK_MSG_ID_PARAM_REQUEST_LIST,
+        M.MAVLINK_MSG_ID_PARAM_REQUEST_READ,
+        M.MAVLINK_MSG_ID_PARAM_SET,
+        M.MAVLINK_MSG_ID_COMMAND_LONG,
+        M.MAVLINK_MSG_ID_COMMAND_INT,
+        M.MAVLINK_MSG_ID_FILE_TRANSFER_PROTOCOL,
+        M.MAVLINK_MSG_ID_SETUP_SIGNING,
+    }
+)
+RESET_COMMAND = M.MAV_CMD_USER_1
+FTP_NAK, FTP_ERR_UNKNOWN_COMMAND, FTP_ERR_FILE_NOT_FOUND = 129, 7, 10
+FTP_OPEN_OPS = (4, 6, 11, 15)  # OpenFileRO, CreateFile, OpenFileWO, BurstReadFile
+
+# State changes the navigator reports (STATUSTEXT), by prefix; anything else is INFO.
+_SEVERITY = (
+    ("reset: filter diverged", M.MAV_SEVERITY_ERROR),
+    ("reset: commanded", M.MAV_SEVERITY_NOTICE),
+    ("reset:", M.MAV_SEVERITY_WARNING),
+    ("GPS lost", M.MAV_SEVERITY_WARNING),
+    ("GPS regained", M.MAV_SEVERITY_NOTICE),
+    ("initialized", M.MAV_SEVERITY_NOTICE),
+    ("IMU gap", M.MAV_SEVERITY_WARNING),
+)
+
+
+def event_severity(text: str) -> int:
+    """MAV_SEVERITY of a navigator event text."""
+    for prefix, sev in _SEVERITY:
+        if text.startswith(prefix):
+            return sev
+    return M.MAV_SEVERITY_WARNING if "gate timeout" in text else M.MAV_SEVERITY_INFO
+
+
+def _version() -> int:
+    try:
+        v = metadata.version("companion")
+    except metadata.PackageNotFoundError:
+        v = "0.0.0"
+    parts = [int(x) if x.isdigit() else 0 for x in [*v.split("."), "0", "0"][:3]]
+    return parts[0] << 24 | parts[1] << 16 | parts[2] << 8 | M.FIRMWARE_VERSION_TYPE_DEV
+
+
+class _Sink:
+    """File-like target for the GCS-side MAVLink encoder: packed frames go through the router's send path."""
+
+    def __init__(self, ground: GroundStation) -> None:
+        self.ground = ground
+
+    def write(self, buf: bytes) -> None:
+        self.ground._to_gcs(buf)
+
+
+class GroundStation:
+    """See the module docstring. Built by :func:`make_ground_station`; bound to the service by :meth:`bind`."""
+
+    def __init__(self, cfg, params: ParamStore, key: bytes | None = None, endpoint: Endpoint | None = None) -> None:
+        self.cfg = cfg
+        self.params = params
+        self.key = key
+        self.endpoint = endpoint
+        s = cfg.signing
+        allow = message_ids(s.allow_unsigned)
+        self._allow = allow
+        self.gcs_signing = LinkSigning(key, 1, allow) if key is not None and s.gcs else None
+        self.ap_signing: LinkSigning | None = None
+        self.svc = None
+        self.counters = None
+        self.autopilot_type: int | None = None
+        self._mav = M.MAVLink(_Sink(self), srcSystem=1, srcComponent=cfg.outputs.component_id)
+        self._next_nval = 0.0
+        self._vision_fused = 0
+        self._vision_fused_t: float | None = None
+        self._vision_active = False
+        self._latest: dict[str, tuple[float, float]] = {}  # NAMED_VALUE_FLOAT name → (sensor time, value)
+        self._nval_t: float | None = None
+        self._last_reset_cmd = -math.inf
+        self._warn_next: dict[str, float] = {}
+
+    # -- wiring ----------------------------------------------------------------------------------------
+    def bind(self, svc) -> None:
+        self.svc = svc
+        self.counters = svc.counters
+        chained = svc.status_sink  # every aid-source record: a fused update is not missed between two ticks
+
+        def sink(st) -> None:
+            self._on_status(st)
+            if chained is not None:
+                chained(st)
+
+        svc.status_sink = sink
+        if self.endpoint is not None:
+            self.endpoint.counters = svc.counters
+
+    def attach_autopilot(self, conn) -> None:
+        """A (re)opened autopilot link: pymavlink signs our messages and checks the autopilot's when asked to."""
+        s = self.cfg.signing
+        if self.key is None or not s.autopilot:
+            return
+        allow = self._allow
+        conn.setup_signing(self.key, True, allow_unsigned_callback=lambda _mav, mid: mid in allow, link_id=0)
+        self.ap_signing = LinkSigning(self.key, 0, allow, state=conn.mav.signing)
+
+    def start(self, loop) -> None:
+        if self.endpoint is not None:
+            self.endpoint.attach(loop)
+
+    def close(self) -> None:
+        if self.endpoint is not None:
+            self.endpoint.close()
+
+    def _sysid(self) -> int:
+        svc = self.svc
+        return svc.target_system if svc is not None and svc.target_system is not None else 1
+
+    @property
+    def compid(self) -> int:
+        return self.cfg.outputs.component_id
+
+    @property
+    def bytewise(self) -> bool:
+        enc = self.cfg.gcs.param_encoding
+        return enc == "bytewise" or (enc == "auto" and self.autopilot_type == M.MAV_AUTOPILOT_PX4)
+
+    # -- the autopilot side (called for every frame from the autopilot) --------------------------------
+    def from_autopilot(self, msg) -> bool:
+        """Forward ``msg`` to the ground station; True when it was a request for us alone (handled here)."""
+        if self.endpoint is not None and self.cfg.gcs.forward_autopilot:
+            self._to_gcs(msg.get_msgbuf())
+        mid = msg.get_msgId()
+        if mid in HANDLED:
+            return self._for_us(msg)
+        if mid == 0 and msg.get_srcComponent() == 1:  # HEARTBEAT of an autopilot: its flavour sets the encoding
+            self.autopilot_type = msg.autopilot
+        return False
+
+    # -- our own messages (called for every message the service sends) --------------------------------
+    def own(self, msg, packed: bool = True) -> None:
+        """Send one of our messages to the ground station: the frame the autopilot link just packed (so both
+        see one sequence), or packed here when the autopilot link is down."""
+        if self.endpoint is None:
+            return
+        if packed:
+            self._to_gcs(msg.get_msgbuf())
+        else:
+            self._mav.srcSystem = self._sysid()
+            self._mav.send(msg)
+
+    def _to_gcs(self, frame) -> None:
+        if self.gcs_signing is not None:
+            signed = self.gcs_signing.sign(frame)
+            if signed is None:
+                self.counters["gcs.tx_unsignable"] += 1  # MAVLink 1 or an unknown message: not on a signed link
+                return
+            frame = signed
+        self.endpoint.send(frame)
+
+    # -- the ground-station side -------------------------------------------------------------------------
+    def on_gcs_message(self, msg, source: str) -> None:
+        c = self.counters
+        if msg.get_type() == "BAD_DATA":
+            c["gcs.rx_bad_data"] += 1
+            return
+        if self.gcs_signing is not None:
+            verdict = self.gcs_signing.check(msg)
+            if verdict in ("unsigned", "bad_signature", "replayed"):
+                c[f"gcs.rx_rejected_{verdict}"] += 1
+                self._warn_limited(
+                    verdict, "rejected a %s %s from the ground station %s", verdict.replace("_", " "), msg.get_type(),
+                    source,
+                )  # fmt: skip
+                return
+            c[f"gcs.rx_{verdict}"] += 1
+        c["gcs.rx"] += 1
+        mid = msg.get_msgId()
+        mine = self._for_us(msg) if mid in HANDLED else self._exclusively_ours(msg)
+        if mine:
+            c["gcs.rx_for_us"] += 1
+            return
+        if self.cfg.gcs.relay_to_autopilot:
+            self._to_autopilot(msg.get_msgbuf())
+
+    def _to_autopilot(self, frame) -> None:
+        svc, c = self.svc, self.counters
+        if not svc._link_up or svc.conn is None:
+            c["gcs.relay_link_down"] += 1
+            return
+        if self.ap_signing is not None:
+            frame = self.ap_signing.sign(frame)
+            if frame is None:
+                c["gcs.relay_unsignable"] += 1
+                return
+        try:
+            svc.conn.write(bytes(frame))
+            c["gcs.relayed"] += 1
+        except OSError as e:
+            c["gcs.relay_error"] += 1
+            log.debug("relay to the autopilot failed: %s", e)
+
+    def _exclusively_ours(self, msg) -> bool:
+        ts = getattr(msg, "target_system", None)
+        return ts in (0, self._sysid()) and getattr(msg, "target_component", None) == self.compid
+
+    def _for_us(self, msg) -> bool:
+        """Answer a request addressed to us (or to every component); True when it was for us alone."""
+        ts = getattr(msg, "target_system", None)
+        tc = getattr(msg, "target_component", None)
+        if ts not in (0, self._sysid()) or tc not in (0, self.compid):
+            return False
+        exclusive = tc == self.compid
+        t = msg.get_type()
+        if t == "PARAM_REQUEST_LIST":
+            self._param_list()
+        elif t == "PARAM_REQUEST_READ":
+            self._param_read(msg, exclusive)
+        elif t == "PARAM_SET":
+            self._param_set(msg, exclusive)
+        elif not exclusive:
+            pass  # a broadcast command or FTP request is not ours to answer
+        elif t in ("COMMAND_LONG", "COMMAND_INT"):
+            self._command(msg)
+        elif t == "FILE_TRANSFER_PROTOCOL":
+            self._ftp_nak(msg)
+        elif t == "SETUP_SIGNING":
+            self.counters["gcs.setup_signing_ignored"] += 1
+            self._statustext("SETUP_SIGNING ignored: key comes from a file", M.MAV_SEVERITY_WARNING)
+        return exclusive
+
+    # -- parameters --------------------------------------------------------------------------------------
+    def _param_value(self, p: ParamDef, index: int):
+        v = encode(p, self.params.value(p), self.bytewise)
+        return M.MAVLink_param_value_message(p.name.encode(), v, p.type, len(PARAMS), index)
+
+    def _param_list(self) -> None:
+        self.counters["params.list"] += 1
+        for i, p in enumerate(PARAMS):
+            self.svc._send(self._param_value(p, i))
+
+    def _param_read(self, msg, exclusive: bool) -> None:
+        i = msg.param_index
+        if i != -1:  # by index (the name is then ignored, says the protocol)
+            if exclusive and 0 <= i < len(PARAMS):  # an index means something only to the component addressed
+                self.counters["params.read"] += 1
+                self.svc._send(self._param_value(PARAMS[i], i))
+            return
+        p = BY_NAME.get(msg.param_id)
+        if p is None:
+            if exclusive:
+                self.counters["params.unknown"] += 1
+            return
+        self.counters["params.read"] += 1
+        self.svc._send(self._param_value(p, PARAMS.index(p)))
+
+    def _param_set(self, msg, exclusive: bool) -> None:
+        p = BY_NAME.get(msg.param_id)
+        if p is None:
+            if exclusive:
+                self.counters["params.unknown"] += 1
+            return
+        wire = decode(p, msg.param_value, self.bytewise)
+        v = normalize(p, wire)
+        if v is None:
+            self.counters["params.rejected"] += 1
+            self._statustext(f"{p.name} {wire:g} refused: {p.lo:g}..{p.hi:g}", M.MAV_SEVERITY_WARNING)
+        elif self.params.set(p, v):
+            self.counters["params.set"] += 1
+            self._apply(p, v)
+            try:
+                self.params.save()
+            except OSError as e:
+                self.counters["params.save_failed"] += 1
+                self._statustext(f"params not saved: {e.strerror}", M.MAV_SEVERITY_ERROR)
+            if p.live:
+                self._statustext(f"{p.name} = {v:g}", M.MAV_SEVERITY_NOTICE)
+            else:
+                self._statustext(f"{p.name} = {v:g} after a restart", M.MAV_SEVERITY_NOTICE)
+        self.svc._send(self._param_value(p, PARAMS.index(p)))  # the answer to a PARAM_SET, accepted or not
+
+    def _apply(self, p: ParamDef, v) -> None:
+        """Side effects of a live change beyond the configuration field itself."""
+        nav = self.svc.nav
+        if p.path.startswith("filter.imu."):
+            if nav.filter is not None:
+                nav.filter._Qc = _process_noise(self.cfg.filter.imu)  # the filter builds it once; rebuild it
+        elif p.path == "filter.vision.enabled":
+            if not v:
+                nav.vision.reset()
+                if nav.filter is not None:
+                    nav.filter.drop_clone()
+                self._vision_active = False
+            self._statustext(f"vision {'enabled' if v else 'disabled'} by {p.name}", M.MAV_SEVERITY_NOTICE)
+
+    # -- commands --------------------------------------------------------------------------------------
+    def _command(self, msg) -> None:
+        cmd, p1 = msg.command, msg.param1
+        if not math.isfinite(p1):  # NaN/±inf would raise in round(); no command of ours takes them
+            p1 = -1.0
+        src = (msg.get_srcSystem(), msg.get_srcComponent())
+        result = M.MAV_RESULT_UNSUPPORTED
+        if cmd == RESET_COMMAND:
+            if round(p1) != 1:
+                result = M.MAV_RESULT_DENIED
+            else:
+                result = M.MAV_RESULT_ACCEPTED
+                now = time.monotonic()
+                if getattr(msg, "confirmation", 0) == 0 or now - self._last_reset_cmd > 2.0:  # not a retry
+                    self._last_reset_cmd = now
+                    self.counters["command.reset"] += 1
+                    self.svc.nav.reset(f"commanded by {src[0]}:{src[1]}")
+                    self.svc._drain_events()
+        elif cmd == M.MAV_CMD_REQUEST_MESSAGE and round(p1) == M.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
+            result = M.MAV_RESULT_ACCEPTED
+        else:
+            self.counters["command.unsupported"] += 1
+        self.svc._send(M.MAVLink_command_ack_message(cmd, result, 0, 0, src[0], src[1]))
+        if cmd == M.MAV_CMD_REQUEST_MESSAGE and result == M.MAV_RESULT_ACCEPTED:
+            self.svc._send(self._autopilot_version())
+
+    def _autopilot_version(self):
+        caps = M.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | (
+            M.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
+            if self.bytewise
+            else M.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST
+        )
+        z8 = [0] * 8
+        return M.MAVLink_autopilot_version_message(caps, _version(), 0, 0, 0, z8, z8, z8, 0, 0, 0, [0] * 18)
+
+    def _ftp_nak(self, msg) -> None:
+        payload = bytes(msg.payload)
+        seq, session, opcode = struct.unpack_from("<HBB", payload)
+        err = FTP_ERR_FILE_NOT_FOUND if opcode in FTP_OPEN_OPS else FTP_ERR_UNKNOWN_COMMAND
+        hdr = struct.pack("<HBBBBBBI", (seq + 1) & 0xFFFF, session, FTP_NAK, 1, opcode, 0, 0, 0) + bytes([err])
+        self.counters["ftp.refused"] += 1
+        self.svc._send(
+            M.MAVLink_file_transfer_protocol_message(
+                0, msg.get_srcSystem(), msg.get_srcComponent(), list(hdr) + [0] * (251 - len(hdr))
+            )
+        )
+
+    # -- diagnostics -------------------------------------------------------------------------------------
+    def tick(self, now: float) -> None:
+        """From the service's loop (about 20 Hz): NAMED_VALUE_FLOAT, vision state, endpoint upkeep."""
+        if self.endpoint is not None:
+            self.endpoint.tick(now)
+        nav = self.svc.nav
+        self._vision_state(nav)
+        hz = self.cfg.diagnostics.named_value_hz
+        if hz > 0 and now >= self._next_nval:
+            self._next_nval = now + 1.0 / hz
+            self._named_values(nav)
+
+    def _vision_state(self, nav) -> None:
+        f = nav.filter
+        if f is None:
+            return
+        fused = nav.counters["vision.fused"]
+        if fused != self._vision_fused:
+            self._vision_fused = fused
+            self._vision_fused_t = f.time_s
+            if not self._vision_active:
+                self._vision_active = True
+                self._statustext("vision fusing", M.MAV_SEVERITY_NOTICE)
+        elif self._vision_active and f.time_s - self._vision_fused_t > self.cfg.diagnostics.vision_lost_s:
+            self._vision_active = False
+            self._statustext(f"vision lost: none fused for {f.time_s - self._vision_fused_t:.0f} s", 4)
+
+    def _on_status(self, st) -> None:
+        if st.source == "vision" and "inliers" in st.extra:
+            self._latest["CMP_VISINL"] = (st.time_s, st.extra["inliers"])
+        name = {"vision": "CMP_VISNIS", "gps_pos": "CMP_GPSNIS"}.get(st.source)
+        if name is not None and math.isfinite(st.nis):
+            self._latest[name] = (st.time_s, st.nis)
+
+    def _named_values(self, nav) -> None:
+        """Heading σ [deg], and the latest vision inliers, vision NIS and GPS position NIS while recent."""
+        f = nav.filter
+        if f is None or f.time_s == self._nval_t:  # nothing new (the autopilot is silent)
+            return
+        self._nval_t = f.time_s
+        t_ms = round(f.time_s * 1e3) & 0xFFFFFFFF
+        values = []
+        est = nav.estimate()
+        if est is not None:
+            values.append(("CMP_HDGSD", math.degrees(float(est.sd_euler_rad[2]))))
+        recent = self.cfg.diagnostics.vision_lost_s
+        values += [(k, v) for k, (t, v) in self._latest.items() if 0 <= f.time_s - t <= recent]
+        for name, v in values:
+            self.svc._send(M.MAVLink_named_value_float_message(t_ms, name.encode(), float(v)))
+
+    def _statustext(self, text: str, severity: int) -> None:
+        self.svc._statustext(text, severity)
+
+    def _warn_limited(self, key: str, fmt: str, *args) -> None:
+        now = time.monotonic()
+        if now >= self._warn_next.get(key, 0.0):
+            self._warn_next[key] = now + 10.0
+            log.warning(fmt + " (further ones counted, reported every 10 s)", *args)
+
+
+def make_ground_station(cfg) -> GroundStation:
+    """Everything the daemon needs before its event loop: persisted parameters applied onto ``cfg`` (so the
+    resolved configuration logged and recorded is the one that runs), the signing key, the endpoint bound.
+    Raises ``ValueError`` with one line."""
+    persisted = load_persisted(cfg)
+    key = load_key(cfg.signing.key_file) if cfg.signing.enabled else None
+    ground = GroundStation(cfg, ParamStore(cfg, persisted), key)
+    g = cfg.gcs
+    if g.enabled:
+        ep = Endpoint(
+            g.url,
+            ground.on_gcs_message,
+            counters=None,  # the service's, at bind()
+            baud=g.baud,
+            max_queue_bytes=int(g.max_queue_kb * 1024),
+            peer_timeout_s=g.peer_timeout_s,
+        )
+        ep.open()
+        ground.endpoint = ep
+    return ground

@@ -1,0 +1,96 @@
+"""Settings of the ground-station link, MAVLink signing and the MAVLink diagnostics (``[gcs]``, ``[signing]``,
+``[diagnostics]`` in config/companion.toml). Plain dataclasses: no pymavlink import at configuration time."""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+from typing import Any
+
+# udpout/udpin/tcp/tcpin:HOST:PORT as pymavlink spells them, or a serial device (a telemetry radio on USB).
+_NET_URL = re.compile(r"(udpout|udpin|tcp|tcpin):([^:\s]+):(\d{1,5})")
+PARAM_ENCODINGS = ("auto", "c_cast", "bytewise")
+
+
+@dataclass
+class GcsConfig:
+    """The ground-station endpoint: forwards the autopilot's stream and our own messages, relays the ground
+    station's traffic to the autopilot (as MAVProxy --out or mavlink-router do)."""
+
+    # Off by default: it opens a command path into the autopilot, and the default autopilot link already listens on
+    # 127.0.0.1:14550 (a ground station's usual port), so the default endpoint is 14551 on this host.
+    enabled: bool = False
+    url: str = "udpout:127.0.0.1:14551"  # udpout:, udpin:, tcpin:, tcp: HOST:PORT, or a serial device
+    baud: int = 57600  # serial only (telemetry radio) [bit/s]
+    forward_autopilot: bool = True  # the autopilot's frames to the ground station, byte for byte
+    relay_to_autopilot: bool = True  # the ground station's frames to the autopilot, byte for byte
+    max_queue_kb: float = 64.0  # TCP/serial: frames that do not fit behind this many KiB waiting are dropped [KiB]
+    peer_timeout_s: float = 10.0  # udpin: a ground station not heard for this long gets no more frames [s]
+    # INT32 parameters in PARAM_VALUE/PARAM_SET: "c_cast" (ArduPilot: the integer as a float), "bytewise" (PX4: the
+    # integer's bytes in the float), "auto" = bytewise when the autopilot's HEARTBEAT says PX4, else c_cast.
+    param_encoding: str = "auto"
+
+
+@dataclass
+class SigningConfig:
+    """MAVLink 2 signing. The key file holds the 32-byte secret key, either as 32 raw bytes or as 64 hex digits
+    (e.g. MAVProxy's ``signing setup PASSPHRASE`` key is ``printf %s PASSPHRASE | sha256sum``)."""
+
+    enabled: bool = False
+    key_file: str = ""
+    gcs: bool = True  # sign what goes to the ground station, reject unsigned/badly signed frames from it
+    autopilot: bool = False  # the same on the autopilot link (the autopilot must have the same key)
+    # Accepted unsigned on a signing link (ArduPilot accepts RADIO_STATUS unsigned too: SiK radios cannot sign).
+    allow_unsigned: list[str] = field(default_factory=lambda: ["RADIO_STATUS"])
+
+
+@dataclass
+class DiagnosticsConfig:
+    """NAMED_VALUE_FLOAT (ArduPilot logs them as NVAL) and STATUSTEXT state changes."""
+
+    named_value_hz: float = 1.0  # CMP_HDGSD, CMP_VISINL, CMP_VISNIS, CMP_GPSNIS at this rate; 0 = off [Hz]
+    vision_lost_s: float = 5.0  # vision fused before but not for this long (sensor time): announced as lost [s]
+
+
+def _host_port(url: str) -> tuple[str, str, int] | None:
+    m = _NET_URL.fullmatch(url)
+    return (m.group(1), m.group(2), int(m.group(3))) if m else None
+
+
+def validate(cfg: Any) -> None:
+    """Check the ``gcs``, ``signing`` and ``diagnostics`` tables of a ServiceConfig; raises ConfigError."""
+    from companion.config import ConfigError
+
+    g, s, d = cfg.gcs, cfg.signing, cfg.diagnostics
+    hp = _host_port(g.url)
+    if hp is None and not g.url.startswith("/dev/"):
+        raise ConfigError(f"'gcs.url' {g.url!r} must be udpout:|udpin:|tcp:|tcpin:HOST:PORT or a serial /dev/ device")
+    if hp is not None and not 0 < hp[2] < 65536:
+        raise ConfigError(f"'gcs.url' port must be 1..65535 (got {hp[2]})")
+    link = _host_port(cfg.link.url.replace("udp:", "udpin:", 1) if cfg.link.url.startswith("udp:") else cfg.link.url)
+    # Our own frames sent into our own autopilot socket would be forwarded again, and again.
+    udp_both = hp is not None and link is not None and hp[0].startswith("udp") and link[0].startswith("udp")
+    if g.enabled and udp_both and hp[2] == link[2] and (hp[1] == link[1] or "0.0.0.0" in (hp[1], link[1])):
+        raise ConfigError(f"'gcs.url' {g.url!r} and 'link.url' {cfg.link.url!r} must not use the same UDP port")
+    if g.baud <= 0:
+        raise ConfigError("'gcs.baud' must be positive")
+    if not g.max_queue_kb > 0:
+        raise ConfigError(f"'gcs.max_queue_kb' must be positive (got {g.max_queue_kb})")
+    if not g.peer_timeout_s > 0:
+        raise ConfigError(f"'gcs.peer_timeout_s' must be positive (got {g.peer_timeout_s})")
+    if g.param_encoding not in PARAM_ENCODINGS:
+        choices = ", ".join(PARAM_ENCODINGS)
+        raise ConfigError(f"'gcs.param_encoding' must be one of {choices} (got {g.param_encoding!r})")
+    if s.enabled and not s.key_file:
+        raise ConfigError("'signing.key_file' is required when 'signing.enabled' is true")
+    if s.allow_unsigned:
+        from companion.adapters.mavlink_io import mavlink
+
+        names = {c.msgname for c in mavlink.mavlink_map.values()}
+        for n in s.allow_unsigned:
+            if n not in names:
+                raise ConfigError(f"'signing.allow_unsigned': {n!r} is not a MAVLink message name")
+    if not 0 <= d.named_value_hz <= 10:
+        raise ConfigError(f"'diagnostics.named_value_hz' must be in [0, 10] Hz (got {d.named_value_hz})")
+    if not d.vision_lost_s > 0:
+        raise ConfigError(f"'diagnostics.vision_lost_s' must be positive (got {d.vision_lost_s})")

@@ -1,0 +1,237 @@
+"""The companion's tunables as MAVLink parameters: names, units, ranges, the configuration field each one sets,
+whether it applies live, and their persistence in the state directory.
+
+A parameter set over MAVLink is validated, applied to the running service where that is safe (the filter reads
+its noise, gates and vision switch at every use; process noise is rebuilt), stored in
+``<state_directory>/params.json`` (written atomically: temporary file, fsync, rename), and loaded at the next
+start on top of the TOML configuration. Parameters that only take effect at start (``live=False``) are stored and
+reported with their new value, and announced as needing a restart.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import struct
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+log = logging.getLogger("companion.params")
+
+REAL32, INT32 = 9, 6  # MAV_PARAM_TYPE_REAL32, MAV_PARAM_TYPE_INT32
+FILE_NAME = "params.json"
+FORMAT = "companion-params/1"
+
+
+@dataclass(frozen=True)
+class ParamDef:
+    name: str  # ≤ 16 characters (PARAM_VALUE.param_id)
+    path: str  # the ServiceConfig field it sets, dotted
+    type: int  # REAL32 or INT32
+    lo: float
+    hi: float
+    unit: str
+    live: bool  # applied to the running service; else stored and used from the next start
+    doc: str
+
+
+# Index order is the PARAM_VALUE param_index; append only, so that ground stations' caches stay meaningful.
+PARAMS: tuple[ParamDef, ...] = (
+    ParamDef("CMP_GYR_NSD", "filter.imu.gyro_noise_rps_per_sqrt_hz", REAL32, 1e-5, 0.1, "rad/s/√Hz", True,
+             "gyro white-noise density"),
+    ParamDef("CMP_ACC_NSD", "filter.imu.accel_noise_mps2_per_sqrt_hz", REAL32, 1e-5, 1.0, "m/s²/√Hz", True,
+             "accelerometer white-noise density"),
+    ParamDef("CMP_GYR_BRW", "filter.imu.gyro_bias_rw_rps_per_sqrt_s", REAL32, 0.0, 1e-3, "rad/s/√s", True,
+             "gyro bias random walk"),
+    ParamDef("CMP_ACC_BRW", "filter.imu.accel_bias_rw_mps2_per_sqrt_s", REAL32, 0.0, 1e-2, "m/s²/√s", True,
+             "accelerometer bias random walk"),
+    ParamDef("CMP_GPS_GATE", "filter.gps.gate_prob", REAL32, 0.9, 0.999999, "probability", True,
+             "χ² gate of GPS position and velocity"),
+    ParamDef("CMP_GPS_DELAY", "gps.epoch_delay_s", REAL32, 0.0, 0.5, "s", True,
+             "assumed age of UNIX-stamped fixes on arrival"),
+    ParamDef("CMP_GPS_HZ", "gps.rate_hz", REAL32, 1.0, 20.0, "Hz", True,
+             "GPS_RAW_INT rate requested (re-requested every request_interval_s)"),
+    ParamDef("CMP_VIS_EN", "filter.vision.enabled", INT32, 0, 1, "", True, "fuse camera tracks (1) or not (0)"),
+    ParamDef("CMP_VIS_GATE", "filter.vision.gate_prob", REAL32, 0.9, 0.999999, "probability", True,
+             "χ² gate of the vision update"),
+    ParamDef("CMP_VIS_NSCL", "filter.vision.sigma_scale", REAL32, 0.1, 100.0, "", True,
+             "factor on the trackers' pixel noise"),
+    ParamDef("CMP_VIS_MININL", "filter.vision.min_inliers", INT32, 2, 500, "tracks", True,
+             "fewest RANSAC inliers for a vision update"),
+    ParamDef("CMP_ATT_HZ", "outputs.attitude_hz", REAL32, 1.0, 200.0, "Hz", True, "ATTITUDE rate (sensor time)"),
+    ParamDef("CMP_VPE_HZ", "outputs.vision_position_hz", REAL32, 1.0, 50.0, "Hz", True,
+             "VISION_POSITION/SPEED_ESTIMATE (and ODOMETRY) rate"),
+    ParamDef("CMP_ODOM_EN", "outputs.odometry", INT32, 0, 1, "", True, "also send ODOMETRY"),
+    ParamDef("CMP_NVAL_HZ", "diagnostics.named_value_hz", REAL32, 0.0, 10.0, "Hz", True,
+             "NAMED_VALUE_FLOAT diagnostics rate, 0 = off"),
+    ParamDef("CMP_IMU_HZ", "imu.rate_hz", REAL32, 10.0, 1000.0, "Hz", False,
+             "IMU rate requested from the autopilot (the IMU adapter is built with it at start)"),
+)  # fmt: skip
+BY_NAME = {p.name: p for p in PARAMS}
+assert all(len(p.name) <= 16 for p in PARAMS) and len(BY_NAME) == len(PARAMS)
+
+
+def _get(obj: Any, path: str) -> Any:
+    for part in path.split("."):
+        obj = getattr(obj, part)
+    return obj
+
+
+def _set(obj: Any, path: str, value: Any) -> None:
+    *parents, leaf = path.split(".")
+    for part in parents:
+        obj = getattr(obj, part)
+    setattr(obj, leaf, value)
+
+
+def float32(x: float) -> float:
+    """The shortest decimal that a float32 carries: what a ground station typed (0.002, not 0.0020000000949...)."""
+    return float(str(np.float32(x)))
+
+
+def normalize(p: ParamDef, value: float) -> float | int | None:
+    """``value`` as the parameter's type when it is finite and in range, else None."""
+    if not math.isfinite(value):
+        return None
+    if p.type == INT32:
+        if value != round(value):
+            return None
+        v: float | int = round(value)
+    else:
+        v = float32(value)
+    return v if p.lo <= v <= p.hi else None
+
+
+def encode(p: ParamDef, value: float | int, bytewise: bool) -> float:
+    """PARAM_VALUE.param_value: REAL32 as is; INT32 as the float of the integer (C cast, ArduPilot) or the
+    integer's four bytes read as a float (bytewise, PX4)."""
+    if p.type == INT32 and bytewise:
+        return struct.unpack("<f", struct.pack("<i", int(value)))[0]
+    return float(value)
+
+
+def decode(p: ParamDef, wire: float, bytewise: bool) -> float:
+    if p.type == INT32 and bytewise:
+        return float(struct.unpack("<i", struct.pack("<f", wire))[0])
+    return float(wire)
+
+
+def _config_value(cfg: Any, p: ParamDef) -> float | int:
+    v = _get(cfg, p.path)
+    return int(v) if p.type == INT32 else float(v)
+
+
+def _to_field(p: ParamDef, value: float | int, current: Any) -> Any:
+    if isinstance(current, bool):
+        return bool(value)
+    if isinstance(current, int):
+        return int(value)
+    return float(value)
+
+
+def load_persisted(cfg: Any) -> dict[str, float | int]:
+    """Apply ``<state_directory>/params.json`` onto ``cfg`` (before anything reads it) and return what it held.
+
+    A damaged file, unknown names and out-of-range values are logged and skipped: a daemon must start."""
+    path = Path(cfg.state_directory) / FILE_NAME
+    try:
+        table = json.loads(path.read_text())
+    except FileNotFoundError:
+        return {}
+    except (OSError, ValueError) as e:
+        log.warning("ignoring persisted parameters %s: %s", path, e)
+        return {}
+    values = table.get("params") if isinstance(table, dict) else None
+    if not isinstance(values, dict):
+        log.warning("ignoring persisted parameters %s: no 'params' table", path)
+        return {}
+    out: dict[str, float | int] = {}
+    for name, raw in values.items():
+        p = BY_NAME.get(name)
+        v = normalize(p, float(raw)) if p is not None and isinstance(raw, int | float) else None
+        if v is None:
+            log.warning("ignoring persisted parameter %s = %r (unknown or out of range)", name, raw)
+            continue
+        _set(cfg, p.path, _to_field(p, v, _get(cfg, p.path)))
+        out[name] = v
+    if out:
+        log.info("persisted parameters from %s: %s", path, ", ".join(f"{k}={v:g}" for k, v in out.items()))
+    return out
+
+
+class ParamStore:
+    """Current values (those of the running service, or pending ones for restart parameters) and persistence."""
+
+    def __init__(self, cfg: Any, persisted: dict[str, float | int] | None = None) -> None:
+        self.cfg = cfg
+        self.path = Path(cfg.state_directory) / FILE_NAME
+        self.overrides: dict[str, float | int] = dict(persisted or {})  # what params.json holds
+        self.pending: dict[str, float | int] = {}  # restart parameters set since start
+
+    def __len__(self) -> int:
+        return len(PARAMS)
+
+    def value(self, p: ParamDef) -> float | int:
+        if p.name in self.pending:
+            return self.pending[p.name]
+        return _config_value(self.cfg, p)
+
+    def set(self, p: ParamDef, value: float | int) -> bool:
+        """Store a validated value; True when it changed. Applies it to the configuration when live."""
+        if value == self.value(p):
+            return False
+        if p.live:
+            _set(self.cfg, p.path, _to_field(p, value, _get(self.cfg, p.path)))
+        else:
+            self.pending[p.name] = value
+        self.overrides[p.name] = value
+        return True
+
+    def save(self) -> None:
+        """Write params.json atomically. Raises OSError."""
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = self.path.with_name(self.path.name + ".tmp")
+        data = json.dumps({"format": FORMAT, "params": dict(sorted(self.overrides.items()))}, indent=1) + "\n"
+        with open(tmp, "w", encoding="utf-8") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, self.path)
+        try:  # the rename itself survives a power cut only once the directory is on disk
+            dfd = os.open(self.path.parent, os.O_RDONLY)
+        except OSError:
+            return
+        try:
+            os.fsync(dfd)
+        finally:
+            os.close(dfd)
+
+
+def process_noise(imu: Any) -> np.ndarray:
+    """The filter's continuous process noise from the IMU settings (as ErrorStateFilter builds it)."""
+    return np.diag(
+        [imu.gyro_noise_rps_per_sqrt_hz**2] * 3
+        + [imu.accel_noise_mps2_per_sqrt_hz**2] * 3
+        + [imu.gyro_bias_rw_rps_per_sqrt_s**2] * 3
+        + [imu.accel_bias_rw_mps2_per_sqrt_s**2] * 3
+    )
+
+
+def table_markdown() -> str:
+    """The parameter table for the README."""
+    from companion.config import ServiceConfig
+
+    cfg = ServiceConfig()
+    rows = ["| name | type | unit | range | default | sets | applies |", "|---|---|---|---|---|---|---|"]
+    for p in PARAMS:
+        d = _config_value(cfg, p)
+        rows.append(
+            f"| `{p.name}` | {'INT32' if p.type == INT32 else 'REAL32'} | {p.unit or '-'} | {p.lo:g} … {p.hi:g} | "
+            f"{d:g} | `{p.path}` | {'live' if p.live else 'after restart'} |"
+        )
+    return "\n".join(rows)

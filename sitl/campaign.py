@@ -1,0 +1,328 @@
+"""The fault campaign: ``companion run`` (and a camera worker) against ``companion-sitl --fault ...`` on loopback,
+one row per fault, printed as a Markdown table.
+
+    python -m sitl.campaign --out out/faults            # the full campaign (≈ 10 min on a 2-core machine)
+    python -m sitl.campaign --out out/faults --quick    # the reduced CI variant (20 s GPS outage)
+
+Every run flies the paper scenario (straight and level, 11 m/s, the paper's sensors) with several faults that do
+not interfere, spaced so that each has a recovery window before the next. Each process is started and stopped
+here; ports are free loopback ports. For each fault the row says how the service flagged it (the first matching
+STATUSTEXT, in sim seconds after the fault's start, and the counters of its health file), when the estimate was
+back inside ``sitl.score.RECOVERY_BOUNDS`` after the fault ended, the largest errors from the start to that
+recovery, and the RMS errors after it until the next fault. Figures are in simulated seconds; wall-clock
+dependent ones (a TCP reconnection waits for the service's 1 s retry) scale with the speed-up and are said so.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import dataclasses
+import json
+import os
+import re
+import select
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+import tty
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+from typing import Any
+
+BIN = Path(sys.executable).parent
+
+# The service's STATUSTEXT that flags each fault kind (regular expressions on the text after "companion: ").
+DETECT = {
+    "gps_outage": r"GPS lost",
+    "gps_jump": r"GPS position rejected|GPS lost",
+    "imu_gap": r"IMU gap",
+    "imu_rate": r"IMU at \d+ Hz",
+    "reboot": r"reset: IMU time jumped back",
+    "duplicate": r"IMU: \d+ duplicate|GPS: \d+ duplicate",
+    "reorder": r"IMU: \d+ out-of-order",
+    "link_drop": r"IMU gap|no IMU|link lost|link up again",
+    "camera_blackout": r"camera: too few tracks|vision lost",
+    "zenoh_restart": r"camera tracks silent|camera tracks resumed|vision lost",
+}
+# The health counters shown per kind ("svc." the service's, "nav." the navigator's).
+COUNTERS = {
+    "gps_outage": ("svc.gps.no_3d_fix", "nav.gps.lost"),
+    "gps_jump": ("nav.gps_pos.gated", "nav.gps_pos.fused_inflated"),
+    "imu_gap": ("nav.imu.gap",),
+    "imu_rate": ("svc.imu.rate_low",),
+    "reboot": ("nav.imu.time_backward", "nav.filter.reset"),
+    "duplicate": ("nav.imu.duplicate", "nav.gps.duplicate"),
+    "reorder": ("nav.imu.out_of_order",),
+    "link_drop": ("nav.imu.gap", "svc.link.lost", "svc.link.reopened", "svc.imu.stalled"),
+    "camera_blackout": ("svc.vision.blind", "nav.vision.too_few_tracks"),
+    "zenoh_restart": ("svc.tracks.gap", "svc.tracks.silent"),
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class Run:
+    """One flight: the service, optionally a camera worker (``camera="frames"``), and the simulator."""
+
+    name: str
+    faults: tuple[str, ...]
+    duration_s: float
+    link: str = "udp"  # udp (sitl udpout → service udpin) | tcp (sitl tcpin ← service tcp) | serial (pty pair)
+    camera: str = "tracks"  # off (service without Zenoh: GPS/INS only) | tracks (ideal) | frames (real tracker)
+    speedup: float = 6.0
+    seed: int = 3
+    note: str = ""
+
+    @property
+    def vision(self) -> bool:
+        return self.camera != "off"
+
+
+# The CI variant: three flights, ≈ 1 min of wall time in all on a 2-core machine.
+QUICK = (
+    Run(
+        "udp_vision",
+        (
+            "gps_jump:30.5",
+            "imu_gap:40.3",
+            "duplicate:48:2",
+            "reorder:55:2",
+            "camera_blackout:62",
+            "zenoh_restart:85",
+            "imu_rate:105",
+            "gps_outage:125:20",
+            "link_drop:160:3",
+            "reboot:175",
+        ),
+        200.0,
+        note="UDP, ideal tracks",
+    ),
+    Run("tcp", ("link_drop:25:3",), 45.0, link="tcp", camera="off", speedup=3.0, note="TCP, GPS/INS, 3×"),
+    Run("serial", ("link_drop:25:3",), 45.0, link="serial", camera="off", note="serial pty, GPS/INS"),
+)
+# The full campaign adds the 60 s GPS outage with and without vision and the rendered-frames loop.
+FULL = (
+    *QUICK,
+    Run("outage_vision", ("gps_outage:30:60",), 130.0, note="60 s GPS outage, ideal tracks"),
+    Run("outage_no_vision", ("gps_outage:30:60",), 130.0, camera="off", note="60 s GPS outage, GPS/INS"),
+    Run(
+        "outage_frames",
+        ("gps_outage:30:60",),
+        130.0,
+        camera="frames",
+        speedup=2.0,
+        note="60 s GPS outage, rendered frames → OpenCV tracker",
+    ),
+    Run(
+        "frames",
+        ("camera_blackout:30", "zenoh_restart:55"),
+        80.0,
+        camera="frames",
+        speedup=2.0,
+        note="rendered frames → OpenCV tracker",
+    ),
+)
+
+
+def free_port(kind: int = socket.SOCK_DGRAM) -> int:
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@contextlib.contextmanager
+def process(args: list[str], log: Path) -> Iterator[subprocess.Popen[bytes]]:
+    """A process with output to ``log``, stopped with SIGTERM (then SIGKILL) on exit, whatever happens."""
+    f = log.open("w")
+    p = subprocess.Popen(args, stdout=f, stderr=subprocess.STDOUT, start_new_session=True)
+    try:
+        yield p
+    finally:
+        if p.poll() is None:
+            p.send_signal(signal.SIGTERM)
+            try:
+                p.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                os.killpg(p.pid, signal.SIGKILL)
+                p.wait()
+        f.close()
+
+
+@contextlib.contextmanager
+def pty_pair() -> Iterator[tuple[str, str]]:
+    """Two pseudo-terminals joined back to back (``socat pty pty``); yields their device paths. A side that is
+    closed and opened again (link_drop on serial) is simply silent in between."""
+    m1, s1 = os.openpty()
+    m2, s2 = os.openpty()
+    for fd in (s1, s2):
+        tty.setraw(fd)
+    stop = threading.Event()
+
+    def relay() -> None:
+        while not stop.is_set():
+            r, _, _ = select.select([m1, m2], [], [], 0.05)
+            for src in r:
+                try:
+                    os.write(m2 if src == m1 else m1, os.read(src, 65536))
+                except OSError:  # the other side's device is closed for now (EIO): wait for it
+                    time.sleep(0.005)
+
+    t = threading.Thread(target=relay, daemon=True)
+    t.start()
+    try:
+        yield os.ttyname(s1), os.ttyname(s2)
+    finally:
+        stop.set()
+        t.join(timeout=1)
+        for fd in (m1, s1, m2, s2):
+            with contextlib.suppress(OSError):
+                os.close(fd)
+
+
+def fly(run: Run, out: Path) -> dict[str, Any]:
+    """Fly ``run`` with every process started and stopped here; returns the score, the service's health, the
+    processes' exit statuses and whether the service was still up when the flight ended."""
+    out.mkdir(parents=True, exist_ok=True)
+    score, health = out / "score.json", out / "health.json"
+    for f in (score, health):
+        f.unlink(missing_ok=True)
+    zport, sport = free_port(socket.SOCK_STREAM), free_port(socket.SOCK_STREAM)
+    comp = [str(BIN / "companion"), "run", "--health-file", str(health), "--record-dir", str(out / "rec")]
+    comp += ["--zenoh-listen", f"tcp/127.0.0.1:{zport}"] if run.vision else ["--no-zenoh"]
+    sim = [str(BIN / "companion-sitl"), "--scenario", "paper", "--speedup", f"{run.speedup:g}", "--duration",
+           f"{run.duration_s:g}", "--seed", str(run.seed), "--score", str(score), "--trace", str(out / "trace.csv"),
+           "--camera", run.camera,
+           "--zenoh-connect", f"tcp/127.0.0.1:{zport}", "--zenoh-listen", f"tcp/127.0.0.1:{sport}"]  # fmt: skip
+    for f in run.faults:
+        sim += ["--fault", f]
+    cam = [str(BIN / "companion"), "camera", "--source", "sim", "--connect", f"tcp/127.0.0.1:{zport}",
+           "--connect", f"tcp/127.0.0.1:{sport}"]  # fmt: skip
+    with contextlib.ExitStack() as stack:
+        if run.link == "serial":
+            a, b = stack.enter_context(pty_pair())
+            sim_link, comp_link = a, b
+        elif run.link == "tcp":
+            port = free_port(socket.SOCK_STREAM)
+            sim_link, comp_link = f"tcpin:127.0.0.1:{port}", f"tcp:127.0.0.1:{port}"
+        else:
+            port = free_port()
+            sim_link, comp_link = f"udpout:127.0.0.1:{port}", f"udpin:127.0.0.1:{port}"
+        comp += ["--link", comp_link]
+        sim += ["--link", sim_link]
+        listening_sim = run.link == "tcp"  # the listening side starts first
+        p_first = stack.enter_context(process(sim if listening_sim else comp, out / "first.log"))
+        time.sleep(1.5)
+        p_second = stack.enter_context(process(comp if listening_sim else sim, out / "second.log"))
+        p_sim, p_comp = (p_first, p_second) if listening_sim else (p_second, p_first)
+        if run.camera == "frames":
+            time.sleep(0.5)
+            stack.enter_context(process(cam, out / "camera.log"))
+        p_sim.wait(timeout=run.duration_s / max(run.speedup, 0.5) + 120)
+        service_up = p_comp.poll() is None
+        time.sleep(0.3)
+    logs = {p.name: p.read_text(errors="replace") for p in out.glob("*.log")}
+    return {
+        "run": dataclasses.asdict(run),
+        "score": json.loads(score.read_text()) if score.exists() else None,
+        "health": json.loads(health.read_text()) if health.exists() else None,
+        "sitl_rc": p_sim.returncode,
+        "service_rc": p_comp.returncode,
+        "service_up_at_end": service_up,
+        "tracebacks": [name for name, text in logs.items() if "Traceback" in text],
+    }
+
+
+def counter(health: dict[str, Any] | None, name: str) -> int:
+    """A health counter by its short name: ``svc.X`` (service) or ``nav.X`` (navigator)."""
+    if health is None:
+        return 0
+    part, key = name.split(".", 1)
+    return int(health["service" if part == "svc" else "navigator"].get(key, 0))
+
+
+def detection(score: dict[str, Any], kind: str, start_s: float) -> tuple[float, str] | None:
+    """(sim seconds after ``start_s``, text) of the first STATUSTEXT at or after the start that flags ``kind``."""
+    pat = re.compile(DETECT[kind])
+    for st in score["statustext"]:
+        if st["t_s"] >= start_s - 1e-6 and pat.search(st["text"]):
+            return st["t_s"] - start_s, st["text"].removeprefix("companion: ")
+    return None
+
+
+def rows(result: dict[str, Any]) -> list[dict[str, Any]]:
+    """One row per fault of a flown run (see :func:`fly`)."""
+    run, s, h = result["run"], result["score"], result["health"]
+    out = []
+    for w, f in zip(s["fault_windows"], s["faults"], strict=True):
+        kind = f["kind"]
+        det = detection(s, kind, f["start_s"])
+        out.append({
+            "run": run["name"], "note": run["note"], "kind": kind, "start_s": f["start_s"],
+            "duration_s": f["duration_s"], "injected": f["injected"], "vision": run["camera"] != "off",
+            "detected_after_s": det[0] if det else None, "detected_by": det[1] if det else None,
+            "counters": {c: counter(h, c) for c in COUNTERS.get(kind, ())},
+            "recovered_after_s": w["recovered_after_s"], "during_max": w["during_max"], "after_rms": w["after_rms"],
+            "pos_h_at_end_m": w["pos_h_at_end_m"], "estimate_gap_max_s": w["estimate_gap_max_s"],
+            "service_up": result["service_up_at_end"] and result["service_rc"] == 0 and not result["tracebacks"],
+        })  # fmt: skip
+    return out
+
+
+def _f(x: float | None, fmt: str = ".1f", unit: str = "") -> str:
+    return "—" if x is None else f"{x:{fmt}}{unit}"
+
+
+def _errors(e: dict[str, float | None], vision: bool) -> str:
+    rp = max((v for v in (e.get("roll"), e.get("pitch")) if v is not None), default=None)
+    yaw = f" yaw {_f(e.get('yaw'), '.2f', '°')}" if vision else ""
+    return f"att {_f(rp, '.2f', '°')}{yaw}, pos {_f(e.get('pos_h'), '.1f', ' m')}, vel {_f(e.get('vel'), '.2f')}"
+
+
+def markdown(all_rows: Sequence[dict[str, Any]]) -> str:
+    """The results table: one line per fault."""
+    lines = [
+        "| fault | run | detected how (STATUSTEXT after [s]; counters) | recovered after [s] | max error during "
+        "(roll/pitch, yaw, horizontal position, velocity m/s) | RMS error after | service up |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for r in all_rows:
+        det = f"“{r['detected_by']}” +{r['detected_after_s']:.1f}" if r["detected_by"] else "no STATUSTEXT"
+        cnt = ", ".join(f"{k.split('.', 1)[1]} {v}" for k, v in r["counters"].items() if v)
+        fault = f"{r['kind']} {r['duration_s']:g} s @ {r['start_s']:g}"
+        lines.append(
+            f"| {fault} | {r['note']} | {det}{'; ' + cnt if cnt else ''} | {_f(r['recovered_after_s'])} | "
+            f"{_errors(r['during_max'], r['vision'])} | {_errors(r['after_rms'], r['vision'])} | "
+            f"{'yes' if r['service_up'] else '**no**'} |"
+        )
+    return "\n".join(lines)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m sitl.campaign", description=__doc__.split("\n\n")[0])
+    p.add_argument("--out", type=Path, default=Path("out/faults"), help="output directory (default out/faults)")
+    p.add_argument("--quick", action="store_true", help="the reduced CI variant (20 s GPS outage, no frames)")
+    p.add_argument("--only", action="append", metavar="RUN", help="fly only this run (repeatable)")
+    args = p.parse_args(argv)
+    runs = [r for r in (QUICK if args.quick else FULL) if not args.only or r.name in args.only]
+    results, all_rows = [], []
+    for run in runs:
+        t0 = time.monotonic()
+        res = fly(run, args.out / run.name)
+        results.append(res)
+        if res["score"] is None:
+            print(f"{run.name}: no score (sitl exit {res['sitl_rc']}); see {args.out / run.name}", file=sys.stderr)
+            continue
+        all_rows += rows(res)
+        print(f"{run.name}: {time.monotonic() - t0:.0f} s wall", file=sys.stderr, flush=True)
+    (args.out / "results.json").write_text(json.dumps({"results": results, "rows": all_rows}, indent=2))
+    table = markdown(all_rows)
+    (args.out / "results.md").write_text(table + "\n")
+    print(table)
+    return 0 if all(r["service_up"] for r in all_rows) and len(all_rows) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

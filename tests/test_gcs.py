@@ -1,0 +1,687 @@
+"""The ground-station link (issue 7): forwarding both ways, the parameter protocol and its persistence, commands,
+diagnostics, MAVLink 2 signing, and MAVProxy as the real ground station.
+
+Separate processes on loopback: ``companion run`` between a fake autopilot or ``companion-sitl`` and a fake ground
+station (pymavlink) or MAVProxy. Waits have generous guards; nothing asserts on wall-clock durations.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import fcntl
+import json
+import math
+import os
+import select
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections import deque
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from companion.adapters.mavlink_io import mavlink, mavutil
+from companion.adapters.signing import LinkSigning, load_key
+from companion.config import ConfigError, config_from_dict
+from companion.params import BY_NAME, INT32, PARAMS, REAL32, decode, encode, normalize, process_noise
+
+from .e2e_util import BIN, free_port, process, sitl_cmd
+
+REPO = Path(__file__).resolve().parents[1]
+KEY = bytes(range(1, 33))  # fixed test key
+GCS = (255, 190)  # MAVProxy's ids
+M = mavlink
+
+
+# -- helpers ----------------------------------------------------------------------------------------------
+class Peer:
+    """One pymavlink endpoint of the test (a fake autopilot or a fake ground station) that keeps what it hears."""
+
+    def __init__(self, url: str, sysid: int, compid: int) -> None:
+        self.conn = mavutil.mavlink_connection(url, source_system=sysid, source_component=compid)
+        self.conn.mav.robust_parsing = True
+        self.heard: list = []  # everything
+        self._unread: deque = deque()  # what :meth:`wait` has not looked at yet
+
+    def pump(self, seconds: float = 0.05) -> list:
+        new = []
+        end = time.monotonic() + seconds
+        while True:
+            while (m := self.conn.recv_msg()) is not None:
+                new.append(m)
+            left = end - time.monotonic()
+            if left <= 0:
+                break
+            select.select([self.conn.fd], [], [], min(left, 0.02))
+        self.heard += new
+        self._unread += new
+        return new
+
+    def wait(self, pred: Callable, what: str, timeout: float = 20.0, tick: Callable | None = None):
+        """The next message for which ``pred`` holds (those before it are passed over); fails naming ``what``."""
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            while self._unread:
+                m = self._unread.popleft()
+                if pred(m):
+                    return m
+            if tick is not None:
+                tick()
+            self.pump(0.05)
+        raise AssertionError(f"never heard {what}")
+
+    def ever(self, pred: Callable, what: str, timeout: float = 20.0):
+        """Like :meth:`wait`, but a message heard at any time counts (for events whose order is not fixed)."""
+        for m in self.heard:
+            if pred(m):
+                return m
+        return self.wait(pred, what, timeout)
+
+    def skip(self, seconds: float = 0.2) -> None:
+        """Pass over everything heard so far (and for ``seconds`` more): later waits see only what follows."""
+        self.pump(seconds)
+        self._unread.clear()
+
+    def send(self, msg) -> bytes:
+        self.conn.mav.send(msg)
+        return bytes(msg.get_msgbuf())
+
+    def close(self) -> None:
+        self.conn.close()
+
+
+def _is(m, mtype: str, src: tuple[int, int] | None = None) -> bool:
+    return m.get_type() == mtype and (src is None or (m.get_srcSystem(), m.get_srcComponent()) == src)
+
+
+def _heartbeat() -> object:
+    return M.MAVLink_heartbeat_message(M.MAV_TYPE_FIXED_WING, M.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0, 4, 3)
+
+
+def _config(tmp: Path, gcs_port: int, extra: str = "") -> Path:
+    p = tmp / "companion.toml"
+    p.write_text(
+        f'state_directory = "{tmp / "state"}"\n[gcs]\nenabled = true\nurl = "udpout:127.0.0.1:{gcs_port}"\n{extra}'
+    )
+    return p
+
+
+def _companion(cfg: Path, link_port: int, health: Path) -> list[str]:
+    return [str(BIN / "companion"), "run", "--config", str(cfg), "--link", f"udpin:127.0.0.1:{link_port}",
+            "--no-zenoh", "--no-record", "--health-file", str(health)]  # fmt: skip
+
+
+def _param(gcs: Peer, name: str, tick: Callable, value: float | None = None):
+    """PARAM_SET (value given) or PARAM_REQUEST_READ by name to component 197; the PARAM_VALUE that answers."""
+    if value is None:
+        gcs.send(M.MAVLink_param_request_read_message(1, 197, name.encode(), -1))
+    else:
+        p = BY_NAME[name]
+        gcs.send(M.MAVLink_param_set_message(1, 197, name.encode(), encode(p, value, False), p.type))
+    return gcs.wait(lambda m: _is(m, "PARAM_VALUE", (1, 197)) and m.param_id == name, f"PARAM_VALUE {name}",
+                    tick=tick)  # fmt: skip
+
+
+def _command(gcs: Peer, cmd: int, tick: Callable, p1: float = 0.0):
+    gcs.send(M.MAVLink_command_long_message(1, 197, cmd, 0, p1, 0, 0, 0, 0, 0, 0))
+    return gcs.wait(lambda m: _is(m, "COMMAND_ACK", (1, 197)) and m.command == cmd, f"COMMAND_ACK {cmd}", tick=tick)
+
+
+def _health(path: Path) -> dict:
+    return json.loads(path.read_text())["service"]
+
+
+# -- unit level ---------------------------------------------------------------------------------------------
+def test_param_table_encoding_and_ranges() -> None:
+    assert all(len(p.name) <= 16 for p in PARAMS) and len(PARAMS) <= 16
+    for p in PARAMS:
+        assert p.type in (REAL32, INT32) and p.lo <= p.hi
+    vis = BY_NAME["CMP_VIS_EN"]
+    # INT32 both ways: ArduPilot's C cast (the integer as a float), PX4's bytewise (the integer's bytes)
+    assert encode(vis, 1, bytewise=False) == 1.0
+    assert encode(vis, 1, bytewise=True) == pytest.approx(1.4e-45)  # the float whose bits are int32 1
+    assert decode(vis, encode(vis, 1, True), True) == 1.0
+    minin = BY_NAME["CMP_VIS_MININL"]
+    for v in (2, 8, 500):
+        assert decode(minin, encode(minin, v, True), True) == v
+    att = BY_NAME["CMP_ATT_HZ"]
+    assert normalize(att, float(np.float32(0.1 + 19.9))) == 20.0  # float32 from the wire, as the user typed it
+    assert normalize(BY_NAME["CMP_GYR_NSD"], float(np.float32(0.002))) == 0.002
+    assert normalize(att, 500.0) is None and normalize(att, math.nan) is None
+    assert normalize(vis, 0.5) is None and normalize(vis, 2) is None
+
+
+def test_live_noise_matches_a_fresh_filter() -> None:
+    """CMP_*_NSD/BRW rebuild the process noise the filter built at start: it must be the filter's own formula."""
+    from companion.config import ServiceConfig
+    from companion.nav.filter import ErrorStateFilter
+    from companion.nav.types import NavState
+
+    cfg = ServiceConfig()
+    cfg.filter.imu.gyro_noise_rps_per_sqrt_hz = 3e-3
+    cfg.filter.imu.accel_bias_rw_mps2_per_sqrt_s = 2e-4
+    f = ErrorStateFilter(cfg.filter, NavState(0.0, 0.5, 0.2, 10.0, np.zeros(3), np.eye(3)))
+    np.testing.assert_array_equal(f._Qc, process_noise(cfg.filter.imu))
+
+
+def test_config_refuses_loops_and_missing_keys() -> None:
+    with pytest.raises(ConfigError, match="same UDP port"):
+        config_from_dict({"gcs": {"enabled": True, "url": "udpout:127.0.0.1:14550"}})
+    with pytest.raises(ConfigError, match="key_file"):
+        config_from_dict({"signing": {"enabled": True}})
+    with pytest.raises(ConfigError, match="allow_unsigned"):
+        config_from_dict({"signing": {"allow_unsigned": ["NOT_A_MESSAGE"]}})
+    with pytest.raises(ConfigError, match=r"gcs\.url"):
+        config_from_dict({"gcs": {"url": "udp://127.0.0.1:14550"}})
+
+
+def test_signing_raw_frames(tmp_path: Path) -> None:
+    """A forwarded frame signed here keeps system, component and sequence, and pymavlink (as a ground station)
+    accepts it with the key; tampered, replayed and unsigned frames are told apart."""
+    (tmp_path / "raw").write_bytes(KEY)
+    (tmp_path / "hex").write_text(KEY.hex() + "\n")
+    (tmp_path / "bad").write_text("not a key")
+    assert load_key(tmp_path / "raw") == KEY == load_key(tmp_path / "hex")
+    with pytest.raises(ValueError, match="32 raw bytes or 64 hex"):
+        load_key(tmp_path / "bad")
+    enc = M.MAVLink(None, srcSystem=1, srcComponent=1)
+    enc.seq = 77
+    frame = _heartbeat().pack(enc)
+    signer = LinkSigning(KEY, 1, frozenset({M.MAVLINK_MSG_ID_RADIO_STATUS}))
+    signed = signer.sign(frame)
+    rx = M.MAVLink(None)
+    rx.signing.secret_key = KEY  # pymavlink verifies: no allow_unsigned_callback, so only good signatures pass
+    (m,) = rx.parse_buffer(signed)
+    assert m.get_type() == "HEARTBEAT" and m.get_signed() and (m.get_srcSystem(), m.get_seq()) == (1, 77)
+    assert signer.sign(signed) == signed  # already signed: unchanged
+    check = LinkSigning(KEY, 0)
+    parser = M.MAVLink(None)
+    assert check.check(parser.parse_buffer(signed)[0]) == "signed"
+    assert check.check(parser.parse_buffer(signed)[0]) == "replayed"
+    assert check.check(parser.parse_buffer(frame)[0]) == "unsigned"
+    tampered = bytearray(signer.sign(frame))
+    tampered[-1] ^= 1
+    assert check.check(parser.parse_buffer(bytes(tampered))[0]) == "bad_signature"
+    radio = M.MAVLink_radio_status_message(200, 190, 100, 80, 70, 0, 0).pack(enc)
+    assert LinkSigning(KEY, 0, signer.allow_unsigned).check(parser.parse_buffer(radio)[0]) == "unsigned_allowed"
+
+
+def test_live_parameters_reach_the_running_filter(tmp_path: Path) -> None:
+    """In process, requests arriving over the autopilot link (a ground station behind the autopilot): live
+    parameters change what the running navigator uses, and a PX4 autopilot switches INT32 to bytewise."""
+    from companion.config import ServiceConfig
+    from companion.gcs import GroundStation
+    from companion.params import ParamStore
+    from companion.service import CompanionService
+    from sitl.scenarios import make_scenario, simulate
+
+    from .test_service import _Autopilot, _Conn
+
+    cfg = ServiceConfig()
+    cfg.state_directory = str(tmp_path)
+    conn = _Conn()
+    svc = CompanionService(cfg, conn)
+    svc.ground = GroundStation(cfg, ParamStore(cfg))
+    svc.ground.bind(svc)
+    ap = _Autopilot(svc)
+    ap.feed_bytes(ap.frame(_heartbeat()))
+    for _t, kind, x in simulate(make_scenario("paper", duration_s=8.0), 0, camera=False).events():
+        ap.feed_bytes(ap.raw_imu(x) if kind == 0 else ap.gps(x))
+    assert svc.nav.filter is not None
+    gcs = M.MAVLink(None, srcSystem=GCS[0], srcComponent=GCS[1])
+
+    def ask(msg) -> list:
+        conn.sink.buf.clear()
+        ap.feed_bytes(msg.pack(gcs))
+        return M.MAVLink(None).parse_buffer(bytes(conn.sink.buf)) or []
+
+    def set_(name: str, value: float) -> None:
+        p = BY_NAME[name]
+        (v,) = [m for m in ask(M.MAVLink_param_set_message(1, 197, name.encode(), value, p.type))
+                if m.get_type() == "PARAM_VALUE"]  # fmt: skip
+        assert v.param_value == pytest.approx(value, rel=1e-7)  # float32 on the wire
+
+    set_("CMP_GYR_NSD", 0.004)
+    assert svc.nav.filter._Qc[0, 0] == pytest.approx(0.004**2) and svc.nav.cfg.imu.gyro_noise_rps_per_sqrt_hz == 0.004
+    set_("CMP_GPS_GATE", 0.99)
+    assert svc.nav.cfg.gps.gate_prob == 0.99
+    set_("CMP_VIS_EN", 0)
+    assert svc.nav.cfg.vision.enabled is False and svc.nav.vision.cfg.enabled is False
+    set_("CMP_VIS_MININL", 12)
+    assert svc.nav.vision.cfg.min_inliers == 12
+    # broadcast PARAM_REQUEST_LIST: answered (and would be forwarded); a PX4 autopilot: INT32 bytewise
+    px4 = M.MAVLink(None, srcSystem=1, srcComponent=1)
+    ap.feed_bytes(M.MAVLink_heartbeat_message(M.MAV_TYPE_FIXED_WING, M.MAV_AUTOPILOT_PX4, 0, 0, 4, 3).pack(px4))
+    values = {m.param_id: m for m in ask(M.MAVLink_param_request_list_message(1, 0)) if m.get_type() == "PARAM_VALUE"}
+    assert len(values) == len(PARAMS)
+    assert decode(BY_NAME["CMP_VIS_MININL"], values["CMP_VIS_MININL"].param_value, bytewise=True) == 12
+    assert values["CMP_VIS_MININL"].param_value != 12.0  # not C-cast any more
+    stored = json.loads((tmp_path / "params.json").read_text())
+    assert stored["format"] == "companion-params/1" and stored["params"]["CMP_VIS_MININL"] == 12
+
+
+def test_endpoint_drops_instead_of_queueing(tmp_path: Path) -> None:
+    """A TCP ground station that stops reading gets at most max_queue_bytes waiting; the rest is dropped whole
+    and counted, and what it does read is whole frames."""
+    from collections import Counter
+
+    from companion.adapters.gcs_endpoint import Endpoint
+
+    port = free_port(socket.SOCK_STREAM)
+    counters: Counter = Counter()
+    ep = Endpoint(f"tcpin:127.0.0.1:{port}", lambda m, s: None, counters, max_queue_bytes=4096)
+    ep.open()
+    enc = M.MAVLink(None, srcSystem=1, srcComponent=1)
+    frames = [M.MAVLink_raw_imu_message(i, i, 2, 3, 4, 5, 6, 7, 8, 9).pack(enc) for i in range(20000)]
+
+    async def main() -> bytes:
+        loop = asyncio.get_running_loop()
+        ep.attach(loop)
+        client = socket.socket()
+        client.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+        client.connect(("127.0.0.1", port))
+        while not ep.peers:
+            await asyncio.sleep(0.01)
+        ep._streams[0].sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 4096)  # no megabytes in the kernel
+        for f in frames:
+            ep.send(f)
+        waiting = max(len(s.out) for s in ep._streams)
+        assert waiting <= 4096
+        client.setblocking(False)
+        got = bytearray()
+        quiet = 0
+        while quiet < 20:  # now read everything that was taken, until nothing more comes
+            await asyncio.sleep(0.01)
+            n = len(got)
+            with contextlib.suppress(BlockingIOError):
+                while chunk := client.recv(65536):
+                    got += chunk
+            quiet = quiet + 1 if len(got) == n and not any(s.out for s in ep._streams) else 0
+        client.close()
+        ep.close()
+        return bytes(got)
+
+    got = asyncio.run(main())
+    assert counters["gcs.tx_dropped"] > 0
+    parser = M.MAVLink(None)
+    parser.robust_parsing = True
+    msgs = parser.parse_buffer(got) or []
+    assert msgs and all(m.get_type() == "RAW_IMU" for m in msgs)  # no torn frame
+    assert len(msgs) + counters["gcs.tx_dropped"] == len(frames)
+
+
+def test_endpoint_udpin_answers_whoever_calls() -> None:
+    """udpin: frames go to every ground station heard within peer_timeout_s, each with its own parser."""
+    from collections import Counter
+
+    from companion.adapters.gcs_endpoint import Endpoint
+
+    port = free_port()
+    counters: Counter = Counter()
+    heard: list = []
+    ep = Endpoint(f"udpin:127.0.0.1:{port}", lambda m, src: heard.append((m.get_type(), src)), counters)
+    ep.open()
+    enc = M.MAVLink(None, srcSystem=GCS[0], srcComponent=GCS[1])
+    hb = _heartbeat().pack(enc)
+
+    async def main() -> list[bytes]:
+        ep.attach(asyncio.get_running_loop())
+        ep.send(hb)  # nobody yet
+        a, b = socket.socket(type=socket.SOCK_DGRAM), socket.socket(type=socket.SOCK_DGRAM)
+        for s_ in (a, b):
+            s_.setblocking(False)
+            s_.sendto(hb, ("127.0.0.1", port))
+        while len(heard) < 2:
+            await asyncio.sleep(0.01)
+        ep.send(hb)
+        await asyncio.sleep(0.05)
+        got = [a.recv(300), b.recv(300)]
+        a.close()
+        b.close()
+        ep.close()
+        return got
+
+    assert asyncio.run(main()) == [hb, hb]
+    assert counters["gcs.tx_no_peer"] == 1 and counters["gcs.tx"] == 1
+    assert {t for t, _ in heard} == {"HEARTBEAT"} and len({src for _, src in heard}) == 2
+
+
+def test_a_ground_station_port_in_use_is_one_line_and_exit_2(tmp_path: Path) -> None:
+    with socket.socket(type=socket.SOCK_DGRAM) as busy:
+        busy.bind(("127.0.0.1", 0))
+        port = busy.getsockname()[1]
+        r = subprocess.run([str(BIN / "companion"), "run", "--gcs", f"udpin:127.0.0.1:{port}", "--link",
+                            f"udpin:127.0.0.1:{free_port()}", "--no-zenoh", "--no-record"], capture_output=True,
+                           text=True, timeout=60, cwd=tmp_path)  # fmt: skip
+    assert r.returncode == 2
+    assert r.stderr.strip().splitlines() == [f"companion: error: cannot open ground-station link "
+                                             f"'udpin:127.0.0.1:{port}': Address already in use"]  # fmt: skip
+
+
+# -- processes ----------------------------------------------------------------------------------------------
+def test_forwarding_parameters_commands_and_restart(tmp_path: Path) -> None:
+    link, gport = free_port(), free_port()
+    cfg, health = _config(tmp_path, gport), tmp_path / "health.json"
+    ap = Peer(f"udpout:127.0.0.1:{link}", 1, 1)
+    gcs = Peer(f"udpin:127.0.0.1:{gport}", *GCS)
+    beat = [0.0]
+
+    def tick() -> None:  # the fake autopilot's heartbeat, 5 Hz
+        if time.monotonic() >= beat[0]:
+            beat[0] = time.monotonic() + 0.2
+            ap.send(_heartbeat())
+
+    try:
+        with process(_companion(cfg, link, health), tmp_path / "companion1.log"):
+            gcs.wait(lambda m: _is(m, "HEARTBEAT", (1, 1)), "the autopilot's heartbeat via the companion", tick=tick)
+            # autopilot → ground station, byte for byte: a signed frame (key unknown to us) and a plain one
+            signer = M.MAVLink(None, srcSystem=1, srcComponent=1)
+            signer.signing.secret_key, signer.signing.sign_outgoing = bytes(range(100, 132)), True
+            signer.signing.link_id, signer.signing.timestamp = 3, 1000
+            signer.seq = 200
+            raw_signed = M.MAVLink_system_time_message(1_700_000_000_000_000, 1234).pack(signer)
+            ap.conn.write(raw_signed)
+            raw_plain = ap.send(M.MAVLink_system_time_message(1_700_000_000_000_001, 1235))
+            for raw in (raw_signed, raw_plain):
+                gcs.wait(lambda m, r=raw: bytes(m.get_msgbuf()) == r, "an autopilot frame unchanged", tick=tick)
+            # ground station → autopilot, byte for byte; a request for us alone is not forwarded
+            raw_cmd = gcs.send(M.MAVLink_command_long_message(1, 1, M.MAV_CMD_REQUEST_MESSAGE, 0, 2, 0, 0, 0, 0, 0, 0))
+            ap.wait(lambda m: bytes(m.get_msgbuf()) == raw_cmd, "the ground station's command unchanged", tick=tick)
+            gcs.send(M.MAVLink_param_request_list_message(1, 197))
+            values = {}
+            while len(values) < len(PARAMS):
+                m = gcs.wait(lambda m: _is(m, "PARAM_VALUE", (1, 197)), "16 PARAM_VALUE", tick=tick)
+                values[m.param_index] = m
+            assert [values[i].param_id for i in range(len(PARAMS))] == [p.name for p in PARAMS]
+            assert all(v.param_count == len(PARAMS) for v in values.values())
+            assert values[PARAMS.index(BY_NAME["CMP_VIS_EN"])].param_type == INT32
+            assert values[PARAMS.index(BY_NAME["CMP_ATT_HZ"])].param_value == 50.0
+            # read by index, set (live, INT32 C-cast since the autopilot is ArduPilot, out of range, restart)
+            gcs.send(M.MAVLink_param_request_read_message(1, 197, b"", PARAMS.index(BY_NAME["CMP_VPE_HZ"])))
+            m = gcs.wait(lambda m: _is(m, "PARAM_VALUE", (1, 197)), "PARAM_VALUE by index", tick=tick)
+            assert (m.param_id, m.param_value) == ("CMP_VPE_HZ", 30.0)
+            assert _param(gcs, "CMP_ATT_HZ", tick, 20.0).param_value == 20.0
+            assert _param(gcs, "CMP_ATT_HZ", tick, 500.0).param_value == 20.0  # refused: out of range
+            m = _param(gcs, "CMP_VIS_EN", tick, 0)
+            assert (m.param_value, m.param_type) == (0.0, INT32)
+            assert _param(gcs, "CMP_IMU_HZ", tick, 200.0).param_value == 200.0
+            texts = [m.text for m in gcs.heard if _is(m, "STATUSTEXT", (1, 197))]
+            texts += [m.text for m in gcs.pump(0.3) if _is(m, "STATUSTEXT", (1, 197))]
+            assert any("CMP_ATT_HZ 500 refused" in t for t in texts), texts
+            assert any("CMP_IMU_HZ = 200 after a restart" in t for t in texts), texts
+            ap.pump(0.3)
+            assert not any(_is(m, "PARAM_REQUEST_LIST") for m in ap.heard)  # ours alone: not forwarded
+            assert any(_is(m, "PARAM_VALUE", (1, 197)) for m in ap.heard)  # our messages reach the autopilot too
+            # commands
+            ack = _command(gcs, M.MAV_CMD_USER_1, tick, p1=1)
+            assert ack.result == M.MAV_RESULT_ACCEPTED and (ack.target_system, ack.target_component) == GCS
+            reset = [m for m in gcs.heard if _is(m, "STATUSTEXT", (1, 197)) and "reset: commanded by 255:190" in m.text]
+            assert reset and reset[0].severity == M.MAV_SEVERITY_NOTICE  # sent before the ACK
+            assert _command(gcs, M.MAV_CMD_USER_1, tick, p1=7).result == M.MAV_RESULT_DENIED
+            assert _command(gcs, M.MAV_CMD_COMPONENT_ARM_DISARM, tick, p1=1).result == M.MAV_RESULT_UNSUPPORTED
+            assert _command(gcs, M.MAV_CMD_REQUEST_MESSAGE, tick, p1=148).result == M.MAV_RESULT_ACCEPTED
+            v = gcs.wait(lambda m: _is(m, "AUTOPILOT_VERSION", (1, 197)), "AUTOPILOT_VERSION", tick=tick)
+            assert v.capabilities & M.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST
+            assert v.capabilities & M.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+            # the ground station goes away and comes back on the same port: frames flow again
+            gcs.close()
+            t_gone = time.monotonic()
+            while time.monotonic() - t_gone < 1.0:
+                tick()
+                ap.pump(0.05)
+            gcs = Peer(f"udpin:127.0.0.1:{gport}", *GCS)
+            raw_back = ap.send(M.MAVLink_system_time_message(1_700_000_000_000_002, 1236))
+            gcs.wait(lambda m: bytes(m.get_msgbuf()) == raw_back or _is(m, "HEARTBEAT", (1, 1)), "frames again",
+                     tick=tick)  # fmt: skip
+        stored = json.loads((tmp_path / "state" / "params.json").read_text())["params"]
+        assert stored == {"CMP_ATT_HZ": 20.0, "CMP_VIS_EN": 0, "CMP_IMU_HZ": 200.0}
+        c = _health(health)
+        assert c["params.set"] == 3 and c["params.rejected"] == 1 and c["command.reset"] == 1
+        assert c["command.unsupported"] == 1 and c["gcs.relayed"] >= 1 and c["gcs.tx_refused"] > 0
+        assert "Traceback" not in (tmp_path / "companion1.log").read_text()
+        # a restart: the persisted values override the TOML
+        gcs.skip()  # nothing of the first process
+        with process(_companion(cfg, link, health), tmp_path / "companion2.log"):
+            gcs.wait(lambda m: _is(m, "HEARTBEAT", (1, 1)), "the restarted companion", tick=tick)
+            assert _param(gcs, "CMP_ATT_HZ", tick).param_value == 20.0
+            assert _param(gcs, "CMP_VIS_EN", tick).param_value == 0.0
+            assert _param(gcs, "CMP_IMU_HZ", tick).param_value == 200.0
+        log2 = (tmp_path / "companion2.log").read_text()
+        assert "persisted parameters from" in log2 and '"rate_hz": 200.0' in log2  # the resolved config logged
+    finally:
+        ap.close()
+        gcs.close()
+
+
+def test_diagnostics_and_live_rate_with_the_simulator(tmp_path: Path) -> None:
+    """companion-sitl (ideal camera tracks over Zenoh) → companion → fake ground station: our HEARTBEAT,
+    STATUSTEXT state changes with their severities, NAMED_VALUE_FLOAT diagnostics; CMP_ATT_HZ takes effect."""
+    link, gport, zport, sport = free_port(), free_port(), free_port(socket.SOCK_STREAM), free_port(socket.SOCK_STREAM)
+    cfg, health = _config(tmp_path, gport, "[diagnostics]\nnamed_value_hz = 2.0\n"), tmp_path / "health.json"
+    comp = [str(BIN / "companion"), "run", "--config", str(cfg), "--link", f"udpin:127.0.0.1:{link}",
+            "--zenoh-listen", f"tcp/127.0.0.1:{zport}", "--no-record", "--health-file", str(health)]  # fmt: skip
+    sim = sitl_cmd("--scenario", "paper", "--link", f"udpout:127.0.0.1:{link}", "--speedup", "4", "--duration", "60",
+                   "--camera", "tracks", "--zenoh-connect", f"tcp/127.0.0.1:{zport}", "--zenoh-listen",
+                   f"tcp/127.0.0.1:{sport}", "--seed", "3")  # fmt: skip
+    gcs = Peer(f"udpin:127.0.0.1:{gport}", *GCS)
+    try:
+        with process(comp, tmp_path / "companion.log"), process(sim, tmp_path / "sitl.log"):
+            hb = gcs.wait(lambda m: _is(m, "HEARTBEAT", (1, 197)), "the companion's HEARTBEAT", timeout=40)
+            assert (hb.type, hb.autopilot) == (M.MAV_TYPE_ONBOARD_CONTROLLER, M.MAV_AUTOPILOT_INVALID)
+            gcs.ever(lambda m: _is(m, "STATUSTEXT", (1, 197)) and "vision fusing" in m.text, "vision fusing",
+                     timeout=40)  # fmt: skip
+            names: dict[str, list] = {}
+            while not {"CMP_HDGSD", "CMP_GPSNIS", "CMP_VISINL", "CMP_VISNIS"} <= names.keys():
+                m = gcs.wait(lambda m: _is(m, "NAMED_VALUE_FLOAT", (1, 197)), "the four NAMED_VALUE_FLOAT")
+                names.setdefault(m.name, []).append(m)
+            _param(gcs, "CMP_ATT_HZ", lambda: None, 10.0)
+            # ATTITUDE on sensor time: its time_boot_ms steps become 100 ms once the change has reached _emit
+            att = []
+            while len(att) < 40:
+                m = gcs.wait(lambda m: _is(m, "ATTITUDE", (1, 197)), "ATTITUDE")
+                att.append(m.time_boot_ms)
+            steps = np.diff(att[-30:])
+            assert np.median(steps) == pytest.approx(100, abs=2), steps
+            gcs.pump(0.6)
+        by_text = {m.text: m.severity for m in gcs.heard if _is(m, "STATUSTEXT", (1, 197))}
+        init = [s for t, s in by_text.items() if "initialized from GPS" in t]
+        assert init and init[0] == M.MAV_SEVERITY_NOTICE, by_text
+        assert by_text["companion: vision fusing"] == M.MAV_SEVERITY_NOTICE
+        assert by_text["companion: CMP_ATT_HZ = 10"] == M.MAV_SEVERITY_NOTICE
+        sd = [m.value for m in names["CMP_HDGSD"]]
+        assert all(0 < v < 30 for v in sd), sd  # heading σ in degrees
+        assert all(v.value >= 8 for v in names["CMP_VISINL"])  # min_inliers
+        assert all(m.value >= 0 for m in names["CMP_VISNIS"] + names["CMP_GPSNIS"])
+        assert all(len(n) <= 10 for n in names)
+        t = [m.time_boot_ms for m in names["CMP_HDGSD"]]
+        assert t == sorted(t)  # stamped with sensor time
+        assert "Traceback" not in (tmp_path / "companion.log").read_text()
+    finally:
+        gcs.close()
+
+
+@pytest.mark.parametrize("autopilot", [False, True], ids=["gcs_link", "gcs_and_autopilot_links"])
+def test_signing(tmp_path: Path, autopilot: bool) -> None:
+    """Signing on the ground-station link (and, optionally, the autopilot link): unsigned and wrongly signed
+    PARAM_SETs are refused and counted, a replayed one too, the allowed unsigned RADIO_STATUS passes, a signed
+    PARAM_SET works; everything the ground station gets is signed, with system, component and sequence kept."""
+    link, gport = free_port(), free_port()
+    (tmp_path / "key").write_text(KEY.hex())
+    os.chmod(tmp_path / "key", 0o600)
+    extra = (f'[signing]\nenabled = true\nkey_file = "{tmp_path / "key"}"\nallow_unsigned = ["RADIO_STATUS"]\n'
+             f"autopilot = {'true' if autopilot else 'false'}\n")  # fmt: skip
+    cfg, health = _config(tmp_path, gport, extra), tmp_path / "health.json"
+    ap = Peer(f"udpout:127.0.0.1:{link}", 1, 1)
+    if autopilot:  # an autopilot with the same key, accepting only signed frames
+        ap.conn.setup_signing(KEY, sign_outgoing=True, allow_unsigned_callback=None, link_id=0)
+    gcs = Peer(f"udpin:127.0.0.1:{gport}", *GCS)
+    gcs.conn.setup_signing(KEY, sign_outgoing=True, allow_unsigned_callback=None, link_id=1)  # only signed in
+    beat, ap_sent = [0.0], {}
+
+    def tick() -> None:
+        if time.monotonic() >= beat[0]:
+            beat[0] = time.monotonic() + 0.2
+            raw = ap.send(_heartbeat())
+            ap_sent[raw[4]] = raw  # by sequence number
+
+    plain = M.MAVLink(None, srcSystem=GCS[0], srcComponent=GCS[1])
+    wrong = M.MAVLink(None, srcSystem=GCS[0], srcComponent=GCS[1])
+    wrong.signing.secret_key, wrong.signing.sign_outgoing = bytes(32 * [0x55]), True
+    wrong.signing.link_id, wrong.signing.timestamp = 1, gcs.conn.mav.signing.timestamp
+
+    def set_att(enc, value: float) -> bytes:
+        return M.MAVLink_param_set_message(1, 197, b"CMP_ATT_HZ", value, REAL32).pack(enc)
+
+    try:
+        with process(_companion(cfg, link, health), tmp_path / "companion.log"):
+            m = gcs.wait(lambda m: _is(m, "HEARTBEAT", (1, 1)), "a signed autopilot HEARTBEAT", tick=tick)
+            got, sent = bytes(m.get_msgbuf()), ap_sent[m.get_seq()]
+            assert m.get_signed() and got[3:-15] == sent[3 : len(got) - 15]  # sequence, ids, payload kept
+            # autopilot frames unsigned: we signed them for the ground station (link 1); signed: passed unchanged
+            assert m.get_link_id() == (0 if autopilot else 1)
+            assert (got == sent) == autopilot
+            gcs.conn.write(set_att(plain, 25.0))  # unsigned: refused
+            gcs.conn.write(set_att(wrong, 26.0))  # wrong key: refused
+            gcs.conn.write(M.MAVLink_radio_status_message(200, 190, 100, 80, 70, 0, 0).pack(plain))  # allowed
+            radio = ap.wait(lambda m: _is(m, "RADIO_STATUS", GCS), "the allowed unsigned RADIO_STATUS", tick=tick)
+            assert radio.get_signed() == autopilot  # signed for a signing autopilot link
+            assert _param(gcs, "CMP_ATT_HZ", tick).param_value == 50.0  # neither took effect
+            m = _param(gcs, "CMP_ATT_HZ", tick, 30.0)  # signed: works, and the answer is signed
+            assert m.param_value == 30.0 and m.get_signed()
+            replay = set_att(gcs.conn.mav, 31.0)  # signed with the right key
+            gcs.conn.write(replay)
+            gcs.wait(lambda m: _is(m, "PARAM_VALUE", (1, 197)) and m.param_value == 31.0, "the signed set", tick=tick)
+            gcs.conn.write(replay)  # the same signed frame again: a replay
+            if autopilot:
+                # a ground station behind the autopilot asks over the (signed) autopilot link; unsigned is refused
+                ap.send(M.MAVLink_param_request_read_message(1, 197, b"CMP_ATT_HZ", -1))
+                m = ap.wait(lambda m: _is(m, "PARAM_VALUE", (1, 197)) and m.param_value == 31.0, "PARAM_VALUE",
+                            tick=tick)  # fmt: skip
+                assert m.get_signed()
+                ap.conn.write(M.MAVLink_param_set_message(1, 197, b"CMP_ATT_HZ", 40.0, REAL32).pack(plain))
+            for _ in range(10):
+                tick()
+                gcs.pump(0.05)
+            assert _param(gcs, "CMP_ATT_HZ", tick).param_value == 31.0
+        c = _health(health)
+        assert c["gcs.rx_rejected_unsigned"] >= 1 and c["gcs.rx_rejected_bad_signature"] >= 1
+        assert c["gcs.rx_rejected_replayed"] >= 1 and c["gcs.rx_unsigned_allowed"] >= 1
+        assert c["params.set"] == 2  # 30 and 31 only
+        if autopilot:
+            assert c["mavlink.bad_data"] >= 1  # the unsigned PARAM_SET on the autopilot link
+    finally:
+        ap.close()
+        gcs.close()
+
+
+# -- MAVProxy, the real ground station -------------------------------------------------------------------------
+MAVPROXY_VENV = REPO / ".venv-mavproxy"
+
+
+@pytest.fixture(scope="session")
+def mavproxy() -> Path:
+    """MAVProxy in its own virtual environment (it pins the GUI OpenCV, which must not enter the project's
+    .venv), created on first use; shared by xdist workers through a lock file."""
+    exe = MAVPROXY_VENV / "bin" / "mavproxy.py"
+    with open(REPO / ".venv-mavproxy.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not exe.exists():
+            py = MAVPROXY_VENV / "bin" / "python"
+            if not py.exists():
+                r = subprocess.run([sys.executable, "-m", "venv", str(MAVPROXY_VENV)], capture_output=True, text=True)
+                if r.returncode != 0:
+                    pytest.skip(f"cannot create {MAVPROXY_VENV}: {r.stderr.strip().splitlines()[-1:]}")
+            r = subprocess.run([str(py), "-m", "pip", "install", "--disable-pip-version-check", "-q", "MAVProxy"],
+                               capture_output=True, text=True, timeout=1200)  # fmt: skip
+            if r.returncode != 0 or not exe.exists():
+                why = ((r.stderr or r.stdout).strip().splitlines() or [f"exit status {r.returncode}"])[-1]
+                pytest.skip(f"MAVProxy cannot be installed into {MAVPROXY_VENV}: {why}")
+    return exe
+
+
+@contextlib.contextmanager
+def _mavproxy(exe: Path, args: list[str], log: Path, home: Path) -> Iterator[subprocess.Popen]:
+    """MAVProxy headless (no console, no map), commands on its stdin; stopped whatever happens."""
+    home.mkdir(exist_ok=True)
+    env = dict(os.environ, HOME=str(home))  # its ~/.mavproxy stays in the test's directory
+    env.pop("MAVLINK20", None)
+    f = log.open("w")
+    p = subprocess.Popen([str(exe), *args], stdin=subprocess.PIPE, stdout=f, stderr=subprocess.STDOUT, cwd=home,
+                         env=env, text=True, start_new_session=True)  # fmt: skip
+    try:
+        yield p
+    finally:
+        if p.poll() is None:
+            with contextlib.suppress(OSError):
+                p.stdin.close()  # EOF on its input: it quits
+            try:
+                p.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                os.killpg(p.pid, signal.SIGKILL)
+                p.wait()
+        f.close()
+
+
+def _wait_output(log: Path, text: str, what: str, timeout: float = 60.0, since: int = 0) -> int:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        pos = log.read_text().find(text, since)
+        if pos >= 0:
+            return pos + len(text)
+        time.sleep(0.1)
+    raise AssertionError(f"MAVProxy never printed {what!r}:\n{log.read_text()[-3000:]}")
+
+
+def test_mavproxy_ground_station(tmp_path: Path, mavproxy: Path) -> None:
+    """companion-sitl → companion → MAVProxy (--out to this test): MAVProxy sees our HEARTBEAT, fetches our
+    parameters (trying FTP first, refused, then PARAM_REQUEST_LIST), sets CMP_ATT_HZ; the ATTITUDE rate follows and
+    the value survives a restart of the companion."""
+    link, gport, outport = free_port(), free_port(), free_port()
+    cfg = _config(tmp_path, gport)
+    comp = [str(BIN / "companion"), "run", "--config", str(cfg), "--link", f"udpin:127.0.0.1:{link}", "--no-zenoh",
+            "--no-record"]  # fmt: skip
+    sim = sitl_cmd("--scenario", "paper", "--link", f"udpout:127.0.0.1:{link}", "--speedup", "3", "--duration", "200",
+                   "--seed", "3")  # fmt: skip
+    mlog = tmp_path / "mavproxy.log"
+    watch = Peer(f"udpin:127.0.0.1:{outport}", 254, 1)  # MAVProxy's --out: what the ground station receives
+
+    def att_step_ms() -> float:
+        att: list[int] = []
+        while len(att) < 25:
+            m = watch.wait(lambda m: _is(m, "ATTITUDE", (1, 197)), "our ATTITUDE through MAVProxy", timeout=40)
+            att.append(m.time_boot_ms)
+        return float(np.median(np.diff(att[-20:])))
+
+    args = [f"--master=udpin:127.0.0.1:{gport}", f"--out=udpout:127.0.0.1:{outport}", "--target-system=1",
+            "--target-component=197", "--no-state"]  # fmt: skip
+    try:
+        with process(sim, tmp_path / "sitl.log"), _mavproxy(mavproxy, args, mlog, tmp_path / "home") as mpx:
+            with process(comp, tmp_path / "companion1.log"):
+                _wait_output(mlog, "Detected vehicle 1:197", "our HEARTBEAT seen")
+                _wait_output(mlog, f"Received {len(PARAMS)} parameters", "the parameter fetch")
+                assert att_step_ms() == pytest.approx(20, abs=2)  # 50 Hz on sensor time
+                mpx.stdin.write("param set CMP_ATT_HZ 10\n")
+                mpx.stdin.flush()
+                _wait_output(mlog, "companion: CMP_ATT_HZ = 10", "our STATUSTEXT for the change")
+                watch.skip()
+                assert att_step_ms() == pytest.approx(100, abs=2)  # took effect: 10 Hz
+                mpx.stdin.write("long USER_1 1\n")  # the filter reset command
+                mpx.stdin.flush()
+                _wait_output(mlog, "companion: reset: commanded by 255:", "our STATUSTEXT for the reset")
+            with process(comp, tmp_path / "companion2.log"):
+                assert att_step_ms() == pytest.approx(100, abs=2)  # survived the restart
+                pos = len(mlog.read_text())
+                mpx.stdin.write("param fetch CMP_ATT_HZ\n")
+                mpx.stdin.flush()
+                _wait_output(mlog, "CMP_ATT_HZ = 10.0000000", "the re-read value", since=pos)
+        for name in ("companion1.log", "companion2.log"):
+            assert "Traceback" not in (tmp_path / name).read_text()
+        assert json.loads((tmp_path / "state" / "params.json").read_text())["params"] == {"CMP_ATT_HZ": 10.0}
+    finally:
+        watch.close()
