@@ -45,11 +45,13 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
     port, zport, sport = _free_port(), _free_port(socket.SOCK_STREAM), _free_port(socket.SOCK_STREAM)
+    gport, fport = _free_port(), _free_port(socket.SOCK_STREAM)
     score, health = args.out / "score.json", args.out / "health.json"
     logs = {name: (args.out / f"{name}.log").open("w") for name in ("companion", "camera")}
     comp = subprocess.Popen(
         [str(BIN / "companion"), "run", "--link", f"udpin:127.0.0.1:{port}", "--health-file", str(health),
-         "--record-dir", str(args.out / "recordings"), "--zenoh-listen", f"tcp/127.0.0.1:{zport}"],
+         "--record-dir", str(args.out / "recordings"), "--zenoh-listen", f"tcp/127.0.0.1:{zport}",
+         "--gcs", f"udpout:127.0.0.1:{gport}", "--foxglove", str(fport)],
         stdout=logs["companion"], stderr=subprocess.STDOUT,
     )  # fmt: skip
     cam = None
@@ -58,6 +60,13 @@ def main(argv: list[str] | None = None) -> int:
         print(
             f"companion run: MAVLink udpin:127.0.0.1:{port}, Zenoh tcp/127.0.0.1:{zport} (log {args.out}/companion.log)"
         )
+        print(
+            "watch it live while it flies:\n"
+            f"  ground station: MAVLink on udp 127.0.0.1:{gport} (`mavproxy.py --master=udpin:127.0.0.1:{gport}`, "
+            "or a UDP link on that port in QGroundControl / Mission Planner)\n"
+            f"  Foxglove: open a connection to ws://127.0.0.1:{fport}\n"
+            f"  fleet table: `companion fleet --connect tcp/127.0.0.1:{zport}` (one is printed half-way)"
+        )
         if args.camera == "frames":
             cam = subprocess.Popen(
                 [str(BIN / "companion"), "camera", "--source", "sim", "--connect", f"tcp/127.0.0.1:{zport}",
@@ -65,7 +74,7 @@ def main(argv: list[str] | None = None) -> int:
                 stdout=logs["camera"], stderr=subprocess.STDOUT,
             )  # fmt: skip
             print(f"companion camera: tracking the simulator's frames (log {args.out}/camera.log)")
-        rc = subprocess.call(
+        sitl = subprocess.Popen(
             [
                 str(BIN / "companion-sitl"), "--scenario", args.scenario, "--link", f"udpout:127.0.0.1:{port}",
                 "--speedup", str(args.speedup), "--duration", str(args.duration), "--score", str(score),
@@ -73,6 +82,15 @@ def main(argv: list[str] | None = None) -> int:
                 "--zenoh-listen", f"tcp/127.0.0.1:{sport}",
             ]
         )  # fmt: skip
+        try:
+            sitl.wait(timeout=0.5 * args.duration / max(args.speedup, 1e-3))
+        except subprocess.TimeoutExpired:  # half-way: what an operator watching the fleet sees
+            table = subprocess.run(
+                [str(BIN / "companion"), "fleet", "--connect", f"tcp/127.0.0.1:{zport}", "--once"],
+                capture_output=True, text=True, timeout=30,
+            )  # fmt: skip
+            print("\n`companion fleet --once` half-way through the flight:\n" + table.stdout)
+        rc = sitl.wait()
     finally:
         if cam is not None:
             _stop(cam)
