@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 DEMO_OUT ?= out/demo
 
-.PHONY: demo test lint bench clean mc
+.PHONY: demo test lint bench clean mc faults
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -29,11 +29,11 @@ test: $(STAMP)
 mc: $(STAMP)
 	$(BIN)/companion experiment paper --out out/mc50 --runs 50
 
+faults: $(STAMP)
+	$(BIN)/python -m sitl.campaign --out out/faults
+
 bench: $(STAMP)
-	$(BIN)/python bench/run.py
-	$(BIN)/python bench/service.py
-	$(BIN)/python bench/camera.py
-	$(BIN)/python bench/replay.py
+	$(BIN)/python bench/suite.py $(BENCH_ARGS)
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

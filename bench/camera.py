@@ -60,7 +60,7 @@ def run_pipeline(frames: list[np.ndarray], pub, received: dict[int, int]) -> dic
     model = CameraModel()
     tr = Tracker(model)
     lat_ns, n_tracks, lk_inputs = [], [], []
-    t_start = time.perf_counter()
+    t_start, c_start = time.perf_counter(), time.process_time()
     for seq, img in enumerate(frames):
         t0 = time.monotonic_ns()  # having the image
         lk_inputs.append(tr._px.copy())  # the points LK gets this frame (for the baseline)
@@ -80,15 +80,23 @@ def run_pipeline(frames: list[np.ndarray], pub, received: dict[int, int]) -> dic
         lat_ns.append(time.monotonic_ns() - t0)
         n_tracks.append(len(res.ids))
     wall = time.perf_counter() - t_start
-    return {"wall": wall, "lat_ns": np.array(lat_ns), "tracks": np.array(n_tracks), "lk_inputs": lk_inputs}
+    cpu = time.process_time() - c_start
+    return {
+        "wall": wall,
+        "cpu": cpu,
+        "lat_ns": np.array(lat_ns),
+        "tracks": np.array(n_tracks),
+        "lk_inputs": lk_inputs,
+    }
 
 
-def baseline_lk(frames: list[np.ndarray], lk_inputs: list[np.ndarray]) -> float:
+def baseline_lk(frames: list[np.ndarray], lk_inputs: list[np.ndarray]) -> tuple[float, float]:
+    """Wall-clock and CPU time [s] of one forward calcOpticalFlowPyrLK per frame on the worker's points."""
     from companion.camera.tracker import TrackerConfig
 
     c = TrackerConfig()
     crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, c.lk_iterations, c.lk_epsilon_px)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     for i in range(1, len(frames)):
         p = lk_inputs[i]
         if len(p):
@@ -101,7 +109,7 @@ def baseline_lk(frames: list[np.ndarray], lk_inputs: list[np.ndarray]) -> float:
                 maxLevel=c.lk_levels,
                 criteria=crit,
             )
-    return time.perf_counter() - t0
+    return time.perf_counter() - t0, time.process_time() - c0
 
 
 def baseline_gftt(frames: list[np.ndarray]) -> float:
@@ -109,9 +117,99 @@ def baseline_gftt(frames: list[np.ndarray]) -> float:
 
     c = TrackerConfig()
     t0 = time.perf_counter()
-    for img in frames[:50]:
+    some = frames[:50]
+    for img in some:
         cv2.goodFeaturesToTrack(img, 0, c.quality_level, c.min_distance_px, blockSize=c.block_size_px)
-    return (time.perf_counter() - t0) / 50
+    return (time.perf_counter() - t0) / len(some)
+
+
+def bench(n_frames: int = 300, repeat: int = 3) -> dict:
+    """The worker path over ``n_frames`` frames, best of ``repeat``, and the two OpenCV baselines, as a dict."""
+    import zenoh
+
+    from companion.adapters.zenoh_io import ZenohConfig, open_session, tracks_key
+
+    frames = scene(n_frames)
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    pub_s = open_session(ZenohConfig(listen=[ep]))
+    try:
+        sub_s = open_session(ZenohConfig(connect=[ep]))
+        try:
+            received: dict[int, int] = {}
+            lock = threading.Lock()
+
+            def on_sample(sample: zenoh.Sample) -> None:
+                from companion.proto import tracks_pb2
+
+                now = time.monotonic_ns()
+                m = tracks_pb2.FeatureTracks.FromString(sample.payload.to_bytes())
+                with lock:
+                    received[m.seq] = now - m.capture_mono_ns
+
+            sub = sub_s.declare_subscriber(tracks_key("bench"), on_sample)
+            pub = pub_s.declare_publisher(
+                tracks_key("bench"), congestion_control=zenoh.CongestionControl.DROP, priority=zenoh.Priority.DATA_HIGH
+            )
+            deadline = time.monotonic() + 5
+            while not pub.matching_status.matching and time.monotonic() < deadline:
+                time.sleep(0.01)
+
+            best, best_cpu = None, float("inf")
+            for _ in range(max(1, repeat)):
+                with lock:
+                    received.clear()
+                r = run_pipeline(frames, pub, received)
+                time.sleep(0.2)
+                with lock:
+                    r["recv_ns"] = np.array(list(received.values()))
+                best_cpu = min(best_cpu, r["cpu"])
+                if best is None or r["wall"] < best["wall"]:
+                    best = r
+            assert best is not None
+            sub.undeclare()
+            pub.undeclare()
+        finally:
+            sub_s.close()
+    finally:
+        pub_s.close()
+    lk = [baseline_lk(frames, best["lk_inputs"]) for _ in range(max(1, repeat))]
+    lk_s, lk_cpu_s = min(x[0] for x in lk), min(x[1] for x in lk)
+    gftt_s = baseline_gftt(frames)
+
+    n = len(frames)
+    lat = best["lat_ns"] / 1e6
+    recv = best["recv_ns"] / 1e6
+    t = best["tracks"]
+    return {
+        "frames": n,
+        "width": W,
+        "height": H,
+        "repeat": repeat,
+        "opencv": cv2.__version__,
+        "opencv_threads": cv2.getNumThreads(),
+        "frames_per_s": n / best["wall"],
+        "ms_per_frame": best["wall"] / n * 1e3,
+        "cpu_ms_per_frame": best_cpu / n * 1e3,  # all threads: OpenCV's and the two Zenoh sessions'
+        "frames_per_cpu_s": n / best_cpu,
+        "tracks_median": float(np.median(t)),
+        "tracks_min": int(t.min()),
+        "tracks_max": int(t.max()),
+        "published_latency_ms": {
+            "median": float(np.median(lat)),
+            "p99": float(np.percentile(lat, 99)),
+            "max": float(lat.max()),
+        },
+        "received_latency_ms": {
+            "median": float(np.median(recv)) if len(recv) else None,
+            "p99": float(np.percentile(recv, 99)) if len(recv) else None,
+            "received": len(recv),
+        },
+        "lk_forward_ms_per_frame": lk_s / max(n - 1, 1) * 1e3,
+        "lk_forward_frames_per_s": max(n - 1, 1) / lk_s,
+        "lk_forward_cpu_ms_per_frame": lk_cpu_s / max(n - 1, 1) * 1e3,
+        "lk_forward_frames_per_cpu_s": max(n - 1, 1) / lk_cpu_s,
+        "gftt_ms": gftt_s * 1e3,
+    }
 
 
 def main() -> None:
@@ -119,83 +217,31 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=300)
     ap.add_argument("--repeat", type=int, default=3)
     args = ap.parse_args()
-
-    import zenoh
-
-    from companion.adapters.zenoh_io import ZenohConfig, open_session, tracks_key
-
-    frames = scene(args.frames)
-    ep = f"tcp/127.0.0.1:{free_port()}"
-    pub_s = open_session(ZenohConfig(listen=[ep]))
-    sub_s = open_session(ZenohConfig(connect=[ep]))
-    received: dict[int, int] = {}
-    lock = threading.Lock()
-
-    def on_sample(sample: zenoh.Sample) -> None:
-        from companion.proto import tracks_pb2
-
-        now = time.monotonic_ns()
-        m = tracks_pb2.FeatureTracks.FromString(sample.payload.to_bytes())
-        with lock:
-            received[m.seq] = now - m.capture_mono_ns
-
-    sub = sub_s.declare_subscriber(tracks_key("bench"), on_sample)
-    pub = pub_s.declare_publisher(
-        tracks_key("bench"), congestion_control=zenoh.CongestionControl.DROP, priority=zenoh.Priority.DATA_HIGH
-    )
-    deadline = time.monotonic() + 5
-    while not pub.matching_status.matching and time.monotonic() < deadline:
-        time.sleep(0.01)
-
-    best = None
-    for _ in range(args.repeat):
-        with lock:
-            received.clear()
-        r = run_pipeline(frames, pub, received)
-        time.sleep(0.2)
-        with lock:
-            r["recv_ns"] = np.array(list(received.values()))
-        if best is None or r["wall"] < best["wall"]:
-            best = r
-    assert best is not None
-    lk_s = min(baseline_lk(frames, best["lk_inputs"]) for _ in range(args.repeat))
-    gftt_s = baseline_gftt(frames)
-    sub.undeclare()
-    pub.undeclare()
-    sub_s.close()
-    pub_s.close()
-
-    n = len(frames)
-    lat = best["lat_ns"] / 1e6
-    recv = best["recv_ns"] / 1e6
-    per_frame = best["wall"] / n * 1e3
+    r = bench(args.frames, args.repeat)
+    n, per_frame, lat, recv = r["frames"], r["ms_per_frame"], r["published_latency_ms"], r["received_latency_ms"]
     print(
         f"camera bench: {n} frames {W}x{H}, best of {args.repeat}; {platform.machine()}, "
-        f"{platform.python_implementation()} {platform.python_version()}, OpenCV {cv2.__version__}, "
-        f"{cv2.getNumThreads()} OpenCV threads"
+        f"{platform.python_implementation()} {platform.python_version()}, OpenCV {r['opencv']}, "
+        f"{r['opencv_threads']} OpenCV threads"
     )
-    t = best["tracks"]
-    print(f"  tracks per frame: median {np.median(t):.0f}, min {t.min()}, max {t.max()}")
+    print(f"  tracks per frame: median {r['tracks_median']:.0f}, min {r['tracks_min']}, max {r['tracks_max']}")
     print(
-        f"  worker path (track + FB + redetect + undistort + encode + put): {n / best['wall']:.0f} frames/s, "
-        f"{per_frame:.2f} ms/frame"
+        f"  worker path (track + FB + redetect + undistort + encode + put): {r['frames_per_s']:.0f} frames/s, "
+        f"{per_frame:.2f} ms/frame ({r['cpu_ms_per_frame']:.2f} ms CPU, all threads)"
     )
-    print(
-        f"  latency image → published: median {np.median(lat):.2f} ms, p99 {np.percentile(lat, 99):.2f} ms, "
-        f"max {lat.max():.2f} ms"
-    )
-    if len(recv):
+    print(f"  latency image → published: median {lat['median']:.2f}, p99 {lat['p99']:.2f}, max {lat['max']:.2f} ms")
+    if recv["received"]:
         print(
             f"  latency image → received by a subscriber (other session, loopback TCP): median "
-            f"{np.median(recv):.2f} ms, p99 {np.percentile(recv, 99):.2f} ms ({len(recv)}/{n} received)"
+            f"{recv['median']:.2f} ms, p99 {recv['p99']:.2f} ms ({recv['received']}/{n} received)"
         )
-    lk_ms = lk_s / (n - 1) * 1e3
+    lk_ms = r["lk_forward_ms_per_frame"]
     print(
         f"  baseline, same run: calcOpticalFlowPyrLK alone (forward, same points): {lk_ms:.2f} ms/frame; "
         f"the whole path is {per_frame / lk_ms:.1f}× that (backward pass, checks, re-detection, undistortion, "
         f"encoding, publishing)"
     )
-    print(f"  one full-frame goodFeaturesToTrack (a re-detection): {gftt_s * 1e3:.2f} ms")
+    print(f"  one full-frame goodFeaturesToTrack (a re-detection): {r['gftt_ms']:.2f} ms")
 
 
 if __name__ == "__main__":

@@ -17,19 +17,27 @@ import platform
 import struct
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # as `companion` sets it (companion/cli.py), before numpy loads
 
+from benchlib import rates, timed
 
-def write_tlog(path: Path, minutes: float) -> int:
-    from companion.adapters.mavlink_io import mavlink
-    from sitl.mavlink_io import gps_raw_int, heartbeat, imu_message
+
+def _simulation(minutes: float):
     from sitl.scenarios import make_scenario, simulate
 
-    sim = simulate(make_scenario("paper", duration_s=minutes * 60.0), 0, camera=False)
+    return simulate(make_scenario("paper", duration_s=minutes * 60.0), 0, camera=False)
+
+
+def write_tlog(path: Path, minutes: float, sim=None) -> int:
+    """A tlog of the paper scenario stretched to ``minutes`` (HEARTBEAT, RAW_IMU at 100 Hz, GPS_RAW_INT); returns
+    the number of RAW_IMU messages. ``sim``: the simulation to write (made here otherwise)."""
+    from companion.adapters.mavlink_io import mavlink
+    from sitl.mavlink_io import gps_raw_int, heartbeat, imu_message
+
+    sim = sim if sim is not None else _simulation(minutes)
     enc = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
     n = 0
     with path.open("wb") as f:
@@ -45,35 +53,57 @@ def write_tlog(path: Path, minutes: float) -> int:
     return n
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--minutes", type=float, default=10.0)
-    a = ap.parse_args()
+def bench(minutes: float = 10.0) -> dict:
+    """``companion replay``'s Replayer on the tlog (one run) and the navigator alone on the same samples, wall clock
+    and CPU time of this process."""
     from companion.config import load_config
     from companion.nav.navigator import Navigator
     from companion.replay import Replayer
     from companion.service import CompanionService  # noqa: F401  (imported by replay on first use: start-up)
-    from sitl.scenarios import make_scenario, simulate
 
+    sim = _simulation(minutes)
     with tempfile.TemporaryDirectory() as d:
         path = Path(d) / "flight.tlog"
-        n = write_tlog(path, a.minutes)
-        c0, t0 = time.process_time(), time.perf_counter()
-        res = Replayer(load_config(None), progress=False).run(path)
-        t_replay, c_replay = time.perf_counter() - t0, time.process_time() - c0
-    sim = simulate(make_scenario("paper", duration_s=a.minutes * 60.0), 0, camera=False)
+        n = write_tlog(path, minutes, sim)
+        size = path.stat().st_size
+        res = None
+
+        def replay() -> None:
+            nonlocal res
+            res = Replayer(load_config(None), progress=False).run(path)
+
+        t_replay = timed(replay)
+    assert res is not None
     events = list(sim.events())
-    nav = Navigator(load_config(None).filter)
-    c0, t0 = time.process_time(), time.perf_counter()
-    for _, kind, x in events:
-        nav.imu(x) if kind == sim.IMU else nav.gps(x)
-    t_nav, c_nav = time.perf_counter() - t0, time.process_time() - c0
+
+    def nav_only() -> None:
+        nav = Navigator(load_config(None).filter)
+        for _, kind, x in events:
+            nav.imu(x) if kind == sim.IMU else nav.gps(x)
+
+    return {
+        "minutes": minutes,
+        "samples": n,
+        "tlog_bytes": size,
+        "gps_fixes": res.service.nav.counters["gps.received"],
+        "replay_imu_samples": res.imu_samples,
+        "replay": rates(n, t_replay),
+        "navigator": rates(n, timed(nav_only)),
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--minutes", type=float, default=10.0)
+    a = ap.parse_args()
+    r = bench(a.minutes)
+    rp, nv = r["replay"], r["navigator"]
     print(f"machine: {platform.machine()} python {platform.python_version()}, load average {os.getloadavg()[0]:.1f}")
-    print(f"tlog: {a.minutes:.0f} min, {n} RAW_IMU at 100 Hz, {res.service.nav.counters['gps.received']} GPS fixes")
+    print(f"tlog: {a.minutes:.0f} min, {r['samples']} RAW_IMU at 100 Hz, {r['gps_fixes']} GPS fixes")
     print("IMU samples per second            wall clock   per CPU second (one core: the bar's measure)")
-    print(f"companion replay (parse, adapters, service, filter): {n / t_replay:9.0f}   {n / c_replay:9.0f}")
-    print(f"navigator alone on the same samples (baseline):      {n / t_nav:9.0f}   {n / c_nav:9.0f}"
-          f"   (replay / baseline {c_nav / c_replay:.2f})")  # fmt: skip
+    print(f"companion replay (parse, adapters, service, filter): {rp['per_s']:9.0f}   {rp['per_cpu_s']:9.0f}")
+    print(f"navigator alone on the same samples (baseline):      {nv['per_s']:9.0f}   {nv['per_cpu_s']:9.0f}"
+          f"   (replay / baseline {rp['per_cpu_s'] / nv['per_cpu_s']:.2f})")  # fmt: skip
 
 
 if __name__ == "__main__":

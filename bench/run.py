@@ -1,37 +1,38 @@
 """Benchmarks of the navigation core. Prints figures; never asserts timings.
 
-    python bench/run.py
+    python bench/run.py [--repeat 3] [--duration 60]
 
 Throughput of IMU samples through strapdown mechanization alone, and through mechanization plus covariance
 propagation (the navigator's IMU path), with a plain filterpy 21-state predict per sample as a baseline
-measured in the same run.
+measured in the same run. Each figure is the best of ``--repeat`` runs, in wall-clock time and in CPU time of
+this (single-threaded) process; :func:`core` returns them as a dict (``bench/suite.py``).
 """
 
 from __future__ import annotations
 
+import argparse
+import os
 import platform
-import time
+import sys
+from pathlib import Path
 
-import numpy as np
-from filterpy.kalman import KalmanFilter
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # as `companion` sets it (companion/cli.py), before numpy loads
 
-from companion.nav.config import FilterConfig
-from companion.nav.navigator import Navigator
-from companion.nav.strapdown import Strapdown
-from sitl.scenarios import make_scenario, simulate
+from benchlib import rates, timed
 
 
-def _rate(fn, n: int, repeat: int = 3) -> float:
-    best = float("inf")
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - t0)
-    return n / best
+def core(repeat: int = 3, duration_s: float = 60.0) -> dict:
+    """Strapdown only, navigator IMU path and filterpy's predict on the paper scenario's IMU samples."""
+    import numpy as np
+    from filterpy.kalman import KalmanFilter
 
+    from companion.nav.config import FilterConfig
+    from companion.nav.navigator import Navigator
+    from companion.nav.strapdown import Strapdown
+    from sitl.scenarios import make_scenario, simulate
 
-def main() -> None:
-    sim = simulate(make_scenario("paper"), seed=0, camera=False)
+    sim = simulate(make_scenario("paper", duration_s=duration_s), seed=0, camera=False)
     imu = sim.imu
     n = len(imu)
     t0 = sim.truth.nav_state(0.0)
@@ -53,15 +54,31 @@ def main() -> None:
         for _ in range(n):
             kf.predict(F=F, Q=Q)
 
-    r_mech = _rate(mech, n)
-    r_nav = _rate(nav_path, n)
-    r_fp = _rate(filterpy_predict, n)
+    return {
+        "samples": n,
+        "repeat": repeat,
+        "cov_interval_s": FilterConfig().cov_interval_s,
+        "mechanization": rates(n, timed(mech, repeat)),
+        "navigator_imu_path": rates(n, timed(nav_path, repeat)),
+        "filterpy_predict": rates(n, timed(filterpy_predict, repeat)),
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--duration", type=float, default=60.0, help="seconds of the paper scenario (100 Hz IMU)")
+    a = ap.parse_args()
+    r = core(a.repeat, a.duration)
+    m, nav, fp = r["mechanization"], r["navigator_imu_path"], r["filterpy_predict"]
     print(f"machine: {platform.machine()} {platform.processor() or ''} python {platform.python_version()}")
-    print(f"IMU samples: {n} (paper scenario, 100 Hz, 60 s)")
-    print(f"  strapdown mechanization only        {r_mech:10.0f} samples/s")
-    print(f"  mechanization + covariance (nav)    {r_nav:10.0f} samples/s")
-    print(f"  baseline: filterpy predict per step {r_fp:10.0f} samples/s")
-    print(f"  ratio nav / filterpy-per-step       {r_nav / r_fp:10.2f}")
+    print(f"IMU samples: {r['samples']} (paper scenario, 100 Hz, {a.duration:.0f} s), best of {a.repeat}")
+    print("                                      samples/s (wall)   per CPU second")
+    print(f"  strapdown mechanization only        {m['per_s']:10.0f}       {m['per_cpu_s']:10.0f}")
+    print(f"  mechanization + covariance (nav)    {nav['per_s']:10.0f}       {nav['per_cpu_s']:10.0f}")
+    print(f"  baseline: filterpy predict per step {fp['per_s']:10.0f}       {fp['per_cpu_s']:10.0f}")
+    print(f"  ratio nav / filterpy-per-step       {nav['per_s'] / fp['per_s']:10.2f}       "
+          f"{nav['per_cpu_s'] / fp['per_cpu_s']:10.2f}")  # fmt: skip
 
 
 if __name__ == "__main__":

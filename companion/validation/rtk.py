@@ -322,7 +322,8 @@ class InitialState:
 
 def run_ours(inp: DriveInputs, cfg: FilterConfig, sd_every: int = 10) -> tuple[Track, InitialState]:
     """Our Navigator on the inputs: fixes handed over as the IMU passes their time (late by < 10 ms, which the
-    navigator extrapolates). The wall time covers the navigator loop and the recording, not the input adapter."""
+    navigator extrapolates). The wall time covers the navigator loop and the recording, not the input adapter;
+    ``info["cpu_time_s"]`` is the CPU time of this process over the same loop."""
     from companion.nav import state as st
     from companion.nav.navigator import Navigator
 
@@ -338,7 +339,7 @@ def run_ours(inp: DriveInputs, cfg: FilterConfig, sd_every: int = 10) -> tuple[T
     fixes = inp.fixes
     j, k, ks = 0, 0, 0
     init: InitialState | None = None
-    t_start = time.perf_counter()
+    t_start, c_start = time.perf_counter(), time.process_time()
     for s in samples:
         while j < len(fixes) and fixes[j].time_s <= s.time_s:
             nav.gps(fixes[j])
@@ -363,14 +364,15 @@ def run_ours(inp: DriveInputs, cfg: FilterConfig, sd_every: int = 10) -> tuple[T
                 sd_t[ks], sd_pos[ks], sd_vel[ks], sd_yaw[ks] = e.time_s, e.sd_pos_n_m, e.sd_vel_n_mps, e.sd_euler_rad[2]
                 ks += 1
         k += 1
-    run_time = time.perf_counter() - t_start
+    run_time, cpu_time = time.perf_counter() - t_start, time.process_time() - c_start
     if init is None:
         raise RuntimeError("our filter never initialized (no fix faster than filter.init.min_speed_mps)")
     counters = {key: v for key, v in sorted(nav.counters.items()) if not key.startswith("imu.received")}
     track = Track(
         "ours", t[:k], lat[:k], lon[:k], alt[:k], vel[:k], C[:k],
         sd_t[:ks], sd_pos[:ks], sd_vel[:ks], sd_yaw[:ks], run_time,
-        {"counters": counters, "reset_counter": nav.reset_counter, "imu_samples": n, "n_error_states": st.N_CORE},
+        {"counters": counters, "reset_counter": nav.reset_counter, "imu_samples": n, "n_error_states": st.N_CORE,
+         "cpu_time_s": cpu_time},
     )  # fmt: skip
     return track, init
 
@@ -383,7 +385,7 @@ def run_pyins(inp: DriveInputs, cfg: FilterConfig, init: InitialState, time_step
     ``cfg.init``, the fixes' σ (1.5 m north/east, 3 m down set on ``Position.R``, whose constructor takes one σ),
     and the initial σ of our initialization (pyins takes one position σ for all axes: the north/east one).
     pyins has no innovation gate. ``time_step_s`` is its covariance step (its default, 0.1 s; ours is 0.05 s).
-    The wall time covers ``run_feedback_filter`` only."""
+    The wall time covers ``run_feedback_filter`` only, as does ``info["cpu_time_s"]`` (CPU time of this process)."""
     import pandas as pd
     from pyins import filters, inertial_sensor, measurements, strapdown, transform, util
 
@@ -422,7 +424,7 @@ def run_pyins(inp: DriveInputs, cfg: FilterConfig, init: InitialState, time_step
     pos_meas = measurements.Position(pos_df, deg.sigma_pos_ne_m, imu_to_antenna_b=lever)
     pos_meas.R = np.diag([deg.sigma_pos_ne_m**2, deg.sigma_pos_ne_m**2, deg.sigma_pos_d_m**2])
     vel_meas = measurements.NedVelocity(vel_df, deg.sigma_vel_mps, imu_to_antenna_b=lever)
-    t_start = time.perf_counter()
+    t_start, c_start = time.perf_counter(), time.process_time()
     with warnings.catch_warnings():  # pyins 1.0.1 on pandas 3: "The copy keyword is deprecated" (its own call)
         warnings.filterwarnings("ignore", message="The copy keyword is deprecated")
         res = filters.run_feedback_filter(
@@ -437,7 +439,7 @@ def run_pyins(inp: DriveInputs, cfg: FilterConfig, init: InitialState, time_step
             measurements=[pos_meas, vel_meas],
             time_step=time_step_s,
         )
-    run_time = time.perf_counter() - t_start
+    run_time, cpu_time = time.perf_counter() - t_start, time.process_time() - c_start
     tr = res.trajectory
     sd = res.trajectory_sd
     rph = tr[util.RPH_COLS].to_numpy()
@@ -454,7 +456,7 @@ def run_pyins(inp: DriveInputs, cfg: FilterConfig, init: InitialState, time_step
         sd[util.VEL_COLS].to_numpy(float),
         np.radians(sd["heading"].to_numpy(float)),
         run_time,
-        {"time_step_s": time_step_s, "increments": len(increments), "fixes": len(fixes)},
+        {"time_step_s": time_step_s, "increments": len(increments), "fixes": len(fixes), "cpu_time_s": cpu_time},
     )
 
 

@@ -1,0 +1,103 @@
+"""Helpers shared by the bench scripts: timing, free loopback ports, processes that are always stopped, /proc."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+BIN = Path(sys.executable).parent
+ROOT = Path(__file__).resolve().parents[1]
+CLK_TCK = os.sysconf("SC_CLK_TCK")
+
+
+def timed(fn: Callable[[], object], repeat: int = 1) -> dict[str, float]:
+    """Best wall-clock and best CPU time (this whole process, all threads) of ``repeat`` calls of ``fn`` [s]."""
+    wall, cpu = float("inf"), float("inf")
+    for _ in range(max(1, repeat)):
+        c0, t0 = time.process_time(), time.perf_counter()
+        fn()
+        wall = min(wall, time.perf_counter() - t0)
+        cpu = min(cpu, time.process_time() - c0)
+    return {"wall_s": wall, "cpu_s": cpu}
+
+
+def rates(n: int, t: dict[str, float]) -> dict[str, float]:
+    """Items per wall-clock second and per CPU second from :func:`timed`'s times (kept alongside)."""
+    return {"per_s": n / t["wall_s"], "per_cpu_s": n / t["cpu_s"], **t}
+
+
+def free_port(kind: int = socket.SOCK_DGRAM) -> int:
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def console(name: str) -> str:
+    """The console script ``name`` of this environment (``companion``, ``companion-sitl``)."""
+    return str(BIN / name)
+
+
+@contextlib.contextmanager
+def process(args: list[str], log: Path | None = None, **kw) -> Iterator[subprocess.Popen]:
+    """Start a process (output to ``log`` or discarded); SIGTERM, then SIGKILL of its group, on exit, whatever
+    happens in the block."""
+    f = log.open("w") if log is not None else subprocess.DEVNULL
+    try:
+        p = subprocess.Popen(args, stdout=f, stderr=subprocess.STDOUT, start_new_session=True, **kw)
+        try:
+            yield p
+        finally:
+            stop(p)
+    finally:
+        if log is not None:
+            f.close()  # type: ignore[union-attr]
+
+
+def wait_started(p: subprocess.Popen, log: Path, lines: int = 2, timeout_s: float = 15.0) -> bool:
+    """Wait until ``log`` has ``lines`` lines (``companion run`` logs its configuration, then a first summary when
+    its event loop runs) or ``timeout_s`` passed; False if it timed out. Raises if the process ended."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if p.poll() is not None:
+            raise RuntimeError(f"{p.args[0]} ended with {p.returncode}: {log.read_text()[-1000:]}")
+        with contextlib.suppress(OSError):
+            if log.read_text(errors="replace").count("\n") >= lines:
+                return True
+        time.sleep(0.05)
+    return False
+
+
+def stop(p: subprocess.Popen, timeout_s: float = 10.0) -> None:
+    """SIGTERM ``p`` and wait; SIGKILL its process group if it does not exit in ``timeout_s``."""
+    if p.poll() is None:
+        p.send_signal(signal.SIGTERM)
+        try:
+            p.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
+
+
+def proc_cpu_s(pid: int) -> float:
+    """User + system CPU time of a process, all its threads [s] (/proc/<pid>/stat, fields 14 and 15)."""
+    with open(f"/proc/{pid}/stat") as f:
+        stat = f.read()
+    fields = stat[stat.rfind(")") + 2 :].split()  # from field 3 (state) on
+    return (int(fields[11]) + int(fields[12])) / CLK_TCK
+
+
+def proc_rss_mb(pid: int) -> float:
+    """Resident set size of a process [MiB] (/proc/<pid>/status VmRSS)."""
+    with open(f"/proc/{pid}/status") as f:
+        for line in f:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024.0
+    raise RuntimeError(f"no VmRSS for pid {pid}")
