@@ -32,6 +32,9 @@ def _parser() -> argparse.ArgumentParser:
     vr = vas.add_parser("rtk", help="GPS/INS on the rtklibexplorer car drive, ours and pyins side by side",
                         prefix_chars="+", add_help=False)  # fmt: skip
     vr.add_argument("rtk_args", nargs="*", help=argparse.SUPPRESS)
+    ve = vas.add_parser("euroc", help="vision-aided INS on the EuRoC V1_01 real IMU, ours and pyins side by side",
+                        prefix_chars="+", add_help=False)  # fmt: skip
+    ve.add_argument("euroc_args", nargs="*", help=argparse.SUPPRESS)  # companion.validation.euroc.main owns them
     rn = sub.add_parser("run", help="the service: MAVLink in, estimates out")
     rn.add_argument("--config", type=Path, default=None, help="TOML configuration (defaults built in)")
     rn.add_argument("--link", default=None, help="override link.url, e.g. udpin:127.0.0.1:14550")
@@ -256,6 +259,10 @@ def main(argv: list[str] | None = None) -> int:
         from companion.validation.rtk import main as validate_rtk
 
         return validate_rtk(args.rtk_args)
+    if args.cmd == "validate" and args.which == "euroc":
+        from companion.validation.euroc import main as validate_euroc
+
+        return validate_euroc(args.euroc_args)
     if args.cmd == "experiment" and args.which == "paper":
         if args.runs < 1:
             print("companion: error: --runs must be at least 1", file=sys.stderr)

@@ -118,10 +118,10 @@ class FaultWatch:
         if rate < lo and not self._rate_low:
             self._rate_low = True
             self.svc.counters["imu.rate_low"] += 1
-            self._say(f"IMU at {rate:.0f} Hz, below {lo:g} Hz")
+            self._say(f"IMU at {rate:.1f} Hz, below {lo:g} Hz")
         elif rate >= lo and self._rate_low:
             self._rate_low = False
-            self._say(f"IMU rate back to {rate:.0f} Hz", _NOTICE)
+            self._say(f"IMU rate back to {rate:.1f} Hz", _NOTICE)
 
     def _counted(self, t: float, key: str, text: str) -> None:
         total = self.svc.nav.counters[key]
@@ -150,6 +150,8 @@ class FaultWatch:
         st = self.svc.nav.last_status.get("vision")
         if st is None:
             return
+        if st.reason in ("stale", "future"):
+            return  # late or early frames say nothing about what the camera sees
         if st.reason != "too_few_tracks":
             self._blind_since = None
             if self._blind:

@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from companion.adapters import tcpin
 from companion.adapters.mavlink_ingest import ImuIngest, gps_fix
 from companion.adapters.mavlink_io import mavlink, open_link
 from companion.adapters.tracks_codec import TrackDecodeError, decode_tracks
@@ -140,10 +141,11 @@ class CompanionService:
                 # zero offset and leaves our stamps as they are. Until IMU samples give the offset, no answer
                 # (PX4 stamps by arrival meanwhile) rather than a host clock it would shift our stamps by.
                 off = self.clock_offset_ns()
-                if off is None:
+                tc1 = None if off is None else time.monotonic_ns() + off
+                if tc1 is None or tc1 >= 2**63:  # tc1 is int64: a corrupt IMU time_usec (2^64 − 1) does not fit
                     c["timesync.no_clock"] += 1
                 else:
-                    self._send(self.conn.mav.timesync_encode(time.monotonic_ns() + off, msg.ts1))
+                    self._send(self.conn.mav.timesync_encode(tc1, msg.ts1))
             return
         if mtype == "GPS_GLOBAL_ORIGIN":
             self._adopt_origin(msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3, "autopilot")
@@ -517,6 +519,17 @@ class CompanionService:
                 k: {"time_s": v.time_s, "fused": v.fused, "reason": v.reason, "test_ratio": v.test_ratio}
                 for k, v in self.nav.last_status.items()
             },
+            # Sizes of the buffers that live as long as the process (each capped in code; bench/soak.py checks them).
+            "queues": {
+                "nav.pending": len(self.nav._pending),
+                "nav.statuses": len(self.nav.statuses),
+                "nav.events": len(self.nav.events),
+                "imu_rx_wall": len(self._imu_rx_wall),
+                "clock_offsets": len(self._offset_ns),
+                "latency_ms": len(self.latency_ms),
+                "vision_latency_ms": len(self.vision_latency_ms),
+                "counter_names": len(self.counters) + len(self.nav.counters),
+            },
         }
 
     def summary(self) -> str:
@@ -581,6 +594,15 @@ class CompanionService:
         if self.ground is not None:
             self.ground.attach_autopilot(conn)  # MAVLink signing on this link when configured
 
+    def _rewatch(self) -> None:
+        """Watch the link's current descriptor (tcpin: the accepted client's, not the listening socket's)."""
+        self._detach()
+        fd = getattr(self.conn, "fd", None)
+        if self._loop is not None and isinstance(fd, int) and fd >= 0:
+            with contextlib.suppress(OSError, ValueError, NotImplementedError):
+                self._loop.add_reader(fd, self._read_available)
+                self._reader_fd = fd
+
     def _detach(self) -> None:
         if self._reader_fd is not None and self._loop is not None:
             with contextlib.suppress(Exception):
@@ -641,6 +663,10 @@ class CompanionService:
                         next_reopen = now + 1.0
                 elif self._reader_fd is None:
                     self._read_available()
+                elif tcpin.client_closed(self.conn):  # a tcpin link's client left: listen afresh (reopen)
+                    self._link_lost("EOF")
+                elif self.conn.fd != self._reader_fd:  # a tcpin link accepted its client: pymavlink swapped fd
+                    self._rewatch()
                 if self._link_up and now >= next_hb:
                     self.heartbeat()
                     next_hb = now + 1.0 / cfg.outputs.heartbeat_hz

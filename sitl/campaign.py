@@ -40,7 +40,7 @@ DETECT = {
     "gps_outage": r"GPS lost",
     "gps_jump": r"GPS position rejected|GPS lost",
     "imu_gap": r"IMU gap",
-    "imu_rate": r"IMU at \d+ Hz",
+    "imu_rate": r"IMU at [0-9.]+ Hz",
     "reboot": r"reset: IMU time jumped back",
     "duplicate": r"IMU: \d+ duplicate|GPS: \d+ duplicate",
     "reorder": r"IMU: \d+ out-of-order",
@@ -70,7 +70,8 @@ class Run:
     name: str
     faults: tuple[str, ...]
     duration_s: float
-    link: str = "udp"  # udp (sitl udpout → service udpin) | tcp (sitl tcpin ← service tcp) | serial (pty pair)
+    link: str = "udp"  # udp (sitl udpout → service udpin), tcp (sitl tcpin ← service tcp), tcpin (sitl tcp →
+    # service tcpin) or serial (a pty pair)
     camera: str = "tracks"  # off (service without Zenoh: GPS/INS only) | tracks (ideal) | frames (real tracker)
     speedup: float = 6.0
     seed: int = 3
@@ -101,13 +102,43 @@ QUICK = (
         note="UDP, ideal tracks",
     ),
     Run("tcp", ("link_drop:25:3",), 45.0, link="tcp", camera="off", speedup=3.0, note="TCP, GPS/INS, 3×"),
+    Run(
+        "tcpin",
+        ("link_drop:25:3",),
+        45.0,
+        link="tcpin",
+        camera="off",
+        speedup=3.0,
+        note="TCP, service listening, GPS/INS, 3×",
+    ),
     Run("serial", ("link_drop:25:3",), 45.0, link="serial", camera="off", note="serial pty, GPS/INS"),
 )
-# The full campaign adds the 60 s GPS outage with and without vision and the rendered-frames loop.
+# The full campaign adds the 60 s GPS outage with and without vision (seeds 3–7: the drift depends on the IMU noise
+# drawn) and the rendered-frames loop through the real tracker.
+OUTAGE_SEEDS = (3, 4, 5, 6, 7)
 FULL = (
     *QUICK,
-    Run("outage_vision", ("gps_outage:30:60",), 130.0, note="60 s GPS outage, ideal tracks"),
-    Run("outage_no_vision", ("gps_outage:30:60",), 130.0, camera="off", note="60 s GPS outage, GPS/INS"),
+    *(
+        Run(
+            f"outage_vision_s{seed}",
+            ("gps_outage:30:60",),
+            130.0,
+            seed=seed,
+            note=f"60 s GPS outage, tracks, seed {seed}",
+        )
+        for seed in OUTAGE_SEEDS
+    ),
+    *(
+        Run(
+            f"outage_no_vision_s{seed}",
+            ("gps_outage:30:60",),
+            130.0,
+            camera="off",
+            seed=seed,
+            note=f"60 s GPS outage, GPS/INS, seed {seed}",
+        )
+        for seed in OUTAGE_SEEDS
+    ),
     Run(
         "outage_frames",
         ("gps_outage:30:60",),
@@ -207,6 +238,9 @@ def fly(run: Run, out: Path) -> dict[str, Any]:
         elif run.link == "tcp":
             port = free_port(socket.SOCK_STREAM)
             sim_link, comp_link = f"tcpin:127.0.0.1:{port}", f"tcp:127.0.0.1:{port}"
+        elif run.link == "tcpin":
+            port = free_port(socket.SOCK_STREAM)
+            sim_link, comp_link = f"tcp:127.0.0.1:{port}", f"tcpin:127.0.0.1:{port}"
         else:
             port = free_port()
             sim_link, comp_link = f"udpout:127.0.0.1:{port}", f"udpin:127.0.0.1:{port}"
@@ -235,6 +269,32 @@ def fly(run: Run, out: Path) -> dict[str, Any]:
     }
 
 
+def aid_records(rec_dir: Path, reboots_s: Sequence[float] = ()) -> list[dict[str, Any]]:
+    """Every aid-source status record of the service's MCAP recordings (``/aid/gps_pos``, ``/aid/gps_vel``,
+    ``/aid/vision``) in recorded order, each with ``sim_s``: its sensor time on the simulator's clock (the
+    autopilot's boot time restarts at each of ``reboots_s``, sim seconds, in order)."""
+    from mcap.reader import make_reader
+
+    out: list[dict[str, Any]] = []
+    for fn in sorted(rec_dir.glob("*.mcap")):
+        with fn.open("rb") as f:
+            msgs = make_reader(f).iter_messages(topics=["/aid/gps_pos", "/aid/gps_vel", "/aid/vision"])
+            out += [json.loads(m.data) for _, _, m in msgs]
+    epoch, last = 0, -float("inf")
+    offsets = [0.0, *reboots_s]
+    for r in out:  # a boot time more than 1 s below the previous one: the next boot
+        if r["time_s"] < last - 1.0 and epoch + 1 < len(offsets):
+            epoch += 1
+        last = r["time_s"]
+        r["sim_s"] = r["time_s"] + offsets[epoch]
+    return out
+
+
+def in_window(records: Sequence[dict[str, Any]], source: str, start_s: float, end_s: float) -> list[dict[str, Any]]:
+    """The records of ``source`` whose measurement time lies in [start, end) of sim time."""
+    return [r for r in records if r["source"] == source and start_s <= r["sim_s"] < end_s]
+
+
 def counter(health: dict[str, Any] | None, name: str) -> int:
     """A health counter by its short name: ``svc.X`` (service) or ``nav.X`` (navigator)."""
     if health is None:
@@ -252,13 +312,17 @@ def detection(score: dict[str, Any], kind: str, start_s: float) -> tuple[float, 
     return None
 
 
-def rows(result: dict[str, Any]) -> list[dict[str, Any]]:
-    """One row per fault of a flown run (see :func:`fly`)."""
+def rows(result: dict[str, Any], rec_dir: Path | None = None) -> list[dict[str, Any]]:
+    """One row per fault of a flown run (see :func:`fly`); with the run's recording directory, also the GPS
+    position records (fused / gated) of each fault's own window."""
     run, s, h = result["run"], result["score"], result["health"]
+    reboots = [e["t_s"] for e in s["fault_log"] if e["kind"] == "reboot"]
+    aid = aid_records(rec_dir, reboots) if rec_dir is not None else []
     out = []
     for w, f in zip(s["fault_windows"], s["faults"], strict=True):
         kind = f["kind"]
         det = detection(s, kind, f["start_s"])
+        gps = in_window(aid, "gps_pos", f["start_s"], f["start_s"] + f["duration_s"])
         out.append({
             "run": run["name"], "note": run["note"], "kind": kind, "start_s": f["start_s"],
             "duration_s": f["duration_s"], "injected": f["injected"], "vision": run["camera"] != "off",
@@ -267,6 +331,8 @@ def rows(result: dict[str, Any]) -> list[dict[str, Any]]:
             "recovered_after_s": w["recovered_after_s"], "during_max": w["during_max"], "after_rms": w["after_rms"],
             "pos_h_at_end_m": w["pos_h_at_end_m"], "estimate_gap_max_s": w["estimate_gap_max_s"],
             "service_up": result["service_up_at_end"] and result["service_rc"] == 0 and not result["tracebacks"],
+            "gps_pos_in_window": {"records": len(gps), "fused": sum(r["fused"] for r in gps),
+                                  "gated": sum(r["reason"] == "gated" for r in gps)},
         })  # fmt: skip
     return out
 
@@ -291,12 +357,33 @@ def markdown(all_rows: Sequence[dict[str, Any]]) -> str:
     for r in all_rows:
         det = f"“{r['detected_by']}” +{r['detected_after_s']:.1f}" if r["detected_by"] else "no STATUSTEXT"
         cnt = ", ".join(f"{k.split('.', 1)[1]} {v}" for k, v in r["counters"].items() if v)
+        g = r.get("gps_pos_in_window") or {}
+        if r["kind"] == "gps_jump" and g.get("records"):
+            cnt += f"; GPS fixes in the jump: {g['gated']} of {g['records']} gated, {g['fused']} fused"
         fault = f"{r['kind']} {r['duration_s']:g} s @ {r['start_s']:g}"
         lines.append(
             f"| {fault} | {r['note']} | {det}{'; ' + cnt if cnt else ''} | {_f(r['recovered_after_s'])} | "
             f"{_errors(r['during_max'], r['vision'])} | {_errors(r['after_rms'], r['vision'])} | "
             f"{'yes' if r['service_up'] else '**no**'} |"
         )
+    return "\n".join(lines)
+
+
+def drift_table(all_rows: Sequence[dict[str, Any]]) -> str:
+    """The 60 s GPS outages: horizontal drift at the outage's end and max |yaw| during it, per seed and camera."""
+    out = [r for r in all_rows if r["kind"] == "gps_outage" and r["duration_s"] >= 60.0]
+    groups: dict[str, list[dict[str, Any]]] = {}
+    for r in out:
+        groups.setdefault(r["note"].rsplit(", seed", 1)[0], []).append(r)
+    lines = ["| 60 s GPS outage | seeds | drift at the end [m], per seed | median | max yaw error during, per seed |",
+             "|---|---|---|---|---|"]  # fmt: skip
+    for name, rs in groups.items():
+        seeds = [r["run"].rsplit("_s", 1)[-1] if "_s" in r["run"] else "3" for r in rs]
+        drift = [r["pos_h_at_end_m"] for r in rs if r["pos_h_at_end_m"] is not None]
+        med = sorted(drift)[len(drift) // 2] if drift else None
+        yaw = [r["during_max"].get("yaw") for r in rs]
+        lines.append(f"| {name} | {', '.join(seeds)} | {', '.join(_f(d) for d in drift)} | {_f(med)} | "
+                     f"{', '.join(_f(y, '.2f', '°') for y in yaw)} |")  # fmt: skip
     return "\n".join(lines)
 
 
@@ -315,10 +402,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         if res["score"] is None:
             print(f"{run.name}: no score (sitl exit {res['sitl_rc']}); see {args.out / run.name}", file=sys.stderr)
             continue
-        all_rows += rows(res)
+        all_rows += rows(res, args.out / run.name / "rec")
         print(f"{run.name}: {time.monotonic() - t0:.0f} s wall", file=sys.stderr, flush=True)
     (args.out / "results.json").write_text(json.dumps({"results": results, "rows": all_rows}, indent=2))
     table = markdown(all_rows)
+    if any(r["kind"] == "gps_outage" and r["duration_s"] >= 60.0 for r in all_rows):
+        table += "\n\n" + drift_table(all_rows)
     (args.out / "results.md").write_text(table + "\n")
     print(table)
     return 0 if all(r["service_up"] for r in all_rows) and len(all_rows) else 1

@@ -24,6 +24,9 @@ UINT16_UNKNOWN = 65535
 MAX_ACCEL_MPS2 = 16 * G0  # beyond the range of any flight IMU setting: a corrupt sample
 MAX_GYRO_RPS = 30.0  # rad/s: RAW_IMU saturates at 32.8; real rates beyond 1700 deg/s are corrupt samples
 EPOCH_LIKE_US = 10**15  # ≈ 2001 in UNIX µs; boot times are far smaller
+# No IMU clock (boot or UNIX) gets near 2^53 µs (285 years); beyond it float seconds lose microseconds and the
+# outputs stamped in µs (uint64) or ns (TIMESYNC, int64) overflow a little later: a corrupt time_usec.
+MAX_IMU_TIME_S = 2**53 * 1e-6
 
 IMU_MESSAGES = ("RAW_IMU", "SCALED_IMU", "SCALED_IMU2", "SCALED_IMU3", "HIGHRES_IMU")
 
@@ -68,6 +71,8 @@ class ImuIngest:
             return IngestResult(None, "malformed")
         if max(map(abs, acc)) > MAX_ACCEL_MPS2 or max(map(abs, gyr)) > MAX_GYRO_RPS:
             return IngestResult(None, "absurd")
+        if t > MAX_IMU_TIME_S:
+            return IngestResult(None, "bad_time")
         last = self._last_t
         dt = t - last if last is not None else self.nominal_dt_s
         if not 0.0 < dt <= 0.5:

@@ -214,16 +214,23 @@ def refine_motion(
     e, c, b, t, s = normalized(uv, R)
     cost = float(e @ e)
     N = np.eye(5)
-    h = 1e-7
+    ex, ey = np.eye(3)[0], np.eye(3)[1]
     for _ in range(iterations):
         J_r = np.column_stack([c[:, :2], np.cross(b, np.cross(a, t))])
-        J_s = np.empty_like(J_r)
-        for k in range(5):
-            d = np.zeros(5)
-            d[k] = h
-            s_p = normalized(uv + d[:2], rotvec_to_dcm(d[2:]) @ R)[4]
-            s_m = normalized(uv - d[:2], rotvec_to_dcm(-d[2:]) @ R)[4]
-            J_s[:, k] = (s_p - s_m) / (2.0 * h)
+        # ∂σ_i/∂p from σ² = σ_n²(|P d_a|² + |P d_m|²), d_a = t × b, d_m = Rᵀ(a × t), P the first two rows.
+        w_a = np.cross(t, b)
+        w_a[:, 2] = 0.0
+        w_m = np.cross(a, t) @ R
+        w_m[:, 2] = 0.0
+        Rw_m = w_m @ R.T
+        g = np.column_stack(
+            [
+                np.sum(w_a * np.cross(ex, b), axis=1) + np.sum(Rw_m * np.cross(a, ex), axis=1),
+                np.sum(w_a * np.cross(ey, b), axis=1) + np.sum(Rw_m * np.cross(a, ey), axis=1),
+                -np.cross(np.cross(w_a, t), b) + np.cross(Rw_m, np.cross(a, t)),
+            ]
+        )
+        J_s = (sigma_norm**2) * g / s[:, None]
         J = (J_r - e[:, None] * J_s) / s[:, None]
         N = J.T @ J
         try:
@@ -235,13 +242,15 @@ def refine_motion(
         while lam > 1e-3:  # step halving: never accept a step that increases the cost
             uv_n, R_n = uv + lam * step[:2], rotvec_to_dcm(lam * step[2:]) @ R
             e_n, c_n, b_n, t_n, s_n = normalized(uv_n, R_n)
-            if float(e_n @ e_n) <= cost:
+            cost_n = float(e_n @ e_n)
+            if cost_n <= cost:
                 break
             lam *= 0.5
         else:
             break
-        uv, R, e, c, b, t, s, cost = uv_n, R_n, e_n, c_n, b_n, t_n, s_n, float(e_n @ e_n)
-        if np.max(np.abs(lam * step)) < 1e-15:
+        done = np.max(np.abs(lam * step)) < 1e-12 or cost - cost_n <= 1e-12 * cost
+        uv, R, e, c, b, t, s, cost = uv_n, R_n, e_n, c_n, b_n, t_n, s_n, cost_n
+        if done:
             break
     theta = dcm_to_rotvec(R @ R_c.T)
     ev = np.linalg.eigvalsh(N)

@@ -1,0 +1,681 @@
+"""Fuzz target 1: bytes on the autopilot link → pymavlink parser → ``CompanionService.handle`` → ingest adapters →
+Navigator/filter, with the ground-station hooks (PARAM_SET, COMMAND_LONG, ... addressed to component 197) bound.
+
+The service reads a :class:`MemLink` (a pymavlink ``mavfile`` over a byte buffer) through its own
+``_read_available``, exactly as it reads a TCP or serial link. A :class:`Program` is a list of :class:`Op`: raw
+byte soup, frames that look like MAVLink but are not, any dialect message with a random payload and a valid CRC,
+and structurally valid frames of the messages the service acts on, with adversarial field values and timestamps
+(NaN, ±inf, float32 extremes, integer extremes, time repeated, going back a little or a lot, jumping ahead),
+optionally damaged (a flipped byte, a cut, a duplicate, garbage before it, MAVLink 1 framing, a signature block).
+Each program starts from a fresh copy of a template service: cold (nothing heard yet) or warm (6 s of the paper
+flight behind it: autopilot known, filter initialized, origin set).
+
+Properties checked by :func:`run_program`:
+1. no exception escapes the service (parsing, dispatch, ingest, filter, outputs, periodic tasks, logging);
+2. every frame the parser delivers is counted (``mavlink.bad_data`` or ``rx.<TYPE>``), every IMU message of the
+   configured type is accounted for (``imu.malformed`` + ``imu.absurd`` + ``imu.bad_time`` + the navigator's
+   ``imu.received``), every non-finite IMU sample is counted ``imu.malformed``, every absurd one ``imu.absurd`` and
+   every one stamped beyond 2^53 µs ``imu.bad_time``, every GPS_RAW_INT is
+   accounted for (``gps.no_3d_fix`` + ``gps.no_time_reference`` + the navigator's ``gps.received``) and every fix
+   beyond the poles is counted ``gps.malformed``; counter names stay a bounded set;
+3. the filter state stays finite: ``nav.filter`` is None or ``healthy()``, and ``estimate()`` is finite.
+"""
+
+from __future__ import annotations
+
+import atexit
+import functools
+import io
+import math
+import os
+import pickle
+import shutil
+import tempfile
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+
+from companion.adapters.mavlink_ingest import (
+    DEGE7_TO_RAD,
+    EPOCH_LIKE_US,
+    MAX_ACCEL_MPS2,
+    MAX_GYRO_RPS,
+    MAX_IMU_TIME_S,
+    MG_TO_MPS2,
+)
+from companion.adapters.mavlink_io import mavlink, mavutil
+from companion.config import load_config
+from companion.gcs import RESET_COMMAND, GroundStation
+from companion.params import PARAMS, ParamStore
+from companion.service import CompanionService
+
+from .common import ADVERSARIAL_FLOAT32, INT_RANGES, Reader, adversarial_ints, all_finite
+
+M = mavlink
+IMU_MESSAGES = ("RAW_IMU", "SCALED_IMU", "SCALED_IMU2", "SCALED_IMU3", "HIGHRES_IMU")
+MS_TIME = ("SCALED_IMU", "SCALED_IMU2", "SCALED_IMU3")
+MSG_CLASSES = {c.msgname: c for c in M.mavlink_map.values()}
+KNOWN_NAMES = frozenset(MSG_CLASSES)
+WARM_S = 6.0
+MAX_OPS = 48
+
+# IMU timestamp steps [µs] from the previous IMU message: mostly 100 Hz, then repeats, small and large steps
+# back (out of order, reboot), gaps, and absolute values at the ends of the field's range.
+IMU_TIME_TOKENS: tuple[tuple[str, int], ...] = (
+    *(("step", 10_000),) * 8, ("step", 2_500), ("step", 1), ("step", 0), ("step", -1), ("step", -5_000),
+    ("step", -999_999), ("step", -1_000_001), ("step", -30_000_000), ("step", 499_999), ("step", 600_000),
+    ("step", 59_999_999), ("step", 60_000_001), ("step", 10**9), ("step", 10**15), ("abs", 0), ("abs", 1),
+    ("abs", 2**32 - 1), ("abs", 2**53), ("abs", EPOCH_LIKE_US), ("abs", 2**63), ("abs", 2**64 - 1),
+)  # fmt: skip
+# GPS timestamps: on the IMU clock (now, late, early), UNIX-like (ArduPilot), and the extremes.
+GPS_TIME_TOKENS: tuple[tuple[str, int], ...] = (
+    *(("imu", 0),) * 4, ("imu", -200_000), ("imu", -600_000), ("imu", 300_000), ("imu", -10**9),
+    ("abs", 1_700_000_000_000_000), ("abs", EPOCH_LIKE_US), ("abs", EPOCH_LIKE_US - 1), ("abs", 0),
+    ("abs", 2**64 - 1),
+)  # fmt: skip
+MANGLES = (*("none",) * 12, "flip", "truncate", "duplicate", "garbage_before", "mavlink1", "signed", "split")
+OP_KINDS = (
+    *("imu",) * 10, *("gps",) * 3, "heartbeat", "heartbeat", "timesync", "origin", "param_set", "param_set",
+    "param_request_read", "param_request_list", "command_long", "command_long", "command_int", "ftp",
+    "setup_signing", "other_imu", "any", "any", "raw", "frame_garbage",
+)  # fmt: skip
+KIND_MESSAGE = {
+    "gps": "GPS_RAW_INT", "heartbeat": "HEARTBEAT", "timesync": "TIMESYNC", "origin": "GPS_GLOBAL_ORIGIN",
+    "param_set": "PARAM_SET", "param_request_read": "PARAM_REQUEST_READ", "param_request_list": "PARAM_REQUEST_LIST",
+    "command_long": "COMMAND_LONG", "command_int": "COMMAND_INT", "ftp": "FILE_TRANSFER_PROTOCOL",
+    "setup_signing": "SETUP_SIGNING",
+}  # fmt: skip
+SOURCES = (*((1, 1),) * 6, (1, 0), (1, 197), (2, 1), (255, 190), (0, 0))
+PARAM_NAMES = tuple(p.name.encode() for p in PARAMS)
+COMMANDS = (RESET_COMMAND, RESET_COMMAND, M.MAV_CMD_REQUEST_MESSAGE, M.MAV_CMD_SET_MESSAGE_INTERVAL, 0, 65535)
+
+BASE = object()  # a field left at the template's plausible value
+
+
+@dataclass
+class Op:
+    """One item of the byte stream: ``kind`` (see OP_KINDS), the message name, field overrides (name → value,
+    arrays as lists), the (system, component) it comes from, its time token and how its frame is damaged."""
+
+    kind: str
+    msg: str = ""
+    fields: dict = field(default_factory=dict)
+    src: tuple[int, int] = (1, 1)
+    time: tuple[str, int] = ("step", 10_000)
+    mangle: str = "none"
+    data: bytes = b""  # raw bytes, a random payload, or the randomness a mangle uses
+
+
+@dataclass
+class Program:
+    imu_message: str = "RAW_IMU"
+    warm: bool = True
+    ops: list[Op] = field(default_factory=list)
+
+
+# -- the link and the templates --------------------------------------------------------------------------------
+class MemLink(mavutil.mavfile):
+    """A pymavlink link over an in-memory byte stream (read like a serial port); what is written is counted."""
+
+    def __init__(self) -> None:
+        super().__init__(None, "fuzz", source_system=1, source_component=197)
+        self.inbox = bytearray()
+        self.bytes_out = 0
+
+    def recv(self, n=None) -> bytes:
+        n = n or 1
+        b = bytes(self.inbox[:n])
+        del self.inbox[:n]
+        return b
+
+    def write(self, buf) -> None:
+        self.bytes_out += len(buf)
+
+    def close(self) -> None:
+        pass
+
+
+_STATE_DIR: str | None = None
+
+
+def _state_dir() -> str:
+    """Where the ground station persists PARAM_SETs (params.json): a private temporary directory, in RAM if we can."""
+    global _STATE_DIR
+    if _STATE_DIR is None:
+        base = "/dev/shm" if os.access("/dev/shm", os.W_OK) else None
+        _STATE_DIR = tempfile.mkdtemp(prefix="companion-fuzz-", dir=base)
+        atexit.register(shutil.rmtree, _STATE_DIR, True)
+    return _STATE_DIR
+
+
+def _imu_frame(enc, kind: str, t_us: int, acc_mps2, gyr_rps) -> bytes:
+    if kind == "HIGHRES_IMU":
+        return enc.highres_imu_encode(t_us, *acc_mps2, *gyr_rps, 0, 0, 0, 0, 0, 0, 0, 0b111111).pack(enc)
+    ia = [max(-32768, min(32767, round(a / MG_TO_MPS2))) for a in acc_mps2]
+    ig = [max(-32768, min(32767, round(g * 1e3))) for g in gyr_rps]
+    if kind == "RAW_IMU":
+        return enc.raw_imu_encode(t_us, *ia, *ig, 0, 0, 0, 0).pack(enc)
+    encode = getattr(enc, kind.lower() + "_encode")
+    return encode(t_us // 1000, *ia, *ig, 0, 0, 0).pack(enc)
+
+
+class _Pickler(pickle.Pickler):
+    """Pickles a service with its link and the ground station's encoder left out (pymavlink objects hold
+    ``struct.Struct``, which neither pickles nor deep-copies)."""
+
+    def __init__(self, file, external: dict[int, str]) -> None:
+        super().__init__(file, protocol=pickle.HIGHEST_PROTOCOL)
+        self.external = external
+
+    def persistent_id(self, obj):
+        return self.external.get(id(obj))
+
+
+class _Unpickler(pickle.Unpickler):
+    def __init__(self, file, objects: dict[str, object]) -> None:
+        super().__init__(file)
+        self.objects = objects
+
+    def persistent_load(self, pid):
+        return self.objects[pid]
+
+
+def snapshot(svc: CompanionService) -> bytes:
+    """The service as bytes, to be restored any number of times by :func:`restore`. Unpickling costs half what
+    ``copy.deepcopy`` does, and deepcopy would share closures (``status_sink``) with the original."""
+    sink, svc.status_sink = svc.status_sink, None  # GroundStation.bind's closure: rebuilt on restore
+    try:
+        buf = io.BytesIO()
+        _Pickler(buf, {id(svc.conn): "conn", id(svc.ground._mav): "gcs_mav"}).dump(svc)
+        return buf.getvalue()
+    finally:
+        svc.status_sink = sink
+
+
+def restore(blob: bytes, src_system: int) -> CompanionService:
+    """An independent service from :func:`snapshot` on a fresh :class:`MemLink`; the ground station's encoder
+    is a fresh one too (it is only used with a ground-station endpoint, and there is none)."""
+    conn = MemLink()
+    conn.mav.robust_parsing = True
+    conn.mav.srcSystem = src_system
+    gcs_mav = M.MAVLink(None, srcSystem=1, srcComponent=197)
+    svc = _Unpickler(io.BytesIO(blob), {"conn": conn, "gcs_mav": gcs_mav}).load()
+    svc.ground.bind(svc)
+    return svc
+
+
+@dataclass
+class Template:
+    svc: CompanionService
+    last_imu_us: int
+    lat_rad: float
+    lon_rad: float
+    alt_m: float
+    vel_n_mps: tuple[float, float]
+    blob: bytes = b""
+
+    def __post_init__(self) -> None:
+        self.blob = snapshot(self.svc)
+
+    def fork(self) -> CompanionService:
+        """An independent copy of the template's service on a fresh link."""
+        return restore(self.blob, self.svc.conn.mav.srcSystem)
+
+
+_TEMPLATES: dict[tuple[str, bool], Template] = {}
+
+
+def _new_service(imu_message: str) -> CompanionService:
+    cfg = load_config(None)
+    cfg.imu.message = imu_message
+    cfg.zenoh.enabled = False
+    cfg.recording.enabled = False
+    cfg.state_directory = _state_dir()
+    conn = MemLink()
+    conn.mav.robust_parsing = True
+    svc = CompanionService(cfg, conn)
+    ground = GroundStation(cfg, ParamStore(cfg, {}))
+    svc.ground = ground
+    ground.bind(svc)
+    return svc
+
+
+def template(imu_message: str, warm: bool) -> Template:
+    """The service a program starts from; warm: 6 s of the paper flight in ``imu_message`` frames behind it."""
+    key = (imu_message, warm)
+    t = _TEMPLATES.get(key)
+    if t is not None:
+        return t
+    from sitl.scenarios import make_scenario, simulate
+
+    svc = _new_service(imu_message)
+    sim = simulate(make_scenario("paper", duration_s=WARM_S + 1.0), 0, camera=False, t_end_s=WARM_S)
+    fix0 = sim.gps[0][1]
+    lat, lon, alt, vel = fix0.lat_rad, fix0.lon_rad, fix0.alt_m, fix0.vel_n_mps
+    last_us = 0
+    if warm:
+        from sitl.mavlink_io import gps_raw_int
+
+        enc = M.MAVLink(None, srcSystem=1, srcComponent=1)
+        conn = svc.conn
+        hb = M.MAVLink_heartbeat_message(M.MAV_TYPE_FIXED_WING, M.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0, 4, 3)
+        conn.inbox += hb.pack(enc)
+        for _, kind, x in sim.events():
+            if kind == sim.IMU:
+                last_us = round(x.time_s * 1e6)
+                acc = (x.dvel_b_mps / x.dt_s).tolist()
+                gyr = (x.dtheta_b_rad / x.dt_s).tolist()
+                conn.inbox += _imu_frame(enc, imu_message, last_us, acc, gyr)
+            else:
+                conn.inbox += gps_raw_int(enc, round(x.time_s * 1e6), x).pack(enc)
+            while conn.inbox:
+                svc._read_available()
+        if imu_message in MS_TIME:
+            last_us = last_us // 1000 * 1000
+        assert svc.nav.initialized and svc.origin is not None and svc.target_system == 1, "warm-up failed"
+        est = svc.nav.estimate()
+        lat, lon, alt, vel = est.lat_rad, est.lon_rad, est.alt_m, est.vel_n_mps
+        # Keep only the recent end of the observability buffers: a fork copies them, and they are long.
+        for name in ("_offset_ns", "latency_ms", "vision_latency_ms"):
+            buf = getattr(svc, name)
+            while len(buf) > 8:
+                buf.popleft()
+        for k in list(svc._imu_rx_wall)[:-8]:
+            del svc._imu_rx_wall[k]
+    t = _TEMPLATES[key] = Template(svc, last_us, lat, lon, alt, (float(vel[0]), float(vel[1])))
+    return t
+
+
+# -- programs → bytes ------------------------------------------------------------------------------------------
+@functools.cache
+def field_specs(name: str) -> tuple[tuple[str, str, int], ...]:
+    """(field, C type, array length or 0) in constructor order."""
+    cls = MSG_CLASSES[name]
+    lengths = dict(zip(cls.ordered_fieldnames, cls.array_lengths, strict=True))
+    return tuple((f, t, lengths[f]) for f, t in zip(cls.fieldnames, cls.fieldtypes, strict=True))
+
+
+def _baseline(name: str, tpl: Template, clock_us: int) -> dict:
+    """Plausible values: level flight at the template's position, moving on with its velocity."""
+    dt = max(0.0, (clock_us - tpl.last_imu_us) * 1e-6)
+    dt = dt if dt < 120.0 else 0.0  # after a jump of the clock (a reset): back at the template's position
+    vn, ve = tpl.vel_n_mps
+    lat = tpl.lat_rad + vn * dt / 6_378_137.0
+    lon = tpl.lon_rad + ve * dt / (6_378_137.0 * max(0.1, math.cos(tpl.lat_rad)))
+    if name in ("RAW_IMU", *MS_TIME):
+        return {"zacc": -1000, "id": 0}
+    if name == "HIGHRES_IMU":
+        return {"zacc": -9.80665, "fields_updated": 0b111111, "id": 0}
+    if name == "GPS_RAW_INT":
+        speed = math.hypot(vn, ve)
+        return {
+            "fix_type": 3, "lat": round(math.degrees(lat) * 1e7), "lon": round(math.degrees(lon) * 1e7),
+            "alt": round(tpl.alt_m * 1e3), "eph": 120, "epv": 200, "vel": round(speed * 100),
+            "cog": round(math.degrees(math.atan2(ve, vn)) * 100) % 36000, "satellites_visible": 12,
+            "alt_ellipsoid": round(tpl.alt_m * 1e3), "h_acc": 1500, "v_acc": 3000, "vel_acc": 200,
+        }  # fmt: skip
+    if name == "HEARTBEAT":
+        return {"type": M.MAV_TYPE_FIXED_WING, "autopilot": M.MAV_AUTOPILOT_ARDUPILOTMEGA, "system_status": 4,
+                "mavlink_version": 3}  # fmt: skip
+    if name == "TIMESYNC":
+        return {"tc1": 0, "ts1": 123_456_789, "target_system": 0, "target_component": 0}
+    if name == "GPS_GLOBAL_ORIGIN":
+        return {"latitude": round(math.degrees(tpl.lat_rad) * 1e7), "longitude": round(math.degrees(tpl.lon_rad) * 1e7),
+                "altitude": round(tpl.alt_m * 1e3)}  # fmt: skip
+    common = {"target_system": 1, "target_component": 197}
+    if name == "PARAM_SET":
+        return {**common, "param_id": PARAM_NAMES[0], "param_value": 1e-3, "param_type": 9}
+    if name == "PARAM_REQUEST_READ":
+        return {**common, "param_id": PARAM_NAMES[0], "param_index": -1}
+    if name in ("COMMAND_LONG", "COMMAND_INT"):
+        return {**common, "command": RESET_COMMAND, "param1": 1.0}
+    return common if any(f == "target_component" for f, _, _ in field_specs(name)) else {}
+
+
+def _zero(ctype: str, length: int):
+    if ctype == "char":
+        return b""
+    v = 0.0 if ctype in ("float", "double") else 0
+    return [v] * length if length else v
+
+
+def _clamp(v: int, ctype: str) -> int:
+    lo, hi = INT_RANGES[ctype]
+    return max(lo, min(hi, v))
+
+
+def _message(op: Op, tpl: Template, clock_us: int, msg_name: str):
+    """The MAVLink message object of ``op`` (every value packable: in range for its C type)."""
+    base = _baseline(msg_name, tpl, clock_us)
+    values = []
+    for f, ctype, length in field_specs(msg_name):
+        v = op.fields.get(f, BASE)
+        if v is BASE:
+            v = base.get(f, BASE)
+            if isinstance(v, int) and ctype in INT_RANGES:
+                v = _clamp(v, ctype)  # the moving baseline position leaves int32 after a large time jump
+        if v is BASE:
+            v = _zero(ctype, length)
+        values.append(v)
+    return MSG_CLASSES[msg_name](*values)
+
+
+@functools.cache
+def _time_field(msg_name: str) -> tuple[str, str] | None:
+    for f, ctype, _ in field_specs(msg_name):
+        if f in ("time_usec", "time_boot_ms"):
+            return f, ctype
+    return None
+
+
+def _frame(enc, op: Op, tpl: Template, clock_us: int, msg_name: str, t_value: int | None) -> bytes:
+    m = _message(op, tpl, clock_us, msg_name)
+    tf = _time_field(msg_name)
+    if tf is not None and t_value is not None:
+        setattr(m, tf[0], _clamp(t_value, tf[1]))
+    enc.srcSystem, enc.srcComponent = op.src
+    if op.mangle == "mavlink1" and m.id < 256:
+        return m.pack(enc, force_mavlink1=True)
+    b = m.pack(enc)
+    if op.mangle == "signed":  # the signed flag and a (wrong) signature block: we have no key, so it passes
+        b = bytes([b[0], b[1], b[2] | 0x01, *b[3:]]) + (op.data + bytes(13))[:13]
+    return b
+
+
+def _any_frame(op: Op) -> bytes:
+    """A MAVLink 2 frame of message id ``fields['msgid']`` with ``data`` as payload and a valid CRC."""
+    msgid = op.fields.get("msgid", 0) & 0xFFFFFF
+    payload = op.data[:255]
+    sysid, compid = op.src
+    hdr = bytes([0xFD, len(payload), 0, 0, op.fields.get("seq", 0) & 0xFF, sysid, compid,
+                 msgid & 0xFF, (msgid >> 8) & 0xFF, msgid >> 16])  # fmt: skip
+    crc = M.x25crc(hdr[1:] + payload)
+    cls = M.mavlink_map.get(msgid)
+    crc.accumulate(bytes([cls.crc_extra if cls is not None else op.fields.get("crc_extra", 0) & 0xFF]))
+    return hdr + payload + crc.crc.to_bytes(2, "little")
+
+
+def _damage(b: bytes, op: Op) -> bytes:
+    r = Reader(op.data)
+    if op.mangle == "flip" and b:
+        i = r.below(len(b))
+        return b[:i] + bytes([b[i] ^ (r.u8() or 0x01)]) + b[i + 1 :]
+    if op.mangle == "truncate" and b:
+        return b[: r.below(len(b))]
+    if op.mangle == "duplicate":
+        return b + b
+    if op.mangle == "garbage_before":
+        return op.data[:32] + b
+    return b
+
+
+# -- running a program -----------------------------------------------------------------------------------------
+@dataclass
+class Outcome:
+    """What the run saw: parsed frames by type, IMU/GPS classification by the oracle, the service's counters."""
+
+    frames: Counter
+    imu_routed: int = 0
+    imu_nonfinite: int = 0
+    imu_absurd: int = 0
+    imu_bad_time: int = 0
+    gps_routed: int = 0
+    gps_to_nav: int = 0
+    gps_beyond_pole: int = 0
+    svc: CompanionService | None = None
+
+
+def _imu_oracle(msg, kind: str) -> str:
+    """The adapter's classification restated from the wire values: ok, malformed (non-finite) or absurd."""
+    if kind == "HIGHRES_IMU":
+        acc = (msg.xacc, msg.yacc, msg.zacc)
+        gyr = (msg.xgyro, msg.ygyro, msg.zgyro)
+    else:
+        acc = tuple(v * MG_TO_MPS2 for v in (msg.xacc, msg.yacc, msg.zacc))
+        gyr = tuple(v * 1e-3 for v in (msg.xgyro, msg.ygyro, msg.zgyro))
+    if not all(math.isfinite(v) for v in (*acc, *gyr)):
+        return "malformed"
+    if max(map(abs, acc)) > MAX_ACCEL_MPS2 or max(map(abs, gyr)) > MAX_GYRO_RPS:
+        return "absurd"
+    t = msg.time_boot_ms * 1e-3 if kind in MS_TIME else msg.time_usec * 1e-6
+    return "bad_time" if t > MAX_IMU_TIME_S else "ok"
+
+
+def run_program(prog: Program, check: bool = True) -> Outcome:
+    """Feed ``prog`` to a fresh copy of its template and check the properties (module docstring)."""
+    tpl = template(prog.imu_message, prog.warm)
+    svc = tpl.fork()
+    conn: MemLink = svc.conn
+    out = Outcome(Counter(), svc=svc)
+    kind = prog.imu_message
+    before_svc, before_nav = Counter(svc.counters), Counter(svc.nav.counters)
+
+    def spy(msg, _handle=svc.handle):
+        mtype = msg.get_type()
+        out.frames[mtype] += 1
+        routed = svc.target_system is None or msg.get_srcSystem() == svc.target_system
+        if routed and mtype == kind and svc.ingest.accepts(msg):
+            out.imu_routed += 1
+            verdict = _imu_oracle(msg, kind)
+            out.imu_nonfinite += verdict == "malformed"
+            out.imu_absurd += verdict == "absurd"
+            out.imu_bad_time += verdict == "bad_time"
+        elif routed and mtype == "GPS_RAW_INT":
+            out.gps_routed += 1
+            if msg.fix_type >= 3 and (msg.time_usec < EPOCH_LIKE_US or svc.nav.filter is not None):
+                out.gps_to_nav += 1
+                out.gps_beyond_pole += abs(msg.lat * DEGE7_TO_RAD) > math.pi / 2
+        _handle(msg)
+
+    svc.handle = spy
+    enc = M.MAVLink(None, srcSystem=1, srcComponent=1)
+    clock_us = tpl.last_imu_us
+    for op in prog.ops[:MAX_OPS]:
+        if op.kind == "raw":
+            b = op.data
+        elif op.kind == "frame_garbage":
+            b = b"\xfd" + op.data
+        elif op.kind == "any":
+            b = _damage(_any_frame(op), op)
+        else:
+            name = op.msg or (kind if op.kind == "imu" else KIND_MESSAGE[op.kind])
+            t_value = None
+            if op.kind in ("imu", "other_imu"):
+                how, v = op.time
+                t_value = clock_us + v if how == "step" else v
+                t_value = max(0, min(2**64 - 1, t_value))
+                if name in MS_TIME:
+                    t_value //= 1000
+                if op.kind == "imu":
+                    clock_us = min(t_value * 1000, 2**64 - 1) if name in MS_TIME else t_value
+            elif op.kind == "gps":
+                how, v = op.time
+                t_value = v if how == "abs" else clock_us + v
+            b = _frame(enc, op, tpl, clock_us, name, t_value)
+            if op.mangle == "split":  # two halves, drained in between: a frame across two reads
+                cut = len(b) // 2
+                conn.inbox += b[:cut]
+                _drain(svc)
+                b = b[cut:]
+            b = _damage(b, op)
+        conn.inbox += b
+        _drain(svc)
+    _periodic(svc)
+    if check:
+        check_outcome(out, before_svc, before_nav)
+    return out
+
+
+def _drain(svc: CompanionService) -> None:
+    conn = svc.conn
+    for _ in range(10_000):
+        svc._read_available()  # returns when the link has nothing more, or after 1000 messages
+        if not conn.inbox:
+            svc._read_available()  # parse_char may still hold a complete frame in its own buffer
+            return
+    raise AssertionError("the service did not drain its link")
+
+
+def _periodic(svc: CompanionService) -> None:
+    """What the service's loop does between reads; none of it may raise on whatever state the input left."""
+    now = time.monotonic()
+    svc.heartbeat()
+    svc.request_streams()
+    svc.health()
+    svc.summary()
+    svc.systemd_state(now)
+    svc.clock_offset_ns()
+    svc.ground.tick(now)
+    watch = getattr(svc, "fault_watch", None)  # flags from the loop (being added alongside this work)
+    if watch is not None:
+        watch.tick(now)
+
+
+def check_outcome(out: Outcome, before_svc: Counter, before_nav: Counter) -> None:
+    svc = out.svc
+    c = svc.counters - before_svc
+    n = svc.nav.counters - before_nav
+    # 1. every frame delivered by the parser is counted once
+    unknown = 0
+    for mtype, k in out.frames.items():
+        if mtype.startswith("UNKNOWN_"):
+            unknown += k
+            continue
+        key = "mavlink.bad_data" if mtype == "BAD_DATA" else f"rx.{mtype}"
+        assert c[key] == k, f"{k} {mtype} frames parsed, counter {key} says {c[key]}"
+    assert c["rx.unknown"] == unknown, (c["rx.unknown"], unknown)
+    names = {k[3:] for k in svc.counters if k.startswith("rx.")} - {"other_system"}
+    assert names <= KNOWN_NAMES | {"unknown"}, f"unbounded counter names: {sorted(names - KNOWN_NAMES)[:5]}"
+    # 2. IMU and GPS accounting
+    assert c["imu.malformed"] == out.imu_nonfinite, (c["imu.malformed"], out.imu_nonfinite)
+    assert c["imu.absurd"] == out.imu_absurd, (c["imu.absurd"], out.imu_absurd)
+    assert c["imu.bad_time"] == out.imu_bad_time, (c["imu.bad_time"], out.imu_bad_time)
+    dropped = c["imu.malformed"] + c["imu.absurd"] + c["imu.bad_time"]
+    assert out.imu_routed == dropped + n["imu.received"], (out.imu_routed, c, n)
+    assert n["imu.received"] >= n["imu.malformed"] + n["imu.duplicate"] + n["imu.out_of_order"]
+    assert out.gps_routed == c["gps.no_3d_fix"] + c["gps.no_time_reference"] + n["gps.received"], (out, c, n)
+    assert n["gps.received"] == out.gps_to_nav, (n["gps.received"], out.gps_to_nav)
+    assert n["gps.malformed"] >= out.gps_beyond_pole
+    # 3. the filter stays finite
+    check_finite(svc.nav)
+
+
+def check_finite(nav) -> None:
+    f = nav.filter
+    if f is None:
+        assert nav.estimate() is None
+        return
+    assert f.healthy(), "filter unhealthy after the input (the navigator must have reset it)"
+    est = nav.estimate()
+    assert est is not None
+    assert all_finite(
+        est.time_s, est.lat_rad, est.lon_rad, est.alt_m, est.vel_n_mps, est.C_b_n, est.euler_rad, est.omega_b_rps,
+        est.sd_pos_n_m, est.sd_vel_n_mps, est.sd_euler_rad, est.bias_gyro_rps, est.bias_accel_mps2,
+    ), f"estimate not finite: {est}"  # fmt: skip
+    att = nav.attitude()
+    assert att is not None and all_finite(att[0], att[1])
+
+
+# -- bytes → program (atheris, the random runner) --------------------------------------------------------------
+def _value(r: Reader, ctype: str, length: int):
+    if length and ctype != "char":
+        return [_value(r, ctype, 0) for _ in range(length)]
+    if ctype == "char":
+        return r.choice(PARAM_NAMES) if r.chance(1, 2) else r.blob(length)[: length or 1]
+    if ctype in ("float", "double"):
+        return r.choice(ADVERSARIAL_FLOAT32) if r.chance(3, 4) else r.float32()
+    lo, hi = INT_RANGES[ctype]
+    return r.choice(adversarial_ints(lo, hi)) if r.chance(1, 2) else r.int_in(lo, hi)
+
+
+def _fields(r: Reader, name: str, rate: int) -> dict:
+    """Field overrides: each field with probability rate/256."""
+    out = {}
+    for f, ctype, length in field_specs(name):
+        if r.chance(rate):
+            out[f] = _value(r, ctype, length)
+    return out
+
+
+def op_from_reader(r: Reader, imu_message: str) -> Op:
+    kind = r.choice(OP_KINDS)
+    if kind == "raw":
+        return Op(kind, data=r.blob(64))
+    if kind == "frame_garbage":
+        return Op(kind, data=r.blob(48))
+    src = r.choice(SOURCES)
+    mangle = r.choice(MANGLES)
+    if kind == "any":
+        cls_ids = sorted(M.mavlink_map)
+        msgid = r.choice(cls_ids) if r.chance(3, 4) else r.int_in(0, 2**24 - 1)
+        return Op(kind, fields={"msgid": msgid, "seq": r.u8(), "crc_extra": r.u8()}, src=src, mangle=mangle,
+                  data=r.blob(80))  # fmt: skip
+    if kind == "imu":
+        name = imu_message
+    elif kind == "other_imu":
+        name = r.choice(IMU_MESSAGES)
+    else:
+        name = KIND_MESSAGE[kind]
+    fields = _fields(r, name, 40 if kind in ("imu", "gps") else 64)
+    if kind in ("imu", "other_imu"):
+        t = r.choice(IMU_TIME_TOKENS)
+    elif kind == "gps":
+        t = r.choice(GPS_TIME_TOKENS)
+    else:
+        t = ("step", 0)
+    if kind in ("param_set", "param_request_read") and "param_id" not in fields:
+        fields["param_id"] = r.choice(PARAM_NAMES)
+    if kind in ("command_long", "command_int") and "command" not in fields:
+        fields["command"] = r.choice(COMMANDS)
+    data = r.take(16) if mangle != "none" else b""
+    return Op(kind, name, fields, src, t, mangle, data)
+
+
+def program_from_bytes(data: bytes) -> Program:
+    r = Reader(data)
+    head = r.u8()
+    prog = Program(IMU_MESSAGES[head % 8] if head % 8 < 5 else "RAW_IMU", warm=not head & 0x80)
+    while not r.exhausted and len(prog.ops) < MAX_OPS:
+        prog.ops.append(op_from_reader(r, prog.imu_message))
+    return prog
+
+
+def fuzz_one(data: bytes) -> None:
+    run_program(program_from_bytes(data))
+
+
+def minimize(prog: Program, fails) -> Program:
+    """Greedy reduction of a failing program: drop ops, then field overrides, then damage and time tokens, while
+    ``fails(program)`` stays true. The result is what a regression test pins."""
+    import dataclasses
+
+    best = prog
+    changed = True
+    while changed:
+        changed = False
+        i = 0
+        while i < len(best.ops):
+            cand = dataclasses.replace(best, ops=best.ops[:i] + best.ops[i + 1 :])
+            if fails(cand):
+                best, changed = cand, True
+            else:
+                i += 1
+        for i, op in enumerate(best.ops):
+            for f in list(op.fields):
+                if op.kind == "any":
+                    continue
+                trial = dataclasses.replace(op, fields={k: v for k, v in op.fields.items() if k != f})
+                cand = dataclasses.replace(best, ops=[*best.ops[:i], trial, *best.ops[i + 1 :]])
+                if fails(cand):
+                    best, op, changed = cand, trial, True
+            for attr, plain in (("mangle", "none"), ("data", b""), ("src", (1, 1))):
+                if getattr(op, attr) != plain and op.kind not in ("raw", "frame_garbage", "any"):
+                    trial = dataclasses.replace(op, **{attr: plain})
+                    cand = dataclasses.replace(best, ops=[*best.ops[:i], trial, *best.ops[i + 1 :]])
+                    if fails(cand):
+                        best, op, changed = cand, trial, True
+        if best.warm:
+            cand = dataclasses.replace(best, warm=False)
+            if fails(cand):
+                best, changed = cand, True
+    return best
