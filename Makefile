@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 DEMO_OUT ?= out/demo
 
-.PHONY: demo test lint bench clean mc faults
+.PHONY: demo test lint bench clean mc faults validate
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -28,6 +28,10 @@ test: $(STAMP)
 
 mc: $(STAMP)
 	$(BIN)/companion experiment paper --out out/mc50 --runs 50
+
+validate: $(STAMP)
+	$(BIN)/companion validate rtk --out out/validate/rtk
+	$(BIN)/companion validate euroc --out out/validate/euroc --runs 10
 
 faults: $(STAMP)
 	$(BIN)/python -m sitl.campaign --out out/faults
