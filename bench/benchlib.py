@@ -4,13 +4,14 @@ from __future__ import annotations
 
 import contextlib
 import os
-import signal
 import socket
 import subprocess
 import sys
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
+
+from sitl.procs import process, stop  # noqa: F401  (the benchmarks import them from here)
 
 BIN = Path(sys.executable).parent
 ROOT = Path(__file__).resolve().parents[1]
@@ -44,22 +45,6 @@ def console(name: str) -> str:
     return str(BIN / name)
 
 
-@contextlib.contextmanager
-def process(args: list[str], log: Path | None = None, **kw) -> Iterator[subprocess.Popen]:
-    """Start a process (output to ``log`` or discarded); SIGTERM, then SIGKILL of its group, on exit, whatever
-    happens in the block."""
-    f = log.open("w") if log is not None else subprocess.DEVNULL
-    try:
-        p = subprocess.Popen(args, stdout=f, stderr=subprocess.STDOUT, start_new_session=True, **kw)
-        try:
-            yield p
-        finally:
-            stop(p)
-    finally:
-        if log is not None:
-            f.close()  # type: ignore[union-attr]
-
-
 def wait_started(p: subprocess.Popen, log: Path, lines: int = 2, timeout_s: float = 15.0) -> bool:
     """Wait until ``log`` has ``lines`` lines (``companion run`` logs its configuration, then a first summary when
     its event loop runs) or ``timeout_s`` passed; False if it timed out. Raises if the process ended."""
@@ -72,18 +57,6 @@ def wait_started(p: subprocess.Popen, log: Path, lines: int = 2, timeout_s: floa
                 return True
         time.sleep(0.05)
     return False
-
-
-def stop(p: subprocess.Popen, timeout_s: float = 10.0) -> None:
-    """SIGTERM ``p`` and wait; SIGKILL its process group if it does not exit in ``timeout_s``."""
-    if p.poll() is None:
-        p.send_signal(signal.SIGTERM)
-        try:
-            p.wait(timeout=timeout_s)
-        except subprocess.TimeoutExpired:
-            with contextlib.suppress(ProcessLookupError):
-                os.killpg(p.pid, signal.SIGKILL)
-            p.wait()
 
 
 def proc_cpu_s(pid: int) -> float:

@@ -19,19 +19,15 @@ import argparse
 import contextlib
 import dataclasses
 import json
-import os
 import re
-import select
-import signal
 import socket
-import subprocess
 import sys
-import threading
 import time
-import tty
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
+
+from sitl.procs import process, pty_pair
 
 BIN = Path(sys.executable).parent
 
@@ -162,55 +158,6 @@ def free_port(kind: int = socket.SOCK_DGRAM) -> int:
     with socket.socket(socket.AF_INET, kind) as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
-
-
-@contextlib.contextmanager
-def process(args: list[str], log: Path) -> Iterator[subprocess.Popen[bytes]]:
-    """A process with output to ``log``, stopped with SIGTERM (then SIGKILL) on exit, whatever happens."""
-    f = log.open("w")
-    p = subprocess.Popen(args, stdout=f, stderr=subprocess.STDOUT, start_new_session=True)
-    try:
-        yield p
-    finally:
-        if p.poll() is None:
-            p.send_signal(signal.SIGTERM)
-            try:
-                p.wait(timeout=15)
-            except subprocess.TimeoutExpired:
-                os.killpg(p.pid, signal.SIGKILL)
-                p.wait()
-        f.close()
-
-
-@contextlib.contextmanager
-def pty_pair() -> Iterator[tuple[str, str]]:
-    """Two pseudo-terminals joined back to back (``socat pty pty``); yields their device paths. A side that is
-    closed and opened again (link_drop on serial) is simply silent in between."""
-    m1, s1 = os.openpty()
-    m2, s2 = os.openpty()
-    for fd in (s1, s2):
-        tty.setraw(fd)
-    stop = threading.Event()
-
-    def relay() -> None:
-        while not stop.is_set():
-            r, _, _ = select.select([m1, m2], [], [], 0.05)
-            for src in r:
-                try:
-                    os.write(m2 if src == m1 else m1, os.read(src, 65536))
-                except OSError:  # the other side's device is closed for now (EIO): wait for it
-                    time.sleep(0.005)
-
-    t = threading.Thread(target=relay, daemon=True)
-    t.start()
-    try:
-        yield os.ttyname(s1), os.ttyname(s2)
-    finally:
-        stop.set()
-        t.join(timeout=1)
-        for fd in (m1, s1, m2, s2):
-            with contextlib.suppress(OSError):
-                os.close(fd)
 
 
 def fly(run: Run, out: Path) -> dict[str, Any]:

@@ -29,7 +29,7 @@ from companion.config import ConfigError, load_config, resolve_directories
 from companion.install_systemd import render_unit
 from companion.logsetup import JournalFormatter, priority, setup_logging, under_systemd
 
-from .e2e_util import BIN, free_port
+from .e2e_util import BIN, free_port, process
 
 ROOT = Path(__file__).resolve().parents[1]
 SYSTEMD_ANALYZE = shutil.which("systemd-analyze")
@@ -114,21 +114,9 @@ def daemon_env(ns: NotifySocket, **extra: str) -> dict[str, str]:
     return env
 
 
-@contextlib.contextmanager
-def daemon(args: list[str], env: dict[str, str], log: Path) -> Iterator[subprocess.Popen]:
-    """``process`` from e2e_util, with an environment."""
-    with log.open("w") as f:
-        p = subprocess.Popen(args, stdout=f, stderr=subprocess.STDOUT, env=env, start_new_session=True)
-    try:
-        yield p
-    finally:
-        if p.poll() is None:
-            p.send_signal(signal.SIGTERM)
-            try:
-                p.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                os.killpg(p.pid, signal.SIGKILL)
-                p.wait()
+def daemon(args: list[str], env: dict[str, str], log: Path):
+    """``process`` (sitl.procs) with an environment."""
+    return process(args, log, env=env)
 
 
 # -- a fake autopilot ---------------------------------------------------------------------------------------------
