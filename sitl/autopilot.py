@@ -449,7 +449,15 @@ class MockAutopilot:
                 self._note(f"sys{src[0]}", f"ignoring estimates from system {src[0]} (ours is {me})")
             return
         self.received[name] = self.received.get(name, 0) + 1
-        self._rx_times.setdefault(name, []).append(self.now)
+        # Output rates count estimates by their own stamp (sensor time): counted by arrival, a link that queues
+        # and then bursts (a pty under load) moves estimates across the window's edges.
+        if name == "ATTITUDE":
+            t_rx = self._sim(m.time_boot_ms * 1e-3)
+        elif name in ("VISION_POSITION_ESTIMATE", "VISION_SPEED_ESTIMATE"):
+            t_rx = self._sim(m.usec * 1e-6)
+        else:
+            t_rx = self.now
+        self._rx_times.setdefault(name, []).append(t_rx)
         if name == "HEARTBEAT":
             self._note(f"hb{src}", f"heartbeat from {src[0]}:{src[1]} (type {m.type}, autopilot {m.autopilot})")
         elif name == "STATUSTEXT":
