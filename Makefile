@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 DEMO_OUT ?= out/demo
 
-.PHONY: demo test lint bench clean mc faults validate
+.PHONY: demo test lint bench clean mc faults validate fuzz
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -32,6 +32,10 @@ mc: $(STAMP)
 validate: $(STAMP)
 	$(BIN)/companion validate rtk --out out/validate/rtk
 	$(BIN)/companion validate euroc --out out/validate/euroc --runs 10
+
+FUZZ_N ?= 1000000
+fuzz: $(STAMP)
+	for t in mavlink tracks config; do $(BIN)/python fuzz/run.py --target $$t --n $(FUZZ_N) || exit 1; done
 
 faults: $(STAMP)
 	$(BIN)/python -m sitl.campaign --out out/faults
