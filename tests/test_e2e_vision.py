@@ -39,7 +39,11 @@ def _camera(zport: int, sport: int) -> list[str]:
 
 
 def test_ideal_tracks_yaw(tmp_path: Path) -> None:
-    """--camera tracks separates tracking error from filter error: yaw RMS over 20–60 s ≤ 0.3°."""
+    """--camera tracks separates tracking error from filter error: yaw RMS over 20–60 s ≤ 0.6°.
+
+    Offline the paper run gives 0.16° (seed 0); live, which frames become keyframes depends on timing, and yaw RMS
+    spread 0.14–0.41° over repeated runs of this same command (seed and all), so the bound is 0.6°. Without vision
+    the heading does not converge (8° and more), which this still catches."""
     mport, zport, sport = _ports()
     with process(_companion(tmp_path, mport, zport), tmp_path / "companion.log"):
         time.sleep(1.5)
@@ -49,7 +53,7 @@ def test_ideal_tracks_yaw(tmp_path: Path) -> None:
     s = json.loads((tmp_path / "score.json").read_text())
     h = json.loads((tmp_path / "health.json").read_text())
     assert h["navigator"]["vision.fused"] > 30
-    assert s["attitude"]["yaw_rms_deg"] <= 0.3, s["attitude"]
+    assert s["attitude"]["yaw_rms_deg"] <= 0.6, s["attitude"]
     assert s["attitude"]["roll_rms_deg"] <= 0.3 and s["attitude"]["pitch_rms_deg"] <= 0.3
 
 
