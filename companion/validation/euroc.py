@@ -544,7 +544,7 @@ def run_pyins(
 ) -> RunResult:
     """pyins' feedback EKF on the same IMU (body axes), the same GPS and the same initial state and σ."""
     import pandas as pd
-    from pyins import filters, inertial_sensor, measurements, strapdown
+    from pyins import filters, measurements, strapdown
 
     t_start = time.perf_counter()
     n = int(np.searchsorted(seq.imu_t_s, t_end_s + 1e-9, side="right"))
@@ -570,15 +570,9 @@ def run_pyins(
         },
         name=0.0,
     )
-    im = cfg.imu
-    gyro_model = inertial_sensor.EstimationModel(
-        bias_sd=cfg.init.gyro_bias_rps, noise=im.gyro_noise_rps_per_sqrt_hz, bias_walk=im.gyro_bias_rw_rps_per_sqrt_s
-    )
-    accel_model = inertial_sensor.EstimationModel(
-        bias_sd=cfg.init.accel_bias_mps2,
-        noise=im.accel_noise_mps2_per_sqrt_hz,
-        bias_walk=im.accel_bias_rw_mps2_per_sqrt_s,
-    )
+    from companion.validation.rtk import pyins_sensor_models
+
+    gyro_model, accel_model = pyins_sensor_models(cfg)
     fixes = [f for f in gps[1:] if f.time_s <= t_end_s + 1e-9]
     t_fix = np.array([f.time_s for f in fixes])
     pos = pd.DataFrame(

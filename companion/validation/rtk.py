@@ -377,6 +377,22 @@ def run_ours(inp: DriveInputs, cfg: FilterConfig, sd_every: int = 10) -> tuple[T
     return track, init
 
 
+def pyins_sensor_models(cfg: FilterConfig):
+    """pyins' gyro and accelerometer models with our filter's noise densities, bias walks and bias priors."""
+    from pyins import inertial_sensor
+
+    n = cfg.imu
+    gyro = inertial_sensor.EstimationModel(
+        bias_sd=cfg.init.gyro_bias_rps, noise=n.gyro_noise_rps_per_sqrt_hz, bias_walk=n.gyro_bias_rw_rps_per_sqrt_s
+    )
+    accel = inertial_sensor.EstimationModel(
+        bias_sd=cfg.init.accel_bias_mps2,
+        noise=n.accel_noise_mps2_per_sqrt_hz,
+        bias_walk=n.accel_bias_rw_mps2_per_sqrt_s,
+    )
+    return gyro, accel
+
+
 def run_pyins(inp: DriveInputs, cfg: FilterConfig, init: InitialState, time_step_s: float = 0.1) -> Track:
     """pyins' feedback (EKF) filter on the same inputs: its strapdown from the same body-frame rate samples, its
     Kalman filter with GNSS position and NED velocity at the same antenna lever arm, from the same initial state.
@@ -387,7 +403,7 @@ def run_pyins(inp: DriveInputs, cfg: FilterConfig, init: InitialState, time_step
     pyins has no innovation gate. ``time_step_s`` is its covariance step (its default, 0.1 s; ours is 0.05 s).
     The wall time covers ``run_feedback_filter`` only, as does ``info["cpu_time_s"]`` (CPU time of this process)."""
     import pandas as pd
-    from pyins import filters, inertial_sensor, measurements, strapdown, transform, util
+    from pyins import filters, measurements, strapdown, transform, util
 
     imu_df = pd.DataFrame(
         np.hstack([inp.gyro_b_rps, inp.accel_b_mps2]), index=inp.imu_t_s, columns=util.GYRO_COLS + util.ACCEL_COLS
@@ -402,15 +418,7 @@ def run_pyins(inp: DriveInputs, cfg: FilterConfig, init: InitialState, time_step
          math.degrees(roll), math.degrees(pitch), math.degrees(yaw)],
         index=util.TRAJECTORY_COLS, name=t_init,
     )  # fmt: skip
-    n = cfg.imu
-    gyro_model = inertial_sensor.EstimationModel(
-        bias_sd=cfg.init.gyro_bias_rps, noise=n.gyro_noise_rps_per_sqrt_hz, bias_walk=n.gyro_bias_rw_rps_per_sqrt_s
-    )
-    accel_model = inertial_sensor.EstimationModel(
-        bias_sd=cfg.init.accel_bias_mps2,
-        noise=n.accel_noise_mps2_per_sqrt_hz,
-        bias_walk=n.accel_bias_rw_mps2_per_sqrt_s,
-    )
+    gyro_model, accel_model = pyins_sensor_models(cfg)
     fixes = [f for f in inp.fixes if f.time_s > t_init]
     ft = np.array([f.time_s for f in fixes])
     pos_df = pd.DataFrame(
