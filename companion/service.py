@@ -123,10 +123,13 @@ class CompanionService:
         src = msg.get_srcSystem()
         if mtype == "HEARTBEAT":
             if msg.autopilot != mavlink.MAV_AUTOPILOT_INVALID and msg.get_srcComponent() == 1:
-                if self.target_system is None:
+                first = self.target_system is None
+                if first:
                     log.info("autopilot heard: system %d", src)
                 self.target_system = src
                 self.conn.mav.srcSystem = src  # we speak under the vehicle's system id
+                if first:  # ask at once: until then the autopilot streams at its own (often lower) IMU rate
+                    self.request_streams()
             return
         if self.target_system is not None and src != self.target_system:
             c["rx.other_system"] += 1
@@ -488,6 +491,9 @@ class CompanionService:
                     0,
                 )
             )
+
+    def warn_slow_imu(self) -> None:
+        """Once: the IMU arrives slower than the filter needs (we work with the rate that arrives)."""
         rate = self.imu_rate.rate()
         if rate and rate < self.cfg.imu.min_rate_hz and not self._rate_warned:
             self._rate_warned = True
@@ -672,6 +678,7 @@ class CompanionService:
                     next_hb = now + 1.0 / cfg.outputs.heartbeat_hz
                 if self._link_up and now >= next_req:
                     self.request_streams()
+                    self.warn_slow_imu()
                     next_req = now + (1.0 if self.target_system is None else cfg.request_interval_s)
                 if now >= next_sum:
                     log.info("%s", self.summary())

@@ -47,7 +47,7 @@ DETECT = {
 # The health counters shown per kind ("svc." the service's, "nav." the navigator's).
 COUNTERS = {
     "gps_outage": ("svc.gps.no_3d_fix", "nav.gps.lost"),
-    "gps_jump": ("nav.gps_pos.gated", "nav.gps_pos.fused_inflated"),
+    "gps_jump": ("nav.gps_pos.gated", "nav.gps_pos.fused_reset"),
     "imu_gap": ("nav.imu.gap",),
     "imu_rate": ("svc.imu.rate_low",),
     "reboot": ("nav.imu.time_backward", "nav.filter.reset"),

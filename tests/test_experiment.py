@@ -18,8 +18,13 @@ def no_vision():
 
 
 @pytest.fixture(scope="module")
-def vision():
-    return summarize(run_once(0, vision=True, paper_case=True))
+def vision_run():
+    return run_once(0, vision=True, paper_case=True)
+
+
+@pytest.fixture(scope="module")
+def vision(vision_run):
+    return summarize(vision_run)
 
 
 def test_heading_does_not_converge_without_vision(no_vision) -> None:
@@ -36,6 +41,13 @@ def test_vision_meets_our_bar(vision) -> None:
     assert s["heading_rms_deg_20_60"] <= 0.3
     assert s["roll_rms_deg_10_60"] <= 0.2 and s["pitch_rms_deg_10_60"] <= 0.2
     assert s["vel_rms_mps_10_60"] < 0.2
+
+
+def test_vision_heading_stays_below_1deg_from_10s(vision_run) -> None:
+    """'Below 1° by 10 s' as a bound on every epoch from 10 s on, not only the one at 10 s."""
+    r = vision_run
+    yaw = np.abs(r.err[r.t >= 10.0, 2])
+    assert yaw.max() < 1.0, yaw.max()
 
 
 def _mc(runs: int) -> dict:

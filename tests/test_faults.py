@@ -110,7 +110,7 @@ def test_ten_faults_in_one_udp_flight_with_vision(tmp_path: Path) -> None:
     g = j["gps_pos_in_window"]
     p.check(g["records"] == 3 and g["gated"] == 3 and g["fused"] == 0, f"gps_jump: GPS position records {g}")
     p.check(j["during_max"]["pos_h"] < 0.1 * GPS_JUMP_M, f"gps_jump: position moved {j['during_max']['pos_h']} m")
-    p.check(nav.get("gps_pos.fused_inflated", 0) == 0, "gps_jump: a jumped fix was force-fused after a gate timeout")
+    p.check(nav.get("gps_pos.fused_reset", 0) == 0, "gps_jump: a jumped fix was force-fused after a gate timeout")
     # IMU gap 0.5 s: reported with its sensor-time length; the attitude stays within 1° across it.
     gaps = _texts(s, r"IMU gap", 40.3)
     p.check(bool(gaps) and abs(_gap_s(gaps[0][1]) - 0.51) < 0.015, f"imu_gap: {gaps[:1]}")
@@ -377,7 +377,7 @@ def test_imu_gap_bridged_with_an_honest_covariance(seed: int) -> None:
     after = a[a[:, 0] >= 33.3]
     assert after[0, 1] > 3.5  # the extrapolation error is there
     assert after[0, 2] > 1.5  # ... and the filter says so
-    assert nav.counters["gps_vel.gated"] == 0 and nav.counters["gps_vel.fused_inflated"] == 0
+    assert nav.counters["gps_vel.gated"] == 0 and nav.counters["gps_vel.fused_reset"] == 0
     assert after[after[:, 0] > 34.0][:, 1].max() < 1.0  # once the first GPS fix after the gap (34 s) is fused
 
 

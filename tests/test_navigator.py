@@ -431,3 +431,64 @@ def test_clean_stream_has_no_gated_gps() -> None:
     """Consistent noise (σ as the receiver reports it) at a 0.9999 gate: no clean fix should be rejected."""
     c = _clean_run(False).counters
     assert c["gps_vel.gated"] == 0 and c["gps_pos.gated"] == 0, dict(c)
+
+
+# -- gate timeouts: the filter, not the sensor, is wrong ------------------------------------------------------
+def _start_from_truth(cfg: FilterConfig, dx: np.ndarray, sd: np.ndarray) -> Navigator:
+    """A navigator started at truth ⊕ dx (15 core error states) with the covariance diag(sd²)."""
+    sim = _sim()
+    t0 = sim.truth.nav_state(0.0)
+    t0.bias_gyro_rps = sim.imu_sim.gyro_bias_rps.copy()
+    t0.bias_accel_mps2 = sim.imu_sim.accel_bias_mps2.copy()
+    return Navigator(cfg, initial=st.perturb(t0, dx), P0=np.diag(sd**2))
+
+
+def _core_sd(cfg: FilterConfig) -> np.ndarray:
+    from companion.nav.filter import initial_covariance
+
+    return np.sqrt(np.diag(initial_covariance(cfg)))
+
+
+def test_gps_gate_timeout_resets_position_to_the_fix() -> None:
+    """A position 60 m off with σ 0.5 m: every fix is gated (it is the filter that is wrong); after the gate
+    timeout the position is reset to the fix (EKF2's answer), not forced through the locked covariance, and the
+    solution is back on truth with its attitude untouched."""
+    cfg = _cfg(False)
+    dx, sd = np.zeros(st.N_CORE), _core_sd(cfg)
+    dx[st.POS] = [60.0, 0.0, 0.0]
+    sd[st.POS] = 0.5
+    sd[st.VEL] = 0.05
+    sd[st.ATT] = np.radians(0.5)
+    dx[st.BG] = -_sim().imu_sim.gyro_bias_rps
+    dx[st.BA] = -_sim().imu_sim.accel_bias_mps2
+    nav = _start_from_truth(cfg, dx, sd)
+    _feed(nav, [(k, x) for k, x in _clean_stream() if k != "frame"])
+    c = nav.counters
+    assert c["gps_pos.gated"] >= 3 and c["gps_pos.fused_reset"] == 1, c
+    assert any("gps_pos: gate timeout, reset to the fix" in e for e in nav.events)
+    assert c["gps_pos.fused"] >= 10
+    _assert_finite(nav)
+    _assert_within_bounds(nav.estimate())
+
+
+def test_vision_gate_timeout_resets_heading_uncertainty() -> None:
+    """A heading 8° off that the filter believes to 0.2° (as after a first vision update made at a large tilt):
+    vision is gated until the gate timeout, the heading's uncertainty is reset, and vision brings the heading in."""
+    cfg = _cfg(True)
+    dx, sd = np.zeros(st.N_CORE), _core_sd(cfg)
+    dx[st.ATT] = np.radians([0.0, 0.0, 8.0])
+    sd[st.ATT] = np.radians([0.5, 0.5, 0.2])
+    nav = _start_from_truth(cfg, dx, sd)
+    resets = []
+    for kind, item in _clean_stream():
+        getattr(nav, kind)(item)
+        if kind == "frame" and nav.counters["vision.heading_reset"] > len(resets):
+            resets.append(item.time_s)
+    c = nav.counters
+    assert len(resets) == 1 and c["vision.gated"] >= 3, c
+    assert resets[0] > VisionConfig().gate_timeout_s
+    assert c["vision.fused"] >= 5
+    e = nav.estimate()
+    truth = _sim().truth.nav_state(e.time_s)
+    yaw_err = (math.degrees(e.euler_rad[2] - dcm_to_euler(truth.C_b_n)[2]) + 180.0) % 360.0 - 180.0
+    assert abs(yaw_err) < 1.0, yaw_err

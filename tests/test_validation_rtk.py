@@ -161,7 +161,7 @@ def test_ours_on_a_window_and_what_a_wrong_mounting_or_velocity_sign_does(logs) 
 
 def test_time_offset_and_lever_arm_with_rtk_grade_fixes(logs) -> None:
     """With 4 Hz, 2 cm fixes the documented 0.125 s IMU lag is a minimum of the residuals and a 2 m lever-arm
-    error is metres of error; the true 5 cm lever arm, and its sign, make no measurable difference."""
+    error is an order of magnitude more error; the true 5 cm lever arm, and its sign, make no measurable difference."""
     _, err, init = _ours(logs, degradation=RTK_GRADE)
     pos_rms, vel_rms = _aided_rms(err, init)
     assert pos_rms < 0.024 and vel_rms < 0.055  # measured 1.96 cm, 0.042 m/s
@@ -171,7 +171,9 @@ def test_time_offset_and_lever_arm_with_rtk_grade_fixes(logs) -> None:
         assert p > 0.025 and v > 0.06
     wrong_lever = dataclasses.replace(GEOMETRY, antenna_offset_v_m=(2.0, -0.05, -0.65))
     e, i = _ours(logs, wrong_lever, degradation=RTK_GRADE)[1:]
-    assert _aided_rms(e, i)[0] > 0.5
+    # Measured 0.35 m: the 2 cm fixes are gated against the wrong lever arm until the gate timeout resets the
+    # position to them (before that reset existed the gate locked them out and the error grew past 0.5 m).
+    assert _aided_rms(e, i)[0] > 10 * pos_rms
 
 
 # -- the peer ------------------------------------------------------------------------------------------------

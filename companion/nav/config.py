@@ -62,8 +62,8 @@ class VisionConfig:
     min_tracks: int = 10
     min_inliers: int = 8
     min_baseline_m: float = 0.5  # below this the translation direction is meaningless (hover)
-    target_baseline_m: float = 11.0  # fuse once the keyframe baseline reaches this
-    max_interval_s: float = 1.5  # ... or once the keyframe is this old
+    target_baseline_m: float = 16.5  # fuse at the frame whose keyframe baseline is nearest this
+    max_interval_s: float = 2.0  # ... or once the keyframe is this old
     max_off_axis_deg: float = 60.0  # refuse when the translation is this far from the optical axis (T_z ≈ 0)
     min_parallax: float = 1e-3
     min_flow_sigmas: float = 5.0  # tracks whose flow is below this many noise σ carry no direction
@@ -74,6 +74,9 @@ class VisionConfig:
     iterations: int = 4  # iterated update (IEKF) for large initial heading errors
     sigma_scale: float = 1.0  # inflate the reported pixel noise (real trackers)
     max_delay_s: float = 0.5
+    # Vision rejected by the gate for this long: the heading, not the camera, is likely wrong (a first fusion
+    # made while the tilt was still tens of degrees off). Its uncertainty is reset to init.yaw_rad.
+    gate_timeout_s: float = 5.0
 
 
 @dataclass

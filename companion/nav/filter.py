@@ -182,6 +182,29 @@ class ErrorStateFilter:
         var_a = n.accel_noise_mps2_per_sqrt_hz**2 / sample_dt_s
         return var_w * (J_w @ J_w.T) + var_a * (J_a @ J_a.T)
 
+    def release(self, states: slice, sd_ne: float, sd_d: float) -> None:
+        """Forget the covariance of one 3-vector block (position or velocity): uncorrelated, σ (N, E, D) =
+        (``sd_ne``, ``sd_ne``, ``sd_d``). The measurement fused next then sets it."""
+        self.flush()
+        P = self.kf.P.copy()
+        P[states, :] = 0.0
+        P[:, states] = 0.0
+        i = states.start
+        P[i, i] = P[i + 1, i + 1] = sd_ne**2
+        P[i + 2, i + 2] = sd_d**2
+        self.kf.P = P
+
+    def reset_heading_uncertainty(self, sd_rad: float) -> None:
+        """Forget what the filter knows about heading: φ_D uncorrelated, with σ ``sd_rad`` (after a gate
+        timeout of the heading aid; the other states keep their covariance)."""
+        self.flush()
+        d = st.ATT.start + 2  # φ_D: rotation about down, the heading error
+        P = self.kf.P.copy()
+        P[d, :] = 0.0
+        P[:, d] = 0.0
+        P[d, d] = sd_rad**2
+        self.kf.P = P
+
     # -- cloning -----------------------------------------------------------------------------------------
     def clone(self, dt_back: float = 0.0) -> NavState:
         """Clone position and attitude errors at ``dt_back`` before now (the vision keyframe)."""
@@ -207,15 +230,12 @@ class ErrorStateFilter:
         gate_prob: float,
         relinearize: Callable[[NavState, NavState | None], Measurement | None] | None = None,
         iterations: int = 1,
-        force: bool = False,
     ) -> AidStatus:
         """χ²-gated Kalman update, closed-loop correction and reset. Returns the aid-source status record.
 
         With ``relinearize`` (the measurement function of the current and clone nominal states) the update is
         iterated (IEKF in error-state form): at iterate e_i the model is re-linearized about x̂ ⊖ e_i and
         e_{i+1} = K_i (y_i + H_i e_i). This matters for vision while the heading error is still tens of degrees.
-        ``force`` fuses a measurement that fails the gate with R inflated until it passes (used after a gate
-        timeout, when the filter rather than the sensor is likely wrong); the status says "fused_inflated".
         """
         self.flush()
         P, H, R, y = self.kf.P, meas.H, meas.R, meas.y
@@ -231,17 +251,7 @@ class ErrorStateFilter:
             return AidStatus(meas.source, meas.time_s, False, "invalid", **status)
         reason = "fused"
         if ratio > 1.0:
-            if not force:
-                return AidStatus(meas.source, meas.time_s, False, "gated", **status)
-            # Inflate R (and so S) until the innovation sits on the gate: a conservative, bounded correction.
-            HPH = S - R
-            k = 1.0
-            while ratio > 1.0 and k < 1e6:
-                k *= 2.0
-                S = HPH + k * R
-                ratio = float(y @ np.linalg.solve(S, y)) / chi2_gate(gate_prob, dof)
-            R = k * R
-            reason = "fused_inflated"
+            return AidStatus(meas.source, meas.time_s, False, "gated", **status)
         y_lin = y
         if relinearize is not None and iterations > 1:
             e = np.zeros(st.N_STATE)

@@ -7,9 +7,11 @@ replays to the same numbers. Bad input is counted and dropped, never raised: see
 from __future__ import annotations
 
 import bisect
+import dataclasses
 import math
 from collections import Counter, deque
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -44,6 +46,9 @@ class Estimate:
     bias_gyro_rps: Array
     bias_accel_mps2: Array
     reset_counter: int
+    # 1σ of the bias estimates (square roots of the covariance diagonal); NaN when not given (hand-made estimates)
+    sd_bias_gyro_rps: Array = dataclasses.field(default_factory=lambda: np.full(3, np.nan))
+    sd_bias_accel_mps2: Array = dataclasses.field(default_factory=lambda: np.full(3, np.nan))
 
 
 class Navigator:
@@ -52,6 +57,9 @@ class Navigator:
     MAX_PENDING = 64
     GPS_LOST_AFTER_S = 3.0
     REBOOT_BACKWARD_S = 1.0  # a backward IMU time step larger than this is an autopilot reboot
+    # σ the measured states are released to at a GPS gate timeout, before the fix is fused (far wider than any
+    # fix, so the fix sets them): one value for the horizontal axes, one for down.
+    RELEASE_SD: ClassVar[dict[str, tuple[float, float]]] = {"gps_pos": (1000.0, 1000.0), "gps_vel": (100.0, 100.0)}
     MAX_BRIDGED_GAP_S = 60.0  # a forward IMU time step larger than this resets the filter instead of integrating
 
     def __init__(self, cfg: FilterConfig | None = None, initial: NavState | None = None, P0: Array | None = None):
@@ -219,14 +227,20 @@ class Navigator:
             meas = build()
             # After a gate timeout the filter, not the receiver, is the likely culprit (as EKF2 decides).
             first_reject = self._gps_rejected_since.get(meas.source)
-            force = first_reject is not None and fix.time_s - first_reject > self.cfg.gps.gate_timeout_s
-            status = f.fuse(meas, self.cfg.gps.gate_prob, force=force)
+            timed_out = first_reject is not None and fix.time_s - first_reject > self.cfg.gps.gate_timeout_s
+            status = f.fuse(meas, self.cfg.gps.gate_prob)
+            if timed_out and not status.fused:
+                # EKF2's answer: reset the measured states to the receiver (their covariance forgotten, their
+                # correlations dropped) rather than force the fix through a covariance that locked it out.
+                f.release(st.POS if meas.source == "gps_pos" else st.VEL, *self.RELEASE_SD[meas.source])
+                status = f.fuse(build(), self.cfg.gps.gate_prob)
+                if status.fused:
+                    status = dataclasses.replace(status, reason="fused_reset")
+                    self.events.append(f"{meas.source}: gate timeout, reset to the fix")
             if status.fused:
                 self._gps_rejected_since.pop(meas.source, None)
             elif first_reject is None:
                 self._gps_rejected_since[meas.source] = fix.time_s
-            if status.reason == "fused_inflated":
-                self.events.append(f"{meas.source}: gate timeout, fused with inflated noise")
             if status.fused and meas.source == "gps_pos":
                 self._last_gps_fused_t = fix.time_s
                 if self._gps_lost:
@@ -240,9 +254,12 @@ class Navigator:
         if f is None:
             self.counters["frame.before_init"] += 1
             return
-        status = self.vision.on_frame(f, fr)
+        status = self.vision.on_frame(f, fr, self.cfg.init.yaw_rad)
         self._record(status)
         self.counters[f"vision.{status.reason}"] += 1
+        if status.extra.get("heading_reset"):
+            self.counters["vision.heading_reset"] += 1
+            self.events.append("vision: gate timeout, heading uncertainty reset")
 
     def _record(self, status: AidStatus) -> None:
         self.statuses.append(status)
@@ -336,7 +353,7 @@ class Navigator:
         eul = dcm_to_euler(nav.C_b_n)
         J = euler_jacobian_phi(nav.C_b_n, eul)
         sd_eul = np.sqrt(((J @ P[st.ATT, st.ATT]) * J).sum(axis=1))  # diag(J P Jᵀ)
-        d = np.sqrt(P.diagonal()[:6])
+        d = np.sqrt(P.diagonal()[: st.N_CORE])  # position, velocity, (attitude), gyro and accelerometer bias
         # No copies: the nominal state's arrays are replaced, never modified in place, so these stay valid.
         return Estimate(
             nav.time_s,
@@ -353,6 +370,8 @@ class Navigator:
             nav.bias_gyro_rps,
             nav.bias_accel_mps2,
             self.reset_counter,
+            d[st.BG],
+            d[st.BA],
         )
 
     def pop_statuses(self) -> list[AidStatus]:

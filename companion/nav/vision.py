@@ -132,17 +132,23 @@ class VisionAid:
     def __init__(self, cfg: VisionConfig) -> None:
         self.cfg = cfg
         self.key_frame: TrackFrame | None = None
+        self._last_frame_t: float | None = None
+        self._gated_since: float | None = None
+        self._n_gated = 0
 
     def reset(self) -> None:
         self.key_frame = None
+        self._last_frame_t = None
+        self._gated_since, self._n_gated = None, 0
 
-    def on_frame(self, filt, frame: TrackFrame) -> AidStatus:  # filt: ErrorStateFilter (import cycle)
+    def on_frame(self, filt, frame: TrackFrame, heading_sd_rad: float = 0.2) -> AidStatus:  # filt: ErrorStateFilter
         cfg = self.cfg
         dt_back = filt.time_s - frame.time_s
         if dt_back < -1e-9 or dt_back > cfg.max_delay_s:
             return AidStatus("vision", frame.time_s, False, "stale" if dt_back > 0 else "future")
         dt_back = max(dt_back, 0.0)
         key = self.key_frame
+        last_t, self._last_frame_t = self._last_frame_t, frame.time_s
         if key is None or filt.clone_nav is None:
             return self._new_key(filt, frame, dt_back, "keyframe")
         cur = filt.state_at(dt_back)
@@ -160,7 +166,13 @@ class VisionAid:
         )
         age = frame.time_s - key.time_s
         n_common = len(np.intersect1d(key.ids, frame.ids, assume_unique=True))
-        if baseline < cfg.target_baseline_m and age < cfg.max_interval_s and n_common >= 2 * cfg.min_tracks:
+        # Fuse at the frame whose baseline is nearest the target: waiting iff the next frame (one more frame
+        # interval at the mean rate since the keyframe) is nearer. A plain `baseline < target` decides on
+        # millimetres whenever target/speed is a whole number of frame intervals (11 m at the paper's 11 m/s
+        # and 10 Hz), so ms of arrival jitter, through dt_back, changed which frames paired live.
+        step = baseline / age * (frame.time_s - last_t) if age > 0 and last_t is not None else 0.0
+        near_enough = baseline + 0.5 * step >= cfg.target_baseline_m
+        if not near_enough and age < cfg.max_interval_s and n_common >= 2 * cfg.min_tracks:
             return AidStatus("vision", frame.time_s, False, "waiting_baseline", extra={"baseline_m": baseline})
         rng = np.random.default_rng((key.seq * 1_000_003 + frame.seq) & 0xFFFFFFFF)
         meas, reason, sol, _ = vision_measurement(filt.clone_nav, cur, key, frame, dt_back, cfg, rng)
@@ -183,6 +195,18 @@ class VisionAid:
 
         status = filt.fuse(meas, cfg.gate_prob, relinearize, cfg.iterations)
         status.extra.update(extra)
+        if status.fused:
+            self._gated_since, self._n_gated = None, 0
+        elif status.reason == "gated":
+            self._n_gated += 1
+            if self._gated_since is None:
+                self._gated_since = frame.time_s
+            elif frame.time_s - self._gated_since > cfg.gate_timeout_s and self._n_gated >= 3:
+                # Not one outlier: every attempt for gate_timeout_s rejected, none fused.
+                filt.drop_clone()
+                filt.reset_heading_uncertainty(heading_sd_rad)
+                self._gated_since, self._n_gated = None, 0
+                status.extra["heading_reset"] = 1.0
         # Next frame starts a fresh keyframe (no shared pixel noise between fused pairs).
         self.key_frame = None
         filt.drop_clone()
