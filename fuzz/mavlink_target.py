@@ -12,10 +12,10 @@ flight behind it: autopilot known, filter initialized, origin set).
 
 Properties checked by :func:`run_program`:
 1. no exception escapes the service (parsing, dispatch, ingest, filter, outputs, periodic tasks, logging);
-2. every frame the parser delivers is counted (``mavlink.bad_data`` or ``rx.<TYPE>``), every IMU message of the
-   configured type is accounted for (``imu.malformed`` + ``imu.absurd`` + ``imu.bad_time`` + the navigator's
-   ``imu.received``), every non-finite IMU sample is counted ``imu.malformed``, every absurd one ``imu.absurd`` and
-   every one stamped beyond 2^53 µs ``imu.bad_time``, every GPS_RAW_INT is
+2. every frame the parser delivers is counted (``mavlink.bad_crc`` or ``mavlink.bad_data`` for BAD_DATA, else
+   ``rx.<TYPE>``), every IMU message of the configured type is accounted for (``imu.malformed`` + ``imu.absurd`` +
+   ``imu.bad_time`` + the navigator's ``imu.received``), every non-finite IMU sample is counted ``imu.malformed``,
+   every absurd one ``imu.absurd`` and every one stamped beyond 2^53 µs ``imu.bad_time``, every GPS_RAW_INT is
    accounted for (``gps.no_3d_fix`` + ``gps.no_time_reference`` + the navigator's ``gps.received``) and every fix
    beyond the poles is counted ``gps.malformed``; counter names stay a bounded set;
 3. the filter state stays finite: ``nav.filter`` is None or ``healthy()``, and ``estimate()`` is finite.
@@ -541,7 +541,11 @@ def check_outcome(out: Outcome, before_svc: Counter, before_nav: Counter) -> Non
         if mtype.startswith("UNKNOWN_"):
             unknown += k
             continue
-        key = "mavlink.bad_data" if mtype == "BAD_DATA" else f"rx.{mtype}"
+        if mtype == "BAD_DATA":  # split by pymavlink's reason: a failed CRC, or bytes that are not a frame
+            bad = c["mavlink.bad_crc"] + c["mavlink.bad_data"]
+            assert bad == k, f"{k} BAD_DATA frames parsed, mavlink.bad_crc + mavlink.bad_data say {bad}"
+            continue
+        key = f"rx.{mtype}"
         assert c[key] == k, f"{k} {mtype} frames parsed, counter {key} says {c[key]}"
     assert c["rx.unknown"] == unknown, (c["rx.unknown"], unknown)
     names = {k[3:] for k in svc.counters if k.startswith("rx.")} - {"other_system"}

@@ -65,7 +65,8 @@ def test_mavlink_programs_property(prog: mt.Program) -> None:
 def test_mavlink_every_frame_counted_on_pure_noise() -> None:
     rng = random.Random(3)
     out = mt.run_program(mt.Program("RAW_IMU", True, [mt.Op("raw", data=rng.randbytes(64)) for _ in range(40)]))
-    assert out.frames["BAD_DATA"] > 0 and out.svc.counters["mavlink.bad_data"] >= out.frames["BAD_DATA"]
+    c = out.svc.counters
+    assert out.frames["BAD_DATA"] > 0 and c["mavlink.bad_data"] + c["mavlink.bad_crc"] >= out.frames["BAD_DATA"]
 
 
 def test_mavlink_adversarial_imu_counted() -> None:
@@ -197,6 +198,35 @@ def test_regression_decoder_sigma_ratio(sigma: float, fx: float) -> None:
 # inlier, and the adaptive stopping rule divided by log(1 − 0) = 0: ZeroDivisionError out of Navigator.frame.
 def test_regression_ransac_without_inliers() -> None:
     prog = tt.TracksProgram([tt.Payload("fields", fields=[("fx_px", 7.114638603462546e194)], direct=True)])
+    svc = tt.run_program(prog)
+    assert svc.nav.last_status["vision"].reason != "fused"
+
+
+# Regression (companion/nav/epipolar.py, found by the long run's slice, seed 11): a program whose last frame has one
+# coordinate of 1.3e28 (and ids near 2^64) reached the 5-DOF motion refinement with overflowing residuals; its
+# Gauss–Newton normal matrix became NaN and eigvalsh raised LinAlgError out of Navigator.frame.
+def test_regression_refine_motion_collapsed_coordinates() -> None:
+    data = bytes.fromhex(
+        "11a35d67bd4cbf9486fa86e9bc976982ffe0dbc26002a8b78bbe8f9efa90b6938f7b75623f51f1e484e9f49e933e63bb"
+        "fe12134fd121cc0703d5dec6a7fb985be2d57a67c3c4fcc445b5a651a2a14ccd9299198fff1168af3e218a81c4dae397"
+        "76d346fff4b305c191d2a8272dcd22200aa7e9491793193ae37f39eba16f60af"
+    )  # the saved input, as fuzz/run.py --replay runs it
+    tt.fuzz_one(data)
+
+
+# Regression (companion/nav/epipolar.py, found by the 10^6 run, seed 21): a frame whose tracks all sit on one point
+# (after a frame scaled by 1e-9) left the inliers' weighted least squares with a singular normal matrix: LinAlgError
+# out of Navigator.frame. Refused as ill_conditioned now.
+def test_regression_translation_inliers_on_one_point() -> None:
+    prog = tt.TracksProgram(
+        [
+            tt.Payload("fields", fields=[("ids_dup", 38152)], direct=True),
+            tt.Payload(
+                "fields", fields=[("uv_scale", 1e-09), ("seq", 2**32 - 1), ("camera_id", 2**64 - 1)], direct=True
+            ),
+            tt.Payload("fields", fields=[("uv_same", 0), ("subset", 10), ("capture", 1)], direct=True),
+        ]
+    )
     svc = tt.run_program(prog)
     assert svc.nav.last_status["vision"].reason != "fused"
 

@@ -62,11 +62,19 @@ def _residual_var(m1: Array, b: Array, R_c: Array, t: Array, sigma: float) -> Ar
     return sigma**2 * (np.sum(d_a**2, axis=1) + np.sum(d_m2**2, axis=1))
 
 
-def _wls(C: Array, w: Array) -> tuple[Array, Array]:
+def _wls(C: Array, w: Array) -> tuple[Array, Array] | None:
+    """Weighted least squares for (u_T, v_T) and its normal matrix; None when that matrix is singular or not
+    finite (inliers that all agree on one line, weights at the edge of float range)."""
     A = C[:, :2]
     AtW = A.T * w
     N = AtW @ A
-    return np.linalg.solve(N, -AtW @ C[:, 2]), N
+    if not np.all(np.isfinite(N)):
+        return None
+    try:
+        uv = np.linalg.solve(N, -AtW @ C[:, 2])
+    except np.linalg.LinAlgError:
+        return None
+    return (uv, N) if np.all(np.isfinite(uv)) else None
 
 
 def solve_translation(
@@ -144,7 +152,10 @@ def solve_translation(
         inl = (C @ t) ** 2 < inlier_chi2 * var
         if inl.sum() < min_inliers:
             return fail("too_few_inliers", float(np.median(flow)))
-        uv, N = _wls(C[inl], 1.0 / var[inl])
+        sol = _wls(C[inl], 1.0 / var[inl])
+        if sol is None:
+            return fail("ill_conditioned", float(np.median(flow[inl])))
+        uv, N = sol
         t = np.array([uv[0], uv[1], 1.0])
     parallax = float(np.median(flow[inl]))
     ev = np.linalg.eigvalsh(N)
@@ -153,9 +164,15 @@ def solve_translation(
         return fail("ill_conditioned", parallax, cond)
 
     var = _residual_var(m1, b, R_c, t, sigma_norm)
-    uv, N = _wls(C[inl], 1.0 / var[inl])
+    sol = _wls(C[inl], 1.0 / var[inl])
+    if sol is None:
+        return fail("ill_conditioned", parallax, cond)
+    uv, N = sol
     t = np.array([uv[0], uv[1], 1.0])
-    cov = np.linalg.inv(N)
+    try:
+        cov = np.linalg.inv(N)
+    except np.linalg.LinAlgError:
+        return fail("ill_conditioned", parallax, cond)
     # Sensitivity of the solution to a rotation error: ∂r_i/∂δθ = b_i × (a_i × t).
     a = np.column_stack([m1, np.ones(n)])[inl]
     D = np.cross(b[inl], np.cross(a, t))
@@ -253,6 +270,8 @@ def refine_motion(
         if done:
             break
     theta = dcm_to_rotvec(R @ R_c.T)
+    if not np.all(np.isfinite(N)):  # overflowing residuals (a coordinate of 1e28 got this far): NaN steps
+        return MotionSolution(False, "ill_conditioned", uv, theta, np.full((5, 5), np.nan), math.inf)
     ev = np.linalg.eigvalsh(N)
     cond = float(ev[-1] / max(ev[0], 1e-300))
     if not np.isfinite(cond) or cond > max_cond or ev[0] <= 0:
