@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 DEMO_OUT ?= out/demo
 
-.PHONY: demo test lint bench clean mc faults validate fuzz
+.PHONY: demo test lint bench clean mc faults validate fuzz soak
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -39,6 +39,12 @@ fuzz: $(STAMP)
 
 faults: $(STAMP)
 	$(BIN)/python -m sitl.campaign --out out/faults
+
+# One simulated hour at 400 Hz IMU with vision through the live chain (bench/soak.py); prints the table, exit 1 on
+# a failed check. E.g. SOAK_ARGS="--speedup 4 --link tcp" on a loaded machine.
+SOAK_ARGS ?= --speedup 8 --link udp
+soak: $(STAMP)
+	$(BIN)/python bench/soak.py --minutes 60 --imu-rate 400 --out out/soak $(SOAK_ARGS)
 
 bench: $(STAMP)
 	$(BIN)/python bench/suite.py $(BENCH_ARGS)

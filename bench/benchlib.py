@@ -4,14 +4,13 @@ from __future__ import annotations
 
 import contextlib
 import os
-import socket
 import subprocess
 import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
 
-from sitl.procs import process, stop  # noqa: F401  (the benchmarks import them from here)
+from sitl.procs import free_port, process, stop  # noqa: F401  (the benchmarks import them from here)
 
 BIN = Path(sys.executable).parent
 ROOT = Path(__file__).resolve().parents[1]
@@ -32,12 +31,6 @@ def timed(fn: Callable[[], object], repeat: int = 1) -> dict[str, float]:
 def rates(n: int, t: dict[str, float]) -> dict[str, float]:
     """Items per wall-clock second and per CPU second from :func:`timed`'s times (kept alongside)."""
     return {"per_s": n / t["wall_s"], "per_cpu_s": n / t["cpu_s"], **t}
-
-
-def free_port(kind: int = socket.SOCK_DGRAM) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def console(name: str) -> str:
@@ -67,10 +60,22 @@ def proc_cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / CLK_TCK
 
 
-def proc_rss_mb(pid: int) -> float:
-    """Resident set size of a process [MiB] (/proc/<pid>/status VmRSS)."""
+def proc_memory_kb(pid: int) -> dict[str, int]:
+    """Resident memory of a process [kB] from /proc/<pid>/status: VmRSS and its parts RssAnon, RssFile and
+    RssShmem, as ``rss``, ``anon``, ``file``, ``shmem`` (raises OSError once the process has gone)."""
+    keys = {"VmRSS": "rss", "RssAnon": "anon", "RssFile": "file", "RssShmem": "shmem"}
+    out = {}
     with open(f"/proc/{pid}/status") as f:
         for line in f:
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024.0
-    raise RuntimeError(f"no VmRSS for pid {pid}")
+            name, _, rest = line.partition(":")
+            if name in keys:
+                out[keys[name]] = int(rest.split()[0])
+    return out
+
+
+def proc_rss_mb(pid: int) -> float:
+    """Resident set size of a process [MiB] (/proc/<pid>/status VmRSS)."""
+    rss = proc_memory_kb(pid).get("rss")
+    if rss is None:
+        raise RuntimeError(f"no VmRSS for pid {pid}")
+    return rss / 1024.0

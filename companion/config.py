@@ -24,6 +24,8 @@ class ConfigError(ValueError):
 class LinkConfig:
     url: str = "udpin:127.0.0.1:14550"  # pymavlink spelling: udpin:, udpout:, tcp:, tcpin:, or a serial device
     baud: int = 921600  # serial only [bit/s]
+    # SO_RCVBUF asked for on UDP links; the kernel caps it at net.core.rmem_max (a warning) [bytes]; 0: its default
+    udp_rcvbuf_bytes: int = 4 * 1024 * 1024
 
 
 @dataclass
@@ -49,6 +51,9 @@ class ZenohSettings:
     listen: list[str] = field(default_factory=lambda: ["tcp/127.0.0.1:7447"])  # workers connect here
     connect: list[str] = field(default_factory=list)  # e.g. a fleet router
     multicast_scouting: bool = False
+    # Zenoh's shared-memory transport (on by default in Zenoh 1.x): off, or the first track message of 3 KiB or
+    # more from a peer on this host maps that peer's 16 MiB pool into the service (companion/adapters/zenoh_io.py)
+    shared_memory: bool = False
     enabled: bool = True  # off: no camera tracks (GPS/INS only)
 
 
@@ -197,6 +202,8 @@ def _validate(cfg: ServiceConfig) -> None:
     for key in ("estimate_hz", "health_hz"):
         if not 0 < getattr(cfg.fleet, key) <= 20:
             raise ConfigError(f"'fleet.{key}' must be in (0, 20] Hz (got {getattr(cfg.fleet, key)})")
+    if not (cfg.link.udp_rcvbuf_bytes == 0 or 4096 <= cfg.link.udp_rcvbuf_bytes < 2**31):
+        raise ConfigError(f"'link.udp_rcvbuf_bytes' must be 0 or 4096..2147483647 (got {cfg.link.udp_rcvbuf_bytes})")
     if not 1 <= cfg.outputs.component_id <= 255:
         raise ConfigError("'outputs.component_id' must be 1..255")
     from companion.adapters.mavlink_ingest import IMU_MESSAGES

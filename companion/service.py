@@ -23,7 +23,7 @@ import numpy as np
 
 from companion.adapters import tcpin
 from companion.adapters.mavlink_ingest import ImuIngest, gps_fix
-from companion.adapters.mavlink_io import mavlink, open_link
+from companion.adapters.mavlink_io import mavlink, open_link, udp_drops
 from companion.adapters.tracks_codec import TrackDecodeError, decode_tracks
 from companion.config import ServiceConfig, as_json
 from companion.fault_watch import FaultWatch
@@ -107,7 +107,10 @@ class CompanionService:
             self.rec.mavlink_in(bytes(msg.get_msgbuf()))
         mtype = msg.get_type()
         if mtype == "BAD_DATA":
-            c["mavlink.bad_data"] += 1
+            # pymavlink's reason tells a whole frame whose CRC fails ("invalid MAVLink CRC in msgID ...") from
+            # bytes that are not a frame at all (bad prefix, length, flags, signature): line noise vs corruption
+            crc = "invalid MAVLink CRC" in str(getattr(msg, "reason", ""))
+            c["mavlink.bad_crc" if crc else "mavlink.bad_data"] += 1
             return
         key = self._rx_keys.get(mtype)
         if key is None:
@@ -525,6 +528,7 @@ class CompanionService:
                 k: {"time_s": v.time_s, "fused": v.fused, "reason": v.reason, "test_ratio": v.test_ratio}
                 for k, v in self.nav.last_status.items()
             },
+            "link": self.link_health(),
             # Sizes of the buffers that live as long as the process (each capped in code; bench/soak.py checks them).
             "queues": {
                 "nav.pending": len(self.nav._pending),
@@ -538,6 +542,17 @@ class CompanionService:
             },
         }
 
+    def link_health(self) -> dict:
+        """The autopilot link: up or not, and on UDP the receive buffer the kernel granted (bytes, as getsockopt
+        reports it) against the one asked for, and the datagrams it dropped because that buffer was full."""
+        rcvbuf = getattr(self.conn, "rcvbuf", None)
+        out: dict = {"url": self.cfg.link.url, "up": self._link_up}
+        if rcvbuf is not None:
+            drops = udp_drops(self.conn.port) if self._link_up else None
+            out |= {"rcvbuf_bytes": rcvbuf["granted"], "rcvbuf_requested_bytes": rcvbuf["requested"]}
+            out |= {"rcvbuf_capped": rcvbuf["capped"], "udp_drops": drops}
+        return out
+
     def summary(self) -> str:
         nc = self.nav.counters
         c = self.counters
@@ -547,7 +562,7 @@ class CompanionService:
         parts = [
             f"imu {self.imu_rate.rate():.0f}Hz rx {nc['imu.received']} drop {dropped + c['imu.absurd']}",
             f"gps fused {nc['gps_pos.fused']} rej {nc['gps_pos.gated'] + nc['gps.no_3d_fix']}",
-            f"bad {c['mavlink.bad_data']}",
+            f"bad {c['mavlink.bad_data']}+{c['mavlink.bad_crc']} crc",
             f"att {self.out_rate['ATTITUDE'].rate():.0f}Hz",
             f"vpe {self.out_rate['VISION_POSITION_ESTIMATE'].rate():.0f}Hz",
             f"latency {lat}",
@@ -633,6 +648,7 @@ class CompanionService:
                 source_system=1,
                 source_component=self.cfg.outputs.component_id,
                 baud=self.cfg.link.baud,
+                rcvbuf_bytes=self.cfg.link.udp_rcvbuf_bytes,
             )
         except ValueError as e:
             self.counters["link.reopen_failed"] += 1
@@ -736,14 +752,23 @@ class CompanionService:
 
         z = self.cfg.zenoh
         try:
-            session = open_session(ZenohConfig(z.mode, list(z.listen), list(z.connect), z.multicast_scouting))
+            zc = ZenohConfig(z.mode, list(z.listen), list(z.connect), z.multicast_scouting)
+            zc.shared_memory = z.shared_memory  # off by default: [zenoh] shared_memory in config/companion.toml
+            session = open_session(zc)
         except ValueError as e:
             log.error("%s; continuing without camera tracks", e)
             self.counters["zenoh.open_failed"] += 1
             return None, None
         key = tracks_key(self.cfg.vehicle)
         sub = session.declare_subscriber(key, lambda sample: self.on_tracks_payload(sample.payload.to_bytes()))
-        log.info("zenoh: %s, listening %s, connecting %s; tracks on %s", z.mode, z.listen, z.connect, key)
+        log.info(
+            "zenoh: %s, listening %s, connecting %s, shared memory %s; tracks on %s",
+            z.mode,
+            z.listen,
+            z.connect,
+            "on" if z.shared_memory else "off",
+            key,
+        )
         return session, sub
 
 
@@ -763,7 +788,13 @@ def run_service(cfg: ServiceConfig, health_file: str | None = None, early_stop: 
         return 2
     conn = None
     try:
-        conn = open_link(cfg.link.url, source_system=1, source_component=cfg.outputs.component_id, baud=cfg.link.baud)
+        conn = open_link(
+            cfg.link.url,
+            source_system=1,
+            source_component=cfg.outputs.component_id,
+            baud=cfg.link.baud,
+            rcvbuf_bytes=cfg.link.udp_rcvbuf_bytes,
+        )
     except ValueError as e:
         if not cfg.link.url.startswith(("tcp:", "/dev/")):
             print(f"companion: error: {e}", file=sys.stderr, flush=True)

@@ -171,7 +171,8 @@ class CameraStream:
 def open_zenoh(connect: Sequence[str], listen: Sequence[str]) -> zenoh.Session:
     """The simulator's peer session; raises ValueError with one line when Zenoh refuses an endpoint."""
     try:
-        return open_session(ZenohConfig(connect=list(connect), listen=list(listen)))
+        # Shared memory on: the camera worker's images (300 KiB) go through it; the service refuses it for tracks.
+        return open_session(ZenohConfig(connect=list(connect), listen=list(listen), shared_memory=True))
     except Exception as e:  # ValueError from open_session; zenoh.ZError when the config refuses an endpoint
         text = str(e).splitlines()[0] if str(e) else type(e).__name__
         text = re.sub(r" at /\S+?\.rs:\d+\.?", "", text)  # Rust source locations say nothing to a user

@@ -27,7 +27,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from sitl.procs import process, pty_pair
+from sitl.procs import free_port, process, pty_pair
 
 BIN = Path(sys.executable).parent
 
@@ -152,12 +152,6 @@ FULL = (
         note="rendered frames → OpenCV tracker",
     ),
 )
-
-
-def free_port(kind: int = socket.SOCK_DGRAM) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def fly(run: Run, out: Path) -> dict[str, Any]:

@@ -1,5 +1,5 @@
-"""Processes and serial pairs for runs that start the companion and the simulator: the campaign, the benchmarks
-and the tests share these, so every process is stopped the same way whatever happens."""
+"""Processes, free loopback ports and serial pairs for runs that start the companion and the simulator: the
+campaign, the benchmarks and the tests share these, so every process is stopped the same way whatever happens."""
 
 from __future__ import annotations
 
@@ -7,12 +7,20 @@ import contextlib
 import os
 import select
 import signal
+import socket
 import subprocess
 import threading
 import time
 import tty
 from collections.abc import Iterator
 from pathlib import Path
+
+
+def free_port(kind: int = socket.SOCK_DGRAM) -> int:
+    """A loopback port free for now (UDP by default; ``socket.SOCK_STREAM`` for TCP)."""
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
 
 
 def stop(p: subprocess.Popen, timeout_s: float = 10.0) -> None:

@@ -2,19 +2,12 @@
 
 from __future__ import annotations
 
-import socket
 import sys
 from pathlib import Path
 
-from sitl.procs import process, pty_pair  # noqa: F401  (the tests import them from here)
+from sitl.procs import free_port, process, pty_pair  # noqa: F401  (the tests import them from here)
 
 BIN = Path(sys.executable).parent
-
-
-def free_port(kind: int = socket.SOCK_DGRAM) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def sitl_cmd(*args: str) -> list[str]:

@@ -2,6 +2,14 @@
 
 The service listens on ``tcp/127.0.0.1:7447``; workers and the simulator connect to it. A fleet router is a
 configuration change (``connect`` to the router's endpoint), not a code change.
+
+Shared memory is off unless asked for (``shared_memory``). Zenoh 1.x enables it by default
+(``transport/shared_memory/enabled``) and then copies every message of 3 KiB or more into a 16 MiB pool of the
+sender's (``transport_optimization``), which each receiving process on the host maps: 17 MB of resident memory in
+the receiver for messages that would have cost a few KiB each. A link uses shared memory only when both of its
+sessions enable it, so one session with it off keeps every link of its own off it (and the peer then allocates no
+pool for that link). The simulator's 300 KiB camera images to the camera worker are worth it (loopback median
+0.7 ms against 1.3 ms over TCP); the service's track messages of a few KiB are not.
 """
 
 from __future__ import annotations
@@ -37,6 +45,7 @@ class ZenohConfig:
     connect: list[str] = field(default_factory=list)
     multicast_scouting: bool = False
     connect_timeout_ms: int = -1  # -1: keep trying in the background (peer, router); a client's open blocks so long
+    shared_memory: bool = False  # Zenoh's shared-memory transport (see the module docstring); Zenoh's default is on
 
 
 def open_session(cfg: ZenohConfig) -> zenoh.Session:
@@ -47,6 +56,7 @@ def open_session(cfg: ZenohConfig) -> zenoh.Session:
         conf.insert_json5("listen/endpoints", json.dumps(cfg.listen))
         conf.insert_json5("connect/endpoints", json.dumps(cfg.connect))
         conf.insert_json5("scouting/multicast/enabled", json.dumps(cfg.multicast_scouting))
+        conf.insert_json5("transport/shared_memory/enabled", json.dumps(cfg.shared_memory))
         # Keep trying to reach the endpoints we were given: the peer may start later or restart.
         conf.insert_json5("connect/timeout_ms", json.dumps(cfg.connect_timeout_ms))
         conf.insert_json5("connect/exit_on_failure", "false")

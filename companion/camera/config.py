@@ -34,9 +34,14 @@ class ZenohSection:
     connect: list[str] = field(default_factory=lambda: [DEFAULT_ENDPOINT])
     listen: list[str] = field(default_factory=list)
     multicast_scouting: bool = False
+    # Zenoh's shared-memory transport, on a link only when its peer enables it too: the simulator's images come
+    # through it; the service keeps it off, so tracks go to it over TCP (companion/adapters/zenoh_io.py)
+    shared_memory: bool = True
 
     def session_config(self) -> ZenohConfig:
-        return ZenohConfig(self.mode, list(self.listen), list(self.connect), self.multicast_scouting)
+        return ZenohConfig(
+            self.mode, list(self.listen), list(self.connect), self.multicast_scouting, shared_memory=self.shared_memory
+        )
 
 
 @dataclass
