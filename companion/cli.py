@@ -49,16 +49,8 @@ def _parser() -> argparse.ArgumentParser:
     rn.add_argument("--zenoh-connect", action="append", default=None, help="override zenoh.connect (repeatable)")
     rn.add_argument("--no-zenoh", action="store_true", help="no camera tracks (GPS/INS only)")
     rn.add_argument("--record-dir", default=None, help="override recording.directory")
-    rn.add_argument("--no-record", action="store_true", help="do not record")
-    rn.add_argument(
-        "--foxglove",
-        type=int,
-        nargs="?",
-        const=8765,
-        default=None,
-        metavar="PORT",
-        help="serve the recording's channels on a local Foxglove WebSocket (default port 8765)",
-    )
+    rn.add_argument("--no-record", action="store_true", help="do not record (--foxglove still serves its channels)")
+    _foxglove_option(rn)
     cm = sub.add_parser("camera", help="the camera worker: frames in, feature tracks out on Zenoh")
     cm.add_argument("--config", type=Path, default=None, help="TOML configuration (default: the simulator camera)")
     cm.add_argument(
@@ -82,12 +74,24 @@ def _parser() -> argparse.ArgumentParser:
         help="override wait_subscriber_s: wait for a tracks subscriber before the first frame",
     )
     cm.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
-    rp = sub.add_parser("replay", help="replay a .tlog, DataFlash .bin or our MCAP recording offline")
+    rp = sub.add_parser(
+        "replay",
+        help="replay a .tlog, DataFlash .bin or our MCAP recording offline",
+        description="Replays LOG through the live service's code, as fast as it can (or paced: --speed), and "
+        "prints a summary. Exit status 0; 2 when the log is refused (unreadable or empty, no IMU or GPS "
+        "messages, an IMU too slow for the filter: one line saying what was found, nothing written); 3 when the "
+        "log is cut off (a power cut, an interrupted download, a killed recording): what precedes the cut is "
+        "replayed and written, and a last line gives the byte where it is cut and how much was read.",
+    )
     rp.add_argument("log", help="the log file")
     rp.add_argument("--tracks", default=None, help="feature tracks from an MCAP recording")
     rp.add_argument("--config", type=Path, default=None, help="TOML configuration (MCAP: the recorded one)")
     rp.add_argument("--out", default=None, help="record the replay to this MCAP file")
-    rp.add_argument("--csv", default=None, help="write estimates as CSV (DESIGN §5 columns)")
+    rp.add_argument(
+        "--csv",
+        default=None,
+        help="write estimates as CSV: DESIGN §5's columns first, then position/velocity σ, the biases and their σ",
+    )
     rp.add_argument("--plot", default=None, help="write PNG figures into this directory")
     rp.add_argument("--imu-message", default=None, help="tlog/MCAP: the IMU message (default from the config)")
     rp.add_argument("--imu-instance", type=int, default=0, help="DataFlash: IMU instance (0 = IMU, 1 = IMU2, ...)")
@@ -100,6 +104,10 @@ def _parser() -> argparse.ArgumentParser:
     )
     rp.add_argument("--compare-until", type=float, default=float("inf"), help="... and up to this sensor time [s]")
     rp.add_argument("--quiet", action="store_true", help="no progress bar")
+    _foxglove_option(rp)
+    rp.add_argument("--speed", type=float, default=None, metavar="X",
+                    help="pace the replay to X times the log's sensor time (default: as fast as it can; with "
+                    "--foxglove: 1, real time; 0: as fast as it can)")  # fmt: skip
     rc = sub.add_parser("recover", help="rewrite the readable part of a damaged MCAP recording")
     rc.add_argument("file")
     rc.add_argument("out", nargs="?", default=None, help="default: FILE with .recovered.mcap")
@@ -111,6 +119,33 @@ def _parser() -> argparse.ArgumentParser:
         "--executable", default=None, metavar="PATH", help="ExecStart= executable (default: this companion script)"
     )
     return p
+
+
+def _foxglove_option(p: argparse.ArgumentParser) -> None:
+    """``--foxglove [PORT]``, the same for run and replay: the recording's channels live on 127.0.0.1:PORT."""
+    p.add_argument(
+        "--foxglove",
+        type=int,
+        nargs="?",
+        const=8765,
+        default=None,
+        metavar="PORT",
+        help="serve the recording's channels live on a local Foxglove WebSocket, ws://127.0.0.1:PORT (default "
+        "port 8765), whether or not a file is written",
+    )
+
+
+def _port_in_use(port: int) -> str | None:
+    """Why 127.0.0.1:PORT cannot be listened on, or None (checked up front for a one-line error)."""
+    import socket
+
+    with socket.socket() as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError as e:
+            return e.strerror or str(e)
+    return None
 
 
 def _fleet_parsers(sub) -> None:
@@ -175,7 +210,13 @@ def _run(args: argparse.Namespace) -> int:
     if args.no_record:
         cfg.recording.enabled = False
     if args.foxglove is not None:
+        if not 1 <= args.foxglove <= 65535 or (why := _port_in_use(args.foxglove)):
+            print(f"companion: error: --foxglove {args.foxglove}: {why or 'a port is 1..65535'}", file=sys.stderr)
+            return 2
         cfg.recording.foxglove_port = args.foxglove
+    if cfg.recording.foxglove_port > 0 and not cfg.recording.enabled:
+        # The live view is the recorder's channels: keep the recorder, without its files.
+        cfg.recording.enabled, cfg.recording.files = True, False
     try:
         from companion.config import _validate
 
@@ -238,6 +279,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.cmd == "run":
         return _run(args)
     if args.cmd == "replay":
+        if args.foxglove is not None and (not 1 <= args.foxglove <= 65535 or (why := _port_in_use(args.foxglove))):
+            print(f"companion: error: --foxglove {args.foxglove}: {why or 'a port is 1..65535'}", file=sys.stderr)
+            return 2
         from companion.replay import run_replay
 
         return run_replay(args)

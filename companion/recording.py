@@ -3,26 +3,41 @@ health snapshots and log lines — self-describing, rotated by size and time, pr
 
 Inputs are stored byte for byte with a global sequence number (``companion.v1.RawFrame``), so replay feeds the
 service exactly what it handled, in the same order (ArduPilot EKF3's data-abstraction idea: record at the
-boundary). Estimates use Foxglove's well-known schemas (LocationFix, PoseInFrame); log lines use Log.
-The writer is flushed every ``flush_interval_s`` (checked each service loop tick, 50 ms), so a killed process
-loses about that much.
+boundary). Estimates use Foxglove's well-known schemas (LocationFix, PoseInFrame, and FrameTransform ned →
+base_link); log lines use Log. The writer is flushed often enough (checked each service loop tick, 50 ms) that
+nothing older than ``flush_interval_s`` is lost when the process is killed.
+
+The same channels can be served live on a local Foxglove WebSocket (``foxglove_port``), with or without files
+(``files = false``: the live view alone, e.g. ``companion run --no-record --foxglove``).
 """
 
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import logging
 import math
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
 import foxglove
 from foxglove import Schema
-from foxglove.channels import LocationFixChannel, LogChannel, PoseInFrameChannel
+from foxglove.channels import FrameTransformChannel, LocationFixChannel, LogChannel, PoseInFrameChannel
 from foxglove.mcap import MCAPWriteOptions
-from foxglove.messages import LocationFix, Log, LogLevel, Pose, PoseInFrame, Quaternion, Timestamp, Vector3
+from foxglove.messages import (
+    FrameTransform,
+    LocationFix,
+    Log,
+    LogLevel,
+    Pose,
+    PoseInFrame,
+    Quaternion,
+    Timestamp,
+    Vector3,
+)
 from google.protobuf import descriptor_pb2
 
 from companion.nav.rotation import dcm_to_quat
@@ -33,6 +48,10 @@ log = logging.getLogger("companion.recording")
 TOPIC_MAVLINK_IN = "/mavlink/in"
 TOPIC_TRACKS_IN = "/tracks/in"
 TOPIC_MAVLINK_OUT = "/mavlink/out"
+TOPIC_TF = "/tf"  # foxglove.FrameTransform: parent "ned" (the origin) → child "base_link" (the body, FRD)
+# The service loop calls tick() every 50 ms: flushing this much early keeps every message older than
+# flush_interval_s on disk even when a tick comes late.
+FLUSH_MARGIN_S = 0.1
 
 
 def _fds(file_descriptor) -> bytes:
@@ -69,6 +88,7 @@ class RecordingConfig:
     budget_mb: float = 2048.0  # delete the oldest recordings beyond this total [MiB]
     flush_interval_s: float = 1.0  # crash safety: at most this much is lost on SIGKILL [s]
     foxglove_port: int = 0  # > 0: serve the same channels on a local Foxglove WebSocket (127.0.0.1)
+    files: bool = True  # False: no MCAP files, only the live view (companion run --no-record --foxglove)
 
 
 class Recorder:
@@ -77,7 +97,8 @@ class Recorder:
     def __init__(self, cfg: RecordingConfig, config_json: str = "{}") -> None:
         self.cfg = cfg
         self.dir = Path(cfg.directory)
-        self.dir.mkdir(parents=True, exist_ok=True)
+        if cfg.files:
+            self.dir.mkdir(parents=True, exist_ok=True)
         self.ctx = foxglove.Context()
         self._config_json = config_json
         self.seq = 0
@@ -93,6 +114,7 @@ class Recorder:
         self.ch_health = foxglove.Channel("/health", schema=HEALTH_SCHEMA, context=c)
         self.ch_fix = LocationFixChannel("/estimate/location", context=c)
         self.ch_pose = PoseInFrameChannel("/estimate/pose_ned", context=c)
+        self.ch_tf = FrameTransformChannel(TOPIC_TF, context=c)
         self.ch_log = LogChannel("/log", context=c)
         self._writer = None
         self._path: Path | None = None
@@ -100,8 +122,21 @@ class Recorder:
         self._last_flush = 0.0
         self._server = None
         if cfg.foxglove_port > 0:
-            self._server = foxglove.start_server(name="companion", host="127.0.0.1", port=cfg.foxglove_port, context=c)
-        self._open()
+            try:
+                self._server = foxglove.start_server(
+                    name="companion", host="127.0.0.1", port=cfg.foxglove_port, context=c
+                )
+            except RuntimeError as e:  # FoxgloveError: e.g. the port is in use
+                # strerror carries the text: callers report OSError as "...: {e.strerror}"
+                raise OSError(errno.EADDRINUSE, f"Foxglove WebSocket on 127.0.0.1:{cfg.foxglove_port}: {e}") from None
+            log.info("live Foxglove view on ws://127.0.0.1:%d", self._server.port)
+        if cfg.files:
+            self._open()
+
+    @property
+    def server_port(self) -> int | None:
+        """The live Foxglove WebSocket's port, or None when it is off."""
+        return self._server.port if self._server is not None else None
 
     @property
     def path(self) -> Path | None:
@@ -121,7 +156,7 @@ class Recorder:
         self._prune()
 
     def _prune(self) -> None:
-        files = sorted(self.dir.glob("companion-*.mcap"), key=lambda p: p.stat().st_mtime)
+        files = sorted(self.dir.glob("companion-*.mcap"), key=lambda p: (p.stat().st_mtime_ns, p.name))
         total = sum(p.stat().st_size for p in files)
         budget = self.cfg.budget_mb * 2**20
         for p in files:
@@ -136,7 +171,7 @@ class Recorder:
         if self._writer is None:
             return
         now = time.monotonic()
-        if now - self._last_flush >= self.cfg.flush_interval_s:
+        if now - self._last_flush >= self.cfg.flush_interval_s - FLUSH_MARGIN_S:
             self._writer.flush()
             self._last_flush = now
             size = self._path.stat().st_size if self._path and self._path.exists() else 0
@@ -222,6 +257,16 @@ class Recorder:
                 ),
                 log_time=time.time_ns(),
             )
+            self.ch_tf.log(
+                FrameTransform(
+                    timestamp=ts,
+                    parent_frame_id="ned",
+                    child_frame_id="base_link",
+                    translation=Vector3(x=ned[0], y=ned[1], z=ned[2]),
+                    rotation=Quaternion(x=x, y=y, z=z, w=w),
+                ),
+                log_time=time.time_ns(),
+            )
 
     def log_line(self, level: int, name: str, text: str) -> None:
         lv = (
@@ -248,3 +293,22 @@ class RecorderLogHandler(logging.Handler):
     def emit(self, record: logging.LogRecord) -> None:
         with contextlib.suppress(Exception):  # a logging handler must never raise
             self.rec.log_line(record.levelno, record.name, record.getMessage())
+
+
+def recorded_outputs(
+    path: Path, types: tuple[str, ...] = ("ATTITUDE", "VISION_POSITION_ESTIMATE")
+) -> Iterator[tuple[str, tuple]]:
+    """Every MAVLink message of ``types`` that the service sent (TOPIC_MAVLINK_OUT) in file order, as (type, field
+    values): what a replay of the recording must reproduce bit for bit. Streamed: an hour is 300,000 of them."""
+    from mcap.reader import make_reader
+
+    from companion.adapters.mavlink_io import mavlink
+
+    parser = mavlink.MAVLink(None)
+    with Path(path).open("rb") as f:
+        for _, _, m in make_reader(f).iter_messages(topics=[TOPIC_MAVLINK_OUT], log_time_order=False):
+            for msg in parser.parse_buffer(recording_pb2.RawFrame.FromString(m.data).data) or []:
+                if msg.get_type() in types:
+                    d = msg.to_dict()
+                    d.pop("mavpackettype")
+                    yield msg.get_type(), tuple(tuple(v) if isinstance(v, list) else v for v in d.values())

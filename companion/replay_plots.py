@@ -18,14 +18,9 @@ def _plt():
     return plt
 
 
-def plot_all(res, out: Path, compare_after: float = 60.0) -> list[Path]:
-    out.mkdir(parents=True, exist_ok=True)
+def state_figure(t, E):
+    """Attitude, velocity, gyro and accelerometer bias, each with its ±3σ band (from the filter covariance)."""
     plt = _plt()
-    files: list[Path] = []
-    if not res.estimates:
-        return files
-    t = np.array([x for x, _ in res.estimates])
-    E = [e for _, e in res.estimates]
 
     def arr(f):
         return np.array([f(e) for e in E])
@@ -34,8 +29,10 @@ def plot_all(res, out: Path, compare_after: float = 60.0) -> list[Path]:
         ("attitude", "deg", arr(lambda e: np.degrees(e.euler_rad)), arr(lambda e: np.degrees(e.sd_euler_rad)),
          ["roll", "pitch", "yaw"]),
         ("velocity", "m/s", arr(lambda e: e.vel_n_mps), arr(lambda e: e.sd_vel_n_mps), ["north", "east", "down"]),
-        ("gyro bias", "deg/s", arr(lambda e: np.degrees(e.bias_gyro_rps)), None, ["x", "y", "z"]),
-        ("accelerometer bias", "m/s²", arr(lambda e: e.bias_accel_mps2), None, ["x", "y", "z"]),
+        ("gyro bias", "deg/s", arr(lambda e: np.degrees(e.bias_gyro_rps)),
+         arr(lambda e: np.degrees(e.sd_bias_gyro_rps)), ["x", "y", "z"]),
+        ("accelerometer bias", "m/s²", arr(lambda e: e.bias_accel_mps2), arr(lambda e: e.sd_bias_accel_mps2),
+         ["x", "y", "z"]),
     ]  # fmt: skip
     fig, axes = plt.subplots(len(groups), 3, figsize=(14, 11), sharex=True)
     for row, (name, unit, val, sd, labels) in enumerate(groups):
@@ -50,6 +47,22 @@ def plot_all(res, out: Path, compare_after: float = 60.0) -> list[Path]:
     for ax in axes[-1]:
         ax.set_xlabel("sensor time [s]")
     fig.tight_layout()
+    return fig, axes
+
+
+def plot_all(res, out: Path, compare_after: float = 60.0) -> list[Path]:
+    out.mkdir(parents=True, exist_ok=True)
+    plt = _plt()
+    files: list[Path] = []
+    if not res.estimates:
+        return files
+    t = np.array([x for x, _ in res.estimates])
+    E = [e for _, e in res.estimates]
+
+    def arr(f):
+        return np.array([f(e) for e in E])
+
+    fig, _ = state_figure(t, E)
     p = out / "state.png"
     fig.savefig(p, dpi=100)
     plt.close(fig)
