@@ -1,6 +1,6 @@
 """Camera worker benchmark: tracker frames/s and per-frame latency at 640×480. Prints figures; never asserts.
 
-    python bench/camera.py [--frames 300] [--repeat 3]
+    python bench/camera.py [--frames 300] [--repeat 3] [--max-tracks 180] [--redetect-fraction 0.85]
 
 The scene is a large seeded multi-scale texture, panned, zoomed and rolled a little by warpAffine each frame
 (forward flight over ground texture, roughly). Per frame the worker's path is timed from having the image to
@@ -9,6 +9,11 @@ undistortion, encode_tracks, put on a publisher with a subscriber in another ses
 subscriber's receive time gives the latency to the consumer as well. Baselines measured in the same run, on
 the same frames and points: cv2.calcOpticalFlowPyrLK alone (one forward pass), and one full-frame
 goodFeaturesToTrack (what a re-detection costs).
+
+The issue asks for the figures at 150–200 tracks per frame. The worker's default tracker (config/camera.toml:
+max_tracks 180, re-detection when fewer than 60% survive) holds 108–196 on this scene (median 148), so the bench
+re-detects below 85% (``--redetect-fraction``) and holds 153–205 (median 174); everything else is the default.
+The track counts are printed with the figures.
 """
 
 from __future__ import annotations
@@ -27,6 +32,15 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 W, H = 640, 480
+MAX_TRACKS = 180  # the worker's default
+REDETECT_FRACTION = 0.85  # the worker's default is 0.6: see the module docstring
+
+
+def tracker_config(max_tracks: int = MAX_TRACKS, redetect_fraction: float = REDETECT_FRACTION):
+    """The worker's default TrackerConfig with the bench's track budget."""
+    from companion.camera.tracker import TrackerConfig
+
+    return TrackerConfig(max_tracks=max_tracks, redetect_fraction=redetect_fraction)
 
 
 def scene(n_frames: int, seed: int = 0) -> list[np.ndarray]:
@@ -52,13 +66,13 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def run_pipeline(frames: list[np.ndarray], pub, received: dict[int, int]) -> dict:
+def run_pipeline(frames: list[np.ndarray], pub, received: dict[int, int], cfg) -> dict:
     from companion.adapters.tracks_codec import encode_tracks
     from companion.camera.model import CameraModel
     from companion.camera.tracker import Tracker
 
     model = CameraModel()
-    tr = Tracker(model)
+    tr = Tracker(model, cfg)
     lat_ns, n_tracks, lk_inputs = [], [], []
     t_start, c_start = time.perf_counter(), time.process_time()
     for seq, img in enumerate(frames):
@@ -90,11 +104,8 @@ def run_pipeline(frames: list[np.ndarray], pub, received: dict[int, int]) -> dic
     }
 
 
-def baseline_lk(frames: list[np.ndarray], lk_inputs: list[np.ndarray]) -> tuple[float, float]:
+def baseline_lk(frames: list[np.ndarray], lk_inputs: list[np.ndarray], c) -> tuple[float, float]:
     """Wall-clock and CPU time [s] of one forward calcOpticalFlowPyrLK per frame on the worker's points."""
-    from companion.camera.tracker import TrackerConfig
-
-    c = TrackerConfig()
     crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, c.lk_iterations, c.lk_epsilon_px)
     t0, c0 = time.perf_counter(), time.process_time()
     for i in range(1, len(frames)):
@@ -112,10 +123,7 @@ def baseline_lk(frames: list[np.ndarray], lk_inputs: list[np.ndarray]) -> tuple[
     return time.perf_counter() - t0, time.process_time() - c0
 
 
-def baseline_gftt(frames: list[np.ndarray]) -> float:
-    from companion.camera.tracker import TrackerConfig
-
-    c = TrackerConfig()
+def baseline_gftt(frames: list[np.ndarray], c) -> float:
     t0 = time.perf_counter()
     some = frames[:50]
     for img in some:
@@ -123,12 +131,15 @@ def baseline_gftt(frames: list[np.ndarray]) -> float:
     return (time.perf_counter() - t0) / len(some)
 
 
-def bench(n_frames: int = 300, repeat: int = 3) -> dict:
+def bench(
+    n_frames: int = 300, repeat: int = 3, max_tracks: int = MAX_TRACKS, redetect_fraction: float = REDETECT_FRACTION
+) -> dict:
     """The worker path over ``n_frames`` frames, best of ``repeat``, and the two OpenCV baselines, as a dict."""
     import zenoh
 
     from companion.adapters.zenoh_io import ZenohConfig, open_session, tracks_key
 
+    cfg = tracker_config(max_tracks, redetect_fraction)
     frames = scene(n_frames)
     ep = f"tcp/127.0.0.1:{free_port()}"
     pub_s = open_session(ZenohConfig(listen=[ep]))
@@ -158,7 +169,7 @@ def bench(n_frames: int = 300, repeat: int = 3) -> dict:
             for _ in range(max(1, repeat)):
                 with lock:
                     received.clear()
-                r = run_pipeline(frames, pub, received)
+                r = run_pipeline(frames, pub, received, cfg)
                 time.sleep(0.2)
                 with lock:
                     r["recv_ns"] = np.array(list(received.values()))
@@ -172,9 +183,9 @@ def bench(n_frames: int = 300, repeat: int = 3) -> dict:
             sub_s.close()
     finally:
         pub_s.close()
-    lk = [baseline_lk(frames, best["lk_inputs"]) for _ in range(max(1, repeat))]
+    lk = [baseline_lk(frames, best["lk_inputs"], cfg) for _ in range(max(1, repeat))]
     lk_s, lk_cpu_s = min(x[0] for x in lk), min(x[1] for x in lk)
-    gftt_s = baseline_gftt(frames)
+    gftt_s = baseline_gftt(frames, cfg)
 
     n = len(frames)
     lat = best["lat_ns"] / 1e6
@@ -191,6 +202,8 @@ def bench(n_frames: int = 300, repeat: int = 3) -> dict:
         "ms_per_frame": best["wall"] / n * 1e3,
         "cpu_ms_per_frame": best_cpu / n * 1e3,  # all threads: OpenCV's and the two Zenoh sessions'
         "frames_per_cpu_s": n / best_cpu,
+        "max_tracks": cfg.max_tracks,
+        "redetect_fraction": cfg.redetect_fraction,
         "tracks_median": float(np.median(t)),
         "tracks_min": int(t.min()),
         "tracks_max": int(t.max()),
@@ -216,15 +229,20 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=300)
     ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--max-tracks", type=int, default=MAX_TRACKS, help="tracker max_tracks")
+    ap.add_argument("--redetect-fraction", type=float, default=REDETECT_FRACTION, help="tracker redetect_fraction")
     args = ap.parse_args()
-    r = bench(args.frames, args.repeat)
+    r = bench(args.frames, args.repeat, args.max_tracks, args.redetect_fraction)
     n, per_frame, lat, recv = r["frames"], r["ms_per_frame"], r["published_latency_ms"], r["received_latency_ms"]
     print(
         f"camera bench: {n} frames {W}x{H}, best of {args.repeat}; {platform.machine()}, "
         f"{platform.python_implementation()} {platform.python_version()}, OpenCV {r['opencv']}, "
         f"{r['opencv_threads']} OpenCV threads"
     )
-    print(f"  tracks per frame: median {r['tracks_median']:.0f}, min {r['tracks_min']}, max {r['tracks_max']}")
+    print(
+        f"  tracks per frame: median {r['tracks_median']:.0f}, min {r['tracks_min']}, max {r['tracks_max']} "
+        f"(max_tracks {r['max_tracks']}, re-detection below {r['redetect_fraction']:.0%})"
+    )
     print(
         f"  worker path (track + FB + redetect + undistort + encode + put): {r['frames_per_s']:.0f} frames/s, "
         f"{per_frame:.2f} ms/frame ({r['cpu_ms_per_frame']:.2f} ms CPU, all threads)"

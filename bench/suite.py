@@ -12,12 +12,15 @@ Rows (each with the baseline or peer measured in the same run where there is one
      (bench/camera.py);
   5. CPU % of one core and RSS of `companion run` at 100 Hz IMU + 20 Hz feature tracks, real time
      (bench/service.py);
-  6. GPS/INS run time per IMU sample, ours against pyins on the real car drive (bench/peer.py).
+  6. GPS/INS run time per IMU sample, ours against pyins on the real car drive (bench/peer.py);
+  7. frame time → vision fusion latency in `companion run`, median / p99, live on loopback: rendered frames through
+     the real tracker (`companion camera`), and ideal tracks (bench/vision_latency.py).
 In-process figures (1, 2, 6) are per CPU second of this process where said: the machine is shared and wall-clock
-figures move with its load; OpenBLAS runs one thread, as `companion` sets it. The full run takes about 5 minutes,
-``--quick`` about one (small sizes: a smoke run, not figures to quote). ``--set NAME=VALUE`` overrides one size
-(the names are those of :class:`Sizes`). Prints figures; never asserts timings. Progress goes to stderr, the
-header line and the table to stdout; ``--json OUT`` writes every figure.
+figures move with its load; OpenBLAS runs one thread, as `companion` sets it. The full run takes about 7 minutes
+(2 of them row 7's two real-time flights), ``--quick`` about one and a half (small sizes: a smoke run, not figures
+to quote). ``--set NAME=VALUE`` overrides one size (the names are those of :class:`Sizes`). Prints figures; never
+asserts timings. Progress goes to stderr, the header line and the table to stdout; ``--json OUT`` writes every
+figure.
 """
 
 from __future__ import annotations
@@ -53,10 +56,13 @@ class Sizes:
     resources_s: float = 60.0  # row 5: sampling window
     resources_warmup_s: float = 10.0  # row 5: from the simulator's start to the window
     peer_s: float = 200.0  # row 6: seconds of the car drive (the filters start at 43 s)
+    vision_s: float = 60.0  # row 7: seconds of the paper flight per loop
+    vision_speedup: float = 1.0  # row 7: simulator speed-up (real time)
 
 
 QUICK = Sizes(repeat=1, core_s=30.0, replay_min=1.0, latency_s=8.0, latency_after_s=3.0, camera_frames=60,
-              camera_repeat=1, resources_s=10.0, resources_warmup_s=6.0, peer_s=60.0)  # fmt: skip
+              camera_repeat=1, resources_s=10.0, resources_warmup_s=6.0, peer_s=60.0, vision_s=16.0,
+              vision_speedup=2.0)  # fmt: skip
 
 
 # -- the machine ------------------------------------------------------------------------------------------------
@@ -235,6 +241,20 @@ def rows_from(res: dict[str, Any], sz: Sizes) -> list[dict[str, Any]]:
     elif "peer_skipped" in res:
         out.append(row("6", "GPS/INS run time per IMU sample, ours against pyins", None, "µs / IMU sample",
                        "pyins", None, res["peer_skipped"]))  # fmt: skip
+    vl = res.get("vision_latency")
+    for key, id_, what in (("frames", "7a", "rendered 640×480 frames → `companion camera` (OpenCV tracker)"),
+                           ("tracks", "7b", "ideal tracks from the simulator")):  # fmt: skip
+        r = (vl or {}).get(key)
+        if r:
+            lat, cam = r["latency_ms"], r.get("camera")
+            worker = (f"; worker {cam['tracks_per_frame']} tracks/frame, tracking {cam['tracking_ms_median']:.1f} "
+                      "ms/frame" if cam else "")  # fmt: skip
+            out.append(row(
+                id_, f"frame time → vision fusion in `companion run`, {what}, {r['speedup']:g}× real time",
+                [lat["median"], lat["p99"]], "ms (median / p99)",
+                notes=f"{lat['n']} fused updates over {r['seconds']:g} s of the paper flight (RAW_IMU of the frame's "
+                f"time received → update done){worker}",
+            ))  # fmt: skip
     return out
 
 
@@ -264,6 +284,7 @@ def run(sz: Sizes, progress=lambda s: print(s, file=sys.stderr, flush=True)) -> 
     import peer
     import replay
     import service
+    import vision_latency
     from run import core
 
     res: dict[str, Any] = {}
@@ -285,6 +306,8 @@ def run(sz: Sizes, progress=lambda s: print(s, file=sys.stderr, flush=True)) -> 
                                                                                              sz.latency_after_s)),
         ("resources", f"5 companion run CPU/RSS, {sz.resources_warmup_s:g} + {sz.resources_s:g} s real time",
          lambda: service.resources(sz.resources_s, sz.resources_warmup_s)),
+        ("vision_latency", f"7 frame time → fusion, frames and tracks, {sz.vision_s:g} s at {sz.vision_speedup:g}×",
+         lambda: vision_latency.bench(sz.vision_s, sz.vision_speedup)),
     ]  # fmt: skip
     errors: dict[str, str] = {}
     for key, what, fn in steps:

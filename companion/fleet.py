@@ -226,7 +226,7 @@ class FleetPublisher:
             gps_rejected=nc["gps_pos.gated"] + nc["gps.no_3d_fix"] + c["gps.no_3d_fix"],
             tracks_received=c["tracks.received"],
             vision_fused=nc["vision.fused"],
-            mavlink_bad=c["mavlink.bad_data"] + c["mavlink.parse_error"],
+            mavlink_bad=c["mavlink.bad_data"] + c["mavlink.bad_crc"] + c["mavlink.parse_error"],
             resets=svc.nav.reset_counter,
             link_lost=c["link.lost"],
             attitude_hz=svc.out_rate["ATTITUDE"].rate(),

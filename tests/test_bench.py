@@ -1,7 +1,7 @@
 """Smoke test of the benchmark suite (bench/suite.py): it runs end to end on tiny sizes and reports every row.
 
 Only that every figure is there, finite and positive; never a timing (the machine is shared). Marked slow: the
-fixed costs (five process start-ups, pyins' numba compilation, three real-time flights) take 40–65 s on the
+fixed costs (ten process start-ups, pyins' numba compilation, three real-time flights and two at 2×) take 40–65 s on the
 shared 2-core machine at load averages 6–9, over the 60 s budget of ``make test``.
 """
 
@@ -18,10 +18,10 @@ import pytest
 from .conftest import DATA
 
 ROOT = Path(__file__).resolve().parents[1]
-ROWS = ("1a", "1b", "2a", "2b", "3a", "3b", "4a", "4b", "5a", "5b", "6")
+ROWS = ("1a", "1b", "2a", "2b", "3a", "3b", "4a", "4b", "5a", "5b", "6", "7a", "7b")
 TINY = {
     "repeat": 1, "core_s": 10, "replay_min": 0.2, "latency_s": 4, "latency_after_s": 1, "camera_frames": 15,
-    "camera_repeat": 1, "resources_s": 2, "resources_warmup_s": 3, "peer_s": 46,
+    "camera_repeat": 1, "resources_s": 2, "resources_warmup_s": 3, "peer_s": 46, "vision_s": 6, "vision_speedup": 2,
 }  # fmt: skip
 
 

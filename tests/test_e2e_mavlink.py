@@ -84,7 +84,12 @@ def test_udp_with_bad_input(tmp_path: Path) -> None:
     s, h = _fly(tmp_path, f"udpout:127.0.0.1:{port}", f"udpin:127.0.0.1:{port}", 60.0, FAULTS)
     _check_estimates(s)
     svc, nav = h["service"], h["navigator"]
-    assert svc["mavlink.bad_data"] > 0  # random bytes and CRC-corrupted frames
+    injected = {f["kind"]: f["injected"] for f in s["faults"]}
+    print(f"\nbad CRC {svc.get('mavlink.bad_crc')}, bad data {svc.get('mavlink.bad_data')}; injected {injected}")
+    assert injected["crc"] >= 1 and injected["garbage"] >= 1
+    # CRC-corrupted frames are counted apart from random bytes (which may, rarely, also frame as a bad CRC)
+    assert svc["mavlink.bad_crc"] >= injected["crc"], (svc.get("mavlink.bad_crc"), injected)
+    assert svc["mavlink.bad_data"] >= 1, (svc.get("mavlink.bad_data"), injected)  # the random bytes
     assert svc["imu.absurd"] >= 1
     assert svc["gps.no_3d_fix"] >= 2
     assert nav["imu.duplicate"] > 0 and nav["imu.out_of_order"] > 0
