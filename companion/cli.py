@@ -338,9 +338,12 @@ def _main_entry() -> int:
     # other core of a Pi-class computer). Set before numpy loads; an explicit setting in the environment wins.
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-    # Until a command installs its own handlers (the service's event loop does), SIGTERM stops as cleanly as
-    # SIGINT: exit 0, no traceback.
+    # Until a command installs its own handlers (the service's event loop does), SIGTERM and SIGINT stop cleanly:
+    # exit 0, no traceback. SIGINT explicitly too: a process started with SIGINT ignored (a background job of a
+    # non-interactive shell, some test runners' workers) inherits SIG_IGN, and Python then installs no handler, so a
+    # paced `companion replay` ignored Ctrl-C / SIGINT.
     signal.signal(signal.SIGTERM, _stop_early)
+    signal.signal(signal.SIGINT, _stop_early)
     try:
         return main()
     except BrokenPipeError:  # e.g. `companion replay ... | head`: the reader left; not an error of ours

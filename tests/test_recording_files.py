@@ -288,17 +288,25 @@ def test_run_foxglove(tmp_path: Path, record: bool) -> None:
 
 def test_replay_foxglove(tmp_path: Path) -> None:
     """`companion replay LOG --foxglove PORT` serves the same channels, paced to real time by default, and the log's
-    frames flow on /mavlink/in."""
+    frames flow on /mavlink/in. SIGINT stops it even when it was started with SIGINT ignored (inherited from a
+    background job or a test runner's worker: Python then installs no handler of its own; it hung before)."""
     path = shared_data("mavlink", "sitl_vtol.tlog")
     port = free_port(socket.SOCK_STREAM)
     p = subprocess.Popen([str(BIN / "companion"), "replay", str(path), "--quiet", "--allow-slow-imu", "--foxglove",
-                          str(port)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # fmt: skip
+                          str(port)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))  # fmt: skip
     try:
         got = _advertised(port, time.monotonic() + 30, subscribe="/mavlink/in")
         assert p.poll() is None  # still replaying: 209 s of log at real time
     finally:
         p.send_signal(signal.SIGINT)
-        _, err = p.communicate(timeout=30)
+        try:
+            _, err = p.communicate(timeout=30)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.communicate()
+            raise
+    assert p.returncode == 0
     assert {t: got.get(t) for t in STATIC_CHANNELS} == STATIC_CHANNELS
     assert f"live Foxglove view on ws://127.0.0.1:{port}, replaying at 1× real time" in err
 
