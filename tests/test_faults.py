@@ -167,9 +167,12 @@ def test_link_drop_and_reconnect(tmp_path: Path, name: str) -> None:
         p.check(2.99 <= gap <= hi, f"gap {gap} s outside [3, {hi}]")
     svc = h["service"]
     if name in ("tcp", "tcpin"):
-        # lost for the drop and when the simulator ends the flight; reopened after the drop (tcpin: after both)
-        reopened = 1 if name == "tcp" else 2
-        p.check(svc.get("link.lost") == 2 and svc.get("link.reopened") == reopened, f"link counters {svc}")
+        # Lost and reopened once for the drop. When the simulator ends the flight the link is lost again (tcpin: and
+        # listened afresh), unless the service is stopped before its loop sees the EOF (a loaded machine: a
+        # clean-clone run measured lost 1, reopened 1 for tcpin).
+        lost, reopened = svc.get("link.lost"), svc.get("link.reopened")
+        allowed = {(1, 1), (2, 1)} if name == "tcp" else {(1, 1), (2, 2)}
+        p.check((lost, reopened) in allowed, f"link counters {svc}")
     if name == "tcp":
         p.check(bool(_texts(s, r"autopilot link up again", 25.0)), "no 'link up again' STATUSTEXT")
     p.check(s["received"].get("ATTITUDE", 0) >= 0.9 * 50 * (run.duration_s - 3.0 - 2.0), f"outputs {s['received']}")
