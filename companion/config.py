@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 import tomllib
 import typing
 from dataclasses import dataclass, field
@@ -178,7 +179,40 @@ def _coerce(value: Any, hint: Any, current: Any, name: str) -> Any:
     raise ConfigError(f"{name!r}: unsupported type {hint}")  # a new field with a type this loader lacks
 
 
+def _floats(obj: object, path: str = "") -> list[tuple[str, float]]:
+    """Every float setting below ``obj``, by its dotted key."""
+    out: list[tuple[str, float]] = []
+    for f in dataclasses.fields(obj):  # type: ignore[arg-type]
+        v = getattr(obj, f.name)
+        key = f"{path}.{f.name}" if path else f.name
+        if dataclasses.is_dataclass(v):
+            out += _floats(v, key)
+        elif isinstance(v, float):
+            out.append((key, v))
+    return out
+
+
+def _validate_floats(cfg: ServiceConfig) -> None:
+    """No setting is meant to be NaN or infinite (TOML spells both); the filter's are noise densities, σ, times,
+    thresholds and probabilities: none negative, R's σ positive, gate probabilities inside (0, 1)."""
+    for key, v in _floats(cfg):
+        if not math.isfinite(v):
+            raise ConfigError(f"{key!r} must be a finite number (got {v})")
+        if key.startswith("filter.") and v < 0:
+            raise ConfigError(f"{key!r} must not be negative (got {v})")
+    g, vis = cfg.filter.gps, cfg.filter.vision
+    for key, v in (("gps.gate_prob", g.gate_prob), ("vision.gate_prob", vis.gate_prob)):
+        if not 0.0 < v < 1.0:
+            raise ConfigError(f"'filter.{key}' must be inside (0, 1) (got {v})")
+    for key in ("sigma_pos_ne_m", "sigma_pos_d_m", "sigma_vel_mps", "min_sigma_pos_m", "min_sigma_vel_mps"):
+        if not getattr(g, key) > 0:
+            raise ConfigError(f"'filter.gps.{key}' must be positive (got {getattr(g, key)})")
+    if not vis.sigma_scale > 0:
+        raise ConfigError(f"'filter.vision.sigma_scale' must be positive (got {vis.sigma_scale})")
+
+
 def _validate(cfg: ServiceConfig) -> None:
+    _validate_floats(cfg)
     positive = {
         "imu.rate_hz": cfg.imu.rate_hz,
         "gps.rate_hz": cfg.gps.rate_hz,

@@ -41,6 +41,18 @@ def test_shipped_config_loads_and_matches_builtin_defaults() -> None:
         ("[zenoh]\nlisten = ['127.0.0.1:7447']\n", "'zenoh.listen'"),
         ("[recording]\nmax_file_mb = 'big'\n", "'recording.max_file_mb'"),
         ("[link\n", "companion"),
+        # Non-finite and out-of-range filter settings (NaN noise used to make every initialization diverge).
+        (
+            "[filter.imu]\ngyro_noise_rps_per_sqrt_hz = nan\n",
+            "'filter.imu.gyro_noise_rps_per_sqrt_hz' must be a finite",
+        ),
+        ("[filter.init]\nyaw_rad = inf\n", "'filter.init.yaw_rad' must be a finite"),
+        ("[imu]\nrate_hz = inf\n", "'imu.rate_hz' must be a finite"),
+        ("[filter.init]\nyaw_rad = -0.1\n", "'filter.init.yaw_rad' must not be negative"),
+        ("[filter.gps]\ngate_prob = 1.0\n", "'filter.gps.gate_prob' must be inside (0, 1)"),
+        ("[filter.vision]\ngate_prob = 0.0\n", "'filter.vision.gate_prob' must be inside (0, 1)"),
+        ("[filter.gps]\nmin_sigma_vel_mps = 0.0\n", "'filter.gps.min_sigma_vel_mps' must be positive"),
+        ("[filter.vision]\nsigma_scale = 0.0\n", "'filter.vision.sigma_scale' must be positive"),
     ],
 )
 def test_bad_config_names_the_key(tmp_path: Path, text: str, fragment: str) -> None:
