@@ -154,7 +154,11 @@ class CompanionService:
                     self._send(self.conn.mav.timesync_encode(tc1, msg.ts1))
             return
         if mtype == "GPS_GLOBAL_ORIGIN":
-            self._adopt_origin(msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3, "autopilot")
+            lat, lon, alt = msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3
+            if not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0 and -1e5 < alt < 1e5):
+                c["origin.invalid"] += 1  # int32 degE7 reaches ±214°: a corrupt origin would move every position
+                return
+            self._adopt_origin(lat, lon, alt, "autopilot")
             return
         if mtype == "GPS_RAW_INT":
             self._on_gps(msg)

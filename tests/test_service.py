@@ -312,3 +312,16 @@ def test_origin_change_bumps_reset_counter() -> None:
     before = [m.reset_counter for m in vpe if m.usec < 8_000_000]
     after = [m.reset_counter for m in vpe if m.usec > 8_100_000]
     assert set(before) == {0} and set(after) == {1}
+
+
+def test_origin_out_of_range_is_counted_and_ignored() -> None:
+    """A GPS_GLOBAL_ORIGIN outside the globe (int32 degE7 reaches ±214°) is counted, not adopted."""
+    cfg = load_config(None)
+    cfg.zenoh.enabled = False
+    svc = CompanionService(cfg, _Conn())
+    ap = _Autopilot(svc)
+    ap.feed_bytes(ap.frame(mavlink.MAVLink_gps_global_origin_message(2_000_000_000, 1140010000, 60000, 0)))
+    ap.feed_bytes(ap.frame(mavlink.MAVLink_gps_global_origin_message(300010000, -2_100_000_000, 60000, 0)))
+    assert svc.origin is None and svc.counters["origin.invalid"] == 2
+    ap.feed_bytes(ap.frame(mavlink.MAVLink_gps_global_origin_message(300010000, 1140010000, 60000, 0)))
+    assert svc.origin is not None and svc.counters["origin.invalid"] == 2
