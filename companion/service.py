@@ -61,6 +61,7 @@ class CompanionService:
     """Reads the autopilot, runs the navigator, writes estimates. See the module docstring."""
 
     TRACK_GAP_S = 1.0  # a longer silence of the camera worker is counted (tracks.gap) and announced
+    OTHER_AUTOPILOT_AFTER_S = 5.0  # another system's autopilot HEARTBEAT is followed only after ours is this silent
 
     def __init__(self, cfg: ServiceConfig, conn=None, recorder=None) -> None:
         self.cfg = cfg
@@ -76,6 +77,7 @@ class CompanionService:
         self.counters: Counter[str] = Counter()
         self._rx_keys: dict[str, str] = {}  # message type → its counter name (not formatted per message)
         self.target_system: int | None = None
+        self._target_hb_mono = -math.inf  # host monotonic time of the followed autopilot's last HEARTBEAT
         self.origin: tuple[float, float, float] | None = None  # lat_rad, lon_rad, alt_m
         self._origin_from_fix_after: float | None = None
         self.imu_rate = RateMeter()
@@ -126,7 +128,16 @@ class CompanionService:
         src = msg.get_srcSystem()
         if mtype == "HEARTBEAT":
             if msg.autopilot != mavlink.MAV_AUTOPILOT_INVALID and msg.get_srcComponent() == 1:
-                first = self.target_system is None
+                now = time.monotonic()
+                if self.target_system is not None and src != self.target_system:
+                    # A second autopilot on the link (or a spoofed heartbeat): keep ours while it is heard; take
+                    # the other only once ours has been silent for OTHER_AUTOPILOT_AFTER_S (a SYSID change).
+                    if now - self._target_hb_mono < self.OTHER_AUTOPILOT_AFTER_S:
+                        c["rx.other_autopilot"] += 1
+                        return
+                    log.warning("autopilot system %d silent; now following system %d", self.target_system, src)
+                self._target_hb_mono = now
+                first = self.target_system != src
                 if first:
                     log.info("autopilot heard: system %d", src)
                 self.target_system = src

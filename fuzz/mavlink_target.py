@@ -548,7 +548,7 @@ def check_outcome(out: Outcome, before_svc: Counter, before_nav: Counter) -> Non
         key = f"rx.{mtype}"
         assert c[key] == k, f"{k} {mtype} frames parsed, counter {key} says {c[key]}"
     assert c["rx.unknown"] == unknown, (c["rx.unknown"], unknown)
-    names = {k[3:] for k in svc.counters if k.startswith("rx.")} - {"other_system"}
+    names = {k[3:] for k in svc.counters if k.startswith("rx.")} - {"other_system", "other_autopilot"}
     assert names <= KNOWN_NAMES | {"unknown"}, f"unbounded counter names: {sorted(names - KNOWN_NAMES)[:5]}"
     # 2. IMU and GPS accounting
     assert c["imu.malformed"] == out.imu_nonfinite, (c["imu.malformed"], out.imu_nonfinite)

@@ -325,3 +325,26 @@ def test_origin_out_of_range_is_counted_and_ignored() -> None:
     assert svc.origin is None and svc.counters["origin.invalid"] == 2
     ap.feed_bytes(ap.frame(mavlink.MAVLink_gps_global_origin_message(300010000, 1140010000, 60000, 0)))
     assert svc.origin is not None and svc.counters["origin.invalid"] == 2
+
+
+def test_heartbeat_of_another_autopilot_does_not_take_over() -> None:
+    """A second system's autopilot HEARTBEAT (component 1) while ours is heard is counted, not followed: it used to
+    switch target_system, and with it the system id our outputs go out under. After ours is silent it is followed."""
+    cfg = load_config(None)
+    cfg.zenoh.enabled = False
+    svc = CompanionService(cfg, _Conn())
+    ours = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    other = mavlink.MAVLink(None, srcSystem=7, srcComponent=1)
+    hb = mavlink.MAVLink_heartbeat_message(1, 3, 0, 0, 4, 3)  # fixed wing, ArduPilot
+
+    def feed(enc) -> None:
+        for m in mavlink.MAVLink(None).parse_buffer(hb.pack(enc)) or []:
+            svc.handle(m)
+
+    feed(ours)
+    assert svc.target_system == 1
+    feed(other)
+    assert svc.target_system == 1 and svc.counters["rx.other_autopilot"] == 1
+    svc._target_hb_mono -= svc.OTHER_AUTOPILOT_AFTER_S + 1.0  # ours silent since
+    feed(other)
+    assert svc.target_system == 7 and svc.counters["rx.other_autopilot"] == 1
