@@ -8,6 +8,16 @@ import sys
 from pathlib import Path
 
 
+def make_out_dir(path: Path, prog: str = "companion") -> bool:
+    """Create an output directory (and its parents); on failure one line on stderr and False (exit status 2)."""
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        print(f"{prog}: error: cannot create {path}: {e.strerror}", file=sys.stderr)
+        return False
+    return True
+
+
 class _Parser(argparse.ArgumentParser):
     """argparse that fails with one clear line (not the usage block) and exit status 2."""
 
@@ -311,10 +321,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.runs < 1:
             print("companion: error: --runs must be at least 1", file=sys.stderr)
             return 2
-        try:
-            args.out.mkdir(parents=True, exist_ok=True)
-        except OSError as e:
-            print(f"companion: error: cannot create {args.out}: {e.strerror}", file=sys.stderr)
+        if not make_out_dir(args.out):
             return 2
         from companion.experiment import print_summary, run_experiment
 

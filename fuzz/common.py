@@ -3,10 +3,15 @@ and a logging handler that formats every record (so a bad format string is found
 
 from __future__ import annotations
 
+import atexit
 import contextlib
+import functools
 import logging
 import math
+import os
+import shutil
 import struct
+import tempfile
 from collections.abc import Iterator, Sequence
 from typing import TypeVar
 
@@ -134,3 +139,24 @@ def all_finite(*values) -> bool:
         if not np.all(np.isfinite(a)):
             return False
     return True
+
+
+@functools.cache
+def scratch_dir(prefix: str) -> str:
+    """A private temporary directory for one process's fuzz runs, in RAM where it can be (inputs write files at
+    every step); removed at exit."""
+    base = "/dev/shm" if os.access("/dev/shm", os.W_OK) else None
+    path = tempfile.mkdtemp(prefix=prefix, dir=base)
+    atexit.register(shutil.rmtree, path, True)
+    return path
+
+
+def trim_observability(svc) -> None:
+    """Keep only the recent end of a service's observability buffers (latency, clock offsets): a fork per input
+    copies them, and after a warm-up they are long."""
+    for name in ("_offset_ns", "latency_ms", "vision_latency_ms"):
+        buf = getattr(svc, name)
+        while len(buf) > 8:
+            buf.popleft()
+    for k in list(svc._imu_rx_wall)[:-8]:
+        del svc._imu_rx_wall[k]

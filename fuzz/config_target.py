@@ -13,9 +13,7 @@ from __future__ import annotations
 import dataclasses
 import datetime
 import math
-import os
 import re
-import tempfile
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -25,7 +23,7 @@ import numpy as np
 from companion.camera.config import CameraWorkerConfig, load_camera_config
 from companion.config import ConfigError, ServiceConfig, config_from_dict, load_config
 
-from .common import Reader
+from .common import Reader, scratch_dir
 
 TARGETS = ("service", "service_dict", "camera")
 # Wrong types for any key: every TOML value kind, and the awkward members of each.
@@ -193,19 +191,8 @@ def case_from_bytes(data: bytes) -> Case:
 
 
 # -- running -------------------------------------------------------------------------------------------------------
-_TMP: str | None = None
-
-
 def _tmp_file() -> Path:
-    global _TMP
-    if _TMP is None:
-        import atexit
-        import shutil
-
-        base = "/dev/shm" if os.access("/dev/shm", os.W_OK) else None
-        _TMP = tempfile.mkdtemp(prefix="companion-fuzz-config-", dir=base)
-        atexit.register(shutil.rmtree, _TMP, True)
-    return Path(_TMP) / "fuzz.toml"
+    return Path(scratch_dir("companion-fuzz-config-")) / "fuzz.toml"
 
 
 def _paths(table: dict, prefix: str = "") -> list[str]:

@@ -23,14 +23,10 @@ Properties checked by :func:`run_program`:
 
 from __future__ import annotations
 
-import atexit
 import functools
 import io
 import math
-import os
 import pickle
-import shutil
-import tempfile
 import time
 from collections import Counter
 from dataclasses import dataclass, field
@@ -49,7 +45,15 @@ from companion.gcs import RESET_COMMAND, GroundStation
 from companion.params import PARAMS, ParamStore
 from companion.service import CompanionService
 
-from .common import ADVERSARIAL_FLOAT32, INT_RANGES, Reader, adversarial_ints, all_finite
+from .common import (
+    ADVERSARIAL_FLOAT32,
+    INT_RANGES,
+    Reader,
+    adversarial_ints,
+    all_finite,
+    scratch_dir,
+    trim_observability,
+)
 
 M = mavlink
 IMU_MESSAGES = ("RAW_IMU", "SCALED_IMU", "SCALED_IMU2", "SCALED_IMU3", "HIGHRES_IMU")
@@ -135,17 +139,9 @@ class MemLink(mavutil.mavfile):
         pass
 
 
-_STATE_DIR: str | None = None
-
-
 def _state_dir() -> str:
-    """Where the ground station persists PARAM_SETs (params.json): a private temporary directory, in RAM if we can."""
-    global _STATE_DIR
-    if _STATE_DIR is None:
-        base = "/dev/shm" if os.access("/dev/shm", os.W_OK) else None
-        _STATE_DIR = tempfile.mkdtemp(prefix="companion-fuzz-", dir=base)
-        atexit.register(shutil.rmtree, _STATE_DIR, True)
-    return _STATE_DIR
+    """Where the ground station persists PARAM_SETs (params.json)."""
+    return scratch_dir("companion-fuzz-")
 
 
 def _imu_frame(enc, kind: str, t_us: int, acc_mps2, gyr_rps) -> bytes:
@@ -275,13 +271,7 @@ def template(imu_message: str, warm: bool) -> Template:
         assert svc.nav.initialized and svc.origin is not None and svc.target_system == 1, "warm-up failed"
         est = svc.nav.estimate()
         lat, lon, alt, vel = est.lat_rad, est.lon_rad, est.alt_m, est.vel_n_mps
-        # Keep only the recent end of the observability buffers: a fork copies them, and they are long.
-        for name in ("_offset_ns", "latency_ms", "vision_latency_ms"):
-            buf = getattr(svc, name)
-            while len(buf) > 8:
-                buf.popleft()
-        for k in list(svc._imu_rx_wall)[:-8]:
-            del svc._imu_rx_wall[k]
+        trim_observability(svc)
     t = _TEMPLATES[key] = Template(svc, last_us, lat, lon, alt, (float(vel[0]), float(vel[1])))
     return t
 

@@ -29,7 +29,7 @@ from companion.adapters.tracks_codec import SCHEMA_VERSION, TrackDecodeError, de
 from companion.nav.types import TrackFrame
 from companion.proto import tracks_pb2
 
-from .common import ADVERSARIAL_FLOAT64, Reader, all_finite
+from .common import ADVERSARIAL_FLOAT64, Reader, all_finite, trim_observability
 from .mavlink_target import check_finite
 
 REASONS = frozenset({"decode", "version", "nan", "shape", "duplicate_ids", "sigma"})
@@ -125,12 +125,7 @@ def template() -> _Template:
         else:
             svc.process_gps(x)
     assert svc.nav.initialized and svc.nav.vision.key_frame is not None
-    for name in ("_offset_ns", "latency_ms", "vision_latency_ms"):
-        buf = getattr(svc, name)
-        while len(buf) > 8:
-            buf.popleft()
-    for k in list(svc._imu_rx_wall)[:-8]:
-        del svc._imu_rx_wall[k]
+    trim_observability(svc)
     rest = events[cut:]
     frames = [x for _, kind, x in rest if kind == sim.FRAME][: MAX_PAYLOADS + 1]
     _TEMPLATE = _Template(snapshot(svc), rest, frames, fx, sig)

@@ -233,7 +233,7 @@ class Navigator:
                 # EKF2's answer: reset the measured states to the receiver (their covariance forgotten, their
                 # correlations dropped) rather than force the fix through a covariance that locked it out.
                 f.release(st.POS if meas.source == "gps_pos" else st.VEL, *self.RELEASE_SD[meas.source])
-                status = f.fuse(build(), self.cfg.gps.gate_prob)
+                status = f.fuse(meas, self.cfg.gps.gate_prob)  # same innovation and H: only P changed
                 if status.fused:
                     status = dataclasses.replace(status, reason="fused_reset")
                     self.events.append(f"{meas.source}: gate timeout, reset to the fix")

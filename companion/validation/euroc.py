@@ -86,6 +86,7 @@ from numpy.typing import NDArray
 from scipy.stats import chi2
 
 from companion.camera.model import CameraModel
+from companion.cli import make_out_dir
 from companion.data import euroc
 from companion.nav import earth
 from companion.nav import state as st
@@ -920,10 +921,7 @@ def run_args(args: argparse.Namespace) -> int:
     if not (args.data / "imu0.csv").is_file():
         print(f"companion: error: EuRoC data not found in {args.data}", file=sys.stderr)
         return 2
-    try:
-        args.out.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        print(f"companion: error: cannot create {args.out}: {e.strerror}", file=sys.stderr)
+    if not make_out_dir(args.out):
         return 2
     peer = not args.no_peer
     if peer:

@@ -52,6 +52,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from companion.cli import make_out_dir
 from companion.data import rtk_drive
 from companion.nav import earth
 from companion.nav.config import FilterConfig
@@ -917,10 +918,7 @@ def main(argv: list[str] | None = None) -> int:
         except ImportError:
             print(f"{prog}: error: pyins is not installed (pip install python-ins), or use --no-peer", file=sys.stderr)
             return 2
-    try:
-        args.out.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        print(f"{prog}: error: cannot create {args.out}: {e.strerror}", file=sys.stderr)
+    if not make_out_dir(args.out, prog):
         return 2
     from companion.config import ConfigError
 
