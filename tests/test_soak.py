@@ -28,7 +28,10 @@ RMEM_MAX = Path("/proc/sys/net/core/rmem_max")
 CI_LINK = "udp" if RMEM_MAX.exists() and int(RMEM_MAX.read_text()) >= 4 * 1024 * 1024 else "tcp"
 CI = {"minutes": 2.0, "imu_rate_hz": 400.0, "speedup": 4.0, "link": CI_LINK, "warmup_frac": 0.25, "seed": 2}
 # Load-independent criteria: every one of bench/soak.py's checks but these must pass in CI as well.
-LOAD_DEPENDENT = {"tracks_superseded", "tracks_clean", "statustext", "rates_received", "vision"}
+LOAD_DEPENDENT = {"tracks_superseded", "tracks_clean", "statustext", "rates_received", "vision", "counter_names"}
+# Counters a starved service starts late in CI (a clean-clone run counted tracks.gap after warm-up): the track
+# silences tracks_clean is about. Any other new name after warm-up still fails.
+LOAD_LATE_NAMES = {"tracks.gap", "tracks.silent", "tracks.time_far"}
 
 
 def _soak():
@@ -52,6 +55,10 @@ def assert_soak(res: dict) -> None:
     """Every load-independent check of bench/soak.py, and looser versions of the load-dependent ones."""
     failed = {k: c for k, c in res["checks"].items() if not c["ok"] and k not in LOAD_DEPENDENT}
     assert not failed, failed
+    soak = _soak()
+    late = {k for k in res["buffers"]["new_counter_names_after_warmup"]
+            if not soak.LATE_NAMES.match(k.removeprefix("nav."))}  # fmt: skip
+    assert late <= LOAD_LATE_NAMES, late
     s, h = res["score"], res["health"]
     svc, nav = h["service"], h["navigator"]
     minutes = res["args"]["minutes"]
