@@ -185,6 +185,7 @@ class Replayer:
         svc.on_estimate = lambda t, est: res.estimates.append((t, est))
         svc.status_sink = res.statuses.append
         svc.target_system = None
+        svc.host_clock = False
         res.service = svc
         return svc
 

@@ -47,9 +47,7 @@ class RateMeter:
 
     def __init__(self, window: int = 200) -> None:
         self._t: deque[float] = deque(maxlen=window)
-
-    def add(self, t: float) -> None:
-        self._t.append(t)
+        self.add = self._t.append  # called per sample: the deque's own method, without a Python frame
 
     def rate(self) -> float:
         if len(self._t) < 2 or self._t[-1] <= self._t[0]:
@@ -72,6 +70,9 @@ class CompanionService:
         self.on_estimate = None  # optional callback(t_s, Estimate) at every VISION_POSITION_ESTIMATE epoch (replay)
         self.status_sink = None  # optional callback(AidStatus) for every aid-source record (replay)
         self.ground = None  # companion.gcs.GroundStation (the daemon): ground station, parameters, commands
+        # Host-clock bookkeeping per IMU sample (arrival times for latency, TIMESYNC and the IMU watchdog): off in
+        # replay, where arrival is not flight time and nothing of it reaches the navigator.
+        self.host_clock = True
         self.nav = Navigator(cfg.filter)
         self.ingest = ImuIngest(cfg.imu.message, cfg.imu.instance, cfg.imu.rate_hz)
         self.counters: Counter[str] = Counter()
@@ -85,7 +86,8 @@ class CompanionService:
         self._next_att = -math.inf
         self._next_vpe = -math.inf
         self._last_imu_wall = -math.inf
-        self._imu_rx_wall: dict[int, float] = {}
+        self._imu_rx_wall: dict[int, float] = {}  # IMU time [µs] → host monotonic arrival [s], the last 512
+        self._imu_rx_keys: deque[int] = deque()
         self.latency_ms: deque[float] = deque(maxlen=2000)
         self._last_reset_counter = 0
         self._rate_warned = False
@@ -183,16 +185,23 @@ class CompanionService:
 
     def process_imu(self, s) -> None:
         """One IMU sample in the core's type: from MAVLink here, from a DataFlash log in replay."""
-        wall = time.monotonic()
-        self._last_imu_wall = wall
-        self._offset_ns.append((wall, round(s.time_s * 1e9) - time.monotonic_ns()))
+        host = self.host_clock
+        if host:
+            wall_ns = time.monotonic_ns()
+            wall = wall_ns * 1e-9  # time.monotonic(), from the one clock reading
+            self._last_imu_wall = wall
+            self._offset_ns.append((wall, round(s.time_s * 1e9) - wall_ns))
         self.imu_rate.add(s.time_s)
         advanced = self.nav.imu(s)
         self._drain_events()
         if advanced:
-            self._imu_rx_wall[round(s.time_s * 1e6)] = wall
-            if len(self._imu_rx_wall) > 512:
-                self._imu_rx_wall.pop(next(iter(self._imu_rx_wall)))
+            if host:
+                key = round(s.time_s * 1e6)
+                self._imu_rx_wall[key] = wall
+                keys = self._imu_rx_keys
+                keys.append(key)
+                if len(keys) > 512:  # oldest first (popping a dict's first key rescans its deleted slots)
+                    self._imu_rx_wall.pop(keys.popleft(), None)
             self._emit(s.time_s)
 
     def _on_gps(self, msg) -> None:

@@ -10,7 +10,7 @@ ground speed cm/s and course cdeg (no vertical velocity: the fix says so with Na
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -31,8 +31,7 @@ MAX_IMU_TIME_S = 2**53 * 1e-6
 IMU_MESSAGES = ("RAW_IMU", "SCALED_IMU", "SCALED_IMU2", "SCALED_IMU3", "HIGHRES_IMU")
 
 
-@dataclass
-class IngestResult:
+class IngestResult(NamedTuple):  # a tuple: made for every sample, and cheaper than a dataclass
     sample: ImuSample | GpsFix | None
     reason: str  # "ok" or why the message was dropped
 
@@ -59,17 +58,18 @@ class ImuIngest:
 
     def convert(self, msg) -> IngestResult:
         kind = self.message
+        # Scalars, not tuples: this runs on every sample and each container costs more than the arithmetic.
         if kind == "HIGHRES_IMU":
             t = msg.time_usec * 1e-6
-            acc = (msg.xacc, msg.yacc, msg.zacc)
-            gyr = (msg.xgyro, msg.ygyro, msg.zgyro)
+            ax, ay, az = msg.xacc, msg.yacc, msg.zacc
+            gx, gy, gz = msg.xgyro, msg.ygyro, msg.zgyro
         else:
             t = msg.time_usec * 1e-6 if kind == "RAW_IMU" else msg.time_boot_ms * 1e-3
-            acc = (msg.xacc * MG_TO_MPS2, msg.yacc * MG_TO_MPS2, msg.zacc * MG_TO_MPS2)
-            gyr = (msg.xgyro * MRAD_TO_RAD, msg.ygyro * MRAD_TO_RAD, msg.zgyro * MRAD_TO_RAD)
-        if not math.isfinite(sum(acc) + sum(gyr)):  # a sum is finite only if every term is (inf − inf is NaN)
+            ax, ay, az = msg.xacc * MG_TO_MPS2, msg.yacc * MG_TO_MPS2, msg.zacc * MG_TO_MPS2
+            gx, gy, gz = msg.xgyro * MRAD_TO_RAD, msg.ygyro * MRAD_TO_RAD, msg.zgyro * MRAD_TO_RAD
+        if not math.isfinite(ax + ay + az + gx + gy + gz):  # a sum is finite only if every term is (inf − inf: NaN)
             return IngestResult(None, "malformed")
-        if max(map(abs, acc)) > MAX_ACCEL_MPS2 or max(map(abs, gyr)) > MAX_GYRO_RPS:
+        if max(abs(ax), abs(ay), abs(az)) > MAX_ACCEL_MPS2 or max(abs(gx), abs(gy), abs(gz)) > MAX_GYRO_RPS:
             return IngestResult(None, "absurd")
         if t > MAX_IMU_TIME_S:
             return IngestResult(None, "bad_time")
@@ -80,7 +80,7 @@ class ImuIngest:
         if last is None or t > last or t < last - 1.0:
             self._last_t = t
         # ImuSample.from_rate_sample, with the products taken on floats
-        sample = ImuSample(t, dt, np.array([g * dt for g in gyr]), np.array([a * dt for a in acc]), True)
+        sample = ImuSample(t, dt, np.array((gx * dt, gy * dt, gz * dt)), np.array((ax * dt, ay * dt, az * dt)), True)
         return IngestResult(sample, "ok")
 
 

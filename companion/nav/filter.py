@@ -134,9 +134,10 @@ class ErrorStateFilter:
         if dt <= 0.0:
             return
         a = self._acc
-        w_b = np.array(a[0:3]) / dt
-        f_b = np.array(a[3:6]) / dt
-        F = st.error_dynamics(self.nav, f_b, w_b) * dt
+        w_b = np.array((a[0] / dt, a[1] / dt, a[2] / dt))
+        f_b = np.array((a[3] / dt, a[4] / dt, a[5] / dt))
+        F = st.error_dynamics(self.nav, f_b, w_b)
+        F *= dt
         Phi = F @ F
         Phi *= 0.5
         Phi += F
@@ -150,10 +151,13 @@ class ErrorStateFilter:
         n = st.N_CORE
         diag = P.reshape(-1)[: n * (st.N_STATE + 1) : st.N_STATE + 1]  # a view: P is C-contiguous
         diag += half_q
-        T = Phi @ P[:n]
-        P[:n, :n] = T[:, :n] @ Phi.T
-        P[:n, n:] = T[:, n:]
-        P[n:, :n] = T[:, n:].T
+        if self.clone_nav is None:  # the clone's rows and columns are zero (drop_clone): the core block alone
+            P[:n, :n] = Phi @ P[:n, :n] @ Phi.T
+        else:
+            T = Phi @ P[:n]
+            P[:n, :n] = T[:, :n] @ Phi.T
+            P[:n, n:] = T[:, n:]
+            P[n:, :n] = T[:, n:].T
         diag += half_q
         if self._gap is not None:  # this step bridged an IMU gap with one held sample (bridge_gap)
             P[:9, :9] += self._gap_noise(F * (1.0 / dt), *self._gap)
@@ -311,4 +315,5 @@ class ErrorStateFilter:
 
     def _check_P(self) -> bool:
         P = self.kf.P
-        return bool(math.isfinite(float(P.sum())) and float(np.diag(P).min()) >= 0.0)
+        # The ufuncs' reduce directly: P.sum() and .min() go through numpy's Python wrappers (per covariance step).
+        return bool(math.isfinite(float(np.add.reduce(P, None))) and float(np.minimum.reduce(P.diagonal())) >= 0.0)

@@ -50,7 +50,8 @@ def gps_velocity(
     """Antenna velocity v̂ + Ĉ(ω̂×l) (horizontal only when the receiver gives no vertical velocity)."""
     C = nav.C_b_n
     lever = np.asarray(cfg.lever_arm_b_m, float)
-    rot_n = C @ np.cross(omega_ib_b_rps, lever)
+    (w0, w1, w2), (l0, l1, l2) = omega_ib_b_rps.tolist(), lever.tolist()
+    rot_n = C @ np.array((w1 * l2 - w2 * l1, w2 * l0 - w0 * l2, w0 * l1 - w1 * l0))  # ω × l (np.cross costs 20×)
     pred = nav.vel_n_mps - accel_n_mps2 * dt_back + rot_n
     # â = Ĉ f̂ + g: its attitude and accelerometer-bias errors enter through the back-extrapolation.
     f_n = accel_n_mps2 - np.array([0.0, 0.0, earth.gravity(nav.lat_rad, nav.alt_m)])

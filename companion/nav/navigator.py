@@ -28,7 +28,7 @@ from .vision import VisionAid
 Array = NDArray[np.float64]
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)  # read-only by convention (not frozen: a frozen __init__ costs 4×, at every output epoch)
 class Estimate:
     """One output epoch: the corrected solution and its 1σ."""
 
@@ -352,7 +352,7 @@ class Navigator:
         P = f.P
         eul = dcm_to_euler(nav.C_b_n)
         J = euler_jacobian_phi(nav.C_b_n, eul)
-        sd_eul = np.sqrt(((J @ P[st.ATT, st.ATT]) * J).sum(axis=1))  # diag(J P Jᵀ)
+        sd_eul = np.sqrt(np.add.reduce((J @ P[st.ATT, st.ATT]) * J, 1))  # diag(J P Jᵀ); .sum's wrapper costs more
         d = np.sqrt(P.diagonal()[: st.N_CORE])  # position, velocity, (attitude), gyro and accelerometer bias
         # No copies: the nominal state's arrays are replaced, never modified in place, so these stay valid.
         return Estimate(

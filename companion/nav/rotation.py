@@ -94,15 +94,14 @@ def euler_jacobian_phi(C_b_n: Mat3, euler: tuple[float, float, float] | None = N
     cp = math.copysign(max(abs(cp), 1e-9), cp)
     tp = math.sin(pitch) / cp
     cy, sy = math.cos(yaw), math.sin(yaw)
-    # Inverse of E (n-frame angular velocity = E @ [roll_dot, pitch_dot, yaw_dot]).
-    E_inv = np.array(
+    # −E⁻¹, E mapping Euler rates to the n-frame angular velocity (built negated: one array, not two)
+    return np.array(
         [
-            [cy / cp, sy / cp, 0.0],
-            [-sy, cy, 0.0],
-            [cy * tp, sy * tp, 1.0],
+            [-(cy / cp), -(sy / cp), -0.0],
+            [sy, -cy, -0.0],
+            [-(cy * tp), -(sy * tp), -1.0],
         ]
     )
-    return -E_inv
 
 
 def quat_to_dcm(q: NDArray[np.float64]) -> Mat3:

@@ -104,26 +104,36 @@ def error_dynamics(state: NavState, f_b_mps2: Array, omega_ib_b_rps: Array) -> A
     vv1 = v_cross(1.0 / rn, 0.0, -tL / rn)
     w0, w1, w2 = wie0 + wen0, wen1, wie2 + wen2
     ar0 = (die0[0] + den0[0], die0[1] + den0[1], die0[2] + den0[2])
-    z = 0.0
+    # Only the non-zero entries, row by row in the column order of _F_COLS (one fancy-index assignment: a
+    # nested 15×15 literal costs numpy four times as much to convert).
+    F = np.zeros(N_CORE * N_CORE)
     # fmt: off
-    return np.array([
+    F[_F_FLAT] = (
         # dr_N, dr_E, dr_D: position error rate (metric taken at the true position), then F_rv = I
-        [-vd / rm, z, vn / rm, 1.0, z, z, z, z, z, z, z, z, z, z, z],
-        [ve * (tL / rm - dRN / (rn * rm)), vn * (dRN / (rn * rm) - tL / rm) - vd / rn, ve / rn,
-         z, 1.0, z, z, z, z, z, z, z, z, z, z],
-        [z, z, z, z, z, 1.0, z, z, z, z, z, z, z, z, z],
+        -vd / rm, vn / rm, 1.0,
+        ve * (tL / rm - dRN / (rn * rm)), vn * (dRN / (rn * rm) - tL / rm) - vd / rn, ve / rn, 1.0,
+        1.0,
         # velocity error rate: F_vr, F_vv, F_vφ = [f^n×], F_vba = −C
-        [vr0[0], z, vr2[0], vv0[0], k2 + vv1[0], -k1, z, -fd, fe, z, z, z, -c00, -c01, -c02],
-        [vr0[1], z, vr2[1], -k2 + vv0[1], vv1[1], k0, fd, z, -fn, z, z, z, -c10, -c11, -c12],
-        [vr0[2] + dg_dlat / rm, z, vr2[2] - dg_dh, k1 + vv0[2], -k0 + vv1[2], z, -fe, fn, z, z, z, z, -c20, -c21, -c22],
+        vr0[0], vr2[0], vv0[0], k2 + vv1[0], -k1, -fd, fe, -c00, -c01, -c02,
+        vr0[1], vr2[1], -k2 + vv0[1], vv1[1], k0, fd, -fn, -c10, -c11, -c12,
+        vr0[2] + dg_dlat / rm, vr2[2] - dg_dh, k1 + vv0[2], -k0 + vv1[2], -fe, fn, -c20, -c21, -c22,
         # attitude error rate: φ̇ = −ω_in×φ + δω_in + C δb_g
-        [ar0[0], z, den2[0], z, 1.0 / rn, z, z, w2, -w1, c00, c01, c02, z, z, z],
-        [ar0[1], z, den2[1], -1.0 / rm, z, z, -w2, z, w0, c10, c11, c12, z, z, z],
-        [ar0[2], z, den2[2], z, -tL / rn, z, w1, -w0, z, c20, c21, c22, z, z, z],
-        # biases: random walks
-        [z] * 15, [z] * 15, [z] * 15, [z] * 15, [z] * 15, [z] * 15,
-    ])
+        ar0[0], den2[0], 1.0 / rn, w2, -w1, c00, c01, c02,
+        ar0[1], den2[1], -1.0 / rm, -w2, w0, c10, c11, c12,
+        ar0[2], den2[2], -tL / rn, w1, -w0, c20, c21, c22,
+        # biases: random walks (rows 9–14 stay zero)
+    )
     # fmt: on
+    return F.reshape(N_CORE, N_CORE)
+
+
+# Columns error_dynamics fills in each of the rows 0–8 (the bias rows are zero), and their flat indices.
+_F_COLS = (
+    (0, 2, 3), (0, 1, 2, 4), (5,),
+    (0, 2, 3, 4, 5, 7, 8, 12, 13, 14), (0, 2, 3, 4, 5, 6, 8, 12, 13, 14), (0, 2, 3, 4, 6, 7, 12, 13, 14),
+    (0, 2, 4, 7, 8, 9, 10, 11), (0, 2, 3, 6, 8, 9, 10, 11), (0, 2, 4, 6, 7, 9, 10, 11),
+)  # fmt: skip
+_F_FLAT = np.array([r * N_CORE + c for r, cols in enumerate(_F_COLS) for c in cols])
 
 
 def noise_input(state: NavState) -> Array:

@@ -137,7 +137,7 @@ class Strapdown:
         r1 = va_n / (R_M1 + h_avg) * dt
         r2 = (Om * sLa + va_e * sLa / cLa / rn1) * dt
         # C1 = exp([r×]) C exp([c×]), r = −ω_in(mid) dt: two 3×3 products in floats.
-        C1 = np.array(_matmul3(_matmul3(_rodrigues(r0, r1, r2), C_rows), _rodrigues(c0, c1, c2)))
+        C1 = np.array(_rotate(r0, r1, r2, C_rows, c0, c1, c2))
         self._count += 1
         if self._count % 256 == 0:
             C1 = orthonormalize(C1)
@@ -149,32 +149,42 @@ class Strapdown:
         s.C_b_n = C1
 
 
-def _rodrigues(x: float, y: float, z: float) -> tuple[tuple[float, float, float], ...]:
-    """exp([v×]) as nested float tuples (:func:`rotation.rotvec_to_dcm` without numpy, for the per-sample step)."""
-    a2 = x * x + y * y + z * z
+def _exp_coeffs(a2: float) -> tuple[float, float]:
+    """sin(a)/a and (1 − cos a)/a² of Rodrigues' formula for a² = |v|², by their series for tiny angles."""
     if a2 < 1e-12:
-        s = 1.0 - a2 / 6.0
-        c = 0.5 - a2 / 24.0
-    else:
-        a = math.sqrt(a2)
-        s = math.sin(a) / a
-        c = (1.0 - math.cos(a)) / a2
+        return 1.0 - a2 / 6.0, 0.5 - a2 / 24.0
+    a = math.sqrt(a2)
+    return math.sin(a) / a, (1.0 - math.cos(a)) / a2
+
+
+def _rotate(x: float, y: float, z: float, C, u: float, v: float, w: float) -> tuple[tuple[float, float, float], ...]:
+    """exp([(x, y, z)×]) C exp([(u, v, w)×]) for C given as rows of floats (:func:`rotation.rotvec_to_dcm` on
+    both sides, without numpy: one frame and no intermediate matrices on the per-sample path)."""
+    s, c = _exp_coeffs(x * x + y * y + z * z)
     cxy, cxz, cyz = c * x * y, c * x * z, c * y * z
+    l00, l01, l02 = 1.0 - c * (y * y + z * z), cxy - s * z, cxz + s * y
+    l10, l11, l12 = cxy + s * z, 1.0 - c * (x * x + z * z), cyz - s * x
+    l20, l21, l22 = cxz - s * y, cyz + s * x, 1.0 - c * (x * x + y * y)
+    s, c = _exp_coeffs(u * u + v * v + w * w)
+    cxy, cxz, cyz = c * u * v, c * u * w, c * v * w
+    r00, r01, r02 = 1.0 - c * (v * v + w * w), cxy - s * w, cxz + s * v
+    r10, r11, r12 = cxy + s * w, 1.0 - c * (u * u + w * w), cyz - s * u
+    r20, r21, r22 = cxz - s * v, cyz + s * u, 1.0 - c * (u * u + v * v)
+    (b00, b01, b02), (b10, b11, b12), (b20, b21, b22) = C
+    # M = L C, then M R, each entry summed in the same order as a row-times-column product
+    m00 = l00 * b00 + l01 * b10 + l02 * b20
+    m01 = l00 * b01 + l01 * b11 + l02 * b21
+    m02 = l00 * b02 + l01 * b12 + l02 * b22
+    m10 = l10 * b00 + l11 * b10 + l12 * b20
+    m11 = l10 * b01 + l11 * b11 + l12 * b21
+    m12 = l10 * b02 + l11 * b12 + l12 * b22
+    m20 = l20 * b00 + l21 * b10 + l22 * b20
+    m21 = l20 * b01 + l21 * b11 + l22 * b21
+    m22 = l20 * b02 + l21 * b12 + l22 * b22
     return (
-        (1.0 - c * (y * y + z * z), cxy - s * z, cxz + s * y),
-        (cxy + s * z, 1.0 - c * (x * x + z * z), cyz - s * x),
-        (cxz - s * y, cyz + s * x, 1.0 - c * (x * x + y * y)),
-    )
-
-
-def _matmul3(A, B) -> tuple[tuple[float, float, float], ...]:
-    """A B for 3×3 matrices given as rows of floats."""
-    (b00, b01, b02), (b10, b11, b12), (b20, b21, b22) = B
-    (a00, a01, a02), (a10, a11, a12), (a20, a21, a22) = A
-    return (
-        (a00 * b00 + a01 * b10 + a02 * b20, a00 * b01 + a01 * b11 + a02 * b21, a00 * b02 + a01 * b12 + a02 * b22),
-        (a10 * b00 + a11 * b10 + a12 * b20, a10 * b01 + a11 * b11 + a12 * b21, a10 * b02 + a11 * b12 + a12 * b22),
-        (a20 * b00 + a21 * b10 + a22 * b20, a20 * b01 + a21 * b11 + a22 * b21, a20 * b02 + a21 * b12 + a22 * b22),
+        (m00 * r00 + m01 * r10 + m02 * r20, m00 * r01 + m01 * r11 + m02 * r21, m00 * r02 + m01 * r12 + m02 * r22),
+        (m10 * r00 + m11 * r10 + m12 * r20, m10 * r01 + m11 * r11 + m12 * r21, m10 * r02 + m11 * r12 + m12 * r22),
+        (m20 * r00 + m21 * r10 + m22 * r20, m20 * r01 + m21 * r11 + m22 * r21, m20 * r02 + m21 * r12 + m22 * r22),
     )
 
 

@@ -10,7 +10,7 @@ from numpy.typing import NDArray
 Vec3 = NDArray[np.float64]
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)  # read-only by convention; not frozen: a frozen __init__ costs 4× and this is per sample
 class ImuSample:
     """One IMU interval ending at ``time_s``, as increments over ``dt_s``.
 
