@@ -290,16 +290,20 @@ class ErrorStateFilter:
         return cur, key
 
     def _inject(self, dx: Array) -> None:
+        """Closed-loop correction and ESKF reset: P⁺ = G P Gᵀ with G the identity except its attitude blocks
+        (:func:`state.reset_jacobian`), applied to those rows and columns only."""
         st.correct(self.nav, dx[: st.N_CORE])
-        G = np.eye(st.N_STATE)
-        G[st.ATT, st.ATT] = st.reset_jacobian(dx[st.ATT])
+        P = self.kf.P.copy()
+        blocks = [(st.ATT, st.reset_jacobian(dx[st.ATT]))]
         if self.clone_nav is not None:
             cdx = np.zeros(st.N_CORE)
             cdx[st.POS] = dx[st.CPOS]
             cdx[st.ATT] = dx[st.CATT]
             st.correct(self.clone_nav, cdx)
-            G[st.CATT, st.CATT] = st.reset_jacobian(dx[st.CATT])
-        P = G @ self.kf.P @ G.T
+            blocks.append((st.CATT, st.reset_jacobian(dx[st.CATT])))
+        for b, Gb in blocks:  # the blocks are disjoint: G P Gᵀ one block at a time
+            P[b, :] = Gb @ P[b, :]
+            P[:, b] = P[:, b] @ Gb.T
         self.kf.P = 0.5 * (P + P.T)
         self.kf.x = np.zeros((st.N_STATE, 1))
 

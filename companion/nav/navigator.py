@@ -21,7 +21,7 @@ from . import state as st
 from .config import FilterConfig
 from .filter import ErrorStateFilter, initial_covariance
 from .gps import gps_position, gps_velocity
-from .rotation import dcm_to_euler, euler_jacobian_phi, euler_to_dcm
+from .rotation import dcm_to_euler, euler_jacobian_rows, euler_to_dcm
 from .types import AidStatus, GpsFix, ImuSample, NavState, TrackFrame
 from .vision import VisionAid
 
@@ -351,8 +351,14 @@ class Navigator:
         nav = f.nav
         P = f.P
         eul = dcm_to_euler(nav.C_b_n)
-        J = euler_jacobian_phi(nav.C_b_n, eul)
-        sd_eul = np.sqrt(np.add.reduce((J @ P[st.ATT, st.ATT]) * J, 1))  # diag(J P Jᵀ); .sum's wrapper costs more
+        # diag(J P_φφ Jᵀ) on floats: four times cheaper than numpy on 3×3 blocks (this runs at every output epoch)
+        (p00, p01, p02), (p10, p11, p12), (p20, p21, p22) = P[st.ATT, st.ATT].tolist()
+        var = [
+            j0 * (p00 * j0 + p01 * j1 + p02 * j2) + j1 * (p10 * j0 + p11 * j1 + p12 * j2)
+            + j2 * (p20 * j0 + p21 * j1 + p22 * j2)
+            for j0, j1, j2 in euler_jacobian_rows(nav.C_b_n, eul)
+        ]  # fmt: skip
+        sd_eul = np.sqrt(var)
         d = np.sqrt(P.diagonal()[: st.N_CORE])  # position, velocity, (attitude), gyro and accelerometer bias
         # No copies: the nominal state's arrays are replaced, never modified in place, so these stay valid.
         return Estimate(

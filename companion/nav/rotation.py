@@ -89,18 +89,23 @@ def euler_jacobian_phi(C_b_n: Mat3, euler: tuple[float, float, float] | None = N
     Used to turn the filter's phi covariance into Euler-angle sigmas. The estimated Euler angles move by
     −E⁻¹ phi, where E maps Euler rates to the n-frame angular velocity; pitch near ±90° makes this singular.
     """
+    return np.array(euler_jacobian_rows(C_b_n, euler))
+
+
+def euler_jacobian_rows(
+    C_b_n: Mat3, euler: tuple[float, float, float] | None = None
+) -> tuple[tuple[float, float, float], ...]:
+    """:func:`euler_jacobian_phi` as rows of floats (for the per-epoch σ, where numpy's call costs dominate)."""
     _roll, pitch, yaw = dcm_to_euler(C_b_n) if euler is None else euler
     cp = math.cos(pitch)
     cp = math.copysign(max(abs(cp), 1e-9), cp)
     tp = math.sin(pitch) / cp
     cy, sy = math.cos(yaw), math.sin(yaw)
-    # −E⁻¹, E mapping Euler rates to the n-frame angular velocity (built negated: one array, not two)
-    return np.array(
-        [
-            [-(cy / cp), -(sy / cp), -0.0],
-            [sy, -cy, -0.0],
-            [-(cy * tp), -(sy * tp), -1.0],
-        ]
+    # −E⁻¹, E mapping Euler rates to the n-frame angular velocity
+    return (
+        (-(cy / cp), -(sy / cp), -0.0),
+        (sy, -cy, -0.0),
+        (-(cy * tp), -(sy * tp), -1.0),
     )
 
 

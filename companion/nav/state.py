@@ -97,8 +97,8 @@ def error_dynamics(state: NavState, f_b_mps2: Array, omega_ib_b_rps: Array) -> A
         return ve * a2 - vd * a1, vd * a0 - vn * a2, vn * a1 - ve * a0
 
     (c00, c01, c02), (c10, c11, c12), (c20, c21, c22) = C.tolist()
-    vr0 = v_cross(*(2.0 * a + b for a, b in zip(die0, den0, strict=True)))
-    vr2 = v_cross(*(2.0 * a + b for a, b in zip(die2, den2, strict=True)))
+    vr0 = v_cross(2.0 * die0[0] + den0[0], 2.0 * die0[1] + den0[1], 2.0 * die0[2] + den0[2])
+    vr2 = v_cross(2.0 * die2[0] + den2[0], 2.0 * die2[1] + den2[1], 2.0 * die2[2] + den2[2])
     k0, k1, k2 = 2.0 * wie0 + wen0, wen1, 2.0 * wie2 + wen2
     vv0 = v_cross(0.0, -1.0 / rm, 0.0)
     vv1 = v_cross(1.0 / rn, 0.0, -tL / rn)

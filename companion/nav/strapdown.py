@@ -136,7 +136,7 @@ class Strapdown:
         r0 = -(Om * cLa + va_e / rn1) * dt
         r1 = va_n / (R_M1 + h_avg) * dt
         r2 = (Om * sLa + va_e * sLa / cLa / rn1) * dt
-        # C1 = exp([r×]) C exp([c×]), r = −ω_in(mid) dt: two 3×3 products in floats.
+        # C1 = exp([r×]) C exp([c×]), r = −ω_in(mid) dt, as one rotation on floats.
         C1 = np.array(_rotate(r0, r1, r2, C_rows, c0, c1, c2))
         self._count += 1
         if self._count % 256 == 0:
@@ -158,33 +158,29 @@ def _exp_coeffs(a2: float) -> tuple[float, float]:
 
 
 def _rotate(x: float, y: float, z: float, C, u: float, v: float, w: float) -> tuple[tuple[float, float, float], ...]:
-    """exp([(x, y, z)×]) C exp([(u, v, w)×]) for C given as rows of floats (:func:`rotation.rotvec_to_dcm` on
-    both sides, without numpy: one frame and no intermediate matrices on the per-sample path)."""
+    """exp([r×]) C exp([c×]) for r = (x, y, z), c = (u, v, w) and C given as rows of floats, as one rotation:
+    exp([r×]) C = C exp([ρ×]) exactly with ρ = Cᵀr, and exp([ρ×]) exp([c×]) = exp([φ×]) with φ = ρ + c + ½ ρ×c
+    + c×(c×ρ)/12 (BCH to third order in c; ρ, the Earth and transport rate over one sample, is ≈ 1e-6 rad). What
+    is left out, |ρ|²|c|/12 and |c|⁴|ρ|/720, is of order 1e-15 rad per sample at 1 rad/s and 100 Hz."""
+    (b00, b01, b02), (b10, b11, b12), (b20, b21, b22) = C
+    p0 = b00 * x + b10 * y + b20 * z
+    p1 = b01 * x + b11 * y + b21 * z
+    p2 = b02 * x + b12 * y + b22 * z
+    # c×(c×ρ) = c (c·ρ) − ρ |c|²; the other third-order term, ρ×(ρ×c), is |ρ|/|c| smaller
+    k, q = (u * p0 + v * p1 + w * p2) / 12.0, (u * u + v * v + w * w) / 12.0
+    x = u + p0 + 0.5 * (p1 * w - p2 * v) + (u * k - p0 * q)
+    y = v + p1 + 0.5 * (p2 * u - p0 * w) + (v * k - p1 * q)
+    z = w + p2 + 0.5 * (p0 * v - p1 * u) + (w * k - p2 * q)
+    # C exp([φ×]), Rodrigues' formula (rotation.rotvec_to_dcm) on floats
     s, c = _exp_coeffs(x * x + y * y + z * z)
     cxy, cxz, cyz = c * x * y, c * x * z, c * y * z
-    l00, l01, l02 = 1.0 - c * (y * y + z * z), cxy - s * z, cxz + s * y
-    l10, l11, l12 = cxy + s * z, 1.0 - c * (x * x + z * z), cyz - s * x
-    l20, l21, l22 = cxz - s * y, cyz + s * x, 1.0 - c * (x * x + y * y)
-    s, c = _exp_coeffs(u * u + v * v + w * w)
-    cxy, cxz, cyz = c * u * v, c * u * w, c * v * w
-    r00, r01, r02 = 1.0 - c * (v * v + w * w), cxy - s * w, cxz + s * v
-    r10, r11, r12 = cxy + s * w, 1.0 - c * (u * u + w * w), cyz - s * u
-    r20, r21, r22 = cxz - s * v, cyz + s * u, 1.0 - c * (u * u + v * v)
-    (b00, b01, b02), (b10, b11, b12), (b20, b21, b22) = C
-    # M = L C, then M R, each entry summed in the same order as a row-times-column product
-    m00 = l00 * b00 + l01 * b10 + l02 * b20
-    m01 = l00 * b01 + l01 * b11 + l02 * b21
-    m02 = l00 * b02 + l01 * b12 + l02 * b22
-    m10 = l10 * b00 + l11 * b10 + l12 * b20
-    m11 = l10 * b01 + l11 * b11 + l12 * b21
-    m12 = l10 * b02 + l11 * b12 + l12 * b22
-    m20 = l20 * b00 + l21 * b10 + l22 * b20
-    m21 = l20 * b01 + l21 * b11 + l22 * b21
-    m22 = l20 * b02 + l21 * b12 + l22 * b22
+    r00, r01, r02 = 1.0 - c * (y * y + z * z), cxy - s * z, cxz + s * y
+    r10, r11, r12 = cxy + s * z, 1.0 - c * (x * x + z * z), cyz - s * x
+    r20, r21, r22 = cxz - s * y, cyz + s * x, 1.0 - c * (x * x + y * y)
     return (
-        (m00 * r00 + m01 * r10 + m02 * r20, m00 * r01 + m01 * r11 + m02 * r21, m00 * r02 + m01 * r12 + m02 * r22),
-        (m10 * r00 + m11 * r10 + m12 * r20, m10 * r01 + m11 * r11 + m12 * r21, m10 * r02 + m11 * r12 + m12 * r22),
-        (m20 * r00 + m21 * r10 + m22 * r20, m20 * r01 + m21 * r11 + m22 * r21, m20 * r02 + m21 * r12 + m22 * r22),
+        (b00 * r00 + b01 * r10 + b02 * r20, b00 * r01 + b01 * r11 + b02 * r21, b00 * r02 + b01 * r12 + b02 * r22),
+        (b10 * r00 + b11 * r10 + b12 * r20, b10 * r01 + b11 * r11 + b12 * r21, b10 * r02 + b11 * r12 + b12 * r22),
+        (b20 * r00 + b21 * r10 + b22 * r20, b20 * r01 + b21 * r11 + b22 * r21, b20 * r02 + b21 * r12 + b22 * r22),
     )
 
 
