@@ -53,9 +53,10 @@ def write_tlog(path: Path, minutes: float, sim=None) -> int:
     return n
 
 
-def bench(minutes: float = 10.0) -> dict:
-    """``companion replay``'s Replayer on the tlog (one run) and the navigator alone on the same samples, wall clock
-    and CPU time of this process."""
+def bench(minutes: float = 10.0, repeat: int = 3) -> dict:
+    """``companion replay``'s Replayer on the tlog and the navigator alone on the same samples, wall clock and CPU
+    time of this process, each the best of ``repeat`` runs (the machine is shared: the best run is the one least
+    disturbed by other load)."""
     from companion.config import load_config
     from companion.nav.navigator import Navigator
     from companion.replay import Replayer
@@ -72,7 +73,7 @@ def bench(minutes: float = 10.0) -> dict:
             nonlocal res
             res = Replayer(load_config(None), progress=False).run(path)
 
-        t_replay = timed(replay)
+        t_replay = timed(replay, repeat)
     assert res is not None
     events = list(sim.events())
 
@@ -88,19 +89,21 @@ def bench(minutes: float = 10.0) -> dict:
         "gps_fixes": res.service.nav.counters["gps.received"],
         "replay_imu_samples": res.imu_samples,
         "replay": rates(n, t_replay),
-        "navigator": rates(n, timed(nav_only)),
+        "navigator": rates(n, timed(nav_only, repeat)),
+        "repeat": repeat,
     }
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--minutes", type=float, default=10.0)
+    ap.add_argument("--repeat", type=int, default=3, help="best of this many runs (default 3)")
     a = ap.parse_args()
-    r = bench(a.minutes)
+    r = bench(a.minutes, a.repeat)
     rp, nv = r["replay"], r["navigator"]
     print(f"machine: {platform.machine()} python {platform.python_version()}, load average {os.getloadavg()[0]:.1f}")
     print(f"tlog: {a.minutes:.0f} min, {r['samples']} RAW_IMU at 100 Hz, {r['gps_fixes']} GPS fixes")
-    print("IMU samples per second            wall clock   per CPU second (one core: the bar's measure)")
+    print(f"IMU samples per second, best of {r['repeat']}   wall clock   per CPU second (one core: the bar's measure)")
     print(f"companion replay (parse, adapters, service, filter): {rp['per_s']:9.0f}   {rp['per_cpu_s']:9.0f}")
     print(f"navigator alone on the same samples (baseline):      {nv['per_s']:9.0f}   {nv['per_cpu_s']:9.0f}"
           f"   (replay / baseline {rp['per_cpu_s'] / nv['per_cpu_s']:.2f})")  # fmt: skip

@@ -181,8 +181,9 @@ def rows_from(res: dict[str, Any], sz: Sizes) -> list[dict[str, Any]]:
     if rp:
         r, nv = rp["replay"], rp["navigator"]
         what = f"replay of a {rp['minutes']:g}-min 100 Hz simulator tlog (`companion replay` minus start-up)"
+        runs = f"{rp['samples']:,} RAW_IMU, {rp['gps_fixes']} GPS; best of {rp.get('repeat', 1)}"
         out.append(row("2a", what + ", wall clock", r["per_s"], "IMU samples/s", "navigator alone, same samples",
-                       nv["per_s"], f"{rp['samples']:,} RAW_IMU, {rp['gps_fixes']} GPS; one run"))  # fmt: skip
+                       nv["per_s"], runs))  # fmt: skip
         out.append(row("2b", what + ", per CPU second (single-threaded)", r["per_cpu_s"], "IMU samples / CPU-s",
                        "navigator alone, same samples", nv["per_cpu_s"],
                        f"{r['wall_s'] / r['cpu_s']:.1f} s of wall clock per CPU second on this machine"))  # fmt: skip
@@ -291,7 +292,7 @@ def run(sz: Sizes, progress=lambda s: print(s, file=sys.stderr, flush=True)) -> 
     steps = [
         ("core", "1b navigator IMU path, filterpy baseline", lambda: core(sz.repeat, sz.core_s)),
         ("throughput", "1a ingest + filter in process", lambda: service.throughput(sz.repeat, sz.core_s)),
-        ("replay", f"2 replay of a {sz.replay_min:g}-min tlog", lambda: replay.bench(sz.replay_min)),
+        ("replay", f"2 replay of a {sz.replay_min:g}-min tlog", lambda: replay.bench(sz.replay_min, sz.repeat)),
     ]
     if peer.data_available():
         steps.append(("peer", f"6 ours and pyins on {sz.peer_s:g} s of the car drive", lambda: peer.bench(sz.peer_s)))

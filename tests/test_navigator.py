@@ -206,7 +206,8 @@ def _bad_gps() -> list[tuple[GpsFix, str]]:
         (rep(fix, lon_rad=math.inf), "gps.malformed"),
         (rep(fix, alt_m=math.nan), "gps.malformed"),
         (rep(fix, time_s=math.nan), "gps.malformed"),
-        (rep(fix, vel_n_mps=np.array([np.nan, 1.0, 0.0])), "gps.malformed"),
+        (rep(fix, vel_n_mps=np.array([np.nan, 1.0, 0.0])), "gps.malformed"),  # half a velocity: corrupt
+        (rep(fix, vel_n_mps=np.array([np.inf, 1.0, 0.0])), "gps.malformed"),
         (rep(fix, lat_rad=math.nan, fix_type=0), "gps.malformed"),  # malformed is checked first
     ]
 
@@ -263,6 +264,26 @@ def test_bad_input_is_counted_and_dropped(kind: str, make: Callable[[], list[tup
     assert nav.counters["filter.initialized"] == 1 and nav.reset_counter == 0
     # Dropped without side effects: the solution is exactly the clean run's.
     _assert_same_estimate(nav.estimate(), _clean_run(vision).estimate())
+
+
+def test_fix_without_velocity_gives_its_position() -> None:
+    """GPS_RAW_INT with vel/cog unknown (65535) arrives with a NaN velocity: its position is still fused, its
+    velocity not (it used to be dropped whole as malformed)."""
+    t_from = 10.0
+    no_vel = np.full(3, np.nan)
+    stream = [
+        (k, dataclasses.replace(x, vel_n_mps=no_vel) if k == "gps" and x.time_s >= t_from else x)
+        for k, x in _clean_stream()
+    ]
+    n_late = sum(1 for k, x in stream if k == "gps" and x.time_s >= t_from)
+    nav = _feed(Navigator(_cfg(False)), stream)
+    clean = _clean_run(False).counters
+    c = nav.counters
+    assert n_late >= 9 and c["gps.no_velocity"] == n_late and c["gps.malformed"] == 0
+    assert c["gps_pos.fused"] == clean["gps_pos.fused"]
+    assert c["gps_vel.fused"] == clean["gps_vel.fused"] - n_late
+    _assert_finite(nav)
+    _assert_within_bounds(nav.estimate())
 
 
 def test_bad_input_before_initialization() -> None:

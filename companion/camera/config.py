@@ -111,6 +111,8 @@ def validate(cfg: CameraWorkerConfig) -> None:
     if cam.distortion not in DISTORTION_MODELS:
         raise ConfigError(f"'camera.distortion' must be one of {', '.join(DISTORTION_MODELS)} (got {cam.distortion!r})")
     coeffs = cam.distortion_coeffs
+    if not all(math.isfinite(c) for c in coeffs):
+        raise ConfigError(f"'camera.distortion_coeffs' must be finite numbers (got {list(coeffs)})")
     counts = {"none": (0,), "radtan": (4, 5), "equidistant": (4,)}[cam.distortion]
     if len(coeffs) not in counts and not (cam.distortion == "none" and not any(coeffs)):
         want = " or ".join(map(str, counts))
@@ -121,6 +123,8 @@ def validate(cfg: CameraWorkerConfig) -> None:
         raise ConfigError("'tracker.redetect_fraction' must be ≤ 1 and 'tracker.quality_level' < 1")
     if 2 * cfg.tracker.border_px >= min(cam.width_px, cam.height_px):
         raise ConfigError("'tracker.border_px' leaves no image to track in")
+    if not all(math.isfinite(x) for x in cfg.mount.lever_arm_b_m):
+        raise ConfigError(f"'mount.lever_arm_b_m' must be finite numbers (got {list(cfg.mount.lever_arm_b_m)})")
     C = cfg.mount.C_b_c
     if not (np.allclose(C @ C.T, np.eye(3), atol=1e-6) and np.linalg.det(C) > 0):
         raise ConfigError("'mount.C_b_c' must be a rotation matrix (orthonormal, determinant +1)")

@@ -134,8 +134,8 @@ class ErrorStateFilter:
         if dt <= 0.0:
             return
         a = self._acc
-        w_b = np.array((a[0] / dt, a[1] / dt, a[2] / dt))
-        f_b = np.array((a[3] / dt, a[4] / dt, a[5] / dt))
+        w_b = (a[0] / dt, a[1] / dt, a[2] / dt)
+        f_b = (a[3] / dt, a[4] / dt, a[5] / dt)
         F = st.error_dynamics(self.nav, f_b, w_b)
         F *= dt
         Phi = F @ F
@@ -250,8 +250,8 @@ class ErrorStateFilter:
         except np.linalg.LinAlgError:
             nis = float("inf")
         ratio = nis / chi2_gate(gate_prob, dof)
-        status = dict(innovation=y.copy(), innovation_var=np.diag(S).copy(), nis=nis, test_ratio=ratio)
-        if not np.isfinite(nis) or not np.all(np.isfinite(H)):
+        status = dict(innovation=y.copy(), innovation_var=S.diagonal().copy(), nis=nis, test_ratio=ratio)
+        if not math.isfinite(nis) or not np.isfinite(H).all():
             return AidStatus(meas.source, meas.time_s, False, "invalid", **status)
         reason = "fused"
         if ratio > 1.0:

@@ -148,8 +148,15 @@ class Navigator:
     def gps(self, fix: GpsFix) -> None:
         c = self.counters
         c["gps.received"] += 1
-        vals = (fix.time_s, fix.lat_rad, fix.lon_rad, fix.alt_m, fix.vel_n_mps[0], fix.vel_n_mps[1])
-        if not all(math.isfinite(v) for v in vals) or abs(fix.lat_rad) > math.pi / 2:
+        vals = (fix.time_s, fix.lat_rad, fix.lon_rad, fix.alt_m)
+        vn, ve = float(fix.vel_n_mps[0]), float(fix.vel_n_mps[1])
+        # No horizontal velocity (both NaN: GPS_RAW_INT's "unknown") still gives a position; half of one is corrupt.
+        no_vel = math.isnan(vn) and math.isnan(ve)
+        if (
+            not all(math.isfinite(v) for v in vals)
+            or abs(fix.lat_rad) > math.pi / 2
+            or not (no_vel or (math.isfinite(vn) and math.isfinite(ve)))
+        ):
             c["gps.malformed"] += 1
             return
         if fix.fix_type < 3:
@@ -159,6 +166,8 @@ class Navigator:
             c["gps.duplicate"] += 1  # double-counting its information
             return
         self._last_gps_t = fix.time_s
+        if no_vel:
+            c["gps.no_velocity"] += 1  # position fused alone
         self._queue(fix.time_s, fix)
 
     def frame(self, fr: TrackFrame) -> None:
@@ -219,10 +228,11 @@ class Navigator:
             return
         dt_back = max(dt_back, 0.0)
         # Each measurement is built just before it is fused: the position update corrects the state first.
-        builders = (
-            lambda: gps_position(f.nav, fix, self.cfg.gps, dt_back),
-            lambda: gps_velocity(f.nav, fix, self.cfg.gps, dt_back, f.last_omega_ib_b_rps, f.accel_n_mps2()),
-        )
+        builders = [lambda: gps_position(f.nav, fix, self.cfg.gps, dt_back)]
+        if not math.isnan(fix.vel_n_mps[0]):  # a fix without velocity (see gps()) gives its position only
+            builders.append(
+                lambda: gps_velocity(f.nav, fix, self.cfg.gps, dt_back, f.last_omega_ib_b_rps, f.accel_n_mps2())
+            )
         for build in builders:
             meas = build()
             # After a gate timeout the filter, not the receiver, is the likely culprit (as EKF2 decides).

@@ -7,6 +7,7 @@ stochastic clone of the position and attitude errors at the vision keyframe: ``d
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 from numpy.typing import NDArray
@@ -21,6 +22,8 @@ N_CORE = 15
 N_STATE = 21
 
 Array = NDArray[np.float64]
+_EYE3 = np.eye(3)
+_EYE3.setflags(write=False)
 
 
 def error(est: NavState, truth: NavState) -> Array:
@@ -61,10 +64,10 @@ def correct(est: NavState, dx_hat: Array) -> None:
 
 def reset_jacobian(phi_hat: Array) -> Array:
     """G of the ESKF reset for the attitude block: φ⁺ ≈ (I + ½[φ̂×]) (φ − φ̂) (BCH to first order)."""
-    return np.eye(3) + 0.5 * skew(phi_hat)
+    return _EYE3 + 0.5 * skew(phi_hat)
 
 
-def error_dynamics(state: NavState, f_b_mps2: Array, omega_ib_b_rps: Array) -> Array:
+def error_dynamics(state: NavState, f_b_mps2: Sequence[float], omega_ib_b_rps: Sequence[float]) -> Array:
     """Continuous-time error-state matrix F (15×15), δẋ = F δx, for the error definition above.
 
     Unlike the paper's eq. 13–14 this keeps Earth rate, transport rate, Coriolis, the gravity gradient and the
@@ -76,9 +79,10 @@ def error_dynamics(state: NavState, f_b_mps2: Array, omega_ib_b_rps: Array) -> A
     floats: it runs at the covariance rate and numpy's per-call cost dominates on 3×3 blocks.
     """
     lat, h = state.lat_rad, state.alt_m
-    C = state.C_b_n
+    (c00, c01, c02), (c10, c11, c12), (c20, c21, c22) = state.C_b_n.tolist()
     vn, ve, vd = state.vel_n_mps.tolist()
-    fn, fe, fd = (C @ f_b_mps2).tolist()
+    f0, f1, f2 = f_b_mps2  # f^n = C f^b on floats
+    fn, fe, fd = c00 * f0 + c01 * f1 + c02 * f2, c10 * f0 + c11 * f1 + c12 * f2, c20 * f0 + c21 * f1 + c22 * f2
     R_M, R_N = earth.radii(lat)
     dRM, dRN = earth.radii_dlat(lat)
     rm, rn = R_M + h, R_N + h
@@ -96,7 +100,6 @@ def error_dynamics(state: NavState, f_b_mps2: Array, omega_ib_b_rps: Array) -> A
     def v_cross(a0: float, a1: float, a2: float) -> tuple[float, float, float]:
         return ve * a2 - vd * a1, vd * a0 - vn * a2, vn * a1 - ve * a0
 
-    (c00, c01, c02), (c10, c11, c12), (c20, c21, c22) = C.tolist()
     vr0 = v_cross(2.0 * die0[0] + den0[0], 2.0 * die0[1] + den0[1], 2.0 * die0[2] + den0[2])
     vr2 = v_cross(2.0 * die2[0] + den2[0], 2.0 * die2[1] + den2[1], 2.0 * die2[2] + den2[2])
     k0, k1, k2 = 2.0 * wie0 + wen0, wen1, 2.0 * wie2 + wen2
