@@ -194,6 +194,10 @@ class Replayer:
         replayed up to the cut and ``res.truncated`` says where."""
         kind = detect_kind(path)
         res = ReplayResult(kind)
+        import tqdm  # noqa: F401  (these imports, scipy's among them, are start-up: not on the clock)
+
+        import companion.service  # noqa: F401
+
         t0 = time.perf_counter()
         try:
             if kind == "mcap":

@@ -18,14 +18,15 @@ IMU_TYPES = ("IMU", "IMU2", "IMU3")
 
 
 def boot_time_s(msg) -> float | None:
-    d = msg.to_dict() if not isinstance(msg, dict) else msg
-    if "TimeUS" in d:
-        return d["TimeUS"] * 1e-6
-    if msg.get_type() == "GPS":
-        return d["T"] * 1e-3 if "T" in d else None
-    if "TimeMS" in d:
-        return d["TimeMS"] * 1e-3
-    return None
+    """Boot time [s] of a DataFlash record (a pymavlink DFMessage, or its ``to_dict()``); None if it has none."""
+    if isinstance(msg, dict):
+        field, mtype = msg.get, msg.get("mavpackettype")
+    else:  # one field at a time: to_dict() formats every field of the record (a third of a replay's parse time)
+        field, mtype = (lambda name: getattr(msg, name, None)), msg.get_type()
+    if (us := field("TimeUS")) is not None:
+        return us * 1e-6
+    ms = field("T") if mtype == "GPS" else field("TimeMS")
+    return ms * 1e-3 if ms is not None else None
 
 
 class DataflashImu:
