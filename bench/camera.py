@@ -60,12 +60,6 @@ def scene(n_frames: int, seed: int = 0) -> list[np.ndarray]:
     return frames
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def run_pipeline(frames: list[np.ndarray], pub, received: dict[int, int], cfg) -> dict:
     from companion.adapters.tracks_codec import encode_tracks
     from companion.camera.model import CameraModel
@@ -138,10 +132,11 @@ def bench(
     import zenoh
 
     from companion.adapters.zenoh_io import ZenohConfig, open_session, tracks_key
+    from sitl.procs import free_port
 
     cfg = tracker_config(max_tracks, redetect_fraction)
     frames = scene(n_frames)
-    ep = f"tcp/127.0.0.1:{free_port()}"
+    ep = f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}"
     pub_s = open_session(ZenohConfig(listen=[ep]))
     try:
         sub_s = open_session(ZenohConfig(connect=[ep]))

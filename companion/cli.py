@@ -145,17 +145,22 @@ def _foxglove_option(p: argparse.ArgumentParser) -> None:
     )
 
 
-def _port_in_use(port: int) -> str | None:
-    """Why 127.0.0.1:PORT cannot be listened on, or None (checked up front for a one-line error)."""
+def _foxglove_port_usable(port: int) -> bool:
+    """Whether 127.0.0.1:PORT can be listened on (checked up front, for run and replay alike); if not, one line on
+    stderr saying why."""
     import socket
 
-    with socket.socket() as s:
-        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        try:
-            s.bind(("127.0.0.1", port))
-        except OSError as e:
-            return e.strerror or str(e)
-    return None
+    why = None if 1 <= port <= 65535 else "a port is 1..65535"
+    if why is None:
+        with socket.socket() as s:
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError as e:
+                why = e.strerror or str(e)
+    if why is not None:
+        print(f"companion: error: --foxglove {port}: {why}", file=sys.stderr)
+    return why is None
 
 
 def _fleet_parsers(sub) -> None:
@@ -220,8 +225,7 @@ def _run(args: argparse.Namespace) -> int:
     if args.no_record:
         cfg.recording.enabled = False
     if args.foxglove is not None:
-        if not 1 <= args.foxglove <= 65535 or (why := _port_in_use(args.foxglove)):
-            print(f"companion: error: --foxglove {args.foxglove}: {why or 'a port is 1..65535'}", file=sys.stderr)
+        if not _foxglove_port_usable(args.foxglove):
             return 2
         cfg.recording.foxglove_port = args.foxglove
     if cfg.recording.foxglove_port > 0 and not cfg.recording.enabled:
@@ -289,8 +293,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.cmd == "run":
         return _run(args)
     if args.cmd == "replay":
-        if args.foxglove is not None and (not 1 <= args.foxglove <= 65535 or (why := _port_in_use(args.foxglove))):
-            print(f"companion: error: --foxglove {args.foxglove}: {why or 'a port is 1..65535'}", file=sys.stderr)
+        if args.foxglove is not None and not _foxglove_port_usable(args.foxglove):
             return 2
         from companion.replay import run_replay
 

@@ -182,6 +182,7 @@ class Replayer:
                 self.on_server(rec.server_port)
         svc = CompanionService(cfg, _SinkConn(pack=rec is not None), rec)
         self._accepts = svc.ingest.accepts  # the IMU instance the service takes (rates are per instance)
+        self._imu_time = _imu_time(cfg.imu.message)
         svc.on_estimate = lambda t, est: res.estimates.append((t, est))
         svc.status_sink = res.statuses.append
         svc.target_system = None
@@ -283,7 +284,6 @@ class Replayer:
 
     # -- MCAP (ours) -----------------------------------------------------------------------------------
     def _run_mcap(self, path: Path, res: ReplayResult, tracks: Path | None) -> None:
-        from companion.proto import recording_pb2
         from companion.recording import TOPIC_MAVLINK_IN, TOPIC_TRACKS_IN
 
         read = _read_mcap(path, (TOPIC_MAVLINK_IN, TOPIC_TRACKS_IN))
@@ -295,14 +295,7 @@ class Replayer:
             except ValueError as e:  # ConfigError, JSONDecodeError: e.g. a recording by another version
                 raise ReplayError(f"{path}: its recorded configuration is not usable ({e}); --config FILE replays "
                                   "it with another") from None  # fmt: skip
-        frames: list[tuple[int, str, bytes]] = []
-        for _, data in read.messages:
-            try:
-                r = recording_pb2.RawFrame.FromString(data)
-            except Exception:  # protobuf's DecodeError and friends: a damaged record
-                res.bad["bad_records"] += 1
-                continue
-            frames.append((r.seq, r.link, r.data))
+        frames = [(r.seq, r.link, r.data) for r in _raw_frames(read.messages, res)]
         frames.sort(key=lambda x: x[0])
         extra = _timed(self._tracks_from_mcap(tracks, res)) if tracks is not None else []
         self.cfg = cfg
@@ -334,24 +327,17 @@ class Replayer:
     def _count_imu(self, msg, res: ReplayResult) -> None:
         """One message of the configured IMU type: a sample of the rate if the service takes it (its instance)."""
         if self._accepts(msg):
-            res.imu.add(_imu_time(msg.get_type())(msg))
+            res.imu.add(self._imu_time(msg))
         else:
             res.imu_other_instances[getattr(msg, "id", 0)] += 1
 
     def _tracks_from_mcap(self, path: Path, res: ReplayResult) -> list[bytes]:
-        from companion.proto import recording_pb2
         from companion.recording import TOPIC_TRACKS_IN
 
         read = _read_mcap(path, (TOPIC_TRACKS_IN,))
         if read.truncated:
             _cut(res, f"--tracks {path}: {read.truncated}")
-        out = []
-        for _, data in read.messages:
-            try:
-                out.append(recording_pb2.RawFrame.FromString(data).data)
-            except Exception:  # a damaged record
-                res.bad["bad_records"] += 1
-        return out
+        return [r.data for r in _raw_frames(read.messages, res)]
 
     # -- tlog ------------------------------------------------------------------------------------------
     def _run_tlog(self, path: Path, res: ReplayResult, tracks: Path | None) -> None:
@@ -363,18 +349,14 @@ class Replayer:
         svc = self._service(self.cfg, res)
         ti = 0
         imu_type = self.cfg.imu.message
-        inputs, gps_add, imu_add, accepts = res.inputs, res.gps.add, res.imu.add, self._accepts
-        imu_time = _imu_time(imu_type)
+        inputs, gps_add, count_imu = res.inputs, res.gps.add, self._count_imu
         with self._bar(len(data), "B") as bar:
             last_pos = 0
             for pos, msg in self._paced(_tlog_messages(data, res), res):
                 mtype = msg.get_type()
                 inputs[mtype] += 1
-                if mtype == imu_type:  # the bulk of a log: _count_imu inlined
-                    if accepts(msg):
-                        imu_add(imu_time(msg))
-                    else:
-                        res.imu_other_instances[getattr(msg, "id", 0)] += 1
+                if mtype == imu_type:
+                    count_imu(msg, res)
                 elif mtype == "GPS_RAW_INT":
                     gps_add(msg.time_usec * 1e-6)
                 elif mtype == "SIMSTATE":
@@ -445,6 +427,20 @@ class Replayer:
                         res.reference.setdefault(f"autopilot {mtype}", []).append((t, r, p, y))
                 elif mtype == "IMU":  # newer logs: every instance in IMU, with an instance field I
                     res.imu_other_instances[getattr(msg, "I", 0)] += 1
+
+
+def _raw_frames(messages: list[tuple[str, bytes]], res: ReplayResult) -> list:
+    """The ``companion.v1.RawFrame`` records of an MCAP's (topic, data) messages; a damaged one is counted
+    (``bad_records``) and skipped."""
+    from companion.proto import recording_pb2
+
+    out = []
+    for _, data in messages:
+        try:
+            out.append(recording_pb2.RawFrame.FromString(data))
+        except Exception:  # protobuf's DecodeError and friends
+            res.bad["bad_records"] += 1
+    return out
 
 
 def _imu_time(imu_type: str):
@@ -536,7 +532,7 @@ def _dataflash_cut(conn) -> str | None:
     rest = bytes(conn.data_map[end:size]) if size - end <= 3 else b""
     if rest and DATAFLASH_MAGIC.startswith(rest[:2]):
         return (f"truncated at byte {end:,} of {size:,}: a record begins there with {len(rest)} of its "
-                f"{3} header bytes; the {n:,} records before it were read")  # fmt: skip
+                f"3 header bytes; the {n:,} records before it were read")  # fmt: skip
     return None
 
 

@@ -667,13 +667,7 @@ class CompanionService:
 
     def _try_reopen(self) -> None:
         try:
-            conn = open_link(
-                self.cfg.link.url,
-                source_system=1,
-                source_component=self.cfg.outputs.component_id,
-                baud=self.cfg.link.baud,
-                rcvbuf_bytes=self.cfg.link.udp_rcvbuf_bytes,
-            )
+            conn = open_autopilot_link(self.cfg)
         except ValueError as e:
             self.counters["link.reopen_failed"] += 1
             log.debug("%s", e)
@@ -776,8 +770,9 @@ class CompanionService:
 
         z = self.cfg.zenoh
         try:
-            zc = ZenohConfig(z.mode, list(z.listen), list(z.connect), z.multicast_scouting)
-            zc.shared_memory = z.shared_memory  # off by default: [zenoh] shared_memory in config/companion.toml
+            zc = ZenohConfig(  # shared memory off by default: [zenoh] shared_memory in config/companion.toml
+                z.mode, list(z.listen), list(z.connect), z.multicast_scouting, shared_memory=z.shared_memory
+            )
             session = open_session(zc)
         except ValueError as e:
             log.error("%s; continuing without camera tracks", e)
@@ -796,6 +791,17 @@ class CompanionService:
         return session, sub
 
 
+def open_autopilot_link(cfg: ServiceConfig):
+    """The configured autopilot link (first open and every reopen); raises ValueError with one clear line."""
+    return open_link(
+        cfg.link.url,
+        source_system=1,
+        source_component=cfg.outputs.component_id,
+        baud=cfg.link.baud,
+        rcvbuf_bytes=cfg.link.udp_rcvbuf_bytes,
+    )
+
+
 def run_service(cfg: ServiceConfig, health_file: str | None = None, early_stop: threading.Event | None = None) -> int:
     """Open the link and run until SIGINT/SIGTERM. Returns the exit status. ``health_file`` receives the
     final :meth:`CompanionService.health` as JSON; ``early_stop`` is a stop requested before the event loop's
@@ -812,13 +818,7 @@ def run_service(cfg: ServiceConfig, health_file: str | None = None, early_stop: 
         return 2
     conn = None
     try:
-        conn = open_link(
-            cfg.link.url,
-            source_system=1,
-            source_component=cfg.outputs.component_id,
-            baud=cfg.link.baud,
-            rcvbuf_bytes=cfg.link.udp_rcvbuf_bytes,
-        )
+        conn = open_autopilot_link(cfg)
     except ValueError as e:
         if not cfg.link.url.startswith(("tcp:", "/dev/")):
             print(f"companion: error: {e}", file=sys.stderr, flush=True)

@@ -158,5 +158,6 @@ def trim_observability(svc) -> None:
         buf = getattr(svc, name)
         while len(buf) > 8:
             buf.popleft()
-    for k in list(svc._imu_rx_wall)[:-8]:
-        del svc._imu_rx_wall[k]
+    keys = svc._imu_rx_keys
+    while len(keys) > 8:
+        svc._imu_rx_wall.pop(keys.popleft(), None)

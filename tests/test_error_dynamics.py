@@ -83,7 +83,7 @@ def test_F_matches_finite_differences(case: str) -> None:
         w = rng.normal(0, 0.3, 3)
         f = np.array([0.0, 0.0, -9.8]) + rng.normal(0, 2, 3)
         dx = _scaled_dx(rng)
-        F = st.error_dynamics(truth, f, w)
+        F = st.error_dynamics(truth, f)
         # Relative to Σ|F_ij δx_j|: second-order terms at ε = 1e-5 and round-off stay below 1e-5 (measured ≤ 1e-6).
         fd = _fd_error_rate(truth, dx, w, f)
         lin = F @ dx
@@ -101,7 +101,7 @@ def test_F_catches_a_wrong_term() -> None:
     truth.vel_n_mps = np.array([30.0, -20.0, 5.0])
     w, f = rng.normal(0, 0.3, 3), np.array([0.0, 0.0, -9.8])
     dx = _scaled_dx(rng)
-    F = st.error_dynamics(truth, f, w)
+    F = st.error_dynamics(truth, f)
     F_bad = F.copy()
     F_bad[st.VEL, st.VEL] = 0.0
     fd = _fd_error_rate(truth, dx, w, f)

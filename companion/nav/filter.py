@@ -134,9 +134,7 @@ class ErrorStateFilter:
         if dt <= 0.0:
             return
         a = self._acc
-        w_b = (a[0] / dt, a[1] / dt, a[2] / dt)
-        f_b = (a[3] / dt, a[4] / dt, a[5] / dt)
-        F = st.error_dynamics(self.nav, f_b, w_b)
+        F = st.error_dynamics(self.nav, (a[3] / dt, a[4] / dt, a[5] / dt))  # F holds no body rate: a[0:3] unused
         F *= dt
         Phi = F @ F
         Phi *= 0.5
@@ -189,24 +187,21 @@ class ErrorStateFilter:
     def release(self, states: slice, sd_ne: float, sd_d: float) -> None:
         """Forget the covariance of one 3-vector block (position or velocity): uncorrelated, σ (N, E, D) =
         (``sd_ne``, ``sd_ne``, ``sd_d``). The measurement fused next then sets it."""
-        self.flush()
-        P = self.kf.P.copy()
-        P[states, :] = 0.0
-        P[:, states] = 0.0
         i = states.start
-        P[i, i] = P[i + 1, i + 1] = sd_ne**2
-        P[i + 2, i + 2] = sd_d**2
-        self.kf.P = P
+        self._forget([i, i + 1, i + 2], [sd_ne, sd_ne, sd_d])
 
     def reset_heading_uncertainty(self, sd_rad: float) -> None:
         """Forget what the filter knows about heading: φ_D uncorrelated, with σ ``sd_rad`` (after a gate
         timeout of the heading aid; the other states keep their covariance)."""
+        self._forget([st.ATT.start + 2], [sd_rad])  # φ_D: rotation about down, the heading error
+
+    def _forget(self, idx: list[int], sd: list[float]) -> None:
+        """States ``idx`` uncorrelated with every other, with 1σ ``sd``: their rows and columns of P cleared."""
         self.flush()
-        d = st.ATT.start + 2  # φ_D: rotation about down, the heading error
         P = self.kf.P.copy()
-        P[d, :] = 0.0
-        P[:, d] = 0.0
-        P[d, d] = sd_rad**2
+        P[idx, :] = 0.0
+        P[:, idx] = 0.0
+        P[idx, idx] = np.square(sd)
         self.kf.P = P
 
     # -- cloning -----------------------------------------------------------------------------------------

@@ -14,12 +14,10 @@ from numpy.typing import NDArray
 from . import earth
 from .config import GpsConfig
 from .rotation import skew
-from .state import ATT, BA, BG, N_STATE, POS, VEL
+from .state import ATT, BA, BG, EYE3, N_STATE, POS, VEL
 from .types import GpsFix, NavState
 
 Array = NDArray[np.float64]
-_EYE3 = np.eye(3)  # np.eye is a Python-level call; this runs for every fix
-_EYE3.setflags(write=False)
 
 
 @dataclass(frozen=True, slots=True)
@@ -38,8 +36,8 @@ def gps_position(nav: NavState, fix: GpsFix, cfg: GpsConfig, dt_back: float) -> 
     pred_minus_nav = lever_n - nav.vel_n_mps * dt_back
     y = pred_minus_nav - earth.ned_offset(fix.lat_rad, fix.lon_rad, fix.alt_m, nav.lat_rad, nav.lon_rad, nav.alt_m)
     H = np.zeros((3, N_STATE))
-    H[:, POS] = _EYE3
-    H[:, VEL] = -dt_back * _EYE3
+    H[:, POS] = EYE3
+    H[:, VEL] = -dt_back * EYE3
     H[:, ATT] = skew(lever_n)  # (Ĉ − C) l = [(C l)×] φ
     s_ne = cfg.sigma_pos_ne_m if fix.h_acc_m is None else max(fix.h_acc_m, cfg.min_sigma_pos_m)
     s_d = cfg.sigma_pos_d_m if fix.v_acc_m is None else max(fix.v_acc_m, cfg.min_sigma_pos_m)
@@ -58,11 +56,11 @@ def gps_velocity(
     # â = Ĉ f̂ + g: its attitude and accelerometer-bias errors enter through the back-extrapolation.
     f_n = accel_n_mps2 - np.array([0.0, 0.0, earth.gravity(nav.lat_rad, nav.alt_m)])
     H = np.zeros((3, N_STATE))
-    H[:, VEL] = _EYE3
+    H[:, VEL] = EYE3
     H[:, ATT] = skew(rot_n) - dt_back * skew(f_n)
     H[:, BG] = C @ skew(lever)  # ω̂ = ω − δb_g ⇒ C(−δb_g × l) = C[l×] δb_g
     H[:, BA] = dt_back * C
     s = cfg.sigma_vel_mps if fix.vel_acc_mps is None else max(fix.vel_acc_mps, cfg.min_sigma_vel_mps)
     y = pred - fix.vel_n_mps
     rows = [0, 1, 2] if fix.has_vel_d else [0, 1]
-    return Measurement("gps_vel", fix.time_s, y[rows], H[rows], _EYE3[: len(rows), : len(rows)] * s**2)
+    return Measurement("gps_vel", fix.time_s, y[rows], H[rows], EYE3[: len(rows), : len(rows)] * s**2)

@@ -22,8 +22,8 @@ N_CORE = 15
 N_STATE = 21
 
 Array = NDArray[np.float64]
-_EYE3 = np.eye(3)
-_EYE3.setflags(write=False)
+EYE3 = np.eye(3)  # read-only: np.eye is a Python-level call, and these run for every measurement
+EYE3.setflags(write=False)
 
 
 def error(est: NavState, truth: NavState) -> Array:
@@ -64,10 +64,10 @@ def correct(est: NavState, dx_hat: Array) -> None:
 
 def reset_jacobian(phi_hat: Array) -> Array:
     """G of the ESKF reset for the attitude block: φ⁺ ≈ (I + ½[φ̂×]) (φ − φ̂) (BCH to first order)."""
-    return _EYE3 + 0.5 * skew(phi_hat)
+    return EYE3 + 0.5 * skew(phi_hat)
 
 
-def error_dynamics(state: NavState, f_b_mps2: Sequence[float], omega_ib_b_rps: Sequence[float]) -> Array:
+def error_dynamics(state: NavState, f_b_mps2: Sequence[float]) -> Array:
     """Continuous-time error-state matrix F (15×15), δẋ = F δx, for the error definition above.
 
     Unlike the paper's eq. 13–14 this keeps Earth rate, transport rate, Coriolis, the gravity gradient and the
@@ -76,7 +76,8 @@ def error_dynamics(state: NavState, f_b_mps2: Sequence[float], omega_ib_b_rps: S
     Blocks (δlat = dr_N / r_M, δh = −dr_D; D_* are partials of ω_ie, ω_en, g by position and velocity):
     F_rr, F_rv = I; F_vr = [v×](2 D_ie + D_en,r) + D_g, F_vv = −[(2ω_ie + ω_en)×] + [v×] D_en,v, F_vφ = [f^n×],
     F_vba = −C; F_φr = D_ie + D_en,r, F_φv = D_en,v, F_φφ = −[ω_in×], F_φbg = C. Written element by element in
-    floats: it runs at the covariance rate and numpy's per-call cost dominates on 3×3 blocks.
+    floats: it runs at the covariance rate and numpy's per-call cost dominates on 3×3 blocks. The body rate does
+    not enter: with φ in the navigation frame, the gyro error reaches φ̇ only through C δb_g.
     """
     lat, h = state.lat_rad, state.alt_m
     (c00, c01, c02), (c10, c11, c12), (c20, c21, c22) = state.C_b_n.tolist()

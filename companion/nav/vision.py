@@ -202,8 +202,7 @@ class VisionAid:
             if self._gated_since is None:
                 self._gated_since = frame.time_s
             elif frame.time_s - self._gated_since > cfg.gate_timeout_s and self._n_gated >= 3:
-                # Not one outlier: every attempt for gate_timeout_s rejected, none fused.
-                filt.drop_clone()
+                # Not one outlier: every attempt for gate_timeout_s rejected, none fused (the clone goes below).
                 filt.reset_heading_uncertainty(heading_sd_rad)
                 self._gated_since, self._n_gated = None, 0
                 status.extra["heading_reset"] = 1.0
