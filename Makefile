@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 DEMO_OUT ?= out/demo
 
-.PHONY: demo test lint bench clean mc faults validate fuzz soak
+.PHONY: demo test lint bench clean mc faults validate fuzz soak data
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -28,6 +28,11 @@ test: $(STAMP)
 
 mc: $(STAMP)
 	$(BIN)/companion experiment paper --out out/mc50 --runs 50
+
+# The real recordings the validations and data tests use, downloaded from their public originals into the user
+# cache (checked by SHA-256); `companion data where` tells where each is found. DATA_ARGS="--mirror URL" etc.
+data: $(STAMP)
+	$(BIN)/companion data fetch $(DATA_ARGS)
 
 validate: $(STAMP)
 	$(BIN)/companion validate rtk --out out/validate/rtk

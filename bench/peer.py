@@ -28,18 +28,19 @@ INIT_MARGIN_S = 2.0  # the compile run: this much of the drive after our filter'
 
 
 def data_available(data_dir: Path | None = None) -> bool:
+    from companion.data import paths
     from companion.validation import rtk
 
-    d = rtk.DEFAULT_DATA_DIR if data_dir is None else data_dir
+    d = paths.dataset_dir(rtk.DATASET) if data_dir is None else data_dir
     return all((d / n).is_file() for n in ("imu_1934.csv", "gnss_1934_sf.pos"))
 
 
 def bench(duration_s: float = 200.0, seed: int = 0, data_dir: Path | None = None) -> dict:
     """Ours and pyins on the first ``duration_s`` seconds of the drive: µs per IMU sample, wall and CPU."""
-    from companion.data import rtk_drive
+    from companion.data import paths, rtk_drive
     from companion.validation import rtk
 
-    d = rtk.DEFAULT_DATA_DIR if data_dir is None else data_dir
+    d = paths.dataset_dir(rtk.DATASET) if data_dir is None else data_dir
     imu = rtk_drive.load_imu(d / "imu_1934.csv")
     pos = rtk_drive.load_pos(d / "gnss_1934_sf.pos")
     inp = rtk.build_inputs(imu, pos, seed=seed, duration_s=duration_s)
@@ -89,7 +90,7 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     a = ap.parse_args()
     if not data_available():
-        sys.exit("bench/peer.py: error: ../shared/data/rtk_drive not found")
+        sys.exit("bench/peer.py: error: the rtk_drive dataset was not found (make data)")
     r = bench(a.duration, a.seed)
     o, p = r["ours"], r["pyins"]
     print(f"machine: {platform.machine()} python {platform.python_version()}, load average {os.getloadavg()[0]:.1f}")

@@ -297,7 +297,7 @@ def run(sz: Sizes, progress=lambda s: print(s, file=sys.stderr, flush=True)) -> 
     if peer.data_available():
         steps.append(("peer", f"6 ours and pyins on {sz.peer_s:g} s of the car drive", lambda: peer.bench(sz.peer_s)))
     else:
-        res["peer_skipped"] = "not run: ../shared/data/rtk_drive not found"
+        res["peer_skipped"] = "not run: the rtk_drive dataset was not found (make data)"
     steps += [
         ("camera", f"4 camera worker, {sz.camera_frames} frames", lambda: camera.bench(sz.camera_frames,
                                                                                          sz.camera_repeat)),

@@ -35,7 +35,7 @@ def _parser() -> argparse.ArgumentParser:
     pe.add_argument("--no-vision", action="store_true", help="GPS/INS only (the paper's Fig. 6)")
     pe.add_argument("--seed", type=int, default=0, help="seed of the first run (default 0)")
     pe.add_argument("--runs", type=int, default=1, help="Monte Carlo runs (default 1)")
-    va = sub.add_parser("validate", help="validation on the real recordings in ../shared/data")
+    va = sub.add_parser("validate", help="validation on the real recordings (see `companion data where`)")
     vas = va.add_subparsers(dest="which", required=True, parser_class=_Parser)  # rtk here, euroc next to it
     # `validate rtk` owns its options (companion.validation.rtk.main): with '+' as its only prefix every argument,
     # --help included, reaches it untouched, and building this parser imports nothing heavy.
@@ -45,6 +45,16 @@ def _parser() -> argparse.ArgumentParser:
     ve = vas.add_parser("euroc", help="vision-aided INS on the EuRoC V1_01 real IMU, ours and pyins side by side",
                         prefix_chars="+", add_help=False)  # fmt: skip
     ve.add_argument("euroc_args", nargs="*", help=argparse.SUPPRESS)  # companion.validation.euroc.main owns them
+    da = sub.add_parser("data", help="the real recordings the validations use: where they are, fetch them")
+    das = da.add_subparsers(dest="data_cmd", required=True, parser_class=_Parser)
+    das.add_parser("where", help="where each dataset is found (COMPANION_DATA, ../shared/data, the cache)")
+    df = das.add_parser("fetch", help="download the public originals, cut our subsets, check their SHA-256")
+    df.add_argument("--dest", type=Path, default=None, help="folder to write into (default: the user cache)")
+    df.add_argument("--mirror", default=None, metavar="URL",
+                    help="fetch URL/<host>/<path> instead of each original (e.g. file:///srv/mirror)")  # fmt: skip
+    df.add_argument("--only", action="append", default=None, metavar="NAME",
+                    help="one dataset (euroc_v1_01, rtk_drive, mavlink), repeatable")  # fmt: skip
+    df.add_argument("--keep", action="store_true", help="keep the downloaded originals in DEST/_downloads")
     rn = sub.add_parser("run", help="the service: MAVLink in, estimates out")
     rn.add_argument("--config", type=Path, default=None, help="TOML configuration (defaults built in)")
     rn.add_argument("--link", default=None, help="override link.url, e.g. udpin:127.0.0.1:14550")
@@ -312,6 +322,10 @@ def main(argv: list[str] | None = None) -> int:
         from companion.install_systemd import run_install_systemd
 
         return run_install_systemd(args)
+    if args.cmd == "data":
+        from companion.data.fetch import main as data_main
+
+        return data_main(args)
     if args.cmd == "validate" and args.which == "rtk":
         from companion.validation.rtk import main as validate_rtk
 

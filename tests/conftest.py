@@ -8,10 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from companion.data import paths
 from companion.nav.rotation import euler_to_dcm
 from companion.nav.types import NavState
-
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 
 
 def random_state(rng: np.random.Generator, pitch_deg: float | None = None, speed: float | None = None) -> NavState:
@@ -31,10 +30,13 @@ def rng() -> np.random.Generator:
 
 
 def shared_data(*parts: str) -> Path:
-    p = DATA.joinpath(*parts)
-    if not p.exists():
-        pytest.skip(f"shared data not available: {p}")
-    return p
+    """A file or folder of the real recordings, found as the commands find it (``companion.data.paths``:
+    COMPANION_DATA, ../shared/data, the ``make data`` cache); the test is skipped, saying where it looked, if absent.
+    Every test that reads real data goes through here."""
+    try:
+        return paths.require(*parts)
+    except paths.DataNotFoundError as e:
+        pytest.skip(f"real data not available: {e}")
 
 
 def random_error(rng: np.random.Generator, clone: bool = False) -> np.ndarray:

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from .conftest import DATA
+from companion.data import paths
 
 ROOT = Path(__file__).resolve().parents[1]
 ROWS = ("1a", "1b", "2a", "2b", "3a", "3b", "4a", "4b", "5a", "5b", "6", "7a", "7b")
@@ -42,7 +42,7 @@ def test_suite_quick_json(tmp_path: Path) -> None:
     assert doc["machine"]["cores"] >= 1 and doc["machine"]["cpu"]
     rows = {row["id"]: row for row in doc["rows"]}
     assert set(rows) == set(ROWS), sorted(rows)
-    have_drive = (DATA / "rtk_drive" / "imu_1934.csv").is_file()
+    have_drive = paths.find("rtk_drive", "imu_1934.csv") is not None
     for id_ in ROWS:
         row = rows[id_]
         if id_ == "6" and not have_drive:

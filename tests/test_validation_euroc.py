@@ -211,6 +211,7 @@ def test_command_line_on_a_short_window(v, tmp_path: Path) -> None:
 
     from companion.cli import main
 
+    shared_data("euroc_v1_01", "imu0.csv")  # the command finds the data as the fixture does
     assert main(["validate", "euroc", "--out", str(tmp_path), "--duration", "25", "--no-peer"]) == 0
     m = json.loads((tmp_path / "metrics.json").read_text())
     assert [r["name"] for r in m["runs"]] == ["ours, vision", "ours, no vision"]

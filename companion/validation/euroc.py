@@ -87,7 +87,7 @@ from scipy.stats import chi2
 
 from companion.camera.model import CameraModel
 from companion.cli import make_out_dir
-from companion.data import euroc
+from companion.data import euroc, paths
 from companion.nav import earth
 from companion.nav import state as st
 from companion.nav.config import FilterConfig, GpsConfig, ImuNoiseConfig, InitialSigmaConfig, VisionConfig
@@ -101,7 +101,7 @@ from sitl.trajectory import TruthSamples
 
 Array = NDArray[np.float64]
 
-DATA_DIR = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "euroc_v1_01"
+DATASET = "euroc_v1_01"  # found through companion.data.paths (COMPANION_DATA, ../shared/data, the fetch cache)
 
 ORIGIN_LAT_DEG = 47.3764
 ORIGIN_LON_DEG = 8.5481
@@ -218,7 +218,8 @@ class Sequence:
         )
 
 
-def load_sequence(data_dir: Path = DATA_DIR) -> Sequence:
+def load_sequence(data_dir: Path | None = None) -> Sequence:
+    data_dir = data_dir or paths.dataset_dir(DATASET)
     imu = euroc.load_imu(data_dir / "imu0.csv")
     tr = euroc.load_truth(data_dir / "truth_20hz.csv")
     cam0 = load_cam0(data_dir / "cam0_sensor.yaml")
@@ -640,7 +641,8 @@ def real_track_frames(data_dir: Path, model: CameraModel) -> list[TrackFrame]:
     return out
 
 
-def run_real_frames(seq: Sequence, rng: np.random.Generator, data_dir: Path = DATA_DIR) -> RunResult:
+def run_real_frames(seq: Sequence, rng: np.random.Generator, data_dir: Path | None = None) -> RunResult:
+    data_dir = data_dir or paths.dataset_dir(DATASET)
     """The real frames (t = 0 … 1.95 s, standing still) into the navigator on the real IMU, with vision on."""
     frames = real_track_frames(data_dir, seq.cam0.model)
     for i, fr in enumerate(frames):  # onto the filter's time base: the frames are stamped on the IMU grid
@@ -775,7 +777,7 @@ def run_validation(
     duration_s: float | None = None,
     peer: bool = True,
     runs: int = 1,
-    data_dir: Path = DATA_DIR,
+    data_dir: Path | None = None,
     progress: bool = True,
 ) -> dict:
     """Everything the command reports: writes ``metrics.json`` and the figures into ``out``."""
@@ -908,7 +910,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--duration", type=float, default=None, metavar="S", help="use the first S seconds only")
     p.add_argument("--no-peer", action="store_true", help="do not run pyins")
     p.add_argument("--runs", type=int, default=1, help="Monte Carlo runs with vision for the heading ANEES")
-    p.add_argument("--data", type=Path, default=DATA_DIR, help="the euroc_v1_01 folder")
+    p.add_argument("--data", type=Path, default=None, help="the euroc_v1_01 folder (default: `companion data where`)")
 
 
 def run_args(args: argparse.Namespace) -> int:
@@ -918,6 +920,12 @@ def run_args(args: argparse.Namespace) -> int:
     if args.runs < 1:
         print("companion: error: --runs must be at least 1", file=sys.stderr)
         return 2
+    if args.data is None:
+        try:
+            args.data = paths.require(DATASET, "imu0.csv").parent
+        except paths.DataNotFoundError as e:
+            print(f"companion: error: {e}", file=sys.stderr)
+            return 2
     if not (args.data / "imu0.csv").is_file():
         print(f"companion: error: EuRoC data not found in {args.data}", file=sys.stderr)
         return 2

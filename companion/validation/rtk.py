@@ -1,6 +1,6 @@
-"""GPS/INS on a real car drive (``../shared/data/rtk_drive``): our Navigator and pyins on the same inputs.
+"""GPS/INS on a real car drive (the ``rtk_drive`` dataset): our Navigator and pyins on the same inputs.
 
-The drive (549 s, MEMS IMU at 100 Hz, RTK GNSS at 4 Hz, described in ``../shared/data/README.md``) is turned into
+The drive (549 s, MEMS IMU at 100 Hz, RTK GNSS at 4 Hz, described in ``companion.data.fetch``) is turned into
 the inputs of a drone-class GPS/INS and both filters are run on them in the same process:
 
 * **IMU**: rotated from the sensor axes into the vehicle body frame (FRD) with the documented mounting, its time
@@ -53,7 +53,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from companion.cli import make_out_dir
-from companion.data import rtk_drive
+from companion.data import paths, rtk_drive
 from companion.nav import earth
 from companion.nav.config import FilterConfig
 from companion.nav.rotation import dcm_to_euler, euler_to_dcm
@@ -62,7 +62,7 @@ from companion.nav.types import GpsFix, ImuSample, NavState
 Array = NDArray[np.float64]
 
 PROJECT_ROOT = Path(__file__).resolve().parents[2]
-DEFAULT_DATA_DIR = PROJECT_ROOT.parent / "shared" / "data" / "rtk_drive"
+DATASET = "rtk_drive"  # found through companion.data.paths (COMPANION_DATA, ../shared/data, the fetch cache)
 DEFAULT_CONFIG = PROJECT_ROOT / "config" / "rtk_drive.toml"
 RTK_EPOCH_S = 0.25  # 4 Hz solution
 RTK_VELOCITY_LAG_S = 0.125  # the .pos velocity is the mean over the preceding epoch interval
@@ -815,7 +815,7 @@ class ValidationResult:
 
 
 def validate(
-    data_dir: Path = DEFAULT_DATA_DIR,
+    data_dir: Path | None = None,
     seed: int = 0,
     duration_s: float | None = None,
     peer: bool = True,
@@ -827,6 +827,7 @@ def validate(
 ) -> ValidationResult:
     """Load (or take) the logs, build the inputs, run ours and (``peer``) pyins, evaluate both."""
     geometry = geometry or DriveGeometry()
+    data_dir = Path(data_dir) if data_dir is not None else paths.dataset_dir(DATASET)
     imu = imu_log if imu_log is not None else rtk_drive.load_imu(Path(data_dir) / "imu_1934.csv")
     pos = pos_log if pos_log is not None else rtk_drive.load_pos(Path(data_dir) / "gnss_1934_sf.pos")
     inp = build_inputs(imu, pos, geometry, degradation, seed, duration_s)
@@ -841,7 +842,7 @@ def validate(
     errors = [track_errors(tr, inp) for tr in tracks]
     deg = inp.degradation
     metrics: dict[str, Any] = {
-        "dataset": "rtklibexplorer/GNSS_IMU drive_0708 (../shared/data/rtk_drive)",
+        "dataset": "rtklibexplorer/GNSS_IMU drive_0708",
         "seed": seed,
         "duration_s": float(inp.imu_t_s[-1]),
         "t0_gpst_s": inp.t0_gpst_s,
@@ -886,7 +887,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, default=None, metavar="S", help="use the first S seconds of the drive")
     p.add_argument("--no-peer", action="store_true", help="run our filter only (pyins not needed)")
     p.add_argument("--config", type=Path, default=DEFAULT_CONFIG, help=f"filter settings (default {DEFAULT_CONFIG})")
-    p.add_argument("--data", type=Path, default=DEFAULT_DATA_DIR, help=f"the recording (default {DEFAULT_DATA_DIR})")
+    p.add_argument("--data", type=Path, default=None, help="the recording (default: `companion data where`)")
     return p
 
 
@@ -905,9 +906,15 @@ def main(argv: list[str] | None = None) -> int:
     if args.duration is not None and not args.duration > 0:
         print(f"{prog}: error: --duration must be positive", file=sys.stderr)
         return 2
+    if args.data is None:
+        try:
+            args.data = paths.require(DATASET, "imu_1934.csv").parent
+        except paths.DataNotFoundError as e:
+            print(f"{prog}: error: {e}", file=sys.stderr)
+            return 2
     for name in ("imu_1934.csv", "imu_1934.csv.tag", "gnss_1934_sf.pos"):
         if not (args.data / name).is_file():
-            print(f"{prog}: error: {args.data / name} not found (see ../shared/data/README.md)", file=sys.stderr)
+            print(f"{prog}: error: {args.data / name} not found (run `make data`)", file=sys.stderr)
             return 2
     if args.config is not None and not args.config.is_file():
         print(f"{prog}: error: config file not found: {args.config}", file=sys.stderr)
