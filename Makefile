@@ -22,9 +22,11 @@ demo: $(STAMP)
 	@echo
 	$(BIN)/python -m companion.demo --out $(DEMO_OUT)/live
 
+# Two xdist workers: tests marked `live` (real-time processes) form one group that one worker runs one at a time,
+# while the other worker runs everything in-process; MAVProxy's own venv is installed meanwhile (tests/conftest.py).
 test: $(STAMP)
 	$(BIN)/ruff check .
-	$(BIN)/python -m pytest -q -n 2 -m "not slow" $(PYTEST_ARGS)
+	$(BIN)/python -m pytest -q -n 2 --dist loadgroup --prewarm-mavproxy -m "not slow" $(PYTEST_ARGS)
 
 mc: $(STAMP)
 	$(BIN)/companion experiment paper --out out/mc50 --runs 50

@@ -78,7 +78,10 @@ class Run:
         return self.camera != "off"
 
 
-# The CI variant: three flights, ≈ 1 min of wall time in all on a 2-core machine.
+# The CI variant: four flights, ≈ 1.5 min of wall time in all on a 2-core machine. Speed-ups are modest because a
+# host-side lag of L s of wall time is L × speed-up s of sensor time in the detection bounds, and the CI machine runs
+# the in-process tests beside them: at 6× a starved service flagged a duplicate 3.2 s late (bound 1.0 s), and the
+# serial pty relay (a Python thread in the test process) lost outputs.
 QUICK = (
     Run(
         "udp_vision",
@@ -95,7 +98,8 @@ QUICK = (
             "reboot:175",
         ),
         200.0,
-        note="UDP, ideal tracks",
+        speedup=4.0,
+        note="UDP, ideal tracks, 4×",
     ),
     Run("tcp", ("link_drop:25:3",), 45.0, link="tcp", camera="off", speedup=3.0, note="TCP, GPS/INS, 3×"),
     Run(
@@ -107,7 +111,7 @@ QUICK = (
         speedup=3.0,
         note="TCP, service listening, GPS/INS, 3×",
     ),
-    Run("serial", ("link_drop:25:3",), 45.0, link="serial", camera="off", note="serial pty, GPS/INS"),
+    Run("serial", ("link_drop:25:3",), 45.0, link="serial", camera="off", speedup=3.0, note="serial pty, GPS/INS, 3×"),
 )
 # The full campaign adds the 60 s GPS outage with and without vision (seeds 3–7: the drift depends on the IMU noise
 # drawn) and the rendered-frames loop through the real tracker.

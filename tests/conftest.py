@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import math
+import subprocess
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -22,6 +24,54 @@ def random_state(rng: np.random.Generator, pitch_deg: float | None = None, speed
     pitch = math.radians(rng.uniform(-60, 60) if pitch_deg is None else pitch_deg)
     C = euler_to_dcm(rng.uniform(-math.pi, math.pi), pitch, rng.uniform(-math.pi, math.pi))
     return NavState(0.0, lat, lon, alt, v, C, rng.normal(0, 1e-3, 3), rng.normal(0, 1e-2, 3))
+
+
+# ---- the live group ---------------------------------------------------------------------------------------------
+# Tests that start processes running in real time are marked ``live``. Under xdist (``make test`` runs
+# ``-n 2 --dist loadgroup``) they all go to one group, so that one worker runs them one after another while the other
+# worker runs the in-process tests: two live flights never share the two cores. A test that starts a process in its
+# own session (sitl.procs.process, the helper every live test uses) without the mark fails at once, so a new live
+# test cannot slip into the parallel part.
+_current: list[pytest.Item | None] = [None]
+_popen_init = subprocess.Popen.__init__
+
+
+def _guarded_popen_init(self, args, *a, **kw):  # type: ignore[no-untyped-def]
+    item = _current[0]
+    if kw.get("start_new_session") and item is not None and item.get_closest_marker("live") is None:
+        cmd = args[0] if isinstance(args, list | tuple) else args
+        raise RuntimeError(f"{item.nodeid} starts a live process ({cmd}): mark it @pytest.mark.live")
+    _popen_init(self, args, *a, **kw)
+
+
+subprocess.Popen.__init__ = _guarded_popen_init  # type: ignore[method-assign]
+
+
+def pytest_addoption(parser: pytest.Parser) -> None:
+    parser.addoption("--prewarm-mavproxy", action="store_true",
+                     help="install MAVProxy's own venv in the background while the tests run (make test)")  # fmt: skip
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    if config.getoption("--prewarm-mavproxy") and not hasattr(config, "workerinput"):
+        from . import mavproxy_venv
+
+        threading.Thread(target=mavproxy_venv.ensure, name="mavproxy-venv", daemon=True).start()
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    for item in items:
+        if item.get_closest_marker("live") is not None:
+            item.add_marker(pytest.mark.xdist_group("live"))
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_protocol(item: pytest.Item, nextitem: pytest.Item | None):  # type: ignore[no-untyped-def]
+    _current[0] = item  # fixtures set up for this item (module-scoped ones too) run under its mark
+    try:
+        yield
+    finally:
+        _current[0] = None
 
 
 @pytest.fixture

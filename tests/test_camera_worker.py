@@ -122,6 +122,7 @@ def camera(*args: str) -> list[str]:
     return [str(BIN / "companion"), "camera", *args]
 
 
+@pytest.mark.live
 def test_dir_source_publishes_one_valid_message_per_frame(image_dir: Path, tmp_path: Path) -> None:
     log = tmp_path / "camera.log"
     with (
@@ -144,6 +145,7 @@ def test_dir_source_publishes_one_valid_message_per_frame(image_dir: Path, tmp_p
     np.testing.assert_allclose((a.uv[ia, 0] - b.uv[ib, 0]) * (320 / np.tan(np.radians(20))), 40.0, atol=0.05)
 
 
+@pytest.mark.live
 def test_reconnects_after_the_service_side_restarts_and_stops_on_sigterm(image_dir: Path, tmp_path: Path) -> None:
     log = tmp_path / "camera.log"
     with (
@@ -169,6 +171,7 @@ def test_reconnects_after_the_service_side_restarts_and_stops_on_sigterm(image_d
     assert seqs == sorted(seqs) and seqs[-1] < N_FRAMES - 1  # stopped early, in order
 
 
+@pytest.mark.live
 def test_sim_frames_come_back_as_tracks_with_their_time(tmp_path: Path) -> None:
     log = tmp_path / "camera.log"
     with listener() as lst:

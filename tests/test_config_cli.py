@@ -86,6 +86,7 @@ def test_run_bad_arguments_one_line(args: list[str]) -> None:
     assert "Traceback" not in r.stderr
 
 
+@pytest.mark.live
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_run_shuts_down_in_order(tmp_path: Path, sig: int) -> None:
     health = tmp_path / "h.json"
@@ -123,6 +124,7 @@ def test_run_shuts_down_in_order(tmp_path: Path, sig: int) -> None:
     assert list((tmp_path / "rec").glob("*.mcap"))  # recording is on by default
 
 
+@pytest.mark.live
 @pytest.mark.parametrize(("sig", "after_s"), [(signal.SIGINT, 1.0), (signal.SIGTERM, 0.5)])
 def test_run_stopped_during_start_up(sig: int, after_s: float) -> None:
     """A stop while the service is still importing and opening (1.5 s here) exits 0 without a traceback."""
@@ -159,6 +161,7 @@ def test_every_shipped_key_is_documented_with_its_unit(name: str) -> None:
     assert not gaps, "\n".join(gaps)
 
 
+@pytest.mark.live
 def test_link_override_precedence() -> None:
     """--link wins over $COMPANION_LINK, which wins over link.url (a bad URL shows which one was used)."""
     env = {k: v for k, v in os.environ.items() if k not in ("NOTIFY_SOCKET", "INVOCATION_ID", "JOURNAL_STREAM")}

@@ -79,6 +79,7 @@ def _check_estimates(s: dict) -> None:
     assert s["velocity_rms_mps"] <= 0.2
 
 
+@pytest.mark.live
 def test_udp_with_bad_input(tmp_path: Path) -> None:
     port = free_port()
     s, h = _fly(tmp_path, f"udpout:127.0.0.1:{port}", f"udpin:127.0.0.1:{port}", 60.0, FAULTS)
@@ -96,12 +97,14 @@ def test_udp_with_bad_input(tmp_path: Path) -> None:
     assert nav["imu.time_backward"] == 1 and h["reset_counter"] == 1 and nav["filter.initialized"] == 2
 
 
+@pytest.mark.live
 def test_tcp(tmp_path: Path) -> None:
     port = free_port(socket_kind_tcp())
     s, _ = _fly(tmp_path, f"tcpin:127.0.0.1:{port}", f"tcp:127.0.0.1:{port}", 40.0, [], tcp=True)
     _check_estimates(s)
 
 
+@pytest.mark.live
 def test_serial_pty_921600(tmp_path: Path) -> None:
     with pty_pair() as (a, b):
         s, _ = _fly(tmp_path, f"{a}", f"{b}", 40.0, [])

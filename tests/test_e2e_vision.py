@@ -94,6 +94,7 @@ def _camera(zport: int, sport: int) -> list[str]:
             "--connect", f"tcp/127.0.0.1:{sport}"]  # fmt: skip
 
 
+@pytest.mark.live
 def test_ideal_tracks_yaw(tmp_path: Path) -> None:
     """--camera tracks separates tracking error from filter error: yaw RMS over 20–60 s ≤ 0.3° (issue 4).
 
@@ -119,6 +120,7 @@ def test_ideal_tracks_yaw(tmp_path: Path) -> None:
     assert s["attitude"]["roll_rms_deg"] <= 0.3 and s["attitude"]["pitch_rms_deg"] <= 0.3
 
 
+@pytest.mark.live
 @pytest.mark.parametrize("restart", [False, True], ids=["steady", "worker_killed_30s_restarted_40s"])
 def test_rendered_frames_through_the_real_tracker(tmp_path: Path, restart: bool) -> None:
     """With the real tracker in the loop: heading < 1° from 20 s on, yaw RMS ≤ 0.5° over 20–60 s (issue 4).

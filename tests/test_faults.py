@@ -5,8 +5,8 @@ rejects what it must (the GPS jump is gated: every GPS position record of the ju
 stated time and meets the accuracy bound afterwards, all scored against the simulator's truth by
 ``sitl.campaign`` / ``sitl.score``. Times are simulated (sensor) seconds; nothing is bounded in wall time.
 
-CI flies ``sitl.campaign.QUICK``: one UDP flight with ten faults spaced apart at 6× (ideal camera tracks), and
-a 3 s link drop over TCP (3×) and over a serial pty pair (6×), GPS/INS. The 60 s GPS outage with and without
+CI flies ``sitl.campaign.QUICK``: one UDP flight with ten faults spaced apart at 4× (ideal camera tracks), and
+a 3 s link drop over TCP (3×) and over a serial pty pair (3×), GPS/INS. The 60 s GPS outage with and without
 vision, and the rendered-frames loop through the real tracker, are marked slow (``make test PYTEST_ARGS="-m
 slow"``, or ``python -m sitl.campaign`` for the whole table). In process, without sockets: the faults on the
 wire, the IMU-gap covariance and duplicated GPS fixes.
@@ -94,6 +94,7 @@ def _gap_s(text: str) -> float:
 
 
 # ---- end to end (CI) ---------------------------------------------------------------------------------------------
+@pytest.mark.live
 def test_ten_faults_in_one_udp_flight_with_vision(tmp_path: Path) -> None:
     run = cp.QUICK[0]
     res, rows, table = _fly(run, tmp_path)
@@ -145,6 +146,7 @@ def test_ten_faults_in_one_udp_flight_with_vision(tmp_path: Path) -> None:
     p.raise_if_any(table)
 
 
+@pytest.mark.live
 @pytest.mark.parametrize("name", ["tcp", "tcpin", "serial"])
 def test_link_drop_and_reconnect(tmp_path: Path, name: str) -> None:
     """TCP with the simulator listening: the service sees EOF, counts link.lost and reconnects at its next
@@ -180,6 +182,7 @@ def test_link_drop_and_reconnect(tmp_path: Path, name: str) -> None:
 
 
 # ---- end to end (slow): the 60 s GPS outage, vision on and off; the real tracker ---------------------------------
+@pytest.mark.live
 @pytest.mark.slow
 def test_60s_gps_outage_heading_with_vision_and_drift(tmp_path: Path) -> None:
     results = {}
@@ -196,6 +199,7 @@ def test_60s_gps_outage_heading_with_vision_and_drift(tmp_path: Path) -> None:
     assert v["pos_h_at_end_m"] < nv["pos_h_at_end_m"]
 
 
+@pytest.mark.live
 @pytest.mark.slow
 @pytest.mark.parametrize("name", ["frames", "outage_frames"])
 def test_faults_through_the_real_tracker(tmp_path: Path, name: str) -> None:

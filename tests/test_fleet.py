@@ -262,6 +262,7 @@ def _latest(rows: list[dict]) -> dict[str, dict]:
     return {r["vehicle"]: r for r in rows}
 
 
+@pytest.mark.live
 def test_two_vehicles_one_router_fleet_viewer(tmp_path: Path) -> None:
     import socket
 

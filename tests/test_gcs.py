@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import fcntl
 import json
 import math
 import os
@@ -17,7 +16,6 @@ import select
 import signal
 import socket
 import subprocess
-import sys
 import time
 from collections import deque
 from collections.abc import Callable, Iterator
@@ -31,6 +29,7 @@ from companion.adapters.signing import LinkSigning, load_key
 from companion.config import ConfigError, config_from_dict
 from companion.params import BY_NAME, INT32, PARAMS, REAL32, decode, encode, normalize, process_noise
 
+from . import mavproxy_venv
 from .e2e_util import BIN, free_port, process, sitl_cmd
 
 REPO = Path(__file__).resolve().parents[1]
@@ -365,6 +364,7 @@ def test_a_ground_station_port_in_use_is_one_line_and_exit_2(tmp_path: Path) -> 
 
 
 # -- processes ----------------------------------------------------------------------------------------------
+@pytest.mark.live
 def test_forwarding_parameters_commands_and_restart(tmp_path: Path) -> None:
     link, gport = free_port(), free_port()
     cfg, health = _config(tmp_path, gport), tmp_path / "health.json"
@@ -459,6 +459,7 @@ def test_forwarding_parameters_commands_and_restart(tmp_path: Path) -> None:
         gcs.close()
 
 
+@pytest.mark.live
 def test_diagnostics_and_live_rate_with_the_simulator(tmp_path: Path) -> None:
     """companion-sitl (ideal camera tracks over Zenoh) → companion → fake ground station: our HEARTBEAT,
     STATUSTEXT state changes with their severities, NAMED_VALUE_FLOAT diagnostics; CMP_ATT_HZ takes effect."""
@@ -506,6 +507,7 @@ def test_diagnostics_and_live_rate_with_the_simulator(tmp_path: Path) -> None:
         gcs.close()
 
 
+@pytest.mark.live
 @pytest.mark.parametrize("autopilot", [False, True], ids=["gcs_link", "gcs_and_autopilot_links"])
 def test_signing(tmp_path: Path, autopilot: bool) -> None:
     """Signing on the ground-station link (and, optionally, the autopilot link): unsigned and wrongly signed
@@ -581,27 +583,12 @@ def test_signing(tmp_path: Path, autopilot: bool) -> None:
 
 
 # -- MAVProxy, the real ground station -------------------------------------------------------------------------
-MAVPROXY_VENV = REPO / ".venv-mavproxy"
-
-
 @pytest.fixture(scope="session")
 def mavproxy() -> Path:
-    """MAVProxy in its own virtual environment (it pins the GUI OpenCV, which must not enter the project's
-    .venv), created on first use; shared by xdist workers through a lock file."""
-    exe = MAVPROXY_VENV / "bin" / "mavproxy.py"
-    with open(REPO / ".venv-mavproxy.lock", "w") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
-        if not exe.exists():
-            py = MAVPROXY_VENV / "bin" / "python"
-            if not py.exists():
-                r = subprocess.run([sys.executable, "-m", "venv", str(MAVPROXY_VENV)], capture_output=True, text=True)
-                if r.returncode != 0:
-                    pytest.skip(f"cannot create {MAVPROXY_VENV}: {r.stderr.strip().splitlines()[-1:]}")
-            r = subprocess.run([str(py), "-m", "pip", "install", "--disable-pip-version-check", "-q", "MAVProxy"],
-                               capture_output=True, text=True, timeout=1200)  # fmt: skip
-            if r.returncode != 0 or not exe.exists():
-                why = ((r.stderr or r.stdout).strip().splitlines() or [f"exit status {r.returncode}"])[-1]
-                pytest.skip(f"MAVProxy cannot be installed into {MAVPROXY_VENV}: {why}")
+    """MAVProxy's executable (tests/mavproxy_venv.py), or the test is skipped saying why it cannot be installed."""
+    exe, why = mavproxy_venv.ensure()
+    if exe is None:
+        pytest.skip(why)
     return exe
 
 
@@ -638,6 +625,7 @@ def _wait_output(log: Path, text: str, what: str, timeout: float = 60.0, since: 
     raise AssertionError(f"MAVProxy never printed {what!r}:\n{log.read_text()[-3000:]}")
 
 
+@pytest.mark.live
 def test_mavproxy_ground_station(tmp_path: Path, mavproxy: Path) -> None:
     """companion-sitl → companion → MAVProxy (--out to this test): MAVProxy sees our HEARTBEAT, fetches our
     parameters (trying FTP first, refused, then PARAM_REQUEST_LIST), sets CMP_ATT_HZ; the ATTITUDE rate follows and

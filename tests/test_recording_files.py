@@ -255,6 +255,7 @@ def _advertised(port: int, deadline: float, subscribe: str | None = None) -> dic
         ws.close()
 
 
+@pytest.mark.live
 @pytest.mark.parametrize("record", [False, True], ids=["no_record", "recording"])
 def test_run_foxglove(tmp_path: Path, record: bool) -> None:
     """`companion run --foxglove PORT`, recording or not (--no-record): the channels are served live and data flows
@@ -286,6 +287,7 @@ def test_run_foxglove(tmp_path: Path, record: bool) -> None:
     assert len(list((tmp_path / "rec").glob("*.mcap"))) == 1 if record else not (tmp_path / "rec").exists()
 
 
+@pytest.mark.live
 def test_replay_foxglove(tmp_path: Path) -> None:
     """`companion replay LOG --foxglove PORT` serves the same channels, paced to real time by default, and the log's
     frames flow on /mavlink/in. SIGINT stops it even when it was started with SIGINT ignored (inherited from a

@@ -44,6 +44,7 @@ def live_recording(tmp_path_factory) -> Path:
     return files[0]
 
 
+@pytest.mark.live
 def test_replay_of_live_recording_is_identical(live_recording: Path, tmp_path: Path) -> None:
     live = _attitudes_from_recording(live_recording)
     assert len(live) > 500
@@ -60,6 +61,7 @@ def test_replay_of_live_recording_is_identical(live_recording: Path, tmp_path: P
     )
 
 
+@pytest.mark.live
 def test_cut_recording_replays_its_readable_part(live_recording: Path, tmp_path: Path) -> None:
     """A recording cut in the middle (a killed writer leaves no footer, perhaps half a chunk): replay reads it up to
     the last complete chunk, reproduces the live outputs up to there, and says where it is cut (exit status 3)."""
@@ -76,6 +78,7 @@ def test_cut_recording_replays_its_readable_part(live_recording: Path, tmp_path:
     assert r.returncode == 3 and r.stderr.strip().splitlines()[-1].startswith(f"companion: error: {cut}: truncated")
 
 
+@pytest.mark.live
 def test_replay_cli_on_recording(live_recording: Path, tmp_path: Path) -> None:
     r = subprocess.run(
         [str(BIN / "companion"), "replay", str(live_recording), "--quiet", "--csv", str(tmp_path / "o.csv")],
@@ -85,6 +88,7 @@ def test_replay_cli_on_recording(live_recording: Path, tmp_path: Path) -> None:
     assert "gps_pos: fused" in r.stdout and (tmp_path / "o.csv").exists()
 
 
+@pytest.mark.live
 def test_replay_of_live_recording_with_vision_is_identical(tmp_path: Path) -> None:
     """Determinism with vision: a live run with ideal feature tracks over Zenoh (companion-sitl --camera tracks,
     25 simulated seconds at 4×) replays to the very same ATTITUDE and VISION_POSITION_ESTIMATE, vision fused."""
@@ -114,6 +118,7 @@ def test_replay_of_live_recording_with_vision_is_identical(tmp_path: Path) -> No
     assert _attitudes_from_recording(out) == live  # every field, bit for bit, vision updates included
 
 
+@pytest.mark.live
 def test_kill_9_then_recover(tmp_path: Path) -> None:
     """SIGKILL while recording: at least 99% of the messages older than 1 s are recovered."""
     port = free_port()

@@ -336,6 +336,7 @@ def run_sitl(tmp_path: Path, zport: int, *args: str) -> tuple[int, list[int], st
     return rc, imu, text
 
 
+@pytest.mark.live
 def test_frames_on_zenoh(tmp_path: Path) -> None:
     zport = free_port()
     with zenoh_listener(zport, image_key("uav1")) as (_, got):
@@ -355,6 +356,7 @@ def test_frames_on_zenoh(tmp_path: Path) -> None:
     assert cam["render_ms"]["median"] > 0 and "camera frames: 30 published on sitl/uav1/camera/image" in text
 
 
+@pytest.mark.live
 def test_tracks_on_zenoh_across_a_reboot(tmp_path: Path) -> None:
     zport = free_port()
     with zenoh_listener(zport, tracks_key("uav1")) as (_, got):
@@ -371,6 +373,7 @@ def test_tracks_on_zenoh_across_a_reboot(tmp_path: Path) -> None:
     assert all(np.all(np.abs(f.uv) < 0.5) for f in frames)  # normalized coordinates inside the 40° view
 
 
+@pytest.mark.live
 def test_camera_off_opens_no_zenoh(tmp_path: Path) -> None:
     zport = free_port()
     with zenoh_listener(zport, "**") as (session, got):
@@ -418,6 +421,7 @@ def test_bad_camera_arguments_exit_2_with_one_line() -> None:
         held.close()
 
 
+@pytest.mark.live
 def test_sigterm_closes_camera_and_session_in_order(tmp_path: Path) -> None:
     zport = free_port()
     with zenoh_listener(zport, image_key("uav1")) as (_, got):

@@ -130,6 +130,7 @@ def check_basic_stream(msgs: list[Any], imu_before: list[int]) -> None:
 
 
 # ---- (1) the stream ------------------------------------------------------------------------------------------
+@pytest.mark.live
 def test_udp_stream_rates_units_and_commands(tmp_path: Path) -> None:
     port = free_port()
     rx = udp_rx(port)
@@ -168,6 +169,7 @@ def test_udp_stream_rates_units_and_commands(tmp_path: Path) -> None:
     assert "SET_MESSAGE_INTERVAL RAW_IMU: 100 Hz" in text and "Traceback" not in text
 
 
+@pytest.mark.live
 def test_tcp_stream(tmp_path: Path) -> None:
     port = free_port(socket.SOCK_STREAM)
     args = ("--duration", "4", "--speedup", "20", "--link", f"tcpin:127.0.0.1:{port}")
@@ -213,6 +215,7 @@ def _fake_companion(rx: Any, duration_s: float, yaw_offset_deg: float, origin_sh
     return on_msg
 
 
+@pytest.mark.live
 @pytest.mark.parametrize(("yaw_offset_deg", "origin_shift_m"), [(0.0, 0.0), (2.0, 120.0)])
 def test_score_of_truth_answers(tmp_path: Path, yaw_offset_deg: float, origin_shift_m: float) -> None:
     port, score = free_port(), tmp_path / "score.json"
@@ -400,6 +403,7 @@ def _parse(d: bytes) -> Any:
     return good[0] if len(good) == 1 and len(d) == len(good[0].get_msgbuf()) else None
 
 
+@pytest.mark.live
 def test_faults_on_the_wire(tmp_path: Path) -> None:
     port = free_port()
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
@@ -459,6 +463,7 @@ def test_bad_arguments_exit_2_with_one_line() -> None:
         assert out == "" and err.count("\n") == 1 and err.startswith("companion-sitl: error:"), (c, err)
 
 
+@pytest.mark.live
 def test_sigterm_ends_in_order(tmp_path: Path) -> None:
     score = tmp_path / "s.json"
     args = ("--duration", "600", "--link", f"udpout:127.0.0.1:{free_port()}", "--score", str(score))
@@ -473,6 +478,7 @@ def test_sigterm_ends_in_order(tmp_path: Path) -> None:
     assert 0.5 < json.loads(score.read_text())["duration_s"] < 10.0
 
 
+@pytest.mark.live
 def test_serial_link_on_a_pty(tmp_path: Path) -> None:
     pytest.importorskip("serial")
     master, slave = os.openpty()

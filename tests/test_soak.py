@@ -1,9 +1,9 @@
 """Soak (bench/soak.py): a long 400 Hz flight with vision through the live chain, as separate processes on loopback.
 
-In CI a reduced flight: 2 simulated minutes at 400 Hz with ideal tracks at 4× real time (flight, replay and checks
-80–90 s on the shared 2-core machine at load average 7–8), over UDP when the kernel grants the service its 4 MiB
-receive buffer (net.core.rmem_max ≥ 4 MiB: 6 s of stall at 4×), else over TCP (loopback TCP buffers megabytes; the
-kernel default's 256 datagrams hold 0.16 s at 4×, less than other tests beside this one can stall the service).
+In CI a reduced flight: 1.5 simulated minutes at 400 Hz with ideal tracks at 2× real time (in the live group, one
+at a time, beside the in-process tests), over UDP when the kernel grants the service its 4 MiB receive buffer
+(net.core.rmem_max ≥ 4 MiB: 12 s of stall at 2×), else over TCP (loopback TCP buffers megabytes; the kernel
+default's 256 datagrams hold 0.3 s at 2×, less than other tests beside this one can stall the service).
 The hour is marked slow. The criteria
 that depend on how much CPU the machine leaves the service (tracks superseded by the next one, the autopilot
 receiving outputs before it stops listening) are looser in CI. And the checks themselves, on made-up flights:
@@ -23,10 +23,14 @@ import pytest
 
 from companion.recording import recorded_outputs
 
+pytestmark = pytest.mark.live  # every test here flies the live chain: the serial group
+
 ROOT = Path(__file__).resolve().parents[1]
 RMEM_MAX = Path("/proc/sys/net/core/rmem_max")
 CI_LINK = "udp" if RMEM_MAX.exists() and int(RMEM_MAX.read_text()) >= 4 * 1024 * 1024 else "tcp"
-CI = {"minutes": 2.0, "imu_rate_hz": 400.0, "speedup": 4.0, "link": CI_LINK, "warmup_frac": 0.25, "seed": 2}
+# 2×: at 400 Hz the service needs about half a core per unit of speed-up; at 4× it needed the whole of one, so with
+# the in-process tests on the other core it was starved (948 of 1,200 track messages superseded, 19 lost in Zenoh).
+CI = {"minutes": 1.5, "imu_rate_hz": 400.0, "speedup": 2.0, "link": CI_LINK, "warmup_frac": 0.25, "seed": 2}
 # Load-independent criteria: every one of bench/soak.py's checks but these must pass in CI as well.
 LOAD_DEPENDENT = {"tracks_superseded", "tracks_clean", "statustext", "rates_received", "vision", "counter_names"}
 # Counters a starved service starts late in CI (a clean-clone run counted tracks.gap after warm-up): the track
@@ -80,7 +84,7 @@ def assert_soak(res: dict) -> None:
 
 def test_short_soak_checks(short: dict) -> None:
     assert_soak(short)
-    # RSS: the hour's 5 MB scaled to 1.5 minutes after warm-up is 0.13 MB, below the ±0.6 MB RSS moves between
+    # RSS: the hour's 5 MB scaled to the 1.1 minutes after warm-up is 0.1 MB, below the ±0.6 MB RSS moves between
     # short runs (allocator arenas); bench/soak.py's 1 MB floor applies instead (a leak of 40 MB/h or more shows).
     assert short["rss"]["limit_mb"] == 1.0
     assert short["rss"]["shmem"]["peak_mb"] <= 1.0  # zenoh.shared_memory off: no pool of the simulator's mapped

@@ -355,6 +355,7 @@ def _wait(cond: Callable[[], bool], timeout: float) -> bool:
     return cond()
 
 
+@pytest.mark.live
 def test_companion_run_notifies_systemd(tmp_path: Path, notify_socket: NotifySocket) -> None:
     """`companion run` as systemd starts it: no READY before the autopilot's HEARTBEAT, READY after; WATCHDOG=1
     while RAW_IMU flows, none for more than 2× the ping interval once it stops (STATUS says why), again when the
@@ -415,6 +416,7 @@ def test_companion_run_notifies_systemd(tmp_path: Path, notify_socket: NotifySoc
     assert "sd_notify.failed" not in json.loads(health.read_text())["service"]
 
 
+@pytest.mark.live
 def test_companion_camera_notifies_systemd(tmp_path: Path, notify_socket: NotifySocket) -> None:
     """`companion camera --source sim`: READY once its session and source are open; WATCHDOG=1 while frames
     arrive (none before the first frame), none once they stop (STATUS says why), again when they resume."""

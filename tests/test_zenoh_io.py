@@ -78,6 +78,7 @@ def _received(receiver_shm: bool, n: int = 20, size: int = 32 * 1024) -> tuple[i
     return got, smallest, shmem
 
 
+@pytest.mark.live
 def test_receiver_with_shared_memory_off_maps_no_pool() -> None:
     """The service's case: track messages over 3 KiB from the simulator (shared memory on) arrive over TCP, and
     the service's RssShmem stays at nothing; with shared memory on in the receiver too (the control), the
