@@ -437,7 +437,10 @@ def test_sigterm_closes_camera_and_session_in_order(tmp_path: Path) -> None:
                 time.sleep(0.05)  # the first status line: streaming, frames going out
             t0 = time.monotonic()
             proc.send_signal(signal.SIGTERM)
-            assert proc.wait(10) == 1 and time.monotonic() - t0 < 3.0
+            assert proc.wait(10) == 1
+            elapsed = time.monotonic() - t0
+            print(f"\nSIGTERM to exit {elapsed:.2f} s")
+            assert elapsed < 3.0  # measured 0.64–1.33 s, 6 runs beside a full clean-clone suite (load 6)
         finally:
             if proc.poll() is None:
                 proc.kill()
