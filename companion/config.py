@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import math
 import tomllib
 import typing
 from dataclasses import dataclass, field
@@ -109,6 +108,8 @@ class ServiceConfig:
     # $RUNTIME_DIRECTORY/time_offset.json when systemd set $RUNTIME_DIRECTORY (RuntimeDirectory=companion).
     time_offset_file: str = ""
     max_track_age_s: float = 2.0  # track frames stamped further than this from IMU time are dropped
+    # A track message with more tracks is dropped unread (tracks.too_many): it would hold the loop for seconds.
+    max_tracks: int = 1000
     request_interval_s: float = 5.0  # how often message rates and the origin are (re-)requested
     summary_interval_s: float = 5.0
 
@@ -179,67 +180,51 @@ def _coerce(value: Any, hint: Any, current: Any, name: str) -> Any:
     raise ConfigError(f"{name!r}: unsupported type {hint}")  # a new field with a type this loader lacks
 
 
-def _floats(obj: object, path: str = "") -> list[tuple[str, float]]:
-    """Every float setting below ``obj``, by its dotted key."""
-    out: list[tuple[str, float]] = []
+def _leaves(obj: object, path: str = "") -> list[tuple[str, Any]]:
+    """Every number, tuple and array setting below ``obj``, by its dotted key."""
+    out: list[tuple[str, Any]] = []
     for f in dataclasses.fields(obj):  # type: ignore[arg-type]
         v = getattr(obj, f.name)
         key = f"{path}.{f.name}" if path else f.name
         if dataclasses.is_dataclass(v):
-            out += _floats(v, key)
-        elif isinstance(v, float):
+            out += _leaves(v, key)
+        elif isinstance(v, int | float | tuple | np.ndarray) and not isinstance(v, bool):
             out.append((key, v))
     return out
 
 
-def _validate_floats(cfg: ServiceConfig) -> None:
-    """No setting is meant to be NaN or infinite (TOML spells both); the filter's are noise densities, σ, times,
-    thresholds and probabilities: none negative, R's σ positive, gate probabilities inside (0, 1)."""
-    for key, v in _floats(cfg):
-        if not math.isfinite(v):
-            raise ConfigError(f"{key!r} must be a finite number (got {v})")
-        if key.startswith("filter.") and v < 0:
-            raise ConfigError(f"{key!r} must not be negative (got {v})")
-    g, vis = cfg.filter.gps, cfg.filter.vision
-    for key, v in (("gps.gate_prob", g.gate_prob), ("vision.gate_prob", vis.gate_prob)):
-        if not 0.0 < v < 1.0:
-            raise ConfigError(f"'filter.{key}' must be inside (0, 1) (got {v})")
-    for key in ("sigma_pos_ne_m", "sigma_pos_d_m", "sigma_vel_mps", "min_sigma_pos_m", "min_sigma_vel_mps"):
-        if not getattr(g, key) > 0:
-            raise ConfigError(f"'filter.gps.{key}' must be positive (got {getattr(g, key)})")
-    if not vis.sigma_scale > 0:
-        raise ConfigError(f"'filter.vision.sigma_scale' must be positive (got {vis.sigma_scale})")
+def _validate_schema(cfg: ServiceConfig) -> None:
+    """Each number against companion/config_schema.py (the ranges the parameter protocol uses too), then what
+    one key's range cannot say."""
+    from companion.config_schema import problem
+
+    for key, v in _leaves(cfg):
+        why = problem(key, v)
+        if why is not None:
+            raise ConfigError(why)
+    if not (cfg.link.udp_rcvbuf_bytes == 0 or cfg.link.udp_rcvbuf_bytes >= 4096):
+        raise ConfigError(f"'link.udp_rcvbuf_bytes' must be 0 or 4096..2147483647 (got {cfg.link.udp_rcvbuf_bytes})")
+    # A gap threshold within one IMU period makes every sample a gap: the strapdown history is dropped each time.
+    if not cfg.filter.max_imu_gap_s > 1.0 / cfg.imu.rate_hz:
+        raise ConfigError(
+            f"'filter.max_imu_gap_s' must be longer than one IMU period, 1/'imu.rate_hz' = {1.0 / cfg.imu.rate_hz:g} s"
+            f" (got {cfg.filter.max_imu_gap_s:g})"
+        )
+    if cfg.max_tracks < cfg.filter.vision.min_tracks:
+        raise ConfigError(
+            f"'max_tracks' ({cfg.max_tracks}) must not be below 'filter.vision.min_tracks' "
+            f"({cfg.filter.vision.min_tracks}): no track message could be fused"
+        )
 
 
 def _validate(cfg: ServiceConfig) -> None:
-    _validate_floats(cfg)
-    positive = {
-        "imu.rate_hz": cfg.imu.rate_hz,
-        "gps.rate_hz": cfg.gps.rate_hz,
-        "outputs.attitude_hz": cfg.outputs.attitude_hz,
-        "outputs.vision_position_hz": cfg.outputs.vision_position_hz,
-        "outputs.heartbeat_hz": cfg.outputs.heartbeat_hz,
-        "request_interval_s": cfg.request_interval_s,
-        "summary_interval_s": cfg.summary_interval_s,
-        "filter.cov_interval_s": cfg.filter.cov_interval_s,
-        "imu.timeout_s": cfg.imu.timeout_s,
-    }
-    for k, v in positive.items():
-        if not v > 0:
-            raise ConfigError(f"{k!r} must be positive (got {v})")
+    _validate_schema(cfg)
     import re
 
     for key in ("listen", "connect"):
         for ep in getattr(cfg.zenoh, key):
             if not re.fullmatch(r"[a-z0-9]+/[^\s]+", ep):
                 raise ConfigError(f"'zenoh.{key}' endpoint {ep!r} must look like tcp/127.0.0.1:7447")
-    for key in ("estimate_hz", "health_hz"):
-        if not 0 < getattr(cfg.fleet, key) <= 20:
-            raise ConfigError(f"'fleet.{key}' must be in (0, 20] Hz (got {getattr(cfg.fleet, key)})")
-    if not (cfg.link.udp_rcvbuf_bytes == 0 or 4096 <= cfg.link.udp_rcvbuf_bytes < 2**31):
-        raise ConfigError(f"'link.udp_rcvbuf_bytes' must be 0 or 4096..2147483647 (got {cfg.link.udp_rcvbuf_bytes})")
-    if not 1 <= cfg.outputs.component_id <= 255:
-        raise ConfigError("'outputs.component_id' must be 1..255")
     from companion.adapters.mavlink_ingest import IMU_MESSAGES
 
     if cfg.imu.message not in IMU_MESSAGES:

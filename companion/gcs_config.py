@@ -58,10 +58,11 @@ def _host_port(url: str) -> tuple[str, str, int] | None:
 
 
 def validate(cfg: Any) -> None:
-    """Check the ``gcs``, ``signing`` and ``diagnostics`` tables of a ServiceConfig; raises ConfigError."""
+    """Check the ``gcs`` and ``signing`` tables of a ServiceConfig beyond their numbers' ranges (those are in
+    companion/config_schema.py); raises ConfigError."""
     from companion.config import ConfigError
 
-    g, s, d = cfg.gcs, cfg.signing, cfg.diagnostics
+    g, s = cfg.gcs, cfg.signing
     hp = _host_port(g.url)
     if hp is None and not g.url.startswith("/dev/"):
         raise ConfigError(f"'gcs.url' {g.url!r} must be udpout:|udpin:|tcp:|tcpin:HOST:PORT or a serial /dev/ device")
@@ -72,12 +73,6 @@ def validate(cfg: Any) -> None:
     udp_both = hp is not None and link is not None and hp[0].startswith("udp") and link[0].startswith("udp")
     if g.enabled and udp_both and hp[2] == link[2] and (hp[1] == link[1] or "0.0.0.0" in (hp[1], link[1])):
         raise ConfigError(f"'gcs.url' {g.url!r} and 'link.url' {cfg.link.url!r} must not use the same UDP port")
-    if g.baud <= 0:
-        raise ConfigError("'gcs.baud' must be positive")
-    if not g.max_queue_kb > 0:
-        raise ConfigError(f"'gcs.max_queue_kb' must be positive (got {g.max_queue_kb})")
-    if not g.peer_timeout_s > 0:
-        raise ConfigError(f"'gcs.peer_timeout_s' must be positive (got {g.peer_timeout_s})")
     if g.param_encoding not in PARAM_ENCODINGS:
         choices = ", ".join(PARAM_ENCODINGS)
         raise ConfigError(f"'gcs.param_encoding' must be one of {choices} (got {g.param_encoding!r})")
@@ -90,7 +85,3 @@ def validate(cfg: Any) -> None:
         for n in s.allow_unsigned:
             if n not in names:
                 raise ConfigError(f"'signing.allow_unsigned': {n!r} is not a MAVLink message name")
-    if not 0 <= d.named_value_hz <= 10:
-        raise ConfigError(f"'diagnostics.named_value_hz' must be in [0, 10] Hz (got {d.named_value_hz})")
-    if not d.vision_lost_s > 0:
-        raise ConfigError(f"'diagnostics.vision_lost_s' must be positive (got {d.vision_lost_s})")

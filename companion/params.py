@@ -10,16 +10,19 @@ reported with their new value, and announced as needing a restart.
 
 from __future__ import annotations
 
+import copy
 import json
 import logging
-import math
 import os
+import reprlib
 import struct
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from companion.config_schema import SCHEMA, Spec
 
 log = logging.getLogger("companion.params")
 
@@ -30,50 +33,69 @@ FORMAT = "companion-params/1"
 
 @dataclass(frozen=True)
 class ParamDef:
+    """A MAVLink parameter; its range and unit are those of its configuration key (companion/config_schema.py)."""
+
     name: str  # ≤ 16 characters (PARAM_VALUE.param_id)
     path: str  # the ServiceConfig field it sets, dotted
     type: int  # REAL32 or INT32
-    lo: float
-    hi: float
-    unit: str
     live: bool  # applied to the running service; else stored and used from the next start
     doc: str
+
+    @property
+    def spec(self) -> Spec:
+        return SCHEMA.get(self.path, _SWITCH)
+
+    @property
+    def lo(self) -> float:
+        return self.spec.lo
+
+    @property
+    def hi(self) -> float:
+        return self.spec.hi
+
+    @property
+    def unit(self) -> str:
+        return self.spec.unit
+
+
+_SWITCH = Spec(0, 1)  # booleans in the configuration, INT32 0/1 here
 
 
 # Index order is the PARAM_VALUE param_index; append only, so that ground stations' caches stay meaningful.
 PARAMS: tuple[ParamDef, ...] = (
-    ParamDef("CMP_GYR_NSD", "filter.imu.gyro_noise_rps_per_sqrt_hz", REAL32, 1e-5, 0.1, "rad/s/√Hz", True,
+    ParamDef("CMP_GYR_NSD", "filter.imu.gyro_noise_rps_per_sqrt_hz", REAL32, True,
              "gyro white-noise density"),
-    ParamDef("CMP_ACC_NSD", "filter.imu.accel_noise_mps2_per_sqrt_hz", REAL32, 1e-5, 1.0, "m/s²/√Hz", True,
+    ParamDef("CMP_ACC_NSD", "filter.imu.accel_noise_mps2_per_sqrt_hz", REAL32, True,
              "accelerometer white-noise density"),
-    ParamDef("CMP_GYR_BRW", "filter.imu.gyro_bias_rw_rps_per_sqrt_s", REAL32, 0.0, 1e-3, "rad/s/√s", True,
+    ParamDef("CMP_GYR_BRW", "filter.imu.gyro_bias_rw_rps_per_sqrt_s", REAL32, True,
              "gyro bias random walk"),
-    ParamDef("CMP_ACC_BRW", "filter.imu.accel_bias_rw_mps2_per_sqrt_s", REAL32, 0.0, 1e-2, "m/s²/√s", True,
+    ParamDef("CMP_ACC_BRW", "filter.imu.accel_bias_rw_mps2_per_sqrt_s", REAL32, True,
              "accelerometer bias random walk"),
-    ParamDef("CMP_GPS_GATE", "filter.gps.gate_prob", REAL32, 0.9, 0.999999, "probability", True,
+    ParamDef("CMP_GPS_GATE", "filter.gps.gate_prob", REAL32, True,
              "χ² gate of GPS position and velocity"),
-    ParamDef("CMP_GPS_DELAY", "gps.epoch_delay_s", REAL32, 0.0, 0.5, "s", True,
+    ParamDef("CMP_GPS_DELAY", "gps.epoch_delay_s", REAL32, True,
              "assumed age of UNIX-stamped fixes on arrival"),
-    ParamDef("CMP_GPS_HZ", "gps.rate_hz", REAL32, 1.0, 20.0, "Hz", True,
+    ParamDef("CMP_GPS_HZ", "gps.rate_hz", REAL32, True,
              "GPS_RAW_INT rate requested (re-requested every request_interval_s)"),
-    ParamDef("CMP_VIS_EN", "filter.vision.enabled", INT32, 0, 1, "", True, "fuse camera tracks (1) or not (0)"),
-    ParamDef("CMP_VIS_GATE", "filter.vision.gate_prob", REAL32, 0.9, 0.999999, "probability", True,
+    ParamDef("CMP_VIS_EN", "filter.vision.enabled", INT32, True, "fuse camera tracks (1) or not (0)"),
+    ParamDef("CMP_VIS_GATE", "filter.vision.gate_prob", REAL32, True,
              "χ² gate of the vision update"),
-    ParamDef("CMP_VIS_NSCL", "filter.vision.sigma_scale", REAL32, 0.1, 100.0, "", True,
+    ParamDef("CMP_VIS_NSCL", "filter.vision.sigma_scale", REAL32, True,
              "factor on the trackers' pixel noise"),
-    ParamDef("CMP_VIS_MININL", "filter.vision.min_inliers", INT32, 2, 500, "tracks", True,
+    ParamDef("CMP_VIS_MININL", "filter.vision.min_inliers", INT32, True,
              "fewest RANSAC inliers for a vision update"),
-    ParamDef("CMP_ATT_HZ", "outputs.attitude_hz", REAL32, 1.0, 200.0, "Hz", True, "ATTITUDE rate (sensor time)"),
-    ParamDef("CMP_VPE_HZ", "outputs.vision_position_hz", REAL32, 1.0, 50.0, "Hz", True,
+    ParamDef("CMP_ATT_HZ", "outputs.attitude_hz", REAL32, True, "ATTITUDE rate (sensor time)"),
+    ParamDef("CMP_VPE_HZ", "outputs.vision_position_hz", REAL32, True,
              "VISION_POSITION/SPEED_ESTIMATE (and ODOMETRY) rate"),
-    ParamDef("CMP_ODOM_EN", "outputs.odometry", INT32, 0, 1, "", True, "also send ODOMETRY"),
-    ParamDef("CMP_NVAL_HZ", "diagnostics.named_value_hz", REAL32, 0.0, 10.0, "Hz", True,
+    ParamDef("CMP_ODOM_EN", "outputs.odometry", INT32, True, "also send ODOMETRY"),
+    ParamDef("CMP_NVAL_HZ", "diagnostics.named_value_hz", REAL32, True,
              "NAMED_VALUE_FLOAT diagnostics rate, 0 = off"),
-    ParamDef("CMP_IMU_HZ", "imu.rate_hz", REAL32, 10.0, 1000.0, "Hz", False,
+    ParamDef("CMP_IMU_HZ", "imu.rate_hz", REAL32, False,
              "IMU rate requested from the autopilot (the IMU adapter is built with it at start)"),
 )  # fmt: skip
 BY_NAME = {p.name: p for p in PARAMS}
 assert all(len(p.name) <= 16 for p in PARAMS) and len(BY_NAME) == len(PARAMS)
+assert all(p.path in SCHEMA or p.type == INT32 for p in PARAMS)  # only the switches lack a schema entry
 
 
 def _get(obj: Any, path: str) -> Any:
@@ -94,17 +116,18 @@ def float32(x: float) -> float:
     return float(str(np.float32(x)))
 
 
-def normalize(p: ParamDef, value: float) -> float | int | None:
-    """``value`` as the parameter's type when it is finite and in range, else None."""
-    if not math.isfinite(value):
+def normalize(p: ParamDef, value: Any) -> float | int | None:
+    """``value`` as the parameter's type when it is a finite number in its key's range, else None. Integers of
+    any size are compared as they are (a float() of a 400-digit one would overflow)."""
+    if isinstance(value, bool) or not isinstance(value, int | float) or p.spec.problem(value) is not None:
         return None
     if p.type == INT32:
-        if value != round(value):
+        if isinstance(value, float) and not value.is_integer():
             return None
         v: float | int = round(value)
     else:
-        v = float32(value)
-    return v if p.lo <= v <= p.hi else None
+        v = float32(value)  # in range, so no float32 overflow; rounding may leave it just outside
+    return v if p.spec.problem(v) is None else None
 
 
 def encode(p: ParamDef, value: float | int, bytewise: bool) -> float:
@@ -144,7 +167,10 @@ def load_persisted(cfg: Any) -> dict[str, float | int]:
     except FileNotFoundError:
         return {}
     except (OSError, ValueError) as e:
-        log.warning("ignoring persisted parameters %s: %s", path, e)
+        log.warning("ignoring persisted parameters %s, using the configuration's values: %s", path, e)
+        return {}
+    except RecursionError:  # json recurses per nesting level: [[[[... a thousand deep
+        log.warning("ignoring persisted parameters %s, using the configuration's values: nested too deeply", path)
         return {}
     values = table.get("params") if isinstance(table, dict) else None
     if not isinstance(values, dict):
@@ -153,12 +179,27 @@ def load_persisted(cfg: Any) -> dict[str, float | int]:
     out: dict[str, float | int] = {}
     for name, raw in values.items():
         p = BY_NAME.get(name)
-        v = normalize(p, float(raw)) if p is not None and isinstance(raw, int | float) else None
+        v = normalize(p, raw) if p is not None else None
         if v is None:
-            log.warning("ignoring persisted parameter %s = %r (unknown or out of range)", name, raw)
+            log.warning("ignoring persisted parameter %s = %s (unknown or out of range)", name, reprlib.repr(raw))
             continue
-        _set(cfg, p.path, _to_field(p, v, _get(cfg, p.path)))
         out[name] = v
+    # Each value is in its range; together with the TOML they must still hold what ranges cannot say (e.g. an IMU
+    # gap threshold longer than one IMU period), or the daemon would start on a configuration the loader refuses.
+    from companion.config import ConfigError, _validate_schema
+
+    trial = copy.deepcopy(cfg)
+    for name, v in out.items():
+        p = BY_NAME[name]
+        _set(trial, p.path, _to_field(p, v, _get(trial, p.path)))
+    try:
+        _validate_schema(trial)
+    except ConfigError as e:
+        log.warning("ignoring persisted parameters %s, using the configuration's values: %s", path, e)
+        return {}
+    for name, v in out.items():
+        p = BY_NAME[name]
+        _set(cfg, p.path, _to_field(p, v, _get(cfg, p.path)))
     if out:
         log.info("persisted parameters from %s: %s", path, ", ".join(f"{k}={v:g}" for k, v in out.items()))
     return out

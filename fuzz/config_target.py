@@ -5,7 +5,9 @@ tables where scalars belong (and the other way round), written out as TOML.
 
 Property checked by :func:`run_case`: the loader returns a configuration or raises ``ConfigError`` whose message is
 one non-empty line naming a key (or the file); no other exception. An accepted service configuration builds a
-``CompanionService``; an accepted camera configuration undistorts a point.
+``CompanionService`` that packs its rate requests, every MAVLink parameter's value is one the parameter protocol
+accepts, numbers are finite with a schema entry each (companion/config_schema.py), the camera rotation is one;
+an accepted camera configuration undistorts a point.
 """
 
 from __future__ import annotations
@@ -32,11 +34,12 @@ POOL = (
     0, 1, -1, 2, 255, 256, 65536, 2**31, 2**63, 2**64, -(2**63), 10**400, -(10**400),
     0.0, -0.0, 0.5, -1.5, 1e-320, 1e300, 1.7976931348623157e308, math.nan, math.inf, -math.inf,
     True, False, [], [1], [1, 2, 3], [1.0, math.nan, 2.0], ["a", 1], [[1, 0, 0], [0, 1, 0], [0, 0, 1]], [[1, 2], [3]],
-    [[[]]], {}, {"a": 1}, {"x": {"y": []}}, datetime.datetime(2024, 1, 2, 3, 4, 5), datetime.date(2024, 1, 2),
+    [[[]]], [[0, 0, 0], [0, 0, 0], [0, 0, 0]], [[1, 0, 0], [0, 1, 0], [0, 0, -1]], [[0, 1, 0], [0, 0, 1], [1, 0, 1e-9]],
+    {}, {"a": 1}, {"x": {"y": []}}, datetime.datetime(2024, 1, 2, 3, 4, 5), datetime.date(2024, 1, 2),
     datetime.time(1, 2, 3),
 )  # fmt: skip
-NUMBERS = (0, -1, 1, 3, 16, 255, 1000, 2**32, 10**400, 0.0, -0.0, 1e-9, 0.999999, 1.5, 20.000001, 1e9, math.nan,
-           math.inf, -math.inf, -1e-300)  # fmt: skip
+NUMBERS = (0, -1, 1, 2, 3, 10, 16, 255, 500, 501, 1000, 65535, 65536, 70000, 2**31, 2**32, 10**400, 0.0, -0.0,
+           1e-33, 1e-9, 0.005, 0.999999, 1.5, 20.000001, 1e9, math.nan, math.inf, -math.inf, -1e-300)  # fmt: skip
 STRINGS = (
     "", "none", "radtan", "equidistant", "peer", "client", "auto", "c_cast", "bytewise", "HIGHRES_IMU", "SCALED_IMU3",
     "RADIO_STATUS", "NOT_A_MESSAGE", "tcp/127.0.0.1:7447", "bad endpoint", "udpout:127.0.0.1:14550",
@@ -257,13 +260,26 @@ def accepted(cfg) -> None:
         cam = cfg.camera
         cam.undistort(np.array([[cam.cx_px, cam.cy_px], [0.0, 0.0]]))
         return
-    from companion.config import as_json
+    from companion.config import _leaves, as_json
+    from companion.config_schema import SCHEMA
+    from companion.params import PARAMS, _config_value, normalize
     from companion.service import CompanionService
 
     from .mavlink_target import MemLink
 
     as_json(cfg)
-    CompanionService(cfg, MemLink())
+    svc = CompanionService(cfg, MemLink())
+    svc.target_system = 1
+    svc.request_streams()  # SET_MESSAGE_INTERVAL packs 1e6/rate as a float32
+    # The values the configuration's consumers need, whatever the schema says: one table for all of them.
+    for p in PARAMS:  # every parameter's value is one the parameter protocol accepts
+        assert normalize(p, _config_value(cfg, p)) is not None, (p.name, _config_value(cfg, p))
+    assert 0 <= cfg.recording.foxglove_port <= 65535  # a u16 where Foxglove binds it
+    C = cfg.filter.vision.C_b_c
+    assert np.allclose(C @ C.T, np.eye(3), atol=1e-6) and np.linalg.det(C) > 0
+    assert cfg.filter.vision.min_inliers >= 2 and cfg.filter.max_imu_gap_s > 1.0 / cfg.imu.rate_hz
+    for key, v in _leaves(cfg):  # every number finite, each with its schema entry
+        assert key in SCHEMA and np.all(np.isfinite(np.asarray(v, dtype=float))), key
 
 
 def fuzz_one(data: bytes) -> None:

@@ -48,11 +48,11 @@ def test_shipped_config_loads_and_matches_builtin_defaults() -> None:
         ),
         ("[filter.init]\nyaw_rad = inf\n", "'filter.init.yaw_rad' must be a finite"),
         ("[imu]\nrate_hz = inf\n", "'imu.rate_hz' must be a finite"),
-        ("[filter.init]\nyaw_rad = -0.1\n", "'filter.init.yaw_rad' must not be negative"),
-        ("[filter.gps]\ngate_prob = 1.0\n", "'filter.gps.gate_prob' must be inside (0, 1)"),
-        ("[filter.vision]\ngate_prob = 0.0\n", "'filter.vision.gate_prob' must be inside (0, 1)"),
-        ("[filter.gps]\nmin_sigma_vel_mps = 0.0\n", "'filter.gps.min_sigma_vel_mps' must be positive"),
-        ("[filter.vision]\nsigma_scale = 0.0\n", "'filter.vision.sigma_scale' must be positive"),
+        ("[filter.init]\nyaw_rad = -0.1\n", "'filter.init.yaw_rad' must be in [0, 3.14159] rad"),
+        ("[filter.gps]\ngate_prob = 1.0\n", "'filter.gps.gate_prob' must be in [0.9, 0.999999]"),
+        ("[filter.vision]\ngate_prob = 0.0\n", "'filter.vision.gate_prob' must be in [0.9, 0.999999]"),
+        ("[filter.gps]\nmin_sigma_vel_mps = 0.0\n", "'filter.gps.min_sigma_vel_mps' must be in (0, 100] m/s"),
+        ("[filter.vision]\nsigma_scale = 0.0\n", "'filter.vision.sigma_scale' must be in [0.1, 100]"),
     ],
 )
 def test_bad_config_names_the_key(tmp_path: Path, text: str, fragment: str) -> None:

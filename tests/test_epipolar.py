@@ -137,3 +137,12 @@ def test_joint_refinement_covariance_consistent() -> None:
         e = np.concatenate([sol.uv_T - T[:2] / T[2], sol.theta])
         nees.append(e @ np.linalg.solve(sol.cov, e))
     assert 4.2 < np.mean(nees) < 6.0  # χ² with 5 degrees of freedom
+
+
+@pytest.mark.parametrize("min_inliers", [0, 1])
+def test_frozen_camera_with_min_inliers_below_two_refused(min_inliers: int) -> None:
+    """The same tracks twice (a frozen camera): no track moves, so RANSAC has no pair to draw. With min_inliers
+    below 2 (a value the configuration no longer accepts) this raised ValueError from rng.choice."""
+    m1 = np.random.default_rng(3).uniform(-0.3, 0.3, (30, 2))
+    sol = solve_translation(m1, m1.copy(), np.eye(3), 1e-3, np.random.default_rng(0), min_inliers=min_inliers)
+    assert not sol.ok and sol.reason == "low_parallax"

@@ -112,7 +112,7 @@ def solve_translation(
     b = h2 @ R_c.T  # R_c m2 in camera-1 axes
     flow = np.linalg.norm(b[:, :2] / b[:, 2:3] - m1, axis=1)
     moving = flow > max(min_parallax, min_flow_sigmas * np.sqrt(2.0) * sigma_norm)
-    if moving.sum() < min_inliers:
+    if moving.sum() < max(2, min_inliers):  # RANSAC draws pairs: fewer than two moving tracks is no geometry
         return fail("low_parallax", float(np.median(flow)))
     # From here on only the tracks with significant parallax are considered.
     idx = np.flatnonzero(moving)
