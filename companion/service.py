@@ -30,6 +30,7 @@ from companion.fault_watch import FaultWatch
 from companion.gcs import event_severity
 from companion.nav import earth
 from companion.nav.navigator import Navigator
+from companion.nav.types import TrackFrame
 
 log = logging.getLogger("companion")
 
@@ -94,7 +95,8 @@ class CompanionService:
         self._loop: asyncio.AbstractEventLoop | None = None
         self._reader_fd: int | None = None
         self._link_up = conn is not None
-        self._tracks_pending: bytes | None = None  # latest-wins slot filled from the Zenoh thread
+        # Latest-wins slot filled from the Zenoh thread: the payload and what decoding it there gave
+        self._tracks_pending: tuple[bytes, TrackFrame | TrackDecodeError] | None = None
         self._last_track_t: float | None = None
         self._origin_jumps = 0
         self._tracks_scheduled = False
@@ -245,12 +247,14 @@ class CompanionService:
 
     # -- camera tracks (from the Zenoh thread) ------------------------------------------------------------
     def on_tracks_payload(self, payload: bytes) -> None:
-        """Zenoh callback: no Zenoh calls and no work here, only a hand-over to the loop (latest wins)."""
+        """Zenoh callback: decodes here, off the loop (bounded by ``max_tracks``, an oversized payload refused by
+        its size unparsed), and hands the result to the loop (latest wins). No Zenoh calls."""
         loop = self._loop
         if loop is None:
             return
+        decoded = self._decode_tracks(payload)
         superseded = self._tracks_pending is not None
-        self._tracks_pending = payload
+        self._tracks_pending = (payload, decoded)
         if superseded:
             self.counters["tracks.superseded"] += 1
         if not self._tracks_scheduled:
@@ -258,23 +262,32 @@ class CompanionService:
             with contextlib.suppress(RuntimeError):  # loop closing
                 loop.call_soon_threadsafe(self._drain_tracks)
 
+    def _decode_tracks(self, payload: bytes) -> TrackFrame | TrackDecodeError:
+        try:
+            return decode_tracks(payload, self.cfg.max_tracks)
+        except TrackDecodeError as e:
+            return e
+
     def _drain_tracks(self) -> None:
         self._tracks_scheduled = False
-        payload, self._tracks_pending = self._tracks_pending, None
-        if payload is not None:
-            self.handle_tracks(payload)
+        pending, self._tracks_pending = self._tracks_pending, None
+        if pending is not None:
+            self.handle_tracks(*pending)
 
-    def handle_tracks(self, payload: bytes) -> None:
+    def handle_tracks(self, payload: bytes, decoded: TrackFrame | TrackDecodeError | None = None) -> None:
+        """One track message; ``decoded``: what the Zenoh thread made of it (None: decoded here, as in replay)."""
         c = self.counters
         c["tracks.received"] += 1
-        if self.rec is not None:
+        if decoded is None:
+            decoded = self._decode_tracks(payload)
+        # Not recorded when oversized: megabytes a message, and a replay would drop it the same way.
+        if self.rec is not None and not (isinstance(decoded, TrackDecodeError) and decoded.reason == "too_many"):
             self.rec.tracks_in(payload)
-        try:
-            frame = decode_tracks(payload)
-        except TrackDecodeError as e:
-            c[f"tracks.{e.reason}"] += 1
-            self._warn_limited(f"tracks.{e.reason}", "dropped a track message: %s", e.reason)
+        if isinstance(decoded, TrackDecodeError):
+            c[f"tracks.{decoded.reason}"] += 1
+            self._warn_limited(f"tracks.{decoded.reason}", "dropped a track message: %s", decoded.reason)
             return
+        frame = decoded
         f = self.nav.filter
         if f is not None and abs(frame.time_s - f.time_s) > self.cfg.max_track_age_s:
             c["tracks.time_far"] += 1

@@ -5,12 +5,14 @@ Each program starts from a fresh copy of a warm service (vision on, 6 s of the p
 behind it) cut just before a frame that, unmutated, is fused: so the first payload reaches the epipolar solver,
 the IEKF update and the clone logic. A program is 1–4 payloads for the next simulated frames (IMU samples up to
 each frame's time go in between): the frame's valid message, the message with adversarial fields (version, time,
-σ and focal lengths, duplicate or 64-bit ids, NaN/inf/huge/degenerate coordinates, ragged arrays), its bytes
-damaged (flips, cuts, insertions, a second message concatenated: protobuf merges them), or random bytes.
+σ and focal lengths, duplicate or 64-bit ids, NaN/inf/huge/degenerate coordinates, ragged arrays, track counts
+around and far beyond the cap), its bytes damaged (flips, cuts, insertions, a second message concatenated:
+protobuf merges them), or random bytes.
 
 Properties checked by :func:`run_program`:
-1. ``decode_tracks`` returns a well-formed TrackFrame (finite (N, 2) coordinates, unique int64 ids, finite σ > 0)
-   or raises :class:`TrackDecodeError` with a known reason; nothing else escapes, here or in the navigator;
+1. ``decode_tracks`` returns a well-formed TrackFrame (finite (N, 2) coordinates, unique int64 ids, finite σ > 0,
+   at most ``DEFAULT_MAX_TRACKS`` tracks) or raises :class:`TrackDecodeError` with a known reason, ``too_many`` for
+   a payload longer than the cap's size bound; nothing else escapes, here or in the navigator;
 2. every payload handed to the service is counted: ``tracks.received`` and exactly one of ``tracks.<reason>``,
    ``tracks.time_far`` or the navigator's ``frame.received``;
 3. the filter state stays finite afterwards (``nav.filter`` None or healthy, ``estimate()`` finite).
@@ -25,19 +27,29 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from companion.adapters.tracks_codec import SCHEMA_VERSION, TrackDecodeError, decode_tracks, encode_tracks
+from companion.adapters.tracks_codec import (
+    DEFAULT_MAX_TRACKS,
+    SCHEMA_VERSION,
+    TrackDecodeError,
+    decode_tracks,
+    encode_tracks,
+    max_payload_bytes,
+)
 from companion.nav.types import TrackFrame
 from companion.proto import tracks_pb2
 
 from .common import ADVERSARIAL_FLOAT64, Reader, all_finite, trim_observability
 from .mavlink_target import check_finite
 
-REASONS = frozenset({"decode", "version", "nan", "shape", "duplicate_ids", "sigma"})
+REASONS = frozenset({"too_many", "decode", "version", "nan", "shape", "duplicate_ids", "sigma"})
 PAYLOAD_KINDS = ("valid", "fields", "fields", "fields", "bytes", "bytes", "random")
 FIELD_MUTATIONS = (
     "version", "time", "time", "camera_id", "seq", "sigma_px", "fx_px", "fy_px", "ids_dup", "ids_big", "ids_drop",
-    "uv_value", "uv_value", "uv_same", "uv_scale", "uv_ragged", "empty", "source", "capture", "subset",
+    "uv_value", "uv_value", "uv_same", "uv_scale", "uv_ragged", "empty", "source", "capture", "subset", "oversize",
 )  # fmt: skip
+# Track counts around the cap (DEFAULT_MAX_TRACKS) and far beyond it (a peer flooding 100,000 tracks a message);
+# a source name long enough to push a few tracks past the payload size bound.
+OVERSIZE = (999, 1000, 1001, 4000, 100_000, -30_000)
 BYTE_MUTATIONS = ("flip", "truncate", "insert", "duplicate_chunk", "concat", "concat_other")
 TIME_OFFSETS_US = (0, 0, 1, -1, -10_000, -400_000, -600_000, 100_000, 1_900_000, 2_100_000, -2_100_000, 10**12)
 TIME_ABS_US = (0, 1, 2**53, 2**63, 2**64 - 1)
@@ -188,6 +200,13 @@ def _mutate_fields(m: tracks_pb2.FeatureTracks, mutations: list) -> None:
             m.source = value
         elif name == "capture":
             m.capture_mono_ns = value & (2**64 - 1)
+        elif name == "oversize":
+            if value < 0:  # a long source name instead of tracks
+                m.source = "s" * -value
+            elif value > n:  # ids past any the template uses (the count is refused before duplicates are)
+                m.track_id.extend(range(2**62, 2**62 + value - n))
+                m.u.extend([0.01] * (value - n))
+                m.v.extend([-0.02] * (value - n))
         elif name == "subset" and n:
             keep = max(0, min(n, value))
             del m.track_id[keep:]
@@ -235,8 +254,11 @@ def check_decoded(payload: bytes) -> TrackFrame | None:
         fr = decode_tracks(payload)
     except TrackDecodeError as e:
         assert e.reason in REASONS, f"unknown reason {e.reason!r}"
+        too_long = len(payload) > max_payload_bytes(DEFAULT_MAX_TRACKS)
+        assert e.reason == "too_many" or not too_long, f"{len(payload)} bytes refused as {e.reason}, not too_many"
         return None
     n = len(fr.ids)
+    assert n <= DEFAULT_MAX_TRACKS and len(payload) <= max_payload_bytes(DEFAULT_MAX_TRACKS), n
     assert fr.ids.dtype == np.int64 and fr.ids.shape == (n,) and len(np.unique(fr.ids)) == n
     assert fr.uv.shape == (n, 2) and all_finite(fr.uv), "coordinates"
     assert math.isfinite(fr.time_s) and fr.time_s >= 0.0
@@ -311,6 +333,8 @@ def _field_mutation(r: Reader) -> tuple[str, object]:
         v = r.blob(12).decode("latin-1")
     elif name == "subset":
         v = r.choice((0, 1, 2, 5, 9, 10, 11, 20))
+    elif name == "oversize":
+        v = r.choice(OVERSIZE)
     else:
         v = 0
     return name, v

@@ -601,6 +601,7 @@ class MockAutopilot:
             "received": dict(self.received),
             "rates_hz": sc.rates_hz(self._rx_times, after, self.now),
             "latency_ms": sc.latency_summary(self._lat_ms),
+            "heartbeat_max_gap_s": sc.max_gap_s(self._rx_times.get("HEARTBEAT", []), after, self.now),
             "estimates": sum(self.received.get(k, 0) for k in ESTIMATES),
             "rx_bad_frames": self.rx_bad,
             "sent": dict(self.w.sent),

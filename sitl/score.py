@@ -58,6 +58,14 @@ def rates_hz(times: Mapping[str, Sequence[float]], after_s: float, end_s: float)
     return {k: float(np.count_nonzero(in_window(v, after_s, end_s))) / span for k, v in times.items()}
 
 
+def max_gap_s(times: Sequence[float], after_s: float, end_s: float) -> float | None:
+    """The longest silence of one message over [after, end] (sim time), its ends included; None if never heard."""
+    t = np.asarray([x for x in times if after_s <= x <= end_s], float)
+    if not t.size:
+        return None
+    return float(np.max(np.diff(np.concatenate([[after_s], t, [end_s]]))))
+
+
 def latency_summary(ms: Sequence[float]) -> dict[str, float | int | None]:
     a = np.asarray(ms, float)
     if not a.size:

@@ -241,6 +241,15 @@ def test_regression_ransac_without_inliers_unit() -> None:
     assert not sol.ok
 
 
+@pytest.mark.parametrize("count", [1001, 100_000, -30_000], ids=["just_over", "flood", "long_source"])
+def test_regression_tracks_oversized_messages(count: int) -> None:
+    """A local peer's 100,000-track messages were decoded and handed to the navigator on the event loop (seconds
+    per message); now refused as too_many, through the service and by the decoder alone."""
+    prog = tt.TracksProgram([tt.Payload("fields", fields=[("oversize", count)]), tt.Payload("valid")])
+    svc = tt.run_program(prog)
+    assert svc.counters["tracks.too_many"] == 1 and svc.nav.counters["frame.received"] >= 1
+
+
 # -- 3. configuration loaders --------------------------------------------------------------------------------------
 def test_config_seeded_random_inputs() -> None:
     _random_inputs(ct, 3000, seed=3, lengths=(8, 32, 128, 512))

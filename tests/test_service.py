@@ -348,3 +348,68 @@ def test_heartbeat_of_another_autopilot_does_not_take_over() -> None:
     svc._target_hb_mono -= svc.OTHER_AUTOPILOT_AFTER_S + 1.0  # ours silent since
     feed(other)
     assert svc.target_system == 7 and svc.counters["rx.other_autopilot"] == 1
+
+
+class _Loop:
+    """What on_tracks_payload needs of the event loop: call_soon_threadsafe, run later by the test."""
+
+    def __init__(self) -> None:
+        self.calls: list = []
+
+    def call_soon_threadsafe(self, fn, *args) -> None:
+        self.calls.append((fn, args))
+
+
+class _Rec:
+    def __init__(self) -> None:
+        self.tracks: list[int] = []
+
+    def tracks_in(self, payload: bytes) -> None:
+        self.tracks.append(len(payload))
+
+
+def _track_payload(n: int, t_us: int = 1_000_000) -> bytes:
+    from companion.adapters.tracks_codec import encode_tracks
+
+    uv = np.random.default_rng(1).uniform(-0.5, 0.5, (n, 2))
+    return encode_tracks(t_us, np.arange(1, n + 1), uv, 1.0, 500.0, 500.0, 0, source="flood")
+
+
+def test_tracks_decoded_on_the_zenoh_thread(monkeypatch) -> None:
+    """The loop receives decoded, bounded frames: decoding runs in the thread that delivered the payload."""
+    import threading
+
+    import companion.service as service_mod
+
+    cfg = load_config(None)
+    svc = CompanionService(cfg, _Conn())
+    loop = svc._loop = _Loop()
+    decoders: list[int] = []
+    real = service_mod.decode_tracks
+    monkeypatch.setattr(service_mod, "decode_tracks", lambda *a: decoders.append(threading.get_ident()) or real(*a))
+    zenoh_thread = threading.Thread(target=svc.on_tracks_payload, args=(_track_payload(50),))
+    zenoh_thread.start()
+    zenoh_thread.join()
+    assert len(decoders) == 1 and decoders[0] != threading.get_ident()
+    for fn, args in loop.calls:  # the loop's turn
+        fn(*args)
+    assert len(decoders) == 1  # not decoded again on the loop
+    assert svc.counters["tracks.received"] == 1 and svc.nav.counters["frame.received"] == 1
+
+
+def test_oversized_track_message_counted_dropped_not_recorded() -> None:
+    cfg = load_config(None)
+    svc = CompanionService(cfg, _Conn(), recorder=_Rec())
+    svc._loop = loop = _Loop()
+    # 100,000 tracks (refused by size), 1001 (under the size bound, over the count), 1000 (the cap: taken)
+    for n in (100_000, 1001, 1000):
+        svc.on_tracks_payload(_track_payload(n))
+        while loop.calls:
+            fn, args = loop.calls.pop(0)
+            fn(*args)
+    c = svc.counters
+    assert (c["tracks.received"], c["tracks.too_many"], svc.nav.counters["frame.received"]) == (3, 2, 1)
+    assert svc.rec.tracks == [len(_track_payload(1000))]  # only the one within the cap is recorded
+    svc.handle_tracks(_track_payload(100_000))  # as replay hands over a recorded payload
+    assert (c["tracks.received"], c["tracks.too_many"]) == (4, 3)
+    assert svc.health()["service"]["tracks.too_many"] == 3

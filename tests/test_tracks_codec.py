@@ -55,3 +55,41 @@ def test_image_round_trip() -> None:
     t, seq, out = decode_image(encode_image(123, 9, img))
     assert (t, seq) == (123, 9)
     np.testing.assert_array_equal(out, img)
+
+
+def _tracks(n: int, big: bool = False) -> bytes:
+    ids = np.arange(n, dtype=np.uint64) + (np.uint64(2**63) if big else np.uint64(1))
+    uv = np.random.default_rng(0).uniform(-0.5, 0.5, (n, 2))
+    return encode_tracks(1_000_000, ids, uv, 1.0, 500.0, 500.0, 0, source="x" * 64)
+
+
+def test_oversized_message_refused_unparsed(monkeypatch) -> None:
+    """100,000 tracks (1.9 MB) are refused by their size: protobuf never parses them."""
+    from companion.adapters import tracks_codec
+
+    payload = _tracks(100_000)
+    assert len(payload) > tracks_codec.max_payload_bytes(1000)
+    parsed = []
+    real = tracks_pb2.FeatureTracks.FromString
+    monkeypatch.setattr(tracks_codec.tracks_pb2.FeatureTracks, "FromString", lambda b: parsed.append(1) or real(b))
+    with pytest.raises(TrackDecodeError) as e:
+        decode_tracks(payload, max_tracks=1000)
+    assert e.value.reason == "too_many" and parsed == []
+    with pytest.raises(TrackDecodeError) as e:
+        decode_tracks(payload)  # the default cap: 1000
+    assert e.value.reason == "too_many"
+
+
+@pytest.mark.parametrize("big", [False, True], ids=["small_ids", "64bit_ids"])
+def test_track_cap_exact(big: bool) -> None:
+    """The size bound holds the largest encoding of max_tracks tracks (10-byte ids, a long source name) and the
+    count after parsing refuses one more, however small its encoding."""
+    from companion.adapters.tracks_codec import max_payload_bytes
+
+    assert len(_tracks(1000, big)) <= max_payload_bytes(1000)
+    assert len(decode_tracks(_tracks(1000, big), max_tracks=1000).ids) == 1000
+    assert len(_tracks(1001, big)) <= max_payload_bytes(1001)
+    with pytest.raises(TrackDecodeError) as e:
+        decode_tracks(_tracks(1001, big), max_tracks=1000)
+    assert e.value.reason == "too_many"
+    assert len(decode_tracks(_tracks(1001, big), max_tracks=1001).ids) == 1001

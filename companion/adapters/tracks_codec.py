@@ -13,6 +13,18 @@ from companion.nav.types import TrackFrame
 from companion.proto import tracks_pb2
 
 SCHEMA_VERSION = 1
+DEFAULT_MAX_TRACKS = 1000  # ServiceConfig.max_tracks
+# The most one track can take on the wire: a uint64 id as a 10-byte varint and two doubles in packed fields. The
+# rest of a message, its scalars (≤ 90 bytes), the packed fields' tags and lengths and a source name, fits in
+# HEADER_MAX_BYTES. A longer payload cannot hold max_tracks tracks or fewer, so it is refused before protobuf
+# parses (and allocates) it; a shorter one can still hold more, which the count after parsing catches.
+TRACK_MAX_BYTES = 10 + 8 + 8
+HEADER_MAX_BYTES = 1024
+
+
+def max_payload_bytes(max_tracks: int) -> int:
+    """The longest FeatureTracks payload that can hold ``max_tracks`` tracks (and a source name of ~900 bytes)."""
+    return HEADER_MAX_BYTES + TRACK_MAX_BYTES * max_tracks
 
 
 class TrackDecodeError(ValueError):
@@ -53,8 +65,11 @@ def encode_tracks(
     return m.SerializeToString()
 
 
-def decode_tracks(payload: bytes) -> TrackFrame:
-    """Bytes → TrackFrame, or :class:`TrackDecodeError` (decode, version, nan, shape, duplicate_ids, sigma)."""
+def decode_tracks(payload: bytes, max_tracks: int = DEFAULT_MAX_TRACKS) -> TrackFrame:
+    """Bytes → TrackFrame, or :class:`TrackDecodeError` (too_many, decode, version, nan, shape, duplicate_ids,
+    sigma). More than ``max_tracks`` tracks is ``too_many``, refused by the payload's size where that shows it."""
+    if len(payload) > max_payload_bytes(max_tracks):
+        raise TrackDecodeError("too_many")
     try:
         m = tracks_pb2.FeatureTracks.FromString(payload)
     except Exception:  # protobuf raises DecodeError and a few others on garbage
@@ -62,6 +77,8 @@ def decode_tracks(payload: bytes) -> TrackFrame:
     if m.version != SCHEMA_VERSION:
         raise TrackDecodeError("version")
     n = len(m.track_id)
+    if max(n, len(m.u), len(m.v)) > max_tracks:
+        raise TrackDecodeError("too_many")
     if len(m.u) != n or len(m.v) != n:
         raise TrackDecodeError("shape")
     ids = np.array(m.track_id, dtype=np.int64)
