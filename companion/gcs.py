@@ -30,7 +30,6 @@ from companion.adapters.gcs_endpoint import Endpoint
 from companion.adapters.mavlink_io import mavlink
 from companion.adapters.signing import LinkSigning, load_key, message_ids
 from companion.params import BY_NAME, PARAMS, ParamDef, ParamStore, decode, encode, load_persisted, normalize
-from companion.params import process_noise as _process_noise
 
 log = logging.getLogger("companion.gcs")
 
@@ -319,7 +318,7 @@ class GroundStation:
         nav = self.svc.nav
         if p.path.startswith("filter.imu."):
             if nav.filter is not None:
-                nav.filter._Qc = _process_noise(self.cfg.filter.imu)  # the filter builds it once; rebuild it
+                nav.filter.set_process_noise(self.cfg.filter.imu)
         elif p.path == "filter.vision.enabled":
             if not v:
                 nav.vision.reset()

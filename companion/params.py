@@ -253,16 +253,6 @@ class ParamStore:
             os.close(dfd)
 
 
-def process_noise(imu: Any) -> np.ndarray:
-    """The filter's continuous process noise from the IMU settings (as ErrorStateFilter builds it)."""
-    return np.diag(
-        [imu.gyro_noise_rps_per_sqrt_hz**2] * 3
-        + [imu.accel_noise_mps2_per_sqrt_hz**2] * 3
-        + [imu.gyro_bias_rw_rps_per_sqrt_s**2] * 3
-        + [imu.accel_bias_rw_mps2_per_sqrt_s**2] * 3
-    )
-
-
 def table_markdown() -> str:
     """The parameter table for the README."""
     from companion.config import ServiceConfig

@@ -27,7 +27,7 @@ import pytest
 from companion.adapters.mavlink_io import mavlink, mavutil
 from companion.adapters.signing import LinkSigning, load_key
 from companion.config import ConfigError, config_from_dict
-from companion.params import BY_NAME, INT32, PARAMS, REAL32, decode, encode, normalize, process_noise
+from companion.params import BY_NAME, INT32, PARAMS, REAL32, decode, encode, normalize
 
 from . import mavproxy_venv
 from .e2e_util import BIN, free_port, process, sitl_cmd
@@ -156,17 +156,20 @@ def test_param_table_encoding_and_ranges() -> None:
     assert normalize(vis, 0.5) is None and normalize(vis, 2) is None
 
 
-def test_live_noise_matches_a_fresh_filter() -> None:
-    """CMP_*_NSD/BRW rebuild the process noise the filter built at start: it must be the filter's own formula."""
-    from companion.config import ServiceConfig
-    from companion.nav.filter import ErrorStateFilter
-    from companion.nav.types import NavState
+def _propagated_alike(a, b, seconds: float = 2.0) -> None:
+    """Propagate filters ``a`` and ``b`` (same nominal state) with the same level IMU samples; their covariances
+    must then agree: same process noise."""
+    from companion.nav.types import ImuSample
 
-    cfg = ServiceConfig()
-    cfg.filter.imu.gyro_noise_rps_per_sqrt_hz = 3e-3
-    cfg.filter.imu.accel_bias_rw_mps2_per_sqrt_s = 2e-4
-    f = ErrorStateFilter(cfg.filter, NavState(0.0, 0.5, 0.2, 10.0, np.zeros(3), np.eye(3)))
-    np.testing.assert_array_equal(f._Qc, process_noise(cfg.filter.imu))
+    g = 9.80665
+    for _ in range(int(seconds * 100)):
+        smp = ImuSample(a.time_s + 0.01, 0.01, np.array([1e-5, -2e-5, 3e-5]), np.array([0.0, 0.0, -g * 0.01]))
+        a.propagate(smp)
+        b.propagate(ImuSample(smp.time_s, smp.dt_s, smp.dtheta_b_rad.copy(), smp.dvel_b_mps.copy()))
+    a.flush()
+    b.flush()
+    # The live filter carries a clone and its strapdown's previous sample: equal to rounding, not bit for bit.
+    np.testing.assert_allclose(a.P[:15, :15], b.P[:15, :15], rtol=1e-5, atol=1e-15)
 
 
 def test_config_refuses_loops_and_missing_keys() -> None:
@@ -246,8 +249,16 @@ def test_live_parameters_reach_the_running_filter(tmp_path: Path) -> None:
                 if m.get_type() == "PARAM_VALUE"]  # fmt: skip
         assert v.param_value == pytest.approx(value, rel=1e-7)  # float32 on the wire
 
-    set_("CMP_GYR_NSD", 0.004)
-    assert svc.nav.filter._Qc[0, 0] == pytest.approx(0.004**2) and svc.nav.cfg.imu.gyro_noise_rps_per_sqrt_hz == 0.004
+    from companion.nav.filter import ErrorStateFilter
+
+    set_("CMP_GYR_NSD", 0.004)  # 4× the default: the yaw variance must grow accordingly from now on
+    assert svc.nav.cfg.imu.gyro_noise_rps_per_sqrt_hz == 0.004
+    f = svc.nav.filter
+    f.flush()  # both start a covariance interval here
+    fresh = ErrorStateFilter(svc.nav.cfg, f.nav.copy(), P0=f.P[:15, :15].copy())  # built with the new noise
+    p_yaw = f.P[8, 8]
+    _propagated_alike(f, fresh)
+    assert f.P[8, 8] - p_yaw > 0.9 * 0.004**2 * 2.0  # σ² of the new density over the 2 s
     set_("CMP_GPS_GATE", 0.99)
     assert svc.nav.cfg.gps.gate_prob == 0.99
     set_("CMP_VIS_EN", 0)

@@ -34,6 +34,17 @@ def chi2_gate(prob: float, dof: int) -> float:
     return float(chi2.ppf(prob, dof))
 
 
+def process_noise(imu) -> Array:
+    """Q_c: the continuous process noise of the 12 noise inputs (gyro and accelerometer white noise, their bias
+    random walks; see :func:`companion.nav.state.noise_input` for G), from the IMU settings (``FilterConfig.imu``)."""
+    return np.diag(
+        [imu.gyro_noise_rps_per_sqrt_hz**2] * 3
+        + [imu.accel_noise_mps2_per_sqrt_hz**2] * 3
+        + [imu.gyro_bias_rw_rps_per_sqrt_s**2] * 3
+        + [imu.accel_bias_rw_mps2_per_sqrt_s**2] * 3
+    )
+
+
 def initial_covariance(cfg: FilterConfig) -> Array:
     s = cfg.init
     sig = np.array(
@@ -58,21 +69,20 @@ class ErrorStateFilter:
         P[: st.N_CORE, : st.N_CORE] = initial_covariance(cfg) if P0 is None else P0
         kf.P = P
         self.kf = kf
-        n = cfg.imu
-        self._Qc = np.diag(
-            [n.gyro_noise_rps_per_sqrt_hz**2] * 3
-            + [n.accel_noise_mps2_per_sqrt_hz**2] * 3
-            + [n.gyro_bias_rw_rps_per_sqrt_s**2] * 3
-            + [n.accel_bias_rw_mps2_per_sqrt_s**2] * 3
-        )
-        G = st.noise_input(nav)
-        self._gqg_diag = np.diag(G @ self._Qc @ G.T).copy()  # the same at every attitude (a test checks)
+        self.set_process_noise(cfg.imu)
         self._acc_dt = 0.0
         self._acc = (0.0,) * 6  # Σ bias-corrected Δθ (3) and Δv (3) since the last covariance step
         self.clone_nav: NavState | None = None
         self._P_ok = True
         self._P_checked_at: Array | None = None
         self._gap: tuple[float, float] | None = None  # an IMU gap the next covariance step bridges (s, sample dt)
+
+    def set_process_noise(self, imu) -> None:
+        """Q_c from the IMU settings (:func:`process_noise`), used from the next covariance step on (a live
+        parameter change of the noise densities comes through here)."""
+        self._Qc = process_noise(imu)
+        G = st.noise_input(self.nav)
+        self._gqg_diag = np.diag(G @ self._Qc @ G.T).copy()  # the same at every attitude (a test checks)
 
     # -- state access ----------------------------------------------------------------------------------
     @property
