@@ -7,6 +7,10 @@ boundary). Estimates use Foxglove's well-known schemas (LocationFix, PoseInFrame
 base_link); log lines use Log. The writer is flushed often enough (checked each service loop tick, 50 ms) that
 nothing older than ``flush_interval_s`` is lost when the process is killed.
 
+A write error (a full disk, a failing SD card) never reaches the service: the recorder stops, counts it, queues one
+announcement in ``events`` (the service sends it as STATUSTEXT) and reports it in :meth:`Recorder.state`; it
+reopens a new file with back-off once the disk has room again. Navigation and outputs go on meanwhile.
+
 The same channels can be served live on a local Foxglove WebSocket (``foxglove_port``), with or without files
 (``files = false``: the live view alone, e.g. ``companion run --no-record --foxglove``).
 """
@@ -18,7 +22,11 @@ import errno
 import json
 import logging
 import math
+import os
+import threading
 import time
+import weakref
+from collections import deque
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -52,6 +60,12 @@ TOPIC_TF = "/tf"  # foxglove.FrameTransform: parent "ned" (the origin) → child
 # The service loop calls tick() every 50 ms: flushing this much early keeps every message older than
 # flush_interval_s on disk even when a tick comes late.
 FLUSH_MARGIN_S = 0.1
+CHUNK_BYTES = 256 * 1024
+# After a write error: the first reopen after RETRY_FIRST_S, each failure doubling the wait up to RETRY_MAX_S (reset
+# once a file has been written for RETRY_MAX_S), and none while the disk has less than RESUME_FREE_BYTES free.
+RETRY_FIRST_S = 2.0
+RETRY_MAX_S = 60.0
+RESUME_FREE_BYTES = 2**20
 
 
 def _fds(file_descriptor) -> bytes:
@@ -91,11 +105,55 @@ class RecordingConfig:
     files: bool = True  # False: no MCAP files, only the live view (companion run --no-record --foxglove)
 
 
-class Recorder:
-    """Owns the MCAP sink(s) of one foxglove Context; channels are created once and survive rotation."""
+class _SinkErrors(logging.Filter):
+    """foxglove logs one warning per message a failed MCAP writer refuses (thousands a second) and raises nothing:
+    the first is let through, the rest are dropped, and every live recorder is told, so its next tick checks its
+    writer at once (a flush raises on the one that failed) instead of at the next flush."""
 
-    def __init__(self, cfg: RecordingConfig, config_json: str = "{}") -> None:
+    PREFIX = "error logging message"
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.recorders: weakref.WeakSet[Recorder] = weakref.WeakSet()
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        text = record.getMessage()
+        if not text.startswith(self.PREFIX):
+            return True
+        recorders = list(self.recorders)
+        first = not recorders  # a sink of someone else's
+        for r in recorders:
+            first |= not r._sink_error
+            r._sink_error = True
+            r._sink_error_text = r._sink_error_text or text[len(self.PREFIX) :].strip(": ")
+            r.dropped_messages += 1
+        return first
+
+
+_SINK_ERRORS = _SinkErrors()
+logging.getLogger("foxglove.log_sink_set").addFilter(_SINK_ERRORS)
+
+
+class Recorder:
+    """Owns the MCAP sink(s) of one foxglove Context; channels are created once and survive rotation.
+
+    ``retry``: reopen after a write error (the daemon); off, the first error ends the recording (a replay's
+    ``--out``, which must be the whole run or nothing)."""
+
+    def __init__(self, cfg: RecordingConfig, config_json: str = "{}", retry: bool = True) -> None:
         self.cfg = cfg
+        self.retry = retry
+        self.write_errors = 0  # the writer failed (flush, rotation, close) or a file could not be started
+        self.unrecorded_frames = 0  # RawFrames (inputs and outputs) that went to no file: recording was stopped
+        self.dropped_messages = 0  # messages the failing writer refused before its failure was noticed
+        self.last_error = ""
+        self.events: deque[tuple[int, str]] = deque(maxlen=8)  # (logging level, STATUSTEXT text) to announce
+        self._stopped = False  # files wanted, none open because of a write error
+        self._announced = False  # this stop was announced (once, until recording resumes)
+        self._retry_at = math.inf
+        self._backoff_s = RETRY_FIRST_S
+        self._sink_error = False
+        self._sink_error_text = ""
         self.dir = Path(cfg.directory)
         if cfg.files:
             self.dir.mkdir(parents=True, exist_ok=True)
@@ -131,7 +189,8 @@ class Recorder:
                 raise OSError(errno.EADDRINUSE, f"Foxglove WebSocket on 127.0.0.1:{cfg.foxglove_port}: {e}") from None
             log.info("live Foxglove view on ws://127.0.0.1:%d", self._server.port)
         if cfg.files:
-            self._open()
+            _SINK_ERRORS.recorders.add(self)
+            self._open(start=True)
 
     @property
     def server_port(self) -> int | None:
@@ -143,17 +202,74 @@ class Recorder:
         return self._path
 
     # -- files -------------------------------------------------------------------------------------------
-    def _open(self) -> None:
+    def _open(self, start: bool = False) -> None:
+        """A new file; on a write error the recorder stops (see :meth:`_fail`). At start a file that cannot be
+        created at all (no such directory, no permission) raises OSError: that is a configuration error."""
         stamp = time.strftime("%Y%m%d-%H%M%S", time.gmtime())
         path = self.dir / f"companion-{stamp}-{time.monotonic_ns() % 1_000_000:06d}.mcap"
-        opts = MCAPWriteOptions(chunk_size=256 * 1024)
-        self._writer = foxglove.open_mcap(str(path), context=self.ctx, writer_options=opts)
-        self._writer.write_metadata("companion", {"config": self._config_json, "schema_version": "1"})
+        opts = MCAPWriteOptions(chunk_size=CHUNK_BYTES)
+        try:
+            writer = foxglove.open_mcap(str(path), context=self.ctx, writer_options=opts)
+        except OSError as e:
+            if start:
+                raise
+            self._fail(f"{path}: {e}")
+            return
+        try:
+            writer.write_metadata("companion", {"config": self._config_json, "schema_version": "1"})
+            writer.flush()  # header and configuration on disk now: a full disk shows here, not a second later
+        except Exception as e:  # FoxgloveError (a RuntimeError): the disk is full or failing
+            with contextlib.suppress(Exception):  # closed, or its drop at exit logs from a dead interpreter
+                writer.close()
+            path.unlink(missing_ok=True)  # a header at most
+            self._fail(f"{path}: {e}")
+            return
+        self._writer = writer
         self._path = path
         self._opened_mono = time.monotonic()
         self._last_flush = self._opened_mono
-        log.info("recording to %s", path)
+        self._sink_error, self._sink_error_text = False, ""
+        if self._stopped:
+            self._stopped = self._announced = False
+            self.events.append((logging.INFO, "recording resumed"))
+            log.warning("recording resumed to %s after %d write errors", path, self.write_errors)
+        else:
+            log.info("recording to %s", path)
         self._prune()
+
+    def _free_bytes(self) -> int | None:
+        try:
+            st = os.statvfs(self.dir)
+        except OSError:
+            return None
+        return st.f_bavail * st.f_frsize
+
+    def _fail(self, why: str) -> None:
+        """Count a write error and stop recording; announce it once (until recording resumes); schedule a
+        reopen when retrying."""
+        self.write_errors += 1
+        self.last_error = why
+        self._stopped = True
+        self._retry_at = time.monotonic() + self._backoff_s if self.retry else math.inf
+        retry = f"next try in {self._backoff_s:.0f} s" if self.retry else "not retried"
+        self._backoff_s = min(2 * self._backoff_s, RETRY_MAX_S)
+        if self._announced:
+            log.debug("recording still stopped (%s); %s", why, retry)
+            return
+        self._announced = True
+        free = self._free_bytes()
+        full = free is not None and free < CHUNK_BYTES
+        self.events.append((logging.WARNING, f"recording stopped: {'disk full' if full else 'write error'}"))
+        left = "" if free is None else f"; {free / 1024:.0f} KiB free"
+        log.warning("recording stopped: %s%s; navigation and outputs go on; %s", why, left, retry)
+
+    def _stop(self, why: str) -> None:
+        """The open writer failed: close it (it cannot write any more) and stop."""
+        w, self._writer = self._writer, None
+        if w is not None:
+            with contextlib.suppress(Exception):  # it fails again; closing detaches it from the channels
+                w.close()
+        self._fail(f"{self._path}: {why}")
 
     def _prune(self) -> None:
         files = sorted(self.dir.glob("companion-*.mcap"), key=lambda p: (p.stat().st_mtime_ns, p.name))
@@ -167,25 +283,63 @@ class Recorder:
             log.info("pruned %s (disk budget %.0f MiB)", p, self.cfg.budget_mb)
 
     def tick(self) -> None:
-        """Flush, rotate and prune as due; call from the service loop about every 50 ms."""
-        if self._writer is None:
-            return
+        """Flush, rotate and prune as due, and reopen after a write error; call from the service loop about
+        every 50 ms. Never raises."""
         now = time.monotonic()
-        if now - self._last_flush >= self.cfg.flush_interval_s - FLUSH_MARGIN_S:
-            self._writer.flush()
+        if self._writer is None:
+            if self._stopped and now >= self._retry_at:
+                free = self._free_bytes()
+                if free is not None and free < RESUME_FREE_BYTES:  # still full: not even a new, empty file
+                    self._retry_at = now + self._backoff_s
+                    self._backoff_s = min(2 * self._backoff_s, RETRY_MAX_S)
+                else:
+                    self._open()
+            return
+        if self._sink_error or now - self._last_flush >= self.cfg.flush_interval_s - FLUSH_MARGIN_S:
+            try:
+                self._writer.flush()
+                size = self._path.stat().st_size if self._path and self._path.exists() else 0
+            except Exception as e:  # FoxgloveError, or OSError from a failing disk
+                self._stop(self._sink_error_text or str(e))
+                return
+            self._sink_error = False  # another recorder's writer failed, not ours
             self._last_flush = now
-            size = self._path.stat().st_size if self._path and self._path.exists() else 0
+            if now - self._opened_mono >= RETRY_MAX_S:
+                self._backoff_s = RETRY_FIRST_S  # written for a while: the next error starts the back-off afresh
             if size >= self.cfg.max_file_mb * 2**20 or now - self._opened_mono >= self.cfg.max_file_s:
-                self._writer.close()
+                w, self._writer = self._writer, None
+                try:
+                    w.close()
+                except Exception as e:
+                    self._writer = w
+                    self._stop(str(e))
+                    return
                 self._open()
 
     def close(self) -> None:
+        """Close the file and the live view; a write error here is counted and logged, not raised."""
+        self.retry = False
+        _SINK_ERRORS.recorders.discard(self)
         if self._writer is not None:
-            self._writer.close()
-            self._writer = None
+            w, self._writer = self._writer, None
+            try:
+                w.close()
+            except Exception as e:
+                self._fail(f"{self._path}: {e}")
         if self._server is not None:
             self._server.stop()
             self._server = None
+
+    def state(self) -> dict:
+        """For the service's health: recording or stopped by a write error, and what was lost."""
+        return {
+            "state": "stopped" if self._stopped else "recording" if self._writer is not None else "off",
+            "file": None if self._path is None else str(self._path),
+            "write_errors": self.write_errors,
+            "unrecorded_frames": self.unrecorded_frames,
+            "dropped_messages": self.dropped_messages,
+            "last_error": self.last_error,
+        }
 
     # -- records -----------------------------------------------------------------------------------------
     def _raw(self, channel, link: str, data: bytes) -> None:
@@ -193,6 +347,8 @@ class Recorder:
         m = recording_pb2.RawFrame(seq=self.seq, recv_mono_ns=time.monotonic_ns(), link=link, data=data)
         channel.log(m.SerializeToString(), log_time=time.time_ns())
         self.counts[link] = self.counts.get(link, 0) + 1
+        if self._stopped:
+            self.unrecorded_frames += 1
 
     def mavlink_in(self, data: bytes) -> None:
         self._raw(self.ch_in, "mavlink", data)
@@ -284,15 +440,23 @@ class Recorder:
 
 
 class RecorderLogHandler(logging.Handler):
-    """Log lines into the recording too."""
+    """Log lines into the recording too, except foxglove's own: a failing writer logs a warning for each message
+    it refuses, and writing that warning into it again recursed until the stack overflowed (SIGSEGV)."""
 
     def __init__(self, rec: Recorder) -> None:
         super().__init__(logging.INFO)
         self.rec = rec
+        self._inside = threading.local()
 
     def emit(self, record: logging.LogRecord) -> None:
-        with contextlib.suppress(Exception):  # a logging handler must never raise
-            self.rec.log_line(record.levelno, record.name, record.getMessage())
+        if record.name.startswith("foxglove") or getattr(self._inside, "busy", False):
+            return
+        self._inside.busy = True
+        try:
+            with contextlib.suppress(Exception):  # a logging handler must never raise
+                self.rec.log_line(record.levelno, record.name, record.getMessage())
+        finally:
+            self._inside.busy = False
 
 
 def recorded_outputs(

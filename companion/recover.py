@@ -2,17 +2,55 @@
 
 A killed writer leaves no summary or footer, and possibly a half-written last chunk. The data section is read
 record by record (chunks decompressed as they come) until the first record that cannot be read; every schema,
-channel, metadata and message before it is written to a new, valid MCAP.
+channel, metadata and message before it is written to a new, valid MCAP: into a temporary file beside OUT,
+renamed over OUT once complete. OUT may not be FILE itself (by inode: a symbolic or hard link to it is refused).
 """
 
 from __future__ import annotations
 
+import contextlib
+import os
+import shutil
 import sys
+import tempfile
 from pathlib import Path
 
 
+def same_file(a: Path, b: Path) -> bool:
+    """Whether two paths name one file (the same inode: through symbolic and hard links alike); False when
+    either does not exist."""
+    try:
+        return os.path.samefile(a, b)
+    except OSError:
+        return False
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
 def recover(src: Path, dst: Path) -> tuple[int, str]:
-    """Returns (messages saved, why reading stopped)."""
+    """Returns (messages saved, why reading stopped). Raises :class:`shutil.SameFileError` (an OSError) when
+    ``dst`` is ``src``; ``dst`` is replaced only once the new file is complete."""
+    if same_file(src, dst):
+        raise shutil.SameFileError(f"{dst} is {src} itself; give another output")
+    fd, tmp_name = tempfile.mkstemp(prefix=f".{dst.name}.", suffix=".tmp", dir=dst.parent)
+    tmp = Path(tmp_name)
+    try:
+        os.fchmod(fd, 0o666 & ~_umask())  # mkstemp's 0600 otherwise: what open(dst, "wb") would have made
+        with os.fdopen(fd, "wb") as out:
+            result = _copy(src, out)
+        os.replace(tmp, dst)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise
+    return result
+
+
+def _copy(src: Path, out) -> tuple[int, str]:
     from mcap.records import Channel, Message, Metadata, Schema
     from mcap.stream_reader import StreamReader
     from mcap.writer import Writer
@@ -22,7 +60,7 @@ def recover(src: Path, dst: Path) -> tuple[int, str]:
     schema_map: dict[int, int] = {}
     channel_map: dict[int, int] = {}
     pending_channels: dict[int, Channel] = {}
-    with src.open("rb") as f, dst.open("wb") as out:
+    with src.open("rb") as f:
         w = Writer(out)
         w.start(profile="", library="companion recover")
         try:

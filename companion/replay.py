@@ -29,6 +29,7 @@ import numpy as np
 from companion.adapters.mavlink_io import mavlink
 from companion.config import ServiceConfig, config_from_dict, load_config
 from companion.nav.rotation import wrap_pi
+from companion.recover import same_file
 
 CSV_COLUMNS = [
     "time_s", "lat_deg", "lon_deg", "alt_m", "vn_mps", "ve_mps", "vd_mps", "roll_deg", "pitch_deg", "yaw_deg",
@@ -175,7 +176,7 @@ class Replayer:
             rc = RecordingConfig(directory=str(self.out_mcap.parent) if files else ".", budget_mb=1e9, files=files,
                                  foxglove_port=self.foxglove_port)  # fmt: skip
             try:
-                rec = Recorder(rc, as_json(cfg))
+                rec = Recorder(rc, as_json(cfg), retry=False)  # --out is the whole replay or nothing
             except OSError as e:
                 raise ReplayError(e.strerror or str(e)) from None
             if rec.server_port is not None and self.on_server is not None:
@@ -193,6 +194,9 @@ class Replayer:
     def run(self, path: Path, tracks: Path | None = None) -> ReplayResult:
         """Replays LOG; raises :class:`ReplayError` (nothing written) when it cannot be used. A cut-off log is
         replayed up to the cut and ``res.truncated`` says where."""
+        for given in (path, tracks):
+            if given is not None and self.out_mcap is not None and same_file(given, self.out_mcap):
+                raise ReplayError(f"--out {self.out_mcap} is the input {given} itself; give another output")
         kind = detect_kind(path)
         res = ReplayResult(kind)
         import tqdm  # noqa: F401  (these imports, scipy's among them, are start-up: not on the clock)
@@ -209,10 +213,17 @@ class Replayer:
                 self._run_bin(path, res, tracks)
         finally:
             svc = res.service
+            failed = None
             if svc is not None and svc.rec is not None:
                 svc.rec.close()
-                if self.out_mcap is not None and svc.rec.path is not None:
+                if svc.rec.write_errors:
+                    failed = svc.rec.last_error
+                    if svc.rec.path is not None:
+                        svc.rec.path.unlink(missing_ok=True)  # a part of the replay is no --out
+                elif self.out_mcap is not None and svc.rec.path is not None:
                     svc.rec.path.replace(self.out_mcap)
+        if failed is not None:
+            raise ReplayError(f"--out {self.out_mcap}: cannot be written: {failed}")
         res.wall_s = time.perf_counter() - t0
         try:
             self._check(path, res)
@@ -780,6 +791,12 @@ def run_replay(args) -> int:
     pace = "as fast as it can" if speed == 0 or math.isinf(speed) else f"at {speed:g}× real time"
     r.on_server = lambda p: print(f"live Foxglove view on ws://127.0.0.1:{p}, replaying {pace}", file=sys.stderr,
                                   flush=True)  # fmt: skip
+    if args.csv:
+        for given in (args.log, args.tracks):
+            if given and same_file(Path(given), Path(args.csv)):
+                print(f"companion: error: --csv {args.csv} is the input {given} itself; give another output",
+                      file=sys.stderr)  # fmt: skip
+                return EXIT_REFUSED
     held = _HeldWarnings()
     root = logging.getLogger()
     root.addHandler(held)

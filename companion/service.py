@@ -425,8 +425,9 @@ class CompanionService:
         if self.ground is not None:
             self.ground.own(msg)  # the same frame to the ground station
 
-    def _statustext(self, text: str, severity: int = mavlink.MAV_SEVERITY_INFO) -> None:
-        log.info("%s", text)
+    def _statustext(self, text: str, severity: int = mavlink.MAV_SEVERITY_INFO, logged: bool = False) -> None:
+        if not logged:
+            log.info("%s", text)
         if self.conn is not None:
             self._send(self.conn.mav.statustext_encode(severity, ("companion: " + text)[:50].encode()))
 
@@ -553,6 +554,7 @@ class CompanionService:
                 for k, v in self.nav.last_status.items()
             },
             "link": self.link_health(),
+            "recording": None if self.rec is None else self.rec.state(),
             # Sizes of the buffers that live as long as the process (each capped in code; bench/soak.py checks them).
             "queues": {
                 "nav.pending": len(self.nav._pending),
@@ -720,7 +722,13 @@ class CompanionService:
                         self.rec.health(self.health())
                     next_sum = now + cfg.summary_interval_s
                 if self.rec is not None:
-                    self.rec.tick()
+                    self.rec.tick()  # never raises: a write error stops the recording, not the service
+                    # A write error or the recovery from one, logged by the recorder; held until an autopilot is
+                    # heard (a full disk at start is found before: a STATUSTEXT then would reach no one).
+                    while self.rec.events and self.target_system is not None:
+                        level, text = self.rec.events.popleft()
+                        sev = mavlink.MAV_SEVERITY_WARNING if level >= logging.WARNING else mavlink.MAV_SEVERITY_NOTICE
+                        self._statustext(text, sev, logged=True)
                 if now >= next_off:
                     self.write_time_offset()
                     next_off = now + 1.0
