@@ -1,4 +1,4 @@
-"""Long fuzz runs of one target: ``python fuzz/run.py --target mavlink|tracks|config --n 1000000``.
+"""Long fuzz runs of one target: ``python fuzz/run.py --target mavlink|tracks|config|recording --n 1000000``.
 
 Engines: ``random`` (default): seeded random byte strings of a few lengths, each decoded by the target into a
 structured input (reproducible: the same seed gives the same inputs); ``atheris``: coverage-guided (libFuzzer via
@@ -23,8 +23,9 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-TARGETS = ("mavlink", "tracks", "config")
-LENGTHS = {"mavlink": (16, 64, 128, 256, 512), "tracks": (8, 32, 128, 512), "config": (8, 32, 128, 512)}
+TARGETS = ("mavlink", "tracks", "config", "recording")
+LENGTHS = {"mavlink": (16, 64, 128, 256, 512), "tracks": (8, 32, 128, 512), "config": (8, 32, 128, 512),
+           "recording": (8, 32, 128, 512)}  # fmt: skip
 
 
 def _target(name: str):

@@ -3,8 +3,10 @@ regressions the fuzzers found (each with its minimised input).
 
 Targets and their properties are in ``fuzz/``: MAVLink bytes → parser → service → adapters → navigator
 (``fuzz/mavlink_target.py``), track payloads → decoder → navigator (``fuzz/tracks_target.py``), configuration text
-and tables → loaders (``fuzz/config_target.py``). CI runs about 1.5·10⁴ inputs here (hypothesis derandomized,
-random loops seeded); ``fuzz/run.py`` runs the long campaigns (10⁶ inputs per target).
+and tables → loaders (``fuzz/config_target.py``), the recorder under write errors and ``recover`` on the damaged
+files it leaves, its output possibly the input under another name (``fuzz/recording_target.py``). CI runs about
+1.5·10⁴ inputs here (hypothesis derandomized, random loops seeded); ``fuzz/run.py`` runs the long campaigns (10⁶
+inputs per target).
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ from companion.camera.config import load_camera_config
 from companion.config import ConfigError, config_from_dict, load_config
 from fuzz import config_target as ct
 from fuzz import mavlink_target as mt
+from fuzz import recording_target as rt
 from fuzz import strategies as fs
 from fuzz import tracks_target as tt
 from fuzz.common import quiet_logging
@@ -297,16 +300,31 @@ def test_config_directory_as_file_refused(tmp_path) -> None:
         load_config(tmp_path)
 
 
+# -- 4. Recorder write errors, then recover on the damaged files ------------------------------------------------------
+def test_recording_seeded_random_inputs() -> None:
+    _random_inputs(rt, 300, seed=5, lengths=(8, 32, 128, 512))
+
+
+def test_recording_program_full_disk_then_room() -> None:
+    """A hand-written program of the class: rotation onto a full disk, ticks through the back-off, room again;
+    a file left is cut in half and recovered to a new path, to itself, through a symbolic and a hard link."""
+    start = [rt.Op("mavlink_in", b"x" * 40), rt.Op("full"), rt.Op("tick", step_s=1.0), rt.Op("mavlink_out", b"y")]
+    full = [*start, *[rt.Op("tick", step_s=2.5)] * 8, rt.Op("room"), rt.Op("tick", step_s=70.0), rt.Op("tracks_in")]
+    for alias in ("new", "same", "symlink", "hardlink"):
+        rt.run_program(rt.Program(max_file_s=0.5, ops=full, damage="cut", at=0.5, alias=alias))
+
+
 # -- counts --------------------------------------------------------------------------------------------------------
 def test_ci_input_count_at_least_ten_thousand() -> None:
     """The inputs the tests above run (random loops + hypothesis max_examples; regressions not counted)."""
-    counts = Counter(mavlink=1200 + 150, tracks=2000 + 3000 + 1000 + 60 + 150, config=3000 + 2 * 400 + 300 + 1500)
+    counts = Counter(mavlink=1200 + 150, tracks=2000 + 3000 + 1000 + 60 + 150, config=3000 + 2 * 400 + 300 + 1500,
+                     recording=300)  # fmt: skip
     assert sum(counts.values()) >= 10_000, counts
 
 
 # -- long runs (make fuzz runs 10^6 per target; this is a smaller slice of the same) -----------------------------
 @pytest.mark.slow
-@pytest.mark.parametrize("target", ["mavlink", "tracks", "config"])
+@pytest.mark.parametrize("target", ["mavlink", "tracks", "config", "recording"])
 def test_fuzz_long_slice(target: str) -> None:
     from fuzz.run import main
 
