@@ -101,7 +101,7 @@ def run_program(prog: Program) -> None:
         rec = recording.Recorder(cfg)
         unrecorded = 0
         for op in prog.ops:
-            stopped = rec.state()["state"] == "stopped"
+            stopped = rec._stopped
             if op.kind in ("mavlink_in", "mavlink_out", "tracks_in"):
                 getattr(rec, op.kind)(op.data)
                 unrecorded += stopped

@@ -30,6 +30,7 @@ from companion.config import load_config
 from companion.recover import recover
 from companion.replay import Replayer, ReplayError
 
+from .conftest import shared_data
 from .e2e_util import BIN, free_port, process
 
 _RNG = np.random.default_rng(7)
@@ -191,9 +192,7 @@ def test_disk_full_at_start_carries_on(tmp_path: Path, clock: _Clock, full_disk:
 def test_replay_out_on_a_full_disk_is_one_error(tmp_path: Path, full_disk: dict) -> None:
     """`replay --out` on a full disk: a ReplayError (one line, exit 2) and no partial file, not a FoxgloveError
     traceback out of close()."""
-    log = Path(__file__).resolve().parents[2] / "shared" / "data" / "mavlink" / "sitl_vtol.tlog"
-    if not log.exists():
-        pytest.skip(f"shared data not available: {log}")
+    log = shared_data("mavlink", "sitl_vtol.tlog")
     full_disk["full"] = True
     out = tmp_path / "out" / "r.mcap"
     with pytest.raises(ReplayError, match="cannot be written"):
