@@ -232,7 +232,7 @@ class Recorder:
         if self._stopped:
             self._stopped = self._announced = False
             self.events.append((logging.INFO, "recording resumed"))
-            log.warning("recording resumed to %s after %d write errors", path, self.write_errors)
+            log.info("recording resumed to %s after %d write errors", path, self.write_errors)
         else:
             log.info("recording to %s", path)
         self._prune()
