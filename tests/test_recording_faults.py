@@ -200,6 +200,7 @@ def test_replay_out_on_a_full_disk_is_one_error(tmp_path: Path, full_disk: dict)
     assert not list(out.parent.glob("*.mcap"))
 
 
+@pytest.mark.live
 @pytest.mark.parametrize("when", ["at_start", "in_flight"])
 def test_run_with_the_disk_full(tmp_path: Path, when: str) -> None:
     """`companion run` recording to a small disk (tmpfs, or the file-size limit where mounting is not allowed).
