@@ -42,6 +42,9 @@ IMU_MSG_IDS = {
 }
 
 
+LATENCY_REF_DECAY = 10_000  # the latency reference forgets 1 ns per this many ns: 100 µs per second
+
+
 class RateMeter:
     """Messages per second of sensor time over a sliding window."""
 
@@ -88,7 +91,11 @@ class CompanionService:
         self._last_imu_wall = -math.inf
         self._imu_rx_wall: dict[int, float] = {}  # IMU time [µs] → host monotonic arrival [s], the last 512
         self._imu_rx_keys: deque[int] = deque()
-        self.latency_ms: deque[float] = deque(maxlen=2000)
+        self.latency_ms: deque[float] = deque(maxlen=2000)  # sample time → output sent, queueing included
+        self.processing_ms: deque[float] = deque(maxlen=2000)  # sample read → output sent
+        # Latency reference: the largest (autopilot − host) clock offset of the IMU samples, i.e. the least delayed
+        # arrival, forgetting 100 µs per second (more than any crystal drifts): (offset ns, host ns when set).
+        self._lat_ref: tuple[int, int] = (-(2**63), 0)
         self._last_reset_counter = 0
         self._rate_warned = False
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -138,6 +145,10 @@ class CompanionService:
                         c["rx.other_autopilot"] += 1
                         return
                     log.warning("autopilot system %d silent; now following system %d", self.target_system, src)
+                follow = getattr(self.conn, "follow", None)  # a udpin link: answer the address this came from
+                if follow is not None and not follow():
+                    c["link.heartbeat_other_address"] += 1  # our autopilot's id from a second address
+                    return
                 self._target_hb_mono = now
                 first = self.target_system != src
                 if first:
@@ -190,7 +201,11 @@ class CompanionService:
             wall_ns = time.monotonic_ns()
             wall = wall_ns * 1e-9  # time.monotonic(), from the one clock reading
             self._last_imu_wall = wall
-            self._offset_ns.append((wall, round(s.time_s * 1e9) - wall_ns))
+            off = round(s.time_s * 1e9) - wall_ns
+            self._offset_ns.append((wall, off))
+            ref, ref_ns = self._lat_ref
+            if off >= ref - (wall_ns - ref_ns) // LATENCY_REF_DECAY:
+                self._lat_ref = (off, wall_ns)
         self.imu_rate.add(s.time_s)
         advanced = self.nav.imu(s)
         self._drain_events()
@@ -404,9 +419,16 @@ class CompanionService:
         )
 
     def _latency(self, t: float) -> None:
+        """Sample time → now on the host clock, through the least-delayed arrival's clock offset: time a sample
+        waited in the socket (a service that falls behind its input) counts, as it does for the autopilot."""
+        ref, ref_ns = self._lat_ref
+        if not self.host_clock or ref_ns == 0:  # replay, or no sample since a reset
+            return
+        now_ns = time.monotonic_ns()
+        self.latency_ms.append((now_ns + ref - (now_ns - ref_ns) // LATENCY_REF_DECAY - round(t * 1e9)) * 1e-6)
         rx = self._imu_rx_wall.get(round(t * 1e6))
         if rx is not None:
-            self.latency_ms.append((time.monotonic() - rx) * 1e3)
+            self.processing_ms.append((now_ns * 1e-9 - rx) * 1e3)
 
     def _send(self, msg) -> None:
         if not self._link_up:
@@ -444,6 +466,7 @@ class CompanionService:
             self._last_reset_counter = self.nav.reset_counter
             self.ingest.reset()
             self._next_att = self._next_vpe = -math.inf
+            self._lat_ref = (-(2**63), 0)  # a reboot's clock: the old offset would read as minutes of latency
 
     # -- periodic tasks ---------------------------------------------------------------------------------
     def healthy(self) -> bool:
@@ -538,6 +561,12 @@ class CompanionService:
             "latency_ms": None
             if lat is None
             else {"median": float(np.median(lat)), "p99": float(np.percentile(lat, 99))},
+            "processing_ms": None
+            if not self.processing_ms
+            else {
+                "median": float(np.median(self.processing_ms)),
+                "p99": float(np.percentile(self.processing_ms, 99)),
+            },
             "reset_counter": self.nav.reset_counter,
             "initialized": self.nav.initialized,
             "healthy": self.healthy(),
@@ -561,6 +590,7 @@ class CompanionService:
                 "imu_rx_wall": len(self._imu_rx_wall),
                 "clock_offsets": len(self._offset_ns),
                 "latency_ms": len(self.latency_ms),
+                "processing_ms": len(self.processing_ms),
                 "vision_latency_ms": len(self.vision_latency_ms),
                 "counter_names": len(self.counters) + len(self.nav.counters),
             },
@@ -568,13 +598,16 @@ class CompanionService:
 
     def link_health(self) -> dict:
         """The autopilot link: up or not, and on UDP the receive buffer the kernel granted (bytes, as getsockopt
-        reports it) against the one asked for, and the datagrams it dropped because that buffer was full."""
+        reports it) against the one asked for, and the datagrams it dropped because that buffer was full; on udpin
+        the address answered and what came from elsewhere (``AutopilotUdp.peer_health``)."""
         rcvbuf = getattr(self.conn, "rcvbuf", None)
         out: dict = {"url": self.cfg.link.url, "up": self._link_up}
         if rcvbuf is not None:
             drops = udp_drops(self.conn.port) if self._link_up else None
             out |= {"rcvbuf_bytes": rcvbuf["granted"], "rcvbuf_requested_bytes": rcvbuf["requested"]}
             out |= {"rcvbuf_capped": rcvbuf["capped"], "udp_drops": drops}
+        if hasattr(self.conn, "peer_health"):
+            out |= self.conn.peer_health()
         return out
 
     def summary(self) -> str:

@@ -130,6 +130,11 @@ def test_service_health_reports_the_buffer_and_the_drops() -> None:
         "rcvbuf_requested_bytes": want,
         "rcvbuf_capped": False,
         "udp_drops": 0,
+        "udp_peer": None,  # no autopilot followed yet: nobody is answered
+        "udp_rx_other": 0,
+        "udp_tx_no_peer": 0,
+        "udp_tx_errors": 0,
+        "udp_peer_moves": 0,
     }
     assert CompanionService(cfg).health()["link"] == {"url": cfg.link.url, "up": False}  # no link open yet
 
@@ -145,3 +150,92 @@ def test_config_default_and_validation() -> None:
             config_from_dict({"link": {"udp_rcvbuf_bytes": bad}})
     with pytest.raises(ConfigError, match=r"link\.udp_rcvbuf_bytes"):
         config_from_dict({"link": {"udp_rcvbuf_bytes": 4.0e6}})
+
+
+def _pending(socks: list[socket.socket]) -> int:
+    """How many of ``socks`` have a datagram waiting."""
+    n = 0
+    for s in socks:
+        try:
+            s.recv(65535, socket.MSG_DONTWAIT | socket.MSG_PEEK)
+            n += 1
+        except BlockingIOError:
+            pass
+    return n
+
+
+def _drain(s: socket.socket) -> list:
+    parser = mavlink.MAVLink(None)
+    out = []
+    while True:
+        try:
+            out += parser.parse_buffer(s.recv(65535, socket.MSG_DONTWAIT)) or []
+        except BlockingIOError:
+            return out
+
+
+def _read_all(svc: CompanionService) -> None:
+    """What the event loop does while the socket is readable (pymavlink returns None after line noise)."""
+    for _ in range(1000):
+        if _pending([svc.conn.port]) == 0 and not svc.conn.mav.buf_len():
+            return
+        svc._read_available()
+
+
+def test_udpin_link_answers_only_the_autopilot_it_follows() -> None:
+    """Every local process may send to the udpin autopilot link; only the address whose HEARTBEAT the service
+    follows gets our frames. A second sender of the same HEARTBEAT is not followed while the autopilot is heard; an
+    autopilot back from a new source port (a link drop) is, once the old one is silent."""
+    cfg = load_config(None)
+    cfg.link.url = f"udpin:127.0.0.1:{free_port()}"
+    conn = open_link(cfg.link.url, 1, 197, rcvbuf_bytes=min(cfg.link.udp_rcvbuf_bytes, _rmem_max()))
+    host, port = conn.port.getsockname()
+    now = [100.0]
+    conn.clock = lambda: now[0]
+    silent_s = getattr(conn, "PEER_SILENT_S", 1.0)
+    svc = CompanionService(cfg, conn)
+    hb = mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_FIXED_WING, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0, 4, 3)
+    enc = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    socks: list[socket.socket] = []
+
+    def sock() -> socket.socket:
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        s.bind(("127.0.0.1", 0))
+        socks.append(s)
+        return s
+
+    try:
+        ap = sock()
+        ap.sendto(hb.pack(enc), (host, port))
+        strangers = [sock() for _ in range(200)]
+        for s in strangers:
+            s.sendto(b"\x00", (host, port))
+        spoof = sock()
+        spoof.sendto(hb.pack(enc), (host, port))  # the autopilot's system id, from another port
+        strangers.append(spoof)
+        _read_all(svc)
+        svc._statustext("hello")
+        got = _drain(ap)
+        assert {m.get_type() for m in got} >= {"COMMAND_LONG", "STATUSTEXT"}  # stream requests on the first HEARTBEAT
+        assert _pending(strangers) == 0  # pymavlink's UDP server: every one of the 201 had our frames
+        link = svc.health()["link"]
+        assert link["udp_peer"] == "{}:{}".format(*ap.getsockname()) and link["udp_rx_other"] == 201
+        assert svc.counters["link.heartbeat_other_address"] == 1
+        # the autopilot drops out and comes back from a new port: followed once the old address is silent
+        ap.close()
+        back = sock()
+        back.sendto(hb.pack(enc), (host, port))
+        now[0] += silent_s / 2
+        _read_all(svc)
+        svc._statustext("still the old address")
+        assert _drain(back) == [] and svc.counters["link.heartbeat_other_address"] == 2
+        back.sendto(hb.pack(enc), (host, port))
+        now[0] += silent_s
+        _read_all(svc)
+        svc._statustext("again")
+        assert [m.text for m in _drain(back) if m.get_type() == "STATUSTEXT"] == ["companion: again"]
+        assert svc.health()["link"]["udp_peer_moves"] == 1 and _pending(strangers) == 0
+    finally:
+        conn.close()
+        for s in socks:
+            s.close()

@@ -179,6 +179,49 @@ def test_timesync_answered_on_the_autopilot_clock() -> None:
     assert r.ts1 == 123456789 and abs(r.tc1 * 1e-9 - last_t) < 0.5, (r.tc1 * 1e-9, last_t)
 
 
+class _HostClock:
+    """Stands in for the ``time`` module of companion.service: host monotonic time as the test sets it."""
+
+    def __init__(self) -> None:
+        self.ns = 0
+
+    def monotonic_ns(self) -> int:
+        return self.ns
+
+    def monotonic(self) -> float:
+        return self.ns * 1e-9
+
+
+def test_latency_counts_time_queued_before_the_service_reads(monkeypatch) -> None:
+    """Health latency runs from a sample's own (autopilot) time to its output, through the least-delayed arrival's
+    clock offset: two seconds of samples that waited in the socket (a service behind its input) read as up to 2 s,
+    although each was sent the moment it was read; after an autopilot reboot the new clock starts afresh."""
+    import companion.service as service_module
+
+    clock = _HostClock()
+    monkeypatch.setattr(service_module, "time", clock)
+    cfg = load_config(None)
+    cfg.filter.vision.enabled = False
+    svc = CompanionService(cfg, _Conn())
+    ap = _Autopilot(svc)
+    boot_s = 1000.0  # host time of the autopilot's boot
+    for t, kind, x in simulate(make_scenario("paper", duration_s=30.0), 0, camera=False).events():
+        arrival = 22.0 if 20.0 <= t < 22.0 else t  # sensor time 20–22 s read in one burst at 22 s
+        clock.ns = round((boot_s + arrival + 0.0005) * 1e9)
+        ap.feed_bytes(ap.raw_imu(x) if kind == 0 else ap.gps(x))
+    assert max(svc.latency_ms) == pytest.approx(2000.0, abs=25.0)  # the first queued ATTITUDE waited 2 s
+    h = svc.health()
+    assert h["processing_ms"]["p99"] == 0.0  # read → sent: no host time passes in this test
+    assert h["latency_ms"]["median"] == pytest.approx(0.0, abs=0.01) and h["latency_ms"]["p99"] > 500.0
+    # a reboot: boot time starts again near zero, 31 s later on the host
+    svc.latency_ms.clear()
+    for t, kind, x in simulate(make_scenario("paper", duration_s=15.0), 1, camera=False).events():
+        clock.ns = round((boot_s + 31.0 + t + 0.0005) * 1e9)
+        ap.feed_bytes(ap.raw_imu(x) if kind == 0 else ap.gps(x))
+    assert svc.nav.reset_counter == 1 and len(svc.latency_ms) > 100
+    assert max(svc.latency_ms) == pytest.approx(0.0, abs=0.01)
+
+
 def test_gps_lost_and_regained_announced() -> None:
     cfg = load_config(None)
     svc = CompanionService(cfg, _Conn())

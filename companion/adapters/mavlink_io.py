@@ -6,15 +6,21 @@ bookkeeping) holds about 256 RAW_IMU datagrams: 0.64 s of a 400 Hz IMU, so a ser
 for longer loses samples. :func:`open_link` asks for ``rcvbuf_bytes`` (4 MiB) on UDP links; the kernel grants at
 most net.core.rmem_max (212,992 bytes on a stock kernel; raise it with ``sysctl -w net.core.rmem_max=4194304``, or
 in /etc/sysctl.d/). What was granted is logged and kept as ``conn.rcvbuf``; a cap is a warning, never a failure.
+
+A ``udpin`` link answers one address, the autopilot's (:class:`AutopilotUdp`), not everyone who ever sent it a
+datagram as pymavlink's UDP server does.
 """
 
 from __future__ import annotations
 
 import contextlib
+import errno
 import logging
+import math
 import os
 import socket
 import sys
+import time
 from pathlib import Path
 
 os.environ.setdefault("MAVLINK20", "1")
@@ -22,7 +28,7 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-__all__ = ["UDP_RCVBUF_BYTES", "mavlink", "mavutil", "open_link", "set_receive_buffer", "udp_drops"]
+__all__ = ["UDP_RCVBUF_BYTES", "AutopilotUdp", "mavlink", "mavutil", "open_link", "set_receive_buffer", "udp_drops"]
 
 log = logging.getLogger("companion")
 
@@ -77,6 +83,100 @@ def udp_drops(sock: socket.socket) -> int | None:
     return None
 
 
+class AutopilotUdp(mavutil.mavudp):
+    """A listening (``udpin``) autopilot link that sends to one address: the autopilot's.
+
+    pymavlink's UDP server sends every frame to every address it has heard from since it opened: any local process
+    that sends it one datagram gets the whole estimate stream, and a thousand of them turn every write into a
+    thousand (the service then falls seconds behind its input). Here the service names the address to answer with
+    :meth:`follow`, for the HEARTBEAT of the autopilot it follows; until then nothing is sent (``tx_no_peer``).
+    Nothing is kept per sender. A HEARTBEAT from another address moves the link there only once the followed
+    address has been silent for ``PEER_SILENT_S``: an autopilot that comes back from a new source port after a link
+    drop is followed again, a process repeating its HEARTBEAT while it streams is not.
+    """
+
+    PEER_SILENT_S = 1.0
+
+    def __init__(self, device: str, source_system: int, source_component: int) -> None:
+        super().__init__(device, input=True, source_system=source_system, source_component=source_component)
+        self.init_peer()
+
+    def init_peer(self) -> None:
+        self.peer: tuple[str, int] | None = None  # the address we answer
+        self.peer_heard = -math.inf  # host monotonic time of its latest datagram
+        self.rx_addr: tuple[str, int] | None = None  # the source of the datagram the latest message came in
+        self.rx_other = 0  # datagrams from other addresses while a peer is followed
+        self.tx_no_peer = 0  # frames not sent: no autopilot followed yet
+        self.tx_errors = 0
+        self.peer_moves = 0
+        self.clock = time.monotonic
+
+    def recv(self, n=None) -> bytes:
+        try:
+            data, addr = self.port.recvfrom(65535)
+        except OSError as e:
+            if e.errno in (errno.EAGAIN, errno.EWOULDBLOCK, errno.ECONNREFUSED):
+                return b""
+            raise
+        self.rx_addr = addr
+        if addr == self.peer:
+            self.peer_heard = self.clock()
+        elif self.peer is not None:
+            self.rx_other += 1
+        return data
+
+    def recv_msg(self):
+        """pymavlink's, except that frames the parser still holds from the last datagram come out before the next
+        datagram is read, so ``rx_addr`` is the address the returned message came from."""
+        self.pre_message()
+        m = self.mav.parse_char(b"") if self.mav.buf_len() else None
+        if m is None:
+            s = self.recv()
+            if s and self.first_byte:
+                self.auto_mavlink_version(s)
+            m = self.mav.parse_char(s)
+        if m is not None:
+            self.post_message(m)
+        return m
+
+    def follow(self) -> bool:
+        """Answer the sender of the message just read (the HEARTBEAT of the autopilot the service follows); False
+        (nothing changed) when another address is followed and was heard within ``PEER_SILENT_S``."""
+        addr, now = self.rx_addr, self.clock()
+        if addr is None:
+            return False
+        if addr != self.peer:
+            if self.peer is not None and now - self.peer_heard < self.PEER_SILENT_S:
+                return False
+            if self.peer is not None:
+                self.peer_moves += 1
+                log.warning("autopilot link: %s:%d silent, answering %s:%d now", *self.peer, *addr)
+            else:
+                log.info("autopilot link: answering %s:%d", *addr)
+            self.peer = addr
+        self.peer_heard = now
+        return True
+
+    def from_peer(self) -> bool:
+        """The message just read came from the autopilot's address."""
+        return self.peer is not None and self.rx_addr == self.peer
+
+    def write(self, buf) -> None:
+        if self.peer is None:
+            self.tx_no_peer += 1
+            return
+        try:
+            self.port.sendto(buf, self.peer)
+        except OSError:  # as pymavlink: a full or refused socket is no reason to stop; counted
+            self.tx_errors += 1
+
+    def peer_health(self) -> dict:
+        p = self.peer
+        return {"udp_peer": None if p is None else f"{p[0]}:{p[1]}", "udp_rx_other": self.rx_other,
+                "udp_tx_no_peer": self.tx_no_peer, "udp_tx_errors": self.tx_errors,
+                "udp_peer_moves": self.peer_moves}  # fmt: skip
+
+
 def open_link(
     url: str, source_system: int, source_component: int, baud: int = 921600, rcvbuf_bytes: int = UDP_RCVBUF_BYTES
 ) -> mavutil.mavfile:
@@ -93,14 +193,17 @@ def open_link(
     try:
         # One connection attempt and no pymavlink auto-reconnect: its reconnect loop blocks (sleeps) inside recv.
         # The service owns reconnection instead, from its event loop.
-        conn = mavutil.mavlink_connection(
-            url,
-            source_system=source_system,
-            source_component=source_component,
-            baud=baud,
-            autoreconnect=False,
-            retries=0,
-        )
+        if url.startswith(("udpin:", "udp:")):  # pymavlink's udp: listens too
+            conn = AutopilotUdp(url.partition(":")[2], source_system, source_component)
+        else:
+            conn = mavutil.mavlink_connection(
+                url,
+                source_system=source_system,
+                source_component=source_component,
+                baud=baud,
+                autoreconnect=False,
+                retries=0,
+            )
     except Exception as e:  # pymavlink raises a variety of OSError/serial exceptions
         raise ValueError(f"cannot open link {url!r}: {e}") from None
     conn.mav.robust_parsing = True  # bad frames come back as BAD_DATA instead of raising
