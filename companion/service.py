@@ -146,7 +146,7 @@ class CompanionService:
                         return
                     log.warning("autopilot system %d silent; now following system %d", self.target_system, src)
                 follow = getattr(self.conn, "follow", None)  # a udpin link: answer the address this came from
-                if follow is not None and not follow():
+                if follow is not None and not follow(src):
                     c["link.heartbeat_other_address"] += 1  # our autopilot's id from a second address
                     return
                 self._target_hb_mono = now

@@ -90,12 +90,13 @@ class AutopilotUdp(mavutil.mavudp):
     that sends it one datagram gets the whole estimate stream, and a thousand of them turn every write into a
     thousand (the service then falls seconds behind its input). Here the service names the address to answer with
     :meth:`follow`, for the HEARTBEAT of the autopilot it follows; until then nothing is sent (``tx_no_peer``).
-    Nothing is kept per sender. A HEARTBEAT from another address moves the link there only once the followed
-    address has been silent for ``PEER_SILENT_S``: an autopilot that comes back from a new source port after a link
-    drop is followed again, a process repeating its HEARTBEAT while it streams is not.
+    Nothing is kept per sender. The link moves to another address only when a frame of the followed autopilot
+    (its system, component 1) comes from there while the followed address has been silent for ``PEER_SILENT_S``:
+    an autopilot back from a new source port after a link drop is answered from its first frame, a process that
+    repeats its HEARTBEAT while it streams (at tens of hertz at least) is not.
     """
 
-    PEER_SILENT_S = 1.0
+    PEER_SILENT_S = 0.2
 
     def __init__(self, device: str, source_system: int, source_component: int) -> None:
         super().__init__(device, input=True, source_system=source_system, source_component=source_component)
@@ -103,6 +104,7 @@ class AutopilotUdp(mavutil.mavudp):
 
     def init_peer(self) -> None:
         self.peer: tuple[str, int] | None = None  # the address we answer
+        self.peer_system: int | None = None  # the system id of the autopilot there
         self.peer_heard = -math.inf  # host monotonic time of its latest datagram
         self.rx_addr: tuple[str, int] | None = None  # the source of the datagram the latest message came in
         self.rx_other = 0  # datagrams from other addresses while a peer is followed
@@ -136,25 +138,34 @@ class AutopilotUdp(mavutil.mavudp):
                 self.auto_mavlink_version(s)
             m = self.mav.parse_char(s)
         if m is not None:
+            if (
+                self.rx_addr != self.peer
+                and self.peer is not None
+                and m.get_srcComponent() == 1
+                and m.get_srcSystem() == self.peer_system
+            ):
+                self._move()  # the autopilot's own traffic from a new address
             self.post_message(m)
         return m
 
-    def follow(self) -> bool:
-        """Answer the sender of the message just read (the HEARTBEAT of the autopilot the service follows); False
-        (nothing changed) when another address is followed and was heard within ``PEER_SILENT_S``."""
+    def _move(self) -> bool:
         addr, now = self.rx_addr, self.clock()
-        if addr is None:
+        if addr is None or (self.peer is not None and now - self.peer_heard < self.PEER_SILENT_S):
             return False
-        if addr != self.peer:
-            if self.peer is not None and now - self.peer_heard < self.PEER_SILENT_S:
-                return False
-            if self.peer is not None:
-                self.peer_moves += 1
-                log.warning("autopilot link: %s:%d silent, answering %s:%d now", *self.peer, *addr)
-            else:
-                log.info("autopilot link: answering %s:%d", *addr)
-            self.peer = addr
-        self.peer_heard = now
+        if self.peer is not None:
+            self.peer_moves += 1
+            log.warning("autopilot link: %s:%d silent, answering %s:%d now", *self.peer, *addr)
+        else:
+            log.info("autopilot link: answering %s:%d", *addr)
+        self.peer, self.peer_heard = addr, now
+        return True
+
+    def follow(self, system: int) -> bool:
+        """Answer the sender of the message just read, the HEARTBEAT of autopilot ``system`` that the service
+        follows; False (nothing changed) when another address is answered and was heard within ``PEER_SILENT_S``."""
+        if self.rx_addr != self.peer and not self._move():
+            return False
+        self.peer_system = system
         return True
 
     def from_peer(self) -> bool:
