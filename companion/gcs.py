@@ -12,6 +12,15 @@ Routing, as mavlink-router does it:
   ArduPilot) are answered the same way. Replies go out like all our messages: to the autopilot and the ground
   station.
 
+Who may change things: a PARAM_SET or a command is carried out only when it is authorized. With signing on (a key
+loaded), that is a good signature with our key, whichever link it came over (a ground station behind the
+autopilot's radio signs as well: the autopilot forwards its frames unchanged). Without signing, it must come from a
+configured ground-station identity (``gcs.ground_station_ids``, system:component) and, over a listening UDP
+autopilot link, from the autopilot's own address (any local process can send to that port). Refused ones are
+counted (``params.refused_unsigned``, ``params.refused_source``, ``command.refused_*``) and answered as refused
+(PARAM_VALUE with the value unchanged, COMMAND_ACK DENIED). Reads (parameter list and values,
+AUTOPILOT_VERSION) are open.
+
 Commands addressed to component 197: ``MAV_CMD_USER_1`` (31010) with param1 = 1 resets the navigation filter
 (ACCEPTED; any other param1 DENIED); ``MAV_CMD_REQUEST_MESSAGE`` for AUTOPILOT_VERSION (our parameter encoding in
 its capabilities); anything else is answered UNSUPPORTED. MAVLink FTP requests are refused with a NAK (we have no
@@ -29,6 +38,7 @@ from importlib import metadata
 from companion.adapters.gcs_endpoint import Endpoint
 from companion.adapters.mavlink_io import mavlink
 from companion.adapters.signing import LinkSigning, load_key, message_ids
+from companion.gcs_config import parse_ids
 from companion.params import BY_NAME, PARAMS, ParamDef, ParamStore, decode, encode, load_persisted, normalize
 from companion.params import process_noise as _process_noise
 
@@ -101,6 +111,9 @@ class GroundStation:
         allow = message_ids(s.allow_unsigned)
         self._allow = allow
         self.gcs_signing = LinkSigning(key, 1, allow) if key is not None and s.gcs else None
+        # Signatures of writes and commands on a link that does not check them itself (its own replay windows)
+        self._write_signing = LinkSigning(key, 0) if key is not None else None
+        self._ids = parse_ids(cfg.gcs.ground_station_ids)
         self.ap_signing: LinkSigning | None = None
         self.svc = None
         self.counters = None
@@ -167,7 +180,7 @@ class GroundStation:
             self._to_gcs(msg.get_msgbuf())
         mid = msg.get_msgId()
         if mid in HANDLED:
-            return self._for_us(msg)
+            return self._for_us(msg, lambda: self._refusal(msg, None, autopilot_link=True))
         if mid == 0 and msg.get_srcComponent() == 1:  # HEARTBEAT of an autopilot: its flavour sets the encoding
             self.autopilot_type = msg.autopilot
         return False
@@ -194,11 +207,14 @@ class GroundStation:
         self.endpoint.send(frame)
 
     # -- the ground-station side -------------------------------------------------------------------------
-    def on_gcs_message(self, msg, source: str) -> None:
+    def on_gcs_message(self, msg, source: str) -> bool:
+        """One frame from the ground-station endpoint. True when it shows its sender is a ground station of ours
+        (signing on: a good signature; off: any MAVLink frame): the endpoint then answers that address."""
         c = self.counters
         if msg.get_type() == "BAD_DATA":
             c["gcs.rx_bad_data"] += 1
-            return
+            return False
+        verdict = None
         if self.gcs_signing is not None:
             verdict = self.gcs_signing.check(msg)
             if verdict in ("unsigned", "bad_signature", "replayed"):
@@ -207,16 +223,42 @@ class GroundStation:
                     verdict, "rejected a %s %s from the ground station %s", verdict.replace("_", " "), msg.get_type(),
                     source,
                 )  # fmt: skip
-                return
+                return False
             c[f"gcs.rx_{verdict}"] += 1
         c["gcs.rx"] += 1
         mid = msg.get_msgId()
-        mine = self._for_us(msg) if mid in HANDLED else self._exclusively_ours(msg)
+        if mid in HANDLED:
+            mine = self._for_us(msg, lambda: self._refusal(msg, verdict, autopilot_link=False))
+        else:
+            mine = self._exclusively_ours(msg)
         if mine:
             c["gcs.rx_for_us"] += 1
-            return
-        if self.cfg.gcs.relay_to_autopilot:
+        elif self.cfg.gcs.relay_to_autopilot:
             self._to_autopilot(msg.get_msgbuf())
+        return verdict in (None, "signed")
+
+    def _refusal(self, msg, verdict: str | None, autopilot_link: bool) -> str | None:
+        """Why a PARAM_SET or command in ``msg`` may not be carried out ("unsigned", "source"), or None (see the
+        module docstring). ``verdict``: the ground-station link's own signature check, None where none ran."""
+        if self._write_signing is not None:
+            if verdict is None:
+                if autopilot_link and self.ap_signing is not None and msg.get_signed():
+                    return None  # pymavlink checked it (a bad signature comes out as BAD_DATA)
+                verdict = self._write_signing.check(msg)
+            return None if verdict == "signed" else "unsigned"
+        src = (msg.get_srcSystem(), msg.get_srcComponent())
+        if src not in self._ids and (src[0], None) not in self._ids:
+            return "source"
+        from_peer = getattr(self.svc.conn, "from_peer", None) if autopilot_link else None
+        if from_peer is not None and not from_peer():
+            return "source"  # a udpin autopilot link: not from the autopilot's address
+        return None
+
+    def _refused(self, msg, kind: str, why: str) -> None:
+        self.counters[f"{kind}.refused_{why}"] += 1
+        reason = "not signed with our key" if why == "unsigned" else "not a ground station of gcs.ground_station_ids"
+        src = f"{msg.get_srcSystem()}:{msg.get_srcComponent()}"
+        self._warn_limited(f"{kind}.{why}", "refused a %s from %s: %s", msg.get_type(), src, reason)
 
     def _to_autopilot(self, frame) -> None:
         svc, c = self.svc, self.counters
@@ -239,8 +281,9 @@ class GroundStation:
         ts = getattr(msg, "target_system", None)
         return ts in (0, self._sysid()) and getattr(msg, "target_component", None) == self.compid
 
-    def _for_us(self, msg) -> bool:
-        """Answer a request addressed to us (or to every component); True when it was for us alone."""
+    def _for_us(self, msg, refusal) -> bool:
+        """Answer a request addressed to us (or to every component); True when it was for us alone. ``refusal()``
+        says why a write or command may not be carried out (None: it may); asked only for those."""
         ts = getattr(msg, "target_system", None)
         tc = getattr(msg, "target_component", None)
         if ts not in (0, self._sysid()) or tc not in (0, self.compid):
@@ -252,11 +295,11 @@ class GroundStation:
         elif t == "PARAM_REQUEST_READ":
             self._param_read(msg, exclusive)
         elif t == "PARAM_SET":
-            self._param_set(msg, exclusive)
+            self._param_set(msg, exclusive, refusal)
         elif not exclusive:
             pass  # a broadcast command or FTP request is not ours to answer
         elif t in ("COMMAND_LONG", "COMMAND_INT"):
-            self._command(msg)
+            self._command(msg, None if msg.command == M.MAV_CMD_REQUEST_MESSAGE else refusal())  # a read: open
         elif t == "FILE_TRANSFER_PROTOCOL":
             self._ftp_nak(msg)
         elif t == "SETUP_SIGNING":
@@ -289,7 +332,7 @@ class GroundStation:
         self.counters["params.read"] += 1
         self.svc._send(self._param_value(p, PARAMS.index(p)))
 
-    def _param_set(self, msg, exclusive: bool) -> None:
+    def _param_set(self, msg, exclusive: bool, refusal) -> None:
         p = BY_NAME.get(msg.param_id)
         if p is None:
             if exclusive:
@@ -297,7 +340,10 @@ class GroundStation:
             return
         wire = decode(p, msg.param_value, self.bytewise)
         v = normalize(p, wire)
-        if v is None:
+        why = refusal()
+        if why is not None:
+            self._refused(msg, "params", why)
+        elif v is None:
             self.counters["params.rejected"] += 1
             self._statustext(f"{p.name} {wire:g} refused: {p.lo:g}..{p.hi:g}", M.MAV_SEVERITY_WARNING)
         elif self.params.set(p, v):
@@ -329,13 +375,16 @@ class GroundStation:
             self._statustext(f"vision {'enabled' if v else 'disabled'} by {p.name}", M.MAV_SEVERITY_NOTICE)
 
     # -- commands --------------------------------------------------------------------------------------
-    def _command(self, msg) -> None:
+    def _command(self, msg, refusal: str | None) -> None:
         cmd, p1 = msg.command, msg.param1
         if not math.isfinite(p1):  # NaN/±inf would raise in round(); no command of ours takes them
             p1 = -1.0
         src = (msg.get_srcSystem(), msg.get_srcComponent())
         result = M.MAV_RESULT_UNSUPPORTED
-        if cmd == RESET_COMMAND:
+        if refusal is not None:
+            result = M.MAV_RESULT_DENIED
+            self._refused(msg, "command", refusal)
+        elif cmd == RESET_COMMAND:
             if round(p1) != 1:
                 result = M.MAV_RESULT_DENIED
             else:

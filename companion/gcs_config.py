@@ -29,6 +29,10 @@ class GcsConfig:
     # INT32 parameters in PARAM_VALUE/PARAM_SET: "c_cast" (ArduPilot: the integer as a float), "bytewise" (PX4: the
     # integer's bytes in the float), "auto" = bytewise when the autopilot's HEARTBEAT says PX4, else c_cast.
     param_encoding: str = "auto"
+    # Without signing, PARAM_SET and commands are carried out only from these "SYS:COMP" (or "SYS", any component)
+    # identities, and over a udpin autopilot link only from the autopilot's address. QGroundControl and Mission
+    # Planner are 255:190, MAVProxy 255:230. With signing on, a good signature is required instead.
+    ground_station_ids: list[str] = field(default_factory=lambda: ["255"])
 
 
 @dataclass
@@ -50,6 +54,18 @@ class DiagnosticsConfig:
 
     named_value_hz: float = 1.0  # CMP_HDGSD, CMP_VISINL, CMP_VISNIS, CMP_GPSNIS at this rate; 0 = off [Hz]
     vision_lost_s: float = 5.0  # vision fused before but not for this long (sensor time): announced as lost [s]
+
+
+def parse_ids(ids: list[str]) -> frozenset[tuple[int, int | None]]:
+    """``["255", "250:190"]`` → {(255, None), (250, 190)} (None: any component). Raises ValueError naming the
+    entry."""
+    out = set()
+    for entry in ids:
+        m = re.fullmatch(r"(\d{1,3})(?::(\d{1,3}|\*))?", str(entry).strip())
+        if m is None or not 1 <= int(m.group(1)) <= 255 or (m.group(2) not in (None, "*") and int(m.group(2)) > 255):
+            raise ValueError(f"{entry!r} is not SYS or SYS:COMP (system 1..255, component 0..255)")
+        out.add((int(m.group(1)), None if m.group(2) in (None, "*") else int(m.group(2))))
+    return frozenset(out)
 
 
 def _host_port(url: str) -> tuple[str, str, int] | None:
@@ -81,6 +97,10 @@ def validate(cfg: Any) -> None:
     if g.param_encoding not in PARAM_ENCODINGS:
         choices = ", ".join(PARAM_ENCODINGS)
         raise ConfigError(f"'gcs.param_encoding' must be one of {choices} (got {g.param_encoding!r})")
+    try:
+        parse_ids(g.ground_station_ids)
+    except (TypeError, ValueError) as e:
+        raise ConfigError(f"'gcs.ground_station_ids': {e}") from None
     if s.enabled and not s.key_file:
         raise ConfigError("'signing.key_file' is required when 'signing.enabled' is true")
     if s.allow_unsigned:

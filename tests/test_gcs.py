@@ -27,7 +27,7 @@ import numpy as np
 import pytest
 
 from companion.adapters.mavlink_io import mavlink, mavutil
-from companion.adapters.signing import LinkSigning, load_key
+from companion.adapters.signing import LinkSigning, load_key, timestamp_now
 from companion.config import ConfigError, config_from_dict
 from companion.params import BY_NAME, INT32, PARAMS, REAL32, decode, encode, normalize, process_noise
 
@@ -179,6 +179,12 @@ def test_config_refuses_loops_and_missing_keys() -> None:
         config_from_dict({"signing": {"allow_unsigned": ["NOT_A_MESSAGE"]}})
     with pytest.raises(ConfigError, match=r"gcs\.url"):
         config_from_dict({"gcs": {"url": "udp://127.0.0.1:14550"}})
+    for bad in (["256"], ["255:300"], ["MAVProxy"], ["255:"]):
+        with pytest.raises(ConfigError, match=r"gcs\.ground_station_ids"):
+            config_from_dict({"gcs": {"ground_station_ids": bad}})
+    from companion.gcs_config import parse_ids
+
+    assert parse_ids(["255", "250:190", "7:*"]) == {(255, None), (250, 190), (7, None)}
 
 
 def test_signing_raw_frames(tmp_path: Path) -> None:
@@ -266,6 +272,124 @@ def test_live_parameters_reach_the_running_filter(tmp_path: Path) -> None:
     assert stored["format"] == "companion-params/1" and stored["params"]["CMP_VIS_MININL"] == 12
 
 
+def _flying_service(cfg, conn=None):
+    """A service with its ground station over ``conn`` (an in-memory link by default), 8 s into the paper flight
+    fed through the test's autopilot encoder: filter initialized."""
+    from companion.gcs import GroundStation
+    from companion.params import ParamStore
+    from companion.service import CompanionService
+    from sitl.scenarios import make_scenario, simulate
+
+    from .test_service import _Autopilot, _Conn
+
+    svc = CompanionService(cfg, conn or _Conn())
+    key = load_key(cfg.signing.key_file) if cfg.signing.enabled else None
+    svc.ground = GroundStation(cfg, ParamStore(cfg), key)
+    svc.ground.bind(svc)
+    ap = _Autopilot(svc)
+    ap.feed_bytes(ap.frame(_heartbeat()))
+    for _t, kind, x in simulate(make_scenario("paper", duration_s=8.0), 0, camera=False).events():
+        ap.feed_bytes(ap.raw_imu(x) if kind == 0 else ap.gps(x))
+    assert svc.nav.filter is not None
+    return svc, ap
+
+
+def test_signing_protects_parameters_and_commands_on_the_autopilot_link(tmp_path: Path) -> None:
+    """Signing on for the ground station and off for the autopilot link (as shipped): an unsigned or wrongly signed
+    PARAM_SET or filter reset arriving over the autopilot link (any local process can send to it) is refused and
+    counted; signed with our key (a ground station behind the autopilot's radio) it is carried out. Reads stay
+    open."""
+    from companion.config import ServiceConfig
+
+    (tmp_path / "key").write_text(KEY.hex())
+    os.chmod(tmp_path / "key", 0o600)
+    cfg = ServiceConfig()
+    cfg.state_directory = str(tmp_path)
+    cfg.signing.enabled, cfg.signing.key_file = True, str(tmp_path / "key")
+    svc, ap = _flying_service(cfg)
+    plain = M.MAVLink(None, srcSystem=GCS[0], srcComponent=GCS[1])
+    wrong = M.MAVLink(None, srcSystem=GCS[0], srcComponent=GCS[1])
+    wrong.signing.secret_key, wrong.signing.sign_outgoing = bytes(32 * [0x55]), True
+    signed = M.MAVLink(None, srcSystem=GCS[0], srcComponent=GCS[1])
+    signed.signing.secret_key, signed.signing.sign_outgoing, signed.signing.link_id = KEY, True, 2
+    wrong.signing.timestamp = signed.signing.timestamp = timestamp_now()
+
+    def replies(enc, msg) -> list:
+        svc.conn.sink.buf.clear()
+        ap.feed_bytes(msg.pack(enc))
+        return M.MAVLink(None).parse_buffer(bytes(svc.conn.sink.buf)) or []
+
+    def set_att(enc, hz: float) -> float:
+        (v,) = [m for m in replies(enc, M.MAVLink_param_set_message(1, 197, b"CMP_ATT_HZ", hz, REAL32))
+                if m.get_type() == "PARAM_VALUE"]  # fmt: skip
+        return v.param_value
+
+    def reset(enc) -> int:
+        (ack,) = [m for m in replies(enc, M.MAVLink_command_long_message(1, 197, M.MAV_CMD_USER_1, 0, 1, 0, 0, 0, 0,
+                  0, 0)) if m.get_type() == "COMMAND_ACK"]  # fmt: skip
+        return ack.result
+
+    resets = svc.nav.reset_counter
+    assert set_att(plain, 20.0) == 50.0 and set_att(wrong, 21.0) == 50.0  # answered with the value unchanged
+    assert reset(plain) == M.MAV_RESULT_DENIED and reset(wrong) == M.MAV_RESULT_DENIED
+    assert cfg.outputs.attitude_hz == 50.0 and svc.nav.reset_counter == resets and svc.nav.filter is not None
+    assert not (tmp_path / "params.json").exists()
+    c = svc.counters
+    assert c["params.refused_unsigned"] == 2 and c["command.refused_unsigned"] == 2 and c["command.reset"] == 0
+    assert any(m.get_type() == "PARAM_VALUE" for m in replies(plain, M.MAVLink_param_request_list_message(1, 197)))
+    # signed with our key: carried out
+    assert set_att(signed, 20.0) == 20.0 and cfg.outputs.attitude_hz == 20.0
+    assert reset(signed) == M.MAV_RESULT_ACCEPTED and svc.nav.reset_counter == resets + 1
+    assert c["params.set"] == 1 and c["command.reset"] == 1
+
+
+def test_without_signing_only_ground_stations_via_the_autopilot_address_may_write(tmp_path: Path) -> None:
+    """No signing, a udpin autopilot link: a PARAM_SET or reset from a ground-station identity carried over the
+    autopilot's own address is carried out; the same from another local port, or from an identity not in
+    gcs.ground_station_ids over the autopilot's address, is refused and counted."""
+    from companion.adapters.mavlink_io import open_link
+    from companion.config import ServiceConfig
+
+    cfg = ServiceConfig()
+    cfg.state_directory = str(tmp_path)
+    cfg.link.url = f"udpin:127.0.0.1:{free_port()}"
+    conn = open_link(cfg.link.url, 1, 197, rcvbuf_bytes=0)
+    dest = conn.port.getsockname()
+    ap_sock, other = socket.socket(type=socket.SOCK_DGRAM), socket.socket(type=socket.SOCK_DGRAM)
+    try:
+        ap_sock.bind(("127.0.0.1", 0))
+        other.bind(("127.0.0.1", 0))
+        ap_sock.sendto(_heartbeat().pack(M.MAVLink(None, srcSystem=1, srcComponent=1)), dest)
+        svc, _ = _flying_service(cfg, conn)  # the flight in memory; the link has heard the autopilot's HEARTBEAT
+        for _ in range(5):
+            svc._read_available()
+        gcs = M.MAVLink(None, srcSystem=GCS[0], srcComponent=GCS[1])
+        stranger = M.MAVLink(None, srcSystem=42, srcComponent=1)
+
+        def via(sock, enc, msg) -> None:
+            sock.sendto(msg.pack(enc), dest)
+            for _ in range(3):
+                svc._read_available()
+
+        def set_att(hz: float):
+            return M.MAVLink_param_set_message(1, 197, b"CMP_ATT_HZ", hz, REAL32)
+
+        reset = M.MAVLink_command_long_message(1, 197, M.MAV_CMD_USER_1, 0, 1, 0, 0, 0, 0, 0, 0)
+        resets = svc.nav.reset_counter
+        via(other, gcs, set_att(20.0))  # the ground station's identity, from another port
+        via(other, gcs, reset)
+        via(ap_sock, stranger, set_att(21.0))  # the autopilot's address, not a ground station's identity
+        assert cfg.outputs.attitude_hz == 50.0 and svc.nav.reset_counter == resets
+        assert svc.counters["params.refused_source"] == 2 and svc.counters["command.refused_source"] == 1
+        via(ap_sock, gcs, set_att(20.0))  # a ground station behind the autopilot
+        via(ap_sock, gcs, reset)
+        assert cfg.outputs.attitude_hz == 20.0 and svc.nav.reset_counter == resets + 1
+    finally:
+        conn.close()
+        ap_sock.close()
+        other.close()
+
+
 def test_endpoint_drops_instead_of_queueing(tmp_path: Path) -> None:
     """A TCP ground station that stops reading gets at most max_queue_bytes waiting; the rest is dropped whole
     and counted, and what it does read is whole frames."""
@@ -350,6 +474,117 @@ def test_endpoint_udpin_answers_whoever_calls() -> None:
     assert asyncio.run(main()) == [hb, hb]
     assert counters["gcs.tx_no_peer"] == 1 and counters["gcs.tx"] == 1
     assert {t for t, _ in heard} == {"HEARTBEAT"} and len({src for _, src in heard}) == 2
+
+
+def _udp(n: int) -> list[socket.socket]:
+    out = []
+    for _ in range(n):
+        s = socket.socket(type=socket.SOCK_DGRAM)
+        s.bind(("127.0.0.1", 0))
+        s.setblocking(False)
+        out.append(s)
+    return out
+
+
+def _waiting(socks: list[socket.socket]) -> int:
+    """How many of ``socks`` have a datagram waiting."""
+    n = 0
+    for s in socks:
+        with contextlib.suppress(BlockingIOError):
+            s.recv(65535, socket.MSG_PEEK)
+            n += 1
+    return n
+
+
+def test_endpoint_udpin_with_signing_answers_only_signed_ground_stations(tmp_path: Path) -> None:
+    """With signing on, a udpin ground-station endpoint makes an address a peer only after a good signature from
+    it: one-byte datagrams and unsigned frames from fresh ports get nothing, and do not push the signed ground
+    station out of the 16-entry peer table."""
+    from companion.config import ServiceConfig
+    from companion.gcs import make_ground_station
+    from companion.service import CompanionService
+
+    from .test_service import _Conn
+
+    (tmp_path / "key").write_text(KEY.hex())
+    os.chmod(tmp_path / "key", 0o600)
+    port = free_port()
+    cfg = ServiceConfig()
+    cfg.state_directory = str(tmp_path)
+    cfg.gcs.enabled, cfg.gcs.url, cfg.gcs.relay_to_autopilot = True, f"udpin:127.0.0.1:{port}", False
+    cfg.signing.enabled, cfg.signing.key_file = True, str(tmp_path / "key")
+    svc = CompanionService(cfg, _Conn())
+    ground = make_ground_station(cfg)
+    svc.ground = ground
+    ground.bind(svc)
+    signer = M.MAVLink(None, srcSystem=GCS[0], srcComponent=GCS[1])
+    signer.signing.secret_key, signer.signing.sign_outgoing, signer.signing.link_id = KEY, True, 1
+    signer.signing.timestamp = ground.gcs_signing.state.timestamp
+    plain = M.MAVLink(None, srcSystem=GCS[0], srcComponent=GCS[1])
+    gcs_hb = M.MAVLink_heartbeat_message(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, 0, 3)
+
+    async def main() -> tuple[list[bytes], int, int]:
+        ground.start(asyncio.get_running_loop())
+        (gcs,) = _udp(1)
+        gcs.sendto(gcs_hb.pack(signer), ("127.0.0.1", port))
+        noise, unsigned = _udp(200), _udp(40)
+        for s_ in noise:
+            s_.sendto(b"\x00", ("127.0.0.1", port))
+        for s_ in unsigned:
+            s_.sendto(gcs_hb.pack(plain), ("127.0.0.1", port))
+        while svc.counters["gcs.rx_bytes"] < 200 + len(gcs_hb.pack(plain)) * 41:
+            await asyncio.sleep(0.01)
+        svc._statustext("to the ground station")
+        await asyncio.sleep(0.05)
+        got = []
+        with contextlib.suppress(BlockingIOError):
+            while True:
+                got.append(gcs.recv(300))
+        strangers = _waiting(noise + unsigned)
+        peers = ground.endpoint.peers
+        for s_ in (gcs, *noise, *unsigned):
+            s_.close()
+        ground.close()
+        return got, strangers, peers
+
+    got, strangers, peers = asyncio.run(main())
+    texts = [m.text for m in M.MAVLink(None).parse_buffer(b"".join(got)) or [] if _is(m, "STATUSTEXT")]
+    assert texts == ["companion: to the ground station"]  # the signed ground station still gets our frames
+    assert strangers == 0 and peers == 1
+    c = svc.counters
+    assert c["gcs.rx_signed"] == 1 and c["gcs.rx_rejected_unsigned"] == 40 and c["gcs.rx_bad_data"] >= 1
+
+
+def test_endpoint_udpin_full_table_keeps_the_ground_stations_it_has() -> None:
+    """Without signing every MAVLink frame makes a peer, but a full table only takes a newcomer in place of a
+    peer silent for peer_timeout_s: 40 fresh senders do not push out the 16 ground stations being heard."""
+    from collections import Counter
+
+    from companion.adapters.gcs_endpoint import MAX_UDP_PEERS, Endpoint
+
+    port = free_port()
+    counters: Counter = Counter()
+    ep = Endpoint(f"udpin:127.0.0.1:{port}", lambda m, src: None, counters)
+    ep.open()
+    hb = _heartbeat().pack(M.MAVLink(None, srcSystem=GCS[0], srcComponent=GCS[1]))
+
+    async def main() -> tuple[int, int]:
+        ep.attach(asyncio.get_running_loop())
+        first, late = _udp(MAX_UDP_PEERS), _udp(40)
+        for s_ in first + late:
+            s_.sendto(hb, ("127.0.0.1", port))
+            while counters["gcs.rx_bytes"] < len(hb) * (1 + (first + late).index(s_)):
+                await asyncio.sleep(0.005)
+        ep.send(hb)
+        await asyncio.sleep(0.05)
+        n_first, n_late = _waiting(first), _waiting(late)
+        for s_ in first + late:
+            s_.close()
+        ep.close()
+        return n_first, n_late
+
+    assert asyncio.run(main()) == (MAX_UDP_PEERS, 0)
+    assert counters["gcs.peer_refused"] == 40
 
 
 def test_a_ground_station_port_in_use_is_one_line_and_exit_2(tmp_path: Path) -> None:

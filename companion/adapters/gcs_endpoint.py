@@ -9,6 +9,10 @@ retried every second.
 URLs as pymavlink spells them: ``udpout:HOST:PORT`` (send there; only that address may answer), ``udpin:HOST:PORT``
 (listen; send to every peer heard within ``peer_timeout_s``), ``tcpin:HOST:PORT`` (listen; up to 8 clients),
 ``tcp:HOST:PORT`` (connect out), or a serial device ``/dev/ttyUSB0``.
+
+A udpin peer is an address that sent a frame the receiver vouches for (``on_message`` returning anything but False:
+with signing, a good signature), not any datagram: bytes from fresh ports neither get our stream nor push a ground
+station out of the table. A full table takes a newcomer only in place of a peer silent for ``peer_timeout_s``.
 """
 
 from __future__ import annotations
@@ -107,12 +111,13 @@ class _Stream:
 
 
 class Endpoint:
-    """See the module docstring. ``on_message(msg, source)`` receives every parsed frame (BAD_DATA included)."""
+    """See the module docstring. ``on_message(msg, source)`` receives every parsed frame (BAD_DATA included) and
+    returns False when the frame does not make its sender a peer."""
 
     def __init__(
         self,
         url: str,
-        on_message: Callable[[object, str], None],
+        on_message: Callable[[object, str], bool | None],
         counters: Counter,
         baud: int = 57600,
         max_queue_bytes: int = 65536,
@@ -245,7 +250,7 @@ class Endpoint:
         c[p + "tx"] += 1
 
     # -- input -----------------------------------------------------------------------------------------
-    def _deliver(self, parser, data: bytes, source: str) -> None:
+    def _deliver(self, parser, data: bytes, source: str, addr: tuple | None = None) -> None:
         self.counters[self.prefix + "rx_bytes"] += len(data)
         try:
             msgs = parser.parse_buffer(data) or []
@@ -255,10 +260,26 @@ class Endpoint:
             return
         for m in msgs:
             try:
-                self.on_message(m, source)
+                vouched = self.on_message(m, source) is not False and m.get_type() != "BAD_DATA"
             except Exception:  # one bad request must not stop the link; counted and logged
                 self.counters[self.prefix + "rx_handler_error"] += 1
                 log.exception("ground-station frame %s from %s", m.get_type(), source)
+                continue
+            if vouched and addr is not None:
+                self._admit(addr)
+
+    def _admit(self, addr: tuple) -> None:
+        """udpin: ``addr`` sent a frame its receiver vouched for: it gets our frames (see the module docstring)."""
+        now = time.monotonic()
+        if addr not in self._peers:
+            if len(self._peers) >= MAX_UDP_PEERS:
+                if now - next(iter(self._peers.values())) <= self.peer_timeout_s:  # least recently heard first
+                    self.counters[self.prefix + "peer_refused"] += 1  # every one of them is still heard
+                    return
+                self._peers.popitem(last=False)
+            log.info("ground station heard from %s:%d", *addr)
+        self._peers[addr] = now
+        self._peers.move_to_end(addr)
 
     def _udp_readable(self) -> None:
         for _ in range(256):  # bounded: never starve the loop
@@ -273,19 +294,12 @@ class Endpoint:
                 self.counters[self.prefix + "rx_error"] += 1
                 log.debug("ground station receive error: %s", e)
                 return
-            if self.kind == "udpin":
-                if addr not in self._peers:
-                    log.info("ground station heard from %s:%d", *addr)
-                    if len(self._peers) >= MAX_UDP_PEERS:
-                        self._peers.popitem(last=False)
-                self._peers[addr] = time.monotonic()
-                self._peers.move_to_end(addr)
             parser = self._udp_parsers.get(addr)
             if parser is None:
                 parser = self._udp_parsers[addr] = _parser()
                 if len(self._udp_parsers) > MAX_UDP_PEERS:
                     self._udp_parsers.popitem(last=False)
-            self._deliver(parser, data, f"{addr[0]}:{addr[1]}")
+            self._deliver(parser, data, f"{addr[0]}:{addr[1]}", addr if self.kind == "udpin" else None)
 
     def _accept(self) -> None:
         try:
