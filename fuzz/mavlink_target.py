@@ -8,7 +8,9 @@ and structurally valid frames of the messages the service acts on, with adversar
 (NaN, ±inf, float32 extremes, integer extremes, time repeated, going back a little or a lot, jumping ahead),
 optionally damaged (a flipped byte, a cut, a duplicate, garbage before it, MAVLink 1 framing, a signature block).
 Each program starts from a fresh copy of a template service: cold (nothing heard yet) or warm (6 s of the paper
-flight behind it: autopilot known, filter initialized, origin set).
+flight behind it: autopilot known, filter initialized, origin set). A UDP program (``Program.udp``) reads a
+:class:`MemUdp` instead, the service's own listening-UDP link (``AutopilotUdp``) over in-memory datagrams: each op
+is one datagram from one of many senders (the autopilot's port, a few other local ports, a fresh port every time).
 
 Properties checked by :func:`run_program`:
 1. no exception escapes the service (parsing, dispatch, ingest, filter, outputs, periodic tasks, logging);
@@ -18,17 +20,21 @@ Properties checked by :func:`run_program`:
    every absurd one ``imu.absurd`` and every one stamped beyond 2^53 µs ``imu.bad_time``, every GPS_RAW_INT is
    accounted for (``gps.no_3d_fix`` + ``gps.no_time_reference`` + the navigator's ``gps.received``) and every fix
    beyond the poles is counted ``gps.malformed``; counter names stay a bounded set;
-3. the filter state stays finite: ``nav.filter`` is None or ``healthy()``, and ``estimate()`` is finite.
+3. the filter state stays finite: ``nav.filter`` is None or ``healthy()``, and ``estimate()`` is finite;
+4. UDP programs: every datagram the service sent went to an address that had sent a frame of the autopilot it
+   follows (its system, component 1), at most one address per move of the link, and no parameter write or reset
+   took effect that did not come from the followed autopilot's address.
 """
 
 from __future__ import annotations
 
+import errno
 import functools
 import io
 import math
 import pickle
 import time
-from collections import Counter
+from collections import Counter, deque
 from dataclasses import dataclass, field
 
 from companion.adapters.mavlink_ingest import (
@@ -39,7 +45,7 @@ from companion.adapters.mavlink_ingest import (
     MAX_IMU_TIME_S,
     MG_TO_MPS2,
 )
-from companion.adapters.mavlink_io import mavlink, mavutil
+from companion.adapters.mavlink_io import AutopilotUdp, mavlink, mavutil
 from companion.config import load_config
 from companion.gcs import RESET_COMMAND, GroundStation
 from companion.params import PARAMS, ParamStore
@@ -93,6 +99,12 @@ SOURCES = (*((1, 1),) * 6, (1, 0), (1, 197), (2, 1), (255, 190), (0, 0))
 PARAM_NAMES = tuple(p.name.encode() for p in PARAMS)
 COMMANDS = (RESET_COMMAND, RESET_COMMAND, M.MAV_CMD_REQUEST_MESSAGE, M.MAV_CMD_SET_MESSAGE_INTERVAL, 0, 65535)
 
+# UDP programs: who sends each datagram. 0 the autopilot (the address a warm template follows), 1–3 other local
+# ports, 4 a port never seen before (a flood of senders).
+UDP_SENDERS = (*(0,) * 8, 1, 2, 3, 4, 4, 4)
+AUTOPILOT_ADDR = ("127.0.0.1", 40000)
+UDP_OP_S = 0.05  # host time per op on a UDP link's clock: 4 ops of silence let the link move
+
 BASE = object()  # a field left at the template's plausible value
 
 
@@ -108,6 +120,7 @@ class Op:
     time: tuple[str, int] = ("step", 10_000)
     mangle: str = "none"
     data: bytes = b""  # raw bytes, a random payload, or the randomness a mangle uses
+    addr: int = 0  # UDP programs: the sender (UDP_SENDERS)
 
 
 @dataclass
@@ -115,6 +128,7 @@ class Program:
     imu_message: str = "RAW_IMU"
     warm: bool = True
     ops: list[Op] = field(default_factory=list)
+    udp: bool = False  # read through MemUdp, one datagram per op
 
 
 # -- the link and the templates --------------------------------------------------------------------------------
@@ -134,6 +148,50 @@ class MemLink(mavutil.mavfile):
 
     def write(self, buf) -> None:
         self.bytes_out += len(buf)
+
+    def close(self) -> None:
+        pass
+
+
+class _MemSocket:
+    """A UDP socket's two calls over memory: datagrams in (with their source), destinations out."""
+
+    def __init__(self) -> None:
+        self.inbox: deque[tuple[bytes, tuple[str, int]]] = deque()
+        self.sent_to: list[tuple[str, int]] = []
+
+    def recvfrom(self, n: int) -> tuple[bytes, tuple[str, int]]:
+        if not self.inbox:
+            raise BlockingIOError(errno.EAGAIN, "no datagram")
+        return self.inbox.popleft()
+
+    def sendto(self, buf, addr: tuple[str, int]) -> int:
+        self.sent_to.append(addr)
+        return len(buf)
+
+    def close(self) -> None:
+        pass
+
+
+class MemUdp(AutopilotUdp):
+    """The service's listening UDP link (:class:`AutopilotUdp`) over a :class:`_MemSocket`, on a clock the program
+    advances (``now``)."""
+
+    def __init__(self) -> None:
+        mavutil.mavfile.__init__(self, None, "fuzz-udp", source_system=1, source_component=197)
+        self.port = _MemSocket()
+        self.init_peer()
+        self.now = 0.0
+        self.clock = lambda: self.now
+        self.fresh_port = 50000
+
+    def sender(self, which: int) -> tuple[str, int]:
+        if which == 0:
+            return AUTOPILOT_ADDR
+        if which < 4:
+            return ("127.0.0.1", 40000 + which)
+        self.fresh_port += 1
+        return ("127.0.0.1", self.fresh_port)
 
     def close(self) -> None:
         pass
@@ -188,15 +246,18 @@ def snapshot(svc: CompanionService) -> bytes:
         svc.status_sink = sink
 
 
-def restore(blob: bytes, src_system: int) -> CompanionService:
-    """An independent service from :func:`snapshot` on a fresh :class:`MemLink`; the ground station's encoder
-    is a fresh one too (it is only used with a ground-station endpoint, and there is none)."""
-    conn = MemLink()
+def restore(blob: bytes, src_system: int, udp: bool = False) -> CompanionService:
+    """An independent service from :func:`snapshot` on a fresh :class:`MemLink` (``udp``: :class:`MemUdp`); the
+    ground station's encoder is a fresh one too (it is only used with a ground-station endpoint, and there is
+    none)."""
+    conn = MemUdp() if udp else MemLink()
     conn.mav.robust_parsing = True
     conn.mav.srcSystem = src_system
     gcs_mav = M.MAVLink(None, srcSystem=1, srcComponent=197)
     svc = _Unpickler(io.BytesIO(blob), {"conn": conn, "gcs_mav": gcs_mav}).load()
     svc.ground.bind(svc)
+    if udp and svc.target_system is not None:  # the warm-up's autopilot, heard from its address just now
+        conn.peer, conn.peer_heard, conn.peer_system = AUTOPILOT_ADDR, conn.now, svc.target_system
     return svc
 
 
@@ -213,9 +274,9 @@ class Template:
     def __post_init__(self) -> None:
         self.blob = snapshot(self.svc)
 
-    def fork(self) -> CompanionService:
+    def fork(self, udp: bool = False) -> CompanionService:
         """An independent copy of the template's service on a fresh link."""
-        return restore(self.blob, self.svc.conn.mav.srcSystem)
+        return restore(self.blob, self.svc.conn.mav.srcSystem, udp)
 
 
 _TEMPLATES: dict[tuple[str, bool], Template] = {}
@@ -413,6 +474,7 @@ class Outcome:
     gps_to_nav: int = 0
     gps_beyond_pole: int = 0
     svc: CompanionService | None = None
+    ap_addrs: set = field(default_factory=set)  # UDP: senders of the followed autopilot's frames
 
 
 def _imu_oracle(msg, kind: str) -> str:
@@ -434,8 +496,8 @@ def _imu_oracle(msg, kind: str) -> str:
 def run_program(prog: Program, check: bool = True) -> Outcome:
     """Feed ``prog`` to a fresh copy of its template and check the properties (module docstring)."""
     tpl = template(prog.imu_message, prog.warm)
-    svc = tpl.fork()
-    conn: MemLink = svc.conn
+    svc = tpl.fork(prog.udp)
+    conn = svc.conn
     out = Outcome(Counter(), svc=svc)
     kind = prog.imu_message
     before_svc, before_nav = Counter(svc.counters), Counter(svc.nav.counters)
@@ -455,12 +517,23 @@ def run_program(prog: Program, check: bool = True) -> Outcome:
             if msg.fix_type >= 3 and (msg.time_usec < EPOCH_LIKE_US or svc.nav.filter is not None):
                 out.gps_to_nav += 1
                 out.gps_beyond_pole += abs(msg.lat * DEGE7_TO_RAD) > math.pi / 2
+        if not prog.udp:
+            _handle(msg)
+            return
+        writes = svc.counters["params.set"] + svc.counters["command.reset"]
         _handle(msg)
+        if svc.counters["params.set"] + svc.counters["command.reset"] != writes:
+            assert conn.rx_addr == conn.peer, f"a {mtype} from {conn.rx_addr} took effect (autopilot {conn.peer})"
+        if msg.get_srcSystem() == svc.target_system and msg.get_srcComponent() == 1:
+            out.ap_addrs.add(conn.rx_addr)
 
     svc.handle = spy
+    if prog.udp and conn.peer is not None:
+        out.ap_addrs.add(conn.peer)
     enc = M.MAVLink(None, srcSystem=1, srcComponent=1)
     clock_us = tpl.last_imu_us
     for op in prog.ops[:MAX_OPS]:
+        addr = conn.sender(op.addr) if prog.udp else None
         if op.kind == "raw":
             b = op.data
         elif op.kind == "frame_garbage":
@@ -484,11 +557,11 @@ def run_program(prog: Program, check: bool = True) -> Outcome:
             b = _frame(enc, op, tpl, clock_us, name, t_value)
             if op.mangle == "split":  # two halves, drained in between: a frame across two reads
                 cut = len(b) // 2
-                conn.inbox += b[:cut]
+                _feed(conn, b[:cut], addr)
                 _drain(svc)
                 b = b[cut:]
             b = _damage(b, op)
-        conn.inbox += b
+        _feed(conn, b, addr)
         _drain(svc)
     _periodic(svc)
     if check:
@@ -496,11 +569,21 @@ def run_program(prog: Program, check: bool = True) -> Outcome:
     return out
 
 
+def _feed(conn, b: bytes, addr) -> None:
+    if addr is None:
+        conn.inbox += b
+    else:
+        conn.now += UDP_OP_S
+        if b:
+            conn.port.inbox.append((b, addr))
+
+
 def _drain(svc: CompanionService) -> None:
     conn = svc.conn
+    inbox = conn.port.inbox if isinstance(conn, MemUdp) else conn.inbox
     for _ in range(10_000):
-        svc._read_available()  # returns when the link has nothing more, or after 1000 messages
-        if not conn.inbox:
+        svc._read_available()  # returns when the link has nothing more, after 1000 messages, or after line noise
+        if not inbox:
             svc._read_available()  # parse_char may still hold a complete frame in its own buffer
             return
     raise AssertionError("the service did not drain its link")
@@ -552,6 +635,12 @@ def check_outcome(out: Outcome, before_svc: Counter, before_nav: Counter) -> Non
     assert n["gps.malformed"] >= out.gps_beyond_pole
     # 3. the filter stays finite
     check_finite(svc.nav)
+    # 4. on UDP, frames only to the followed autopilot's address
+    conn = svc.conn
+    if isinstance(conn, MemUdp):
+        dests = set(conn.port.sent_to)
+        assert dests <= out.ap_addrs, f"sent to {sorted(dests - out.ap_addrs)}, not the autopilot's address"
+        assert len(dests) <= 1 + conn.peer_moves, (dests, conn.peer_moves)
 
 
 def check_finite(nav) -> None:
@@ -628,9 +717,12 @@ def op_from_reader(r: Reader, imu_message: str) -> Op:
 def program_from_bytes(data: bytes) -> Program:
     r = Reader(data)
     head = r.u8()
-    prog = Program(IMU_MESSAGES[head % 8] if head % 8 < 5 else "RAW_IMU", warm=not head & 0x80)
+    prog = Program(IMU_MESSAGES[head % 8] if head % 8 < 5 else "RAW_IMU", warm=not head & 0x80, udp=bool(head & 0x40))
     while not r.exhausted and len(prog.ops) < MAX_OPS:
-        prog.ops.append(op_from_reader(r, prog.imu_message))
+        op = op_from_reader(r, prog.imu_message)
+        if prog.udp:
+            op.addr = r.choice(UDP_SENDERS)
+        prog.ops.append(op)
     return prog
 
 
@@ -662,7 +754,7 @@ def minimize(prog: Program, fails) -> Program:
                 cand = dataclasses.replace(best, ops=[*best.ops[:i], trial, *best.ops[i + 1 :]])
                 if fails(cand):
                     best, op, changed = cand, trial, True
-            for attr, plain in (("mangle", "none"), ("data", b""), ("src", (1, 1))):
+            for attr, plain in (("mangle", "none"), ("data", b""), ("src", (1, 1)), ("addr", 0)):
                 if getattr(op, attr) != plain and op.kind not in ("raw", "frame_garbage", "any"):
                     trial = dataclasses.replace(op, **{attr: plain})
                     cand = dataclasses.replace(best, ops=[*best.ops[:i], trial, *best.ops[i + 1 :]])

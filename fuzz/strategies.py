@@ -67,7 +67,9 @@ def mavlink_programs(max_ops: int = 24) -> st.SearchStrategy:
         raw = st.builds(mt.Op, st.just("raw"), data=st.binary(min_size=1, max_size=64))
         garbage = st.builds(mt.Op, st.just("frame_garbage"), data=st.binary(max_size=48))
         op = st.one_of(imu, imu, imu, imu, *others, other_imu, _any_op(), raw, garbage)
-        return st.builds(mt.Program, st.just(imu_message), st.booleans(), st.lists(op, max_size=max_ops))
+        sent = st.tuples(op, st.sampled_from(mt.UDP_SENDERS)).map(lambda t: dataclasses.replace(t[0], addr=t[1]))
+        return st.builds(mt.Program, st.just(imu_message), st.booleans(), st.lists(sent, max_size=max_ops),
+                         udp=st.booleans())  # fmt: skip
 
     return st.sampled_from(mt.IMU_MESSAGES).flatmap(for_imu)
 
