@@ -73,8 +73,11 @@ def link(senders: int, at_s: float, duration_s: float, out: Path) -> dict:
         stop_s = _stop_time(cp)
     heard = 0
     for s in socks:
-        r, _, _ = select.select([s], [], [], 0)
-        heard += bool(r)
+        try:
+            s.recv(65535, socket.MSG_PEEK)  # non-blocking socket: raises when nothing came
+            heard += 1
+        except BlockingIOError:
+            pass
         s.close()
     sc = json.loads(score.read_text())
     h = json.loads(health.read_text()) if health.exists() else {}
