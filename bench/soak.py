@@ -640,6 +640,7 @@ def queue_caps() -> dict[str, int]:
         "imu_rx_wall": 512,  # trimmed to 512 entries in CompanionService.process_imu
         "clock_offsets": svc._offset_ns.maxlen,
         "latency_ms": svc.latency_ms.maxlen,
+        "processing_ms": svc.processing_ms.maxlen,
         "vision_latency_ms": svc.vision_latency_ms.maxlen,
     }
 
