@@ -185,7 +185,7 @@ def _read_all(svc: CompanionService) -> None:
 def test_udpin_link_answers_only_the_autopilot_it_follows() -> None:
     """Every local process may send to the udpin autopilot link; only the address whose HEARTBEAT the service
     follows gets our frames. A second sender of the same HEARTBEAT is not followed while the autopilot is heard; an
-    autopilot back from a new source port (a link drop) is, once the old one is silent."""
+    autopilot back from a new source port (a link drop) is, from its first frame once the old address is silent."""
     cfg = load_config(None)
     cfg.link.url = f"udpin:127.0.0.1:{free_port()}"
     conn = open_link(cfg.link.url, 1, 197, rcvbuf_bytes=min(cfg.link.udp_rcvbuf_bytes, _rmem_max()))
@@ -229,9 +229,9 @@ def test_udpin_link_answers_only_the_autopilot_it_follows() -> None:
         _read_all(svc)
         svc._statustext("still the old address")
         assert _drain(back) == [] and svc.counters["link.heartbeat_other_address"] == 2
-        back.sendto(hb.pack(enc), (host, port))
         now[0] += silent_s
-        _read_all(svc)
+        back.sendto(mavlink.MAVLink_raw_imu_message(1_000_000, 0, 0, -1000, 0, 0, 0, 0, 0, 0).pack(enc), (host, port))
+        _read_all(svc)  # its first frame moves the link, HEARTBEAT or not: an "IMU gap" STATUSTEXT reaches it
         svc._statustext("again")
         assert [m.text for m in _drain(back) if m.get_type() == "STATUSTEXT"] == ["companion: again"]
         assert svc.health()["link"]["udp_peer_moves"] == 1 and _pending(strangers) == 0
