@@ -127,6 +127,15 @@ class GroundStation:
         self._last_reset_cmd = -math.inf
         self._warn_next: dict[str, float] = {}
 
+    @classmethod
+    def for_replay(cls, cfg, svc) -> GroundStation:
+        """The part of a ground station a replay needs: it applies a recording's ``/control/in`` records
+        (:meth:`apply_recorded`) to ``svc``; no endpoint, no signing, nothing persisted. Autopilot-link requests
+        in the replayed stream are not answered again: what they did is in those records."""
+        g = cls(cfg, ParamStore(cfg))
+        g.svc, g.counters = svc, svc.counters
+        return g
+
     # -- wiring ----------------------------------------------------------------------------------------
     def bind(self, svc) -> None:
         self.svc = svc
@@ -345,9 +354,8 @@ class GroundStation:
         elif v is None:
             self.counters["params.rejected"] += 1
             self._statustext(f"{p.name} {wire:g} refused: {p.lo:g}..{p.hi:g}", M.MAV_SEVERITY_WARNING)
-        elif self.params.set(p, v):
+        elif self.apply_param(p, v):
             self.counters["params.set"] += 1
-            self._apply(p, v)
             try:
                 self.params.save()
             except OSError as e:
@@ -358,6 +366,41 @@ class GroundStation:
             else:
                 self._statustext(f"{p.name} = {v:g} after a restart", M.MAV_SEVERITY_NOTICE)
         self.svc._send(self._param_value(p, PARAMS.index(p)))  # the answer to a PARAM_SET, accepted or not
+
+    # -- what changes the navigator: recorded here, so that a replay makes the same change at the same point ----
+    def apply_param(self, p: ParamDef, v) -> bool:
+        """Carry out an accepted parameter value (validated); True when it changed. Recorded first (the
+        recording's ``/control/in``): a replay applies it between the same two inputs as the flight did, without
+        the decisions (signature, source, retries) that admitted it here."""
+        if self.svc.rec is not None:
+            self.svc.rec.control_in({"op": "param", "name": p.name, "value": v})
+        if not self.params.set(p, v):
+            return False
+        self._apply(p, v)
+        return True
+
+    def apply_reset(self, why: str) -> None:
+        """The commanded filter reset (recorded first, as :meth:`apply_param`)."""
+        if self.svc.rec is not None:
+            self.svc.rec.control_in({"op": "reset", "why": why})
+        self.svc.nav.reset(why)
+        self.svc._drain_events()
+
+    def apply_recorded(self, event: object) -> bool:
+        """Replay one ``/control/in`` record (see :meth:`apply_param`); False (nothing done) when it is not one
+        this version knows."""
+        if not isinstance(event, dict):
+            return False
+        if event.get("op") == "reset":
+            self.apply_reset(str(event.get("why", "")))
+            return True
+        p = BY_NAME.get(event.get("name")) if event.get("op") == "param" else None
+        value = event.get("value")
+        v = normalize(p, value) if p is not None and isinstance(value, int | float) else None
+        if p is None or v is None:
+            return False
+        self.apply_param(p, v)
+        return True
 
     def _apply(self, p: ParamDef, v) -> None:
         """Side effects of a live change beyond the configuration field itself."""
@@ -392,8 +435,7 @@ class GroundStation:
                 if getattr(msg, "confirmation", 0) == 0 or now - self._last_reset_cmd > 2.0:  # not a retry
                     self._last_reset_cmd = now
                     self.counters["command.reset"] += 1
-                    self.svc.nav.reset(f"commanded by {src[0]}:{src[1]}")
-                    self.svc._drain_events()
+                    self.apply_reset(f"commanded by {src[0]}:{src[1]}")
         elif cmd == M.MAV_CMD_REQUEST_MESSAGE and round(p1) == M.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
             result = M.MAV_RESULT_ACCEPTED
         else:

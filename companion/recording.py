@@ -56,6 +56,9 @@ log = logging.getLogger("companion.recording")
 TOPIC_MAVLINK_IN = "/mavlink/in"
 TOPIC_TRACKS_IN = "/tracks/in"
 TOPIC_MAVLINK_OUT = "/mavlink/out"
+# Accepted parameter changes and commands (RawFrame, link "control", data: one JSON object): what the ground
+# station decided to do to the navigator, in the same sequence as the other inputs, so that replay repeats it.
+TOPIC_CONTROL_IN = "/control/in"
 TOPIC_TF = "/tf"  # foxglove.FrameTransform: parent "ned" (the origin) → child "base_link" (the body, FRD)
 # The service loop calls tick() every 50 ms: flushing this much early keeps every message older than
 # flush_interval_s on disk even when a tick comes late.
@@ -165,6 +168,9 @@ class Recorder:
         self.ch_in = foxglove.Channel(TOPIC_MAVLINK_IN, schema=RAW_SCHEMA, message_encoding="protobuf", context=c)
         self.ch_tracks = foxglove.Channel(TOPIC_TRACKS_IN, schema=RAW_SCHEMA, message_encoding="protobuf", context=c)
         self.ch_out = foxglove.Channel(TOPIC_MAVLINK_OUT, schema=RAW_SCHEMA, message_encoding="protobuf", context=c)
+        self.ch_control = foxglove.Channel(
+            TOPIC_CONTROL_IN, schema=RAW_SCHEMA, message_encoding="protobuf", context=c
+        )
         self.ch_tracks_decoded = foxglove.Channel(
             "/camera/tracks", schema=TRACKS_SCHEMA, message_encoding="protobuf", context=c
         )
@@ -352,6 +358,10 @@ class Recorder:
 
     def mavlink_in(self, data: bytes) -> None:
         self._raw(self.ch_in, "mavlink", data)
+
+    def control_in(self, event: dict) -> None:
+        """A parameter change or command the service carries out (see TOPIC_CONTROL_IN)."""
+        self._raw(self.ch_control, "control", json.dumps(event, sort_keys=True).encode())
 
     def tracks_in(self, payload: bytes) -> None:
         self._raw(self.ch_tracks, "tracks", payload)

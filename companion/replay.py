@@ -295,9 +295,10 @@ class Replayer:
 
     # -- MCAP (ours) -----------------------------------------------------------------------------------
     def _run_mcap(self, path: Path, res: ReplayResult, tracks: Path | None) -> None:
-        from companion.recording import TOPIC_MAVLINK_IN, TOPIC_TRACKS_IN
+        from companion.gcs import GroundStation
+        from companion.recording import TOPIC_CONTROL_IN, TOPIC_MAVLINK_IN, TOPIC_TRACKS_IN
 
-        read = _read_mcap(path, (TOPIC_MAVLINK_IN, TOPIC_TRACKS_IN))
+        read = _read_mcap(path, (TOPIC_MAVLINK_IN, TOPIC_TRACKS_IN, TOPIC_CONTROL_IN))
         _cut(res, read.truncated)
         cfg = self.cfg
         if "config" in read.metadata and not self.config_given:
@@ -311,6 +312,7 @@ class Replayer:
         extra = _timed(self._tracks_from_mcap(tracks, res)) if tracks is not None else []
         self.cfg = cfg
         svc = self._service(cfg, res)
+        control = GroundStation.for_replay(cfg, svc)
         parser = mavlink.MAVLink(None)
         parser.robust_parsing = True
         imu_type, inputs, gps_add = cfg.imu.message, res.inputs, res.gps.add
@@ -330,6 +332,13 @@ class Replayer:
                     while ti < len(extra) and extra[ti][0] <= t_now:
                         svc.handle_tracks(extra[ti][1])
                         ti += 1
+                elif link == "control":
+                    try:
+                        event = json.loads(data)
+                    except ValueError:
+                        event = None
+                    if not control.apply_recorded(event):
+                        res.bad["bad_control_records"] += 1
                 else:
                     svc.handle_tracks(data)
                 res.links[link] += 1

@@ -919,3 +919,60 @@ def test_mavproxy_ground_station(tmp_path: Path, mavproxy: Path) -> None:
         assert json.loads((tmp_path / "state" / "params.json").read_text())["params"] == {"CMP_ATT_HZ": 10.0}
     finally:
         watch.close()
+
+
+@pytest.mark.live
+def test_replay_of_a_flight_with_parameter_changes_and_a_reset_is_identical(tmp_path: Path) -> None:
+    """The ground station changes the ATTITUDE rate and the gyro noise and commands a filter reset during a
+    recorded flight: the replay of the recording makes the same changes at the same points (the recording's
+    /control/in) and reproduces every ATTITUDE and VISION_POSITION_ESTIMATE bit for bit. Before, replay had no
+    ground-station input: 10 Hz live against 50 Hz replayed, and every output after the reset differed."""
+    from companion.config import load_config
+    from companion.gcs import RESET_COMMAND
+    from companion.recording import TOPIC_CONTROL_IN, recorded_outputs
+    from companion.replay import Replayer
+
+    link, gport = free_port(), free_port()
+    cfg, health = _config(tmp_path, gport), tmp_path / "health.json"
+    comp = [str(BIN / "companion"), "run", "--config", str(cfg), "--link", f"udpin:127.0.0.1:{link}", "--no-zenoh",
+            "--record-dir", str(tmp_path / "rec"), "--health-file", str(health)]  # fmt: skip
+    sim = sitl_cmd("--scenario", "paper", "--link", f"udpout:127.0.0.1:{link}", "--speedup", "2", "--duration", "40",
+                   "--seed", "3")  # fmt: skip
+    gcs = Peer(f"udpin:127.0.0.1:{gport}", *GCS)
+    try:
+        with process(comp, tmp_path / "companion.log"), process(sim, tmp_path / "sitl.log") as sp:
+            gcs.ever(lambda m: _is(m, "STATUSTEXT", (1, 197)) and "initialized" in m.text, "initialized", timeout=60)
+            for _ in range(200):  # 4 s of estimates at 50 Hz first
+                gcs.wait(lambda m: _is(m, "ATTITUDE", (1, 197)), "ATTITUDE")
+            assert _param(gcs, "CMP_ATT_HZ", lambda: None, 10.0).param_value == 10.0
+            assert _param(gcs, "CMP_GYR_NSD", lambda: None, 0.004).param_value == pytest.approx(0.004)
+            ack = _command(gcs, RESET_COMMAND, lambda: None, p1=1.0)
+            assert ack.result == M.MAV_RESULT_ACCEPTED
+            gcs.wait(lambda m: _is(m, "STATUSTEXT", (1, 197)) and "initialized" in m.text, "initialized again",
+                     timeout=60)  # fmt: skip
+            assert sp.wait(timeout=120) == 0
+            time.sleep(0.5)
+    finally:
+        gcs.close()
+    (rec,) = (tmp_path / "rec").glob("*.mcap")
+    live = list(recorded_outputs(rec))
+    att = [v for t, v in live if t == "ATTITUDE"]
+    steps = np.diff([v[0] for v in att])  # time_boot_ms
+    assert (steps == 20).sum() > 150 and (steps == 100).sum() > 50  # 50 Hz, then 10 Hz after the change
+    out = tmp_path / "replay.mcap"
+    res = Replayer(load_config(cfg), progress=False, out_mcap=out).run(rec)
+    nav_live = json.loads(health.read_text())["navigator"]
+    assert nav_live["filter.reset"] == 1 and res.service.nav.counters["filter.reset"] == 1
+    assert list(recorded_outputs(out)) == live  # every field of every output, bit for bit
+    controls = _raw_topic(rec, TOPIC_CONTROL_IN)
+    assert [c["op"] for c in controls] == ["param", "param", "reset"], controls
+
+
+def _raw_topic(path: Path, topic: str) -> list[dict]:
+    from mcap.reader import make_reader
+
+    from companion.proto import recording_pb2
+
+    with path.open("rb") as f:
+        return [json.loads(recording_pb2.RawFrame.FromString(m.data).data)
+                for _, _, m in make_reader(f).iter_messages(topics=[topic])]  # fmt: skip

@@ -410,6 +410,9 @@ class _Rec:
     def tracks_in(self, payload: bytes) -> None:
         self.tracks.append(len(payload))
 
+    def state(self) -> dict:
+        return {"state": "recording"}
+
 
 def _track_payload(n: int, t_us: int = 1_000_000) -> bytes:
     from companion.adapters.tracks_codec import encode_tracks
