@@ -12,6 +12,8 @@ Flags (STATUSTEXT, after ``companion: ``), and the counter each one bumps:
 - ``IMU: N duplicate samples dropped``, ``IMU: N out-of-order samples dropped``, ``GPS: N duplicate fixes
   dropped``: duplicated or reordered messages, at most every 5 s each (the navigator counts them:
   ``imu.duplicate``, ``imu.out_of_order``, ``gps.duplicate``).
+- ``IMU: N samples stamped off the stream dropped``, ``IMU: N spikes dropped``: isolated samples the following
+  ones contradicted (the navigator's ``imu.time_outlier``, ``imu.spike``; see ``companion/nav/imu_guard.py``).
 - ``GPS position rejected (test ratio R)``, ``GPS velocity rejected ...``: a fix failed the χ² gate, at most
   every 5 s (navigator ``gps_pos.gated``, ``gps_vel.gated``).
 - ``camera tracks silent for 1.0 s``: no track message for ``TRACK_GAP_S`` of sensor time (the service announces
@@ -36,11 +38,15 @@ REPEAT_S = 5.0  # the same counter-driven flag at most this often [s of sensor t
 BLIND_S = 1.0  # vision records all too_few_tracks this long: the camera sees nothing
 
 _WARN, _NOTICE = mavlink.MAV_SEVERITY_WARNING, mavlink.MAV_SEVERITY_NOTICE
-_REJECTED = ("imu.duplicate", "imu.out_of_order", "imu.malformed", "imu.time_backward")
+_REJECTED = (
+    "imu.duplicate", "imu.out_of_order", "imu.malformed", "imu.time_backward", "imu.time_outlier", "imu.spike",
+)  # fmt: skip
 # Navigator counters flagged when they grow (at most every REPEAT_S), and the text (n: the increase since).
 COUNTED = (
     ("imu.duplicate", "IMU: {n} duplicate samples dropped"),
     ("imu.out_of_order", "IMU: {n} out-of-order samples dropped"),
+    ("imu.time_outlier", "IMU: {n} samples stamped off the stream dropped"),
+    ("imu.spike", "IMU: {n} spikes dropped"),
     ("gps.duplicate", "GPS: {n} duplicate fixes dropped"),
     ("gps_pos.gated", "GPS position rejected{ratio}"),
     ("gps_vel.gated", "GPS velocity rejected{ratio}"),

@@ -20,6 +20,7 @@ from companion.nav import state as st
 from companion.nav.config import FilterConfig, VisionConfig
 from companion.nav.filter import ErrorStateFilter
 from companion.nav.gps import gps_velocity
+from companion.nav.imu_guard import ImuGuard
 from companion.nav.navigator import Estimate, Navigator
 from companion.nav.rotation import dcm_to_euler
 from companion.nav.types import GpsFix, ImuSample, NavState, TrackFrame
@@ -340,13 +341,18 @@ def test_backward_time_jump_resets_and_reinitializes() -> None:
     nav = Navigator(_cfg(False))
     _feed(nav, stream[:k])
     assert nav.initialized
-    kind, first = rebooted[0]
-    assert kind == "imu"
-    nav.imu(first)
+    # The first sample on the new clock could be an isolated outlier: the reboot is recognised once the samples
+    # after it confirm the new clock (ImuGuard.LOOKAHEAD of them), and nothing is integrated meanwhile.
+    n = ImuGuard.LOOKAHEAD + 1
+    assert [kind for kind, _ in rebooted[:n]] == ["imu"] * n
+    for _, s in rebooted[: n - 1]:
+        assert not nav.imu(s)
+    assert nav.counters["imu.time_backward"] == 0 and nav.initialized
+    nav.imu(rebooted[n - 1][1])
     assert nav.counters["imu.time_backward"] == 1
     assert nav.counters["filter.reset"] == 1 and nav.reset_counter == 1
     assert not nav.initialized and nav.estimate() is None
-    _feed(nav, rebooted[1:])
+    _feed(nav, rebooted[n:])
     c = nav.counters
     assert c["filter.initialized"] == 2
     assert c["imu.time_backward"] == 1 and c["imu.out_of_order"] == 0 and c["imu.gap"] == 0

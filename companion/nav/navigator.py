@@ -21,6 +21,7 @@ from . import state as st
 from .config import FilterConfig
 from .filter import ErrorStateFilter, initial_covariance
 from .gps import gps_position, gps_velocity
+from .imu_guard import ImuGuard
 from .rotation import dcm_to_euler, euler_jacobian_rows, euler_to_dcm
 from .types import AidStatus, GpsFix, ImuSample, NavState, TrackFrame
 from .vision import VisionAid
@@ -83,6 +84,7 @@ class Navigator:
         if initial is not None:
             self.filter = ErrorStateFilter(self.cfg, initial.copy(), P0)
             self._last_imu_t = initial.time_s
+        self.imu_guard = ImuGuard(self.counters, self.REBOOT_BACKWARD_S, self.cfg.max_imu_gap_s, self._last_imu_t)
 
     @property
     def initialized(self) -> bool:
@@ -90,15 +92,27 @@ class Navigator:
 
     # -- inputs ----------------------------------------------------------------------------------------
     def imu(self, s: ImuSample) -> bool:
-        """Integrate one IMU interval; returns True when it advanced the filter."""
+        """Take one IMU interval; returns True when the filter advanced to ``s.time_s``.
+
+        Samples pass :class:`ImuGuard` first: a suspect one waits for a few samples of look-ahead (then False),
+        and is dropped when the ones after it contradict it, or released with them when they confirm it."""
         c = self.counters
         c["imu.received"] += 1
+        dth, dv = s.dtheta_b_rad.tolist(), s.dvel_b_mps.tolist()  # builtin sums: a third of numpy's cost here
         # A sum is finite only if every element is (inf − inf is NaN): one check instead of six.
         if not (math.isfinite(s.time_s) and math.isfinite(s.dt_s) and s.dt_s > 0.0) or not math.isfinite(
-            sum(s.dtheta_b_rad.tolist()) + sum(s.dvel_b_mps.tolist())  # builtin sums: a third of numpy's cost here
+            sum(dth) + sum(dv)
         ):
             c["imu.malformed"] += 1
             return False
+        advanced = False
+        for x in self.imu_guard.push(s, dth, dv):
+            advanced = self._integrate(x)
+        return advanced
+
+    def _integrate(self, s: ImuSample) -> bool:
+        """Time checks (repeat, out of order, reboot, gap) and one filter step; True when it advanced."""
+        c = self.counters
         last = self._last_imu_t
         if last is not None:
             step = s.time_s - last
