@@ -5,7 +5,8 @@ The service reads a :class:`MemLink` (a pymavlink ``mavfile`` over a byte buffer
 ``_read_available``, exactly as it reads a TCP or serial link. A :class:`Program` is a list of :class:`Op`: raw
 byte soup, frames that look like MAVLink but are not, any dialect message with a random payload and a valid CRC,
 and structurally valid frames of the messages the service acts on, with adversarial field values and timestamps
-(NaN, ±inf, float32 extremes, integer extremes, time repeated, going back a little or a lot, jumping ahead),
+(NaN, ±inf, float32 extremes, integer extremes, time repeated, going back a little or a lot, jumping ahead,
+one sample stamped off the stream's clock, one spike just inside the absurd limits on every axis),
 optionally damaged (a flipped byte, a cut, a duplicate, garbage before it, MAVLink 1 framing, a signature block).
 Each program starts from a fresh copy of a template service: cold (nothing heard yet) or warm (6 s of the paper
 flight behind it: autopilot known, filter initialized, origin set).
@@ -18,7 +19,9 @@ Properties checked by :func:`run_program`:
    every absurd one ``imu.absurd`` and every one stamped beyond 2^53 µs ``imu.bad_time``, every GPS_RAW_INT is
    accounted for (``gps.no_3d_fix`` + ``gps.no_time_reference`` + the navigator's ``gps.received``) and every fix
    beyond the poles is counted ``gps.malformed``; counter names stay a bounded set;
-3. the filter state stays finite: ``nav.filter`` is None or ``healthy()``, and ``estimate()`` is finite.
+3. the filter state stays finite: ``nav.filter`` is None or ``healthy()``, and ``estimate()`` is finite;
+4. the filter is never ahead of the IMU stream's latest time: an isolated sample stamped off the stream's clock
+   (time token "off") is never integrated on its own.
 """
 
 from __future__ import annotations
@@ -64,13 +67,19 @@ WARM_S = 6.0
 MAX_OPS = 48
 
 # IMU timestamp steps [µs] from the previous IMU message: mostly 100 Hz, then repeats, small and large steps
-# back (out of order, reboot), gaps, and absolute values at the ends of the field's range.
+# back (out of order, reboot), gaps, and absolute values at the ends of the field's range. "step" and "abs" move
+# the stream's clock (what follows continues from there: a consistent jump); "off" stamps one isolated sample
+# off the clock and leaves it where it was (ahead, back, repeated: an outlier the following samples contradict).
 IMU_TIME_TOKENS: tuple[tuple[str, int], ...] = (
     *(("step", 10_000),) * 8, ("step", 2_500), ("step", 1), ("step", 0), ("step", -1), ("step", -5_000),
     ("step", -999_999), ("step", -1_000_001), ("step", -30_000_000), ("step", 499_999), ("step", 600_000),
     ("step", 59_999_999), ("step", 60_000_001), ("step", 10**9), ("step", 10**15), ("abs", 0), ("abs", 1),
     ("abs", 2**32 - 1), ("abs", 2**53), ("abs", EPOCH_LIKE_US), ("abs", 2**63), ("abs", 2**64 - 1),
+    ("off", 900_000), ("off", 30_000_000), ("off", 10**12), ("off", -1_500_000), ("off", -30_000_000),
+    ("off", 0), ("off", -10_000),
 )  # fmt: skip
+# The ingest's "absurd" limits less a little, every axis at once (the spike class): mG and mrad/s, or SI.
+SPIKE_ACCEL_MPS2, SPIKE_GYRO_RPS = 15.9 * 9.80665, 29.9
 # GPS timestamps: on the IMU clock (now, late, early), UNIX-like (ArduPilot), and the extremes.
 GPS_TIME_TOKENS: tuple[tuple[str, int], ...] = (
     *(("imu", 0),) * 4, ("imu", -200_000), ("imu", -600_000), ("imu", 300_000), ("imu", -10**9),
@@ -372,6 +381,14 @@ def _frame(enc, op: Op, tpl: Template, clock_us: int, msg_name: str, t_value: in
     return b
 
 
+def spike_fields(imu_message: str, sign: int = 1) -> dict:
+    """Field overrides of one in-range spike: every accelerometer and gyro axis just inside the absurd limits."""
+    acc, gyr = sign * SPIKE_ACCEL_MPS2, sign * SPIKE_GYRO_RPS
+    if imu_message != "HIGHRES_IMU":
+        acc, gyr = round(acc / MG_TO_MPS2), round(gyr * 1e3)
+    return {f"{a}acc": acc for a in "xyz"} | {f"{a}gyro": gyr for a in "xyz"}
+
+
 def _any_frame(op: Op) -> bytes:
     """A MAVLink 2 frame of message id ``fields['msgid']`` with ``data`` as payload and a valid CRC."""
     msgid = op.fields.get("msgid", 0) & 0xFFFFFF
@@ -412,6 +429,10 @@ class Outcome:
     gps_routed: int = 0
     gps_to_nav: int = 0
     gps_beyond_pole: int = 0
+    stream_max_us: int = 0  # the latest IMU time of the stream (of what is not an isolated "off" sample)
+    max_lead_s: float = 0.0  # how far the filter was ever ahead of it
+    held_before: int = 0  # IMU samples the template's guard held
+    before: tuple[Counter, Counter] = (Counter(), Counter())  # the service's and navigator's counters at the start
     svc: CompanionService | None = None
 
 
@@ -439,6 +460,7 @@ def run_program(prog: Program, check: bool = True) -> Outcome:
     out = Outcome(Counter(), svc=svc)
     kind = prog.imu_message
     before_svc, before_nav = Counter(svc.counters), Counter(svc.nav.counters)
+    out.before = (before_svc, before_nav)
 
     def spy(msg, _handle=svc.handle):
         mtype = msg.get_type()
@@ -459,7 +481,8 @@ def run_program(prog: Program, check: bool = True) -> Outcome:
 
     svc.handle = spy
     enc = M.MAVLink(None, srcSystem=1, srcComponent=1)
-    clock_us = tpl.last_imu_us
+    clock_us = out.stream_max_us = tpl.last_imu_us
+    out.held_before = svc.nav.imu_guard.held
     for op in prog.ops[:MAX_OPS]:
         if op.kind == "raw":
             b = op.data
@@ -472,12 +495,15 @@ def run_program(prog: Program, check: bool = True) -> Outcome:
             t_value = None
             if op.kind in ("imu", "other_imu"):
                 how, v = op.time
-                t_value = clock_us + v if how == "step" else v
+                t_value = v if how == "abs" else clock_us + v
                 t_value = max(0, min(2**64 - 1, t_value))
                 if name in MS_TIME:
                     t_value //= 1000
-                if op.kind == "imu":
-                    clock_us = min(t_value * 1000, 2**64 - 1) if name in MS_TIME else t_value
+                t_us = min(t_value * 1000, 2**64 - 1) if name in MS_TIME else t_value
+                if op.kind == "imu" and how != "off":
+                    clock_us = t_us
+                if name == kind and how != "off":
+                    out.stream_max_us = max(out.stream_max_us, t_us)
             elif op.kind == "gps":
                 how, v = op.time
                 t_value = v if how == "abs" else clock_us + v
@@ -490,6 +516,8 @@ def run_program(prog: Program, check: bool = True) -> Outcome:
             b = _damage(b, op)
         conn.inbox += b
         _drain(svc)
+        if svc.nav.filter is not None:
+            out.max_lead_s = max(out.max_lead_s, svc.nav.filter.time_s - out.stream_max_us * 1e-6)
     _periodic(svc)
     if check:
         check_outcome(out, before_svc, before_nav)
@@ -546,7 +574,10 @@ def check_outcome(out: Outcome, before_svc: Counter, before_nav: Counter) -> Non
     assert c["imu.bad_time"] == out.imu_bad_time, (c["imu.bad_time"], out.imu_bad_time)
     dropped = c["imu.malformed"] + c["imu.absurd"] + c["imu.bad_time"]
     assert out.imu_routed == dropped + n["imu.received"], (out.imu_routed, c, n)
-    assert n["imu.received"] >= n["imu.malformed"] + n["imu.duplicate"] + n["imu.out_of_order"]
+    rejected = ("imu.malformed", "imu.duplicate", "imu.out_of_order", "imu.time_outlier", "imu.spike")
+    assert n["imu.received"] >= sum(n[k] for k in rejected) + svc.nav.imu_guard.held - out.held_before
+    # An isolated sample off the stream's clock is never integrated alone: the filter is never ahead of the stream.
+    assert out.max_lead_s <= 1e-6, f"filter {out.max_lead_s:.6f} s ahead of the IMU stream"
     assert out.gps_routed == c["gps.no_3d_fix"] + c["gps.no_time_reference"] + n["gps.received"], (out, c, n)
     assert n["gps.received"] == out.gps_to_nav, (n["gps.received"], out.gps_to_nav)
     assert n["gps.malformed"] >= out.gps_beyond_pole
@@ -611,6 +642,8 @@ def op_from_reader(r: Reader, imu_message: str) -> Op:
     else:
         name = KIND_MESSAGE[kind]
     fields = _fields(r, name, 40 if kind in ("imu", "gps") else 64)
+    if kind == "imu" and r.chance(1, 8):
+        fields |= spike_fields(name, 1 if r.chance(1, 2) else -1)
     if kind in ("imu", "other_imu"):
         t = r.choice(IMU_TIME_TOKENS)
     elif kind == "gps":

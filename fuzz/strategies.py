@@ -62,11 +62,15 @@ def mavlink_programs(max_ops: int = 24) -> st.SearchStrategy:
 
     def for_imu(imu_message: str) -> st.SearchStrategy:
         imu = _message_op("imu", imu_message)
+        spikes = st.sampled_from([mt.spike_fields(imu_message, k) for k in (1, -1)])
+        spike = st.builds(
+            mt.Op, st.just("imu"), st.just(imu_message), spikes, st.just((1, 1)), st.just(("step", 10_000))
+        )
         others = [_message_op(k, mt.KIND_MESSAGE[k]) for k in mt.KIND_MESSAGE]
         other_imu = st.sampled_from(mt.IMU_MESSAGES).flatmap(lambda n: _message_op("other_imu", n))
         raw = st.builds(mt.Op, st.just("raw"), data=st.binary(min_size=1, max_size=64))
         garbage = st.builds(mt.Op, st.just("frame_garbage"), data=st.binary(max_size=48))
-        op = st.one_of(imu, imu, imu, imu, *others, other_imu, _any_op(), raw, garbage)
+        op = st.one_of(imu, imu, imu, imu, spike, *others, other_imu, _any_op(), raw, garbage)
         return st.builds(mt.Program, st.just(imu_message), st.booleans(), st.lists(op, max_size=max_ops))
 
     return st.sampled_from(mt.IMU_MESSAGES).flatmap(for_imu)

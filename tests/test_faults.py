@@ -356,8 +356,8 @@ def _navigate(seed: int, gap: tuple[float, float] | None = None, dup_gps: bool =
         if gap is not None and gap[0] <= t < gap[0] + gap[1]:
             continue  # lost on the link: the first sample after the gap stands for all of it
         if kind == 0:
-            nav.imu(item)
-            if nav.filter is not None and round(t * 100) % 10 == 0:
+            # Scored where the filter reached t: after the gap the first samples wait for the IMU look-ahead.
+            if nav.imu(item) and round(t * 100) % 10 == 0:
                 e, tr = nav.estimate(), sim.truth.state([t])
                 d_att = np.degrees((e.euler_rad - tr.euler_rad[0] + np.pi) % (2 * np.pi) - np.pi)
                 out.append((t, max(abs(d_att[0]), abs(d_att[1])), float(np.degrees(e.sd_euler_rad[:2]).max())))

@@ -144,6 +144,34 @@ def test_imu_gap_below_the_reset_threshold_is_still_bridged() -> None:
     assert nav.counters["imu.gap"] == 1 and nav.counters["imu.time_forward"] == 0 and nav.counters["filter.reset"] == 0
 
 
+# Regression (companion/nav/imu_guard.py): one in-band IMU sample stamped off the stream (ahead, or far back) made
+# the real samples behind it "out of order" (dropped) while its own interval bridged the gap, or reset the filter.
+# Now the next sample, continuing the stream, proves it the outlier: dropped as imu.time_outlier, nothing lost.
+@pytest.mark.parametrize("off", [900_000, 30_000_000, -1_500_000], ids=["ahead_0.9s", "ahead_30s", "back_1.5s"])
+@pytest.mark.parametrize("imu", ["RAW_IMU", "SCALED_IMU2", "HIGHRES_IMU"])
+def test_regression_isolated_imu_time_outlier_dropped(imu: str, off: int) -> None:
+    ops = [*[mt.Op("imu")] * 3, mt.Op("imu", time=("off", off)), *[mt.Op("imu")] * 40, mt.Op("gps")]
+    out = mt.run_program(mt.Program(imu, True, ops), check=False)
+    nav = out.svc.nav
+    assert out.max_lead_s <= 1e-6 and nav.filter.time_s == pytest.approx(out.stream_max_us * 1e-6)
+    assert nav.counters["imu.out_of_order"] == 0 and nav.reset_counter == 0
+    assert nav.counters["imu.time_outlier"] == 1
+    mt.check_outcome(out, *out.before)
+
+
+# Regression (companion/nav/imu_guard.py): one in-range spike (15.9 g, 29.9 rad/s on every axis) was integrated:
+# a 17° attitude error the aiding did not remove. Now dropped as imu.spike; the level flight stays level.
+@pytest.mark.parametrize("imu", ["RAW_IMU", "HIGHRES_IMU"])
+def test_regression_in_range_imu_spike_dropped(imu: str) -> None:
+    ops = [*[mt.Op("imu")] * 5, mt.Op("imu", fields=mt.spike_fields(imu)), *[mt.Op("imu")] * 40]
+    out = mt.run_program(mt.Program(imu, True, ops), check=False)
+    nav = out.svc.nav
+    roll, pitch = (math.degrees(a) for a in nav.estimate().euler_rad[:2])
+    assert abs(roll) < 1.0 and abs(pitch) < 1.0, (roll, pitch)
+    assert nav.counters["imu.spike"] == 1
+    mt.check_outcome(out, *out.before)
+
+
 # -- 2. tracks decoder → navigator ---------------------------------------------------------------------------------
 def test_tracks_seeded_random_inputs() -> None:
     _random_inputs(tt, 2000, seed=2, lengths=(8, 32, 128, 512))

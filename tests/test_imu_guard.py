@@ -175,7 +175,8 @@ def test_consistent_jumps_are_still_a_gap_and_a_reboot() -> None:
 
 
 def test_guard_reboot_and_gap_cost_lookahead_samples_only() -> None:
-    """The guard alone: a jump is integrated LOOKAHEAD samples after it, in order, nothing dropped."""
+    """The guard alone: the start of the stream and a jump are integrated LOOKAHEAD samples after them, in order,
+    nothing dropped."""
     c: Counter[str] = Counter()
     g = ImuGuard(c, backward_s=1.0, gap_s=0.5)
     dth, dv = [0.0, 0.0, 0.0], [0.0, 0.0, -0.098]
@@ -186,9 +187,7 @@ def test_guard_reboot_and_gap_cost_lookahead_samples_only() -> None:
     def push(t: float) -> list[float]:
         return [x.time_s for x in g.push(s(t), dth, dv)]
 
-    times = [5.0 + 0.01 * k for k in range(1, 4)]
-    assert [push(t) for t in times] == [[t] for t in times]
-    for start in (5.93, 0.005):  # a gap of 0.9 s; then the clock back near zero (reboot)
+    for start in (5.0, 5.93, 0.005):  # the first samples; a gap of 0.9 s; the clock back near zero (reboot)
         times = [start + 0.01 * k for k in range(ImuGuard.LOOKAHEAD + 2)]
         out = [push(t) for t in times]
         assert out[: ImuGuard.LOOKAHEAD] == [[]] * ImuGuard.LOOKAHEAD

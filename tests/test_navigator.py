@@ -144,8 +144,18 @@ def test_clean_stream_initializes_from_gps_and_tracks_truth() -> None:
     _assert_within_bounds(e)
 
 
+class _InitNavigator(Navigator):
+    """Keeps the estimate of the moment it initializes."""
+
+    at_init: Estimate | None = None
+
+    def _initialize(self, fix: GpsFix) -> None:
+        super()._initialize(fix)
+        self.at_init = self.estimate()
+
+
 def test_initial_yaw_is_course_over_ground() -> None:
-    nav = Navigator()
+    nav = _InitNavigator()
     assert nav.estimate() is None
     stream = _clean_stream()
     for kind, item in stream:
@@ -153,9 +163,10 @@ def test_initial_yaw_is_course_over_ground() -> None:
         if nav.initialized:
             break
     first_fix = _sim().gps[0][1]
-    assert kind == "imu" and item.time_s == pytest.approx(0.01)  # the fix at t = 0 waited for the first IMU sample
-    e = nav.estimate()
-    assert e is not None
+    # The fix at t = 0 waited for the first IMU sample, which is integrated once the look-ahead confirmed it.
+    assert kind == "imu" and item.time_s == pytest.approx(0.01 * (1 + ImuGuard.LOOKAHEAD))
+    e = nav.at_init
+    assert e is not None and e.time_s == pytest.approx(0.01)
     course = math.atan2(first_fix.vel_n_mps[1], first_fix.vel_n_mps[0])
     assert e.euler_rad[2] == pytest.approx(course, abs=1e-12)
     true_yaw = dcm_to_euler(_sim().truth.nav_state(0.0).C_b_n)[2]

@@ -16,6 +16,7 @@ Any other sample is held, with the ones that follow it in time (chains, up to LO
   silent, then resuming consistently) as a gap, LOOKAHEAD samples later. A real rate change faster than the
   limits (a crash, an impact longer than the look-ahead) is released the same way, never dropped.
 
+The first samples of a stream are a jump from nothing: they are held until LOOKAHEAD samples confirm them.
 Steps back by up to ``backward_s`` and repeated stamps pass on at once: the navigator drops them (out of order,
 duplicate) whatever follows, so there is nothing to wait for. Pure: no clocks; live, replay and simulation call it
 through :class:`companion.nav.navigator.Navigator` on the same samples, so they condition alike.
@@ -65,13 +66,14 @@ class ImuGuard:
     def push(self, s: ImuSample, dth: list[float], dv: list[float]) -> tuple[ImuSample, ...]:
         """The samples to integrate now, in order (none while ``s`` or earlier ones wait for their look-ahead)."""
         last = self._t
-        if last is None:
-            return self._release(s, _rates(s, dth, dv))
-        step = s.time_s - last
-        if -self.backward_s <= step <= 0.0:
-            return (s,)  # a repeat or a late sample: dropped by the navigator in any case
         rates = _rates(s, dth, dv)
-        fits = 0.0 < step <= self._max_step() and plausible(self._rates, rates, step)
+        if last is None:
+            fits = False  # the very first samples: confirmed by the ones after them like any other jump
+        else:
+            step = s.time_s - last
+            if -self.backward_s <= step <= 0.0:
+                return (s,)  # a repeat or a late sample: dropped by the navigator in any case
+            fits = 0.0 < step <= self._max_step() and plausible(self._rates, rates, step)
         if fits and not self._chains:
             return self._release(s, rates)
         # A held chain the sample continues in time and in value outranks the released stream: a real jump in
