@@ -20,8 +20,9 @@ Properties checked by :func:`run_program`:
    accounted for (``gps.no_3d_fix`` + ``gps.no_time_reference`` + the navigator's ``gps.received``) and every fix
    beyond the poles is counted ``gps.malformed``; counter names stay a bounded set;
 3. the filter state stays finite: ``nav.filter`` is None or ``healthy()``, and ``estimate()`` is finite;
-4. the filter is never ahead of the IMU stream's latest time: an isolated sample stamped off the stream's clock
-   (time token "off") is never integrated on its own.
+4. the filter is never ahead of the IMU stream's latest time by more than one gap (``max_imu_gap_s``): an
+   isolated sample stamped off the stream's clock (time token "off", at least 0.9 s off) is never integrated on its
+   own; only a chain of samples each within a gap of the one before can take the filter there.
 """
 
 from __future__ import annotations
@@ -576,8 +577,10 @@ def check_outcome(out: Outcome, before_svc: Counter, before_nav: Counter) -> Non
     assert out.imu_routed == dropped + n["imu.received"], (out.imu_routed, c, n)
     rejected = ("imu.malformed", "imu.duplicate", "imu.out_of_order", "imu.time_outlier", "imu.spike")
     assert n["imu.received"] >= sum(n[k] for k in rejected) + svc.nav.imu_guard.held - out.held_before
-    # An isolated sample off the stream's clock is never integrated alone: the filter is never ahead of the stream.
-    assert out.max_lead_s <= 1e-6, f"filter {out.max_lead_s:.6f} s ahead of the IMU stream"
+    # An isolated sample off the stream's clock is never integrated alone. Three samples each within a gap of the one
+    # before are a stream, though, whichever of them the program meant as "off": hence the gap's allowance.
+    gap = svc.nav.cfg.max_imu_gap_s
+    assert out.max_lead_s <= gap + 1e-6, f"filter {out.max_lead_s:.6f} s ahead of the IMU stream"
     assert out.gps_routed == c["gps.no_3d_fix"] + c["gps.no_time_reference"] + n["gps.received"], (out, c, n)
     assert n["gps.received"] == out.gps_to_nav, (n["gps.received"], out.gps_to_nav)
     assert n["gps.malformed"] >= out.gps_beyond_pole

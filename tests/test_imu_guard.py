@@ -17,7 +17,6 @@ import pytest
 
 from companion.adapters.mavlink_io import mavlink
 from companion.config import load_config
-from companion.nav import imu_guard
 from companion.nav import state as st
 from companion.nav.config import FilterConfig, VisionConfig
 from companion.nav.imu_guard import ImuGuard
@@ -225,8 +224,48 @@ def test_aggressive_manoeuvre_is_not_rejected(monkeypatch: pytest.MonkeyPatch) -
     assert np.abs(w).max() > 10.0 and np.abs(np.diff(w, axis=0)).max() * 100 > 200.0  # it is aggressive
     run = _run(_stream(sim), sim)
     assert run.nav.counters["imu.spike"] == run.nav.counters["imu.time_outlier"] == 0
-    monkeypatch.setattr(imu_guard, "plausible", lambda *a: True)
-    _assert_same(run.nav, _run(_stream(sim), sim).nav)
+    for limit in ("GYRO_FLOOR_RPS", "MAX_ANG_ACCEL_RPS2", "ACCEL_FLOOR_MPS2", "MAX_JERK_MPS3"):
+        monkeypatch.setattr(ImuGuard, limit, math.inf)
+    unlimited = _run(_stream(sim), sim)
+    assert unlimited.nav.imu_guard._limits[0] == math.inf
+    _assert_same(run.nav, unlimited.nav)
+
+
+def test_guard_fast_path_is_the_general_path() -> None:
+    """push() handles the common case inline; on a stream with every kind of event (outliers, spikes, a gap, a
+    reboot, repeats) it must release, drop and learn exactly what the general path alone does."""
+    sim = _sim()
+    events = [s for s in sim.imu if s.time_s < 12.0]
+    stream = list(events[:300])
+    for s in events[300:600]:  # an outlier ahead, one back, a spike and a repeat every 0.5 s
+        stream.append(s)
+        j = round(s.time_s * 100) % 50
+        if j == 1:
+            stream.append(dataclasses.replace(s, time_s=s.time_s + 0.9))
+        elif j == 11:
+            stream.append(dataclasses.replace(s, time_s=s.time_s - 1.5))
+        elif j == 21:  # on one channel, a different one each time
+            axis = round(s.time_s * 2) % 6
+            dth, dv = s.dtheta_b_rad.copy(), s.dvel_b_mps.copy()
+            (dth if axis < 3 else dv)[axis % 3] += (29.9 if axis < 3 else 15.9 * G0) * s.dt_s
+            stream[-1] = ImuSample(s.time_s, s.dt_s, dth, dv, True)
+        elif j == 31:
+            stream.append(s)
+    stream += events[700:900]  # a gap of 1 s
+    stream += [dataclasses.replace(s, time_s=s.time_s - 8.5) for s in events[900:]]  # a reboot
+
+    def through(g: ImuGuard, push) -> list:
+        out = []
+        for s in stream:
+            out.append([x.time_s for x in push(g, s, s.dtheta_b_rad.tolist(), s.dvel_b_mps.tolist())])
+        return [out, g._t, g._dt, g._max_step_s, g._rates, g.held]
+
+    ca: Counter[str] = Counter()
+    cb: Counter[str] = Counter()
+    fast = through(ImuGuard(ca, 1.0, 0.5), ImuGuard.push)
+    general = through(ImuGuard(cb, 1.0, 0.5), ImuGuard._push)
+    assert fast == general and ca == cb
+    assert ca["imu.time_outlier"] == 12 and ca["imu.spike"] == 6, ca
 
 
 def test_guard_sustained_rate_jump_is_released_not_dropped() -> None:

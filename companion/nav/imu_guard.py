@@ -56,6 +56,8 @@ class ImuGuard:
         self._t = t0  # time of the last released sample
         self._rates: Rates | None = None  # its rates
         self._dt: float | None = None  # typical interval: a clipped running mean of released steps
+        self._max_step_s = gap_s  # a longer step is suspect: STEP_FACTOR × the typical interval, at most a gap
+        self._limits = (self.GYRO_FLOOR_RPS, self.MAX_ANG_ACCEL_RPS2, self.ACCEL_FLOOR_MPS2, self.MAX_JERK_MPS3)
         self._chains: list[list[Held]] = []
 
     @property
@@ -65,6 +67,31 @@ class ImuGuard:
 
     def push(self, s: ImuSample, dth: list[float], dv: list[float]) -> tuple[ImuSample, ...]:
         """The samples to integrate now, in order (none while ``s`` or earlier ones wait for their look-ahead)."""
+        # The common case inline, on floats (this runs for every sample): nothing held, the sample continues.
+        r = self._rates
+        if r is not None and not self._chains:
+            step = s.time_s - self._t
+            if 0.0 < step <= self._max_step_s:
+                k = 1.0 / s.dt_s
+                w0, w1, w2, f0, f1, f2 = dth[0] * k, dth[1] * k, dth[2] * k, dv[0] * k, dv[1] * k, dv[2] * k
+                floor_w, alpha, floor_f, jerk = self._limits
+                lw, lf = floor_w + alpha * step, floor_f + jerk * step
+                if (
+                    abs(w0 - r[0]) <= lw and abs(w1 - r[1]) <= lw and abs(w2 - r[2]) <= lw
+                    and abs(f0 - r[3]) <= lf and abs(f1 - r[4]) <= lf and abs(f2 - r[5]) <= lf
+                ):  # fmt: skip
+                    dt = self._dt  # _step_done, inline
+                    d2 = dt + dt
+                    dt += ((step if step < d2 else d2) - dt) * 0.0625
+                    self._dt = dt
+                    m = self.STEP_FACTOR * dt
+                    self._max_step_s = m if m < self.gap_s else self.gap_s
+                    self._t = s.time_s
+                    self._rates = (w0, w1, w2, f0, f1, f2)
+                    return (s,)
+        return self._push(s, dth, dv)
+
+    def _push(self, s: ImuSample, dth: list[float], dv: list[float]) -> tuple[ImuSample, ...]:
         last = self._t
         rates = _rates(s, dth, dv)
         if last is None:
@@ -73,7 +100,7 @@ class ImuGuard:
             step = s.time_s - last
             if -self.backward_s <= step <= 0.0:
                 return (s,)  # a repeat or a late sample: dropped by the navigator in any case
-            fits = 0.0 < step <= self._max_step() and plausible(self._rates, rates, step)
+            fits = 0.0 < step <= self._max_step_s and self.plausible(self._rates, rates, step)
         if fits and not self._chains:
             return self._release(s, rates)
         # A held chain the sample continues in time and in value outranks the released stream: a real jump in
@@ -103,21 +130,36 @@ class ImuGuard:
         for chain in self._chains:
             tail = chain[-1]
             step = s.time_s - tail[0].time_s
-            if 0.0 < step <= self.gap_s and (not in_value or plausible(tail[3], rates, step)):
+            if 0.0 < step <= self.gap_s and (not in_value or self.plausible(tail[3], rates, step)):
                 return chain
         return None
 
-    def _max_step(self) -> float:
+    def plausible(self, a: Rates | None, b: Rates, step: float) -> bool:
+        """Whether rates ``b`` can follow rates ``a`` after ``step`` seconds (the dynamics limits)."""
+        if a is None:
+            return True
+        floor_w, alpha, floor_f, jerk = self._limits
+        lw, lf = floor_w + alpha * step, floor_f + jerk * step
+        return all(abs(x - y) <= lw for x, y in zip(a[:3], b[:3], strict=True)) and all(
+            abs(x - y) <= lf for x, y in zip(a[3:], b[3:], strict=True)
+        )
+
+    def _step_done(self, step: float) -> None:
+        """A released step: the typical interval follows it, clipped at twice its value (an isolated long step
+        moves it little, a slower stream soon), and the suspect step with it."""
         dt = self._dt
-        return self.gap_s if dt is None else min(self.STEP_FACTOR * dt, self.gap_s)
+        d2 = dt + dt
+        dt += ((step if step < d2 else d2) - dt) * 0.0625
+        self._dt = dt
+        m = self.STEP_FACTOR * dt
+        self._max_step_s = m if m < self.gap_s else self.gap_s
 
     def _release(self, s: ImuSample, rates: Rates) -> tuple[ImuSample]:
-        last, dt = self._t, self._dt
-        if dt is None:
-            dt = self._dt = min(s.dt_s, self.gap_s)  # the sample's own interval until steps are seen
-        if last is not None and 0.0 < (step := s.time_s - last) <= self.gap_s:
-            # Clipped at twice the current value: an isolated long step moves it little, a slower stream soon.
-            self._dt = dt + (min(step, 2.0 * dt) - dt) * 0.0625
+        if self._dt is None:  # the sample's own interval until steps are seen
+            self._dt = min(s.dt_s, self.gap_s)
+            self._max_step_s = min(self.STEP_FACTOR * self._dt, self.gap_s)
+        if self._t is not None and 0.0 < (step := s.time_s - self._t) <= self.gap_s:
+            self._step_done(step)
         self._t = s.time_s
         self._rates = rates
         return (s,)
@@ -129,21 +171,10 @@ class ImuGuard:
 
     def _drop(self, chain: list[Held]) -> None:
         step = chain[0][0].time_s - self._t if self._t is not None else 0.0
-        reason = "imu.spike" if 0.0 < step <= self._max_step() else "imu.time_outlier"
+        reason = "imu.spike" if 0.0 < step <= self._max_step_s else "imu.time_outlier"
         self.counters[reason] += len(chain)
 
 
 def _rates(s: ImuSample, dth: list[float], dv: list[float]) -> Rates:
     k = 1.0 / s.dt_s
     return (dth[0] * k, dth[1] * k, dth[2] * k, dv[0] * k, dv[1] * k, dv[2] * k)
-
-
-def plausible(a: Rates | None, b: Rates, step: float) -> bool:
-    """Whether rates ``b`` can follow rates ``a`` after ``step`` seconds (ImuGuard's dynamics limits)."""
-    if a is None:
-        return True
-    lim = ImuGuard.GYRO_FLOOR_RPS + ImuGuard.MAX_ANG_ACCEL_RPS2 * step
-    if abs(b[0] - a[0]) > lim or abs(b[1] - a[1]) > lim or abs(b[2] - a[2]) > lim:
-        return False
-    lim = ImuGuard.ACCEL_FLOOR_MPS2 + ImuGuard.MAX_JERK_MPS3 * step
-    return not (abs(b[3] - a[3]) > lim or abs(b[4] - a[4]) > lim or abs(b[5] - a[5]) > lim)

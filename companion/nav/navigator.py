@@ -105,8 +105,11 @@ class Navigator:
         ):
             c["imu.malformed"] += 1
             return False
+        released = self.imu_guard.push(s, dth, dv)
+        if len(released) == 1:
+            return self._integrate(released[0])
         advanced = False
-        for x in self.imu_guard.push(s, dth, dv):
+        for x in released:
             advanced = self._integrate(x)
         return advanced
 
