@@ -21,8 +21,8 @@ Properties checked by :func:`run_program`:
    beyond the poles is counted ``gps.malformed``; counter names stay a bounded set;
 3. the filter state stays finite: ``nav.filter`` is None or ``healthy()``, and ``estimate()`` is finite;
 4. the filter is never ahead of the IMU stream's latest time by more than one gap (``max_imu_gap_s``): an
-   isolated sample stamped off the stream's clock (time token "off", at least 0.9 s off) is never integrated on its
-   own; only a chain of samples each within a gap of the one before can take the filter there.
+   isolated sample stamped off the stream's clock (time token "off": repeated, late, or at least 0.9 s off) is
+   never integrated on its own; only a chain of samples each within a gap of the one before can take it there.
 """
 
 from __future__ import annotations

@@ -14,7 +14,8 @@ Any other sample is held, with the ones that follow it in time (chains, up to LO
 - a chain of LOOKAHEAD + 1 samples, each within a gap of the one before, is the stream: released in order, so the
   navigator still sees an autopilot reboot (time back to ~0, then consistent) as a reboot and a real gap (IMU
   silent, then resuming consistently) as a gap, LOOKAHEAD samples later. A real rate change faster than the
-  limits (a crash, an impact longer than the look-ahead) is released the same way, never dropped.
+  limits that persists (a crash) is released the same way; only one the next samples undo within the look-ahead
+  (a spike, or a touchdown impact that short, whose Δv GPS then corrects) is dropped.
 
 The first samples of a stream are a jump from nothing: they are held until LOOKAHEAD samples confirm them.
 Steps back by up to ``backward_s`` and repeated stamps pass on at once: the navigator drops them (out of order,
