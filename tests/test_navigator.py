@@ -20,6 +20,7 @@ from companion.nav import state as st
 from companion.nav.config import FilterConfig, VisionConfig
 from companion.nav.filter import ErrorStateFilter
 from companion.nav.gps import gps_velocity
+from companion.nav.imu_guard import ImuGuard
 from companion.nav.navigator import Estimate, Navigator
 from companion.nav.rotation import dcm_to_euler
 from companion.nav.types import GpsFix, ImuSample, NavState, TrackFrame
@@ -143,8 +144,18 @@ def test_clean_stream_initializes_from_gps_and_tracks_truth() -> None:
     _assert_within_bounds(e)
 
 
+class _InitNavigator(Navigator):
+    """Keeps the estimate of the moment it initializes."""
+
+    at_init: Estimate | None = None
+
+    def _initialize(self, fix: GpsFix) -> None:
+        super()._initialize(fix)
+        self.at_init = self.estimate()
+
+
 def test_initial_yaw_is_course_over_ground() -> None:
-    nav = Navigator()
+    nav = _InitNavigator()
     assert nav.estimate() is None
     stream = _clean_stream()
     for kind, item in stream:
@@ -152,9 +163,10 @@ def test_initial_yaw_is_course_over_ground() -> None:
         if nav.initialized:
             break
     first_fix = _sim().gps[0][1]
-    assert kind == "imu" and item.time_s == pytest.approx(0.01)  # the fix at t = 0 waited for the first IMU sample
-    e = nav.estimate()
-    assert e is not None
+    # The fix at t = 0 waited for the first IMU sample, which is integrated once the look-ahead confirmed it.
+    assert kind == "imu" and item.time_s == pytest.approx(0.01 * (1 + ImuGuard.LOOKAHEAD))
+    e = nav.at_init
+    assert e is not None and e.time_s == pytest.approx(0.01)
     course = math.atan2(first_fix.vel_n_mps[1], first_fix.vel_n_mps[0])
     assert e.euler_rad[2] == pytest.approx(course, abs=1e-12)
     true_yaw = dcm_to_euler(_sim().truth.nav_state(0.0).C_b_n)[2]
@@ -340,13 +352,18 @@ def test_backward_time_jump_resets_and_reinitializes() -> None:
     nav = Navigator(_cfg(False))
     _feed(nav, stream[:k])
     assert nav.initialized
-    kind, first = rebooted[0]
-    assert kind == "imu"
-    nav.imu(first)
+    # The first sample on the new clock could be an isolated outlier: the reboot is recognised once the samples
+    # after it confirm the new clock (ImuGuard.LOOKAHEAD of them), and nothing is integrated meanwhile.
+    n = ImuGuard.LOOKAHEAD + 1
+    assert [kind for kind, _ in rebooted[:n]] == ["imu"] * n
+    for _, s in rebooted[: n - 1]:
+        assert not nav.imu(s)
+    assert nav.counters["imu.time_backward"] == 0 and nav.initialized
+    nav.imu(rebooted[n - 1][1])
     assert nav.counters["imu.time_backward"] == 1
     assert nav.counters["filter.reset"] == 1 and nav.reset_counter == 1
     assert not nav.initialized and nav.estimate() is None
-    _feed(nav, rebooted[1:])
+    _feed(nav, rebooted[n:])
     c = nav.counters
     assert c["filter.initialized"] == 2
     assert c["imu.time_backward"] == 1 and c["imu.out_of_order"] == 0 and c["imu.gap"] == 0
