@@ -304,7 +304,7 @@ def write_config(out: Path, imu_rate: float) -> Path:
         f"rate_hz = {float(imu_rate)}\n"
         "[recording]\n"
         f'directory = "{out / "rec"}"\n'
-        "max_file_mb = 100000.0\nmax_file_s = 1e9\nbudget_mb = 1e9\n"
+        "max_file_mb = 100000.0\nmax_file_s = 1e7\nbudget_mb = 1e9\n"
     )
     return cfg
 
