@@ -348,16 +348,18 @@ class Recorder:
         }
 
     # -- records -----------------------------------------------------------------------------------------
-    def _raw(self, channel, link: str, data: bytes) -> None:
+    def _raw(self, channel, link: str, data: bytes, recv_mono_ns: int | None = None) -> None:
         self.seq += 1
-        m = recording_pb2.RawFrame(seq=self.seq, recv_mono_ns=time.monotonic_ns(), link=link, data=data)
+        mono = time.monotonic_ns() if recv_mono_ns is None else recv_mono_ns
+        m = recording_pb2.RawFrame(seq=self.seq, recv_mono_ns=mono, link=link, data=data)
         channel.log(m.SerializeToString(), log_time=time.time_ns())
         self.counts[link] = self.counts.get(link, 0) + 1
         if self._stopped:
             self.unrecorded_frames += 1
 
-    def mavlink_in(self, data: bytes) -> None:
-        self._raw(self.ch_in, "mavlink", data)
+    def mavlink_in(self, data: bytes, recv_mono_ns: int | None = None) -> None:
+        """A received MAVLink frame; ``recv_mono_ns``: the host time the service's decisions used for it."""
+        self._raw(self.ch_in, "mavlink", data, recv_mono_ns)
 
     def control_in(self, event: dict) -> None:
         """A parameter change or command the service carries out (see TOPIC_CONTROL_IN)."""

@@ -181,13 +181,11 @@ class Replayer:
                 raise ReplayError(e.strerror or str(e)) from None
             if rec.server_port is not None and self.on_server is not None:
                 self.on_server(rec.server_port)
-        svc = CompanionService(cfg, _SinkConn(pack=rec is not None), rec)
+        svc = CompanionService(cfg, _SinkConn(pack=rec is not None), rec, replay=True)
         self._accepts = svc.ingest.accepts  # the IMU instance the service takes (rates are per instance)
         self._imu_time = _imu_time(cfg.imu.message)
         svc.on_estimate = lambda t, est: res.estimates.append((t, est))
         svc.status_sink = res.statuses.append
-        svc.target_system = None
-        svc.host_clock = False
         res.service = svc
         return svc
 
@@ -307,7 +305,7 @@ class Replayer:
             except ValueError as e:  # ConfigError, JSONDecodeError: e.g. a recording by another version
                 raise ReplayError(f"{path}: its recorded configuration is not usable ({e}); --config FILE replays "
                                   "it with another") from None  # fmt: skip
-        frames = [(r.seq, r.link, r.data) for r in _raw_frames(read.messages, res)]
+        frames = [(r.seq, r.link, r.data, r.recv_mono_ns * 1e-9) for r in _raw_frames(read.messages, res)]
         frames.sort(key=lambda x: x[0])
         extra = _timed(self._tracks_from_mcap(tracks, res)) if tracks is not None else []
         self.cfg = cfg
@@ -318,7 +316,7 @@ class Replayer:
         imu_type, inputs, gps_add = cfg.imu.message, res.inputs, res.gps.add
         with self._bar(len(frames), "msg") as bar:
             ti = 0
-            for _, link, data in self._paced(frames, res):
+            for _, link, data, recv_s in self._paced(frames, res):
                 if link == "mavlink":
                     for msg in parser.parse_buffer(data) or []:
                         mtype = msg.get_type()
@@ -327,7 +325,7 @@ class Replayer:
                             self._count_imu(msg, res)
                         elif mtype == "GPS_RAW_INT":
                             gps_add(msg.time_usec * 1e-6)
-                        svc.handle(msg)
+                        svc.handle(msg, recv_s)
                     t_now = _last_t(svc)
                     while ti < len(extra) and extra[ti][0] <= t_now:
                         svc.handle_tracks(extra[ti][1])
@@ -386,7 +384,7 @@ class Replayer:
                 elif mtype in ("ATTITUDE", "AHRS2") and msg.get_srcComponent() == 1:
                     t = msg.time_boot_ms * 1e-3 if mtype == "ATTITUDE" else _last_t(svc)
                     res.reference.setdefault(f"autopilot {mtype}", []).append((t, msg.roll, msg.pitch, msg.yaw))
-                svc.handle(msg)
+                svc.handle(msg, msg._timestamp)  # host-time decisions on the log's own receive times
                 # Tracks join the stream at their own frame time, as they would have arrived live.
                 while ti < len(track_payloads) and track_payloads[ti][0] <= _last_t(svc):
                     svc.handle_tracks(track_payloads[ti][1])
@@ -511,6 +509,7 @@ def _tlog_messages(data: bytes, res: ReplayResult) -> Iterator[tuple[int, object
             res.bad["unparsable_bytes"] += skipped
             res.bad["bad_frames"] += bad_frames
             skipped = bad_frames = 0
+        msg._timestamp = int.from_bytes(data[i : i + 8], "big") * 1e-6  # the record's host time (pymavlink's field)
         i = good = j + size
         yield i, msg
     if good < n:

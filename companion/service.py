@@ -65,7 +65,9 @@ class CompanionService:
     TRACK_GAP_S = 1.0  # a longer silence of the camera worker is counted (tracks.gap) and announced
     OTHER_AUTOPILOT_AFTER_S = 5.0  # another system's autopilot HEARTBEAT is followed only after ours is this silent
 
-    def __init__(self, cfg: ServiceConfig, conn=None, recorder=None) -> None:
+    def __init__(self, cfg: ServiceConfig, conn=None, recorder=None, replay: bool = False) -> None:
+        """``replay``: fed from a log, not a link (no host-clock bookkeeping; host-time decisions take the time
+        recorded with each input, see :meth:`handle`)."""
         self.cfg = cfg
         self.conn = conn
         self.rec = recorder  # companion.recording.Recorder, or None
@@ -76,7 +78,7 @@ class CompanionService:
         self.ground = None  # companion.gcs.GroundStation (the daemon): ground station, parameters, commands
         # Host-clock bookkeeping per IMU sample (arrival times for latency, TIMESYNC and the IMU watchdog): off in
         # replay, where arrival is not flight time and nothing of it reaches the navigator.
-        self.host_clock = True
+        self.host_clock = not replay
         self.nav = Navigator(cfg.filter)
         self.ingest = ImuIngest(cfg.imu.message, cfg.imu.instance, cfg.imu.rate_hz)
         self.counters: Counter[str] = Counter()
@@ -113,11 +115,14 @@ class CompanionService:
         self.fault_watch = FaultWatch(self)  # flags from the loop (companion/fault_watch.py), not per sample
 
     # -- input ------------------------------------------------------------------------------------------
-    def handle(self, msg) -> None:
-        """Dispatch one received message (or BAD_DATA)."""
+    def handle(self, msg, now_s: float | None = None) -> None:
+        """Dispatch one received message (or BAD_DATA). ``now_s``: its host receive time [s, monotonic], the one
+        clock reading that decisions on host time use (which autopilot to follow); live, read here and recorded
+        with the frame, so that a replay passes the recorded value and decides alike."""
         c = self.counters
+        now = time.monotonic() if now_s is None else now_s
         if self.rec is not None:
-            self.rec.mavlink_in(bytes(msg.get_msgbuf()))
+            self.rec.mavlink_in(bytes(msg.get_msgbuf()), round(now * 1e9))
         mtype = msg.get_type()
         if mtype == "BAD_DATA":
             # pymavlink's reason tells a whole frame whose CRC fails ("invalid MAVLink CRC in msgID ...") from
@@ -139,7 +144,6 @@ class CompanionService:
         src = msg.get_srcSystem()
         if mtype == "HEARTBEAT":
             if msg.autopilot != mavlink.MAV_AUTOPILOT_INVALID and msg.get_srcComponent() == 1:
-                now = time.monotonic()
                 if self.target_system is not None and src != self.target_system:
                     # A second autopilot on the link (or a spoofed heartbeat): keep ours while it is heard; take
                     # the other only once ours has been silent for OTHER_AUTOPILOT_AFTER_S (a SYSID change).

@@ -410,3 +410,37 @@ def test_paced_replay_follows_sensor_time(monkeypatch: pytest.MonkeyPatch) -> No
     # Each item waits for the stamp before it: 5 s up to the gap, then 0.99 s, at 4×; the gap re-anchors.
     assert sum(slept) == pytest.approx((5.0 + 0.99) / 4.0, abs=1e-9)
     assert max(slept) < 0.01
+
+
+
+def test_host_time_decisions_replay_on_the_recorded_receive_times(tmp_path: Path) -> None:
+    """Which autopilot the service follows depends on host time (another system's HEARTBEAT is taken only after
+    ours has been silent 5 s). The receive time that decision used is recorded with the frame, and the replay
+    passes it back: system 2 takes over after 6 s of silence of system 1, live and replayed, although the replay
+    runs in milliseconds (on the replay's own clock system 2 would be refused)."""
+    from companion.recording import TOPIC_MAVLINK_IN, Recorder, RecordingConfig
+    from companion.replay import ReplayResult, _raw_frames, _read_mcap
+    from companion.service import CompanionService
+
+    def link():  # somewhere to send the stream requests: the discard port on loopback
+        return mavutil.mavlink_connection("udpout:127.0.0.1:9", source_system=1)
+
+    rec = Recorder(RecordingConfig(directory=str(tmp_path / "rec"), flush_interval_s=0.0))
+    svc = CompanionService(load_config(None), link(), rec)
+    hb = mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_FIXED_WING, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0, 4, 3)
+    parser = mavlink.MAVLink(None)
+    for system, times in ((1, (0.0, 1.0, 2.0)), (2, (3.0, 8.0, 9.0))):
+        enc = mavlink.MAVLink(None, srcSystem=system, srcComponent=1)
+        for t in times:
+            (msg,) = parser.parse_buffer(hb.pack(enc))
+            svc.handle(msg, now_s=1000.0 + t)
+    assert svc.target_system == 2 and svc.counters["rx.other_autopilot"] == 1  # refused at 3 s, taken at 8 s
+    rec.close()
+    (path,) = (tmp_path / "rec").glob("*.mcap")
+    # The replayer's MAVLink loop, without its IMU checks (a recording of heartbeats alone is refused as a log).
+    again = CompanionService(load_config(None), link(), None, replay=True)
+    records = _raw_frames(_read_mcap(path, (TOPIC_MAVLINK_IN,)).messages, ReplayResult("mcap"))
+    for r in sorted(records, key=lambda r: r.seq):
+        for msg in parser.parse_buffer(r.data) or []:
+            again.handle(msg, r.recv_mono_ns * 1e-9)
+    assert again.target_system == 2 and again.counters["rx.other_autopilot"] == 1
