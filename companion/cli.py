@@ -7,15 +7,7 @@ import argparse
 import sys
 from pathlib import Path
 
-
-def make_out_dir(path: Path, prog: str = "companion") -> bool:
-    """Create an output directory (and its parents); on failure one line on stderr and False (exit status 2)."""
-    try:
-        path.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        print(f"{prog}: error: cannot create {path}: {e.strerror}", file=sys.stderr)
-        return False
-    return True
+from companion.outdir import make_out_dir
 
 
 class _Parser(argparse.ArgumentParser):
@@ -242,9 +234,9 @@ def _run(args: argparse.Namespace) -> int:
         # The live view is the recorder's channels: keep the recorder, without its files.
         cfg.recording.enabled, cfg.recording.files = True, False
     try:
-        from companion.config import _validate
+        from companion.config import validate
 
-        _validate(cfg)  # the overrides too
+        validate(cfg)  # the overrides too
     except ConfigError as e:
         print(f"companion: error: {e}", file=sys.stderr)
         return 2
@@ -275,7 +267,7 @@ def _camera(args: argparse.Namespace) -> int:
         print("companion: error: --max-frames must be at least 1", file=sys.stderr)
         return 2
     from companion.camera.config import load_camera_config, validate
-    from companion.config import ConfigError
+    from companion.tomlconf import ConfigError
 
     try:
         cfg = load_camera_config(args.config)

@@ -3,21 +3,22 @@
 from __future__ import annotations
 
 import dataclasses
+import json
+import os
+import re
 import tomllib
-import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from companion.adapters.mavlink_ingest import IMU_MESSAGES
+from companion.config_schema import problem
 from companion.gcs_config import DiagnosticsConfig, GcsConfig, SigningConfig
+from companion.gcs_config import validate as validate_gcs
 from companion.nav.config import FilterConfig
-from companion.recording import RecordingConfig
-
-
-class ConfigError(ValueError):
-    """A configuration problem, with the offending key in the message."""
+from companion.tomlconf import ConfigError, apply_table
 
 
 @dataclass
@@ -75,6 +76,18 @@ class OutputConfig:
     component_id: int = 197  # MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY
 
 
+@dataclass
+class RecordingConfig:
+    enabled: bool = True
+    directory: str = "recordings"  # relative to the working directory (systemd: the StateDirectory)
+    max_file_mb: float = 256.0  # rotate when a file reaches this size [MiB]
+    max_file_s: float = 600.0  # ... or this age [s]
+    budget_mb: float = 2048.0  # delete the oldest recordings beyond this total [MiB]
+    flush_interval_s: float = 1.0  # crash safety: at most this much is lost on SIGKILL [s]
+    foxglove_port: int = 0  # > 0: serve the same channels on a local Foxglove WebSocket (127.0.0.1)
+    files: bool = True  # False: no MCAP files, only the live view (companion run --no-record --foxglove)
+
+
 def _service_filter() -> FilterConfig:
     """The paper's IMU noise plus RAW_IMU's quantization (1 mG, 1 mrad/s at 100 Hz), as in config/companion.toml."""
     f = FilterConfig()
@@ -114,91 +127,23 @@ class ServiceConfig:
     summary_interval_s: float = 5.0
 
 
-# Shared by every TOML configuration of the project (service, camera worker): every key must exist in the
-# dataclass and the value must have the type its annotation says.
-def _apply(obj: Any, table: dict[str, Any], path: str) -> None:
-    hints = typing.get_type_hints(type(obj))
-    names = {f.name for f in dataclasses.fields(obj)}
-    for key, value in table.items():
-        name = f"{path}{key}"
-        if key not in names:
-            raise ConfigError(f"unknown key {name!r}")
-        current = getattr(obj, key)
-        if dataclasses.is_dataclass(current):
-            if not isinstance(value, dict):
-                raise ConfigError(f"{name!r} must be a table")
-            _apply(current, value, name + ".")
-            continue
-        try:
-            setattr(obj, key, _coerce(value, hints[key], current, name))
-        except OverflowError:  # TOML integers are unbounded: 1e400 written as digits does not fit a float
-            raise ConfigError(f"{name!r} is out of range (an integer beyond the range of a float)") from None
-
-
-def _is_number(v: Any) -> bool:
-    return isinstance(v, int | float) and not isinstance(v, bool)
-
-
-def _coerce(value: Any, hint: Any, current: Any, name: str) -> Any:
-    origin, args = typing.get_origin(hint), typing.get_args(hint)
-    if isinstance(current, np.ndarray):
-        try:
-            arr = np.asarray(value, dtype=float)
-        except (TypeError, ValueError):
-            raise ConfigError(f"{name!r} must be numbers of shape {current.shape}") from None
-        if arr.shape != current.shape:
-            raise ConfigError(f"{name!r} must have shape {current.shape}")
-        return arr
-    if origin is tuple:
-        if not isinstance(value, list) or len(value) != len(current) or not all(map(_is_number, value)):
-            raise ConfigError(f"{name!r} must be a list of {len(current)} numbers")
-        return tuple(float(v) for v in value)
-    if origin is list:
-        if args == (str,):
-            if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
-                raise ConfigError(f"{name!r} must be a list of strings")
-            return list(value)
-        if not isinstance(value, list) or not all(map(_is_number, value)):
-            raise ConfigError(f"{name!r} must be a list of numbers")
-        return [float(v) for v in value]
-    if hint is bool:
-        if not isinstance(value, bool):
-            raise ConfigError(f"{name!r} must be true or false")
-        return value
-    if hint is float:
-        if not _is_number(value):
-            raise ConfigError(f"{name!r} must be a number")
-        return float(value)
-    if hint is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"{name!r} must be an integer")
-        return value
-    if hint is str:
-        if not isinstance(value, str):
-            raise ConfigError(f"{name!r} must be a string")
-        return value
-    raise ConfigError(f"{name!r}: unsupported type {hint}")  # a new field with a type this loader lacks
-
-
-def _leaves(obj: object, path: str = "") -> list[tuple[str, Any]]:
+def leaves(obj: object, path: str = "") -> list[tuple[str, Any]]:
     """Every number, tuple and array setting below ``obj``, by its dotted key."""
     out: list[tuple[str, Any]] = []
     for f in dataclasses.fields(obj):  # type: ignore[arg-type]
         v = getattr(obj, f.name)
         key = f"{path}.{f.name}" if path else f.name
         if dataclasses.is_dataclass(v):
-            out += _leaves(v, key)
+            out += leaves(v, key)
         elif isinstance(v, int | float | tuple | np.ndarray) and not isinstance(v, bool):
             out.append((key, v))
     return out
 
 
-def _validate_schema(cfg: ServiceConfig) -> None:
+def validate_schema(cfg: ServiceConfig) -> None:
     """Each number against companion/config_schema.py (the ranges the parameter protocol uses too), then what
     one key's range cannot say."""
-    from companion.config_schema import problem
-
-    for key, v in _leaves(cfg):
+    for key, v in leaves(cfg):
         why = problem(key, v)
         if why is not None:
             raise ConfigError(why)
@@ -217,28 +162,24 @@ def _validate_schema(cfg: ServiceConfig) -> None:
         )
 
 
-def _validate(cfg: ServiceConfig) -> None:
-    _validate_schema(cfg)
-    import re
-
+def validate(cfg: ServiceConfig) -> None:
+    """Everything a configuration must satisfy (ranges, endpoints, IMU message, ground-station tables); raises
+    :class:`ConfigError` naming the key."""
+    validate_schema(cfg)
     for key in ("listen", "connect"):
         for ep in getattr(cfg.zenoh, key):
             if not re.fullmatch(r"[a-z0-9]+/[^\s]+", ep):
                 raise ConfigError(f"'zenoh.{key}' endpoint {ep!r} must look like tcp/127.0.0.1:7447")
-    from companion.adapters.mavlink_ingest import IMU_MESSAGES
-
     if cfg.imu.message not in IMU_MESSAGES:
         raise ConfigError(f"'imu.message' must be one of {', '.join(IMU_MESSAGES)} (got {cfg.imu.message!r})")
-    from companion.gcs_config import validate as _validate_gcs
-
-    _validate_gcs(cfg)
+    validate_gcs(cfg)
 
 
 def config_from_dict(table: dict[str, Any]) -> ServiceConfig:
     """A configuration from a plain table (e.g. the one stored in a recording), validated like a file."""
     cfg = ServiceConfig()
-    _apply(cfg, table, "")
-    _validate(cfg)
+    apply_table(cfg, table, "")
+    validate(cfg)
     return cfg
 
 
@@ -258,9 +199,9 @@ def load_config(path: Path | None) -> ServiceConfig:
             raise ConfigError(f"{path}: arrays or tables nested too deeply") from None
         except ValueError as e:  # tomllib's int() of an integer of more than 4300 digits
             raise ConfigError(f"{path}: {e}") from None
-        _apply(cfg, table, "")
+        apply_table(cfg, table, "")
     resolve_directories(cfg)
-    _validate(cfg)
+    validate(cfg)
     return cfg
 
 
@@ -268,8 +209,6 @@ def resolve_directories(cfg: ServiceConfig, environ: dict[str, str] | None = Non
     """Resolve the systemd-dependent paths in place: ``state_directory`` "" → ``$STATE_DIRECTORY`` (first entry)
     or "."; a relative ``recording.directory`` → under ``state_directory``; ``time_offset_file`` "" →
     ``$RUNTIME_DIRECTORY/time_offset.json`` when that is set. Paths given on the command line are not touched."""
-    import os
-
     env = os.environ if environ is None else environ
     if not cfg.state_directory:
         cfg.state_directory = env.get("STATE_DIRECTORY", "").split(":")[0] or "."
@@ -282,6 +221,4 @@ def resolve_directories(cfg: ServiceConfig, environ: dict[str, str] | None = Non
 
 def as_json(cfg: ServiceConfig) -> str:
     """The resolved configuration as one JSON line, for logging once at start."""
-    import json
-
     return json.dumps(dataclasses.asdict(cfg), default=lambda o: o.tolist() if isinstance(o, np.ndarray) else str(o))

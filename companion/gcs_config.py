@@ -7,6 +7,8 @@ import re
 from dataclasses import dataclass, field
 from typing import Any
 
+from companion.tomlconf import ConfigError
+
 # udpout/udpin/tcp/tcpin:HOST:PORT as pymavlink spells them, or a serial device (a telemetry radio on USB).
 _NET_URL = re.compile(r"(udpout|udpin|tcp|tcpin):([^:\s]+):(\d{1,5})")
 PARAM_ENCODINGS = ("auto", "c_cast", "bytewise")
@@ -76,8 +78,6 @@ def _host_port(url: str) -> tuple[str, str, int] | None:
 def validate(cfg: Any) -> None:
     """Check the ``gcs`` and ``signing`` tables of a ServiceConfig beyond their numbers' ranges (those are in
     companion/config_schema.py); raises ConfigError."""
-    from companion.config import ConfigError
-
     g, s = cfg.gcs, cfg.signing
     hp = _host_port(g.url)
     if hp is None and not g.url.startswith("/dev/"):

@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from companion.config import ConfigError, validate_schema
 from companion.config_schema import SCHEMA, Spec
 
 log = logging.getLogger("companion.params")
@@ -144,7 +145,7 @@ def decode(p: ParamDef, wire: float, bytewise: bool) -> float:
     return float(wire)
 
 
-def _config_value(cfg: Any, p: ParamDef) -> float | int:
+def config_value(cfg: Any, p: ParamDef) -> float | int:
     v = _get(cfg, p.path)
     return int(v) if p.type == INT32 else float(v)
 
@@ -186,14 +187,12 @@ def load_persisted(cfg: Any) -> dict[str, float | int]:
         out[name] = v
     # Each value is in its range; together with the TOML they must still hold what ranges cannot say (e.g. an IMU
     # gap threshold longer than one IMU period), or the daemon would start on a configuration the loader refuses.
-    from companion.config import ConfigError, _validate_schema
-
     trial = copy.deepcopy(cfg)
     for name, v in out.items():
         p = BY_NAME[name]
         _set(trial, p.path, _to_field(p, v, _get(trial, p.path)))
     try:
-        _validate_schema(trial)
+        validate_schema(trial)
     except ConfigError as e:
         log.warning("ignoring persisted parameters %s, using the configuration's values: %s", path, e)
         return {}
@@ -220,7 +219,7 @@ class ParamStore:
     def value(self, p: ParamDef) -> float | int:
         if p.name in self.pending:
             return self.pending[p.name]
-        return _config_value(self.cfg, p)
+        return config_value(self.cfg, p)
 
     def set(self, p: ParamDef, value: float | int) -> bool:
         """Store a validated value; True when it changed. Applies it to the configuration when live."""
@@ -260,7 +259,7 @@ def table_markdown() -> str:
     cfg = ServiceConfig()
     rows = ["| name | type | unit | range | default | sets | applies |", "|---|---|---|---|---|---|---|"]
     for p in PARAMS:
-        d = _config_value(cfg, p)
+        d = config_value(cfg, p)
         rows.append(
             f"| `{p.name}` | {'INT32' if p.type == INT32 else 'REAL32'} | {p.unit or '-'} | {p.lo:g} … {p.hi:g} | "
             f"{d:g} | `{p.path}` | {'live' if p.live else 'after restart'} |"

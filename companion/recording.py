@@ -28,7 +28,6 @@ import time
 import weakref
 from collections import deque
 from collections.abc import Iterator
-from dataclasses import dataclass
 from pathlib import Path
 
 import foxglove
@@ -48,6 +47,7 @@ from foxglove.messages import (
 )
 from google.protobuf import descriptor_pb2
 
+from companion.config import RecordingConfig
 from companion.nav.rotation import dcm_to_quat
 from companion.proto import recording_pb2, tracks_pb2
 
@@ -94,18 +94,6 @@ STATUS_SCHEMA = {
     },
 }
 HEALTH_SCHEMA = {"type": "object", "title": "companion.Health"}
-
-
-@dataclass
-class RecordingConfig:
-    enabled: bool = True
-    directory: str = "recordings"  # relative to the working directory (systemd: the StateDirectory)
-    max_file_mb: float = 256.0  # rotate when a file reaches this size [MiB]
-    max_file_s: float = 600.0  # ... or this age [s]
-    budget_mb: float = 2048.0  # delete the oldest recordings beyond this total [MiB]
-    flush_interval_s: float = 1.0  # crash safety: at most this much is lost on SIGKILL [s]
-    foxglove_port: int = 0  # > 0: serve the same channels on a local Foxglove WebSocket (127.0.0.1)
-    files: bool = True  # False: no MCAP files, only the live view (companion run --no-record --foxglove)
 
 
 class _SinkErrors(logging.Filter):

@@ -260,9 +260,9 @@ def accepted(cfg) -> None:
         cam = cfg.camera
         cam.undistort(np.array([[cam.cx_px, cam.cy_px], [0.0, 0.0]]))
         return
-    from companion.config import _leaves, as_json
+    from companion.config import as_json, leaves
     from companion.config_schema import SCHEMA
-    from companion.params import PARAMS, _config_value, normalize
+    from companion.params import PARAMS, config_value, normalize
     from companion.service import CompanionService
 
     from .mavlink_target import MemLink
@@ -273,12 +273,12 @@ def accepted(cfg) -> None:
     svc.request_streams()  # SET_MESSAGE_INTERVAL packs 1e6/rate as a float32
     # The values the configuration's consumers need, whatever the schema says: one table for all of them.
     for p in PARAMS:  # every parameter's value is one the parameter protocol accepts
-        assert normalize(p, _config_value(cfg, p)) is not None, (p.name, _config_value(cfg, p))
+        assert normalize(p, config_value(cfg, p)) is not None, (p.name, config_value(cfg, p))
     assert 0 <= cfg.recording.foxglove_port <= 65535  # a u16 where Foxglove binds it
     C = cfg.filter.vision.C_b_c
     assert np.allclose(C @ C.T, np.eye(3), atol=1e-6) and np.linalg.det(C) > 0
     assert cfg.filter.vision.min_inliers >= 2 and cfg.filter.max_imu_gap_s > 1.0 / cfg.imu.rate_hz
-    for key, v in _leaves(cfg):  # every number finite, each with its schema entry
+    for key, v in leaves(cfg):  # every number finite, each with its schema entry
         assert key in SCHEMA and np.all(np.isfinite(np.asarray(v, dtype=float))), key
 
 

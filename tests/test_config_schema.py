@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from companion.config import ConfigError, ServiceConfig, _leaves, config_from_dict, load_config
+from companion.config import ConfigError, ServiceConfig, config_from_dict, leaves, load_config
 from companion.config_schema import SCHEMA
 from companion.params import PARAMS, load_persisted, normalize
 
@@ -21,7 +21,7 @@ from .e2e_util import BIN, free_port
 
 def test_every_numeric_key_has_a_spec() -> None:
     """A new number without a declared range fails here, not in flight."""
-    keys = [k for k, _ in _leaves(ServiceConfig())]
+    keys = [k for k, _ in leaves(ServiceConfig())]
     assert [k for k in keys if k not in SCHEMA] == []
     assert sorted(set(SCHEMA) - set(keys)) == []  # and no entry for a key that does not exist
 

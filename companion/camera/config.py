@@ -11,8 +11,8 @@ from pathlib import Path
 import numpy as np
 
 from companion.adapters.zenoh_io import DEFAULT_ENDPOINT, ZenohConfig
-from companion.config import ConfigError, _apply
 from companion.nav.rotation import C_B_C_NOSE
+from companion.tomlconf import ConfigError, apply_table
 
 from .model import DISTORTION_MODELS, CameraModel
 from .tracker import TrackerConfig
@@ -155,6 +155,6 @@ def load_camera_config(path: Path | None) -> CameraWorkerConfig:
             raise ConfigError(f"{path}: arrays or tables nested too deeply") from None
         except ValueError as e:  # tomllib's int() of an integer of more than 4300 digits
             raise ConfigError(f"{path}: {e}") from None
-        _apply(cfg, table, "")
+        apply_table(cfg, table, "")
     validate(cfg)
     return cfg

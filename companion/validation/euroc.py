@@ -86,7 +86,6 @@ from numpy.typing import NDArray
 from scipy.stats import chi2
 
 from companion.camera.model import CameraModel
-from companion.cli import make_out_dir
 from companion.data import euroc, paths
 from companion.nav import earth
 from companion.nav import state as st
@@ -94,6 +93,7 @@ from companion.nav.config import FilterConfig, GpsConfig, ImuNoiseConfig, Initia
 from companion.nav.navigator import Navigator
 from companion.nav.rotation import dcm_to_euler, euler_to_dcm, quat_to_dcm, wrap_pi
 from companion.nav.types import AidStatus, GpsFix, ImuSample, NavState, TrackFrame
+from companion.outdir import make_out_dir
 from sitl import geo
 from sitl.sensors import CameraModel as SimCameraModel
 from sitl.sensors import camera_points

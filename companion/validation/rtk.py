@@ -52,12 +52,12 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from companion.cli import make_out_dir
 from companion.data import paths, rtk_drive
 from companion.nav import earth
 from companion.nav.config import FilterConfig
 from companion.nav.rotation import dcm_to_euler, euler_to_dcm
 from companion.nav.types import GpsFix, ImuSample, NavState
+from companion.outdir import make_out_dir
 
 Array = NDArray[np.float64]
 
