@@ -7,6 +7,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from companion.extras import require
 from companion.outdir import make_out_dir
 
 
@@ -301,6 +302,8 @@ def main(argv: list[str] | None = None) -> int:
 
         return run_replay(args)
     if args.cmd == "recover":
+        if not require("companion recover", "mcap"):
+            return 2
         from companion.recover import run_recover
 
         return run_recover(args)
@@ -318,6 +321,8 @@ def main(argv: list[str] | None = None) -> int:
         from companion.data.fetch import main as data_main
 
         return data_main(args)
+    if args.cmd == "validate" and not require(f"companion validate {args.which}", "matplotlib"):
+        return 2
     if args.cmd == "validate" and args.which == "rtk":
         from companion.validation.rtk import main as validate_rtk
 
@@ -329,6 +334,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.cmd == "experiment" and args.which == "paper":
         if args.runs < 1:
             print("companion: error: --runs must be at least 1", file=sys.stderr)
+            return 2
+        if not require("companion experiment", *(["matplotlib", "tqdm"] if args.runs > 1 else ["matplotlib"])):
             return 2
         if not make_out_dir(args.out):
             return 2

@@ -28,6 +28,7 @@ import numpy as np
 
 from companion.adapters.mavlink_io import mavlink
 from companion.config import ServiceConfig, config_from_dict, load_config
+from companion.extras import missing, need, require
 from companion.nav.rotation import wrap_pi
 from companion.recover import same_file
 
@@ -128,6 +129,19 @@ class ReplayResult:
         return self.imu.last
 
 
+class _NoBar:
+    """A progress bar that shows nothing (--quiet, or tqdm not installed)."""
+
+    def __enter__(self) -> _NoBar:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        return None
+
+    def update(self, n: int = 1) -> None:
+        return None
+
+
 def detect_kind(path: Path) -> str:
     try:
         with path.open("rb") as f:
@@ -198,10 +212,14 @@ class Replayer:
             if given is not None and self.out_mcap is not None and same_file(given, self.out_mcap):
                 raise ReplayError(f"--out {self.out_mcap} is the input {given} itself; give another output")
         kind = detect_kind(path)
+        why = need("reading an MCAP recording", "mcap") if kind == "mcap" or tracks is not None else None
+        if why is not None:
+            raise ReplayError(why)
         res = ReplayResult(kind)
-        import tqdm  # noqa: F401  (these imports, scipy's among them, are start-up: not on the clock)
+        import companion.service  # noqa: F401  (its imports, scipy's among them, are start-up: not on the clock)
 
-        import companion.service  # noqa: F401
+        if self.progress and not missing("tqdm"):
+            import tqdm  # noqa: F401
 
         t0 = time.perf_counter()
         try:
@@ -289,6 +307,8 @@ class Replayer:
         return items if self.speed <= 0 else _pace(items, res.imu, self.speed)
 
     def _bar(self, total: int, unit: str):
+        if not self.progress or missing("tqdm"):  # tqdm is the [tools] extra's: without it, no bar
+            return _NoBar()
         from tqdm import tqdm
 
         return tqdm(total=total, unit=unit, unit_scale=True, disable=not self.progress, leave=False, file=sys.stderr)
@@ -806,6 +826,8 @@ def run_replay(args) -> int:
                 print(f"companion: error: --csv {args.csv} is the input {given} itself; give another output",
                       file=sys.stderr)  # fmt: skip
                 return EXIT_REFUSED
+    if args.plot and not require("--plot", "matplotlib"):
+        return EXIT_REFUSED
     held = _HeldWarnings()
     root = logging.getLogger()
     root.addHandler(held)
