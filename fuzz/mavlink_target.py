@@ -292,7 +292,7 @@ class Template:
 _TEMPLATES: dict[tuple[str, bool], Template] = {}
 
 
-def _new_service(imu_message: str) -> CompanionService:
+def new_service(imu_message: str) -> CompanionService:
     cfg = load_config(None)
     cfg.imu.message = imu_message
     cfg.zenoh.enabled = False
@@ -315,7 +315,7 @@ def template(imu_message: str, warm: bool) -> Template:
         return t
     from sitl.scenarios import make_scenario, simulate
 
-    svc = _new_service(imu_message)
+    svc = new_service(imu_message)
     sim = simulate(make_scenario("paper", duration_s=WARM_S + 1.0), 0, camera=False, t_end_s=WARM_S)
     fix0 = sim.gps[0][1]
     lat, lon, alt, vel = fix0.lat_rad, fix0.lon_rad, fix0.alt_m, fix0.vel_n_mps

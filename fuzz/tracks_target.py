@@ -98,7 +98,7 @@ def template() -> _Template:
         return _TEMPLATE
     from sitl.scenarios import make_scenario, simulate
 
-    from .mavlink_target import _new_service, snapshot
+    from .mavlink_target import new_service, snapshot
 
     sc = make_scenario("paper", duration_s=12.0)
     sim = simulate(sc, 0, camera=True, t_end_s=10.0)
@@ -109,7 +109,7 @@ def template() -> _Template:
         return encode_tracks(round(fr.time_s * 1e6), fr.ids, fr.uv, sig, fx, fx, fr.seq, source="sim-ideal")
 
     def fresh():
-        svc = _new_service("RAW_IMU")
+        svc = new_service("RAW_IMU")
         svc.target_system = 1
         return svc
 

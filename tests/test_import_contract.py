@@ -253,6 +253,24 @@ def test_function_level_imports_do_not_grow(project) -> None:
     assert len(stmts) <= FUNCTION_LEVEL_BUDGET, f"{len(stmts)} function-level imports in companion/"
 
 
+def private_imports(root: Path, packages: Iterable[str] = SCANNED) -> list[str]:
+    """``from module import _name`` between modules: a private name used by another module is an interface
+    without the name of one."""
+    out = []
+    for pkg in packages:
+        for path in sorted((root / pkg).rglob("*.py")):
+            for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
+                if isinstance(node, ast.ImportFrom):
+                    names = [a.name for a in node.names if a.name.startswith("_") and not a.name.startswith("__")]
+                    if names:
+                        out.append(f"{path.relative_to(root)}:{node.lineno} imports {', '.join(names)}")
+    return out
+
+
+def test_no_private_names_imported_across_modules() -> None:
+    assert private_imports(REPO) == []
+
+
 def _tree(root: Path, files: dict[str, str]) -> None:
     for rel, text in files.items():
         p = root / rel
@@ -285,6 +303,9 @@ def test_the_contract_bites(tmp_path: Path) -> None:
     assert any(v.startswith("companion.recording:1 imports sitl.scenarios: room 'onboard'") for v in found), found
     assert len(found) == 5, found  # numpy, logging onboard, the analysis module's sitl and matplotlib are allowed
     assert cycles(_without_parent_edges(imports)) == [["companion.config", "companion.service"]]
+    assert private_imports(tmp_path, ("companion", "sitl")) == []
+    _tree(tmp_path, {"sitl/render.py": "from companion.config import _apply\n"})
+    assert private_imports(tmp_path, ("companion", "sitl")) == ["sitl/render.py:1 imports _apply"]
     # a cycle closed by a function-level import is one too
     _tree(tmp_path, {"companion/config.py": "def h():\n    from companion.service import Y\n"})
     modules, imports = scan(tmp_path, ("companion", "sitl"))
