@@ -78,6 +78,8 @@ class OutputConfig:
 
 @dataclass
 class RecordingConfig:
+    """``[recording]``: the MCAP recorder (companion/recording.py); here so reading a TOML loads no foxglove."""
+
     enabled: bool = True
     directory: str = "recordings"  # relative to the working directory (systemd: the StateDirectory)
     max_file_mb: float = 256.0  # rotate when a file reaches this size [MiB]
