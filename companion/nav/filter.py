@@ -1,4 +1,4 @@
-"""Error-state Kalman filter over the strapdown INS, on filterpy (the one owner of the covariance).
+"""Error-state Kalman filter over the strapdown INS; its covariance is owned by :class:`.covariance.Covariance`.
 
 The nominal state is integrated by :class:`companion.nav.strapdown.Strapdown` at the IMU rate. The error
 covariance is propagated in steps of at most ``cov_interval_s`` with Φ = I + FΔt + ½(FΔt)² and the
@@ -14,13 +14,13 @@ from collections.abc import Callable
 from functools import lru_cache
 
 import numpy as np
-from filterpy.kalman import KalmanFilter
 from numpy.typing import NDArray
 from scipy.stats import chi2
 
 from . import earth
 from . import state as st
 from .config import FilterConfig
+from .covariance import Covariance
 from .gps import Measurement
 from .rotation import rotvec_to_dcm
 from .strapdown import Strapdown
@@ -63,26 +63,17 @@ class ErrorStateFilter:
     def __init__(self, cfg: FilterConfig, nav: NavState, P0: Array | None = None) -> None:
         self.cfg = cfg
         self.ins = Strapdown(nav)
-        kf = KalmanFilter(dim_x=st.N_STATE, dim_z=2)
-        kf.x = np.zeros((st.N_STATE, 1))
-        P = np.zeros((st.N_STATE, st.N_STATE))
-        P[: st.N_CORE, : st.N_CORE] = initial_covariance(cfg) if P0 is None else P0
-        kf.P = P
-        self.kf = kf
+        self._cov = Covariance(initial_covariance(cfg) if P0 is None else P0)
         self.set_process_noise(cfg.imu)
         self._acc_dt = 0.0
         self._acc = (0.0,) * 6  # Σ bias-corrected Δθ (3) and Δv (3) since the last covariance step
         self.clone_nav: NavState | None = None
-        self._P_ok = True
-        self._P_checked_at: Array | None = None
         self._gap: tuple[float, float] | None = None  # an IMU gap the next covariance step bridges (s, sample dt)
 
     def set_process_noise(self, imu) -> None:
         """Q_c from the IMU settings (:func:`process_noise`), used from the next covariance step on (a live
         parameter change of the noise densities comes through here)."""
-        self._Qc = process_noise(imu)
-        G = st.noise_input(self.nav)
-        self._gqg_diag = np.diag(G @ self._Qc @ G.T).copy()  # the same at every attitude (a test checks)
+        self._cov.set_process_noise(process_noise(imu), st.noise_input(self.nav))
 
     # -- state access ----------------------------------------------------------------------------------
     @property
@@ -95,7 +86,8 @@ class ErrorStateFilter:
 
     @property
     def P(self) -> Array:
-        return self.kf.P
+        """The error covariance (21×21), read-only: it changes only through the named operations."""
+        return self._cov.P
 
     def accel_n_mps2(self) -> Array:
         """Kinematic acceleration in n (specific force plus gravity), for extrapolating back in time."""
@@ -146,34 +138,13 @@ class ErrorStateFilter:
         a = self._acc
         F = st.error_dynamics(self.nav, (a[3] / dt, a[4] / dt, a[5] / dt))  # F holds no body rate: a[0:3] unused
         F *= dt
-        Phi = F @ F
-        Phi *= 0.5
-        Phi += F
-        Phi.reshape(-1)[:: st.N_CORE + 1] += 1.0  # Φ = I + FΔt + ½(FΔt)²
-        # Qd = ½(Φ Q Φᵀ + Q)Δt with G Q Gᵀ diagonal and constant (each sensor's noise is isotropic, so
-        # C Q Cᵀ = Q; see noise_input): P⁺ = Φ (P + ½QΔt) Φᵀ + ½QΔt on the core block, Φ P on the clone columns.
-        half_q = (0.5 * dt) * self._gqg_diag
-        P = self.kf.P
-        if not P.flags.c_contiguous:  # the diagonal view below needs it (every P we make is)
-            P = self.kf.P = np.ascontiguousarray(P)
-        n = st.N_CORE
-        diag = P.reshape(-1)[: n * (st.N_STATE + 1) : st.N_STATE + 1]  # a view: P is C-contiguous
-        diag += half_q
-        if self.clone_nav is None:  # the clone's rows and columns are zero (drop_clone): the core block alone
-            P[:n, :n] = Phi @ P[:n, :n] @ Phi.T
-        else:
-            T = Phi @ P[:n]
-            P[:n, :n] = T[:, :n] @ Phi.T
-            P[:n, n:] = T[:, n:]
-            P[n:, :n] = T[:, n:].T
-        diag += half_q
+        gap = None
         if self._gap is not None:  # this step bridged an IMU gap with one held sample (bridge_gap)
-            P[:9, :9] += self._gap_noise(F * (1.0 / dt), *self._gap)
+            gap = self._gap_noise(F * (1.0 / dt), *self._gap)
             self._gap = None
+        self._cov.propagate(F, dt, self.clone_nav is not None, gap)
         self._acc_dt = 0.0
         self._acc = (0.0,) * 6
-        self._P_ok = self._check_P()
-        self._P_checked_at = P
 
     def bridge_gap(self, gap_s: float, sample_dt_s: float) -> None:
         """Call before an IMU gap of ``gap_s`` is bridged by holding one sample of ``sample_dt_s`` (its rates
@@ -194,43 +165,28 @@ class ErrorStateFilter:
         var_a = n.accel_noise_mps2_per_sqrt_hz**2 / sample_dt_s
         return var_w * (J_w @ J_w.T) + var_a * (J_a @ J_a.T)
 
-    def release(self, states: slice, sd_ne: float, sd_d: float) -> None:
-        """Forget the covariance of one 3-vector block (position or velocity): uncorrelated, σ (N, E, D) =
-        (``sd_ne``, ``sd_ne``, ``sd_d``). The measurement fused next then sets it."""
-        i = states.start
-        self._forget([i, i + 1, i + 2], [sd_ne, sd_ne, sd_d])
-
-    def reset_heading_uncertainty(self, sd_rad: float) -> None:
-        """Forget what the filter knows about heading: φ_D uncorrelated, with σ ``sd_rad`` (after a gate
-        timeout of the heading aid; the other states keep their covariance)."""
-        self._forget([st.ATT.start + 2], [sd_rad])  # φ_D: rotation about down, the heading error
-
-    def _forget(self, idx: list[int], sd: list[float]) -> None:
-        """States ``idx`` uncorrelated with every other, with 1σ ``sd``: their rows and columns of P cleared."""
+    def forget(self, states: slice | list[int], sd: float | list[float]) -> None:
+        """Forget what the filter knows about ``states`` (a slice of :mod:`.state` or indices): uncorrelated with
+        every other state, with 1σ ``sd`` (one per state, or one for all). Used at gate timeouts: position or
+        velocity before the fix is fused again (the fix then sets them), the heading error φ_D for vision."""
+        idx = list(range(st.N_STATE)[states]) if isinstance(states, slice) else list(states)
+        sds = [float(sd)] * len(idx) if isinstance(sd, int | float) else list(sd)
+        if len(sds) != len(idx):
+            raise ValueError(f"{len(idx)} states but {len(sds)} standard deviations")
         self.flush()
-        P = self.kf.P.copy()
-        P[idx, :] = 0.0
-        P[:, idx] = 0.0
-        P[idx, idx] = np.square(sd)
-        self.kf.P = P
+        self._cov.forget(idx, sds)
 
     # -- cloning -----------------------------------------------------------------------------------------
     def clone(self, dt_back: float = 0.0) -> NavState:
         """Clone position and attitude errors at ``dt_back`` before now (the vision keyframe)."""
         self.flush()
-        J = np.eye(st.N_STATE)
-        J[st.N_CORE :, :] = 0.0
-        J[st.CPOS, st.POS] = np.eye(3)
-        J[st.CPOS, st.VEL] = -dt_back * np.eye(3)
-        J[st.CATT, st.ATT] = np.eye(3)
-        self.kf.P = J @ self.kf.P @ J.T
+        self._cov.clone(dt_back)
         self.clone_nav = self.state_at(dt_back)
         return self.clone_nav
 
     def drop_clone(self) -> None:
         self.clone_nav = None
-        self.kf.P[st.N_CORE :, :] = 0.0
-        self.kf.P[:, st.N_CORE :] = 0.0
+        self._cov.drop_clone()
 
     # -- measurement update ---------------------------------------------------------------------------
     def fuse(
@@ -247,13 +203,9 @@ class ErrorStateFilter:
         e_{i+1} = K_i (y_i + H_i e_i). This matters for vision while the heading error is still tens of degrees.
         """
         self.flush()
-        P, H, R, y = self.kf.P, meas.H, meas.R, meas.y
-        S = H @ P @ H.T + R
+        H, R, y = meas.H, meas.R, meas.y
+        S, nis = self._cov.innovation(y, H, R)
         dof = len(y)
-        try:
-            nis = float(y @ np.linalg.solve(S, y))
-        except np.linalg.LinAlgError:
-            nis = float("inf")
         ratio = nis / chi2_gate(gate_prob, dof)
         status = dict(innovation=y.copy(), innovation_var=S.diagonal().copy(), nis=nis, test_ratio=ratio)
         if not math.isfinite(nis) or not np.isfinite(H).all():
@@ -265,7 +217,7 @@ class ErrorStateFilter:
         if relinearize is not None and iterations > 1:
             e = np.zeros(st.N_STATE)
             for _ in range(iterations - 1):
-                e_new = P @ H.T @ np.linalg.solve(H @ P @ H.T + R, y_lin)
+                e_new = self._cov.gain_times(y_lin, H, R)
                 # Re-linearize only while the step is large enough to change the model (≈ 0.3° of attitude).
                 if np.max(np.abs(e_new[st.ATT] - e[st.ATT])) < 5e-3:
                     break
@@ -276,10 +228,7 @@ class ErrorStateFilter:
                     break
                 H, R = m_i.H, m_i.R
                 y_lin = m_i.y + H @ e
-        kf = self.kf
-        kf.x = np.zeros((st.N_STATE, 1))
-        kf.update(y_lin.reshape(-1, 1), R=R, H=H)
-        self._inject(kf.x.ravel())
+        self._inject(self._cov.update(y_lin, H, R))
         return AidStatus(meas.source, meas.time_s, True, reason, **status)
 
     def _iterate_states(self, e: Array) -> tuple[NavState, NavState | None]:
@@ -295,34 +244,20 @@ class ErrorStateFilter:
         return cur, key
 
     def _inject(self, dx: Array) -> None:
-        """Closed-loop correction and ESKF reset: P⁺ = G P Gᵀ with G the identity except its attitude blocks
-        (:func:`state.reset_jacobian`), applied to those rows and columns only."""
+        """Closed-loop correction: the estimated error ``dx`` removed from the nominal state (and the clone),
+        then the ESKF reset of the covariance (:meth:`Covariance.reset`)."""
         st.correct(self.nav, dx[: st.N_CORE])
-        P = self.kf.P.copy()
-        blocks = [(st.ATT, st.reset_jacobian(dx[st.ATT]))]
-        if self.clone_nav is not None:
+        has_clone = self.clone_nav is not None
+        if has_clone:
             cdx = np.zeros(st.N_CORE)
             cdx[st.POS] = dx[st.CPOS]
             cdx[st.ATT] = dx[st.CATT]
             st.correct(self.clone_nav, cdx)
-            blocks.append((st.CATT, st.reset_jacobian(dx[st.CATT])))
-        for b, Gb in blocks:  # the blocks are disjoint: G P Gᵀ one block at a time
-            P[b, :] = Gb @ P[b, :]
-            P[:, b] = P[:, b] @ Gb.T
-        self.kf.P = 0.5 * (P + P.T)
-        self.kf.x = np.zeros((st.N_STATE, 1))
+        self._cov.reset(dx, has_clone)
 
     def healthy(self) -> bool:
         """Finite nominal state and a finite covariance with a non-negative diagonal (cheap: the IMU path)."""
         s = self.nav
         if not (math.isfinite(s.lat_rad) and math.isfinite(s.alt_m) and math.isfinite(sum(s.vel_n_mps.tolist()))):
             return False
-        if self._P_checked_at is not self.kf.P:  # P is replaced, not mutated in place, except by flush()
-            self._P_ok = self._check_P()
-            self._P_checked_at = self.kf.P
-        return self._P_ok
-
-    def _check_P(self) -> bool:
-        P = self.kf.P
-        # The ufuncs' reduce directly: P.sum() and .min() go through numpy's Python wrappers (per covariance step).
-        return bool(math.isfinite(float(np.add.reduce(P, None))) and float(np.minimum.reduce(P.diagonal())) >= 0.0)
+        return self._cov.healthy()

@@ -259,7 +259,8 @@ class Navigator:
             if timed_out and not status.fused:
                 # EKF2's answer: reset the measured states to the receiver (their covariance forgotten, their
                 # correlations dropped) rather than force the fix through a covariance that locked it out.
-                f.release(st.POS if meas.source == "gps_pos" else st.VEL, *self.RELEASE_SD[meas.source])
+                sd_ne, sd_d = self.RELEASE_SD[meas.source]
+                f.forget(st.POS if meas.source == "gps_pos" else st.VEL, [sd_ne, sd_ne, sd_d])
                 status = f.fuse(meas, self.cfg.gps.gate_prob)  # same innovation and H: only P changed
                 if status.fused:
                     status = dataclasses.replace(status, reason="fused_reset")

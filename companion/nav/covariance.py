@@ -1,0 +1,153 @@
+"""The error covariance P and the only operations that write it (the idea of OpenVINS' ``StateHelper``).
+
+:class:`Covariance` is the one owner of P: every change goes through a named operation here (``propagate``,
+``update``, ``clone``, ``drop_clone``, ``forget``, ``reset``, ``set_process_noise``); ``P`` reads as a read-only
+view, so no other module or test can write it. filterpy's ``KalmanFilter`` stays the engine of the update.
+The caller (:class:`companion.nav.filter.ErrorStateFilter`) owns the nominal state and decides when to call
+which operation; the index layout is :mod:`companion.nav.state`'s.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from filterpy.kalman import KalmanFilter
+from numpy.typing import NDArray
+
+from . import state as st
+
+Array = NDArray[np.float64]
+
+
+class Covariance:
+    """P (21×21: the 15 core error states and the 6-state clone) and the operations that change it."""
+
+    def __init__(self, P0: Array) -> None:
+        """``P0``: the core block (15×15; the clone starts absent, its rows and columns zero) or all 21×21."""
+        P0 = np.asarray(P0, float)
+        if P0.shape not in ((st.N_CORE, st.N_CORE), (st.N_STATE, st.N_STATE)):
+            raise ValueError(f"P0 must be {st.N_CORE}×{st.N_CORE} or {st.N_STATE}×{st.N_STATE}, not {P0.shape}")
+        kf = KalmanFilter(dim_x=st.N_STATE, dim_z=2)
+        kf.x = np.zeros((st.N_STATE, 1))
+        P = np.zeros((st.N_STATE, st.N_STATE))
+        P[: P0.shape[0], : P0.shape[1]] = P0
+        kf.P = P
+        self._kf = kf
+        self._gqg_diag = np.zeros(st.N_CORE)
+        self._ok = True
+        self._checked: Array | None = None  # the P array _ok was computed for
+
+    @property
+    def P(self) -> Array:
+        """A read-only view: P changes only through this class's operations."""
+        v = self._kf.P.view()
+        v.flags.writeable = False
+        return v
+
+    def set_process_noise(self, Qc: Array, G: Array) -> None:
+        """Q_c (12×12, :func:`companion.nav.filter.process_noise`) through G (15×12, :func:`state.noise_input`),
+        used from the next :meth:`propagate` on. Only diag(G Q_c Gᵀ) is kept: it is diagonal and the same at
+        every attitude, as each sensor's noise is isotropic (C Q Cᵀ = Q; a test checks)."""
+        self._gqg_diag = np.diag(G @ Qc @ G.T).copy()
+
+    def propagate(self, F_dt: Array, dt: float, has_clone: bool, extra_pva: Array | None = None) -> None:
+        """One covariance step over ``dt`` with the error dynamics ``F_dt`` = FΔt (15×15, :func:`state.
+        error_dynamics` times Δt): Φ = I + FΔt + ½(FΔt)² and Qd = ½(Φ Q Φᵀ + Q)Δt (trapezoidal), i.e.
+        P⁺ = Φ (P + ½QΔt) Φᵀ + ½QΔt on the core block and Φ P on the clone's columns. ``extra_pva`` (9×9) is
+        added to the position, velocity and attitude block afterwards (the noise of a bridged IMU gap)."""
+        Phi = F_dt @ F_dt
+        Phi *= 0.5
+        Phi += F_dt
+        Phi.reshape(-1)[:: st.N_CORE + 1] += 1.0  # Φ = I + FΔt + ½(FΔt)²
+        half_q = (0.5 * dt) * self._gqg_diag
+        kf = self._kf
+        P = kf.P
+        if not P.flags.c_contiguous:  # the diagonal view below needs it (every P made here is)
+            P = kf.P = np.ascontiguousarray(P)
+        n = st.N_CORE
+        diag = P.reshape(-1)[: n * (st.N_STATE + 1) : st.N_STATE + 1]  # a view: P is C-contiguous
+        diag += half_q
+        if not has_clone:  # the clone's rows and columns are zero (drop_clone): the core block alone
+            P[:n, :n] = Phi @ P[:n, :n] @ Phi.T
+        else:
+            T = Phi @ P[:n]
+            P[:n, :n] = T[:, :n] @ Phi.T
+            P[:n, n:] = T[:, n:]
+            P[n:, :n] = T[:, n:].T
+        diag += half_q
+        if extra_pva is not None:
+            P[:9, :9] += extra_pva
+        self._ok = self._check()
+        self._checked = P
+
+    def innovation(self, y: Array, H: Array, R: Array) -> tuple[Array, float]:
+        """S = H P Hᵀ + R and the normalized innovation squared yᵀ S⁻¹ y (inf when S is singular)."""
+        S = H @ self._kf.P @ H.T + R
+        try:
+            nis = float(y @ np.linalg.solve(S, y))
+        except np.linalg.LinAlgError:
+            nis = float("inf")
+        return S, nis
+
+    def gain_times(self, y: Array, H: Array, R: Array) -> Array:
+        """K y = P Hᵀ (H P Hᵀ + R)⁻¹ y without changing P (an iterate of the iterated update)."""
+        P = self._kf.P
+        return P @ H.T @ np.linalg.solve(H @ P @ H.T + R, y)
+
+    def update(self, y: Array, H: Array, R: Array) -> Array:
+        """Kalman update with the innovation ``y``; returns the estimated error δx̂ (21). The caller removes it
+        from the nominal state and then calls :meth:`reset`."""
+        kf = self._kf
+        kf.x = np.zeros((st.N_STATE, 1))
+        kf.update(y.reshape(-1, 1), R=R, H=H)
+        return kf.x.ravel()
+
+    def reset(self, dx: Array, has_clone: bool) -> None:
+        """ESKF reset after the closed-loop correction by ``dx``: P⁺ = G P Gᵀ with G the identity except its
+        attitude blocks (:func:`state.reset_jacobian`), applied to those rows and columns only."""
+        P = self._kf.P.copy()
+        blocks = [(st.ATT, st.reset_jacobian(dx[st.ATT]))]
+        if has_clone:
+            blocks.append((st.CATT, st.reset_jacobian(dx[st.CATT])))
+        for b, Gb in blocks:  # the blocks are disjoint: G P Gᵀ one block at a time
+            P[b, :] = Gb @ P[b, :]
+            P[:, b] = P[:, b] @ Gb.T
+        self._kf.P = 0.5 * (P + P.T)
+        self._kf.x = np.zeros((st.N_STATE, 1))
+
+    def clone(self, dt_back: float) -> None:
+        """Stochastic clone of the position and attitude errors ``dt_back`` before now: P⁺ = J P Jᵀ with the
+        clone rows of J picking δr − δv·dt_back and φ (and dropping any earlier clone)."""
+        J = np.eye(st.N_STATE)
+        J[st.N_CORE :, :] = 0.0
+        J[st.CPOS, st.POS] = np.eye(3)
+        J[st.CPOS, st.VEL] = -dt_back * np.eye(3)
+        J[st.CATT, st.ATT] = np.eye(3)
+        self._kf.P = J @ self._kf.P @ J.T
+
+    def drop_clone(self) -> None:
+        """Marginalize the clone: its rows and columns zero."""
+        P = self._kf.P
+        P[st.N_CORE :, :] = 0.0
+        P[:, st.N_CORE :] = 0.0
+
+    def forget(self, idx: list[int], sd: list[float]) -> None:
+        """States ``idx`` uncorrelated with every other, with 1σ ``sd``: their rows and columns cleared."""
+        P = self._kf.P.copy()
+        P[idx, :] = 0.0
+        P[:, idx] = 0.0
+        P[idx, idx] = np.square(sd)
+        self._kf.P = P
+
+    def healthy(self) -> bool:
+        """A finite P with a non-negative diagonal (checked once per change of P: this runs per IMU sample)."""
+        if self._checked is not self._kf.P:  # P is replaced, not mutated in place, except by propagate()
+            self._ok = self._check()
+            self._checked = self._kf.P
+        return self._ok
+
+    def _check(self) -> bool:
+        P = self._kf.P
+        # The ufuncs' reduce directly: P.sum() and .min() go through numpy's Python wrappers (per covariance step).
+        return bool(math.isfinite(float(np.add.reduce(P, None))) and float(np.minimum.reduce(P.diagonal())) >= 0.0)
