@@ -59,7 +59,7 @@ def test_forget_uncorrelates_the_states_and_sets_their_sigma(rng: np.random.Gene
     f = ErrorStateFilter(FilterConfig(), random_state(rng), A @ A.T + np.eye(st.N_CORE) * 1e-3)
     before = f.P.copy()
     f.forget(st.VEL, [10.0, 10.0, 5.0])
-    f.forget([st.ATT.start + 2], 0.3)
+    f.forget([st.HEADING], 0.3)
     idx = [3, 4, 5, 8]
     np.testing.assert_array_equal(np.diag(f.P)[idx], [100.0, 100.0, 25.0, 0.09])
     off = f.P[idx].copy()

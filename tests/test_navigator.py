@@ -178,6 +178,34 @@ def test_initial_yaw_is_course_over_ground() -> None:
     np.testing.assert_allclose(e.vel_n_mps, first_fix.vel_n_mps)
 
 
+@pytest.mark.parametrize("min_speed_mps", [1.0, 3.0])
+def test_configured_min_speed_initializes_with_the_course(min_speed_mps: float) -> None:
+    """A flight at 1.5 m/s: with a configured 1.0 m/s the navigator initializes with its heading from the course
+    (σ the configured yaw σ); with the default 3.0 it waits for motion."""
+    cfg = _cfg(False)
+    cfg.init.min_speed_mps = min_speed_mps
+    nav = _InitNavigator(cfg)
+    first_fix = None
+    for kind, item in _clean_stream():
+        if kind == "gps":
+            v = item.vel_n_mps
+            k = 1.5 / math.hypot(v[0], v[1])
+            item = dataclasses.replace(item, vel_n_mps=np.array([v[0] * k, v[1] * k, v[2]]))
+            first_fix = first_fix or item
+        getattr(nav, kind)(item)
+        if nav.initialized or item.time_s > 3.0:
+            break
+    assert first_fix is not None
+    if min_speed_mps > 1.5:
+        assert not nav.initialized and nav.counters["gps.waiting_for_motion"] >= 3
+        return
+    e = nav.at_init
+    assert e is not None
+    assert e.euler_rad[2] == pytest.approx(math.atan2(first_fix.vel_n_mps[1], first_fix.vel_n_mps[0]), abs=1e-12)
+    assert e.sd_euler_rad[2] < 2.0 * cfg.init.yaw_rad  # not the unknown heading's π
+    assert any("yaw from course" in ev for ev in nav.events)
+
+
 def test_same_stream_gives_bit_identical_estimates() -> None:
     a = _clean_run()
     b = _feed(Navigator(_cfg(True)), _clean_stream())

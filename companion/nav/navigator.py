@@ -312,8 +312,9 @@ class Navigator:
         v = np.array(fix.vel_n_mps, float)
         if not np.isfinite(v[2]):
             v[2] = 0.0
-        speed = math.hypot(v[0], v[1])
-        yaw = math.atan2(v[1], v[0]) if speed > 3.0 else 0.0
+        # The course gives the heading above the configured speed; at 0 (initialize at once) it is unknown.
+        from_course = cfg.init.min_speed_mps > 0.0 and math.hypot(v[0], v[1]) > cfg.init.min_speed_mps
+        yaw = math.atan2(v[1], v[0]) if from_course else 0.0
         C = euler_to_dcm(roll, pitch, yaw)
         lever_n = C @ np.asarray(cfg.gps.lever_arm_b_m, float)
         lat, lon, alt = earth.displace(fix.lat_rad, fix.lon_rad, fix.alt_m, -lever_n)
@@ -327,8 +328,8 @@ class Navigator:
         s_vd = s_v if fix.has_vel_d else cfg.init.vel_d_unmeasured_mps
         P0[st.POS, st.POS] = np.diag([s_ne**2, s_ne**2, s_d**2])
         P0[st.VEL, st.VEL] = np.diag([s_v**2, s_v**2, s_vd**2])
-        if speed <= 3.0:
-            P0[8, 8] = math.pi**2  # heading unknown until the vehicle moves or vision sees it
+        if not from_course:
+            P0[st.HEADING, st.HEADING] = math.pi**2  # heading unknown until the vehicle moves or vision sees it
         if self._bias_prior is not None:
             nav.bias_gyro_rps, nav.bias_accel_mps2, P0[st.BG, st.BG], P0[st.BA, st.BA] = (
                 x.copy() for x in self._bias_prior
@@ -338,7 +339,7 @@ class Navigator:
         self._last_gps_fused_t = fix.time_s
         self._gps_lost = False
         self.counters["filter.initialized"] += 1
-        self.events.append("initialized from GPS (yaw from " + ("course)" if speed > 3.0 else "default)"))
+        self.events.append("initialized from GPS (yaw from " + ("course)" if from_course else "default)"))
 
     def reset(self, reason: str) -> None:
         """Drop the solution; it re-initializes from the next good GPS fix. Bumps ``reset_counter``.

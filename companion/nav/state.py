@@ -18,6 +18,7 @@ from .types import NavState
 
 POS, VEL, ATT, BG, BA = slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12), slice(12, 15)
 CPOS, CATT = slice(15, 18), slice(18, 21)
+HEADING = ATT.start + 2  # φ_D, the rotation error about down: the heading error
 N_CORE = 15
 N_STATE = 21
 

@@ -21,7 +21,7 @@ from .config import VisionConfig
 from .epipolar import EpipolarSolution, refine_motion, solve_translation
 from .gps import Measurement
 from .rotation import skew
-from .state import ATT, CATT, CPOS, N_STATE, POS, VEL
+from .state import ATT, CATT, CPOS, HEADING, N_STATE, POS, VEL
 from .types import AidStatus, NavState, TrackFrame
 
 Array = NDArray[np.float64]
@@ -203,7 +203,7 @@ class VisionAid:
                 self._gated_since = frame.time_s
             elif frame.time_s - self._gated_since > cfg.gate_timeout_s and self._n_gated >= 3:
                 # Not one outlier: every attempt for gate_timeout_s rejected, none fused (the clone goes below).
-                filt.forget([ATT.start + 2], heading_sd_rad)  # φ_D: rotation about down, the heading error
+                filt.forget([HEADING], heading_sd_rad)
                 self._gated_since, self._n_gated = None, 0
                 status.extra["heading_reset"] = 1.0
         # Next frame starts a fresh keyframe (no shared pixel noise between fused pairs).
