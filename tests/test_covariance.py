@@ -35,9 +35,7 @@ def test_the_covariance_is_read_only_outside_its_owner(rng: np.random.Generator)
 def test_no_module_or_test_writes_the_covariance() -> None:
     """Outside the owner nothing assigns to P or reaches into the filterpy engine that holds it."""
     offenders = []
-    for path in sorted(
-        [*(ROOT / "companion").rglob("*.py"), *(ROOT / "tests").rglob("*.py"), *(ROOT / "bench").rglob("*.py")]
-    ):
+    for path in sorted(p for d in ("companion", "tests", "bench", "sitl", "fuzz") for p in (ROOT / d).rglob("*.py")):
         if path in OWNER or path == Path(__file__).resolve():
             continue
         for n, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1):

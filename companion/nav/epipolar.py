@@ -19,6 +19,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .rotation import dcm_to_rotvec, rotvec_to_dcm
+from .types import SolutionReason
 
 Array = NDArray[np.float64]
 
@@ -39,7 +40,7 @@ class EpipolarSolution:
     """Result of :func:`solve_translation`."""
 
     ok: bool
-    reason: str  # "ok" or why not
+    reason: SolutionReason  # "ok" or why not
     uv_T: Array  # (u_T, v_T)
     cov: Array  # 2×2 covariance of uv_T from the pixel noise
     inliers: NDArray[np.bool_]
@@ -103,7 +104,7 @@ def solve_translation(
     nan2 = np.full(2, np.nan)
     empty = np.zeros(n, dtype=bool)
 
-    def fail(reason: str, parallax: float = float("nan"), cond: float = float("nan")) -> EpipolarSolution:
+    def fail(reason: SolutionReason, parallax: float = float("nan"), cond: float = float("nan")) -> EpipolarSolution:
         return EpipolarSolution(False, reason, nan2, np.full((2, 2), np.nan), empty, parallax, np.zeros((2, 3)), cond)
 
     if n < max(2, min_inliers):
@@ -188,7 +189,7 @@ class MotionSolution:
     """Result of :func:`refine_motion`: translation direction and a rotation correction, jointly."""
 
     ok: bool
-    reason: str
+    reason: SolutionReason
     uv_T: Array
     theta: Array  # rotation correction: R_c,true ≈ exp([θ×]) R_c,given
     cov: Array  # 5×5 covariance of [u_T, v_T, θ]

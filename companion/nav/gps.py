@@ -15,14 +15,14 @@ from . import earth
 from .config import GpsConfig
 from .rotation import skew
 from .state import ATT, BA, BG, EYE3, N_STATE, POS, VEL
-from .types import GpsFix, NavState
+from .types import AidSource, GpsFix, NavState
 
 Array = NDArray[np.float64]
 
 
 @dataclass(frozen=True, slots=True)
 class Measurement:
-    source: str
+    source: AidSource
     time_s: float
     y: Array
     H: Array

@@ -241,7 +241,10 @@ class Navigator:
         dt_back = f.time_s - fix.time_s
         if dt_back > self.cfg.gps.max_delay_s:
             c["gps.stale"] += 1
-            self.statuses.append(AidStatus("gps_pos", fix.time_s, False, "stale"))
+            # One record per source the fix would have fed, as for a fused one.
+            self._record(AidStatus("gps_pos", fix.time_s, False, "stale"))
+            if not math.isnan(fix.vel_n_mps[0]):
+                self._record(AidStatus("gps_vel", fix.time_s, False, "stale"))
             return
         dt_back = max(dt_back, 0.0)
         # Each measurement is built just before it is fused: the position update corrects the state first.

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Literal, get_args
 
 import numpy as np
 from numpy.typing import NDArray
@@ -66,14 +67,42 @@ class TrackFrame:
     seq: int = 0
 
 
+AidSource = Literal["gps_pos", "gps_vel", "vision"]
+AidReason = Literal[
+    # fused (after a gate timeout: once the measured states were forgotten, see Navigator)
+    "fused",
+    "fused_reset",
+    # not fused, any source: innovation outside the χ² gate; non-finite innovation or H; too old, or ahead of the IMU
+    "gated",
+    "invalid",
+    "stale",
+    "future",
+    # vision, the keyframe pairing: this frame became the keyframe; the baseline is still growing
+    "keyframe",
+    "waiting_baseline",
+    # vision, refused by the geometry (vision.vision_measurement and epipolar's solutions)
+    "too_few_tracks",
+    "low_baseline",
+    "translation_off_axis",
+    "low_parallax",
+    "degenerate_geometry",
+    "too_few_inliers",
+    "ill_conditioned",
+]
+SolutionReason = Literal["ok"] | AidReason  # a geometric solution's verdict (vision, epipolar): "ok" or why not
+AID_SOURCES: frozenset[str] = frozenset(get_args(AidSource))
+AID_REASONS: frozenset[str] = frozenset(get_args(AidReason))
+
+
 @dataclass(frozen=True, slots=True)
 class AidStatus:
-    """One record per aid-source measurement considered (PX4 EKF2 style): fused, or rejected and why."""
+    """One record per aid-source measurement considered (PX4 EKF2's EstimatorAidSource): when, the innovation,
+    its variance and test ratio, and whether it was fused or why not. Each update of a source writes exactly one."""
 
-    source: str  # "gps_pos" | "gps_vel" | "vision"
+    source: AidSource
     time_s: float
     fused: bool
-    reason: str  # "fused" or why not
+    reason: AidReason  # the counters are "<source>.<reason>"
     innovation: NDArray[np.float64] = field(default_factory=lambda: np.zeros(0))
     innovation_var: NDArray[np.float64] = field(default_factory=lambda: np.zeros(0))  # diag of S
     nis: float = float("nan")  # yᵀ S⁻¹ y

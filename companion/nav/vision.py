@@ -22,7 +22,7 @@ from .epipolar import EpipolarSolution, refine_motion, solve_translation
 from .gps import Measurement
 from .rotation import skew
 from .state import ATT, CATT, CPOS, HEADING, N_STATE, POS, VEL
-from .types import AidStatus, NavState, TrackFrame
+from .types import AidReason, AidStatus, NavState, SolutionReason, TrackFrame
 
 Array = NDArray[np.float64]
 
@@ -59,7 +59,7 @@ def vision_measurement(
     dt_back: float,
     cfg: VisionConfig,
     rng: np.random.Generator,
-) -> tuple[Measurement | None, str, EpipolarSolution | None, VisionGeometry]:
+) -> tuple[Measurement | None, SolutionReason, EpipolarSolution | None, VisionGeometry]:
     """(y, H, R) of the translation-direction measurement, or None and the reason it is refused.
 
     ``key`` is the clone's nominal state at the keyframe time, ``cur`` the nominal state at the frame time
@@ -211,7 +211,7 @@ class VisionAid:
         filt.drop_clone()
         return status
 
-    def _new_key(self, filt, frame: TrackFrame, dt_back: float, reason: str) -> AidStatus:
+    def _new_key(self, filt, frame: TrackFrame, dt_back: float, reason: AidReason) -> AidStatus:
         if len(frame.ids) < self.cfg.min_tracks:
             self.key_frame = None
             filt.drop_clone()
