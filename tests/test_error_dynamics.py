@@ -114,15 +114,16 @@ def test_process_noise_is_attitude_independent() -> None:
     """The filter takes G Q Gᵀ as a constant diagonal (each sensor's noise is isotropic); it is, at any attitude,
     and with an anisotropic gyro noise it would not be (so the check can fail)."""
     from companion.nav.config import FilterConfig
-    from companion.nav.filter import ErrorStateFilter
+    from companion.nav.filter import ErrorStateFilter, process_noise
 
     rng = np.random.default_rng(11)
     filt = ErrorStateFilter(FilterConfig(), random_state(rng))
+    Qc, held = process_noise(filt.cfg.imu), filt._cov._gqg_diag  # what the covariance owner propagates with
     for _ in range(20):
         G = st.noise_input(random_state(rng))
-        assert np.allclose(G @ filt._Qc @ G.T, np.diag(filt._gqg_diag), rtol=0.0, atol=1e-12 * filt._Qc.max())
-    Q_aniso = filt._Qc.copy()
+        assert np.allclose(G @ Qc @ G.T, np.diag(held), rtol=0.0, atol=1e-12 * Qc.max())
+    Q_aniso = Qc.copy()
     Q_aniso[0, 0] *= 4.0
     G = st.noise_input(random_state(rng))
     GQG = G @ Q_aniso @ G.T
-    assert not np.allclose(GQG, np.diag(np.diag(GQG)), rtol=0.0, atol=1e-12 * filt._Qc.max())
+    assert not np.allclose(GQG, np.diag(np.diag(GQG)), rtol=0.0, atol=1e-12 * Qc.max())
