@@ -58,7 +58,10 @@ def initial_covariance(cfg: FilterConfig) -> Array:
 
 
 class ErrorStateFilter:
-    """15-state ESKF plus a 6-state clone (position and attitude at the vision keyframe)."""
+    """15-state ESKF plus a 6-state clone (position and attitude at the vision keyframe).
+
+    The nominal state is the strapdown's; the covariance is :class:`Covariance`'s, changed only through the
+    operations here (propagate/flush, fuse, clone, drop_clone, forget, set_process_noise) and read as ``P``."""
 
     def __init__(self, cfg: FilterConfig, nav: NavState, P0: Array | None = None) -> None:
         self.cfg = cfg
@@ -210,7 +213,6 @@ class ErrorStateFilter:
         status = dict(innovation=y.copy(), innovation_var=S.diagonal().copy(), nis=nis, test_ratio=ratio)
         if not math.isfinite(nis) or not np.isfinite(H).all():
             return AidStatus(meas.source, meas.time_s, False, "invalid", **status)
-        reason = "fused"
         if ratio > 1.0:
             return AidStatus(meas.source, meas.time_s, False, "gated", **status)
         y_lin = y
@@ -229,7 +231,7 @@ class ErrorStateFilter:
                 H, R = m_i.H, m_i.R
                 y_lin = m_i.y + H @ e
         self._inject(self._cov.update(y_lin, H, R))
-        return AidStatus(meas.source, meas.time_s, True, reason, **status)
+        return AidStatus(meas.source, meas.time_s, True, "fused", **status)
 
     def _iterate_states(self, e: Array) -> tuple[NavState, NavState | None]:
         cur = self.nav.copy()
