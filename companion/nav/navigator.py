@@ -241,7 +241,10 @@ class Navigator:
         dt_back = f.time_s - fix.time_s
         if dt_back > self.cfg.gps.max_delay_s:
             c["gps.stale"] += 1
-            self.statuses.append(AidStatus("gps_pos", fix.time_s, False, "stale"))
+            # One record per source the fix would have fed, as for a fused one.
+            self._record(AidStatus("gps_pos", fix.time_s, False, "stale"))
+            if not math.isnan(fix.vel_n_mps[0]):
+                self._record(AidStatus("gps_vel", fix.time_s, False, "stale"))
             return
         dt_back = max(dt_back, 0.0)
         # Each measurement is built just before it is fused: the position update corrects the state first.
@@ -259,7 +262,8 @@ class Navigator:
             if timed_out and not status.fused:
                 # EKF2's answer: reset the measured states to the receiver (their covariance forgotten, their
                 # correlations dropped) rather than force the fix through a covariance that locked it out.
-                f.release(st.POS if meas.source == "gps_pos" else st.VEL, *self.RELEASE_SD[meas.source])
+                sd_ne, sd_d = self.RELEASE_SD[meas.source]
+                f.forget(st.POS if meas.source == "gps_pos" else st.VEL, [sd_ne, sd_ne, sd_d])
                 status = f.fuse(meas, self.cfg.gps.gate_prob)  # same innovation and H: only P changed
                 if status.fused:
                     status = dataclasses.replace(status, reason="fused_reset")
@@ -311,8 +315,9 @@ class Navigator:
         v = np.array(fix.vel_n_mps, float)
         if not np.isfinite(v[2]):
             v[2] = 0.0
-        speed = math.hypot(v[0], v[1])
-        yaw = math.atan2(v[1], v[0]) if speed > 3.0 else 0.0
+        # The course gives the heading above the configured speed; at 0 (initialize at once) it is unknown.
+        from_course = cfg.init.min_speed_mps > 0.0 and math.hypot(v[0], v[1]) > cfg.init.min_speed_mps
+        yaw = math.atan2(v[1], v[0]) if from_course else 0.0
         C = euler_to_dcm(roll, pitch, yaw)
         lever_n = C @ np.asarray(cfg.gps.lever_arm_b_m, float)
         lat, lon, alt = earth.displace(fix.lat_rad, fix.lon_rad, fix.alt_m, -lever_n)
@@ -326,8 +331,8 @@ class Navigator:
         s_vd = s_v if fix.has_vel_d else cfg.init.vel_d_unmeasured_mps
         P0[st.POS, st.POS] = np.diag([s_ne**2, s_ne**2, s_d**2])
         P0[st.VEL, st.VEL] = np.diag([s_v**2, s_v**2, s_vd**2])
-        if speed <= 3.0:
-            P0[8, 8] = math.pi**2  # heading unknown until the vehicle moves or vision sees it
+        if not from_course:
+            P0[st.HEADING, st.HEADING] = math.pi**2  # heading unknown until the vehicle moves or vision sees it
         if self._bias_prior is not None:
             nav.bias_gyro_rps, nav.bias_accel_mps2, P0[st.BG, st.BG], P0[st.BA, st.BA] = (
                 x.copy() for x in self._bias_prior
@@ -337,7 +342,7 @@ class Navigator:
         self._last_gps_fused_t = fix.time_s
         self._gps_lost = False
         self.counters["filter.initialized"] += 1
-        self.events.append("initialized from GPS (yaw from " + ("course)" if speed > 3.0 else "default)"))
+        self.events.append("initialized from GPS (yaw from " + ("course)" if from_course else "default)"))
 
     def reset(self, reason: str) -> None:
         """Drop the solution; it re-initializes from the next good GPS fix. Bumps ``reset_counter``.
