@@ -252,17 +252,3 @@ class ParamStore:
         finally:
             os.close(dfd)
 
-
-def table_markdown() -> str:
-    """The parameter table for the README."""
-    from companion.config import ServiceConfig
-
-    cfg = ServiceConfig()
-    rows = ["| name | type | unit | range | default | sets | applies |", "|---|---|---|---|---|---|---|"]
-    for p in PARAMS:
-        d = _config_value(cfg, p)
-        rows.append(
-            f"| `{p.name}` | {'INT32' if p.type == INT32 else 'REAL32'} | {p.unit or '-'} | {p.lo:g} … {p.hi:g} | "
-            f"{d:g} | `{p.path}` | {'live' if p.live else 'after restart'} |"
-        )
-    return "\n".join(rows)

@@ -120,10 +120,6 @@ class ReplayResult:
         return self.imu.n
 
     @property
-    def first_t(self) -> float:
-        return self.imu.first
-
-    @property
     def last_t(self) -> float:
         return self.imu.last
 

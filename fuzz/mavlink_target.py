@@ -765,39 +765,3 @@ def program_from_bytes(data: bytes) -> Program:
 def fuzz_one(data: bytes) -> None:
     run_program(program_from_bytes(data))
 
-
-def minimize(prog: Program, fails) -> Program:
-    """Greedy reduction of a failing program: drop ops, then field overrides, then damage and time tokens, while
-    ``fails(program)`` stays true. The result is what a regression test pins."""
-    import dataclasses
-
-    best = prog
-    changed = True
-    while changed:
-        changed = False
-        i = 0
-        while i < len(best.ops):
-            cand = dataclasses.replace(best, ops=best.ops[:i] + best.ops[i + 1 :])
-            if fails(cand):
-                best, changed = cand, True
-            else:
-                i += 1
-        for i, op in enumerate(best.ops):
-            for f in list(op.fields):
-                if op.kind == "any":
-                    continue
-                trial = dataclasses.replace(op, fields={k: v for k, v in op.fields.items() if k != f})
-                cand = dataclasses.replace(best, ops=[*best.ops[:i], trial, *best.ops[i + 1 :]])
-                if fails(cand):
-                    best, op, changed = cand, trial, True
-            for attr, plain in (("mangle", "none"), ("data", b""), ("src", (1, 1)), ("addr", 0)):
-                if getattr(op, attr) != plain and op.kind not in ("raw", "frame_garbage", "any"):
-                    trial = dataclasses.replace(op, **{attr: plain})
-                    cand = dataclasses.replace(best, ops=[*best.ops[:i], trial, *best.ops[i + 1 :]])
-                    if fails(cand):
-                        best, op, changed = cand, trial, True
-        if best.warm:
-            cand = dataclasses.replace(best, warm=False)
-            if fails(cand):
-                best, changed = cand, True
-    return best
