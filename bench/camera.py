@@ -10,7 +10,7 @@ subscriber's receive time gives the latency to the consumer as well. Baselines m
 the same frames and points: cv2.calcOpticalFlowPyrLK alone (one forward pass), and one full-frame
 goodFeaturesToTrack (what a re-detection costs).
 
-The issue asks for the figures at 150–200 tracks per frame. The worker's default tracker (config/camera.toml:
+The figures are wanted at 150–200 tracks per frame. The worker's default tracker (config/camera.toml:
 max_tracks 180, re-detection when fewer than 60% survive) holds 108–196 on this scene (median 148), so the bench
 re-detects below 85% (``--redetect-fraction``) and holds 153–205 (median 174); everything else is the default.
 The track counts are printed with the figures.

@@ -52,7 +52,7 @@ from benchlib import BIN, ROOT, free_port, proc_cpu_s, proc_memory_kb, process  
 from companion.recording import recorded_outputs  # noqa: E402
 
 PACKAGES = ("companion", "sitl")  # copied to OUT/src at the start of a flight
-RSS_LIMIT_MB_PER_HOUR = 5.0  # the bar: RSS growth after warm-up over one simulated hour
+RSS_LIMIT_MB_PER_HOUR = 5.0  # the bar: RSS growth after warm-up over one simulated hour
 SHMEM_LIMIT_MB = 1.0  # no shared-memory pool mapped into the service (zenoh.shared_memory = false)
 OUTPUTS = ("ATTITUDE", "VISION_POSITION_ESTIMATE")
 _SIM_LINE = re.compile(rb"^sim\s+([0-9.]+) s", re.M)

@@ -110,7 +110,8 @@ def _parser() -> argparse.ArgumentParser:
     rp.add_argument(
         "--csv",
         default=None,
-        help="write estimates as CSV: DESIGN §5's columns first, then position/velocity σ, the biases and their σ",
+        help="write estimates as CSV: the columns of docs/design.md §5 first, then position/velocity σ, "
+        "the biases and their σ",
     )
     rp.add_argument("--plot", default=None, help="write PNG figures into this directory")
     rp.add_argument("--imu-message", default=None, help="tlog/MCAP: the IMU message (default from the config)")

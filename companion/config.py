@@ -45,7 +45,7 @@ class GpsInputConfig:
 
 @dataclass
 class ZenohSettings:
-    """Zenoh per DESIGN §5: peer mode, explicit endpoints, multicast scouting off."""
+    """Zenoh per docs/design.md §5: peer mode, explicit endpoints, multicast scouting off."""
 
     mode: str = "peer"
     listen: list[str] = field(default_factory=lambda: ["tcp/127.0.0.1:7447"])  # workers connect here

@@ -37,7 +37,7 @@ CSV_COLUMNS = [
     "bgx_rps", "bgy_rps", "bgz_rps", "bax_mps2", "bay_mps2", "baz_mps2",
     "sd_bgx_rps", "sd_bgy_rps", "sd_bgz_rps", "sd_bax_mps2", "sd_bay_mps2", "sd_baz_mps2",
 ]  # fmt: skip
-# DESIGN §5: these first, exactly so; the others follow them.
+# docs/design.md §5: these first, exactly so; the others follow them.
 DESIGN_CSV_COLUMNS = CSV_COLUMNS[:13]
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 DATAFLASH_MAGIC = b"\xa3\x95"

@@ -1,4 +1,4 @@
-"""Fuzz targets for the three input surfaces of the companion (issue 8): MAVLink ingest, the tracks decoder and the
+"""Fuzz targets for the three input surfaces of the companion: MAVLink ingest, the tracks decoder and the
 configuration loaders.
 
 Each target module has ``fuzz_one(data: bytes)`` (atheris and the seeded random runner, ``fuzz/run.py``) that turns

@@ -1,1 +1,1 @@
-"""Mock autopilot: truth trajectories, IMU/GPS/camera error models and scenarios (DESIGN.md §1, §4)."""
+"""Mock autopilot: truth trajectories, IMU/GPS/camera error models and scenarios (docs/design.md §1, §4)."""

@@ -1,4 +1,4 @@
-"""Named scenarios (trajectory + sensor models, DESIGN §4 values) and a one-call simulation of all sensors."""
+"""Named scenarios (trajectory + sensor models, docs/design.md §4 values) and a one-call simulation of all sensors."""
 
 from __future__ import annotations
 

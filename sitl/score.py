@@ -84,7 +84,7 @@ def boot_to_sim(t_boot_s: float, now_sim_s: float, jump_s: float | None) -> floa
     return after if abs(after - now_sim_s) <= abs(t_boot_s - now_sim_s) else t_boot_s
 
 
-# Recovery bounds after a fault (paper scenario, DESIGN §4 sensors): an estimate is "recovered" once every error
+# Recovery bounds after a fault (paper scenario, docs/design.md §4 sensors): an estimate is "recovered" once every error
 # stays inside these until the next fault (or the end of the flight). Yaw is bounded only with vision, since
 # without it heading is not observable in straight flight (the paper's negative result, ≈ 8° off).
 RECOVERY_BOUNDS = {"roll_pitch_deg": 1.0, "yaw_deg": 2.0, "pos_h_m": 5.0, "vel_mps": 0.5}

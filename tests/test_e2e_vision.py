@@ -96,7 +96,7 @@ def _camera(zport: int, sport: int) -> list[str]:
 
 @pytest.mark.live
 def test_ideal_tracks_yaw(tmp_path: Path) -> None:
-    """--camera tracks separates tracking error from filter error: yaw RMS over 20–60 s ≤ 0.3° (issue 4).
+    """--camera tracks separates tracking error from filter error: yaw RMS over 20–60 s ≤ 0.3°.
 
     Identical runs used to spread 0.14–0.41°, for two reasons: the service's first SET_MESSAGE_INTERVAL went out up
     to 1 s (wall) after it first heard the autopilot, so the simulator streamed its default 50 Hz IMU for a variable
@@ -123,7 +123,7 @@ def test_ideal_tracks_yaw(tmp_path: Path) -> None:
 @pytest.mark.live
 @pytest.mark.parametrize("restart", [False, True], ids=["steady", "worker_killed_30s_restarted_40s"])
 def test_rendered_frames_through_the_real_tracker(tmp_path: Path, restart: bool) -> None:
-    """With the real tracker in the loop: heading < 1° from 20 s on, yaw RMS ≤ 0.5° over 20–60 s (issue 4).
+    """With the real tracker in the loop: heading < 1° from 20 s on, yaw RMS ≤ 0.5° over 20–60 s.
 
     The restart case SIGKILLs the camera worker at sim 30 s and starts a new one at sim 40 s, both timed on the
     simulator's clock (its status lines), and checks that the flight goes on, in the service's recording that the

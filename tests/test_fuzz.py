@@ -1,4 +1,4 @@
-"""Fuzzing (issue 8): property tests of the three input surfaces, a fixed-seed slice of each fuzz target, and the
+"""Fuzzing: property tests of the three input surfaces, a fixed-seed slice of each fuzz target, and the
 regressions the fuzzers found (each with its minimised input).
 
 Targets and their properties are in ``fuzz/``: MAVLink bytes → parser → service → adapters → navigator

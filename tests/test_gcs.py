@@ -1,4 +1,4 @@
-"""The ground-station link (issue 7): forwarding both ways, the parameter protocol and its persistence, commands,
+"""The ground-station link: forwarding both ways, the parameter protocol and its persistence, commands,
 diagnostics, MAVLink 2 signing, and MAVProxy as the real ground station.
 
 Separate processes on loopback: ``companion run`` between a fake autopilot or ``companion-sitl`` and a fake ground

@@ -303,7 +303,7 @@ def test_tlog_with_tracks_from_mcap(sim_tlog, sim_replay) -> None:
 
 
 def test_bias_sigma_in_estimate_csv_and_plot(sim_replay, tmp_path: Path) -> None:
-    """Bias σ: the covariance diagonal in the estimate, after DESIGN §5's columns in the CSV, ±3σ on the plots."""
+    """Bias σ: the covariance diagonal in the estimate, after the CSV columns of docs/design.md §5, ±3σ on plots."""
     from companion.replay_plots import state_figure
 
     res = sim_replay
@@ -317,7 +317,7 @@ def test_bias_sigma_in_estimate_csv_and_plot(sim_replay, tmp_path: Path) -> None
     rows = list(csv.reader((tmp_path / "e.csv").open()))
     design = ["time_s", "lat_deg", "lon_deg", "alt_m", "vn_mps", "ve_mps", "vd_mps", "roll_deg", "pitch_deg",
               "yaw_deg", "sd_roll_deg", "sd_pitch_deg", "sd_yaw_deg"]  # fmt: skip
-    assert rows[0][:13] == design  # DESIGN §5, first and exactly
+    assert rows[0][:13] == design  # docs/design.md §5, first and exactly
     assert rows[0][-6:] == ["sd_bgx_rps", "sd_bgy_rps", "sd_bgz_rps", "sd_bax_mps2", "sd_bay_mps2", "sd_baz_mps2"]
     assert len(rows) == len(res.estimates) + 1 and all(len(r) == len(rows[0]) for r in rows)
     got = np.array(rows[-1][-6:], dtype=float)

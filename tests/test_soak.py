@@ -109,7 +109,7 @@ def test_short_soak_queues_reported_and_bounded(short: dict) -> None:
 
 @pytest.mark.slow
 def test_soak_one_hour(tmp_path: Path) -> None:
-    """The issue's soak: one simulated hour at 400 Hz with vision, every check of bench/soak.py (`make soak` runs
+    """The soak: one simulated hour at 400 Hz with vision, every check of bench/soak.py (`make soak` runs
     it at 8× over UDP and prints the table); at 4× here, beside other tests."""
     soak = _soak()
     res = soak.soak(tmp_path, soak.Flight(60.0, 400.0, speedup=4.0, link=CI_LINK, seed=1))

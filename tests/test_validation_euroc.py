@@ -1,6 +1,6 @@
-"""`companion validate euroc` on a shortened window of the real EuRoC V1_01 IMU (issue 6).
+"""`companion validate euroc` on a shortened window of the real EuRoC V1_01 IMU.
 
-The window is the first 60 s (scored after 20 s, as the issue asks), seed 0. The full 145 s sequence, pyins and the
+The window is the first 60 s (scored after 20 s, as the full run is), seed 0. The full 145 s sequence, pyins and the
 Monte Carlo ANEES run under ``-m slow``. Also here: the regression test of the fix to
 :func:`companion.nav.epipolar.refine_motion` that this validation exposed (it needs no data).
 """

@@ -1,4 +1,4 @@
-"""Zenoh sessions as DESIGN §5 sets them up: peer mode, explicit endpoints, multicast scouting off by default.
+"""Zenoh sessions as docs/design.md §5 sets them up: peer mode, explicit endpoints, multicast scouting off by default.
 
 The service listens on ``tcp/127.0.0.1:7447``; workers and the simulator connect to it. A fleet router is a
 configuration change (``connect`` to the router's endpoint), not a code change.

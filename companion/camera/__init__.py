@@ -1,4 +1,4 @@
-"""The camera worker (``companion camera``): frames in, feature tracks out on Zenoh (DESIGN §5).
+"""The camera worker (``companion camera``): frames in, feature tracks out on Zenoh (docs/design.md §5).
 
 - :mod:`.model` — pinhole camera with optional radtan / equidistant distortion; pixels → normalized (u, v).
 - :mod:`.tracker` — KLT tracker with bucketed detection and a forward–backward check; pure (no I/O).
@@ -7,6 +7,6 @@
 - :mod:`.config` — ``config/camera.toml`` onto dataclasses, validated.
 - :mod:`.worker` — the loop: source → tracker → FeatureTracks on ``companion/<vehicle>/camera/tracks``.
 
-Coordinates follow DESIGN §2: camera frame c is OpenCV's (x right, y down, z along the optical axis), so
+Coordinates follow docs/design.md §2: camera frame c is OpenCV's (x right, y down, z along the optical axis), so
 u = x/z grows to the right and v = y/z downwards; pixel (0, 0) is the centre of the top-left pixel.
 """

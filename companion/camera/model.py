@@ -11,7 +11,7 @@ from numpy.typing import NDArray
 
 DISTORTION_MODELS = ("none", "radtan", "equidistant")
 
-#: The simulator's camera (DESIGN §4): 640×480 with a 40° horizontal field of view.
+#: The simulator's camera (docs/design.md §4): 640×480 with a 40° horizontal field of view.
 SIM_FOCAL_PX = 320.0 / math.tan(math.radians(20.0))
 
 # OpenCV's undistortion is a fixed-point iteration; its default (5 iterations) leaves errors of 1e-4 and more

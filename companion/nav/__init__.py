@@ -3,7 +3,7 @@
 Nothing in this package reads a clock, a socket or a file, or logs: it takes timestamped samples in the
 types of :mod:`companion.nav.types` and returns estimates and status records.
 
-Conventions (DESIGN.md §2), stated here once and used everywhere
+Conventions (docs/design.md §2), stated here once and used everywhere
 -----------------------------------------------------------------
 Frames
     ``e``  ECEF, WGS-84.

@@ -24,7 +24,7 @@ class ImuNoiseConfig:
 
 @dataclass
 class InitialSigmaConfig:
-    """1σ of the initial errors (the paper's P0, reordered per DESIGN §3.5)."""
+    """1σ of the initial errors (the paper's P0, reordered per docs/design.md §3.5)."""
 
     pos_ne_m: float = 18.5  # 0.01' of latitude
     pos_d_m: float = 2.0

@@ -81,7 +81,7 @@ def transport_rate_n(lat_rad: float, alt_m: float, vel_n_mps: Vec3) -> Vec3:
 
 
 def C_n_e(lat_rad: float, lon_rad: float) -> NDArray[np.float64]:
-    """DCM mapping NED vectors into ECEF (the paper's eq. 8); C_e_n is its transpose (DESIGN §3.1)."""
+    """DCM mapping NED vectors into ECEF (the paper's eq. 8); C_e_n is its transpose (docs/design.md §3.1)."""
     sL, cL = math.sin(lat_rad), math.cos(lat_rad)
     sl, cl = math.sin(lon_rad), math.cos(lon_rad)
     return np.array(

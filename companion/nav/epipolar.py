@@ -1,4 +1,4 @@
-"""Translation direction from two views with a known rotation (the paper's eqs. 2–6, DESIGN §3.2–3.3).
+"""Translation direction from two views with a known rotation (the paper's eqs. 2–6, docs/design.md §3.2–3.3).
 
 Convention (proved by tests on noiseless tracks): frame 1 is the earlier image, frame 2 the later one.
 ``R_c = C_c2^c1`` maps camera-2 vectors into camera-1 axes (eq. 4 multiplies the gyro increments on the right),

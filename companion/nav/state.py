@@ -71,7 +71,7 @@ def error_dynamics(state: NavState, f_b_mps2: Sequence[float]) -> Array:
     """Continuous-time error-state matrix F (15×15), δẋ = F δx, for the error definition above.
 
     Unlike the paper's eq. 13–14 this keeps Earth rate, transport rate, Coriolis, the gravity gradient and the
-    IMU biases (DESIGN §3.4). Position errors are metres in NED, so the paper's B of eq. 15 becomes identity.
+    IMU biases (docs/design.md §3.4). Position errors are metres in NED, so the paper's B of eq. 15 becomes identity.
 
     Blocks (δlat = dr_N / r_M, δh = −dr_D; D_* are partials of ω_ie, ω_en, g by position and velocity):
     F_rr, F_rv = I; F_vr = [v×](2 D_ie + D_en,r) + D_g, F_vv = −[(2ω_ie + ω_en)×] + [v×] D_en,v, F_vφ = [f^n×],

@@ -2,7 +2,7 @@
 
 Measured (u_T, v_T) comes from the tracks by :func:`companion.nav.epipolar.solve_translation`; predicted
 (û_T, v̂_T) from the filter's own solution at the two frame times: the clone at the keyframe and the current
-state (DESIGN §3.6), not from two raw GPS fixes. R_c is the camera rotation between the frames from the
+state (docs/design.md §3.6), not from two raw GPS fixes. R_c is the camera rotation between the frames from the
 filter's two attitudes, which is the bias-corrected gyro integral of eqs. 4–6 (see
 :func:`companion.nav.epipolar.camera_rotation_from_gyro`) with Earth-rate compensation and the filter's
 corrections; its error therefore appears in H through the two attitude errors.

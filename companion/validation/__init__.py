@@ -1,1 +1,1 @@
-"""Validation on real sensor data (issue 6), side by side with a peer filter."""
+"""Validation on real sensor data, side by side with a peer filter."""

@@ -1,4 +1,4 @@
-"""`companion validate euroc`: vision-aided INS on the real IMU of EuRoC MAV "Vicon Room 1 01" (issue 6).
+"""`companion validate euroc`: vision-aided INS on the real IMU of EuRoC MAV "Vicon Room 1 01".
 
 The IMU is the real ADIS16448 stream (200 Hz, as recorded: its gyro z bias of about 0.077 rad/s included);
 the GPS and the feature tracks are synthesized from the Vicon truth, seeded, as documented here. Our filter runs
@@ -24,7 +24,7 @@ Synthesized GPS (:func:`synthesize_gps`)
     report one), so it is the truth velocity + N(0, :data:`GPS_SIGMA_VEL_MPS` = 0.05 m/s) on each NED axis
     (a u-blox M8/M9-class speed accuracy), with vertical velocity; accuracies are reported as 0.5 m and
     0.05 m/s. The noise of every fix of the recording is drawn fix by fix, so a shortened window sees the same
-    first fixes. pyins gets the same fixes, position only (the issue's position-aided peer) and, as a second
+    first fixes. pyins gets the same fixes, position only (a position-aided peer) and, as a second
     peer row, position and velocity.
 
 Synthesized feature tracks (:func:`room_landmarks`, :func:`synthesize_tracks`)

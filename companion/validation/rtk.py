@@ -253,9 +253,10 @@ def load_filter_config(path: Path | None = DEFAULT_CONFIG, lever_arm_b_m: Array 
 def single_threaded_blas() -> Iterator[int]:
     """Limit the OpenBLAS libraries loaded in this process (numpy's and scipy's) to one thread, then restore them.
 
-    Both filters work on 15×15 to 30×30 matrices, where BLAS threads only add contention: on this shared 2-core
-    machine a 30×30 ``scipy.linalg.expm`` (pyins' covariance step) took 5–7 ms with two threads and 0.1–0.4 ms
-    with one. What threadpoolctl does, without the dependency: the documented ``*_set_num_threads`` entry points
+    Both filters work on 15×15 to 30×30 matrices, where BLAS threads only add contention: on a 2-core machine
+    shared with other work, a 30×30 ``scipy.linalg.expm`` (pyins' covariance step) was measured at 5–7 ms with two
+    threads and 0.1–0.4 ms with one.
+    What threadpoolctl does, without the dependency: the documented ``*_set_num_threads`` entry points
     of the libraries found in ``/proc/self/maps`` (Linux; elsewhere nothing is changed). Yields how many
     libraries were limited."""
     names = [
