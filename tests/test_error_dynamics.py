@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from companion.nav import state as st
+from companion.nav.reference import nav_rates
 from companion.nav.rotation import rotvec_to_dcm
-from companion.nav.strapdown import nav_rates
 from companion.nav.types import NavState
 
 from .conftest import random_error, random_state

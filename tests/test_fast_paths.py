@@ -1,21 +1,23 @@
 """The per-sample shortcuts equal the textbook forms they replace (the replay throughput depends on them).
 
-Each test compares a shortcut with the direct numpy expression on random but plausible states, at a tolerance the
-shortcut's own error analysis gives; each fails if the shortcut drops a term or a block.
+Each test compares a shortcut with its readable form in :mod:`companion.nav.reference` (or the direct numpy
+expression) on random but plausible states, at a tolerance the shortcut's own error analysis gives; each fails if
+the shortcut drops a term or a block.
 """
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
-from scipy.linalg import expm
 
+from companion.nav import reference as ref
 from companion.nav import state as st
 from companion.nav.config import FilterConfig
 from companion.nav.filter import ErrorStateFilter
 from companion.nav.navigator import Navigator
-from companion.nav.rotation import dcm_to_euler, euler_jacobian_phi, skew
-from companion.nav.strapdown import _rotate
+from companion.nav.rotation import dcm_to_euler
+from companion.nav.strapdown import Strapdown, _rotate
+from companion.nav.types import ImuSample
 
 from .conftest import random_error, random_state
 
@@ -29,7 +31,7 @@ def test_rotate_is_both_exponentials(rng: np.random.Generator, body_rad: float) 
         C = random_state(rng).C_b_n
         r = rng.normal(0, 1e-6, 3)
         c = rng.normal(0, body_rad, 3)
-        want = expm(skew(r)) @ C @ expm(skew(c))
+        want = ref.attitude_update_reference(r, C, c)
         got = np.array(_rotate(*r, C.tolist(), *c))
         nr, nc = np.linalg.norm(r), np.linalg.norm(c)
         assert np.max(np.abs(got - want)) < 2.0 * (nr**2 * nc / 12 + nc**4 * nr / 720) + 1e-15
@@ -88,6 +90,47 @@ def test_estimate_euler_sigma_equals_j_p_jt(rng: np.random.Generator) -> None:
         f.kf.P[st.ATT, st.ATT] = A @ A.T
         e = nav.estimate()
         assert e is not None
-        J = euler_jacobian_phi(f.nav.C_b_n, dcm_to_euler(f.nav.C_b_n))
-        want = np.sqrt(np.diag(J @ f.P[st.ATT, st.ATT] @ J.T))
+        want = ref.euler_sigma_reference(dcm_to_euler(f.nav.C_b_n), f.P[st.ATT, st.ATT])
         np.testing.assert_allclose(e.sd_euler_rad, want, rtol=1e-12)
+
+
+@pytest.mark.parametrize("case", ["random", "pitch_89", "zero_velocity"])
+def test_error_dynamics_equals_the_block_form(rng: np.random.Generator, case: str) -> None:
+    """F written entry by entry against a flat index table equals F assembled block by block (same zeros, same
+    entries to round-off): a term moved to the wrong column or dropped shows as an entry off by its size."""
+    for _ in range(20):
+        s = random_state(rng, pitch_deg=89.0 if case == "pitch_89" else None)
+        if case == "zero_velocity":
+            s.vel_n_mps = np.zeros(3)
+        f_b = np.array([0.0, 0.0, -9.8]) + rng.normal(0, 2, 3)
+        got, want = st.error_dynamics(s, f_b), ref.error_dynamics_reference(s, f_b)
+        assert np.array_equal(got == 0.0, want == 0.0)
+        np.testing.assert_allclose(got, want, rtol=1e-12, atol=0.0)
+
+
+@pytest.mark.parametrize("from_rates", [False, True])
+def test_strapdown_step_equals_the_vector_form(rng: np.random.Generator, from_rates: bool) -> None:
+    """Strapdown.step on floats against the vector form, run side by side over 255 steps of a manoeuvre at
+    100 Hz (short of the periodic re-orthonormalization) with a history reset halfway. What may differ is
+    round-off and the attitude composition's left-out BCH terms (≈ 1e-15 rad per step): measured 5e-13 m,
+    1e-12 m/s and 1e-13 rad after 255 steps. Dropping the sculling or Coriolis term costs 1e-6 m/s or more."""
+    s0 = random_state(rng)
+    s0.bias_gyro_rps = rng.normal(0, 1e-3, 3)
+    s0.bias_accel_mps2 = rng.normal(0, 0.05, 3)
+    ins, want, hist = Strapdown(s0.copy()), s0.copy(), ref.StrapdownHistory()
+    dt, w = 0.01, rng.normal(0, 0.5, 3)
+    for k in range(255):
+        if k == 128:
+            ins.reset_history()
+            hist = ref.StrapdownHistory()
+        dth = (w + rng.normal(0, 0.3, 3)) * dt
+        dv = (np.array([0.0, 0.0, -9.8]) + rng.normal(0, 3, 3)) * dt
+        t = s0.time_s + (k + 1) * dt
+        ins.step(ImuSample(t, dt, dth, dv, from_rates=from_rates))
+        want, hist = ref.strapdown_step_reference(want, dth, dv, dt, from_rates, hist)
+        want.time_s = t
+    e = st.error(ins.state, want)
+    assert np.all(np.abs(e[st.POS]) < 1e-9), e[st.POS]  # m
+    assert np.all(np.abs(e[st.VEL]) < 1e-10), e[st.VEL]  # m/s
+    assert np.all(np.abs(e[st.ATT]) < 1e-11), e[st.ATT]  # rad
+    assert ins.state.time_s == want.time_s

@@ -67,6 +67,27 @@ def reset_jacobian(phi_hat: Array) -> Array:
     return EYE3 + 0.5 * skew(phi_hat)
 
 
+# The structurally non-zero entries of F, by row: the columns error_dynamics fills in rows 0–8 (the bias rows
+# 9–14 are zero), in the order of its flat tuple of values. Columns: dr_n 0–2, dv_n 3–5, φ 6–8, δb_g 9–11,
+# δb_a 12–14. Only dr_E's own rate depends on dr_E (longitude enters neither ω_ie, ω_en nor g), and [f^n×] and
+# −[ω_in×] have zero diagonals.
+_F_COLS = (
+    # position rows: F_rr | F_rv = I
+    (0, 2, 3),  # dr_N: F_rr[N, N], F_rr[N, D] | F_rv[N, N]
+    (0, 1, 2, 4),  # dr_E: F_rr[E, N], F_rr[E, E], F_rr[E, D] | F_rv[E, E]
+    (5,),  # dr_D: F_rv[D, D]
+    # velocity rows: F_vr (columns N, D) | F_vv | F_vφ = [f^n×] | F_vba = −C
+    (0, 2, 3, 4, 5, 7, 8, 12, 13, 14),  # dv_N
+    (0, 2, 3, 4, 5, 6, 8, 12, 13, 14),  # dv_E
+    (0, 2, 3, 4, 6, 7, 12, 13, 14),  # dv_D: F_vv[D, D] is zero
+    # attitude rows: F_φr (columns N, D) | F_φv | F_φφ = −[ω_in×] | F_φbg = C
+    (0, 2, 4, 7, 8, 9, 10, 11),  # φ_N
+    (0, 2, 3, 6, 8, 9, 10, 11),  # φ_E
+    (0, 2, 4, 6, 7, 9, 10, 11),  # φ_D
+)
+_F_FLAT = np.array([r * N_CORE + c for r, cols in enumerate(_F_COLS) for c in cols])  # flat indices into F
+
+
 def error_dynamics(state: NavState, f_b_mps2: Sequence[float]) -> Array:
     """Continuous-time error-state matrix F (15×15), δẋ = F δx, for the error definition above.
 
@@ -77,7 +98,9 @@ def error_dynamics(state: NavState, f_b_mps2: Sequence[float]) -> Array:
     F_rr, F_rv = I; F_vr = [v×](2 D_ie + D_en,r) + D_g, F_vv = −[(2ω_ie + ω_en)×] + [v×] D_en,v, F_vφ = [f^n×],
     F_vba = −C; F_φr = D_ie + D_en,r, F_φv = D_en,v, F_φφ = −[ω_in×], F_φbg = C. Written element by element in
     floats: it runs at the covariance rate and numpy's per-call cost dominates on 3×3 blocks. The body rate does
-    not enter: with φ in the navigation frame, the gyro error reaches φ̇ only through C δb_g.
+    not enter: with φ in the navigation frame, the gyro error reaches φ̇ only through C δb_g. The same matrix
+    assembled block by block, which tests/test_fast_paths.py proves equal to this one, is
+    :func:`companion.nav.reference.error_dynamics_reference`; the derivation is in docs/derivations.md.
     """
     lat, h = state.lat_rad, state.alt_m
     (c00, c01, c02), (c10, c11, c12), (c20, c21, c22) = state.C_b_n.tolist()
@@ -108,8 +131,8 @@ def error_dynamics(state: NavState, f_b_mps2: Sequence[float]) -> Array:
     vv1 = v_cross(1.0 / rn, 0.0, -tL / rn)
     w0, w1, w2 = wie0 + wen0, wen1, wie2 + wen2
     ar0 = (die0[0] + den0[0], die0[1] + den0[1], die0[2] + den0[2])
-    # Only the non-zero entries, row by row in the column order of _F_COLS (one fancy-index assignment: a
-    # nested 15×15 literal costs numpy four times as much to convert).
+    # Only the non-zero entries, row by row in the column order of _F_COLS above (one fancy-index assignment:
+    # a nested 15×15 literal costs numpy four times as much to convert).
     F = np.zeros(N_CORE * N_CORE)
     # fmt: off
     F[_F_FLAT] = (
@@ -129,15 +152,6 @@ def error_dynamics(state: NavState, f_b_mps2: Sequence[float]) -> Array:
     )
     # fmt: on
     return F.reshape(N_CORE, N_CORE)
-
-
-# Columns error_dynamics fills in each of the rows 0–8 (the bias rows are zero), and their flat indices.
-_F_COLS = (
-    (0, 2, 3), (0, 1, 2, 4), (5,),
-    (0, 2, 3, 4, 5, 7, 8, 12, 13, 14), (0, 2, 3, 4, 5, 6, 8, 12, 13, 14), (0, 2, 3, 4, 6, 7, 12, 13, 14),
-    (0, 2, 4, 7, 8, 9, 10, 11), (0, 2, 3, 6, 8, 9, 10, 11), (0, 2, 4, 6, 7, 9, 10, 11),
-)  # fmt: skip
-_F_FLAT = np.array([r * N_CORE + c for r, cols in enumerate(_F_COLS) for c in cols])
 
 
 def noise_input(state: NavState) -> Array:

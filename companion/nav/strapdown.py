@@ -55,7 +55,10 @@ class Strapdown:
     def step(self, imu: ImuSample) -> None:
         """Advance the nominal state to ``imu.time_s``.
 
-        Written on Python floats: on 3-vectors numpy's per-call overhead is most of the cost.
+        Written on Python floats: on 3-vectors numpy's per-call overhead is most of the cost. The same step in
+        vector form, with the equations it implements, is :func:`companion.nav.reference.strapdown_step_reference`
+        (tests/test_fast_paths.py proves the two equal); the BCH composition of :func:`_rotate` is derived in
+        docs/derivations.md.
         """
         s = self.state
         dt = imu.dt_s
@@ -182,26 +185,3 @@ def _rotate(x: float, y: float, z: float, C, u: float, v: float, w: float) -> tu
         (b10 * r00 + b11 * r10 + b12 * r20, b10 * r01 + b11 * r11 + b12 * r21, b10 * r02 + b11 * r12 + b12 * r22),
         (b20 * r00 + b21 * r10 + b22 * r20, b20 * r01 + b21 * r11 + b22 * r21, b20 * r02 + b21 * r12 + b22 * r22),
     )
-
-
-def nav_rates(state: NavState, omega_ib_b_rps: np.ndarray, f_b_mps2: np.ndarray) -> dict[str, np.ndarray | float]:
-    """Continuous-time navigation equations: time derivatives of (lat, lon, h, v_n) and the rates of C_b_n.
-
-    Returns ``lat_dot, lon_dot, h_dot, vel_dot`` and ``omega_in_n`` so that
-    dC_b_n/dt = C_b_n [ω_ib^b×] − [ω_in^n×] C_b_n. Used by tests and by the error-model derivation.
-    """
-    lat, h, v = state.lat_rad, state.alt_m, state.vel_n_mps
-    R_M, R_N = earth.radii(lat)
-    w_ie = earth.earth_rate_n(lat)
-    w_en = earth.transport_rate_n(lat, h, v)
-    f_n = state.C_b_n @ f_b_mps2
-    g_n = np.array([0.0, 0.0, earth.gravity(lat, h)])
-    vel_dot = f_n - np.cross(2.0 * w_ie + w_en, v) + g_n
-    return {
-        "lat_dot": v[0] / (R_M + h),
-        "lon_dot": v[1] / ((R_N + h) * math.cos(lat)),
-        "h_dot": -v[2],
-        "vel_dot": vel_dot,
-        "omega_in_n": w_ie + w_en,
-        "omega_ib_b": np.asarray(omega_ib_b_rps, float),
-    }
