@@ -146,3 +146,44 @@ def test_frozen_camera_with_min_inliers_below_two_refused(min_inliers: int) -> N
     m1 = np.random.default_rng(3).uniform(-0.3, 0.3, (30, 2))
     sol = solve_translation(m1, m1.copy(), np.eye(3), 1e-3, np.random.default_rng(0), min_inliers=min_inliers)
     assert not sol.ok and sol.reason == "low_parallax"
+
+
+def test_sampson_jacobian_matches_finite_differences() -> None:
+    """refine_motion's Jacobian of the Sampson errors e_i = r_i/σ_i by (u_T, v_T, θ), the derivative of σ_i
+    included, against central differences of e computed here from the essential matrix [t×]R. Noisy tracks, so
+    the residuals are not zero and the e ∂σ/∂p term matters (without it the check fails)."""
+    from companion.nav.epipolar import _sampson_jacobian
+    from companion.nav.rotation import skew
+
+    rng = np.random.default_rng(5)
+    T = np.array([1.5, -0.8, 5.0])  # well off the optical axis, where ∂σ/∂p is largest
+    m1, m2, R0 = _scene(rng, T, np.array([0.01, -0.02, 0.03]), n=40)
+    sigma = 2e-3
+    m1 = m1 + rng.normal(0, sigma, m1.shape)
+    m2 = m2 + rng.normal(0, sigma, m2.shape)
+    a = np.column_stack([m1, np.ones(len(m1))])
+    h2 = np.column_stack([m2, np.ones(len(m2))])
+
+    def sampson(p: np.ndarray) -> np.ndarray:
+        R = rotvec_to_dcm(p[2:]) @ R0
+        E = skew(np.array([p[0], p[1], 1.0])) @ R
+        r = np.sum(a * (h2 @ E.T), axis=1)  # a_iᵀ E h2_i
+        var = sigma**2 * (np.sum((h2 @ E.T)[:, :2] ** 2, axis=1) + np.sum((a @ E)[:, :2] ** 2, axis=1))
+        return r / np.sqrt(var)
+
+    p0 = np.array([0.25, -0.2, 0.0, 0.0, 0.0])
+    t = np.array([p0[0], p0[1], 1.0])
+    b = h2 @ R0.T
+    c = np.cross(b, a)
+    s = np.sqrt(
+        sigma**2 * (np.sum(np.cross(t, b)[:, :2] ** 2, axis=1) + np.sum((np.cross(a, t) @ R0)[:, :2] ** 2, axis=1))
+    )
+    e = (c @ t) / s
+    np.testing.assert_allclose(e, sampson(p0), rtol=1e-12)
+    J = _sampson_jacobian(a, b, c, t, e, s, R0, sigma)
+    h = 1e-6
+    fd = np.column_stack([(sampson(p0 + h * d) - sampson(p0 - h * d)) / (2 * h) for d in np.eye(5)])
+    scale = np.abs(fd).max()
+    assert np.max(np.abs(J - fd)) < 1e-8 * scale  # measured 7e-11: the differences' own error
+    J_frozen = np.column_stack([c[:, :2], np.cross(b, np.cross(a, t))]) / s[:, None]  # σ held fixed
+    assert np.max(np.abs(J_frozen - fd)) > 1e-3 * scale

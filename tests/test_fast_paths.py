@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy.linalg import expm
 
 from companion.nav import reference as ref
 from companion.nav import state as st
@@ -134,3 +135,49 @@ def test_strapdown_step_equals_the_vector_form(rng: np.random.Generator, from_ra
     assert np.all(np.abs(e[st.VEL]) < 1e-10), e[st.VEL]  # m/s
     assert np.all(np.abs(e[st.ATT]) < 1e-11), e[st.ATT]  # rad
     assert ins.state.time_s == want.time_s
+
+
+@pytest.mark.parametrize("clone", [False, True])
+def test_covariance_step_equals_the_trapezoidal_form(rng: np.random.Generator, clone: bool) -> None:
+    """flush's P⁺ = Φ (P + ½QΔt) Φᵀ + ½QΔt on the core block and Φ P on the clone columns equals
+    Φ P Φᵀ + ½(Φ Q Φᵀ + Q)Δt with the whole transition (the clone constant)."""
+    for _ in range(5):
+        f = _filter_with_covariance(rng, clone)
+        dt, acc = 0.1, (1e-4, -2e-4, 3e-4, 0.05, -0.02, -0.981)
+        F = st.error_dynamics(f.nav, (acc[3] / dt, acc[4] / dt, acc[5] / dt))
+        want = ref.covariance_step_reference(f.P.copy(), F, f._gqg_diag, dt)
+        f._acc_dt, f._acc = dt, acc
+        f.flush()
+        np.testing.assert_allclose(f.P, want, rtol=1e-12, atol=1e-15)
+
+
+@pytest.mark.parametrize("gap_s", [0.6, 3.0])
+def test_gap_noise_equals_the_held_error_propagated(rng: np.random.Generator, gap_s: float) -> None:
+    """_gap_noise keeps only the attitude → velocity → position chain of a rate error w and a specific-force
+    error a held for the gap. Against the same held errors propagated through the full 9-state F (the matrix
+    exponential of [dr, dv, φ, w, a]), each entry relative to sqrt(P_ii P_jj) agrees to what Earth rate, transport
+    rate and Coriolis add over the gap (measured ≤ 1.3e-4 at 0.6 s, ≤ 2.1e-3 at 3 s); without the T³/6 chain it
+    would not."""
+    sample_dt = 0.01
+    for _ in range(10):
+        f = ErrorStateFilter(FilterConfig(), random_state(rng))
+        F = st.error_dynamics(f.nav, np.array([0.0, 0.0, -9.8]) + rng.normal(0, 2, 3))
+        A = np.zeros((15, 15))
+        A[:9, :9] = F[:9, :9]
+        A[st.ATT, 9:12] = -np.eye(3)  # φ̇ = −w (isotropic, so resolved in n)
+        A[st.VEL, 12:15] = np.eye(3)  # δv̇ = a
+        M = expm(A * gap_s)[:9, 9:15]
+        n = f.cfg.imu
+        var = np.r_[
+            [n.gyro_noise_rps_per_sqrt_hz**2 / sample_dt] * 3, [n.accel_noise_mps2_per_sqrt_hz**2 / sample_dt] * 3
+        ]
+        want = M @ np.diag(var) @ M.T
+        got = f._gap_noise(F, gap_s, sample_dt)
+        d = np.sqrt(np.diag(want))
+        assert np.max(np.abs(got - want) / np.outer(d, d)) < 1e-2
+        # The same without the rate error's T³/6 path into position: the position rows are then far off.
+        T, F_rv, F_vphi = gap_s, F[st.POS, st.VEL], F[st.VEL, st.ATT]
+        J_w = np.vstack([np.zeros((3, 3)), F_vphi * T**2 / 2, np.eye(3) * T])
+        J_a = np.vstack([F_rv * T**2 / 2, np.eye(3) * T, np.zeros((3, 3))])
+        short = var[0] * (J_w @ J_w.T) + var[3] * (J_a @ J_a.T)
+        assert np.max(np.abs(short - want) / np.outer(d, d)) > 0.5

@@ -231,24 +231,8 @@ def refine_motion(
     e, c, b, t, s = normalized(uv, R)
     cost = float(e @ e)
     N = np.eye(5)
-    ex, ey = np.eye(3)[0], np.eye(3)[1]
     for _ in range(iterations):
-        J_r = np.column_stack([c[:, :2], np.cross(b, np.cross(a, t))])
-        # ∂σ_i/∂p from σ² = σ_n²(|P d_a|² + |P d_m|²), d_a = t × b, d_m = Rᵀ(a × t), P the first two rows.
-        w_a = np.cross(t, b)
-        w_a[:, 2] = 0.0
-        w_m = np.cross(a, t) @ R
-        w_m[:, 2] = 0.0
-        Rw_m = w_m @ R.T
-        g = np.column_stack(
-            [
-                np.sum(w_a * np.cross(ex, b), axis=1) + np.sum(Rw_m * np.cross(a, ex), axis=1),
-                np.sum(w_a * np.cross(ey, b), axis=1) + np.sum(Rw_m * np.cross(a, ey), axis=1),
-                -np.cross(np.cross(w_a, t), b) + np.cross(Rw_m, np.cross(a, t)),
-            ]
-        )
-        J_s = (sigma_norm**2) * g / s[:, None]
-        J = (J_r - e[:, None] * J_s) / s[:, None]
+        J = _sampson_jacobian(a, b, c, t, e, s, R, sigma_norm)
         N = J.T @ J
         try:
             step = -np.linalg.solve(N, J.T @ e)
@@ -277,3 +261,28 @@ def refine_motion(
     if not np.isfinite(cond) or cond > max_cond or ev[0] <= 0:
         return MotionSolution(False, "ill_conditioned", uv, theta, np.full((5, 5), np.nan), cond)
     return MotionSolution(True, "ok", uv, theta, np.linalg.inv(N), cond)
+
+
+_EX, _EY = np.eye(3)[0], np.eye(3)[1]
+
+
+def _sampson_jacobian(a: Array, b: Array, c: Array, t: Array, e: Array, s: Array, R: Array, sigma_norm: float) -> Array:
+    """∂e/∂(u_T, v_T, θ) (N×5) of the Sampson errors e_i = r_i/σ_i of :func:`refine_motion`, the rotation as a left
+    perturbation R ← exp([δθ×]) R; ``a``, ``b``, ``c``, ``t``, ``s`` as there. Derivation: docs/derivations.md
+    (refine_motion's Jacobian)."""
+    J_r = np.column_stack([c[:, :2], np.cross(b, np.cross(a, t))])
+    # ∂σ_i/∂p from σ² = σ_n²(|P d_a|² + |P d_m|²), d_a = t × b, d_m = Rᵀ(a × t), P the first two rows.
+    w_a = np.cross(t, b)
+    w_a[:, 2] = 0.0
+    w_m = np.cross(a, t) @ R
+    w_m[:, 2] = 0.0
+    Rw_m = w_m @ R.T
+    g = np.column_stack(
+        [
+            np.sum(w_a * np.cross(_EX, b), axis=1) + np.sum(Rw_m * np.cross(a, _EX), axis=1),
+            np.sum(w_a * np.cross(_EY, b), axis=1) + np.sum(Rw_m * np.cross(a, _EY), axis=1),
+            -np.cross(np.cross(w_a, t), b) + np.cross(Rw_m, np.cross(a, t)),
+        ]
+    )
+    J_s = (sigma_norm**2) * g / s[:, None]
+    return (J_r - e[:, None] * J_s) / s[:, None]

@@ -7,9 +7,9 @@ compute the same quantities the way a textbook writes them, and ``tests/test_fas
 path equal to its form here. Nothing in the service calls this module. Derivations: ``docs/derivations.md``.
 
 References: P. D. Groves, *Principles of GNSS, Inertial, and Multisensor Integrated Navigation Systems*, 2nd ed.
-(2013), §5.4 (local-navigation-frame mechanization) and §14.2.4 (local-navigation-frame error model); P. G. Savage,
-"Strapdown inertial navigation integration algorithm design", parts 1 and 2, J. Guidance, Control, and Dynamics
-21(1–2), 1998 (two-sample coning and sculling).
+(2013), §5.4 (local-navigation-frame mechanization) and ch. 14 (the local-navigation-frame INS error model);
+P. G. Savage, "Strapdown inertial navigation integration algorithm design", parts 1 and 2, J. Guidance, Control,
+and Dynamics 21(1–2), 1998 (two-sample coning and sculling).
 """
 
 from __future__ import annotations
@@ -61,8 +61,8 @@ def error_dynamics_reference(state: NavState, f_b_mps2: Sequence[float]) -> Arra
 
     Position error is in metres, dr_n = T δp with p = (lat, lon, h) and the metric T = diag(R_M+h, (R_N+h)cos lat,
     −1) at the true position; so δṙ = Ṫ δp + T δṗ gives F_rr = Ṫ T⁻¹ + T (∂ṗ/∂p) T⁻¹ and F_rv = T ∂ṗ/∂v = I.
-    With D_ie = ∂ω_ie/∂p T⁻¹, D_en,r = ∂ω_en/∂p T⁻¹, D_en,v = ∂ω_en/∂v and D_g = ∂g/∂p T⁻¹ (Groves §14.2.4,
-    eqs. 14.63–14.69, there with curvilinear position and the opposite attitude-error sign):
+    With D_ie = ∂ω_ie/∂p T⁻¹, D_en,r = ∂ω_en/∂p T⁻¹, D_en,v = ∂ω_en/∂v and D_g = ∂g/∂p T⁻¹ (Groves ch. 14, there
+    with curvilinear position errors and the attitude error of the opposite sign):
 
         F_vr = [v×](2 D_ie + D_en,r) + D_g      F_vv = −[(2ω_ie + ω_en)×] + [v×] D_en,v
         F_vφ = [f^n×]                            F_vba = −C_b_n
@@ -125,6 +125,18 @@ def error_dynamics_reference(state: NavState, f_b_mps2: Sequence[float]) -> Arra
     F[ATT, ATT] = -skew(w_ie + w_en)
     F[ATT, BG] = C
     return F
+
+
+def covariance_step_reference(P: Array, F: Array, gqg: Array, dt: float, n_core: int = N_CORE) -> Array:
+    """One covariance step over ``dt`` with Φ = I + FΔt + ½(FΔt)² on the first ``n_core`` states (the others,
+    the clone, are constants) and the trapezoidal discrete noise Q_d = ½(Φ Q Φᵀ + Q)Δt, Q = G Q_c Gᵀ the diagonal
+    ``gqg``: P⁺ = Φ_full P Φ_fullᵀ + Q_d. Derivation: ``docs/derivations.md`` (Q_d)."""
+    n = P.shape[0]
+    Phi = np.eye(n)
+    Phi[:n_core, :n_core] += F * dt + 0.5 * (F * dt) @ (F * dt)
+    Q = np.zeros((n, n))
+    Q[:n_core, :n_core] = np.diag(gqg)
+    return Phi @ P @ Phi.T + 0.5 * (Phi @ Q @ Phi.T + Q) * dt
 
 
 # -- strapdown step --------------------------------------------------------------------------------------
