@@ -61,6 +61,12 @@ def require(*parts: str) -> Path:
     return p
 
 
+def given_or_found(given: Path | None, name: str, probe: str) -> Path:
+    """A command's ``--data`` folder when given, else the folder of dataset ``name`` where its file ``probe`` is
+    found (raises :class:`DataNotFoundError`)."""
+    return given if given is not None else require(name, probe).parent
+
+
 def dataset_dir(name: str) -> Path:
     """The folder of dataset ``name`` where it is found, else where it would be in the first root (so that a
     command's ``--data`` default is a real path and its own "not found" check speaks)."""

@@ -920,12 +920,11 @@ def run_args(args: argparse.Namespace) -> int:
     if args.runs < 1:
         print("companion: error: --runs must be at least 1", file=sys.stderr)
         return 2
-    if args.data is None:
-        try:
-            args.data = paths.require(DATASET, "imu0.csv").parent
-        except paths.DataNotFoundError as e:
-            print(f"companion: error: {e}", file=sys.stderr)
-            return 2
+    try:
+        args.data = paths.given_or_found(args.data, DATASET, "imu0.csv")
+    except paths.DataNotFoundError as e:
+        print(f"companion: error: {e}", file=sys.stderr)
+        return 2
     if not (args.data / "imu0.csv").is_file():
         print(f"companion: error: EuRoC data not found in {args.data}", file=sys.stderr)
         return 2

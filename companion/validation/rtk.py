@@ -907,12 +907,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.duration is not None and not args.duration > 0:
         print(f"{prog}: error: --duration must be positive", file=sys.stderr)
         return 2
-    if args.data is None:
-        try:
-            args.data = paths.require(DATASET, "imu_1934.csv").parent
-        except paths.DataNotFoundError as e:
-            print(f"{prog}: error: {e}", file=sys.stderr)
-            return 2
+    try:
+        args.data = paths.given_or_found(args.data, DATASET, "imu_1934.csv")
+    except paths.DataNotFoundError as e:
+        print(f"{prog}: error: {e}", file=sys.stderr)
+        return 2
     for name in ("imu_1934.csv", "imu_1934.csv.tag", "gnss_1934_sf.pos"):
         if not (args.data / name).is_file():
             print(f"{prog}: error: {args.data / name} not found (run `make data`)", file=sys.stderr)
