@@ -169,12 +169,13 @@ def test_link_drop_and_reconnect(tmp_path: Path, name: str) -> None:
         p.check(2.99 <= gap <= hi, f"gap {gap} s outside [3, {hi}]")
     svc = h["service"]
     if name in ("tcp", "tcpin"):
-        # Lost and reopened once for the drop. When the simulator ends the flight the link is lost again (tcpin: and
-        # listened afresh), unless the service is stopped before its loop sees the EOF (a loaded machine: a
-        # clean-clone run measured lost 1, reopened 1 for tcpin).
-        lost, reopened = svc.get("link.lost"), svc.get("link.reopened")
-        allowed = {(1, 1), (2, 1)} if name == "tcp" else {(1, 1), (2, 2)}
-        p.check((lost, reopened) in allowed, f"link counters {svc}")
+        # Every loss is followed by a reopen, but for the last one when the simulator ends the flight (tcpin: the
+        # service listens afresh then too), unless the service is stopped before its loop sees that EOF. The drop
+        # itself may take more than one cycle: a retry that lands while the simulator is coming back can connect
+        # and lose the link again (a clean-clone run measured lost 3, reopened 2, reopen_failed 1 at load 1.3).
+        lost, reopened = svc.get("link.lost", 0), svc.get("link.reopened", 0)
+        ok = reopened >= 1 and lost - reopened in ((0, 1) if name == "tcp" else (0,)) and lost <= 4
+        p.check(ok, f"link counters {svc}")
     if name == "tcp":
         p.check(bool(_texts(s, r"autopilot link up again", 25.0)), "no 'link up again' STATUSTEXT")
     p.check(s["received"].get("ATTITUDE", 0) >= 0.9 * 50 * (run.duration_s - 3.0 - 2.0), f"outputs {s['received']}")
