@@ -20,7 +20,9 @@ Flags (STATUSTEXT, after ``companion: ``), and the counter each one bumps:
   the resumption itself); ``tracks.silent``.
 - ``camera: too few tracks for 1.0 s`` / ``camera tracks back``: every vision record ``too_few_tracks`` for 1 s
   (blackout, lens covered); ``vision.blind``.
-- ``no IMU for N s (link down?)``: no IMU sample for ``imu.timeout_s`` of host time; ``imu.stalled``.
+- ``no IMU for N s: autopilot off?`` / ``IMU back after N s``: no IMU sample for ``imu.timeout_s`` of host time
+  (a battery swap on the autopilot, a cable out), once per episode; ``imu.stalled``. The service stays up and
+  keeps its systemd watchdog fed meanwhile: STATUS= and health (``imu_silent_s``) say the same.
 
 After an autopilot reboot (the navigator's ``imu.time_backward``) the streams are requested again at once: an
 ArduPilot that rebooted has forgotten SET_MESSAGE_INTERVAL.
@@ -67,7 +69,7 @@ class FaultWatch:
         self._silent_flagged = False
         self._blind_since: float | None = None
         self._blind = False
-        self._stalled = False
+        self._stalled_since: float | None = None  # host time of the last IMU sample before a stall
 
     def tick(self, now: float) -> None:
         svc = self.svc
@@ -95,15 +97,14 @@ class FaultWatch:
 
     def _stall(self, now: float) -> None:
         svc = self.svc
-        silent = now - svc._last_imu_wall
-        if not math.isfinite(silent):
-            return
-        if silent > svc.cfg.imu.timeout_s and not self._stalled:
-            self._stalled = True
+        silent = svc.imu_silent_s(now)
+        if silent is not None and self._stalled_since is None:
+            self._stalled_since = now - silent
             svc.counters["imu.stalled"] += 1
-            self._say(f"no IMU for {silent:.1f} s (link down?)")
-        elif silent <= svc.cfg.imu.timeout_s:
-            self._stalled = False
+            self._say(f"no IMU for {silent:.1f} s: autopilot off?")
+        elif silent is None and self._stalled_since is not None and math.isfinite(now - svc._last_imu_wall):
+            self._say(f"IMU back after {svc._last_imu_wall - self._stalled_since:.0f} s", _NOTICE)
+            self._stalled_since = None
 
     def _imu_rate(self, t: float, nc) -> None:
         n = nc["imu.received"] - sum(nc[k] for k in _REJECTED)

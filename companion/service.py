@@ -491,20 +491,27 @@ class CompanionService:
         f = self.nav.filter
         return f is not None and f.healthy() and time.monotonic() - self._last_imu_wall < self.cfg.imu.timeout_s
 
+    def imu_silent_s(self, now: float) -> float | None:
+        """Host seconds without an IMU sample beyond ``imu.timeout_s`` (the autopilot off or its link dead), else
+        None. Before the first sample there is nothing to be silent about: None."""
+        silent = now - self._last_imu_wall
+        return silent if math.isfinite(silent) and silent > self.cfg.imu.timeout_s else None
+
     def systemd_state(self, now: float) -> tuple[bool, bool, str]:
         """(ready, healthy, status) for systemd (``adapters.sdnotify.SystemdReporter``). Ready once the autopilot
-        was heard and the Zenoh session is open (or Zenoh is off); healthy (WATCHDOG=1) while IMU samples arrive
-        within ``imu.timeout_s`` and the filter state is finite (not yet initialized counts as finite)."""
+        was heard and the Zenoh session is open (or Zenoh is off). Healthy (WATCHDOG=1) means this loop runs and
+        its state is sound (finite filter): a silent autopilot (battery swap, cable out) is a state that STATUS=
+        names, not a reason for systemd to kill and restart the service, which would not bring the IMU back."""
         link = "" if self._link_up else f", link {self.cfg.link.url} lost, reconnecting"
         if self.target_system is None:
             return False, True, f"waiting for autopilot on {self.cfg.link.url}{link}"
         if self.cfg.zenoh.enabled and not getattr(self, "_zenoh_open", False):
             return False, False, "Zenoh session not open (see the log)"
-        silent = now - self._last_imu_wall
-        if not math.isfinite(silent):
-            return True, False, f"autopilot heard, waiting for {self.cfg.imu.message}{link}"
-        if silent > self.cfg.imu.timeout_s:
-            return True, False, f"IMU stalled: no {self.cfg.imu.message} for {silent:.0f} s{link}"
+        if not math.isfinite(now - self._last_imu_wall):
+            return True, True, f"autopilot heard, waiting for {self.cfg.imu.message}{link}"
+        silent = self.imu_silent_s(now)
+        if silent is not None:
+            return True, True, f"no IMU for {silent:.0f} s: autopilot off? (no {self.cfg.imu.message}){link}"
         f = self.nav.filter
         if f is None:
             return True, True, f"aligning: waiting for a GPS fix and {self.nav.cfg.init.min_speed_mps:g} m/s"
@@ -519,11 +526,12 @@ class CompanionService:
         return True, True, f"navigating, vision {vision}{sd}"
 
     def heartbeat(self) -> None:
-        if not self.healthy():
-            return
-        f = self.nav.filter
-        sd_yaw = float(self.nav.estimate().sd_euler_rad[2]) if f is not None else math.inf
-        status = mavlink.MAV_STATE_ACTIVE if sd_yaw < math.radians(5.0) else mavlink.MAV_STATE_STANDBY
+        """Our HEARTBEAT, from the moment the link is open, so that a ground station sees the component (and can
+        read its parameters) on the ground: STANDBY until the filter is usable (healthy, heading σ < 5°), ACTIVE
+        after. The outputs themselves stay gated on the filter (ATTITUDE, VISION_POSITION_ESTIMATE)."""
+        est = self.nav.estimate() if self.healthy() else None
+        usable = est is not None and float(est.sd_euler_rad[2]) < math.radians(5.0)
+        status = mavlink.MAV_STATE_ACTIVE if usable else mavlink.MAV_STATE_STANDBY
         self._send(
             self.conn.mav.heartbeat_encode(
                 mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, status
@@ -588,6 +596,8 @@ class CompanionService:
             "reset_counter": self.nav.reset_counter,
             "initialized": self.nav.initialized,
             "healthy": self.healthy(),
+            # Host seconds the IMU has been silent beyond imu.timeout_s (autopilot off?), else None
+            "imu_silent_s": self.imu_silent_s(time.monotonic()) if self.host_clock else None,
             "sd_yaw_deg": None if est is None else math.degrees(float(est.sd_euler_rad[2])),
             "vision_latency_ms": None
             if not self.vision_latency_ms

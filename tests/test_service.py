@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import random
 from collections import Counter
@@ -459,3 +460,63 @@ def test_oversized_track_message_counted_dropped_not_recorded() -> None:
     svc.handle_tracks(_track_payload(100_000))  # as replay hands over a recorded payload
     assert (c["tracks.received"], c["tracks.too_many"]) == (4, 3)
     assert svc.health()["service"]["tracks.too_many"] == 3
+
+
+def _sent(conn: _Conn, since: int = 0) -> list:
+    return mavlink.MAVLink(None).parse_buffer(bytes(conn.sink.buf[since:])) or []
+
+
+def test_heartbeat_from_start_up_standby_until_usable_then_active() -> None:
+    """A ground station sees the component before the filter is usable (STANDBY, no outputs), ACTIVE once it is,
+    STANDBY again while the IMU is silent."""
+    cfg = load_config(None)
+    cfg.filter.vision.enabled = False
+    conn = _Conn()
+    svc = CompanionService(cfg, conn)
+    svc.heartbeat()  # the link is open, no autopilot heard, no filter
+    hb = [m for m in _sent(conn) if m.get_type() == "HEARTBEAT"]
+    assert len(hb) == 1 and hb[0].system_status == mavlink.MAV_STATE_STANDBY
+    assert hb[0].type == mavlink.MAV_TYPE_ONBOARD_CONTROLLER and hb[0].get_srcComponent() == 197
+    assert not [m for m in _sent(conn) if m.get_type() in ("ATTITUDE", "VISION_POSITION_ESTIMATE")]
+    svc, _, _ = _run(faults=False, duration=30.0)
+    est = svc.nav.estimate()
+    assert svc.healthy() and math.degrees(float(est.sd_euler_rad[2])) > 5.0  # GPS alone: heading still loose
+    n = len(svc.conn.sink.buf)
+    svc.heartbeat()
+    assert [m.system_status for m in _sent(svc.conn, n) if m.get_type() == "HEARTBEAT"] == [mavlink.MAV_STATE_STANDBY]
+    tight = dataclasses.replace(est, sd_euler_rad=np.radians([0.5, 0.5, 2.0]))
+    svc.nav.estimate = lambda: tight  # heading σ 2°: usable
+    n = len(svc.conn.sink.buf)
+    svc.heartbeat()
+    assert [m.system_status for m in _sent(svc.conn, n) if m.get_type() == "HEARTBEAT"] == [mavlink.MAV_STATE_ACTIVE]
+    svc._last_imu_wall -= cfg.imu.timeout_s + 1.0  # the autopilot went quiet
+    n = len(svc.conn.sink.buf)
+    svc.heartbeat()
+    assert [m.system_status for m in _sent(svc.conn, n) if m.get_type() == "HEARTBEAT"] == [mavlink.MAV_STATE_STANDBY]
+
+
+def test_imu_silence_is_a_state_announced_once_per_episode() -> None:
+    """No IMU (an autopilot battery swap): one STATUSTEXT per episode, health and STATUS= say it, and the systemd
+    state stays healthy (the watchdog is fed: the loop is alive); "IMU back" when samples return."""
+    import time
+
+    svc, _, _ = _run(faults=False, duration=5.0)
+    svc.cfg.zenoh.enabled = False  # ready once the autopilot is heard
+    base = svc._last_imu_wall
+    n = len(svc.conn.sink.buf)
+    for dt in (0.5, 3.0, 4.0, 12.0):
+        svc.fault_watch.tick(base + dt)
+    texts = [m.text for m in _sent(svc.conn, n) if m.get_type() == "STATUSTEXT"]
+    assert texts == ["companion: no IMU for 3.0 s: autopilot off?"] and svc.counters["imu.stalled"] == 1
+    ready, healthy, status = svc.systemd_state(base + 12.0)
+    assert ready and healthy and status == "no IMU for 12 s: autopilot off? (no RAW_IMU)"
+    svc._last_imu_wall = base - 100.0  # silent for long (health reads the host clock)
+    assert svc.health()["imu_silent_s"] > 100.0
+    svc._last_imu_wall = base + 20.0  # a sample again
+    n = len(svc.conn.sink.buf)
+    svc.fault_watch.tick(base + 20.1)
+    svc.fault_watch.tick(base + 20.2)
+    texts = [m.text for m in _sent(svc.conn, n) if m.get_type() == "STATUSTEXT"]
+    assert texts == ["companion: IMU back after 20 s"]
+    svc._last_imu_wall = time.monotonic()
+    assert svc.health()["imu_silent_s"] is None

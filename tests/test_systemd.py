@@ -1,5 +1,6 @@
 """systemd integration: the units verify clean, `companion install-systemd`, sd_notify against a fake NOTIFY_SOCKET
-(READY only after the autopilot is heard, WATCHDOG=1 only while IMU samples / camera frames flow, STATUS says why),
+(READY only after the autopilot is heard; WATCHDOG=1 while the service's loop runs, IMU or not; for the camera
+while frames flow; STATUS says why),
 the configuration keys systemd relies on, and journald-friendly logging."""
 
 from __future__ import annotations
@@ -294,10 +295,10 @@ def test_reporter_policy(notify_socket: NotifySocket) -> None:
     n = len(sent)
     run(4.0)  # 4 s at one ping per second
     assert sent[n] == "READY=1\nSTATUS=ok" and sent[n:].count("WATCHDOG=1") in (4, 5)
-    state.update(healthy=False, status="IMU stalled")
+    state.update(healthy=False, status="filter state not finite")
     n = len(sent)
     run(4.0)
-    assert sent[n:] == ["STATUS=IMU stalled"]
+    assert sent[n:] == ["STATUS=filter state not finite"]
     state.update(status="boom")  # a state function that raises: no WATCHDOG, no exception
     n = len(sent)
     run(1.0)
@@ -309,7 +310,8 @@ def test_reporter_policy(notify_socket: NotifySocket) -> None:
 
 
 def test_service_state_strings() -> None:
-    """In process: what STATUS= says in each state, and which states stop the watchdog."""
+    """In process: what STATUS= says in each state, and which states stop the watchdog (a silent IMU does not:
+    the watchdog proves the loop runs, STATUS says the autopilot is silent)."""
     from companion.service import CompanionService
     from sitl.scenarios import make_scenario, simulate
 
@@ -324,7 +326,7 @@ def test_service_state_strings() -> None:
     assert svc.systemd_state(now()) == (False, True, f"waiting for autopilot on {cfg.link.url}")
     hb = mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_FIXED_WING, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0, 4, 3)
     ap.feed_bytes(ap.frame(hb))
-    assert svc.systemd_state(now()) == (True, False, "autopilot heard, waiting for RAW_IMU")
+    assert svc.systemd_state(now()) == (True, True, "autopilot heard, waiting for RAW_IMU")
     sim = simulate(make_scenario("paper", duration_s=3.0), 0, camera=False)
     n_imu = 0
     for _, kind, x in sim.events():
@@ -338,7 +340,8 @@ def test_service_state_strings() -> None:
     assert ready and healthy and status.startswith("navigating, vision off, heading σ ") and status.endswith("°")
     svc.nav.cfg.vision.enabled = True
     assert "vision no tracks" in svc.systemd_state(now())[2]
-    assert svc.systemd_state(now() + 3.0) == (True, False, "IMU stalled: no RAW_IMU for 3 s")
+    assert svc.systemd_state(now() + 3.0) == (True, True, "no IMU for 3 s: autopilot off? (no RAW_IMU)")
+    assert svc.systemd_state(now() + 30.0)[:2] == (True, True)  # a battery swap: still fed, not restarted
     svc.nav.filter.nav.vel_n_mps = np.full(3, np.nan)
     assert svc.systemd_state(now()) == (True, False, "filter state not finite")
     svc.cfg.zenoh.enabled = True  # enabled but the session never opened: not ready, start-up cannot succeed
@@ -358,8 +361,10 @@ def _wait(cond: Callable[[], bool], timeout: float) -> bool:
 @pytest.mark.live
 def test_companion_run_notifies_systemd(tmp_path: Path, notify_socket: NotifySocket) -> None:
     """`companion run` as systemd starts it: no READY before the autopilot's HEARTBEAT, READY after; WATCHDOG=1
-    while RAW_IMU flows, none for more than 2× the ping interval once it stops (STATUS says why), again when the
-    IMU resumes. Also: the link from $COMPANION_LINK, the resolved configuration logged once, journald format."""
+    keeps coming while the IMU is silent for longer than WatchdogSec (an autopilot battery swap: the loop is alive,
+    so systemd must not kill it), STATUS says why ("no IMU for N s: autopilot off?"), and says "aligning" again
+    when the IMU resumes. Also: the link from $COMPANION_LINK, the resolved configuration logged once, journald
+    format, the silence in the health file's counters."""
     ns = notify_socket
     ping_s = WATCHDOG_USEC / 2e6
     port = free_port()
@@ -385,24 +390,27 @@ def test_companion_run_notifies_systemd(tmp_path: Path, notify_socket: NotifySoc
             assert len(ns.with_field("WATCHDOG=1", since=t_ready)) >= 3
             assert any(s.startswith("aligning") for s in ns.statuses(since=t_ready - 1e-6)), ns.statuses()
 
-            ap.imu.clear()  # the IMU stops; HEARTBEAT goes on
-            t_stalled = ns.wait_for("STATUS=", since=t_ready, contains="IMU stalled", timeout=10)
-            time.sleep(3 * ping_s)
-            assert not ns.with_field("WATCHDOG=1", since=t_stalled), "WATCHDOG=1 while the IMU is stalled"
-            last_wd = ns.with_field("WATCHDOG=1")[-1][0]
-            assert time.monotonic() - last_wd > 2 * ping_s
-            assert any("no RAW_IMU for" in s for s in ns.statuses(since=t_ready))
+            ap.imu.clear()  # a battery swap: the IMU stops for longer than the watchdog interval; HEARTBEAT goes on
+            t_silent = ns.wait_for("STATUS=", since=t_ready, contains="no IMU for", timeout=10)
+            assert any("autopilot off?" in s for s in ns.statuses(since=t_ready))
+            time.sleep(2 * WATCHDOG_USEC / 1e6 + 1.0)  # longer than WatchdogSec: the old service was killed here
+            pings = [t for t, _ in ns.with_field("WATCHDOG=1", since=t_silent)]
+            assert len(pings) >= 4, f"WATCHDOG=1 stopped while the IMU was silent: {ns.snapshot()[-10:]}"
+            assert ns.statuses(since=t_ready)[-1].startswith("no IMU for")  # the state is what STATUS shows
+            assert p.poll() is None
 
             ap.imu.set()  # resumes
             t_resumed = time.monotonic()
-            ns.wait_for("WATCHDOG=1", since=t_resumed, timeout=10)
             ns.wait_for("STATUS=", since=t_resumed, contains="aligning", timeout=10)
+            ns.wait_for("WATCHDOG=1", since=t_resumed, timeout=10)
             assert p.poll() is None
             p.send_signal(signal.SIGTERM)
             assert p.wait(timeout=15) == 0
         ns.wait_for("STOPPING=1", timeout=5)
     finally:
         ap.close()
+    assert "no IMU for" in log.read_text() and "autopilot off?" in log.read_text()  # the STATUSTEXT, logged
+    assert json.loads(health.read_text())["service"]["imu.stalled"] == 1  # one episode
     assert len(ns.with_field("READY=1")) == 1
     text = log.read_text()
     assert "Traceback" not in text, text
