@@ -212,7 +212,9 @@ def test_shipped_units_verify_clean_rendered_with_this_venv(tmp_path: Path) -> N
         rendered.append(tmp_path / u)
     service = (ROOT / "systemd/companion.service").read_text()
     assert "StateDirectory=companion" in service and "RuntimeDirectory=companion" in service
-    assert "DeviceAllow=/dev/ttyAMA0 rw" in service and "SupplementaryGroups=dialout" in service
+    assert "SupplementaryGroups=dialout" in service
+    for group in ("ttyAMA", "ttyTHS", "ttyACM", "ttyUSB", "ttyS"):  # the Pi's, Jetson's, USB CDC and adapters
+        assert f"DeviceAllow=char-{group} rw" in service, group
     camera = (ROOT / "systemd/companion-camera.service").read_text()
     assert "DeviceAllow=char-video4linux rw" in camera and "SupplementaryGroups=video" in camera
     _verify(rendered)
