@@ -7,6 +7,7 @@ import json
 import os
 import re
 import tomllib
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -81,7 +82,7 @@ class RecordingConfig:
     """``[recording]``: the MCAP recorder (companion/recording.py); here so reading a TOML loads no foxglove."""
 
     enabled: bool = True
-    directory: str = "recordings"  # relative to the working directory (systemd: the StateDirectory)
+    directory: str = "recordings"  # relative: under state_directory (systemd: the StateDirectory)
     max_file_mb: float = 256.0  # rotate when a file reaches this size [MiB]
     max_file_s: float = 600.0  # ... or this age [s]
     budget_mb: float = 2048.0  # delete the oldest recordings beyond this total [MiB]
@@ -117,7 +118,8 @@ class ServiceConfig:
     signing: SigningConfig = field(default_factory=SigningConfig)  # MAVLink 2 signing
     diagnostics: DiagnosticsConfig = field(default_factory=DiagnosticsConfig)  # NAMED_VALUE_FLOAT, STATUSTEXT
     # Persistent state (recordings, persisted parameters): "" = $STATE_DIRECTORY (systemd's StateDirectory=,
-    # /var/lib/companion) when set, else the working directory. load_config resolves it (see resolve_directories).
+    # /var/lib/companion) when set, else the per-user data folder ($XDG_DATA_HOME/companion, by default
+    # ~/.local/share/companion), never the working directory. load_config resolves it (see resolve_directories).
     state_directory: str = ""
     # Where the camera worker learns autopilot time: e.g. /run/companion/time_offset.json; "" = off, or
     # $RUNTIME_DIRECTORY/time_offset.json when systemd set $RUNTIME_DIRECTORY (RuntimeDirectory=companion).
@@ -207,13 +209,26 @@ def load_config(path: Path | None) -> ServiceConfig:
     return cfg
 
 
-def resolve_directories(cfg: ServiceConfig, environ: dict[str, str] | None = None) -> None:
+def user_data_directory(environ: Mapping[str, str]) -> str:
+    """The per-user data folder: ``$XDG_DATA_HOME/companion`` (an absolute one, as the XDG spec requires), else
+    ``~/.local/share/companion``."""
+    xdg = environ.get("XDG_DATA_HOME", "")
+    if xdg and Path(xdg).is_absolute():
+        return str(Path(xdg) / "companion")
+    home = environ.get("HOME") or str(Path.home())
+    return str(Path(home) / ".local" / "share" / "companion")
+
+
+def resolve_directories(cfg: ServiceConfig, environ: Mapping[str, str] | None = None) -> None:
     """Resolve the systemd-dependent paths in place: ``state_directory`` "" → ``$STATE_DIRECTORY`` (first entry)
-    or "."; a relative ``recording.directory`` → under ``state_directory``; ``time_offset_file`` "" →
-    ``$RUNTIME_DIRECTORY/time_offset.json`` when that is set. Paths given on the command line are not touched."""
+    or the per-user data folder (:func:`user_data_directory`), never the working directory, where a daemon run
+    by hand would scatter parameters and recordings; a relative ``recording.directory`` → under
+    ``state_directory``; ``time_offset_file`` "" → ``$RUNTIME_DIRECTORY/time_offset.json`` when that is set.
+    Explicit values (the file, the command line) are not touched. Nothing is created here: the recorder and
+    the parameter store make their directories when they first write."""
     env = os.environ if environ is None else environ
     if not cfg.state_directory:
-        cfg.state_directory = env.get("STATE_DIRECTORY", "").split(":")[0] or "."
+        cfg.state_directory = env.get("STATE_DIRECTORY", "").split(":")[0] or user_data_directory(env)
     if not Path(cfg.recording.directory).is_absolute():
         cfg.recording.directory = str(Path(cfg.state_directory) / cfg.recording.directory)
     runtime = env.get("RUNTIME_DIRECTORY", "").split(":")[0]

@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import math
+import os
+import shutil
 import subprocess
+import tempfile
 import threading
 from pathlib import Path
 
@@ -24,6 +27,19 @@ def random_state(rng: np.random.Generator, pitch_deg: float | None = None, speed
     pitch = math.radians(rng.uniform(-60, 60) if pitch_deg is None else pitch_deg)
     C = euler_to_dcm(rng.uniform(-math.pi, math.pi), pitch, rng.uniform(-math.pi, math.pi))
     return NavState(0.0, lat, lon, alt, v, C, rng.normal(0, 1e-3, 3), rng.normal(0, 1e-2, 3))
+
+
+# ---- the state directory -------------------------------------------------------------------------------------
+# Parameters and recordings default to $STATE_DIRECTORY, else $XDG_DATA_HOME/companion (companion.config): set here,
+# at import, before any fixture of any scope starts a process (children inherit it), so that a test that gives no
+# state_directory writes into a throw-away folder of this run, never into the user's home or a real state folder.
+_XDG_DATA_HOME = tempfile.mkdtemp(prefix="companion-test-data-")
+os.environ["XDG_DATA_HOME"] = _XDG_DATA_HOME
+os.environ.pop("STATE_DIRECTORY", None)
+
+
+def pytest_unconfigure(config: pytest.Config) -> None:
+    shutil.rmtree(_XDG_DATA_HOME, ignore_errors=True)
 
 
 # ---- the live group ---------------------------------------------------------------------------------------------

@@ -500,10 +500,33 @@ def test_state_and_runtime_directories_follow_systemd(tmp_path: Path) -> None:
     p.write_text(f'state_directory = "{tmp_path}"\ntime_offset_file = "/tmp/x.json"\n[recording]\ndirectory = "/r"\n')
     c = load_config(p)
     assert (c.state_directory, c.time_offset_file, c.recording.directory) == (str(tmp_path), "/tmp/x.json", "/r")
-    c = load_config(None)
-    c.state_directory, c.recording.directory, c.time_offset_file = "", "recordings", ""
-    resolve_directories(c, {})
-    assert (c.state_directory, c.recording.directory, c.time_offset_file) == (".", "recordings", "")
+
+
+def test_state_directory_run_by_hand_is_the_user_data_folder_never_the_working_directory(tmp_path: Path) -> None:
+    """Without systemd: $XDG_DATA_HOME/companion, else ~/.local/share/companion (a relative XDG_DATA_HOME is
+    ignored, as the spec says); an explicit value wins. The working directory is never the default."""
+
+    def resolved(env: dict[str, str], state: str = "") -> tuple[str, str]:
+        c = load_config(None)
+        c.state_directory, c.recording.directory, c.time_offset_file = state, "recordings", ""
+        resolve_directories(c, env)
+        return c.state_directory, c.recording.directory
+
+    xdg = str(tmp_path / "xdg")
+    assert resolved({"XDG_DATA_HOME": xdg}) == (f"{xdg}/companion", f"{xdg}/companion/recordings")
+    home = str(tmp_path / "home")
+    share = f"{home}/.local/share/companion"
+    assert resolved({"HOME": home}) == (share, f"{share}/recordings")
+    assert resolved({"HOME": home, "XDG_DATA_HOME": "relative/dir"})[0] == share
+    assert resolved({"HOME": home, "XDG_DATA_HOME": xdg, "STATE_DIRECTORY": "/var/lib/companion"})[0] == (
+        "/var/lib/companion"
+    )
+    assert resolved({"XDG_DATA_HOME": xdg}, state="/srv/nav") == ("/srv/nav", "/srv/nav/recordings")
+    for env in ({}, {"HOME": home}, {"XDG_DATA_HOME": xdg}):
+        assert resolved(env)[0] not in (".", "", os.getcwd())
+    # The test-suite itself runs with a throw-away XDG_DATA_HOME (tests/conftest.py), not the user's home.
+    assert load_config(None).state_directory == os.path.join(os.environ["XDG_DATA_HOME"], "companion")
+    assert "STATE_DIRECTORY" not in os.environ
 
 
 @pytest.mark.parametrize(
