@@ -31,6 +31,8 @@ def test_shipped_config_is_the_builtin_defaults() -> None:
         "wait_subscriber_s",
     ):
         assert getattr(shipped, k) == getattr(builtin, k), k
+    # What `companion install-systemd` installs names a real camera (the simulator is `--source sim`).
+    assert builtin.source == "v4l2:/dev/video0"
     # The simulator's camera: 640x480, 40° horizontal field of view.
     assert builtin.camera.fx_px == pytest.approx(320 / math.tan(math.radians(20)))
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import logging
 import signal
 import socket
 import subprocess
@@ -22,7 +23,7 @@ import zenoh
 from companion.adapters.tracks_codec import decode_tracks, encode_image
 from companion.adapters.zenoh_io import ZenohConfig, image_key, open_session, tracks_key
 from companion.camera.config import CameraWorkerConfig
-from companion.camera.sources import CaptureSource, Frame, FrameSource, LatestQueue, SourceSpec
+from companion.camera.sources import CaptureSource, Frame, FrameSource, LatestQueue, SourceError, SourceSpec
 from companion.camera.worker import CameraWorker
 from companion.nav.types import TrackFrame
 
@@ -198,7 +199,6 @@ def test_sim_frames_come_back_as_tracks_with_their_time(tmp_path: Path) -> None:
     [
         (["--source", "bogus"], "unknown source"),
         (["--source", "dir:/nonexistent"], "not found"),
-        (["--source", "v4l2:/dev/video97"], "cannot open"),
         (["--config", "/nonexistent.toml"], "not found"),
         (["--connect", "localhost"], "zenoh.connect"),
         (["--max-frames", "0"], "--max-frames"),
@@ -261,3 +261,38 @@ def test_video_file_times_from_the_container(tmp_path: Path) -> None:
     src.close()
     assert [f.time_usec for f in frames] == [0, 100_000, 200_000, 300_000, 400_000]
     assert frames[0].image.shape == (H, W) and frames[0].image.dtype == np.uint8
+
+
+def test_a_camera_that_is_away_is_retried_quietly_not_an_exit(caplog: pytest.LogCaptureFixture) -> None:
+    """A V4L2 device that is not there (not yet enumerated, unplugged): no SourceError (the daemon would exit and
+    systemd restart it in a loop), the source retries, warns once and then at most every WARN_EVERY_S; the worker
+    stays healthy for systemd (its loop runs) and its STATUS line says why there are no frames."""
+    clock = [1000.0]
+    with caplog.at_level(logging.DEBUG, logger="companion.camera"):
+        src = CaptureSource(SourceSpec("v4l2", "/dev/video97"), clock=lambda: clock[0])
+        src.RETRY_S = 0.0  # no waiting between attempts in a test
+        assert src.waiting == "cannot open"
+        stop = threading.Event()
+        it = src.frames(stop)
+        for _ in range(5):  # five more attempts within the minute: counted, debug only
+            clock[0] += 10.0
+            assert next(it) is None
+        clock[0] += 20.0  # 70 s after the first warning: one more
+        assert next(it) is None
+        stop.set()
+        assert list(it) == []
+        src.close()
+    warnings = [r.getMessage() for r in caplog.records if r.levelno >= logging.WARNING]
+    assert len(warnings) == 2 and all("v4l2 /dev/video97: cannot open; retrying every" in w for w in warnings)
+    assert src.retries == 6 and "6 attempts failed" in warnings[1]
+    w = CameraWorker(CameraWorkerConfig(), "v4l2", lambda _b: None)
+    w.source = src
+    assert w.systemd_state(0.0) == (True, True, "waiting for frames from the v4l2 source (cannot open, retrying)")
+    w.arrivals.append(0.0)
+    src.waiting = "no frames"
+    assert w.systemd_state(100.0) == (True, True, "no frames from the v4l2 source for 100 s (no frames, retrying)")
+
+
+def test_a_missing_video_file_is_still_one_clear_error() -> None:
+    with pytest.raises(SourceError, match="video file not found"):
+        CaptureSource(SourceSpec("video", "/nonexistent/clip.mp4"))

@@ -1,6 +1,6 @@
 """systemd integration: the units verify clean, `companion install-systemd`, sd_notify against a fake NOTIFY_SOCKET
-(READY only after the autopilot is heard; WATCHDOG=1 while the service's loop runs, IMU or not; for the camera
-while frames flow; STATUS says why),
+(READY only after the autopilot is heard; WATCHDOG=1 while each daemon's loop runs, IMU or camera frames or not;
+STATUS says why),
 the configuration keys systemd relies on, and journald-friendly logging."""
 
 from __future__ import annotations
@@ -428,8 +428,9 @@ def test_companion_run_notifies_systemd(tmp_path: Path, notify_socket: NotifySoc
 
 @pytest.mark.live
 def test_companion_camera_notifies_systemd(tmp_path: Path, notify_socket: NotifySocket) -> None:
-    """`companion camera --source sim`: READY once its session and source are open; WATCHDOG=1 while frames
-    arrive (none before the first frame), none once they stop (STATUS says why), again when they resume."""
+    """`companion camera --source sim`: READY once its session is open; WATCHDOG=1 while its loop runs, before
+    the first frame and after frames stop too (a camera that is away is a state, not a restart), STATUS says
+    which ("waiting for frames", "no frames ... for N s", "tracking")."""
     import zenoh
 
     from companion.adapters.tracks_codec import encode_image
@@ -462,19 +463,18 @@ def test_companion_camera_notifies_systemd(tmp_path: Path, notify_socket: Notify
         with daemon(args, daemon_env(ns), log) as p:
             t_ready = ns.wait_for("READY=1", timeout=60)
             assert _wait(lambda: pub.matching_status.matching, 10.0), "the worker never subscribed"
-            time.sleep(3 * ping_s)
-            assert not ns.with_field("WATCHDOG=1"), "WATCHDOG=1 before any frame"
+            ns.wait_for("WATCHDOG=1", since=t_ready, timeout=10)  # no frame yet: the loop is alive all the same
             assert any("waiting for frames" in s for s in ns.statuses())
             sending.set()
-            t_frames = ns.wait_for("WATCHDOG=1", since=t_ready, timeout=10)
-            ns.wait_for("STATUS=", since=t_ready, contains="tracking", timeout=10)
+            t_frames = ns.wait_for("STATUS=", since=t_ready, contains="tracking", timeout=10)
             sending.clear()
             t_stalled = ns.wait_for("STATUS=", since=t_frames, contains="no frames", timeout=10)
             time.sleep(3 * ping_s)
-            assert not ns.with_field("WATCHDOG=1", since=t_stalled)
+            assert len(ns.with_field("WATCHDOG=1", since=t_stalled)) >= 2, "WATCHDOG=1 stopped without frames"
+            assert p.poll() is None
             sending.set()
             t_resumed = time.monotonic()
-            ns.wait_for("WATCHDOG=1", since=t_resumed, timeout=10)
+            ns.wait_for("STATUS=", since=t_resumed, contains="tracking", timeout=10)
             p.send_signal(signal.SIGTERM)
             assert p.wait(timeout=10) == 0
         ns.wait_for("STOPPING=1", timeout=5)

@@ -47,14 +47,14 @@ class ZenohSection:
 @dataclass
 class CameraWorkerConfig:
     vehicle: str = "uav1"
-    source: str = "sim"
+    source: str = "v4l2:/dev/video0"  # a real camera: what an installed worker on a board reads
     fps: float = 0.0  # pacing of dir/file sources [frames/s]; 0: as fast as the tracker goes
     sim_queue_size: int = 2  # simulator frames waiting for the tracker; beyond that the oldest is dropped
     time_offset_file: str = DEFAULT_TIME_OFFSET_FILE
     time_offset_max_age_s: float = 10.0
     capture_delay_s: float = 0.0  # live cameras: exposure-to-read latency subtracted before mapping [s]
     status_interval_s: float = 5.0
-    frame_timeout_s: float = 2.0  # no frame from the source for this long: stalled (no systemd WATCHDOG=1) [s]
+    frame_timeout_s: float = 2.0  # no frame from the source for this long: STATUS says stalled (still WATCHDOG=1) [s]
     wait_subscriber_s: float = 0.0  # wait this long for a tracks subscriber before the first frame [s]
     camera: CameraModel = field(default_factory=CameraModel)
     tracker: TrackerConfig = field(default_factory=TrackerConfig)

@@ -11,12 +11,13 @@ from __future__ import annotations
 
 import csv
 import logging
+import math
 import os
 import re
 import threading
 import time
 from collections import deque
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -110,9 +111,19 @@ class FrameSource:
 
 
 class CaptureSource(FrameSource):
-    """cv2.VideoCapture: a V4L2 device, a GStreamer pipeline, or a video file."""
+    """cv2.VideoCapture: a V4L2 device, a GStreamer pipeline, or a video file.
 
-    def __init__(self, spec: SourceSpec, fps: float = 0.0) -> None:
+    A live camera (v4l2, gst) that cannot be opened, or stops delivering frames, is not an error: a USB camera
+    enumerates late, a cable comes loose, and exiting would only have systemd restart the worker in a loop. The
+    source then reopens every :attr:`RETRY_S`, says why in :attr:`waiting`, and warns once, then at most every
+    :attr:`WARN_EVERY_S` (the attempts in between are counted in :attr:`retries`). A video file that is not there
+    is a clear error (:class:`SourceError`)."""
+
+    RETRY_S = 1.0  # reopen a live camera this often while it is away [s]
+    WARN_EVERY_S = 60.0  # repeat the warning about it at most this often [s]
+    READ_TIMEOUT_MS = 2000  # a live read blocks at most this long (OpenCV's V4L2 default, 10 s, is WatchdogSec)
+
+    def __init__(self, spec: SourceSpec, fps: float = 0.0, clock: Callable[[], float] = time.monotonic) -> None:
         super().__init__()
         self.kind, self.arg = spec.kind, spec.arg
         self.live = spec.kind in ("v4l2", "gst")
@@ -121,9 +132,26 @@ class CaptureSource(FrameSource):
         if spec.kind == "video" and not Path(spec.arg).is_file():
             raise SourceError(f"video file not found: {spec.arg}")
         self._pacer = _Pacer(0.0 if self.live else fps)
+        self._clock = clock
+        self._next_warn = -math.inf
+        self.retries = 0  # reopen attempts that failed
+        self.waiting: str | None = None  # why a live camera gives no frames now ("cannot open", "no frames")
         self._cap = self._open()
         if self._cap is None:
-            raise SourceError(f"cannot open {spec.kind} source {spec.arg!r}")
+            if not self.live:
+                raise SourceError(f"cannot open {spec.kind} source {spec.arg!r}")
+            self._away("cannot open")
+
+    def _away(self, why: str) -> None:
+        self.waiting = why
+        text = f"camera: {self.kind} {self.arg}: {why}; retrying every {self.RETRY_S:g} s"
+        now = self._clock()
+        if now >= self._next_warn:
+            self._next_warn = now + self.WARN_EVERY_S
+            log.warning("%s (%d attempts failed so far; next warning in %.0f s at the earliest)", text,
+                        self.retries, self.WARN_EVERY_S)  # fmt: skip
+        else:
+            log.debug("%s", text)
 
     def _open(self) -> cv2.VideoCapture | None:
         api = {"v4l2": cv2.CAP_V4L2, "gst": cv2.CAP_GSTREAMER}.get(self.kind, cv2.CAP_ANY)
@@ -146,16 +174,19 @@ class CaptureSource(FrameSource):
             # One buffered frame: with the driver's default of 4, a slow consumer gets frames ~100 ms old
             # while their stamps (taken when read) look fresh.
             cap.set(cv2.CAP_PROP_BUFFERSIZE, 1)
+        if self.live:
+            cap.set(cv2.CAP_PROP_READ_TIMEOUT_MSEC, self.READ_TIMEOUT_MS)  # False where the backend lacks it
         return cap
 
     def frames(self, stop: threading.Event) -> Iterator[Frame | None]:
         while not stop.is_set():
-            if self._cap is None:  # a live camera that went away: try again every second
-                if stop.wait(1.0):
+            if self._cap is None:  # a live camera that is away: try again every RETRY_S
+                if stop.wait(self.RETRY_S):
                     return
                 self._cap = self._open()
-                if self._cap is not None:
-                    log.info("camera: %s %s reopened", self.kind, self.arg)
+                if self._cap is None:
+                    self.retries += 1
+                    self._away("cannot open")
                 yield None
                 continue
             if not self._pacer.wait(stop):
@@ -168,8 +199,12 @@ class CaptureSource(FrameSource):
                 self.bad += 1
                 self._cap.release()
                 self._cap = None
-                log.warning("camera: %s %s stopped delivering frames; reopening every second", self.kind, self.arg)
+                self._away("no frames")
+                yield None
                 continue
+            if self.waiting is not None:  # logged on a frame, not on an open: a camera may open and give nothing
+                log.info("camera: %s %s delivering frames", self.kind, self.arg)
+                self.waiting = None
             t_usec = None if self.live else round(self._cap.get(cv2.CAP_PROP_POS_MSEC) * 1000.0)
             yield Frame(t_usec, mono, _gray(img))
 

@@ -30,6 +30,8 @@ from .tracker import Tracker
 
 log = logging.getLogger("companion.camera")
 
+QUIET_STATUS_S = 60.0  # the periodic status line without frames: at most this often [s]
+
 
 class CameraWorker:
     """Per-frame work and counters, independent of Zenoh (``publish`` takes the encoded message)."""
@@ -50,6 +52,7 @@ class CameraWorker:
         self._tracks: deque[int] = deque(maxlen=200)
         self._warned_size = False
         self.arrivals: deque[float] = deque(maxlen=30)  # host monotonic times of the last frames from the source
+        self.source: FrameSource | None = None  # set by the daemon: its state goes into systemd's STATUS line
 
     def handle(self, frame: Frame) -> bool:
         """Track and publish one frame; False when it was skipped (and counted)."""
@@ -92,13 +95,17 @@ class CameraWorker:
         return True
 
     def systemd_state(self, now: float) -> tuple[bool, bool, str]:
-        """(ready, healthy, status) for systemd: ready from the start (the session and the source are open when
-        this is first asked); healthy (WATCHDOG=1) while frames arrive within ``frame_timeout_s``."""
+        """(ready, healthy, status) for systemd: ready from the start (the session is open when this is first
+        asked); healthy (WATCHDOG=1) while this loop runs, frames or not: a camera that is away (unplugged, not
+        yet enumerated, giving nothing) is a state the STATUS line names, and a restart would not bring it back.
+        ``source``: where the source says why it gives no frames (:attr:`CaptureSource.waiting`)."""
+        why = getattr(self.source, "waiting", None)
+        note = f" ({why}, retrying)" if why else ""
         if not self.arrivals:
-            return True, False, f"waiting for frames from the {self.kind} source"
+            return True, True, f"waiting for frames from the {self.kind} source{note}"
         silent = now - self.arrivals[-1]
         if silent > self.cfg.frame_timeout_s:
-            return True, False, f"no frames from the {self.kind} source for {silent:.0f} s"
+            return True, True, f"no frames from the {self.kind} source for {silent:.0f} s{note}"
         a = self.arrivals
         fps = (len(a) - 1) / (a[-1] - a[0]) if len(a) > 1 and a[-1] > a[0] else 0.0
         tracks = statistics.median(self._tracks) if self._tracks else 0
@@ -182,6 +189,7 @@ def _run(cfg: CameraWorkerConfig, max_frames: int | None, stop: threading.Event)
         if source is None:
             source = open_source(spec, session=session, key=image_key(cfg.vehicle), queue_size=cfg.sim_queue_size)
         worker = CameraWorker(cfg, spec.kind, pub.put)
+        worker.source = source
         log.info(
             "camera: %s source %s, %dx%d, publishing %s via %s",
             spec.kind,
@@ -195,17 +203,20 @@ def _run(cfg: CameraWorkerConfig, max_frames: int | None, stop: threading.Event)
         sd.tick(time.monotonic())
         _wait_subscriber(pub, cfg, stop)
         start = last_status = time.monotonic()
-        last_out = 0
+        last_out = last_in = 0
         for frame in source.frames(stop):
             if frame is not None:
                 worker.handle(frame)
                 worker.arrivals.append(time.monotonic())
             now = time.monotonic()
             sd.tick(now)
-            if now - last_status >= cfg.status_interval_s:
+            # The status line while frames come; without any, at most every QUIET_STATUS_S (a camera away for
+            # hours is one line a minute, and the source's own warning says why).
+            idle = worker.frames_in == last_in
+            if now - last_status >= (max(cfg.status_interval_s, QUIET_STATUS_S) if idle else cfg.status_interval_s):
                 fps_now = (worker.frames_out - last_out) / (now - last_status)
                 log.info(worker.status(source, fps_now, pub.matching_status.matching))
-                last_status, last_out = now, worker.frames_out
+                last_status, last_out, last_in = now, worker.frames_out, worker.frames_in
             if stop.is_set() or (max_frames is not None and worker.frames_out >= max_frames):
                 break
         fps = worker.frames_out / max(time.monotonic() - start, 1e-9)
