@@ -219,6 +219,13 @@ def user_data_directory(environ: Mapping[str, str]) -> str:
     return str(Path(home) / ".local" / "share" / "companion")
 
 
+def default_state_directory(environ: Mapping[str, str] | None = None) -> str:
+    """What ``state_directory = ""`` means: ``$STATE_DIRECTORY`` (its first entry), else
+    :func:`user_data_directory`."""
+    env = os.environ if environ is None else environ
+    return env.get("STATE_DIRECTORY", "").split(":")[0] or user_data_directory(env)
+
+
 def resolve_directories(cfg: ServiceConfig, environ: Mapping[str, str] | None = None) -> None:
     """Resolve the systemd-dependent paths in place: ``state_directory`` "" → ``$STATE_DIRECTORY`` (first entry)
     or the per-user data folder (:func:`user_data_directory`), never the working directory, where a daemon run
@@ -228,7 +235,7 @@ def resolve_directories(cfg: ServiceConfig, environ: Mapping[str, str] | None = 
     the parameter store make their directories when they first write."""
     env = os.environ if environ is None else environ
     if not cfg.state_directory:
-        cfg.state_directory = env.get("STATE_DIRECTORY", "").split(":")[0] or user_data_directory(env)
+        cfg.state_directory = default_state_directory(env)
     if not Path(cfg.recording.directory).is_absolute():
         cfg.recording.directory = str(Path(cfg.state_directory) / cfg.recording.directory)
     runtime = env.get("RUNTIME_DIRECTORY", "").split(":")[0]

@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from companion.config import ConfigError, validate_schema
+from companion.config import ConfigError, default_state_directory, validate_schema
 from companion.config_schema import SCHEMA, Spec
 
 log = logging.getLogger("companion.params")
@@ -162,7 +162,7 @@ def load_persisted(cfg: Any) -> dict[str, float | int]:
     """Apply ``<state_directory>/params.json`` onto ``cfg`` (before anything reads it) and return what it held.
 
     A damaged file, unknown names and out-of-range values are logged and skipped: a daemon must start."""
-    path = Path(cfg.state_directory) / FILE_NAME
+    path = params_path(cfg)
     try:
         table = json.loads(path.read_text())
     except FileNotFoundError:
@@ -204,12 +204,18 @@ def load_persisted(cfg: Any) -> dict[str, float | int]:
     return out
 
 
+def params_path(cfg: Any) -> Path:
+    """``<state_directory>/params.json``; an unresolved ``state_directory`` ("", a configuration built in code or
+    from a table) means the default one, never the working directory."""
+    return Path(cfg.state_directory or default_state_directory()) / FILE_NAME
+
+
 class ParamStore:
     """Current values (those of the running service, or pending ones for restart parameters) and persistence."""
 
     def __init__(self, cfg: Any, persisted: dict[str, float | int] | None = None) -> None:
         self.cfg = cfg
-        self.path = Path(cfg.state_directory) / FILE_NAME
+        self.path = params_path(cfg)
         self.overrides: dict[str, float | int] = dict(persisted or {})  # what params.json holds
         self.pending: dict[str, float | int] = {}  # restart parameters set since start
 

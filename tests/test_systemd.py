@@ -502,7 +502,9 @@ def test_state_and_runtime_directories_follow_systemd(tmp_path: Path) -> None:
     assert (c.state_directory, c.time_offset_file, c.recording.directory) == (str(tmp_path), "/tmp/x.json", "/r")
 
 
-def test_state_directory_run_by_hand_is_the_user_data_folder_never_the_working_directory(tmp_path: Path) -> None:
+def test_state_directory_run_by_hand_is_the_user_data_folder_never_the_working_directory(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     """Without systemd: $XDG_DATA_HOME/companion, else ~/.local/share/companion (a relative XDG_DATA_HOME is
     ignored, as the spec says); an explicit value wins. The working directory is never the default."""
 
@@ -527,6 +529,17 @@ def test_state_directory_run_by_hand_is_the_user_data_folder_never_the_working_d
     # The test-suite itself runs with a throw-away XDG_DATA_HOME (tests/conftest.py), not the user's home.
     assert load_config(None).state_directory == os.path.join(os.environ["XDG_DATA_HOME"], "companion")
     assert "STATE_DIRECTORY" not in os.environ
+    # A configuration built in code or from a table (state_directory "" unresolved): params.json is still not
+    # written into the working directory.
+    from companion.config import ServiceConfig
+    from companion.params import ParamStore, load_persisted
+
+    monkeypatch.setenv("XDG_DATA_HOME", xdg)
+    cfg = ServiceConfig()
+    assert cfg.state_directory == "" and ParamStore(cfg).path == Path(xdg) / "companion" / "params.json"
+    (Path(xdg) / "companion").mkdir(parents=True)
+    (Path(xdg) / "companion" / "params.json").write_text('{"format": 1, "params": {"CMP_ATT_HZ": 20}}')
+    assert load_persisted(cfg) == {"CMP_ATT_HZ": 20.0}
 
 
 @pytest.mark.parametrize(
