@@ -36,7 +36,7 @@ class ImuInputConfig:
     instance: int = 0
     rate_hz: float = 100.0  # requested with SET_MESSAGE_INTERVAL
     min_rate_hz: float = 40.0  # warn below this
-    timeout_s: float = 1.0  # no IMU sample for this long: unhealthy (no HEARTBEAT, no systemd WATCHDOG=1) [s]
+    timeout_s: float = 1.0  # no IMU sample for this long: "no IMU" (HEARTBEAT STANDBY, STATUS/STATUSTEXT say so) [s]
 
 
 @dataclass
