@@ -92,7 +92,7 @@ def install(dest: Path, executable: Path, dry_run: bool = False, out=print) -> i
     out("")
     out("next steps:")
     out('  1. edit /etc/companion/companion.toml: [link] url (e.g. "/dev/ttyAMA0") and baud, vehicle, [zenoh]')
-    out('     and /etc/companion/camera.toml: source (v4l2:/dev/video0 by default), intrinsics, vehicle')
+    out("     and /etc/companion/camera.toml: source (v4l2:/dev/video0 by default), intrinsics, vehicle")
     out("  2. sudo systemctl daemon-reload")
     out("  3. sudo systemctl enable --now --no-block companion.service companion-camera.service")
     out("     (--no-block: companion.service is started only once the autopilot is heard; without it")
