@@ -151,6 +151,10 @@ SCHEMA: dict[str, Spec] = {
     "gcs.baud": Spec(1, INT32_MAX, "bit/s"),
     "gcs.max_queue_kb": _pos(1e6, "KiB"),
     "gcs.peer_timeout_s": _pos(1e6, "s"),
+    "gcs.max_bytes_per_s": Spec(0.0, 1e9, "B/s"),  # 0: no limit
+    "gcs.attitude_hz": Spec(0.0, 1000.0, "Hz"),  # 0: not sent there
+    "gcs.estimate_hz": Spec(0.0, 1000.0, "Hz"),
+    "gcs.heartbeat_hz": Spec(0.0, 100.0, "Hz"),
     "diagnostics.named_value_hz": Spec(0.0, 10.0, "Hz"),
     "diagnostics.vision_lost_s": _pos(3600.0, "s"),
     "max_track_age_s": _pos(3600.0, "s"),

@@ -3,7 +3,13 @@ diagnostics and signing. The service calls it from a few thin hooks (``Companion
 
 Routing, as mavlink-router does it:
 - every frame from the autopilot goes to the ground station as received (system, component, sequence and any
-  signature kept); our own messages go there too;
+  signature kept), except those addressed to us alone (``target_component`` 197: the answers to our own
+  commands); our own messages go there too, at the ground-station rates of ``[gcs]`` (ATTITUDE, the estimate,
+  HEARTBEAT), with their own sequence, and not our commands to the autopilot;
+- the ground-station link has a byte budget (``gcs.max_bytes_per_s``: at most that many bytes in any one second).
+  Forwarded frames may fill at most ``FORWARD_SHARE`` of it, so that our messages and the ones a ground station
+  cannot do without (``PRIORITY``: HEARTBEAT, STATUSTEXT, PARAM_VALUE, COMMAND_ACK, ours or forwarded) find room
+  under a flood. What does not fit is dropped and counted, never queued;
 - every frame from the ground station goes to the autopilot as received, unless it is addressed to our component
   alone (``target_system`` ours or 0 and ``target_component`` 197): those we answer and keep. Broadcasts
   (``target_component`` 0) are answered where they concern us (PARAM_REQUEST_LIST, a PARAM_SET of one of our
@@ -33,6 +39,8 @@ import logging
 import math
 import struct
 import time
+from collections import deque
+from collections.abc import Callable
 from importlib import metadata
 
 from companion.adapters.gcs_endpoint import Endpoint
@@ -58,6 +66,26 @@ HANDLED = frozenset(
 RESET_COMMAND = M.MAV_CMD_USER_1
 FTP_NAK, FTP_ERR_UNKNOWN_COMMAND, FTP_ERR_FILE_NOT_FOUND = 129, 7, 10
 FTP_OPEN_OPS = (4, 6, 11, 15)  # OpenFileRO, CreateFile, OpenFileWO, BurstReadFile
+# What the ground station is given first within the byte budget, whoever sent it.
+PRIORITY = frozenset(
+    {
+        M.MAVLINK_MSG_ID_HEARTBEAT,
+        M.MAVLINK_MSG_ID_STATUSTEXT,
+        M.MAVLINK_MSG_ID_PARAM_VALUE,
+        M.MAVLINK_MSG_ID_COMMAND_ACK,
+    }
+)
+FORWARD_SHARE = 0.75  # of gcs.max_bytes_per_s, at most, for forwarded frames outside PRIORITY
+# Ours for the autopilot only: its replies are not forwarded either.
+_AUTOPILOT_ONLY = frozenset({M.MAVLINK_MSG_ID_COMMAND_LONG, M.MAVLINK_MSG_ID_COMMAND_INT})
+# Our messages that carry their sample's sensor time (field, seconds per unit): their ground-station rate counts
+# on it, as the outputs do (a batch of samples read at once is not one instant); the others count on host time.
+_SENSOR_TIME = {
+    M.MAVLINK_MSG_ID_ATTITUDE: ("time_boot_ms", 1e-3),
+    M.MAVLINK_MSG_ID_VISION_POSITION_ESTIMATE: ("usec", 1e-6),
+    M.MAVLINK_MSG_ID_VISION_SPEED_ESTIMATE: ("usec", 1e-6),
+    M.MAVLINK_MSG_ID_ODOMETRY: ("time_usec", 1e-6),
+}
 
 # State changes the navigator reports (STATUSTEXT), by prefix; anything else is INFO.
 _SEVERITY = (
@@ -79,6 +107,28 @@ def event_severity(text: str) -> int:
     return M.MAV_SEVERITY_WARNING if "gate timeout" in text else M.MAV_SEVERITY_INFO
 
 
+STATUSTEXT_LEN = 50  # bytes of text in one STATUSTEXT
+MAX_STATUSTEXT_CHUNKS = 6  # a longer text is cut (the log has it whole): a radio link is not for essays
+
+
+def statustext_chunks(text: str, severity: int, msg_id: int) -> list:
+    """STATUSTEXT messages carrying ``text`` (UTF-8): one with ``id`` 0 when it fits 50 bytes, else MAVLink 2
+    chunks that a ground station reassembles: ``id`` = ``msg_id`` (1..65535) on each, ``chunk_seq`` 0, 1, 2...,
+    the last one shorter than 50 bytes (an empty one after a text of whole chunks). At most
+    ``MAX_STATUSTEXT_CHUNKS``; the text is cut on a character boundary beyond that."""
+    raw = text.encode()
+    if len(raw) <= STATUSTEXT_LEN:
+        return [M.MAVLink_statustext_message(severity, raw, 0, 0)]
+    limit = STATUSTEXT_LEN * MAX_STATUSTEXT_CHUNKS - 1  # room for the shorter last chunk
+    if len(raw) > limit:
+        raw = raw[:limit].decode(errors="ignore").encode()
+    n = len(raw) // STATUSTEXT_LEN + 1
+    return [
+        M.MAVLink_statustext_message(severity, raw[i * STATUSTEXT_LEN : (i + 1) * STATUSTEXT_LEN], msg_id, i)
+        for i in range(n)
+    ]
+
+
 def _version() -> int:
     try:
         v = metadata.version("companion")
@@ -88,20 +138,47 @@ def _version() -> int:
     return parts[0] << 24 | parts[1] << 16 | parts[2] << 8 | M.FIRMWARE_VERSION_TYPE_DEV
 
 
-class _Sink:
-    """File-like target for the GCS-side MAVLink encoder: packed frames go through the router's send path."""
+class ByteBudget:
+    """At most ``rate`` bytes in any window of ``WINDOW_S`` (by the ``now`` given), of which frames marked
+    ``limited`` at most ``limited_share``. ``rate`` 0: no limit."""
 
-    def __init__(self, ground: GroundStation) -> None:
-        self.ground = ground
+    WINDOW_S = 1.0
 
-    def write(self, buf: bytes) -> None:
-        self.ground._to_gcs(buf)
+    def __init__(self, rate: float, limited_share: float) -> None:
+        self.rate, self.limited_cap = rate, rate * limited_share
+        self._sent: deque[tuple[float, int, bool]] = deque()  # (time, bytes, limited) within the window
+        self.total = self.limited = 0
+
+    def admit(self, n: int, limited: bool, now: float) -> bool:
+        """True (and counted in the window) when ``n`` more bytes fit now."""
+        if self.rate <= 0:
+            return True
+        sent = self._sent
+        while sent and now - sent[0][0] >= self.WINDOW_S:
+            _, k, lim = sent.popleft()
+            self.total -= k
+            if lim:
+                self.limited -= k
+        if self.total + n > self.rate or (limited and self.limited + n > self.limited_cap):
+            return False
+        sent.append((now, n, limited))
+        self.total += n
+        if limited:
+            self.limited += n
+        return True
 
 
 class GroundStation:
     """See the module docstring. Built by :func:`make_ground_station`; bound to the service by :meth:`bind`."""
 
-    def __init__(self, cfg, params: ParamStore, key: bytes | None = None, endpoint: Endpoint | None = None) -> None:
+    def __init__(
+        self,
+        cfg,
+        params: ParamStore,
+        key: bytes | None = None,
+        endpoint: Endpoint | None = None,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
         self.cfg = cfg
         self.params = params
         self.key = key
@@ -117,7 +194,18 @@ class GroundStation:
         self.svc = None
         self.counters = None
         self.autopilot_type: int | None = None
-        self._mav = M.MAVLink(_Sink(self), srcSystem=1, srcComponent=cfg.outputs.component_id)
+        self._mav = M.MAVLink(None, srcSystem=1, srcComponent=cfg.outputs.component_id)  # our frames to the GCS
+        self._clock = clock  # host time of the byte budget and of our ground-station rates
+        self.budget = ByteBudget(cfg.gcs.max_bytes_per_s, FORWARD_SHARE)
+        g = cfg.gcs
+        self._own_hz = {
+            M.MAVLINK_MSG_ID_ATTITUDE: g.attitude_hz,
+            M.MAVLINK_MSG_ID_VISION_POSITION_ESTIMATE: g.estimate_hz,
+            M.MAVLINK_MSG_ID_VISION_SPEED_ESTIMATE: g.estimate_hz,
+            M.MAVLINK_MSG_ID_ODOMETRY: g.estimate_hz,
+            M.MAVLINK_MSG_ID_HEARTBEAT: g.heartbeat_hz,
+        }
+        self._own_next: dict[int, tuple[float, float]] = {}  # message id → (next time due, last time sent)
         self._next_nval = 0.0
         self._vision_fused = 0
         self._vision_fused_t: float | None = None
@@ -184,9 +272,12 @@ class GroundStation:
     # -- the autopilot side (called for every frame from the autopilot) --------------------------------
     def from_autopilot(self, msg) -> bool:
         """Forward ``msg`` to the ground station; True when it was a request for us alone (handled here)."""
-        if self.endpoint is not None and self.cfg.gcs.forward_autopilot:
-            self._to_gcs(msg.get_msgbuf())
         mid = msg.get_msgId()
+        if self.endpoint is not None and self.cfg.gcs.forward_autopilot:
+            if self._exclusively_ours(msg):
+                self.counters["gcs.fwd_for_us"] += 1  # an answer to our own command, or a request for us alone
+            else:
+                self._to_gcs(msg.get_msgbuf(), mid, forwarded=True)
         if mid in HANDLED:
             return self._for_us(msg, lambda: self._refusal(msg, None, autopilot_link=True))
         if mid == 0 and msg.get_srcComponent() == 1:  # HEARTBEAT of an autopilot: its flavour sets the encoding
@@ -194,24 +285,45 @@ class GroundStation:
         return False
 
     # -- our own messages (called for every message the service sends) --------------------------------
-    def own(self, msg, packed: bool = True) -> None:
-        """Send one of our messages to the ground station: the frame the autopilot link just packed (so both
-        see one sequence), or packed here when the autopilot link is down."""
+    def own(self, msg) -> None:
+        """Send one of our messages to the ground station, at its ground-station rate (``[gcs]``), packed here
+        with this link's own sequence: a message sent at 50 Hz to the autopilot and 5 Hz here is then not 90 %
+        loss to the ground station."""
         if self.endpoint is None:
             return
-        if packed:
-            self._to_gcs(msg.get_msgbuf())
-        else:
-            self._mav.srcSystem = self._sysid()
-            self._mav.send(msg)
+        c, mid = self.counters, msg.get_msgId()
+        if mid in _AUTOPILOT_ONLY:
+            c["gcs.own_autopilot_only"] += 1  # our requests to the autopilot are not the ground station's business
+            return
+        hz = self._own_hz.get(mid)
+        if hz is not None:
+            field, unit = _SENSOR_TIME.get(mid, (None, 0.0))
+            t = getattr(msg, field) * unit if field is not None else self._clock()
+            nxt, last = self._own_next.get(mid, (-math.inf, -math.inf))
+            if t < last:
+                nxt = -math.inf  # the clock went back (an autopilot reboot, a filter reset): start again
+            if hz <= 0 or t < nxt:
+                c["gcs.own_decimated"] += 1
+                return
+            self._own_next[mid] = (max(nxt + 1.0 / hz, t - 0.5 / hz), t)
+        mav = self._mav
+        mav.srcSystem = self._sysid()
+        frame = msg.pack(mav)
+        mav.seq = (mav.seq + 1) % 256
+        self._to_gcs(frame, mid, forwarded=False)
 
-    def _to_gcs(self, frame) -> None:
+    def _to_gcs(self, frame, mid: int, forwarded: bool) -> None:
         if self.gcs_signing is not None:
             signed = self.gcs_signing.sign(frame)
             if signed is None:
                 self.counters["gcs.tx_unsignable"] += 1  # MAVLink 1 or an unknown message: not on a signed link
                 return
             frame = signed
+        priority = mid in PRIORITY
+        if not self.budget.admit(len(frame), forwarded and not priority, self._clock()):
+            kind = "priority" if priority else "forwarded" if forwarded else "own"
+            self.counters[f"gcs.tx_budget_dropped_{kind}"] += 1
+            return
         self.endpoint.send(frame)
 
     # -- the ground-station side -------------------------------------------------------------------------

@@ -28,6 +28,15 @@ class GcsConfig:
     relay_to_autopilot: bool = True  # the ground station's frames to the autopilot, byte for byte
     max_queue_kb: float = 64.0  # TCP/serial: frames that do not fit behind this many KiB waiting are dropped [KiB]
     peer_timeout_s: float = 10.0  # udpin: a ground station not heard for this long gets no more frames [s]
+    # Bytes in any one second sent to the ground station, signatures included; 0 = no limit. The default fits a
+    # 57600-baud SiK radio (5760 B/s raw) with headroom. Forwarded autopilot frames get at most 75 % of it; what
+    # does not fit is dropped and counted (gcs.tx_budget_dropped*), HEARTBEAT, STATUSTEXT, PARAM_VALUE and
+    # COMMAND_ACK first in line.
+    max_bytes_per_s: float = 4000.0
+    # Our own messages on this link, at most at these rates (the autopilot link gets the full outputs); 0 = none.
+    attitude_hz: float = 5.0  # ATTITUDE [Hz]
+    estimate_hz: float = 2.0  # VISION_POSITION_ESTIMATE, VISION_SPEED_ESTIMATE, ODOMETRY, each [Hz]
+    heartbeat_hz: float = 1.0  # HEARTBEAT [Hz]
     # INT32 parameters in PARAM_VALUE/PARAM_SET: "c_cast" (ArduPilot: the integer as a float), "bytewise" (PX4: the
     # integer's bytes in the float), "auto" = bytewise when the autopilot's HEARTBEAT says PX4, else c_cast.
     param_encoding: str = "auto"

@@ -27,7 +27,7 @@ from companion.adapters.mavlink_io import mavlink, open_link, udp_drops
 from companion.adapters.tracks_codec import TrackDecodeError, decode_tracks
 from companion.config import ServiceConfig, as_json
 from companion.fault_watch import FaultWatch
-from companion.gcs import event_severity
+from companion.gcs import event_severity, statustext_chunks
 from companion.nav import earth
 from companion.nav.navigator import Navigator
 from companion.nav.types import TrackFrame
@@ -110,6 +110,7 @@ class CompanionService:
         self._origin_jumps = 0
         self._tracks_scheduled = False
         self._warn_next: dict[str, float] = {}
+        self._statustext_id = 0  # the id of the last chunked STATUSTEXT
         self.vision_latency_ms: deque[float] = deque(maxlen=500)
         self._offset_ns: deque[tuple[float, int]] = deque(maxlen=4096)  # (mono s, boot_ns − mono_ns)
         self.fault_watch = FaultWatch(self)  # flags from the loop (companion/fault_watch.py), not per sample
@@ -451,7 +452,7 @@ class CompanionService:
         if not self._link_up:
             self.counters["tx.link_down"] += 1
             if self.ground is not None:
-                self.ground.own(msg, packed=False)  # the ground station still hears us
+                self.ground.own(msg)  # the ground station still hears us
             return
         try:
             self.conn.mav.send(msg)
@@ -462,13 +463,15 @@ class CompanionService:
             self.counters["tx.error"] += 1
             log.debug("send failed: %s", e)
         if self.ground is not None:
-            self.ground.own(msg)  # the same frame to the ground station
+            self.ground.own(msg)  # to the ground station too, at its rates
 
     def _statustext(self, text: str, severity: int = mavlink.MAV_SEVERITY_INFO, logged: bool = False) -> None:
         if not logged:
             log.info("%s", text)
         if self.conn is not None:
-            self._send(self.conn.mav.statustext_encode(severity, ("companion: " + text)[:50].encode()))
+            self._statustext_id = self._statustext_id % 0xFFFF + 1  # 1..65535: 0 means "not chunked"
+            for m in statustext_chunks("companion: " + text, severity, self._statustext_id):
+                self._send(m)
 
     def _drain_events(self) -> None:
         while self.nav.statuses:

@@ -103,10 +103,14 @@ def _heartbeat() -> object:
     return M.MAVLink_heartbeat_message(M.MAV_TYPE_FIXED_WING, M.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0, 4, 3)
 
 
-def _config(tmp: Path, gcs_port: int, extra: str = "") -> Path:
+# [gcs] of a wired ground station (these tests measure our output rates there): no radio budget, full rates
+WIRED = "max_bytes_per_s = 0\nattitude_hz = 1000.0\nestimate_hz = 1000.0\n"
+
+
+def _config(tmp: Path, gcs_port: int, extra: str = "", gcs: str = "") -> Path:
     p = tmp / "companion.toml"
     p.write_text(
-        f'state_directory = "{tmp / "state"}"\n[gcs]\nenabled = true\nurl = "udpout:127.0.0.1:{gcs_port}"\n{extra}'
+        f'state_directory = "{tmp / "state"}"\n[gcs]\nenabled = true\nurl = "udpout:127.0.0.1:{gcs_port}"\n{gcs}{extra}'
     )
     return p
 
@@ -710,7 +714,8 @@ def test_diagnostics_and_live_rate_with_the_simulator(tmp_path: Path) -> None:
     """companion-sitl (ideal camera tracks over Zenoh) → companion → fake ground station: our HEARTBEAT,
     STATUSTEXT state changes with their severities, NAMED_VALUE_FLOAT diagnostics; CMP_ATT_HZ takes effect."""
     link, gport, zport, sport = free_port(), free_port(), free_port(socket.SOCK_STREAM), free_port(socket.SOCK_STREAM)
-    cfg, health = _config(tmp_path, gport, "[diagnostics]\nnamed_value_hz = 2.0\n"), tmp_path / "health.json"
+    cfg = _config(tmp_path, gport, "[diagnostics]\nnamed_value_hz = 2.0\n", gcs=WIRED)
+    health = tmp_path / "health.json"
     comp = [str(BIN / "companion"), "run", "--config", str(cfg), "--link", f"udpin:127.0.0.1:{link}",
             "--zenoh-listen", f"tcp/127.0.0.1:{zport}", "--no-record", "--health-file", str(health)]  # fmt: skip
     sim = sitl_cmd("--scenario", "paper", "--link", f"udpout:127.0.0.1:{link}", "--speedup", "4", "--duration", "60",
@@ -877,7 +882,7 @@ def test_mavproxy_ground_station(tmp_path: Path, mavproxy: Path) -> None:
     parameters (trying FTP first, refused, then PARAM_REQUEST_LIST), sets CMP_ATT_HZ; the ATTITUDE rate follows and
     the value survives a restart of the companion."""
     link, gport, outport = free_port(), free_port(), free_port()
-    cfg = _config(tmp_path, gport)
+    cfg = _config(tmp_path, gport, gcs=WIRED)
     comp = [str(BIN / "companion"), "run", "--config", str(cfg), "--link", f"udpin:127.0.0.1:{link}", "--no-zenoh",
             "--no-record"]  # fmt: skip
     sim = sitl_cmd("--scenario", "paper", "--link", f"udpout:127.0.0.1:{link}", "--speedup", "3", "--duration", "200",
