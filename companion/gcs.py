@@ -305,7 +305,8 @@ class GroundStation:
             if hz <= 0 or t < nxt:
                 c["gcs.own_decimated"] += 1
                 return
-            self._own_next[mid] = (max(nxt + 1.0 / hz, t - 0.5 / hz), t)
+            base = nxt if nxt > -math.inf else t
+            self._own_next[mid] = (max(base + 1.0 / hz, t - 0.5 / hz), t)  # on time on average, not drifting late
         mav = self._mav
         mav.srcSystem = self._sysid()
         frame = msg.pack(mav)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import itertools
 import json
 import math
 import os
@@ -981,3 +982,183 @@ def _raw_topic(path: Path, topic: str) -> list[dict]:
     with path.open("rb") as f:
         return [json.loads(recording_pb2.RawFrame.FromString(m.data).data)
                 for _, _, m in make_reader(f).iter_messages(topics=[topic])]  # fmt: skip
+
+
+# -- the ground-station link over a radio (in process, a simulated host clock) ------------------------------------
+class _Radio:
+    """A ground-station endpoint that keeps every frame sent, with the simulated host time it was sent at."""
+
+    def __init__(self, now: list[float]) -> None:
+        self.now, self.sent, self.counters = now, [], None
+
+    def send(self, frame: bytes) -> None:
+        self.sent.append((self.now[0], bytes(frame)))
+
+    def attach(self, loop) -> None: ...
+
+    def tick(self, now: float) -> None: ...
+
+    def close(self) -> None: ...
+
+    def frames(self) -> list[tuple[float, object]]:
+        parser = M.MAVLink(None)
+        return [(t, m) for t, f in self.sent for m in parser.parse_buffer(f) or []]
+
+
+def _radio_service(cfg):
+    """A service whose ground station is a :class:`_Radio`; the test moves ``now`` (host time = sensor time)."""
+    from companion.gcs import GroundStation
+    from companion.params import ParamStore
+    from companion.service import CompanionService
+
+    from .test_service import _Autopilot, _Conn
+
+    now = [0.0]
+    svc = CompanionService(cfg, _Conn())
+    radio = _Radio(now)
+    svc.ground = GroundStation(cfg, ParamStore(cfg), endpoint=radio)
+    svc.ground._clock = lambda: now[0]  # the simulated host clock of the budget and the host-timed rates
+    svc.ground.bind(svc)
+    return svc, _Autopilot(svc), radio, now
+
+
+def _statustext_texts(frames) -> dict[int, bytes]:
+    """Chunked STATUSTEXT reassembled from raw payload bytes (UTF-8 may be split between chunks): id → text."""
+    parts: dict[int, dict[int, bytes]] = {}
+    for m in frames:
+        buf = bytes(m.get_msgbuf())
+        payload = buf[10 : 10 + buf[1]].ljust(54, b"\0")  # MAVLink 2 drops trailing zeros
+        parts.setdefault(m.id, {})[m.chunk_seq] = payload[1:51]
+    out = {}
+    for i, chunks in parts.items():
+        text = b""
+        for k in range(len(chunks)):
+            text += chunks[k].rstrip(b"\0")
+            if len(chunks[k].rstrip(b"\0")) < 50:
+                assert k == len(chunks) - 1, f"chunk {k} of {i} ends it but more follow"
+                break
+        else:
+            raise AssertionError(f"STATUSTEXT {i} never ends: {chunks}")
+        out[i] = text
+    return out
+
+
+def test_ground_station_link_fits_a_radio(tmp_path: Path) -> None:
+    """A flood from the autopilot (its 100 Hz RAW_IMU and 400 more frames a second): no simulated second carries
+    more than gcs.max_bytes_per_s to the ground station; the autopilot's and our HEARTBEAT and STATUSTEXT all
+    pass; our ATTITUDE and estimate come at the ground-station rates on sensor time (the autopilot still gets
+    the full rates), with an unbroken sequence; what did not fit is counted."""
+    from companion.config import ServiceConfig
+    from sitl.scenarios import make_scenario, simulate
+
+    cfg = ServiceConfig()
+    cfg.state_directory = str(tmp_path)
+    assert cfg.gcs.max_bytes_per_s == 4000.0 and (cfg.gcs.attitude_hz, cfg.gcs.estimate_hz) == (5.0, 2.0)
+    svc, ap, radio, now = _radio_service(cfg)
+    ap.feed_bytes(ap.frame(_heartbeat()))
+    next_s, n_texts = 1.0, 0
+    for t, kind, x in simulate(make_scenario("paper", duration_s=12.0), 0, camera=False).events():
+        now[0] = t
+        ap.feed_bytes(ap.raw_imu(x) if kind == 0 else ap.gps(x))
+        if kind == 0:
+            flood = [M.MAVLink_system_time_message(round(t * 1e6), round(t * 1e3)) for _ in range(4)]
+            ap.feed_bytes(b"".join(ap.frame(m) for m in flood))
+        if t >= next_s:  # once a simulated second: both HEARTBEATs and a STATUSTEXT from each side
+            next_s += 1.0
+            ap.feed_bytes(ap.frame(_heartbeat()))
+            ap.feed_bytes(ap.frame(M.MAVLink_statustext_message(M.MAV_SEVERITY_INFO, f"ap {n_texts}".encode())))
+            svc.heartbeat()
+            svc._statustext(f"note {n_texts}")
+            n_texts += 1
+    assert svc.nav.filter is not None
+    frames = radio.frames()
+    per_s: dict[int, int] = {}
+    for t, f in radio.sent:
+        per_s[int(t)] = per_s.get(int(t), 0) + len(f)
+    assert max(per_s.values()) <= 4000, per_s
+    assert min(v for s, v in per_s.items() if 1 <= s < 11) > 3000, per_s  # the budget is used, not wasted
+    c = svc.counters
+    assert c["gcs.tx_budget_dropped_forwarded"] > 0
+    assert c["gcs.tx_budget_dropped_priority"] == 0
+
+    def of(mtype: str, src: tuple[int, int]) -> list:
+        return [m for _, m in frames if _is(m, mtype, src)]
+
+    assert len(of("HEARTBEAT", (1, 1))) == n_texts + 1
+    assert [m.text for m in of("STATUSTEXT", (1, 1))] == [f"ap {i}" for i in range(n_texts)]
+    ours = {m.text for m in of("STATUSTEXT", (1, 197))}
+    assert {f"companion: note {i}" for i in range(n_texts)} <= ours
+    beats = [t for t, m in frames if _is(m, "HEARTBEAT", (1, 197))]
+    assert len(beats) >= n_texts - 2  # the service beats while healthy (once the filter is up), 1 Hz here
+    att = [m.time_boot_ms for m in of("ATTITUDE", (1, 197))]
+    span = (att[-1] - att[0]) / 1000
+    assert 5 * span - 1 <= len(att) - 1 <= 5 * span and np.median(np.diff(att)) == 200  # 5 Hz on sensor time
+    vpe = [m.usec for m in of("VISION_POSITION_ESTIMATE", (1, 197))]
+    assert vpe and 2 * (vpe[-1] - vpe[0]) / 1e6 - 1 <= len(vpe) - 1 <= 2 * (vpe[-1] - vpe[0]) / 1e6  # 2 Hz
+    to_ap = M.MAVLink(None).parse_buffer(bytes(svc.conn.sink.buf)) or []
+    ap_att = [m.time_boot_ms for m in to_ap if m.get_type() == "ATTITUDE"]
+    assert np.median(np.diff(ap_att)) == pytest.approx(20, abs=1)  # the autopilot: outputs.attitude_hz, 50 Hz
+    # Our frames have their own sequence here: its only gaps are frames the budget dropped (a few of the rated
+    # ones, when the filter's start-up STATUSTEXTs fill the second), not the 45 of 50 ATTITUDE left to the autopilot
+    ours = [m for _, m in frames if m.get_srcComponent() == 197]
+    gaps = sum((b.get_seq() - a.get_seq() - 1) % 256 for a, b in itertools.pairwise(ours))
+    assert gaps == c["gcs.tx_budget_dropped_own"] <= 0.02 * len(ours)
+
+
+def test_answers_to_our_commands_stay_off_the_ground_station_link(tmp_path: Path) -> None:
+    """Our SET_MESSAGE_INTERVAL requests to the autopilot and its COMMAND_ACKs to component 197 are not sent to
+    the ground station (counted); an ACK to the ground station itself is forwarded."""
+    from companion.config import ServiceConfig
+
+    cfg = ServiceConfig()
+    cfg.state_directory = str(tmp_path)
+    svc, ap, radio, _ = _radio_service(cfg)
+    ap.feed_bytes(ap.frame(_heartbeat()))
+    svc.request_streams()
+    sent_to_ap = M.MAVLink(None).parse_buffer(bytes(svc.conn.sink.buf)) or []
+    assert any(m.get_type() == "COMMAND_LONG" for m in sent_to_ap)  # the requests went to the autopilot
+    interval = M.MAV_CMD_SET_MESSAGE_INTERVAL
+    for _ in range(3):
+        ap.feed_bytes(ap.frame(M.MAVLink_command_ack_message(interval, M.MAV_RESULT_ACCEPTED, 0, 0, 1, 197)))
+    ap.feed_bytes(ap.frame(M.MAVLink_command_ack_message(interval, M.MAV_RESULT_ACCEPTED, 0, 0, *GCS)))
+    got = [m for _, m in radio.frames()]
+    assert not any(m.get_type() == "COMMAND_LONG" for m in got)
+    acks = [m for m in got if m.get_type() == "COMMAND_ACK"]
+    assert [(m.target_system, m.target_component) for m in acks] == [GCS]
+    assert svc.counters["gcs.fwd_for_us"] == 3 and svc.counters["gcs.own_autopilot_only"] >= 2
+
+
+@pytest.mark.parametrize("length", [30, 130, 150, 400], ids=["short", "long", "whole_chunks", "too_long"])
+def test_long_statustext_goes_in_chunks(tmp_path: Path, length: int) -> None:
+    """A STATUSTEXT longer than 50 bytes goes to the autopilot and to the ground station as MAVLink 2 chunks
+    (one id, chunk_seq 0, 1, ..., ended by a shorter chunk) that reassemble to the whole text, UTF-8 included;
+    one that fits is one message with id 0; beyond six chunks the text is cut."""
+    from companion.config import ServiceConfig
+    from companion.gcs import MAX_STATUSTEXT_CHUNKS
+
+    cfg = ServiceConfig()
+    cfg.state_directory = str(tmp_path)
+    svc, ap, radio, _ = _radio_service(cfg)
+    ap.feed_bytes(ap.frame(_heartbeat()))
+    head = "companion: filter σ "  # a two-byte character, and the rest ASCII
+    text = head + "".join(chr(ord("a") + i % 26) for i in range(length - len(head.encode())))
+    assert len(text.encode()) == length
+    svc.conn.sink.buf.clear()
+    svc._statustext(text[len("companion: ") :], M.MAV_SEVERITY_WARNING)
+    to_ap = [m for m in M.MAVLink(None).parse_buffer(bytes(svc.conn.sink.buf)) or [] if m.get_type() == "STATUSTEXT"]
+    to_gcs = [m for _, m in radio.frames() if _is(m, "STATUSTEXT", (1, 197))]
+    for msgs in (to_ap, to_gcs):
+        assert all(m.severity == M.MAV_SEVERITY_WARNING for m in msgs)
+        if length <= 50:
+            assert len(msgs) == 1 and msgs[0].id == 0 and msgs[0].text == text.encode().decode("ascii", "replace")
+            continue
+        assert len({m.id for m in msgs}) == 1 and msgs[0].id != 0
+        assert [m.chunk_seq for m in msgs] == list(range(len(msgs)))
+        (whole,) = _statustext_texts(msgs).values()
+        if length < 50 * MAX_STATUSTEXT_CHUNKS:
+            assert whole.decode() == text
+        else:
+            assert len(msgs) == MAX_STATUSTEXT_CHUNKS and text.startswith(whole.decode())
+    svc._statustext("another " + "x" * 60)
+    ids = {m.id for m in M.MAVLink(None).parse_buffer(bytes(svc.conn.sink.buf)) or [] if m.get_type() == "STATUSTEXT"}
+    assert len(ids - {0}) == (2 if length > 50 else 1)  # a new id for the next long text
