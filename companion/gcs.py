@@ -302,7 +302,7 @@ class GroundStation:
             nxt, last = self._own_next.get(mid, (-math.inf, -math.inf))
             if t < last:
                 nxt = -math.inf  # the clock went back (an autopilot reboot, a filter reset): start again
-            if hz <= 0 or t < nxt:
+            if hz <= 0 or t < nxt - 0.1 / hz:  # a little early is on time: a 1 Hz timer's jitter halves no rate
                 c["gcs.own_decimated"] += 1
                 return
             base = nxt if nxt > -math.inf else t

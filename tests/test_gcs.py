@@ -1092,9 +1092,9 @@ def test_ground_station_link_fits_a_radio(tmp_path: Path) -> None:
     assert len(beats) >= n_texts - 2  # the service beats while healthy (once the filter is up), 1 Hz here
     att = [m.time_boot_ms for m in of("ATTITUDE", (1, 197))]
     span = (att[-1] - att[0]) / 1000
-    assert 5 * span - 1 <= len(att) - 1 <= 5 * span and np.median(np.diff(att)) == 200  # 5 Hz on sensor time
+    assert 5 * span - 1 <= len(att) - 1 <= 5 * span + 1 and np.median(np.diff(att)) == 200  # 5 Hz on sensor time
     vpe = [m.usec for m in of("VISION_POSITION_ESTIMATE", (1, 197))]
-    assert vpe and 2 * (vpe[-1] - vpe[0]) / 1e6 - 1 <= len(vpe) - 1 <= 2 * (vpe[-1] - vpe[0]) / 1e6  # 2 Hz
+    assert vpe and 2 * (vpe[-1] - vpe[0]) / 1e6 - 1 <= len(vpe) - 1 <= 2 * (vpe[-1] - vpe[0]) / 1e6 + 1  # 2 Hz
     to_ap = M.MAVLink(None).parse_buffer(bytes(svc.conn.sink.buf)) or []
     ap_att = [m.time_boot_ms for m in to_ap if m.get_type() == "ATTITUDE"]
     assert np.median(np.diff(ap_att)) == pytest.approx(20, abs=1)  # the autopilot: outputs.attitude_hz, 50 Hz
@@ -1162,3 +1162,21 @@ def test_long_statustext_goes_in_chunks(tmp_path: Path, length: int) -> None:
     svc._statustext("another " + "x" * 60)
     ids = {m.id for m in M.MAVLink(None).parse_buffer(bytes(svc.conn.sink.buf)) or [] if m.get_type() == "STATUSTEXT"}
     assert len(ids - {0}) == (2 if length > 50 else 1)  # a new id for the next long text
+
+
+def test_ground_station_heartbeat_rate_tolerates_timer_jitter(tmp_path: Path) -> None:
+    """HEARTBEAT at gcs.heartbeat_hz on host time: a 1 Hz timer a little early or late keeps 1 Hz (none halved),
+    an extra one in between is left to the autopilot alone (counted)."""
+    from companion.config import ServiceConfig
+
+    cfg = ServiceConfig()
+    cfg.state_directory = str(tmp_path)
+    svc, _ap, radio, now = _radio_service(cfg)
+    beat = M.MAVLink_heartbeat_message(M.MAV_TYPE_ONBOARD_CONTROLLER, M.MAV_AUTOPILOT_INVALID, 0, 0, 3, 3)
+    times = [0.0, 0.97, 1.5, 2.02, 2.96, 4.0, 4.95, 6.03]
+    for t in times:
+        now[0] = t
+        svc.ground.own(beat)
+    sent = [t for t, m in radio.frames() if _is(m, "HEARTBEAT", (1, 197))]
+    assert sent == [t for t in times if t != 1.5]
+    assert svc.counters["gcs.own_decimated"] == 1
