@@ -122,6 +122,7 @@ class MockAutopilot:
         *,
         speedup: float = 1.0,
         imu_msg: str = "raw",
+        autopilot: str = "ardupilot",
         faults: Sequence[Fault] = (),
         score_after_s: float = 20.0,
         wait_for_peer: bool = False,
@@ -133,6 +134,7 @@ class MockAutopilot:
         self._reopen = reopen  # link_drop: opens the link again (None: the link stays closed)
         self.w, self.pacer, self.out = mio.Writer(conn), mio.Pacer(speedup), out or sys.stdout
         self.imu_msg, self.imu_name = imu_msg, IMU_MSGS[imu_msg]
+        self.autopilot = autopilot  # what the HEARTBEAT announces: "ardupilot" or "px4"
         self.score_after_s, self.wait_for_peer = score_after_s, wait_for_peer
         self.truth, self.imu_sim, self._imu_iter, self._gps = sensor_streams(scenario, seed)
         self.camera = camera(self.truth) if camera is not None else None  # shares our truth: one integration
@@ -380,7 +382,7 @@ class MockAutopilot:
             if quiet:
                 continue
             if name == "HEARTBEAT":
-                self.w.send(mio.heartbeat(self.mav))
+                self.w.send(mio.heartbeat(self.mav, self.autopilot))
             elif name == "SYSTEM_TIME":
                 self.w.send(mio.system_time(self.mav, round(t * 1e6), boot_us))
             elif name == "ATTITUDE" and st is not None:
@@ -692,7 +694,8 @@ def run(args: argparse.Namespace) -> int:
             camera = make_camera
 
         ap = MockAutopilot(
-            conn, scenario, args.seed, speedup=args.speedup, imu_msg=args.imu_msg, faults=args.fault or (),
+            conn, scenario, args.seed, speedup=args.speedup, imu_msg=args.imu_msg,
+            autopilot=args.autopilot, faults=args.fault or (),
             score_after_s=args.score_after, wait_for_peer=mio.needs_peer(args.link), camera=camera, reopen=reopen,
         )  # fmt: skip
         previous = {sig: signal.signal(sig, lambda *_: ap.stop()) for sig in (signal.SIGINT, signal.SIGTERM)}

@@ -74,6 +74,9 @@ def _parser() -> _Parser:
     p.add_argument("--trace", metavar="FILE", help="write every error against truth as CSV (quantity,t_s,error)")
     p.add_argument("--imu-msg", choices=("raw", "scaled", "highres"), default="raw",
                    help="RAW_IMU or SCALED_IMU (ArduPilot units) or HIGHRES_IMU (PX4, SI); default raw")  # fmt: skip
+    p.add_argument("--autopilot", choices=("ardupilot", "px4"), default="ardupilot",
+                   help="autopilot type the HEARTBEAT announces (MAV_AUTOPILOT_ARDUPILOTMEGA or _PX4); the stream "
+                   "is the same, --imu-msg picks its IMU message (PX4: highres); default ardupilot")  # fmt: skip
     p.add_argument("--imu-rate", type=float, default=100.0, metavar="HZ", help="simulated IMU rate (default 100)")
     p.add_argument("--fault", type=_fault, action="append", metavar="KIND[:START[:DURATION]]", help="see below")
     p.add_argument("--describe", action="store_true", help="summarise the scenario's sensors offline and exit")

@@ -184,11 +184,16 @@ def gps_nofix(mav: Any, boot_us: int) -> Any:
     return mav.gps_raw_int_encode(boot_us, 0, 0, 0, 0, 65535, 65535, 65535, 65535, 0)
 
 
-def heartbeat(mav: Any) -> Any:
+AUTOPILOTS = {"ardupilot": mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, "px4": mavlink.MAV_AUTOPILOT_PX4}
+
+
+def heartbeat(mav: Any, autopilot: str = "ardupilot") -> Any:
+    """The vehicle's HEARTBEAT, announcing ArduPilot (custom mode 10 = Plane AUTO) or PX4 (custom mode: main
+    mode AUTO = 4 in bits 16–23, sub mode MISSION = 4 in bits 24–31)."""
     base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink.MAV_MODE_FLAG_SAFETY_ARMED  # flying
-    return mav.heartbeat_encode(
-        mavlink.MAV_TYPE_FIXED_WING, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, base, 10, mavlink.MAV_STATE_ACTIVE
-    )  # custom mode 10 = Plane AUTO
+    mode = 10 if autopilot == "ardupilot" else (4 << 16) | (4 << 24)
+    kind = mavlink.MAV_TYPE_FIXED_WING
+    return mav.heartbeat_encode(kind, AUTOPILOTS[autopilot], base, mode, mavlink.MAV_STATE_ACTIVE)
 
 
 def system_time(mav: Any, sim_us: int, boot_us: int) -> Any:
