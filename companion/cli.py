@@ -55,7 +55,7 @@ def _parser() -> argparse.ArgumentParser:
     rn.add_argument(
         "--gcs", default=None, metavar="URL", help="ground-station endpoint, enables gcs (e.g. udpout:10.0.0.2:14550)"
     )
-    rn.add_argument("--imu-message", default=None, help="override imu.message (RAW_IMU, HIGHRES_IMU, ...)")
+    rn.add_argument("--imu-message", default=None, help="override imu.message (auto, RAW_IMU, HIGHRES_IMU, ...)")
     rn.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     rn.add_argument("--health-file", default=None, help="write counters and rates as JSON here on exit")
     rn.add_argument("--zenoh-listen", action="append", default=None, help="override zenoh.listen (repeatable)")
@@ -243,10 +243,11 @@ def _run(args: argparse.Namespace) -> int:
         print(f"companion: error: {e}", file=sys.stderr)
         return 2
     if args.imu_message:
-        from companion.adapters.mavlink_ingest import IMU_MESSAGES
+        from companion.adapters.mavlink_ingest import IMU_AUTO, IMU_MESSAGES
 
-        if args.imu_message not in IMU_MESSAGES:
-            print(f"companion: error: --imu-message must be one of {', '.join(IMU_MESSAGES)}", file=sys.stderr)
+        if args.imu_message not in (IMU_AUTO, *IMU_MESSAGES):
+            print(f"companion: error: --imu-message must be {IMU_AUTO} or one of {', '.join(IMU_MESSAGES)}",
+                  file=sys.stderr)  # fmt: skip
             return 2
         cfg.imu.message = args.imu_message
     from companion.logsetup import setup_logging

@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from companion.adapters.mavlink_ingest import IMU_MESSAGES
+from companion.adapters.mavlink_ingest import IMU_AUTO, IMU_MESSAGES
 from companion.config_schema import problem
 from companion.gcs_config import DiagnosticsConfig, GcsConfig, SigningConfig
 from companion.gcs_config import validate as validate_gcs
@@ -31,7 +31,9 @@ class LinkConfig:
 
 @dataclass
 class ImuInputConfig:
-    message: str = "RAW_IMU"  # RAW_IMU | SCALED_IMU | SCALED_IMU2 | SCALED_IMU3 | HIGHRES_IMU
+    # "auto" (the autopilot's HEARTBEAT: PX4 → HIGHRES_IMU, others → RAW_IMU; then what arrives) or one of
+    # RAW_IMU | SCALED_IMU | SCALED_IMU2 | SCALED_IMU3 | HIGHRES_IMU, which is then used whatever arrives
+    message: str = "auto"
     instance: int = 0
     rate_hz: float = 100.0  # requested with SET_MESSAGE_INTERVAL
     min_rate_hz: float = 40.0  # warn below this
@@ -172,8 +174,10 @@ def validate(cfg: ServiceConfig) -> None:
         for ep in getattr(cfg.zenoh, key):
             if not re.fullmatch(r"[a-z0-9]+/[^\s]+", ep):
                 raise ConfigError(f"'zenoh.{key}' endpoint {ep!r} must look like tcp/127.0.0.1:7447")
-    if cfg.imu.message not in IMU_MESSAGES:
-        raise ConfigError(f"'imu.message' must be one of {', '.join(IMU_MESSAGES)} (got {cfg.imu.message!r})")
+    if cfg.imu.message not in (IMU_AUTO, *IMU_MESSAGES):
+        raise ConfigError(
+            f"'imu.message' must be {IMU_AUTO} or one of {', '.join(IMU_MESSAGES)} (got {cfg.imu.message!r})"
+        )
     validate_gcs(cfg)
 
 

@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+from companion.adapters.mavlink_ingest import imu_time_s
 from companion.adapters.mavlink_io import mavlink
 from companion.config import ServiceConfig, config_from_dict, load_config
 from companion.extras import missing, need, require
@@ -192,8 +193,9 @@ class Replayer:
             if rec.server_port is not None and self.on_server is not None:
                 self.on_server(rec.server_port)
         svc = CompanionService(cfg, _SinkConn(pack=rec is not None), rec, replay=True)
-        self._accepts = svc.ingest.accepts  # the IMU instance the service takes (rates are per instance)
-        self._imu_time = _imu_time(cfg.imu.message)
+        # The IMU message and instance the service takes (rates are per instance); imu.message "auto" can change
+        # the message (HEARTBEAT, arrival), so it is asked each time.
+        self._accepts = lambda m: svc.ingest.accepts(m)
         svc.on_estimate = lambda t, est: res.estimates.append((t, est))
         svc.status_sink = res.statuses.append
         res.service = svc
@@ -251,13 +253,13 @@ class Replayer:
             what = "no MAVLink input recorded in it" if res.kind == "mcap" else "nothing decodable in its "
             what += "" if res.kind == "mcap" else f"{path.stat().st_size:,} bytes"
             raise ReplayError(
-                f"{path}: no {self._imu_name(res.kind)} messages: {what}{cut if res.kind == 'mcap' else ''}"
+                f"{path}: no {self._imu_name(res.kind, res)} messages: {what}{cut if res.kind == 'mcap' else ''}"
             )
         if res.imu.n == 0:
             raise ReplayError(f"{path}: {self._no_imu(res)}{cut}")
         rate, need = res.imu.hz, self.cfg.imu.min_rate_hz
         if not rate >= need and not self.allow_slow_imu:
-            what = self._imu_name(res.kind)
+            what = self._imu_name(res.kind, res)
             got = f"{rate:.1f} Hz" if math.isfinite(rate) else "no measurable rate"
             raise ReplayError(
                 f"{path}: IMU ({what}) at {got} ({res.imu.n} samples over {res.imu.span_s:.1f} s), below the "
@@ -277,7 +279,7 @@ class Replayer:
 
     def _no_imu(self, res: ReplayResult) -> str:
         """What the log has instead of the IMU asked for: IMU-like messages, the other instances, the rest."""
-        want = self._imu_name(res.kind)
+        want = self._imu_name(res.kind, res)
         inst = ""
         if res.imu_other_instances:
             ids = ", ".join(f"id {i}: {n}" for i, n in sorted(res.imu_other_instances.items()))
@@ -291,10 +293,13 @@ class Replayer:
             f"({res.inputs.total():,} in all); {hint} picks another IMU"
         )
 
-    def _imu_name(self, kind: str) -> str:
-        return (
-            f"IMU{'' if self.imu_instance == 0 else self.imu_instance + 1}" if kind == "bin" else self.cfg.imu.message
-        )
+    def _imu_name(self, kind: str, res: ReplayResult | None = None) -> str:
+        if kind == "bin":
+            return f"IMU{'' if self.imu_instance == 0 else self.imu_instance + 1}"
+        if kind == "ulog":
+            return "sensor_combined or vehicle_imu"
+        svc = res.service if res is not None else None
+        return svc.ingest.message if svc is not None else self.cfg.imu.message
 
     def _paced(self, items: Iterable, res: ReplayResult) -> Iterable:
         """``items`` as they are, or (``--speed``) released no faster than the log's sensor time allows."""
@@ -329,7 +334,7 @@ class Replayer:
         control = GroundStation.for_replay(cfg, svc)
         parser = mavlink.MAVLink(None)
         parser.robust_parsing = True
-        imu_type, inputs, gps_add = cfg.imu.message, res.inputs, res.gps.add
+        inputs, gps_add = res.inputs, res.gps.add
         with self._bar(len(frames), "msg") as bar:
             ti = 0
             for _, link, data, recv_s in self._paced(frames, res):
@@ -337,7 +342,7 @@ class Replayer:
                     for msg in parser.parse_buffer(data) or []:
                         mtype = msg.get_type()
                         inputs[mtype] += 1
-                        if mtype == imu_type:
+                        if mtype == svc.ingest.message:
                             self._count_imu(msg, res)
                         elif mtype == "GPS_RAW_INT":
                             gps_add(msg.time_usec * 1e-6)
@@ -361,7 +366,7 @@ class Replayer:
     def _count_imu(self, msg, res: ReplayResult) -> None:
         """One message of the configured IMU type: a sample of the rate if the service takes it (its instance)."""
         if self._accepts(msg):
-            res.imu.add(self._imu_time(msg))
+            res.imu.add(imu_time_s(msg))
         else:
             res.imu_other_instances[getattr(msg, "id", 0)] += 1
 
@@ -382,14 +387,13 @@ class Replayer:
         track_payloads = _timed(self._tracks_from_mcap(tracks, res)) if tracks is not None else []
         svc = self._service(self.cfg, res)
         ti = 0
-        imu_type = self.cfg.imu.message
         inputs, gps_add, count_imu = res.inputs, res.gps.add, self._count_imu
         with self._bar(len(data), "B") as bar:
             last_pos = 0
             for pos, msg in self._paced(_tlog_messages(data, res), res):
                 mtype = msg.get_type()
                 inputs[mtype] += 1
-                if mtype == imu_type:
+                if mtype == svc.ingest.message:
                     count_imu(msg, res)
                 elif mtype == "GPS_RAW_INT":
                     gps_add(msg.time_usec * 1e-6)
@@ -475,13 +479,6 @@ def _raw_frames(messages: list[tuple[str, bytes]], res: ReplayResult) -> list:
         except Exception:  # protobuf's DecodeError and friends
             res.bad["bad_records"] += 1
     return out
-
-
-def _imu_time(imu_type: str):
-    """The sensor time [s] of a MAVLink IMU message of this type (RAW_IMU, HIGHRES_IMU: µs; SCALED_IMU*: ms)."""
-    if imu_type in ("RAW_IMU", "HIGHRES_IMU"):
-        return lambda m: m.time_usec * 1e-6
-    return lambda m: m.time_boot_ms * 1e-3
 
 
 def _cut(res: ReplayResult, text: str | None) -> None:

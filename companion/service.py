@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from companion.adapters import tcpin
-from companion.adapters.mavlink_ingest import ImuIngest, gps_fix
+from companion.adapters.mavlink_ingest import IMU_AUTO, IMU_MESSAGES, ImuIngest, gps_fix, imu_time_s
 from companion.adapters.mavlink_io import mavlink, open_link, udp_drops
 from companion.adapters.tracks_codec import TrackDecodeError, decode_tracks
 from companion.config import ServiceConfig, as_json
@@ -34,6 +34,7 @@ from companion.nav.types import TrackFrame
 
 log = logging.getLogger("companion")
 
+IMU_BY_AUTOPILOT = {mavlink.MAV_AUTOPILOT_PX4: "HIGHRES_IMU"}  # imu.message "auto"; any other autopilot: RAW_IMU
 IMU_MSG_IDS = {
     "RAW_IMU": mavlink.MAVLINK_MSG_ID_RAW_IMU,
     "SCALED_IMU": mavlink.MAVLINK_MSG_ID_SCALED_IMU,
@@ -64,6 +65,9 @@ class CompanionService:
 
     TRACK_GAP_S = 1.0  # a longer silence of the camera worker is counted (tracks.gap) and announced
     OTHER_AUTOPILOT_AFTER_S = 5.0  # another system's autopilot HEARTBEAT is followed only after ours is this silent
+    # Another IMU message arriving for this long (its own sensor time, so replay decides alike) while ours does not:
+    # imu.message "auto" takes it, a configured one is warned about.
+    OTHER_IMU_AFTER_S = 3.0
 
     def __init__(self, cfg: ServiceConfig, conn=None, recorder=None, replay: bool = False) -> None:
         """``replay``: fed from a log, not a link (no host-clock bookkeeping; host-time decisions take the time
@@ -80,7 +84,12 @@ class CompanionService:
         # replay, where arrival is not flight time and nothing of it reaches the navigator.
         self.host_clock = not replay
         self.nav = Navigator(cfg.filter)
-        self.ingest = ImuIngest(cfg.imu.message, cfg.imu.instance, cfg.imu.rate_hz)
+        self.imu_auto = cfg.imu.message == IMU_AUTO
+        # Until the autopilot's HEARTBEAT says otherwise, auto means ArduPilot's RAW_IMU.
+        self.ingest = ImuIngest("RAW_IMU" if self.imu_auto else cfg.imu.message, cfg.imu.instance, cfg.imu.rate_hz)
+        self.imu_chosen_by = "default" if self.imu_auto else "config"  # then "heartbeat" or "arrival"
+        self._other_imu: dict[str, float] = {}  # other IMU message → its first sensor time since ours last came
+        self._imu_instead: str | None = None  # the IMU message warned about, arriving instead of the configured
         self.counters: Counter[str] = Counter()
         self._rx_keys: dict[str, str] = {}  # message type → its counter name (not formatted per message)
         self.target_system: int | None = None
@@ -161,15 +170,24 @@ class CompanionService:
                     log.info("autopilot heard: system %d", src)
                 self.target_system = src
                 self.conn.mav.srcSystem = src  # we speak under the vehicle's system id
-                if first:  # ask at once: until then the autopilot streams at its own (often lower) IMU rate
+                changed = False
+                if self.imu_auto and (first or self.imu_chosen_by == "default"):
+                    changed = self._choose_imu(IMU_BY_AUTOPILOT.get(msg.autopilot, "RAW_IMU"), "heartbeat")
+                if first or changed:  # ask at once: until then the autopilot streams at its own (often lower) rate
                     self.request_streams()
             return
         if self.target_system is not None and src != self.target_system:
             c["rx.other_system"] += 1
             return
         if mtype == self.ingest.message:  # the bulk of the traffic first
+            if self._other_imu:
+                self._other_imu.clear()
+                self._imu_instead = None
             if self.ingest.accepts(msg):
                 self._on_imu(msg)
+            return
+        if mtype in IMU_MESSAGES:
+            self._on_other_imu(msg, mtype)
             return
         if mtype == "TIMESYNC":
             if msg.tc1 == 0:  # a request
@@ -192,6 +210,43 @@ class CompanionService:
             return
         if mtype == "GPS_RAW_INT":
             self._on_gps(msg)
+
+    def _choose_imu(self, message: str, why: str) -> bool:
+        """imu.message "auto": take ``message`` from now on; True if that is a change."""
+        self.imu_chosen_by = why
+        old = self.ingest.message
+        if message == old:
+            return False
+        self.ingest = ImuIngest(message, self.cfg.imu.instance, self.cfg.imu.rate_hz)
+        self._other_imu.clear()
+        self.counters["imu.message_changes"] += 1
+        self._statustext(f"IMU: {message} ({why}), not {old}", mavlink.MAV_SEVERITY_NOTICE)
+        return True
+
+    def _on_other_imu(self, msg, mtype: str) -> None:
+        """An IMU message that is not ours: after OTHER_IMU_AFTER_S of it without ours, take it (auto) or warn."""
+        try:
+            t = imu_time_s(msg)
+        except (AttributeError, TypeError):
+            return
+        first = self._other_imu.setdefault(mtype, t)
+        if t < first:  # its clock went back (a reboot): count from here
+            self._other_imu[mtype] = t
+            return
+        if t - first < self.OTHER_IMU_AFTER_S:
+            return
+        ours = self.ingest.message
+        if self.imu_auto:
+            if self._choose_imu(mtype, "arrival"):
+                self.request_streams()
+        elif self._imu_instead is None:
+            self._imu_instead = mtype
+            self.counters["imu.configured_absent"] += 1
+            log.warning(
+                "imu.message %s does not arrive while %s does (%.0f s): nothing to navigate with; set imu.message "
+                "= \"%s\" or \"auto\"", ours, mtype, t - first, mtype,
+            )
+            self._statustext(f"no {ours}, {mtype} arrives", mavlink.MAV_SEVERITY_WARNING, logged=True)
 
     def _on_imu(self, msg) -> None:
         res = self.ingest.convert(msg)
@@ -501,10 +556,13 @@ class CompanionService:
         if self.cfg.zenoh.enabled and not getattr(self, "_zenoh_open", False):
             return False, False, "Zenoh session not open (see the log)"
         silent = now - self._last_imu_wall
+        ours = self.ingest.message
+        if self._imu_instead is not None:
+            ours += f" ({self._imu_instead} arrives instead: see imu.message)"
         if not math.isfinite(silent):
-            return True, False, f"autopilot heard, waiting for {self.cfg.imu.message}{link}"
+            return True, False, f"autopilot heard, waiting for {ours}{link}"
         if silent > self.cfg.imu.timeout_s:
-            return True, False, f"IMU stalled: no {self.cfg.imu.message} for {silent:.0f} s{link}"
+            return True, False, f"IMU stalled: no {ours} for {silent:.0f} s{link}"
         f = self.nav.filter
         if f is None:
             return True, True, f"aligning: waiting for a GPS fix and {self.nav.cfg.init.min_speed_mps:g} m/s"
@@ -535,7 +593,7 @@ class CompanionService:
             return
         mav = self.conn.mav
         for msg_id, rate in (
-            (IMU_MSG_IDS[self.cfg.imu.message], self.cfg.imu.rate_hz),
+            (IMU_MSG_IDS[self.ingest.message], self.cfg.imu.rate_hz),
             (mavlink.MAVLINK_MSG_ID_GPS_RAW_INT, self.cfg.gps.rate_hz),
         ):
             self._send(
@@ -575,6 +633,7 @@ class CompanionService:
             "service": dict(self.counters),
             "navigator": dict(self.nav.counters),
             "imu_rate_hz": self.imu_rate.rate(),
+            "imu_message": {"name": self.ingest.message, "chosen_by": self.imu_chosen_by},
             "output_rates_hz": {k: v.rate() for k, v in self.out_rate.items()},
             "latency_ms": None
             if lat is None

@@ -29,6 +29,12 @@ EPOCH_LIKE_US = 10**15  # ≈ 2001 in UNIX µs; boot times are far smaller
 MAX_IMU_TIME_S = 2**53 * 1e-6
 
 IMU_MESSAGES = ("RAW_IMU", "SCALED_IMU", "SCALED_IMU2", "SCALED_IMU3", "HIGHRES_IMU")
+IMU_AUTO = "auto"  # imu.message: chosen from the autopilot's HEARTBEAT and from what arrives
+
+
+def imu_time_s(msg) -> float:
+    """The sensor time [s] of any IMU message of :data:`IMU_MESSAGES` (RAW_IMU, HIGHRES_IMU: µs; SCALED_*: ms)."""
+    return msg.time_usec * 1e-6 if msg.get_type() in ("RAW_IMU", "HIGHRES_IMU") else msg.time_boot_ms * 1e-3
 
 
 class IngestResult(NamedTuple):  # a tuple: made for every sample, and cheaper than a dataclass
