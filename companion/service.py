@@ -65,7 +65,7 @@ class CompanionService:
 
     TRACK_GAP_S = 1.0  # a longer silence of the camera worker is counted (tracks.gap) and announced
     OTHER_AUTOPILOT_AFTER_S = 5.0  # another system's autopilot HEARTBEAT is followed only after ours is this silent
-    # Another IMU message arriving for this long (its own sensor time, so replay decides alike) while ours does not:
+    # Another IMU message arriving for this long (its own sensor time, so replay decides alike) while ours never has:
     # imu.message "auto" takes it, a configured one is warned about.
     OTHER_IMU_AFTER_S = 3.0
 
@@ -88,7 +88,10 @@ class CompanionService:
         # Until the autopilot's HEARTBEAT says otherwise, auto means ArduPilot's RAW_IMU.
         self.ingest = ImuIngest("RAW_IMU" if self.imu_auto else cfg.imu.message, cfg.imu.instance, cfg.imu.rate_hz)
         self.imu_chosen_by = "default" if self.imu_auto else "config"  # then "heartbeat" or "arrival"
-        self._other_imu: dict[str, float] = {}  # other IMU message → its first sensor time since ours last came
+        # Until our IMU message first arrives: other IMU message → its first sensor time (a message that arrived
+        # and then stops is a stall, said by STATUS= and health, not a wrong choice)
+        self._imu_seen = False
+        self._other_imu: dict[str, float] = {}
         self._imu_instead: str | None = None  # the IMU message warned about, arriving instead of the configured
         self.counters: Counter[str] = Counter()
         self._rx_keys: dict[str, str] = {}  # message type → its counter name (not formatted per message)
@@ -180,7 +183,8 @@ class CompanionService:
             c["rx.other_system"] += 1
             return
         if mtype == self.ingest.message:  # the bulk of the traffic first
-            if self._other_imu:
+            if not self._imu_seen:
+                self._imu_seen = True
                 self._other_imu.clear()
                 self._imu_instead = None
             if self.ingest.accepts(msg):
@@ -218,13 +222,16 @@ class CompanionService:
         if message == old:
             return False
         self.ingest = ImuIngest(message, self.cfg.imu.instance, self.cfg.imu.rate_hz)
+        self._imu_seen = False
         self._other_imu.clear()
         self.counters["imu.message_changes"] += 1
         self._statustext(f"IMU: {message} ({why}), not {old}", mavlink.MAV_SEVERITY_NOTICE)
         return True
 
     def _on_other_imu(self, msg, mtype: str) -> None:
-        """An IMU message that is not ours: after OTHER_IMU_AFTER_S of it without ours, take it (auto) or warn."""
+        """An IMU message that is not ours: after OTHER_IMU_AFTER_S of it without ours ever, take it (auto) or warn."""
+        if self._imu_seen:
+            return
         try:
             t = imu_time_s(msg)
         except (AttributeError, TypeError):

@@ -153,3 +153,12 @@ def test_replay_of_a_px4_tlog_with_the_default_config(sim, tmp_path: Path) -> No
     assert res.service.ingest.message == "HIGHRES_IMU"
     assert res.imu.n == len([1 for t, k, _ in sim.events() if k == sim.IMU and t <= 30.0])
     assert res.estimates and res.service.nav.initialized
+
+
+def test_a_stall_of_our_imu_is_not_a_wrong_choice(sim) -> None:
+    """RAW_IMU arrives, then stops while SCALED_IMU goes on: a stall (STATUS=, health), not a switch or warning."""
+    svc, _ = _service()
+    both = _frames(sim, ("RAW_IMU", "SCALED_IMU"), "ardupilot", until_s=5.0)
+    rest = [f for f in _frames(sim, ("SCALED_IMU",), "ardupilot", until_s=12.0) if f[0] > 5_000_000]
+    _feed(svc, both + rest)
+    assert svc.ingest.message == "RAW_IMU" and svc.counters["imu.message_changes"] == 0
