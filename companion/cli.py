@@ -108,7 +108,12 @@ def _parser() -> argparse.ArgumentParser:
     )
     rp.add_argument("--plot", default=None, help="write PNG figures into this directory")
     rp.add_argument("--imu-message", default=None, help="tlog/MCAP: the IMU message (default from the config)")
-    rp.add_argument("--imu-instance", type=int, default=0, help="DataFlash: IMU instance (0 = IMU, 1 = IMU2, ...)")
+    rp.add_argument(
+        "--imu-instance",
+        type=int,
+        default=0,
+        help="DataFlash: IMU instance (0 = IMU, 1 = IMU2, ...); ULog: vehicle_imu instance",
+    )
     rp.add_argument("--allow-slow-imu", action="store_true", help="run a too-slow IMU anyway, labelled degraded")
     rp.add_argument(
         "--compare-after",

@@ -1,6 +1,7 @@
 """`companion replay LOG`: offline replay through the very same ingest adapters and filter as the live service.
 
-LOG is a MAVLink telemetry log (.tlog), an ArduPilot DataFlash log (.bin), or one of our own MCAP recordings
+LOG is a MAVLink telemetry log (.tlog), an ArduPilot DataFlash log (.bin), a PX4 ULog (.ulg, with the [tools]
+extra's pyulog), or one of our own MCAP recordings
 (inputs replayed byte for byte in their recorded order, with the recorded configuration, so a recording of a
 live run reproduces that run's estimates exactly). Runs as fast as it can, or paced (``--speed``), and can serve
 the recording channels live on a Foxglove WebSocket (``--foxglove``).
@@ -43,6 +44,7 @@ CSV_COLUMNS = [
 DESIGN_CSV_COLUMNS = CSV_COLUMNS[:13]
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 DATAFLASH_MAGIC = b"\xa3\x95"
+ULOG_MAGIC = b"ULog\x01\x12\x35"
 EXIT_REFUSED = 2  # unreadable, empty, no IMU, no GPS, IMU too slow: nothing written
 EXIT_TRUNCATED = 3  # the log is cut off: its readable part was replayed (summary, CSV, plots written)
 MAX_RATE_STEP_S = 60.0  # a longer forward time step is a clock jump (to UNIX time, a reboot), not a sample interval
@@ -149,11 +151,13 @@ def detect_kind(path: Path) -> str:
         raise ReplayError(f"{path} is empty")
     if head.startswith(MCAP_MAGIC[:5]):
         return "mcap"
+    if head.startswith(ULOG_MAGIC[:4]) or path.suffix.lower() == ".ulg":
+        return "ulog"
     if head.startswith(DATAFLASH_MAGIC) or path.suffix.lower() == ".bin":
         return "bin"
     if path.suffix.lower() in (".tlog", ".mavlink", ".log"):
         return "tlog"
-    raise ReplayError(f"{path}: not a .tlog, DataFlash .bin or MCAP file")
+    raise ReplayError(f"{path}: not a .tlog, DataFlash .bin, PX4 .ulg or MCAP file")
 
 
 class Replayer:
@@ -209,6 +213,8 @@ class Replayer:
                 raise ReplayError(f"--out {self.out_mcap} is the input {given} itself; give another output")
         kind = detect_kind(path)
         why = need("reading an MCAP recording", "mcap") if kind == "mcap" or tracks is not None else None
+        if why is None and kind == "ulog":
+            why = need("reading a PX4 ULog", "pyulog")
         if why is not None:
             raise ReplayError(why)
         res = ReplayResult(kind)
@@ -223,6 +229,8 @@ class Replayer:
                 self._run_mcap(path, res, tracks)
             elif kind == "tlog":
                 self._run_tlog(path, res, tracks)
+            elif kind == "ulog":
+                self._run_ulog(path, res)
             else:
                 self._run_bin(path, res, tracks)
         finally:
@@ -272,8 +280,8 @@ class Replayer:
                 reasons = ", ".join(f"{k[4:]} {v}" for k, v in sorted(c.items()) if k.startswith("gps.") and v)
                 why = f"{res.gps.n} GPS messages, none usable ({reasons})"
             else:
-                like = _listing(res.inputs, lambda k: "GPS" in k or "GLOBAL_POSITION" in k) or "none"
-                gps = "GPS" if res.kind == "bin" else "GPS_RAW_INT"
+                like = _listing(res.inputs, lambda k: "GPS" in k.upper() or "GLOBAL_POSITION" in k.upper()) or "none"
+                gps = {"bin": "GPS", "ulog": "vehicle_gps_position or sensor_gps"}.get(res.kind, "GPS_RAW_INT")
                 why = f"no {gps} messages (GPS-like ones found: {like})"
             raise ReplayError(f"{path}: {why}; {res.imu.n} IMU samples, nothing to align with{cut}")
 
@@ -283,10 +291,12 @@ class Replayer:
         inst = ""
         if res.imu_other_instances:
             ids = ", ".join(f"id {i}: {n}" for i, n in sorted(res.imu_other_instances.items()))
-            mine = self.imu_instance if res.kind == "bin" else self.cfg.imu.instance
+            mine = self.imu_instance if res.kind in ("bin", "ulog") else self.cfg.imu.instance
             inst = f" of instance {mine} ({want} of other instances: {ids})"
         like = _listing(res.inputs, lambda k: "IMU" in k) or "none"
         other = _listing(res.inputs, lambda k: "IMU" not in k, 6)
+        if res.kind == "ulog":
+            return f"no {want} data{inst}; topics read: {_listing(res.inputs, lambda k: True) or 'none'}"
         hint = "--imu-instance N" if res.kind == "bin" else "--imu-message NAME (imu.instance: the instance)"
         return (
             f"no {want} messages{inst}; IMU-like ones found: {like}; other messages: {other} "
@@ -465,6 +475,99 @@ class Replayer:
                         res.reference.setdefault(f"autopilot {mtype}", []).append((t, r, p, y))
                 elif mtype == "IMU":  # newer logs: every instance in IMU, with an instance field I
                     res.imu_other_instances[getattr(msg, "I", 0)] += 1
+
+    # -- PX4 ULog ----------------------------------------------------------------------------------------------
+    def _run_ulog(self, path: Path, res: ReplayResult) -> None:
+        import contextlib
+        import heapq
+        import io
+
+        from pyulog import ULog
+
+        from companion.adapters.ulog_ingest import (
+            ATTITUDE_TOPIC,
+            GPS_TOPICS,
+            IMU_TOPICS,
+            attitude_euler,
+            gps_fixes,
+            imu_samples,
+        )
+
+        try:
+            data = path.read_bytes()
+        except OSError as e:
+            raise ReplayError(f"{path}: cannot read: {e.strerror}") from None
+        if not data.startswith(ULOG_MAGIC[:4]):
+            raise ReplayError(f"{path}: not a PX4 ULog (no ULog header)")
+        try:
+            with contextlib.redirect_stderr(io.StringIO()), contextlib.redirect_stdout(io.StringIO()):
+                log = ULog(io.BytesIO(data), [*IMU_TOPICS, *GPS_TOPICS, ATTITUDE_TOPIC])  # pyulog prints its doubts
+        except Exception as e:  # ULogException, and a damaged definitions section's struct/Index/ValueError
+            raise ReplayError(f"{path}: cannot read as a PX4 ULog ({type(e).__name__}: {e})") from None
+        _cut(res, _ulog_cut(data))
+        if log.file_corruption:
+            res.bad["ulog_corruption"] += 1  # pyulog skipped bytes to the next sync marker
+        topics = {}
+        for d in log.data_list:
+            topics[(d.name, d.multi_id)] = d.data
+            res.inputs[d.name if d.multi_id == 0 else f"{d.name}[{d.multi_id}]"] += len(d.data["timestamp"])
+        imu_topic = next((t for t in IMU_TOPICS if (t, self.imu_instance) in topics), None)
+        if imu_topic is None:
+            for (name, inst), d in topics.items():
+                if name in IMU_TOPICS:
+                    res.imu_other_instances[inst] += len(d["timestamp"])
+        gps_topic = next((t for t in GPS_TOPICS if (t, 0) in topics), None)
+        svc = self._service(self.cfg, res)
+        try:
+            imu = [] if imu_topic is None else imu_samples(imu_topic, topics[(imu_topic, self.imu_instance)])
+            imu_events = ((s.time_s if s is not None else -math.inf, 0, s) for s in imu)
+            gps = [] if gps_topic is None else gps_fixes(topics[(gps_topic, 0)], self.cfg.gps.epoch_delay_s)
+            gps_events = ((pub, 1, fix) for pub, fix in gps)
+            if (ATTITUDE_TOPIC, 0) in topics:
+                att = res.reference.setdefault(f"autopilot {ATTITUDE_TOPIC}", [])
+                att.extend(attitude_euler(topics[(ATTITUDE_TOPIC, 0)]))
+        except (KeyError, ValueError) as e:  # a topic without the fields of any PX4 version we know
+            raise ReplayError(f"{path}: a ULog topic lacks the fields needed ({type(e).__name__}: {e})") from None
+        imu_add, gps_add = res.imu.add, res.gps.add
+        total = sum(res.inputs[t] for t in (imu_topic, gps_topic) if t is not None)
+        with self._bar(total, "msg") as bar:
+            # GPS by its publication time: when the fix was there to be used live
+            for _, kind, x in self._paced(heapq.merge(imu_events, gps_events, key=lambda e: e[:2]), res):
+                bar.update()
+                if kind == 0:
+                    if x is None:
+                        svc.counters["imu.malformed"] += 1
+                        continue
+                    imu_add(x.time_s)
+                    svc.process_imu(x)
+                elif x is None:
+                    svc.counters["gps.malformed"] += 1
+                else:
+                    gps_add(x.time_s)
+                    if x.fix_type < 3:
+                        svc.counters["gps.no_3d_fix"] += 1
+                    else:
+                        svc.process_gps(x)
+
+
+def _ulog_cut(data: bytes) -> str | None:
+    """Where a ULog's last message runs past the end of the file (every message: size u16, type u8, payload)."""
+    pos, n, end = 16, 0, len(data)
+    if end < 16:
+        return f"truncated in its 16-byte header ({end} bytes)"
+    size = 3
+    while pos + 3 <= end:
+        size = 3 + (data[pos] | data[pos + 1] << 8)
+        if pos + size > end:
+            break
+        pos, n = pos + size, n + 1
+    if pos == end:
+        return None
+    left = f"{end - pos} of its {size} bytes" if end - pos >= 3 else f"in its header, {end - pos} of 3 bytes"
+    return (
+        f"truncated at byte {pos:,} of {end:,}: its last message is cut off ({left}); the {n:,} messages before it "
+        "were replayed"
+    )
 
 
 def _raw_frames(messages: list[tuple[str, bytes]], res: ReplayResult) -> list:

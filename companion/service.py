@@ -251,7 +251,11 @@ class CompanionService:
             self.counters["imu.configured_absent"] += 1
             log.warning(
                 "imu.message %s does not arrive while %s does (%.0f s): nothing to navigate with; set imu.message "
-                "= \"%s\" or \"auto\"", ours, mtype, t - first, mtype,
+                '= "%s" or "auto"',
+                ours,
+                mtype,
+                t - first,
+                mtype,
             )
             self._statustext(f"no {ours}, {mtype} arrives", mavlink.MAV_SEVERITY_WARNING, logged=True)
 
