@@ -14,7 +14,10 @@ slow for the filter is refused with one line and exit status 2.
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import heapq
+import io
 import json
 import logging
 import math
@@ -27,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
+from companion.adapters import ulog_ingest
 from companion.adapters.mavlink_ingest import imu_time_s
 from companion.adapters.mavlink_io import mavlink
 from companion.config import ServiceConfig, config_from_dict, load_config
@@ -425,9 +429,6 @@ class Replayer:
 
     # -- DataFlash ---------------------------------------------------------------------------------------
     def _run_bin(self, path: Path, res: ReplayResult, tracks: Path | None) -> None:
-        import contextlib
-        import io
-
         from pymavlink.DFReader import DFReader_binary
 
         from companion.adapters.dataflash_ingest import DataflashImu, boot_time_s, dataflash_gps
@@ -478,20 +479,9 @@ class Replayer:
 
     # -- PX4 ULog ----------------------------------------------------------------------------------------------
     def _run_ulog(self, path: Path, res: ReplayResult) -> None:
-        import contextlib
-        import heapq
-        import io
+        from pyulog import ULog  # the [tools] extra's
 
-        from pyulog import ULog
-
-        from companion.adapters.ulog_ingest import (
-            ATTITUDE_TOPIC,
-            GPS_TOPICS,
-            IMU_TOPICS,
-            attitude_euler,
-            gps_fixes,
-            imu_samples,
-        )
+        u = ulog_ingest
 
         try:
             data = path.read_bytes()
@@ -501,7 +491,7 @@ class Replayer:
             raise ReplayError(f"{path}: not a PX4 ULog (no ULog header)")
         try:
             with contextlib.redirect_stderr(io.StringIO()), contextlib.redirect_stdout(io.StringIO()):
-                log = ULog(io.BytesIO(data), [*IMU_TOPICS, *GPS_TOPICS, ATTITUDE_TOPIC])  # pyulog prints its doubts
+                log = ULog(io.BytesIO(data), [*u.IMU_TOPICS, *u.GPS_TOPICS, u.ATTITUDE_TOPIC])  # it prints doubts
         except Exception as e:  # ULogException, and a damaged definitions section's struct/Index/ValueError
             raise ReplayError(f"{path}: cannot read as a PX4 ULog ({type(e).__name__}: {e})") from None
         _cut(res, _ulog_cut(data))
@@ -511,21 +501,21 @@ class Replayer:
         for d in log.data_list:
             topics[(d.name, d.multi_id)] = d.data
             res.inputs[d.name if d.multi_id == 0 else f"{d.name}[{d.multi_id}]"] += len(d.data["timestamp"])
-        imu_topic = next((t for t in IMU_TOPICS if (t, self.imu_instance) in topics), None)
+        imu_topic = next((t for t in u.IMU_TOPICS if (t, self.imu_instance) in topics), None)
         if imu_topic is None:
             for (name, inst), d in topics.items():
-                if name in IMU_TOPICS:
+                if name in u.IMU_TOPICS:
                     res.imu_other_instances[inst] += len(d["timestamp"])
-        gps_topic = next((t for t in GPS_TOPICS if (t, 0) in topics), None)
+        gps_topic = next((t for t in u.GPS_TOPICS if (t, 0) in topics), None)
         svc = self._service(self.cfg, res)
         try:
-            imu = [] if imu_topic is None else imu_samples(imu_topic, topics[(imu_topic, self.imu_instance)])
+            imu = [] if imu_topic is None else u.imu_samples(imu_topic, topics[(imu_topic, self.imu_instance)])
             imu_events = ((s.time_s if s is not None else -math.inf, 0, s) for s in imu)
-            gps = [] if gps_topic is None else gps_fixes(topics[(gps_topic, 0)], self.cfg.gps.epoch_delay_s)
+            gps = [] if gps_topic is None else u.gps_fixes(topics[(gps_topic, 0)], self.cfg.gps.epoch_delay_s)
             gps_events = ((pub, 1, fix) for pub, fix in gps)
-            if (ATTITUDE_TOPIC, 0) in topics:
-                att = res.reference.setdefault(f"autopilot {ATTITUDE_TOPIC}", [])
-                att.extend(attitude_euler(topics[(ATTITUDE_TOPIC, 0)]))
+            if (u.ATTITUDE_TOPIC, 0) in topics:
+                att = res.reference.setdefault(f"autopilot {u.ATTITUDE_TOPIC}", [])
+                att.extend(u.attitude_euler(topics[(u.ATTITUDE_TOPIC, 0)]))
         except (KeyError, ValueError) as e:  # a topic without the fields of any PX4 version we know
             raise ReplayError(f"{path}: a ULog topic lacks the fields needed ({type(e).__name__}: {e})") from None
         imu_add, gps_add = res.imu.add, res.gps.add

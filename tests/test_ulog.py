@@ -58,26 +58,28 @@ def _msg(kind: bytes, payload: bytes) -> bytes:
     return struct.pack("<HB", len(payload), kind[0]) + payload
 
 
-def _struct(topic: str) -> struct.Struct:
+def _struct(fields: list[tuple[str, str]]) -> struct.Struct:
     fmt = "<"
-    for t, _ in FORMATS[topic]:
+    for t, _ in fields:
         base, n = (t.split("[")[0], int(t.split("[")[1][:-1])) if "[" in t else (t, 1)
         fmt += PACK[base] * n
     return struct.Struct(fmt)
 
 
-def write_ulog(path: Path, rows: list[tuple[int, str, tuple]]) -> None:
-    """A ULog with the topics of ``rows`` ((timestamp µs, topic, field values in FORMATS order)), sorted by time."""
+def write_ulog(path: Path, rows: list[tuple[int, str, tuple]], formats: dict | None = None) -> None:
+    """A ULog with the topics of ``rows`` ((timestamp µs, topic, field values in ``formats`` order, by default
+    FORMATS)), sorted by time."""
+    formats = FORMATS if formats is None else formats
     topics = sorted({r[1] for r in rows})
     out = bytearray(b"ULog\x01\x12\x35" + b"\x01" + struct.pack("<Q", 0))
     out += _msg(b"B", bytes(16) + bytes(24))  # flag bits: no compat/incompat flags, no appended data
     for name in topics:
-        out += _msg(b"F", f"{name}:{';'.join(f'{t} {f}' for t, f in FORMATS[name])};".encode())
+        out += _msg(b"F", f"{name}:{';'.join(f'{t} {f}' for t, f in formats[name])};".encode())
     key = "sys_name"
     out += _msg(b"I", bytes([len("char[4] " + key)]) + f"char[4] {key}".encode() + b"PX4\x00")
     for msg_id, name in enumerate(topics):
         out += _msg(b"A", struct.pack("<BH", 0, msg_id) + name.encode())
-    packers = {name: (i, _struct(name)) for i, name in enumerate(topics)}
+    packers = {name: (i, _struct(formats[name])) for i, name in enumerate(topics)}
     for _, name, values in sorted(rows, key=lambda r: r[0]):
         msg_id, st = packers[name]
         out += _msg(b"D", struct.pack("<H", msg_id) + st.pack(*values))
@@ -176,6 +178,15 @@ def test_ulog_without_imu_topic_is_refused(sim, tmp_path: Path) -> None:
     with pytest.raises(
         ReplayError, match=rf"no sensor_combined or vehicle_imu data; topics read: sensor_gps {len(sim.gps)}$"
     ):
+        Replayer(load_config(None), progress=False).run(path)
+
+
+def test_ulog_topic_without_its_fields_is_refused(sim, tmp_path: Path) -> None:
+    """A sensor_combined of an unknown layout (no gyro_rad): one clear line, nothing half-replayed."""
+    path = tmp_path / "odd.ulg"
+    odd = {**FORMATS, "sensor_combined": [("uint64_t", "timestamp"), ("float[3]", "gyro")]}
+    write_ulog(path, [(t, "sensor_combined", (t, 0.0, 0.0, 0.0)) for t in range(10_000, 1_000_000, 10_000)], odd)
+    with pytest.raises(ReplayError, match=r"a ULog topic lacks the fields needed \(KeyError: 'gyro_rad\[0\]'\)"):
         Replayer(load_config(None), progress=False).run(path)
 
 

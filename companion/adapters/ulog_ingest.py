@@ -50,7 +50,8 @@ def _dt(col: np.ndarray | None, t_s: np.ndarray, nominal_s: float) -> np.ndarray
 
 
 def imu_samples(topic: str, d: Fields, nominal_rate_hz: float = 200.0) -> Iterator[ImuSample | None]:
-    """The rows of an IMU topic as :class:`ImuSample`, in log order; None for a row with a non-finite value."""
+    """The rows of an IMU topic as :class:`ImuSample`, in log order; None for a row with a non-finite value.
+    Raises KeyError for a topic without the fields needed."""
     nominal = 1.0 / nominal_rate_hz
     if topic == "sensor_combined":
         t = np.asarray(d["timestamp"], float) * 1e-6
@@ -68,8 +69,8 @@ def imu_samples(topic: str, d: Fields, nominal_rate_hz: float = 200.0) -> Iterat
     else:
         raise ValueError(f"not an IMU topic: {topic}")
     ok = np.isfinite(t) & np.isfinite(dtheta).all(axis=1) & np.isfinite(dvel).all(axis=1)
-    for i in range(len(t)):
-        yield ImuSample(float(t[i]), float(dt[i]), dtheta[i], dvel[i], True) if ok[i] else None
+    # The columns are read above, at the call (a missing field raises there); the samples are made as consumed
+    return (ImuSample(float(t[i]), float(dt[i]), dtheta[i], dvel[i], True) if ok[i] else None for i in range(len(t)))
 
 
 def _column(d: Fields, *names: str) -> tuple[str, np.ndarray] | None:
@@ -80,7 +81,8 @@ def _column(d: Fields, *names: str) -> tuple[str, np.ndarray] | None:
 
 
 def gps_fixes(d: Fields, delay_s: float = 0.2) -> Iterator[tuple[float, GpsFix | None]]:
-    """The rows of a GPS topic as (publication time [s], :class:`GpsFix` or None when malformed), in log order."""
+    """The rows of a GPS topic as (publication time [s], :class:`GpsFix` or None when malformed), in log order.
+    Raises KeyError / ValueError for a topic without the fields needed."""
     pub = np.asarray(d["timestamp"], float) * 1e-6
     lat, lon, alt = (
         _column(d, "latitude_deg", "lat"),
@@ -95,7 +97,7 @@ def gps_fixes(d: Fields, delay_s: float = 0.2) -> Iterator[tuple[float, GpsFix |
     vel = np.column_stack([np.asarray(d.get(f"vel_{a}_m_s", np.full(len(pub), np.nan)), float) for a in "ned"])
     if "vel_ned_valid" in d:
         vel[np.asarray(d["vel_ned_valid"]) == 0] = np.nan
-    fix = np.asarray(d.get("fix_type", np.zeros(len(pub))), int)
+    fix_type = np.asarray(d.get("fix_type", np.zeros(len(pub))), int)
     sats = np.asarray(d.get("satellites_used", np.zeros(len(pub))), int)
 
     def acc(name: str) -> np.ndarray:
@@ -107,33 +109,31 @@ def gps_fixes(d: Fields, delay_s: float = 0.2) -> Iterator[tuple[float, GpsFix |
     def opt(x: float) -> float | None:
         return None if math.isnan(x) else float(x)
 
-    for i in range(len(pub)):
+    def fix(i: int) -> GpsFix | None:
         if not (math.isfinite(pub[i]) and math.isfinite(lat_rad[i] + lon_rad[i] + alt_m[i])):
-            yield float(pub[i]), None
-            continue
-        yield (
-            float(pub[i]),
-            GpsFix(
-                float(pub[i]) - delay_s,
-                float(lat_rad[i]),
-                float(lon_rad[i]),
-                float(alt_m[i]),
-                vel[i].copy(),
-                int(fix[i]),
-                opt(eph[i]),
-                opt(epv[i]),
-                opt(sacc[i]),
-                int(sats[i]),
-            ),
+            return None
+        return GpsFix(
+            float(pub[i]) - delay_s,
+            float(lat_rad[i]),
+            float(lon_rad[i]),
+            float(alt_m[i]),
+            vel[i].copy(),
+            int(fix_type[i]),
+            opt(eph[i]),
+            opt(epv[i]),
+            opt(sacc[i]),
+            int(sats[i]),
         )
 
+    # The columns are read above, at the call (a missing field raises there); the fixes are made as consumed
+    return ((float(pub[i]), fix(i)) for i in range(len(pub)))
 
-def attitude_euler(d: Fields) -> Iterator[tuple[float, float, float, float]]:
+
+def attitude_euler(d: Fields) -> list[tuple[float, float, float, float]]:
     """``vehicle_attitude`` rows as (time [s], roll, pitch, yaw [rad]), ZYX Euler angles of body → NED."""
     t = np.asarray(d["timestamp"], float) * 1e-6
     w, x, y, z = (np.asarray(d[f"q[{i}]"], float) for i in range(4))
     roll = np.arctan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
     pitch = np.arcsin(np.clip(2.0 * (w * y - z * x), -1.0, 1.0))
     yaw = np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
-    for i in range(len(t)):
-        yield float(t[i]), float(roll[i]), float(pitch[i]), float(yaw[i])
+    return [(float(t[i]), float(roll[i]), float(pitch[i]), float(yaw[i])) for i in range(len(t))]
