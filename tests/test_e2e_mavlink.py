@@ -25,7 +25,15 @@ FAULTS = [
 ]
 
 
-def _fly(tmp: Path, sitl_link: str, comp_link: str, duration: float, faults: list[str], tcp: bool = False) -> tuple:
+def _fly(
+    tmp: Path,
+    sitl_link: str,
+    comp_link: str,
+    duration: float,
+    faults: list[str],
+    tcp: bool = False,
+    sim_args: tuple[str, ...] = (),
+) -> tuple:
     score, health = tmp / "score.json", tmp / "health.json"
     comp = [
         str(BIN / "companion"),
@@ -55,6 +63,7 @@ def _fly(tmp: Path, sitl_link: str, comp_link: str, duration: float, faults: lis
     ]
     for f in faults:
         sim += ["--fault", f]
+    sim += sim_args
     first, second = (sim, comp) if tcp else (comp, sim)  # the listening side starts first
     with process(first, tmp / "first.log") as p1:
         time.sleep(1.5)
@@ -95,6 +104,20 @@ def test_udp_with_bad_input(tmp_path: Path) -> None:
     assert svc["gps.no_3d_fix"] >= 2
     assert nav["imu.duplicate"] > 0 and nav["imu.out_of_order"] > 0
     assert nav["imu.time_backward"] == 1 and h["reset_counter"] == 1 and nav["filter.initialized"] == 2
+
+
+@pytest.mark.live
+def test_px4_style_flight_with_the_default_config(tmp_path: Path) -> None:
+    """PX4 streams HIGHRES_IMU and no RAW_IMU: with the default configuration and no option the service takes
+    HIGHRES_IMU from the PX4 HEARTBEAT, asks for it at 100 Hz, and navigates."""
+    port = free_port()
+    s, h = _fly(tmp_path, f"udpout:127.0.0.1:{port}", f"udpin:127.0.0.1:{port}", 40.0, [],
+                sim_args=("--imu-msg", "highres", "--autopilot", "px4"))  # fmt: skip
+    assert h["imu_message"] == {"name": "HIGHRES_IMU", "chosen_by": "heartbeat"}, h.get("imu_message")
+    assert s["imu"]["message"] == "HIGHRES_IMU" and s["imu"]["rate_hz"] == pytest.approx(100.0)
+    assert h["service"]["rx.HIGHRES_IMU"] > 3000 and "rx.RAW_IMU" not in h["service"]
+    assert h["service"].get("imu.configured_absent", 0) == 0 and h["service"].get("imu.message_changes") == 1
+    _check_estimates(s)
 
 
 @pytest.mark.live
