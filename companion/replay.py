@@ -33,7 +33,7 @@ import numpy as np
 from companion.adapters import ulog_ingest
 from companion.adapters.mavlink_ingest import imu_time_s
 from companion.adapters.mavlink_io import mavlink
-from companion.config import ServiceConfig, config_from_dict, load_config
+from companion.config import ServiceConfig, config_from_dict, load_config, validate
 from companion.extras import missing, need, require
 from companion.nav.rotation import wrap_pi
 from companion.recover import same_file
@@ -892,6 +892,11 @@ def run_replay(args) -> int:
         return EXIT_REFUSED
     if args.imu_message:
         cfg.imu.message = args.imu_message
+        try:
+            validate(cfg)
+        except ValueError as e:  # ConfigError, naming imu.message and what it may be
+            print(f"companion: error: --imu-message: {e}", file=sys.stderr)
+            return EXIT_REFUSED
     port = getattr(args, "foxglove", None) or 0
     speed = getattr(args, "speed", None)
     if speed is None:

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import logging
 import struct
+import subprocess
 from pathlib import Path
 
 import numpy as np
@@ -17,6 +18,8 @@ from companion.replay import Replayer
 from companion.service import CompanionService
 from sitl.mavlink_io import gps_raw_int, heartbeat, imu_message
 from sitl.scenarios import make_scenario, simulate
+
+from .e2e_util import BIN
 
 KINDS = {"HIGHRES_IMU": "highres", "RAW_IMU": "raw", "SCALED_IMU": "scaled"}
 
@@ -162,3 +165,13 @@ def test_a_stall_of_our_imu_is_not_a_wrong_choice(sim) -> None:
     rest = [f for f in _frames(sim, ("SCALED_IMU",), "ardupilot", until_s=12.0) if f[0] > 5_000_000]
     _feed(svc, both + rest)
     assert svc.ingest.message == "RAW_IMU" and svc.counters["imu.message_changes"] == 0
+
+
+def test_replay_with_an_unknown_imu_message_is_one_line(tmp_path: Path) -> None:
+    """`companion replay --imu-message NOPE`: refused with one line naming the choices (was a traceback)."""
+    log = tmp_path / "x.tlog"
+    log.write_bytes(b"x")
+    r = subprocess.run([str(BIN / "companion"), "replay", str(log), "--quiet", "--imu-message", "NOPE"],
+                       capture_output=True, text=True, timeout=60)  # fmt: skip
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert "'imu.message' must be auto or one of RAW_IMU" in r.stderr and "NOPE" in r.stderr, r.stderr
