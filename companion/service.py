@@ -68,6 +68,7 @@ class CompanionService:
     # Another IMU message arriving for this long (its own sensor time, so replay decides alike) while ours never has:
     # imu.message "auto" takes it, a configured one is warned about.
     OTHER_IMU_AFTER_S = 3.0
+    OTHER_IMU_MIN_MESSAGES = 10  # ... and at least this many of it
 
     def __init__(self, cfg: ServiceConfig, conn=None, recorder=None, replay: bool = False) -> None:
         """``replay``: fed from a log, not a link (no host-clock bookkeeping; host-time decisions take the time
@@ -91,7 +92,7 @@ class CompanionService:
         # Until our IMU message first arrives: other IMU message → its first sensor time (a message that arrived
         # and then stops is a stall, said by STATUS= and health, not a wrong choice)
         self._imu_seen = False
-        self._other_imu: dict[str, float] = {}
+        self._other_imu: dict[str, tuple[float, int]] = {}  # (first sensor time, messages)
         self._imu_instead: str | None = None  # the IMU message warned about, arriving instead of the configured
         self.counters: Counter[str] = Counter()
         self._rx_keys: dict[str, str] = {}  # message type → its counter name (not formatted per message)
@@ -225,22 +226,21 @@ class CompanionService:
         self._imu_seen = False
         self._other_imu.clear()
         self.counters["imu.message_changes"] += 1
-        self._statustext(f"IMU: {message} ({why}), not {old}", mavlink.MAV_SEVERITY_NOTICE)
+        log.info("IMU message %s (from the %s), was %s", message, why, old)
+        self._statustext(f"IMU {message} ({why})", mavlink.MAV_SEVERITY_NOTICE, logged=True)
         return True
 
     def _on_other_imu(self, msg, mtype: str) -> None:
         """An IMU message that is not ours: after OTHER_IMU_AFTER_S of it without ours ever, take it (auto) or warn."""
         if self._imu_seen:
             return
-        try:
-            t = imu_time_s(msg)
-        except (AttributeError, TypeError):
-            return
-        first = self._other_imu.setdefault(mtype, t)
+        t = imu_time_s(msg)
+        first, n = self._other_imu.get(mtype, (t, 0))
         if t < first:  # its clock went back (a reboot): count from here
-            self._other_imu[mtype] = t
-            return
-        if t - first < self.OTHER_IMU_AFTER_S:
+            first, n = t, 0
+        self._other_imu[mtype] = (first, n + 1)
+        # A stream, not one message with a corrupt time far ahead
+        if t - first < self.OTHER_IMU_AFTER_S or n < self.OTHER_IMU_MIN_MESSAGES:
             return
         ours = self.ingest.message
         if self.imu_auto:

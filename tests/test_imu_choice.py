@@ -175,3 +175,14 @@ def test_replay_with_an_unknown_imu_message_is_one_line(tmp_path: Path) -> None:
                        capture_output=True, text=True, timeout=60)  # fmt: skip
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
     assert "'imu.message' must be auto or one of RAW_IMU" in r.stderr and "NOPE" in r.stderr, r.stderr
+
+
+def test_one_imu_message_with_a_corrupt_time_is_no_stream(sim) -> None:
+    """A single HIGHRES_IMU stamped an hour ahead (corrupt) before any RAW_IMU: no switch, no warning."""
+    svc, _ = _service()
+    enc = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    odd = [(0, imu_message(enc, "highres", 0, [0, 0, -9.8], [0, 0, 0]).pack(enc)),
+           (1, imu_message(enc, "highres", 3_600_000_000, [0, 0, -9.8], [0, 0, 0]).pack(enc))]  # fmt: skip
+    _feed(svc, odd + _frames(sim, ("RAW_IMU",), None, until_s=5.0))
+    assert svc.ingest.message == "RAW_IMU" and svc.counters["imu.message_changes"] == 0
+    assert svc.nav.counters["imu.received"] > 400
