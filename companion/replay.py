@@ -1,6 +1,7 @@
 """`companion replay LOG`: offline replay through the very same ingest adapters and filter as the live service.
 
-LOG is a MAVLink telemetry log (.tlog), an ArduPilot DataFlash log (.bin), or one of our own MCAP recordings
+LOG is a MAVLink telemetry log (.tlog), an ArduPilot DataFlash log (.bin), a PX4 ULog (.ulg, with the [tools]
+extra's pyulog), or one of our own MCAP recordings
 (inputs replayed byte for byte in their recorded order, with the recorded configuration, so a recording of a
 live run reproduces that run's estimates exactly). Runs as fast as it can, or paced (``--speed``), and can serve
 the recording channels live on a Foxglove WebSocket (``--foxglove``).
@@ -13,7 +14,10 @@ slow for the filter is refused with one line and exit status 2.
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import heapq
+import io
 import json
 import logging
 import math
@@ -26,8 +30,10 @@ from pathlib import Path
 
 import numpy as np
 
+from companion.adapters import ulog_ingest
+from companion.adapters.mavlink_ingest import imu_time_s
 from companion.adapters.mavlink_io import mavlink
-from companion.config import ServiceConfig, config_from_dict, load_config
+from companion.config import ServiceConfig, config_from_dict, load_config, validate
 from companion.extras import missing, need, require
 from companion.nav.rotation import wrap_pi
 from companion.recover import same_file
@@ -42,6 +48,7 @@ CSV_COLUMNS = [
 DESIGN_CSV_COLUMNS = CSV_COLUMNS[:13]
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 DATAFLASH_MAGIC = b"\xa3\x95"
+ULOG_MAGIC = b"ULog\x01\x12\x35"
 EXIT_REFUSED = 2  # unreadable, empty, no IMU, no GPS, IMU too slow: nothing written
 EXIT_TRUNCATED = 3  # the log is cut off: its readable part was replayed (summary, CSV, plots written)
 MAX_RATE_STEP_S = 60.0  # a longer forward time step is a clock jump (to UNIX time, a reboot), not a sample interval
@@ -148,11 +155,13 @@ def detect_kind(path: Path) -> str:
         raise ReplayError(f"{path} is empty")
     if head.startswith(MCAP_MAGIC[:5]):
         return "mcap"
+    if head.startswith(ULOG_MAGIC[:4]) or path.suffix.lower() == ".ulg":
+        return "ulog"
     if head.startswith(DATAFLASH_MAGIC) or path.suffix.lower() == ".bin":
         return "bin"
     if path.suffix.lower() in (".tlog", ".mavlink", ".log"):
         return "tlog"
-    raise ReplayError(f"{path}: not a .tlog, DataFlash .bin or MCAP file")
+    raise ReplayError(f"{path}: not a .tlog, DataFlash .bin, PX4 .ulg or MCAP file")
 
 
 class Replayer:
@@ -192,8 +201,9 @@ class Replayer:
             if rec.server_port is not None and self.on_server is not None:
                 self.on_server(rec.server_port)
         svc = CompanionService(cfg, _SinkConn(pack=rec is not None), rec, replay=True)
-        self._accepts = svc.ingest.accepts  # the IMU instance the service takes (rates are per instance)
-        self._imu_time = _imu_time(cfg.imu.message)
+        # The IMU message and instance the service takes (rates are per instance); imu.message "auto" can change
+        # the message (HEARTBEAT, arrival), so it is asked each time.
+        self._accepts = lambda m: svc.ingest.accepts(m)
         svc.on_estimate = lambda t, est: res.estimates.append((t, est))
         svc.status_sink = res.statuses.append
         res.service = svc
@@ -207,6 +217,8 @@ class Replayer:
                 raise ReplayError(f"--out {self.out_mcap} is the input {given} itself; give another output")
         kind = detect_kind(path)
         why = need("reading an MCAP recording", "mcap") if kind == "mcap" or tracks is not None else None
+        if why is None and kind == "ulog":
+            why = need("reading a PX4 ULog", "pyulog")
         if why is not None:
             raise ReplayError(why)
         res = ReplayResult(kind)
@@ -221,6 +233,8 @@ class Replayer:
                 self._run_mcap(path, res, tracks)
             elif kind == "tlog":
                 self._run_tlog(path, res, tracks)
+            elif kind == "ulog":
+                self._run_ulog(path, res)
             else:
                 self._run_bin(path, res, tracks)
         finally:
@@ -251,13 +265,13 @@ class Replayer:
             what = "no MAVLink input recorded in it" if res.kind == "mcap" else "nothing decodable in its "
             what += "" if res.kind == "mcap" else f"{path.stat().st_size:,} bytes"
             raise ReplayError(
-                f"{path}: no {self._imu_name(res.kind)} messages: {what}{cut if res.kind == 'mcap' else ''}"
+                f"{path}: no {self._imu_name(res.kind, res)} messages: {what}{cut if res.kind == 'mcap' else ''}"
             )
         if res.imu.n == 0:
             raise ReplayError(f"{path}: {self._no_imu(res)}{cut}")
         rate, need = res.imu.hz, self.cfg.imu.min_rate_hz
         if not rate >= need and not self.allow_slow_imu:
-            what = self._imu_name(res.kind)
+            what = self._imu_name(res.kind, res)
             got = f"{rate:.1f} Hz" if math.isfinite(rate) else "no measurable rate"
             raise ReplayError(
                 f"{path}: IMU ({what}) at {got} ({res.imu.n} samples over {res.imu.span_s:.1f} s), below the "
@@ -270,31 +284,36 @@ class Replayer:
                 reasons = ", ".join(f"{k[4:]} {v}" for k, v in sorted(c.items()) if k.startswith("gps.") and v)
                 why = f"{res.gps.n} GPS messages, none usable ({reasons})"
             else:
-                like = _listing(res.inputs, lambda k: "GPS" in k or "GLOBAL_POSITION" in k) or "none"
-                gps = "GPS" if res.kind == "bin" else "GPS_RAW_INT"
+                like = _listing(res.inputs, lambda k: "GPS" in k.upper() or "GLOBAL_POSITION" in k.upper()) or "none"
+                gps = {"bin": "GPS", "ulog": "vehicle_gps_position or sensor_gps"}.get(res.kind, "GPS_RAW_INT")
                 why = f"no {gps} messages (GPS-like ones found: {like})"
             raise ReplayError(f"{path}: {why}; {res.imu.n} IMU samples, nothing to align with{cut}")
 
     def _no_imu(self, res: ReplayResult) -> str:
         """What the log has instead of the IMU asked for: IMU-like messages, the other instances, the rest."""
-        want = self._imu_name(res.kind)
+        want = self._imu_name(res.kind, res)
         inst = ""
         if res.imu_other_instances:
             ids = ", ".join(f"id {i}: {n}" for i, n in sorted(res.imu_other_instances.items()))
-            mine = self.imu_instance if res.kind == "bin" else self.cfg.imu.instance
+            mine = self.imu_instance if res.kind in ("bin", "ulog") else self.cfg.imu.instance
             inst = f" of instance {mine} ({want} of other instances: {ids})"
         like = _listing(res.inputs, lambda k: "IMU" in k) or "none"
         other = _listing(res.inputs, lambda k: "IMU" not in k, 6)
+        if res.kind == "ulog":
+            return f"no {want} data{inst}; topics read: {_listing(res.inputs, lambda k: True) or 'none'}"
         hint = "--imu-instance N" if res.kind == "bin" else "--imu-message NAME (imu.instance: the instance)"
         return (
             f"no {want} messages{inst}; IMU-like ones found: {like}; other messages: {other} "
             f"({res.inputs.total():,} in all); {hint} picks another IMU"
         )
 
-    def _imu_name(self, kind: str) -> str:
-        return (
-            f"IMU{'' if self.imu_instance == 0 else self.imu_instance + 1}" if kind == "bin" else self.cfg.imu.message
-        )
+    def _imu_name(self, kind: str, res: ReplayResult | None = None) -> str:
+        if kind == "bin":
+            return f"IMU{'' if self.imu_instance == 0 else self.imu_instance + 1}"
+        if kind == "ulog":
+            return "sensor_combined or vehicle_imu"
+        svc = res.service if res is not None else None
+        return svc.ingest.message if svc is not None else self.cfg.imu.message
 
     def _paced(self, items: Iterable, res: ReplayResult) -> Iterable:
         """``items`` as they are, or (``--speed``) released no faster than the log's sensor time allows."""
@@ -329,7 +348,7 @@ class Replayer:
         control = GroundStation.for_replay(cfg, svc)
         parser = mavlink.MAVLink(None)
         parser.robust_parsing = True
-        imu_type, inputs, gps_add = cfg.imu.message, res.inputs, res.gps.add
+        inputs, gps_add = res.inputs, res.gps.add
         with self._bar(len(frames), "msg") as bar:
             ti = 0
             for _, link, data, recv_s in self._paced(frames, res):
@@ -337,7 +356,7 @@ class Replayer:
                     for msg in parser.parse_buffer(data) or []:
                         mtype = msg.get_type()
                         inputs[mtype] += 1
-                        if mtype == imu_type:
+                        if mtype == svc.ingest.message:
                             self._count_imu(msg, res)
                         elif mtype == "GPS_RAW_INT":
                             gps_add(msg.time_usec * 1e-6)
@@ -361,7 +380,7 @@ class Replayer:
     def _count_imu(self, msg, res: ReplayResult) -> None:
         """One message of the configured IMU type: a sample of the rate if the service takes it (its instance)."""
         if self._accepts(msg):
-            res.imu.add(self._imu_time(msg))
+            res.imu.add(imu_time_s(msg))
         else:
             res.imu_other_instances[getattr(msg, "id", 0)] += 1
 
@@ -382,14 +401,13 @@ class Replayer:
         track_payloads = _timed(self._tracks_from_mcap(tracks, res)) if tracks is not None else []
         svc = self._service(self.cfg, res)
         ti = 0
-        imu_type = self.cfg.imu.message
         inputs, gps_add, count_imu = res.inputs, res.gps.add, self._count_imu
         with self._bar(len(data), "B") as bar:
             last_pos = 0
             for pos, msg in self._paced(_tlog_messages(data, res), res):
                 mtype = msg.get_type()
                 inputs[mtype] += 1
-                if mtype == imu_type:
+                if mtype == svc.ingest.message:
                     count_imu(msg, res)
                 elif mtype == "GPS_RAW_INT":
                     gps_add(msg.time_usec * 1e-6)
@@ -411,9 +429,6 @@ class Replayer:
 
     # -- DataFlash ---------------------------------------------------------------------------------------
     def _run_bin(self, path: Path, res: ReplayResult, tracks: Path | None) -> None:
-        import contextlib
-        import io
-
         from pymavlink.DFReader import DFReader_binary
 
         from companion.adapters.dataflash_ingest import DataflashImu, boot_time_s, dataflash_gps
@@ -462,6 +477,88 @@ class Replayer:
                 elif mtype == "IMU":  # newer logs: every instance in IMU, with an instance field I
                     res.imu_other_instances[getattr(msg, "I", 0)] += 1
 
+    # -- PX4 ULog ----------------------------------------------------------------------------------------------
+    def _run_ulog(self, path: Path, res: ReplayResult) -> None:
+        from pyulog import ULog  # the [tools] extra's
+
+        u = ulog_ingest
+
+        try:
+            data = path.read_bytes()
+        except OSError as e:
+            raise ReplayError(f"{path}: cannot read: {e.strerror}") from None
+        if not data.startswith(ULOG_MAGIC[:4]):
+            raise ReplayError(f"{path}: not a PX4 ULog (no ULog header)")
+        try:
+            with contextlib.redirect_stderr(io.StringIO()), contextlib.redirect_stdout(io.StringIO()):
+                log = ULog(io.BytesIO(data), [*u.IMU_TOPICS, *u.GPS_TOPICS, u.ATTITUDE_TOPIC])  # it prints doubts
+        except Exception as e:  # ULogException, and a damaged definitions section's struct/Index/ValueError
+            raise ReplayError(f"{path}: cannot read as a PX4 ULog ({type(e).__name__}: {e})") from None
+        _cut(res, _ulog_cut(data))
+        if log.file_corruption:
+            res.bad["ulog_corruption"] += 1  # pyulog skipped bytes to the next sync marker
+        topics = {}
+        for d in log.data_list:
+            topics[(d.name, d.multi_id)] = d.data
+            res.inputs[d.name if d.multi_id == 0 else f"{d.name}[{d.multi_id}]"] += len(d.data["timestamp"])
+        imu_topic = next((t for t in u.IMU_TOPICS if (t, self.imu_instance) in topics), None)
+        if imu_topic is None:
+            for (name, inst), d in topics.items():
+                if name in u.IMU_TOPICS:
+                    res.imu_other_instances[inst] += len(d["timestamp"])
+        gps_topic = next((t for t in u.GPS_TOPICS if (t, 0) in topics), None)
+        svc = self._service(self.cfg, res)
+        try:
+            imu = [] if imu_topic is None else u.imu_samples(imu_topic, topics[(imu_topic, self.imu_instance)])
+            imu_events = ((s.time_s if s is not None else -math.inf, 0, s) for s in imu)
+            gps = [] if gps_topic is None else u.gps_fixes(topics[(gps_topic, 0)], self.cfg.gps.epoch_delay_s)
+            gps_events = ((pub, 1, fix) for pub, fix in gps)
+            if (u.ATTITUDE_TOPIC, 0) in topics:
+                att = res.reference.setdefault(f"autopilot {u.ATTITUDE_TOPIC}", [])
+                att.extend(u.attitude_euler(topics[(u.ATTITUDE_TOPIC, 0)]))
+        except (KeyError, ValueError) as e:  # a topic without the fields of any PX4 version we know
+            raise ReplayError(f"{path}: a ULog topic lacks the fields needed ({type(e).__name__}: {e})") from None
+        imu_add, gps_add = res.imu.add, res.gps.add
+        total = sum(res.inputs[t] for t in (imu_topic, gps_topic) if t is not None)
+        with self._bar(total, "msg") as bar:
+            # GPS by its publication time: when the fix was there to be used live
+            for _, kind, x in self._paced(heapq.merge(imu_events, gps_events, key=lambda e: e[:2]), res):
+                bar.update()
+                if kind == 0:
+                    if x is None:
+                        svc.counters["imu.malformed"] += 1
+                        continue
+                    imu_add(x.time_s)
+                    svc.process_imu(x)
+                elif x is None:
+                    svc.counters["gps.malformed"] += 1
+                else:
+                    gps_add(x.time_s)
+                    if x.fix_type < 3:
+                        svc.counters["gps.no_3d_fix"] += 1
+                    else:
+                        svc.process_gps(x)
+
+
+def _ulog_cut(data: bytes) -> str | None:
+    """Where a ULog's last message runs past the end of the file (every message: size u16, type u8, payload)."""
+    pos, n, end = 16, 0, len(data)
+    if end < 16:
+        return f"truncated in its 16-byte header ({end} bytes)"
+    size = 3
+    while pos + 3 <= end:
+        size = 3 + (data[pos] | data[pos + 1] << 8)
+        if pos + size > end:
+            break
+        pos, n = pos + size, n + 1
+    if pos == end:
+        return None
+    left = f"{end - pos} of its {size} bytes" if end - pos >= 3 else f"in its header, {end - pos} of 3 bytes"
+    return (
+        f"truncated at byte {pos:,} of {end:,}: its last message is cut off ({left}); the {n:,} messages before it "
+        "were replayed"
+    )
+
 
 def _raw_frames(messages: list[tuple[str, bytes]], res: ReplayResult) -> list:
     """The ``companion.v1.RawFrame`` records of an MCAP's (topic, data) messages; a damaged one is counted
@@ -475,13 +572,6 @@ def _raw_frames(messages: list[tuple[str, bytes]], res: ReplayResult) -> list:
         except Exception:  # protobuf's DecodeError and friends
             res.bad["bad_records"] += 1
     return out
-
-
-def _imu_time(imu_type: str):
-    """The sensor time [s] of a MAVLink IMU message of this type (RAW_IMU, HIGHRES_IMU: µs; SCALED_IMU*: ms)."""
-    if imu_type in ("RAW_IMU", "HIGHRES_IMU"):
-        return lambda m: m.time_usec * 1e-6
-    return lambda m: m.time_boot_ms * 1e-3
 
 
 def _cut(res: ReplayResult, text: str | None) -> None:
@@ -802,6 +892,11 @@ def run_replay(args) -> int:
         return EXIT_REFUSED
     if args.imu_message:
         cfg.imu.message = args.imu_message
+        try:
+            validate(cfg)
+        except ValueError as e:  # ConfigError, naming imu.message and what it may be
+            print(f"companion: error: --imu-message: {e}", file=sys.stderr)
+            return EXIT_REFUSED
     port = getattr(args, "foxglove", None) or 0
     speed = getattr(args, "speed", None)
     if speed is None:
