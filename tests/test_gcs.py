@@ -229,24 +229,13 @@ def test_live_parameters_reach_the_running_filter(tmp_path: Path) -> None:
     """In process, requests arriving over the autopilot link (a ground station behind the autopilot): live
     parameters change what the running navigator uses, and a PX4 autopilot switches INT32 to bytewise."""
     from companion.config import ServiceConfig
-    from companion.gcs import GroundStation
-    from companion.params import ParamStore
-    from companion.service import CompanionService
-    from sitl.scenarios import make_scenario, simulate
 
-    from .test_service import _Autopilot, _Conn
+    from .test_service import _Conn
 
     cfg = ServiceConfig()
     cfg.state_directory = str(tmp_path)
     conn = _Conn()
-    svc = CompanionService(cfg, conn)
-    svc.ground = GroundStation(cfg, ParamStore(cfg))
-    svc.ground.bind(svc)
-    ap = _Autopilot(svc)
-    ap.feed_bytes(ap.frame(_heartbeat()))
-    for _t, kind, x in simulate(make_scenario("paper", duration_s=8.0), 0, camera=False).events():
-        ap.feed_bytes(ap.raw_imu(x) if kind == 0 else ap.gps(x))
-    assert svc.nav.filter is not None
+    svc, ap = _flying_service(cfg, conn)
     gcs = M.MAVLink(None, srcSystem=GCS[0], srcComponent=GCS[1])
 
     def ask(msg) -> list:

@@ -20,23 +20,12 @@ from sitl.mavlink_io import gps_raw_int, heartbeat, imu_message
 from sitl.scenarios import make_scenario, simulate
 
 from .e2e_util import BIN
+from .test_service import _Conn as _ServiceConn
 
 KINDS = {"HIGHRES_IMU": "highres", "RAW_IMU": "raw", "SCALED_IMU": "scaled"}
 
 
-class _Sink:
-    def __init__(self) -> None:
-        self.buf = bytearray()
-
-    def write(self, b: bytes) -> None:
-        self.buf += b
-
-
-class _Conn:
-    def __init__(self) -> None:
-        self.sink = _Sink()
-        self.mav = mavlink.MAVLink(self.sink, srcSystem=1, srcComponent=197)
-
+class _Conn(_ServiceConn):
     def sent(self) -> list:
         p = mavlink.MAVLink(None)
         return p.parse_buffer(bytes(self.sink.buf)) or []
