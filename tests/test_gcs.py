@@ -928,7 +928,7 @@ def test_replay_of_a_flight_with_parameter_changes_and_a_reset_is_identical(tmp_
     from companion.replay import Replayer
 
     link, gport = free_port(), free_port()
-    cfg, health = _config(tmp_path, gport), tmp_path / "health.json"
+    cfg, health = _config(tmp_path, gport, gcs=WIRED), tmp_path / "health.json"  # every ATTITUDE to this test
     comp = [str(BIN / "companion"), "run", "--config", str(cfg), "--link", f"udpin:127.0.0.1:{link}", "--no-zenoh",
             "--record-dir", str(tmp_path / "rec"), "--health-file", str(health)]  # fmt: skip
     sim = sitl_cmd("--scenario", "paper", "--link", f"udpout:127.0.0.1:{link}", "--speedup", "2", "--duration", "40",
