@@ -155,6 +155,7 @@ class MockAutopilot:
         self.link_down = False  # link_drop: closed, nothing sent or received
         self._quiet_until = -math.inf  # reboot with a duration: the autopilot sends nothing before this
         self.statustexts: list[dict[str, Any]] = []  # the companion's STATUSTEXT, stamped with sim time
+        self._chunks: dict[tuple, tuple[float, list[str]]] = {}  # STATUSTEXT being reassembled: (src, id) → parts
         self.fault_log: list[dict[str, Any]] = []  # what the faults did when (sim time)
         self.error_series: dict[str, tuple[np.ndarray, np.ndarray]] = {}  # set by score(): (t, error) per quantity
         self._stopped, self._imu_j, self._gi = False, 0, 0
@@ -463,8 +464,11 @@ class MockAutopilot:
         if name == "HEARTBEAT":
             self._note(f"hb{src}", f"heartbeat from {src[0]}:{src[1]} (type {m.type}, autopilot {m.autopilot})")
         elif name == "STATUSTEXT":
-            self.statustexts.append({"t_s": self.now, "severity": int(m.severity), "text": str(m.text)})
-            self._say(f"STATUSTEXT {src[0]}:{src[1]} severity {m.severity}: {m.text}")
+            whole = self._statustext_whole(src, m)
+            if whole is not None:
+                t_s, text = whole
+                self.statustexts.append({"t_s": t_s, "severity": int(m.severity), "text": text})
+                self._say(f"STATUSTEXT {src[0]}:{src[1]} severity {m.severity}: {text}")
         elif name == "ATTITUDE":
             self._att.append((self._sim(m.time_boot_ms * 1e-3), m.roll, m.pitch, m.yaw))
             self._latency(m.time_boot_ms * 1000)
@@ -481,6 +485,24 @@ class MockAutopilot:
 
     def _sim(self, t_boot_s: float) -> float:
         return sc.boot_to_sim(t_boot_s, self.now, self.jump_s)
+
+    def _statustext_whole(self, src, m) -> tuple[float, str] | None:
+        """(sim time of its first part, the whole text) of a STATUSTEXT, reassembled from MAVLink 2 chunks as a
+        ground station does (the same ``id``, ``chunk_seq`` 0, 1, ..., ended by one shorter than 50 characters);
+        None while parts are still to come. A part out of sequence starts afresh."""
+        cid, text = int(getattr(m, "id", 0) or 0), str(m.text)
+        if cid == 0:
+            return self.now, text
+        key = (src, cid)
+        t0, parts = self._chunks.get(key, (self.now, []))
+        if int(getattr(m, "chunk_seq", 0)) != len(parts):
+            t0, parts = self.now, []
+        parts.append(text)
+        if len(text) < 50:
+            self._chunks.pop(key, None)
+            return t0, "".join(parts)
+        self._chunks[key] = (t0, parts)
+        return None
 
     def _latency(self, t_us: int) -> None:
         now, keys = time.monotonic(), self._sent_keys
