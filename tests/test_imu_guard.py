@@ -16,17 +16,15 @@ import numpy as np
 import pytest
 
 from companion.adapters.mavlink_io import mavlink
-from companion.config import load_config
 from companion.nav import state as st
 from companion.nav.config import FilterConfig, VisionConfig
 from companion.nav.imu_guard import ImuGuard
 from companion.nav.navigator import Estimate, Navigator
 from companion.nav.rotation import dcm_to_euler
 from companion.nav.types import ImuSample, NavState
-from companion.service import CompanionService
 from sitl.scenarios import SimRun, make_scenario, simulate
 from sitl.trajectory import Trajectory
-from tests.test_service import _Autopilot, _Conn
+from tests.test_service import _gps_ins_service
 
 G0 = 9.80665
 T_END = 40.0
@@ -284,14 +282,7 @@ def test_guard_sustained_rate_jump_is_released_not_dropped() -> None:
 # -- the service: what the autopilot sees --------------------------------------------------------------------------
 def _service_run(outliers: dict[float, float], spikes: tuple[float, ...] = (), duration: float = 40.0):
     """RAW_IMU and GPS_RAW_INT through CompanionService.handle; outliers: {after the sample at t: its stamp}."""
-    cfg = load_config(None)
-    cfg.filter.vision.enabled = False
-    conn = _Conn()
-    svc = CompanionService(cfg, conn)
-    ap = _Autopilot(svc)
-    sim = simulate(make_scenario("paper", duration_s=duration), 0, camera=False)
-    hb = mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_FIXED_WING, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0, 4, 3)
-    ap.feed_bytes(ap.frame(hb))
+    svc, conn, ap, sim = _gps_ins_service(duration)
     for t, kind, x in sim.events():
         if kind == 1:
             ap.feed_bytes(ap.gps(x))

@@ -58,7 +58,9 @@ class _Autopilot:
         return self.frame(gps_raw_int(self.enc, t, fix) if fix_type >= 3 else gps_nofix(self.enc, t))
 
 
-def _run(faults: bool, duration: float = 40.0):
+def _gps_ins_service(duration: float):
+    """A GPS/INS service (vision off) over an in-memory link, its test autopilot already heard (an ArduPilot
+    HEARTBEAT), and the paper flight to feed it: (service, link, autopilot, simulation)."""
     cfg = load_config(None)
     cfg.filter.vision.enabled = False
     conn = _Conn()
@@ -67,6 +69,11 @@ def _run(faults: bool, duration: float = 40.0):
     sim = simulate(make_scenario("paper", duration_s=duration), 0, camera=False)
     hb = mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_FIXED_WING, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0, 4, 3)
     ap.feed_bytes(ap.frame(hb))
+    return svc, conn, ap, sim
+
+
+def _run(faults: bool, duration: float = 40.0):
+    svc, conn, ap, sim = _gps_ins_service(duration)
     ev = sim.events()
     rnd = random.Random(5)
     held = None
