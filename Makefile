@@ -20,7 +20,7 @@ demo: $(STAMP)
 	@echo "Figures: $(DEMO_OUT)/no_vision/fig6.png  $(DEMO_OUT)/vision/fig7.png"
 	@echo "Metrics: $(DEMO_OUT)/no_vision/metrics.json  $(DEMO_OUT)/vision/metrics.json"
 	@echo
-	$(BIN)/python -m companion.demo --out $(DEMO_OUT)/live
+	$(BIN)/python -m companion.analysis.demo --out $(DEMO_OUT)/live
 
 # Two xdist workers: tests marked `live` (real-time processes) form one group that one worker runs one at a time,
 # while the other worker runs everything in-process; MAVProxy's own venv is installed meanwhile (tests/conftest.py).

@@ -2,7 +2,7 @@
 
     python bench/peer.py [--duration 200] [--seed 0]
 
-The data and both runners are the validation's (``companion/validation/rtk.py``): the first DURATION seconds of
+The data and both runners are the validation's (``companion/analysis/validation/rtk.py``): the first DURATION seconds of
 the car drive in ``../shared/data/rtk_drive`` (MEMS IMU at 100 Hz, RTK fixes degraded to a drone-class 1 Hz
 receiver with 15 s outages every 60 s from 90 s), the same samples, fixes, initial state and settings for both, in
 this process with OpenBLAS limited to one thread. Both filters start at our initialization (first fix faster
@@ -28,8 +28,8 @@ INIT_MARGIN_S = 2.0  # the compile run: this much of the drive after our filter'
 
 
 def data_available(data_dir: Path | None = None) -> bool:
-    from companion.data import paths
-    from companion.validation import rtk
+    from companion.analysis.data import paths
+    from companion.analysis.validation import rtk
 
     d = paths.dataset_dir(rtk.DATASET) if data_dir is None else data_dir
     return all((d / n).is_file() for n in ("imu_1934.csv", "gnss_1934_sf.pos"))
@@ -37,8 +37,8 @@ def data_available(data_dir: Path | None = None) -> bool:
 
 def bench(duration_s: float = 200.0, seed: int = 0, data_dir: Path | None = None) -> dict:
     """Ours and pyins on the first ``duration_s`` seconds of the drive: µs per IMU sample, wall and CPU."""
-    from companion.data import paths, rtk_drive
-    from companion.validation import rtk
+    from companion.analysis.data import paths, rtk_drive
+    from companion.analysis.validation import rtk
 
     d = paths.dataset_dir(rtk.DATASET) if data_dir is None else data_dir
     imu = rtk_drive.load_imu(d / "imu_1934.csv")

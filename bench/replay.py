@@ -57,10 +57,10 @@ def bench(minutes: float = 10.0, repeat: int = 3) -> dict:
     """``companion replay``'s Replayer on the tlog and the navigator alone on the same samples, wall clock and CPU
     time of this process, each the best of ``repeat`` runs (the machine is shared: the best run is the one least
     disturbed by other load)."""
-    from companion.config import load_config
     from companion.nav.navigator import Navigator
-    from companion.replay import Replayer
-    from companion.service import CompanionService  # noqa: F401  (imported by replay on first use: start-up)
+    from companion.onboard.config import load_config
+    from companion.onboard.service import CompanionService  # noqa: F401  (imported by replay on first use: start-up)
+    from companion.record.replay import Replayer
 
     sim = _simulation(minutes)
     with tempfile.TemporaryDirectory() as d:

@@ -37,9 +37,9 @@ from benchlib import console, free_port, proc_cpu_s, proc_rss_mb, process, rates
 def throughput(repeat: int = 3, duration_s: float = 60.0) -> dict:
     """IMU samples/s through pymavlink parsing + the service's handling, the navigator alone and parsing alone."""
     from companion.adapters.mavlink_io import mavlink
-    from companion.config import load_config
     from companion.nav.navigator import Navigator
-    from companion.service import CompanionService
+    from companion.onboard.config import load_config
+    from companion.onboard.service import CompanionService
     from sitl.mavlink_io import gps_raw_int, imu_message
     from sitl.scenarios import make_scenario, simulate
 

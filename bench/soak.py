@@ -49,7 +49,7 @@ from pathlib import Path
 sys.path[:0] = [str(Path(__file__).resolve().parent), str(Path(__file__).resolve().parents[1])]
 from benchlib import BIN, ROOT, free_port, proc_cpu_s, proc_memory_kb, process  # noqa: E402
 
-from companion.recording import recorded_outputs  # noqa: E402
+from companion.record.recording import recorded_outputs  # noqa: E402
 
 PACKAGES = ("companion", "sitl")  # copied to OUT/src at the start of a flight
 RSS_LIMIT_MB_PER_HOUR = 5.0  # the bar: RSS growth after warm-up over one simulated hour
@@ -629,8 +629,8 @@ def checks(res: dict, duration: float, max_superseded: float = MAX_SUPERSEDED) -
 def queue_caps() -> dict[str, int]:
     """The caps of the buffers in the service's health ``queues``, read from a service built as ``companion run``
     builds it (so a changed maxlen is followed)."""
-    from companion.config import load_config
-    from companion.service import CompanionService
+    from companion.onboard.config import load_config
+    from companion.onboard.service import CompanionService
 
     svc = CompanionService(load_config(None))
     return {

@@ -30,14 +30,16 @@ def _parser() -> argparse.ArgumentParser:
     pe.add_argument("--runs", type=int, default=1, help="Monte Carlo runs (default 1)")
     va = sub.add_parser("validate", help="validation on the real recordings (see `companion data where`)")
     vas = va.add_subparsers(dest="which", required=True, parser_class=_Parser)  # rtk here, euroc next to it
-    # `validate rtk` owns its options (companion.validation.rtk.main): with '+' as its only prefix every argument,
+    # `validate rtk` owns its options (companion.analysis.validation.rtk.main): with '+' as its only prefix every
+    # argument,
     # --help included, reaches it untouched, and building this parser imports nothing heavy.
     vr = vas.add_parser("rtk", help="GPS/INS on the rtklibexplorer car drive, ours and pyins side by side",
                         prefix_chars="+", add_help=False)  # fmt: skip
     vr.add_argument("rtk_args", nargs="*", help=argparse.SUPPRESS)
     ve = vas.add_parser("euroc", help="vision-aided INS on the EuRoC V1_01 real IMU, ours and pyins side by side",
                         prefix_chars="+", add_help=False)  # fmt: skip
-    ve.add_argument("euroc_args", nargs="*", help=argparse.SUPPRESS)  # companion.validation.euroc.main owns them
+    # companion.analysis.validation.euroc.main owns them
+    ve.add_argument("euroc_args", nargs="*", help=argparse.SUPPRESS)
     da = sub.add_parser("data", help="the real recordings the validations use: where they are, fetch them")
     das = da.add_subparsers(dest="data_cmd", required=True, parser_class=_Parser)
     das.add_parser("where", help="where each dataset is found (COMPANION_DATA, ../shared/data, the cache)")
@@ -173,7 +175,7 @@ def _foxglove_port_usable(port: int) -> bool:
 
 
 def _fleet_parsers(sub) -> None:
-    """``companion router`` and ``companion fleet`` (companion/fleet.py)."""
+    """``companion router`` and ``companion fleet`` (companion/ground/fleet.py)."""
     ro = sub.add_parser("router", help="a ground-side Zenoh router for a fleet (router-mode session)")
     ro.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
                     help="endpoint to listen on, repeatable (default tcp/127.0.0.1:7447; on the ground e.g. "
@@ -208,7 +210,7 @@ def _run(args: argparse.Namespace) -> int:
     early_stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: early_stop.set())
-    from companion.config import ConfigError, load_config
+    from companion.onboard.config import ConfigError, load_config
 
     try:
         cfg = load_config(args.config)
@@ -241,7 +243,7 @@ def _run(args: argparse.Namespace) -> int:
         # The live view is the recorder's channels: keep the recorder, without its files.
         cfg.recording.enabled, cfg.recording.files = True, False
     try:
-        from companion.config import validate
+        from companion.onboard.config import validate
 
         validate(cfg)  # the overrides too
     except ConfigError as e:
@@ -255,10 +257,10 @@ def _run(args: argparse.Namespace) -> int:
                   file=sys.stderr)  # fmt: skip
             return 2
         cfg.imu.message = args.imu_message
-    from companion.logsetup import setup_logging
+    from companion.onboard.logsetup import setup_logging
 
     setup_logging(args.log_level)  # journald-friendly under systemd
-    from companion.service import run_service
+    from companion.onboard.service import run_service
 
     return run_service(cfg, args.health_file, early_stop)
 
@@ -275,7 +277,7 @@ def _camera(args: argparse.Namespace) -> int:
         print("companion: error: --max-frames must be at least 1", file=sys.stderr)
         return 2
     from companion.camera.config import load_camera_config, validate
-    from companion.tomlconf import ConfigError
+    from companion.onboard.tomlconf import ConfigError
 
     try:
         cfg = load_camera_config(args.config)
@@ -290,7 +292,7 @@ def _camera(args: argparse.Namespace) -> int:
     except ConfigError as e:
         print(f"companion: error: {e}", file=sys.stderr)
         return 2
-    from companion.logsetup import setup_logging
+    from companion.onboard.logsetup import setup_logging
 
     setup_logging(args.log_level)  # journald-friendly under systemd
     from companion.camera.worker import run_worker
@@ -305,37 +307,37 @@ def main(argv: list[str] | None = None) -> int:
     if args.cmd == "replay":
         if args.foxglove is not None and not _foxglove_port_usable(args.foxglove):
             return 2
-        from companion.replay import run_replay
+        from companion.record.replay import run_replay
 
         return run_replay(args)
     if args.cmd == "recover":
         if not require("companion recover", "mcap"):
             return 2
-        from companion.recover import run_recover
+        from companion.record.recover import run_recover
 
         return run_recover(args)
     if args.cmd in ("router", "fleet"):
-        from companion.fleet import run_fleet, run_router
+        from companion.ground.fleet import run_fleet, run_router
 
         return run_router(args) if args.cmd == "router" else run_fleet(args)
     if args.cmd == "camera":
         return _camera(args)
     if args.cmd == "install-systemd":
-        from companion.install_systemd import run_install_systemd
+        from companion.onboard.install_systemd import run_install_systemd
 
         return run_install_systemd(args)
     if args.cmd == "data":
-        from companion.data.fetch import main as data_main
+        from companion.analysis.data.fetch import main as data_main
 
         return data_main(args)
     if args.cmd == "validate" and not require(f"companion validate {args.which}", "matplotlib"):
         return 2
     if args.cmd == "validate" and args.which == "rtk":
-        from companion.validation.rtk import main as validate_rtk
+        from companion.analysis.validation.rtk import main as validate_rtk
 
         return validate_rtk(args.rtk_args)
     if args.cmd == "validate" and args.which == "euroc":
-        from companion.validation.euroc import main as validate_euroc
+        from companion.analysis.validation.euroc import main as validate_euroc
 
         return validate_euroc(args.euroc_args)
     if args.cmd == "experiment" and args.which == "paper":
@@ -346,7 +348,7 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         if not make_out_dir(args.out):
             return 2
-        from companion.experiment import print_summary, run_experiment
+        from companion.analysis.experiment import print_summary, run_experiment
 
         m = run_experiment(args.out, vision=not args.no_vision, seed=args.seed, runs=args.runs)
         print_summary(m)

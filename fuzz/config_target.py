@@ -6,7 +6,7 @@ tables where scalars belong (and the other way round), written out as TOML.
 Property checked by :func:`run_case`: the loader returns a configuration or raises ``ConfigError`` whose message is
 one non-empty line naming a key (or the file); no other exception. An accepted service configuration builds a
 ``CompanionService`` that packs its rate requests, every MAVLink parameter's value is one the parameter protocol
-accepts, numbers are finite with a schema entry each (companion/config_schema.py), the camera rotation is one;
+accepts, numbers are finite with a schema entry each (companion/onboard/config_schema.py), the camera rotation is one;
 an accepted camera configuration undistorts a point.
 """
 
@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from companion.camera.config import CameraWorkerConfig, load_camera_config
-from companion.config import ConfigError, ServiceConfig, config_from_dict, load_config
+from companion.onboard.config import ConfigError, ServiceConfig, config_from_dict, load_config
 
 from .common import Reader, scratch_dir
 
@@ -260,10 +260,10 @@ def accepted(cfg) -> None:
         cam = cfg.camera
         cam.undistort(np.array([[cam.cx_px, cam.cy_px], [0.0, 0.0]]))
         return
-    from companion.config import as_json, leaves
-    from companion.config_schema import SCHEMA
-    from companion.params import PARAMS, config_value, normalize
-    from companion.service import CompanionService
+    from companion.onboard.config import as_json, leaves
+    from companion.onboard.config_schema import SCHEMA
+    from companion.onboard.params import PARAMS, config_value, normalize
+    from companion.onboard.service import CompanionService
 
     from .mavlink_target import MemLink
 

@@ -50,10 +50,10 @@ from companion.adapters.mavlink_ingest import (
     MG_TO_MPS2,
 )
 from companion.adapters.mavlink_io import AutopilotUdp, mavlink, mavutil
-from companion.config import load_config
-from companion.gcs import RESET_COMMAND, GroundStation
-from companion.params import PARAMS, ParamStore
-from companion.service import CompanionService
+from companion.onboard.config import load_config
+from companion.onboard.gcs import RESET_COMMAND, GroundStation
+from companion.onboard.params import PARAMS, ParamStore
+from companion.onboard.service import CompanionService
 
 from .common import (
     ADVERSARIAL_FLOAT32,

@@ -154,7 +154,7 @@ def _schema_table(obj, depth: int = 0) -> st.SearchStrategy:
 
 
 def service_tables() -> st.SearchStrategy:
-    from companion.config import ServiceConfig
+    from companion.onboard.config import ServiceConfig
 
     return _schema_table(ServiceConfig())
 

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from companion.data import paths
+from companion.analysis.data import paths
 from companion.nav.rotation import euler_to_dcm
 from companion.nav.types import NavState
 
@@ -30,7 +30,7 @@ def random_state(rng: np.random.Generator, pitch_deg: float | None = None, speed
 
 
 # ---- the state directory -------------------------------------------------------------------------------------
-# Parameters and recordings default to $STATE_DIRECTORY, else $XDG_DATA_HOME/companion (companion.config): set here,
+# Parameters and recordings default to $STATE_DIRECTORY, else $XDG_DATA_HOME/companion (onboard/config.py): set here,
 # at import, before any fixture of any scope starts a process (children inherit it), so that a test that gives no
 # state_directory writes into a throw-away folder of this run, never into the user's home or a real state folder.
 _XDG_DATA_HOME = tempfile.mkdtemp(prefix="companion-test-data-")
@@ -96,7 +96,7 @@ def rng() -> np.random.Generator:
 
 
 def shared_data(*parts: str) -> Path:
-    """A file or folder of the real recordings, found as the commands find it (``companion.data.paths``:
+    """A file or folder of the real recordings, found as the commands find it (``companion.analysis.data.paths``:
     COMPANION_DATA, ../shared/data, the ``make data`` cache); the test is skipped, saying where it looked, if absent.
     Every test that reads real data goes through here."""
     try:

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from companion.data import paths
+from companion.analysis.data import paths
 
 ROOT = Path(__file__).resolve().parents[1]
 ROWS = ("1a", "1b", "2a", "2b", "3a", "3b", "4a", "4b", "5a", "5b", "6", "7a", "7b")

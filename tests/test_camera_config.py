@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from companion.camera.config import load_camera_config
-from companion.config import ConfigError
+from companion.onboard.config import ConfigError
 
 SHIPPED = Path(__file__).resolve().parents[1] / "config" / "camera.toml"
 

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from companion.config import ConfigError, load_config
+from companion.onboard.config import ConfigError, load_config
 
 from .e2e_util import BIN, free_port
 

@@ -1,4 +1,4 @@
-"""One schema (companion/config_schema.py) for every numeric setting: the TOML loader, the MAVLink parameter
+"""One schema (companion/onboard/config_schema.py) for every numeric setting: the TOML loader, the MAVLink parameter
 protocol and params.json refuse the same values, with one line naming the key; a bad file stops `companion run`
 with exit 2, a damaged params.json does not stop it."""
 
@@ -12,9 +12,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from companion.config import ConfigError, ServiceConfig, config_from_dict, leaves, load_config
-from companion.config_schema import SCHEMA
-from companion.params import PARAMS, load_persisted, normalize
+from companion.onboard.config import ConfigError, ServiceConfig, config_from_dict, leaves, load_config
+from companion.onboard.config_schema import SCHEMA
+from companion.onboard.params import PARAMS, load_persisted, normalize
 
 from .e2e_util import BIN, free_port
 
@@ -108,7 +108,7 @@ def test_damaged_params_json_warns_and_keeps_the_configuration(tmp_path: Path, c
     cfg = load_config(None)
     cfg.state_directory = str(tmp_path)
     before = json.dumps(cfg.__dict__, default=str)
-    with caplog.at_level(logging.WARNING, logger="companion.params"):
+    with caplog.at_level(logging.WARNING, logger="companion.onboard.params"):
         assert load_persisted(cfg) == {}
     assert json.dumps(cfg.__dict__, default=str) == before
     assert any("ignoring persisted" in r.getMessage() for r in caplog.records)
@@ -118,7 +118,7 @@ def test_params_json_refused_when_it_breaks_a_cross_check(tmp_path: Path, caplog
     """CMP_IMU_HZ = 10 is in range, but with max_imu_gap_s = 0.05 from the TOML every sample would be a gap."""
     (tmp_path / "params.json").write_text('{"params": {"CMP_IMU_HZ": 10.0, "CMP_ATT_HZ": 20.0}}')
     cfg = config_from_dict({"filter": {"max_imu_gap_s": 0.05}, "state_directory": str(tmp_path)})
-    with caplog.at_level(logging.WARNING, logger="companion.params"):
+    with caplog.at_level(logging.WARNING, logger="companion.onboard.params"):
         assert load_persisted(cfg) == {}
     assert cfg.imu.rate_hz == 100.0 and cfg.outputs.attitude_hz == 50.0
     (tmp_path / "params.json").write_text('{"params": {"CMP_IMU_HZ": 10.0, "CMP_ATT_HZ": 20.0}}')

@@ -15,8 +15,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from companion.analysis.data import fetch, paths
 from companion.cli import main as cli_main
-from companion.data import fetch, paths
 
 from .conftest import shared_data
 

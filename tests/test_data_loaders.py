@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from companion.data import euroc, rtk_drive
+from companion.analysis.data import euroc, rtk_drive
 
 from .conftest import shared_data
 

@@ -9,7 +9,7 @@ import sys
 import numpy as np
 import pytest
 
-from companion.experiment import COLUMNS, run_experiment, run_once, summarize
+from companion.analysis.experiment import COLUMNS, run_experiment, run_once, summarize
 
 
 @pytest.fixture(scope="module")

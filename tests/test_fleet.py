@@ -13,8 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from companion.config import ConfigError, load_config
-from companion.fleet import (
+from companion.ground.fleet import (
     ESTIMATE_PATTERN,
     HEALTH_PATTERN,
     FleetDecodeError,
@@ -30,7 +29,8 @@ from companion.fleet import (
 from companion.nav.navigator import Estimate, Navigator
 from companion.nav.rotation import euler_to_dcm
 from companion.nav.types import NavState
-from companion.service import CompanionService
+from companion.onboard.config import ConfigError, load_config
+from companion.onboard.service import CompanionService
 
 from .e2e_util import BIN, free_port, process, sitl_cmd
 

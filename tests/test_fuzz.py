@@ -22,7 +22,7 @@ from hypothesis import strategies as st
 
 from companion.adapters.tracks_codec import TrackDecodeError, decode_tracks, encode_tracks
 from companion.camera.config import load_camera_config
-from companion.config import ConfigError, config_from_dict, load_config
+from companion.onboard.config import ConfigError, config_from_dict, load_config
 from fuzz import config_target as ct
 from fuzz import mavlink_target as mt
 from fuzz import recording_target as rt
@@ -91,7 +91,7 @@ def test_regression_unknown_message_ids_share_one_counter() -> None:
     assert not [k for k in out.svc._rx_keys if k.startswith("UNKNOWN")]
 
 
-# Regression (companion/gcs.py): COMMAND_INT/COMMAND_LONG to component 197 with param1 ±inf or NaN raised
+# Regression (companion/onboard/gcs.py): COMMAND_INT/COMMAND_LONG to component 197 with param1 ±inf or NaN raised
 # OverflowError/ValueError from round() out of the service's handler. Now DENIED (reset) or UNSUPPORTED.
 @pytest.mark.parametrize("kind", ["command_int", "command_long"])
 @pytest.mark.parametrize("p1", [-math.inf, math.inf, math.nan])
@@ -306,7 +306,7 @@ def test_config_random_text(target: str, text) -> None:
     ct.run_case(ct.Case(target, raw=raw))
 
 
-# Regression (companion/config.py): an integer beyond float range (TOML integers are unbounded in tomllib) for a
+# Regression (companion/onboard/config.py): an integer beyond float range (TOML integers are unbounded in tomllib) for a
 # float field raised OverflowError from float() instead of ConfigError.
 def test_regression_config_huge_integer() -> None:
     with pytest.raises(ConfigError, match=r"'imu\.timeout_s'"):
@@ -315,7 +315,7 @@ def test_regression_config_huge_integer() -> None:
         config_from_dict({"filter": {"gps": {"lever_arm_b_m": [0, 0, 10**400]}}})
 
 
-# Regression (companion/config.py, companion/camera/config.py): tomllib recurses per nesting level and int()s
+# Regression (companion/onboard/config.py, companion/camera/config.py): tomllib recurses per nesting level and int()s
 # integers of any length; a file with 1000 nested '[' raised RecursionError, one with a 4301-digit integer
 # ValueError, and (service loader only) a file that is not UTF-8 UnicodeDecodeError. Now ConfigError naming the file.
 @pytest.mark.parametrize(

@@ -27,8 +27,8 @@ import pytest
 
 from companion.adapters.mavlink_io import mavlink, mavutil
 from companion.adapters.signing import LinkSigning, load_key, timestamp_now
-from companion.config import ConfigError, config_from_dict
-from companion.params import BY_NAME, INT32, PARAMS, REAL32, decode, encode, normalize
+from companion.onboard.config import ConfigError, config_from_dict
+from companion.onboard.params import BY_NAME, INT32, PARAMS, REAL32, decode, encode, normalize
 
 from . import mavproxy_venv
 from .e2e_util import BIN, free_port, process, sitl_cmd
@@ -189,7 +189,7 @@ def test_config_refuses_loops_and_missing_keys() -> None:
     for bad in (["256"], ["255:300"], ["MAVProxy"], ["255:"]):
         with pytest.raises(ConfigError, match=r"gcs\.ground_station_ids"):
             config_from_dict({"gcs": {"ground_station_ids": bad}})
-    from companion.gcs_config import parse_ids
+    from companion.onboard.gcs_config import parse_ids
 
     assert parse_ids(["255", "250:190", "7:*"]) == {(255, None), (250, 190), (7, None)}
 
@@ -228,7 +228,7 @@ def test_signing_raw_frames(tmp_path: Path) -> None:
 def test_live_parameters_reach_the_running_filter(tmp_path: Path) -> None:
     """In process, requests arriving over the autopilot link (a ground station behind the autopilot): live
     parameters change what the running navigator uses, and a PX4 autopilot switches INT32 to bytewise."""
-    from companion.config import ServiceConfig
+    from companion.onboard.config import ServiceConfig
 
     from .test_service import _Conn
 
@@ -279,9 +279,9 @@ def test_live_parameters_reach_the_running_filter(tmp_path: Path) -> None:
 def _flying_service(cfg, conn=None):
     """A service with its ground station over ``conn`` (an in-memory link by default), 8 s into the paper flight
     fed through the test's autopilot encoder: filter initialized."""
-    from companion.gcs import GroundStation
-    from companion.params import ParamStore
-    from companion.service import CompanionService
+    from companion.onboard.gcs import GroundStation
+    from companion.onboard.params import ParamStore
+    from companion.onboard.service import CompanionService
     from sitl.scenarios import make_scenario, simulate
 
     from .test_service import _Autopilot, _Conn
@@ -303,7 +303,7 @@ def test_signing_protects_parameters_and_commands_on_the_autopilot_link(tmp_path
     PARAM_SET or filter reset arriving over the autopilot link (any local process can send to it) is refused and
     counted; signed with our key (a ground station behind the autopilot's radio) it is carried out. Reads stay
     open."""
-    from companion.config import ServiceConfig
+    from companion.onboard.config import ServiceConfig
 
     (tmp_path / "key").write_text(KEY.hex())
     os.chmod(tmp_path / "key", 0o600)
@@ -352,7 +352,7 @@ def test_without_signing_only_ground_stations_via_the_autopilot_address_may_writ
     autopilot's own address is carried out; the same from another local port, or from an identity not in
     gcs.ground_station_ids over the autopilot's address, is refused and counted."""
     from companion.adapters.mavlink_io import open_link
-    from companion.config import ServiceConfig
+    from companion.onboard.config import ServiceConfig
 
     cfg = ServiceConfig()
     cfg.state_directory = str(tmp_path)
@@ -504,9 +504,9 @@ def test_endpoint_udpin_with_signing_answers_only_signed_ground_stations(tmp_pat
     """With signing on, a udpin ground-station endpoint makes an address a peer only after a good signature from
     it: one-byte datagrams and unsigned frames from fresh ports get nothing, and do not push the signed ground
     station out of the 16-entry peer table."""
-    from companion.config import ServiceConfig
-    from companion.gcs import make_ground_station
-    from companion.service import CompanionService
+    from companion.onboard.config import ServiceConfig
+    from companion.onboard.gcs import make_ground_station
+    from companion.onboard.service import CompanionService
 
     from .test_service import _Conn
 
@@ -922,10 +922,10 @@ def test_replay_of_a_flight_with_parameter_changes_and_a_reset_is_identical(tmp_
     recorded flight: the replay of the recording makes the same changes at the same points (the recording's
     /control/in) and reproduces every ATTITUDE and VISION_POSITION_ESTIMATE bit for bit. Before, replay had no
     ground-station input: 10 Hz live against 50 Hz replayed, and every output after the reset differed."""
-    from companion.config import load_config
-    from companion.gcs import RESET_COMMAND
-    from companion.recording import TOPIC_CONTROL_IN, recorded_outputs
-    from companion.replay import Replayer
+    from companion.onboard.config import load_config
+    from companion.onboard.gcs import RESET_COMMAND
+    from companion.record.recording import TOPIC_CONTROL_IN, recorded_outputs
+    from companion.record.replay import Replayer
 
     link, gport = free_port(), free_port()
     cfg, health = _config(tmp_path, gport, gcs=WIRED), tmp_path / "health.json"  # every ATTITUDE to this test
@@ -996,9 +996,9 @@ class _Radio:
 
 def _radio_service(cfg):
     """A service whose ground station is a :class:`_Radio`; the test moves ``now`` (host time = sensor time)."""
-    from companion.gcs import GroundStation
-    from companion.params import ParamStore
-    from companion.service import CompanionService
+    from companion.onboard.gcs import GroundStation
+    from companion.onboard.params import ParamStore
+    from companion.onboard.service import CompanionService
 
     from .test_service import _Autopilot, _Conn
 
@@ -1037,7 +1037,7 @@ def test_ground_station_link_fits_a_radio(tmp_path: Path) -> None:
     more than gcs.max_bytes_per_s to the ground station; the autopilot's and our HEARTBEAT and STATUSTEXT all
     pass; our ATTITUDE and estimate come at the ground-station rates on sensor time (the autopilot still gets
     the full rates), with an unbroken sequence; what did not fit is counted."""
-    from companion.config import ServiceConfig
+    from companion.onboard.config import ServiceConfig
     from sitl.scenarios import make_scenario, simulate
 
     cfg = ServiceConfig()
@@ -1097,7 +1097,7 @@ def test_ground_station_link_fits_a_radio(tmp_path: Path) -> None:
 def test_answers_to_our_commands_stay_off_the_ground_station_link(tmp_path: Path) -> None:
     """Our SET_MESSAGE_INTERVAL requests to the autopilot and its COMMAND_ACKs to component 197 are not sent to
     the ground station (counted); an ACK to the ground station itself is forwarded."""
-    from companion.config import ServiceConfig
+    from companion.onboard.config import ServiceConfig
 
     cfg = ServiceConfig()
     cfg.state_directory = str(tmp_path)
@@ -1122,8 +1122,8 @@ def test_long_statustext_goes_in_chunks(tmp_path: Path, length: int) -> None:
     """A STATUSTEXT longer than 50 bytes goes to the autopilot and to the ground station as MAVLink 2 chunks
     (one id, chunk_seq 0, 1, ..., ended by a shorter chunk) that reassemble to the whole text, UTF-8 included;
     one that fits is one message with id 0; beyond six chunks the text is cut."""
-    from companion.config import ServiceConfig
-    from companion.gcs import MAX_STATUSTEXT_CHUNKS
+    from companion.onboard.config import ServiceConfig
+    from companion.onboard.gcs import MAX_STATUSTEXT_CHUNKS
 
     cfg = ServiceConfig()
     cfg.state_directory = str(tmp_path)
@@ -1156,7 +1156,7 @@ def test_long_statustext_goes_in_chunks(tmp_path: Path, length: int) -> None:
 def test_ground_station_heartbeat_rate_tolerates_timer_jitter(tmp_path: Path) -> None:
     """HEARTBEAT at gcs.heartbeat_hz on host time: a 1 Hz timer a little early or late keeps 1 Hz (none halved),
     an extra one in between is left to the autopilot alone (counted)."""
-    from companion.config import ServiceConfig
+    from companion.onboard.config import ServiceConfig
 
     cfg = ServiceConfig()
     cfg.state_directory = str(tmp_path)

@@ -2,15 +2,20 @@
 importing anything), no import cycles among our modules, and the flight computer's import paths free of the
 optional extras.
 
-The rooms of the current layout:
+The rooms (one folder each, docs/layout.md):
 
 - core (``companion/nav/``): the navigation math. Pure: numpy, scipy, filterpy, pymap3d and side-effect-free
   standard library only; no clock, socket, file, logger, thread or process; nothing of ours outside itself.
-- onboard: what ``companion run`` and ``companion camera`` load on the flight computer. Never the simulator, the
-  benches, the fuzzers, the analysis modules, the command line, or the ``[tools]`` extra (plotting, progress bars,
-  MCAP reading, the peer filter).
-- offline: replay, recovery, data download and installation; they drive the onboard code and may draw figures.
-- analysis: experiments, validations, replay figures, the demo; they alone of the product may import ``sitl``.
+- boundary (``companion/adapters/``, ``companion/proto/``): MAVLink, DataFlash, ULog, tracks, Zenoh, sd_notify,
+  signing; the only unit conversions. The core and itself only.
+- onboard (``companion/onboard/`` and the recorder ``companion/record/recording.py``): what ``companion run`` loads
+  on the flight computer. Never the simulator, the benches, the fuzzers, the analysis modules, the command line, or
+  the ``[tools]`` extra (plotting, progress bars, MCAP reading, the peer filter).
+- camera (``companion/camera/``): the camera worker; the flight rooms and itself.
+- offline (``companion/record/``: replay, recovery): they drive the onboard code and may draw figures.
+- ground (``companion/ground/``): the fleet viewer and router.
+- analysis (``companion/analysis/``): experiments, validations, replay figures, data download, the demo; they alone
+  of the product may import ``sitl``.
 - cli (``companion/cli.py``): argparse, and everything else lazily. Nothing imports it.
 - sitl, bench, fuzz: the mock autopilot, the benchmarks and the fuzz targets (not installed on the flight computer).
 """
@@ -34,15 +39,14 @@ SCANNED = ("companion", "sitl", "bench", "fuzz")
 # room → the modules in it (a name covers its submodules); the first room whose prefix matches wins (longest first).
 MEMBERS: dict[str, tuple[str, ...]] = {
     "core": ("companion.nav",),
-    "onboard": (
-        "companion",  # the package's __init__
-        "companion.service", "companion.gcs", "companion.gcs_config", "companion.params", "companion.fault_watch",
-        "companion.fleet", "companion.config", "companion.config_schema", "companion.tomlconf",
-        "companion.recording", "companion.logsetup", "companion.adapters", "companion.camera", "companion.proto",
-    ),
-    "offline": ("companion.replay", "companion.recover", "companion.data", "companion.install_systemd",
-                "companion.outdir"),
-    "analysis": ("companion.experiment", "companion.validation", "companion.replay_plots", "companion.demo"),
+    "boundary": ("companion.adapters", "companion.proto"),
+    # the package's __init__, two stdlib-only helpers, and the recorder (it runs onboard; its folder is record/)
+    "onboard": ("companion", "companion.onboard", "companion.record.recording", "companion.extras",
+                "companion.outdir", "companion.ground.fleet"),
+    "camera": ("companion.camera",),
+    "offline": ("companion.record",),
+    "ground": ("companion.ground",),
+    "analysis": ("companion.analysis",),
     "cli": ("companion.cli",),
     "sitl": ("sitl",),
     "bench": ("bench",),
@@ -50,15 +54,19 @@ MEMBERS: dict[str, tuple[str, ...]] = {
 }  # fmt: skip
 
 # room → the rooms of ours it may import (itself included). No room may import "cli".
+_FLIGHT = {"core", "boundary", "onboard"}
 MAY_IMPORT: dict[str, frozenset[str]] = {
     "core": frozenset({"core"}),
-    "onboard": frozenset({"core", "onboard"}),
-    "offline": frozenset({"core", "onboard", "offline", "analysis"}),  # replay → replay_plots for --plot
-    "analysis": frozenset({"core", "onboard", "offline", "analysis", "sitl"}),
-    "cli": frozenset({"core", "onboard", "offline", "analysis"}),
-    "sitl": frozenset({"core", "onboard", "sitl"}),  # the simulator speaks through our adapters (tracks, zenoh)
-    "bench": frozenset({"core", "onboard", "offline", "analysis", "sitl", "bench"}),
-    "fuzz": frozenset({"core", "onboard", "offline", "sitl", "fuzz"}),
+    "boundary": frozenset({"core", "boundary"}),
+    "onboard": frozenset(_FLIGHT),
+    "camera": frozenset(_FLIGHT | {"camera"}),
+    "offline": frozenset(_FLIGHT | {"camera", "offline", "analysis"}),  # replay → replay figures for --plot
+    "ground": frozenset(_FLIGHT | {"ground"}),
+    "analysis": frozenset(_FLIGHT | {"camera", "offline", "ground", "analysis", "sitl"}),
+    "cli": frozenset(_FLIGHT | {"camera", "offline", "ground", "analysis"}),
+    "sitl": frozenset(_FLIGHT | {"camera", "sitl"}),  # the simulator speaks through our adapters (tracks, zenoh)
+    "bench": frozenset(_FLIGHT | {"camera", "offline", "ground", "analysis", "sitl", "bench"}),
+    "fuzz": frozenset(_FLIGHT | {"camera", "offline", "sitl", "fuzz"}),
 }
 
 # The core's whole outside world: third-party math and the standard library's pure modules.
@@ -70,11 +78,11 @@ CORE_EXTERNAL = frozenset({
 
 # Third-party packages only the [tools] / [test] extras install: the flight computer's rooms must not import them.
 EXTRAS = frozenset({"matplotlib", "tqdm", "mcap", "pyins", "pandas", "hypothesis", "atheris", "pytest"})
-NO_EXTRAS = frozenset({"core", "onboard"})
+NO_EXTRAS = frozenset({"core", "boundary", "onboard", "camera"})
 
 # (module, imported top-level name) → why the exception is fine. Each must be a function-level import.
 EXCEPTIONS: dict[tuple[str, str], str] = {
-    ("companion.recording", "mcap"): "recorded_outputs() reads a recording back for tests and the soak bench",
+    ("companion.record.recording", "mcap"): "recorded_outputs() reads a recording back for tests and the soak bench",
 }
 
 # Function-level imports in companion/ (a ratchet: they break heavy start-up, e.g. the CLI's subcommands, or the
@@ -285,32 +293,36 @@ def test_the_contract_bites(tmp_path: Path) -> None:
         "companion/cli.py": "import argparse\n",
         "companion/nav/__init__.py": "",
         "companion/nav/filter.py": "import numpy\nimport time\nfrom . import state\n",
-        "companion/nav/state.py": "from companion.config import X\n",
-        "companion/config.py": "from companion.service import Y\n",
-        "companion/service.py": "import logging\nfrom companion import config\n\n\ndef f():\n    import tqdm\n",
-        "companion/gcs.py": "def g():\n    from companion.cli import main\n",
-        "companion/recording.py": "import sitl.scenarios\n",
-        "companion/experiment.py": "import sitl.scenarios\nimport matplotlib\n",
+        "companion/nav/state.py": "from companion.onboard.config import X\n",
+        "companion/onboard/config.py": "from companion.onboard.service import Y\n",
+        "companion/onboard/service.py": (
+            "import logging\nfrom companion.onboard import config\n\n\ndef f():\n    import tqdm\n"
+        ),
+        "companion/onboard/gcs.py": "def g():\n    from companion.cli import main\n",
+        "companion/record/recording.py": "import sitl.scenarios\n",
+        "companion/analysis/experiment.py": "import sitl.scenarios\nimport matplotlib\n",
         "sitl/__init__.py": "",
         "sitl/scenarios.py": "from companion.nav.state import S\n",
     })  # fmt: skip
     modules, imports = scan(tmp_path, ("companion", "sitl"))
     found = violations(modules, imports)
     assert any(v.startswith("companion.nav.filter:2 imports time: the core imports only") for v in found), found
-    assert any(v.startswith("companion.nav.state:1 imports companion.config: room 'core'") for v in found), found
-    assert any(v.startswith("companion.service:6 imports tqdm: tqdm is an optional extra") for v in found), found
-    assert any(v.startswith("companion.gcs:2 imports companion.cli: nothing imports") for v in found), found
-    assert any(v.startswith("companion.recording:1 imports sitl.scenarios: room 'onboard'") for v in found), found
+    starts = ("companion.nav.state:1 imports companion.onboard.config: room 'core'",
+              "companion.onboard.service:6 imports tqdm: tqdm is an optional extra",
+              "companion.record.recording:1 imports sitl.scenarios: room 'onboard'")
+    assert all(any(v.startswith(s) for v in found) for s in starts), found
+    assert any(v.startswith("companion.onboard.gcs:2 imports companion.cli: nothing imports") for v in found), found
     assert len(found) == 5, found  # numpy, logging onboard, the analysis module's sitl and matplotlib are allowed
-    assert cycles(_without_parent_edges(imports)) == [["companion.config", "companion.service"]]
+    assert cycles(_without_parent_edges(imports)) == [["companion.onboard.config", "companion.onboard.service"]]
     assert private_imports(tmp_path, ("companion", "sitl")) == []
-    _tree(tmp_path, {"sitl/render.py": "from companion.config import _apply\n"})
+    _tree(tmp_path, {"sitl/render.py": "from companion.onboard.config import _apply\n"})
     assert private_imports(tmp_path, ("companion", "sitl")) == ["sitl/render.py:1 imports _apply"]
     # a cycle closed by a function-level import is one too
-    _tree(tmp_path, {"companion/config.py": "def h():\n    from companion.service import Y\n"})
+    _tree(tmp_path, {"companion/onboard/config.py": "def h():\n    from companion.onboard.service import Y\n"})
     modules, imports = scan(tmp_path, ("companion", "sitl"))
     assert cycles(_without_parent_edges(imports)) == []
-    assert cycles(_without_parent_edges(imports), top_level_only=False) == [["companion.config", "companion.service"]]
+    pair = ["companion.onboard.config", "companion.onboard.service"]
+    assert cycles(_without_parent_edges(imports), top_level_only=False) == [pair]
 
 
 def _imported_extras(code: str, env: dict[str, str] | None = None) -> list[str]:
@@ -326,13 +338,14 @@ def _imported_extras(code: str, env: dict[str, str] | None = None) -> list[str]:
 def test_the_flight_computer_imports_none_of_the_extras() -> None:
     """What `companion run` and `companion camera` load, in a fresh interpreter: none of [tools] or the simulator."""
     env = {**os.environ, "PYTHONPATH": str(REPO)}
-    assert _imported_extras("import companion.service, companion.camera.worker, companion.cli", env) == []
+    assert _imported_extras("import companion.onboard.service, companion.camera.worker, companion.cli", env) == []
 
 
 def test_the_camera_configuration_loads_without_the_recorder() -> None:
     """The camera worker reads a TOML: that must not load foxglove (the service's recorder)."""
     env = {**os.environ, "PYTHONPATH": str(REPO)}
-    probe = "import companion.camera.config, sys; print('foxglove' in sys.modules, 'companion.config' in sys.modules)"
+    probe = ("import companion.camera.config, sys; "
+             "print('foxglove' in sys.modules, 'companion.onboard.config' in sys.modules)")
     run = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, cwd=REPO, env=env,
                          timeout=120, check=True)  # fmt: skip
     assert run.stdout.split() == ["False", "False"]

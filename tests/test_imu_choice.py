@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 
 from companion.adapters.mavlink_io import mavlink
-from companion.config import load_config
-from companion.replay import Replayer
-from companion.service import CompanionService
+from companion.onboard.config import load_config
+from companion.onboard.service import CompanionService
+from companion.record.replay import Replayer
 from sitl.mavlink_io import gps_raw_int, heartbeat, imu_message
 from sitl.scenarios import make_scenario, simulate
 
@@ -121,7 +121,7 @@ def test_configured_imu_absent_while_another_arrives_is_a_warning(sim, caplog) -
     """imu.message = "RAW_IMU" named explicitly against a PX4 stream: kept, and one WARNING (log and STATUSTEXT)
     naming both messages; the health counter says so."""
     svc, conn = _service("RAW_IMU")
-    with caplog.at_level(logging.WARNING, logger="companion.service"):
+    with caplog.at_level(logging.WARNING, logger="companion.onboard.service"):
         _feed(svc, _frames(sim, ("HIGHRES_IMU",), "px4", until_s=10.0))
     assert svc.health()["imu_message"] == {"name": "RAW_IMU", "chosen_by": "config"}
     assert svc.nav.counters["imu.received"] == 0

@@ -11,8 +11,8 @@ import pytest
 
 from companion.adapters import mavlink_io
 from companion.adapters.mavlink_io import mavlink, open_link, set_receive_buffer, udp_drops
-from companion.config import ConfigError, config_from_dict, load_config
-from companion.service import CompanionService
+from companion.onboard.config import ConfigError, config_from_dict, load_config
+from companion.onboard.service import CompanionService
 
 from .e2e_util import free_port
 

@@ -25,10 +25,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import companion.recording as recording
-from companion.config import load_config
-from companion.recover import recover
-from companion.replay import Replayer, ReplayError
+import companion.record.recording as recording
+from companion.onboard.config import load_config
+from companion.record.recover import recover
+from companion.record.replay import Replayer, ReplayError
 
 from .conftest import shared_data
 from .e2e_util import BIN, free_port, process
@@ -115,7 +115,7 @@ def test_write_error_in_flight_is_counted_not_recursed(tmp_path: Path) -> None:
         import json, logging, os, resource
         resource.setrlimit(resource.RLIMIT_FSIZE, (65536, 65536))
         logging.basicConfig(level=logging.INFO)
-        from companion.recording import Recorder, RecorderLogHandler, RecordingConfig
+        from companion.record.recording import Recorder, RecorderLogHandler, RecordingConfig
         rec = Recorder(RecordingConfig(directory={str(tmp_path)!r}, flush_interval_s=0.0))
         logging.getLogger().addHandler(RecorderLogHandler(rec))
         rng = __import__("random").Random(1)
@@ -288,7 +288,7 @@ def test_recover_refuses_its_own_input(tmp_path: Path, alias: str) -> None:
 
 def test_recover_replaces_the_output_only_when_done(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """The output is written beside it and renamed: an existing OUT survives a recovery that fails midway."""
-    import companion.recover as rv
+    import companion.record.recover as rv
 
     f = _small_recording(tmp_path / "F.mcap")
     out = tmp_path / "out.mcap"

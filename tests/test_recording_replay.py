@@ -14,10 +14,10 @@ import numpy as np
 import pytest
 
 from companion.adapters.mavlink_io import mavlink, mavutil
-from companion.config import load_config
-from companion.recording import recorded_outputs
-from companion.recover import recover
-from companion.replay import Rate, Replayer, ReplayError, summary_lines, write_csv
+from companion.onboard.config import load_config
+from companion.record.recording import recorded_outputs
+from companion.record.recover import recover
+from companion.record.replay import Rate, Replayer, ReplayError, summary_lines, write_csv
 
 from .conftest import shared_data
 from .e2e_util import BIN, free_port, process
@@ -234,7 +234,7 @@ def test_bad_logs_one_line(tmp_path: Path, content: bytes) -> None:
 def test_real_arducopter_log_replays_against_its_own_attitude(tmp_path: Path) -> None:
     """The real 49 Hz ArduCopter flight: completes, CSV and plots written, attitude close to ArduPilot's ATT
     after convergence (to 238 s: the log ends in a crash at 239 s)."""
-    from companion.replay import reference_difference
+    from companion.record.replay import reference_difference
 
     path = shared_data("mavlink", "arducopter_real_log171.bin")
     cfg = load_config(Path(__file__).resolve().parents[1] / "config" / "arducopter_log.toml")
@@ -242,7 +242,7 @@ def test_real_arducopter_log_replays_against_its_own_attitude(tmp_path: Path) ->
     d = reference_difference(res, "autopilot ATT", 45.0, 238.0)
     assert d is not None and d["n"] > 1000
     assert d["roll_rms_deg"] < 3.0 and d["pitch_rms_deg"] < 3.0 and d["yaw_rms_deg"] < 5.0, d
-    from companion.replay_plots import plot_all
+    from companion.analysis.replay_plots import plot_all
 
     files = plot_all(res, tmp_path / "plots", 45.0)
     assert {f.name for f in files} >= {"state.png", "position.png", "innovations.png", "reference_difference.png"}
@@ -253,7 +253,7 @@ def sim_tlog(tmp_path_factory) -> tuple[Path, Path, object]:
     """A 40 s simulated flight as a tlog (RAW_IMU 100 Hz, GPS_RAW_INT 1 Hz) and its feature tracks (10 Hz) in an
     MCAP recording: (tlog, tracks file, the simulation)."""
     from companion.adapters.tracks_codec import encode_tracks
-    from companion.recording import Recorder, RecordingConfig
+    from companion.record.recording import Recorder, RecordingConfig
     from sitl.mavlink_io import gps_raw_int, heartbeat, imu_message
     from sitl.scenarios import make_scenario, simulate
 
@@ -304,7 +304,7 @@ def test_tlog_with_tracks_from_mcap(sim_tlog, sim_replay) -> None:
 
 def test_bias_sigma_in_estimate_csv_and_plot(sim_replay, tmp_path: Path) -> None:
     """Bias σ: the covariance diagonal in the estimate, after the CSV columns of docs/design.md §5, ±3σ on plots."""
-    from companion.replay_plots import state_figure
+    from companion.analysis.replay_plots import state_figure
 
     res = sim_replay
     nav = res.service.nav
@@ -342,7 +342,7 @@ def test_bias_sigma_in_estimate_csv_and_plot(sim_replay, tmp_path: Path) -> None
 
 
 def _record_ends(data: bytes) -> list[int]:
-    from companion.replay import ReplayResult, _tlog_messages
+    from companion.record.replay import ReplayResult, _tlog_messages
 
     return [end for end, _ in _tlog_messages(data, ReplayResult("tlog"))]
 
@@ -394,7 +394,7 @@ def test_paced_replay_follows_sensor_time(monkeypatch: pytest.MonkeyPatch) -> No
     """--speed X: items are released at X × the log's sensor time (on a fake clock); a long gap is not waited."""
     import types
 
-    import companion.replay as replay
+    import companion.record.replay as replay
 
     now, slept = [0.0], []
 
@@ -418,9 +418,9 @@ def test_host_time_decisions_replay_on_the_recorded_receive_times(tmp_path: Path
     ours has been silent 5 s). The receive time that decision used is recorded with the frame, and the replay
     passes it back: system 2 takes over after 6 s of silence of system 1, live and replayed, although the replay
     runs in milliseconds (on the replay's own clock system 2 would be refused)."""
-    from companion.recording import TOPIC_MAVLINK_IN, Recorder, RecordingConfig
-    from companion.replay import ReplayResult, _raw_frames, _read_mcap
-    from companion.service import CompanionService
+    from companion.onboard.service import CompanionService
+    from companion.record.recording import TOPIC_MAVLINK_IN, Recorder, RecordingConfig
+    from companion.record.replay import ReplayResult, _raw_frames, _read_mcap
 
     def link():  # somewhere to send the stream requests: the discard port on loopback
         return mavutil.mavlink_connection("udpout:127.0.0.1:9", source_system=1)

@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 
 from companion.adapters.mavlink_io import mavlink
-from companion.config import load_config
-from companion.service import CompanionService
+from companion.onboard.config import load_config
+from companion.onboard.service import CompanionService
 from sitl.mavlink_io import gps_nofix, gps_raw_int, imu_message
 from sitl.scenarios import make_scenario, simulate
 
@@ -188,7 +188,7 @@ def test_timesync_answered_on_the_autopilot_clock() -> None:
 
 
 class _HostClock:
-    """Stands in for the ``time`` module of companion.service: host monotonic time as the test sets it."""
+    """Stands in for the ``time`` module of companion.onboard.service: host monotonic time as the test sets it."""
 
     def __init__(self) -> None:
         self.ns = 0
@@ -204,7 +204,7 @@ def test_latency_counts_time_queued_before_the_service_reads(monkeypatch) -> Non
     """Health latency runs from a sample's own (autopilot) time to its output, through the least-delayed arrival's
     clock offset: two seconds of samples that waited in the socket (a service behind its input) read as up to 2 s,
     although each was sent the moment it was read; after an autopilot reboot the new clock starts afresh."""
-    import companion.service as service_module
+    import companion.onboard.service as service_module
 
     clock = _HostClock()
     monkeypatch.setattr(service_module, "time", clock)
@@ -433,7 +433,7 @@ def test_tracks_decoded_on_the_zenoh_thread(monkeypatch) -> None:
     """The loop receives decoded, bounded frames: decoding runs in the thread that delivered the payload."""
     import threading
 
-    import companion.service as service_mod
+    import companion.onboard.service as service_mod
 
     cfg = load_config(None)
     svc = CompanionService(cfg, _Conn())

@@ -26,9 +26,9 @@ import pytest
 
 from companion.adapters.mavlink_io import mavlink, mavutil
 from companion.adapters.sdnotify import SdNotify, SystemdReporter
-from companion.config import ConfigError, load_config, resolve_directories
-from companion.install_systemd import render_unit
-from companion.logsetup import JournalFormatter, priority, setup_logging, under_systemd
+from companion.onboard.config import ConfigError, load_config, resolve_directories
+from companion.onboard.install_systemd import render_unit
+from companion.onboard.logsetup import JournalFormatter, priority, setup_logging, under_systemd
 
 from .e2e_util import BIN, free_port, process
 
@@ -314,7 +314,7 @@ def test_reporter_policy(notify_socket: NotifySocket) -> None:
 def test_service_state_strings() -> None:
     """In process: what STATUS= says in each state, and which states stop the watchdog (a silent IMU does not:
     the watchdog proves the loop runs, STATUS says the autopilot is silent)."""
-    from companion.service import CompanionService
+    from companion.onboard.service import CompanionService
     from sitl.scenarios import make_scenario, simulate
 
     from .test_service import _Autopilot, _Conn
@@ -531,8 +531,8 @@ def test_state_directory_run_by_hand_is_the_user_data_folder_never_the_working_d
     assert "STATE_DIRECTORY" not in os.environ
     # A configuration built in code or from a table (state_directory "" unresolved): params.json is still not
     # written into the working directory.
-    from companion.config import ServiceConfig
-    from companion.params import ParamStore, load_persisted
+    from companion.onboard.config import ServiceConfig
+    from companion.onboard.params import ParamStore, load_persisted
 
     monkeypatch.setenv("XDG_DATA_HOME", xdg)
     cfg = ServiceConfig()

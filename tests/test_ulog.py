@@ -12,9 +12,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from companion.config import load_config
-from companion.replay import Replayer, ReplayError, _SinkConn
-from companion.service import CompanionService
+from companion.onboard.config import load_config
+from companion.onboard.service import CompanionService
+from companion.record.replay import Replayer, ReplayError, _SinkConn
 from sitl.scenarios import make_scenario, simulate
 
 from .e2e_util import BIN

@@ -24,7 +24,7 @@ SEED = 0
 
 @pytest.fixture(scope="module")
 def v():
-    from companion.validation import euroc
+    from companion.analysis.validation import euroc
 
     return euroc
 
@@ -74,7 +74,7 @@ def test_synthesized_tracks_reproject_with_the_truth_pose(v, seq, window) -> Non
     """An independent chain, straight from the files (truth quaternion and position in the Vicon world, T_BS,
     OpenCV's projection), reprojects the landmarks onto the synthesized pixels to within the 2 px noise: this
     proves the world → NED → body → camera chain of the synthesis, extrinsics included."""
-    from companion.data import euroc
+    from companion.analysis.data import euroc
 
     _, tracks, _ = window
     data = shared_data("euroc_v1_01")

@@ -1,4 +1,4 @@
-"""GPS/INS on the real car drive (companion.validation.rtk), on shortened windows of ../shared/data/rtk_drive.
+"""GPS/INS on the real car drive (companion.analysis.validation.rtk), on shortened windows of ../shared/data/rtk_drive.
 
 The bounds sit between what the documented geometry gives and what a wrong one gives, measured on these windows:
 a wrong IMU mounting (none at all: outage-end errors of hundreds of metres; the 5.35° yaw misalignment left out:
@@ -17,9 +17,9 @@ import math
 import numpy as np
 import pytest
 
-from companion.data import rtk_drive
+from companion.analysis.data import rtk_drive
+from companion.analysis.validation import rtk
 from companion.nav.rotation import euler_to_dcm
-from companion.validation import rtk
 
 from .conftest import shared_data
 

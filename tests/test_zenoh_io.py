@@ -17,7 +17,7 @@ import zenoh
 from companion.adapters import zenoh_io
 from companion.adapters.zenoh_io import ZenohConfig, open_session
 from companion.camera.config import CameraWorkerConfig
-from companion.config import load_config
+from companion.onboard.config import load_config
 
 from .e2e_util import free_port
 
@@ -111,7 +111,7 @@ def test_defaults_service_off_camera_worker_on() -> None:
 
 @pytest.mark.parametrize("value", ["yes", 1])
 def test_shared_memory_must_be_a_boolean(value) -> None:
-    from companion.config import ConfigError, config_from_dict
+    from companion.onboard.config import ConfigError, config_from_dict
 
     with pytest.raises(ConfigError, match=r"zenoh\.shared_memory"):
         config_from_dict({"zenoh": {"shared_memory": value}})
@@ -119,7 +119,7 @@ def test_shared_memory_must_be_a_boolean(value) -> None:
 
 @pytest.mark.parametrize("shm", [False, True])
 def test_the_service_session_follows_zenoh_shared_memory(monkeypatch, shm: bool) -> None:
-    from companion.service import CompanionService
+    from companion.onboard.service import CompanionService
 
     class Session:
         def declare_subscriber(self, key, callback):

@@ -28,7 +28,7 @@ from collections.abc import Callable
 
 from companion.adapters.mavlink_io import mavlink
 
-log = logging.getLogger("companion.gcs")
+log = logging.getLogger("companion.onboard.gcs")
 
 MAX_TCP_CLIENTS = 8
 MAX_UDP_PEERS = 16

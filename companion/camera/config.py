@@ -12,7 +12,7 @@ import numpy as np
 
 from companion.adapters.zenoh_io import DEFAULT_ENDPOINT, ZenohConfig
 from companion.nav.rotation import C_B_C_NOSE
-from companion.tomlconf import ConfigError, apply_table
+from companion.onboard.tomlconf import ConfigError, apply_table
 
 from .model import DISTORTION_MODELS, CameraModel
 from .tracker import TrackerConfig

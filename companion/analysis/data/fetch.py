@@ -1,6 +1,6 @@
 """``companion data fetch``: download the public originals of the real recordings and cut the subsets we use.
 
-Three public sources give the three dataset folders that :mod:`companion.data.paths` looks for:
+Three public sources give the three dataset folders that :mod:`companion.analysis.data.paths` looks for:
 
 - ``euroc_v1_01``: the EuRoC MAV "Vicon Room 1 01 easy" sequence in ASL format (one zip from ETH's dataset
   server, about 1.3 GB): the IMU stream whole, the ground-truth estimate at 20 Hz (every 10th row), the sensor
@@ -229,7 +229,7 @@ def fetch(
 
 def main(args) -> int:
     """``companion data fetch|where`` (``args`` from the CLI parser)."""
-    from companion.data import paths
+    from companion.analysis.data import paths
 
     prog = f"companion data {args.data_cmd}"
     if args.data_cmd == "where":

@@ -46,10 +46,10 @@ from importlib import metadata
 from companion.adapters.gcs_endpoint import Endpoint
 from companion.adapters.mavlink_io import mavlink
 from companion.adapters.signing import LinkSigning, load_key, message_ids
-from companion.gcs_config import parse_ids
-from companion.params import BY_NAME, PARAMS, ParamDef, ParamStore, decode, encode, load_persisted, normalize
+from companion.onboard.gcs_config import parse_ids
+from companion.onboard.params import BY_NAME, PARAMS, ParamDef, ParamStore, decode, encode, load_persisted, normalize
 
-log = logging.getLogger("companion.gcs")
+log = logging.getLogger("companion.onboard.gcs")
 
 M = mavlink
 HANDLED = frozenset(

@@ -33,10 +33,10 @@ import numpy as np
 from companion.adapters import ulog_ingest
 from companion.adapters.mavlink_ingest import imu_time_s
 from companion.adapters.mavlink_io import mavlink
-from companion.config import ServiceConfig, config_from_dict, load_config, validate
 from companion.extras import missing, need, require
 from companion.nav.rotation import wrap_pi
-from companion.recover import same_file
+from companion.onboard.config import ServiceConfig, config_from_dict, load_config, validate
+from companion.record.recover import same_file
 
 CSV_COLUMNS = [
     "time_s", "lat_deg", "lon_deg", "alt_m", "vn_mps", "ve_mps", "vd_mps", "roll_deg", "pitch_deg", "yaw_deg",
@@ -165,7 +165,7 @@ def detect_kind(path: Path) -> str:
 
 
 class Replayer:
-    """Feeds a log into a :class:`companion.service.CompanionService` and collects what it produced."""
+    """Feeds a log into a :class:`companion.onboard.service.CompanionService` and collects what it produced."""
 
     def __init__(self, cfg: ServiceConfig, allow_slow_imu: bool = False, progress: bool = True,
                  out_mcap: Path | None = None, imu_instance: int = 0, config_given: bool = False,
@@ -181,13 +181,13 @@ class Replayer:
         self.on_server = None  # optional callback(port) once the Foxglove WebSocket is up
 
     def _service(self, cfg: ServiceConfig, res: ReplayResult):
-        from companion.service import CompanionService
+        from companion.onboard.service import CompanionService
 
         cfg.zenoh.enabled = False
         rec = None
         if self.out_mcap is not None or self.foxglove_port > 0:
-            from companion.config import as_json
-            from companion.recording import Recorder, RecordingConfig
+            from companion.onboard.config import as_json
+            from companion.record.recording import Recorder, RecordingConfig
 
             files = self.out_mcap is not None
             if files:
@@ -222,7 +222,7 @@ class Replayer:
         if why is not None:
             raise ReplayError(why)
         res = ReplayResult(kind)
-        import companion.service  # noqa: F401  (its imports, scipy's among them, are start-up: not on the clock)
+        import companion.onboard.service  # noqa: F401  (its imports, scipy's among them, are start-up: not on the clock)
 
         if self.progress and not missing("tqdm"):
             import tqdm  # noqa: F401
@@ -328,8 +328,8 @@ class Replayer:
 
     # -- MCAP (ours) -----------------------------------------------------------------------------------
     def _run_mcap(self, path: Path, res: ReplayResult, tracks: Path | None) -> None:
-        from companion.gcs import GroundStation
-        from companion.recording import TOPIC_CONTROL_IN, TOPIC_MAVLINK_IN, TOPIC_TRACKS_IN
+        from companion.onboard.gcs import GroundStation
+        from companion.record.recording import TOPIC_CONTROL_IN, TOPIC_MAVLINK_IN, TOPIC_TRACKS_IN
 
         read = _read_mcap(path, (TOPIC_MAVLINK_IN, TOPIC_TRACKS_IN, TOPIC_CONTROL_IN))
         _cut(res, read.truncated)
@@ -385,7 +385,7 @@ class Replayer:
             res.imu_other_instances[getattr(msg, "id", 0)] += 1
 
     def _tracks_from_mcap(self, path: Path, res: ReplayResult) -> list[bytes]:
-        from companion.recording import TOPIC_TRACKS_IN
+        from companion.record.recording import TOPIC_TRACKS_IN
 
         read = _read_mcap(path, (TOPIC_TRACKS_IN,))
         if read.truncated:
@@ -951,7 +951,7 @@ def run_replay(args) -> int:
         write_csv(Path(args.csv), res)
         print(f"  wrote {args.csv}")
     if args.plot:
-        from companion.replay_plots import plot_all
+        from companion.analysis.replay_plots import plot_all
 
         files = plot_all(res, Path(args.plot), args.compare_after)
         print(f"  wrote {len(files)} figures to {args.plot}")

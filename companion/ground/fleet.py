@@ -28,7 +28,7 @@ from typing import Any
 
 from companion.proto import fleet_pb2
 
-log = logging.getLogger("companion.fleet")
+log = logging.getLogger("companion.ground.fleet")
 
 SCHEMA_VERSION = 1
 ESTIMATE_PATTERN = "companion/*/nav/estimate"

@@ -17,9 +17,11 @@ import re
 import sys
 from pathlib import Path
 
+from companion import SOURCE_ROOT
+
 UNITS = ("companion.service", "companion-camera.service")
 CONFIGS = ("companion.toml", "camera.toml")
-ROOT = Path(__file__).resolve().parents[1]  # the source checkout (editable install)
+ROOT = SOURCE_ROOT
 _EXEC = re.compile(r"^(ExecStart=[-@:+!]*)(\S*/companion)(?=\s|$)", re.MULTILINE)
 
 

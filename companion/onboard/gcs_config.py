@@ -7,7 +7,7 @@ import re
 from dataclasses import dataclass, field
 from typing import Any
 
-from companion.tomlconf import ConfigError
+from companion.onboard.tomlconf import ConfigError
 
 # udpout/udpin/tcp/tcpin:HOST:PORT as pymavlink spells them, or a serial device (a telemetry radio on USB).
 _NET_URL = re.compile(r"(udpout|udpin|tcp|tcpin):([^:\s]+):(\d{1,5})")
@@ -86,7 +86,7 @@ def _host_port(url: str) -> tuple[str, str, int] | None:
 
 def validate(cfg: Any) -> None:
     """Check the ``gcs`` and ``signing`` tables of a ServiceConfig beyond their numbers' ranges (those are in
-    companion/config_schema.py); raises ConfigError."""
+    companion/onboard/config_schema.py); raises ConfigError."""
     g, s = cfg.gcs, cfg.signing
     hp = _host_port(g.url)
     if hp is None and not g.url.startswith("/dev/"):

@@ -1,6 +1,6 @@
 """GPS/INS on a real car drive (the ``rtk_drive`` dataset): our Navigator and pyins on the same inputs.
 
-The drive (549 s, MEMS IMU at 100 Hz, RTK GNSS at 4 Hz, described in ``companion.data.fetch``) is turned into
+The drive (549 s, MEMS IMU at 100 Hz, RTK GNSS at 4 Hz, described in ``companion.analysis.data.fetch``) is turned into
 the inputs of a drone-class GPS/INS and both filters are run on them in the same process:
 
 * **IMU**: rotated from the sensor axes into the vehicle body frame (FRD) with the documented mounting, its time
@@ -52,7 +52,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from companion.data import paths, rtk_drive
+from companion import SOURCE_ROOT
+from companion.analysis.data import paths, rtk_drive
 from companion.nav import earth
 from companion.nav.config import FilterConfig
 from companion.nav.rotation import dcm_to_euler, euler_to_dcm
@@ -61,8 +62,8 @@ from companion.outdir import make_out_dir
 
 Array = NDArray[np.float64]
 
-PROJECT_ROOT = Path(__file__).resolve().parents[2]
-DATASET = "rtk_drive"  # found through companion.data.paths (COMPANION_DATA, ../shared/data, the fetch cache)
+PROJECT_ROOT = SOURCE_ROOT
+DATASET = "rtk_drive"  # found through companion.analysis.data.paths (COMPANION_DATA, ../shared/data, the fetch cache)
 DEFAULT_CONFIG = PROJECT_ROOT / "config" / "rtk_drive.toml"
 RTK_EPOCH_S = 0.25  # 4 Hz solution
 RTK_VELOCITY_LAG_S = 0.125  # the .pos velocity is the mean over the preceding epoch interval
@@ -240,7 +241,7 @@ def imu_samples(inp: DriveInputs) -> list[ImuSample]:
 def load_filter_config(path: Path | None = DEFAULT_CONFIG, lever_arm_b_m: Array | None = None) -> FilterConfig:
     """The filter settings for this drive: ``[filter]`` of a TOML file read by the service's configuration loader
     (defaults of the drone service otherwise), vision off, the antenna lever arm from the geometry."""
-    from companion.config import load_config
+    from companion.onboard.config import load_config
 
     cfg = load_config(path).filter
     cfg.vision.enabled = False
@@ -927,7 +928,7 @@ def main(argv: list[str] | None = None) -> int:
             return 2
     if not make_out_dir(args.out, prog):
         return 2
-    from companion.config import ConfigError
+    from companion.onboard.config import ConfigError
 
     try:
         res = validate(args.data, args.seed, args.duration, not args.no_peer, args.config)

@@ -22,10 +22,10 @@ from typing import Any
 
 import numpy as np
 
-from companion.config import ConfigError, default_state_directory, validate_schema
-from companion.config_schema import SCHEMA, Spec
+from companion.onboard.config import ConfigError, default_state_directory, validate_schema
+from companion.onboard.config_schema import SCHEMA, Spec
 
-log = logging.getLogger("companion.params")
+log = logging.getLogger("companion.onboard.params")
 
 REAL32, INT32 = 9, 6  # MAV_PARAM_TYPE_REAL32, MAV_PARAM_TYPE_INT32
 FILE_NAME = "params.json"
@@ -34,7 +34,7 @@ FORMAT = "companion-params/1"
 
 @dataclass(frozen=True)
 class ParamDef:
-    """A MAVLink parameter; its range and unit are those of its configuration key (companion/config_schema.py)."""
+    """A MAVLink parameter; its range and unit are those of its configuration key (onboard/config_schema.py)."""
 
     name: str  # ≤ 16 characters (PARAM_VALUE.param_id)
     path: str  # the ServiceConfig field it sets, dotted

@@ -15,11 +15,11 @@ from typing import Any
 import numpy as np
 
 from companion.adapters.mavlink_ingest import IMU_AUTO, IMU_MESSAGES
-from companion.config_schema import problem
-from companion.gcs_config import DiagnosticsConfig, GcsConfig, SigningConfig
-from companion.gcs_config import validate as validate_gcs
 from companion.nav.config import FilterConfig
-from companion.tomlconf import ConfigError, apply_table
+from companion.onboard.config_schema import problem
+from companion.onboard.gcs_config import DiagnosticsConfig, GcsConfig, SigningConfig
+from companion.onboard.gcs_config import validate as validate_gcs
+from companion.onboard.tomlconf import ConfigError, apply_table
 
 
 @dataclass
@@ -63,7 +63,7 @@ class ZenohSettings:
 
 @dataclass
 class FleetConfig:
-    """What the companion publishes for the ground on its Zenoh session (companion/fleet.py)."""
+    """What the companion publishes for the ground on its Zenoh session (companion/ground/fleet.py)."""
 
     enabled: bool = True  # needs zenoh.enabled; reach a ground router with zenoh.connect
     estimate_hz: float = 2.0  # companion/<vehicle>/nav/estimate rate [Hz], 0 < rate ≤ 20
@@ -81,7 +81,7 @@ class OutputConfig:
 
 @dataclass
 class RecordingConfig:
-    """``[recording]``: the MCAP recorder (companion/recording.py); here so reading a TOML loads no foxglove."""
+    """``[recording]``: the MCAP recorder (companion/record/recording.py); here so reading a TOML loads no foxglove."""
 
     enabled: bool = True
     directory: str = "recordings"  # relative: under state_directory (systemd: the StateDirectory)
@@ -116,7 +116,7 @@ class ServiceConfig:
     zenoh: ZenohSettings = field(default_factory=ZenohSettings)
     fleet: FleetConfig = field(default_factory=FleetConfig)
     recording: RecordingConfig = field(default_factory=RecordingConfig)
-    gcs: GcsConfig = field(default_factory=GcsConfig)  # ground-station endpoint (companion/gcs.py)
+    gcs: GcsConfig = field(default_factory=GcsConfig)  # ground-station endpoint (companion/onboard/gcs.py)
     signing: SigningConfig = field(default_factory=SigningConfig)  # MAVLink 2 signing
     diagnostics: DiagnosticsConfig = field(default_factory=DiagnosticsConfig)  # NAMED_VALUE_FLOAT, STATUSTEXT
     # Persistent state (recordings, persisted parameters): "" = $STATE_DIRECTORY (systemd's StateDirectory=,
@@ -147,7 +147,7 @@ def leaves(obj: object, path: str = "") -> list[tuple[str, Any]]:
 
 
 def validate_schema(cfg: ServiceConfig) -> None:
-    """Each number against companion/config_schema.py (the ranges the parameter protocol uses too), then what
+    """Each number against companion/onboard/config_schema.py (the ranges the parameter protocol uses too), then what
     one key's range cannot say."""
     for key, v in leaves(cfg):
         why = problem(key, v)

@@ -5,7 +5,7 @@ the GPS and the feature tracks are synthesized from the Vicon truth, seeded, as 
 with and without vision, pyins runs as a peer on the same GPS, and everything is scored against the truth.
 
 Frames and origin
-    World: Vicon, gravity-aligned, z up. It is mapped to local NED by :func:`companion.data.euroc.world_to_ned`
+    World: Vicon, gravity-aligned, z up. It is mapped to local NED by :func:`companion.analysis.data.euroc.world_to_ned`
     (north = world y, east = world x, down = −world z; the world's yaw origin is arbitrary, so this is a choice)
     with the world origin placed at the geodetic origin :data:`ORIGIN_LAT_DEG`, :data:`ORIGIN_LON_DEG`,
     :data:`ORIGIN_ALT_M` (47.3764° N, 8.5481° E, 450 m ellipsoidal: Zurich, where the data was recorded; at
@@ -85,8 +85,8 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.stats import chi2
 
+from companion.analysis.data import euroc, paths
 from companion.camera.model import CameraModel
-from companion.data import euroc, paths
 from companion.nav import earth
 from companion.nav import state as st
 from companion.nav.config import FilterConfig, GpsConfig, ImuNoiseConfig, InitialSigmaConfig, VisionConfig
@@ -101,7 +101,7 @@ from sitl.trajectory import TruthSamples
 
 Array = NDArray[np.float64]
 
-DATASET = "euroc_v1_01"  # found through companion.data.paths (COMPANION_DATA, ../shared/data, the fetch cache)
+DATASET = "euroc_v1_01"  # found through companion.analysis.data.paths (COMPANION_DATA, ../shared/data, the fetch cache)
 
 ORIGIN_LAT_DEG = 47.3764
 ORIGIN_LON_DEG = 8.5481
@@ -572,7 +572,7 @@ def run_pyins(
         },
         name=0.0,
     )
-    from companion.validation.rtk import pyins_sensor_models
+    from companion.analysis.validation.rtk import pyins_sensor_models
 
     gyro_model, accel_model = pyins_sensor_models(cfg)
     fixes = [f for f in gps[1:] if f.time_s <= t_end_s + 1e-9]

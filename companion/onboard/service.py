@@ -25,12 +25,12 @@ from companion.adapters import tcpin
 from companion.adapters.mavlink_ingest import IMU_AUTO, IMU_MESSAGES, ImuIngest, gps_fix, imu_time_s
 from companion.adapters.mavlink_io import mavlink, open_link, udp_drops
 from companion.adapters.tracks_codec import TrackDecodeError, decode_tracks
-from companion.config import ServiceConfig, as_json
-from companion.fault_watch import FaultWatch
-from companion.gcs import event_severity, statustext_chunks
 from companion.nav import earth
 from companion.nav.navigator import Navigator
 from companion.nav.types import TrackFrame
+from companion.onboard.config import ServiceConfig, as_json
+from companion.onboard.fault_watch import FaultWatch
+from companion.onboard.gcs import event_severity, statustext_chunks
 
 log = logging.getLogger("companion")
 
@@ -75,12 +75,12 @@ class CompanionService:
         recorded with each input, see :meth:`handle`)."""
         self.cfg = cfg
         self.conn = conn
-        self.rec = recorder  # companion.recording.Recorder, or None
+        self.rec = recorder  # companion.record.recording.Recorder, or None
         # False for a connection that drops what it is given unread (replay without --out): no outputs built
         self.mavlink_out: bool = getattr(conn, "mavlink_out", True)
         self.on_estimate = None  # optional callback(t_s, Estimate) at every VISION_POSITION_ESTIMATE epoch (replay)
         self.status_sink = None  # optional callback(AidStatus) for every aid-source record (replay)
-        self.ground = None  # companion.gcs.GroundStation (the daemon): ground station, parameters, commands
+        self.ground = None  # companion.onboard.gcs.GroundStation (the daemon): ground station, parameters, commands
         # Host-clock bookkeeping per IMU sample (arrival times for latency, TIMESYNC and the IMU watchdog): off in
         # replay, where arrival is not flight time and nothing of it reaches the navigator.
         self.host_clock = not replay
@@ -126,7 +126,7 @@ class CompanionService:
         self._statustext_id = 0  # the id of the last chunked STATUSTEXT
         self.vision_latency_ms: deque[float] = deque(maxlen=500)
         self._offset_ns: deque[tuple[float, int]] = deque(maxlen=4096)  # (mono s, boot_ns − mono_ns)
-        self.fault_watch = FaultWatch(self)  # flags from the loop (companion/fault_watch.py), not per sample
+        self.fault_watch = FaultWatch(self)  # flags from the loop (companion/onboard/fault_watch.py), not per sample
 
     # -- input ------------------------------------------------------------------------------------------
     def handle(self, msg, now_s: float | None = None) -> None:
@@ -895,10 +895,10 @@ class CompanionService:
             log.info("stopping: %s", self.summary())
 
     def _open_fleet(self, session):
-        """The fleet publisher (companion/fleet.py) on the service's Zenoh session, or None."""
+        """The fleet publisher (companion/ground/fleet.py) on the service's Zenoh session, or None."""
         if session is None or not self.cfg.fleet.enabled:
             return None
-        from companion.fleet import FleetPublisher
+        from companion.ground.fleet import FleetPublisher
 
         try:
             return FleetPublisher(session, self)
@@ -950,7 +950,7 @@ def run_service(cfg: ServiceConfig, health_file: str | None = None, early_stop: 
     early_stop = early_stop or threading.Event()
     if early_stop.is_set():
         return 0
-    from companion.gcs import make_ground_station
+    from companion.onboard.gcs import make_ground_station
 
     try:
         ground = make_ground_station(cfg)  # persisted parameters onto cfg first: what runs is what is logged
@@ -968,7 +968,7 @@ def run_service(cfg: ServiceConfig, health_file: str | None = None, early_stop: 
         log.warning("%s; retrying every second", e)
     rec = None
     if cfg.recording.enabled:
-        from companion.recording import Recorder, RecorderLogHandler
+        from companion.record.recording import Recorder, RecorderLogHandler
 
         try:
             rec = Recorder(cfg.recording, as_json(cfg))

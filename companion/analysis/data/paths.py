@@ -15,7 +15,9 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-PROJECT_ROOT = Path(__file__).resolve().parents[2]
+from companion import SOURCE_ROOT
+
+PROJECT_ROOT = SOURCE_ROOT
 DATASETS = ("euroc_v1_01", "rtk_drive", "mavlink")
 
 

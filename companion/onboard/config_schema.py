@@ -1,9 +1,9 @@
 """The allowed values of every numeric service setting: unit, range, finiteness, and for the camera rotation its
-orthonormality. The one table read by the TOML loader (companion/config.py), the MAVLink parameter protocol and
-``params.json`` (companion/params.py), so that no path can set a value another refuses.
+orthonormality. The one table read by the TOML loader (companion/onboard/config.py), the MAVLink parameter protocol and
+``params.json`` (companion/onboard/params.py), so that no path can set a value another refuses.
 
 A key's type and shape are those of its dataclass field (checked by the loader's coercion); this table adds what
-the type cannot say. Every int, float, tuple and array field of :class:`~companion.config.ServiceConfig` has an
+the type cannot say. Every int, float, tuple and array field of :class:`~companion.onboard.config.ServiceConfig` has an
 entry (tests/test_config_schema.py holds the table to that).
 """
 
@@ -85,10 +85,10 @@ INT32_MAX = 2**31 - 1
 LEVER_ARM = Spec(-100.0, 100.0, "m")
 SIGMA_PROB = Spec(0.9, 0.999999, "probability")
 
-# Dotted ServiceConfig key → its Spec. Ranges of the MAVLink parameters (companion/params.py) are these.
+# Dotted ServiceConfig key → its Spec. Ranges of the MAVLink parameters (companion/onboard/params.py) are these.
 SCHEMA: dict[str, Spec] = {
     "link.baud": Spec(1, INT32_MAX, "bit/s"),
-    "link.udp_rcvbuf_bytes": Spec(0, INT32_MAX, "bytes"),  # and 0 or ≥ 4096 (companion/config.py)
+    "link.udp_rcvbuf_bytes": Spec(0, INT32_MAX, "bytes"),  # and 0 or ≥ 4096 (companion/onboard/config.py)
     "imu.instance": Spec(0, 255, "index"),  # RAW_IMU.id / HIGHRES_IMU.id are uint8
     "imu.rate_hz": Spec(10.0, 1000.0, "Hz"),
     "imu.min_rate_hz": Spec(0.0, 1000.0, "Hz"),
@@ -140,7 +140,7 @@ SCHEMA: dict[str, Spec] = {
     "filter.vision.max_delay_s": Spec(0.0, 10.0, "s"),
     "filter.vision.gate_timeout_s": Spec(0.0, 3600.0, "s"),
     "filter.cov_interval_s": _pos(10.0, "s"),
-    "filter.max_imu_gap_s": _pos(60.0, "s"),  # and longer than one IMU period (companion/config.py)
+    "filter.max_imu_gap_s": _pos(60.0, "s"),  # and longer than one IMU period (companion/onboard/config.py)
     "fleet.estimate_hz": _pos(20.0, "Hz"),
     "fleet.health_hz": _pos(20.0, "Hz"),
     "recording.max_file_mb": _pos(1e6, "MiB"),

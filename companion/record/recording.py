@@ -47,11 +47,11 @@ from foxglove.messages import (
 )
 from google.protobuf import descriptor_pb2
 
-from companion.config import RecordingConfig
 from companion.nav.rotation import dcm_to_quat
+from companion.onboard.config import RecordingConfig
 from companion.proto import recording_pb2, tracks_pb2
 
-log = logging.getLogger("companion.recording")
+log = logging.getLogger("companion.record.recording")
 
 TOPIC_MAVLINK_IN = "/mavlink/in"
 TOPIC_TRACKS_IN = "/tracks/in"
