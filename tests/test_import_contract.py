@@ -349,3 +349,11 @@ def test_the_camera_configuration_loads_without_the_recorder() -> None:
     run = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, cwd=REPO, env=env,
                          timeout=120, check=True)  # fmt: skip
     assert run.stdout.split() == ["False", "False"]
+
+
+def test_every_folder_of_the_product_is_a_package():
+    """setuptools' find_packages skips a folder without __init__.py: a non-editable install would lose that room."""
+    for pkg in ("companion", "sitl"):
+        missing = [str(d.relative_to(REPO)) for d in (REPO / pkg).rglob("*") if d.is_dir() and d.name != "__pycache__"
+                   and any(d.glob("*.py")) and not (d / "__init__.py").exists()]  # fmt: skip
+        assert missing == [], f"folders without __init__.py: {missing}"

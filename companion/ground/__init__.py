@@ -1,0 +1,1 @@
+"""Ground side: the fleet viewer and the Zenoh router (`companion fleet`, `companion router`)."""
