@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import math
 import re
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -12,7 +11,7 @@ import numpy as np
 
 from companion.adapters.zenoh_io import DEFAULT_ENDPOINT, ZenohConfig
 from companion.nav.rotation import C_B_C_NOSE
-from companion.onboard.tomlconf import ConfigError, apply_table
+from companion.onboard.tomlconf import ConfigError, apply_table, read_toml
 
 from .model import DISTORTION_MODELS, CameraModel
 from .tracker import TrackerConfig
@@ -143,18 +142,6 @@ def load_camera_config(path: Path | None) -> CameraWorkerConfig:
     """Defaults (the simulator's camera), overlaid with the TOML file when given. Raises :class:`ConfigError`."""
     cfg = CameraWorkerConfig()
     if path is not None:
-        try:
-            table = tomllib.loads(Path(path).read_text())
-        except FileNotFoundError:
-            raise ConfigError(f"config file not found: {path}") from None
-        except (OSError, UnicodeDecodeError) as e:
-            raise ConfigError(f"cannot read {path}: {e}") from None
-        except tomllib.TOMLDecodeError as e:
-            raise ConfigError(f"{path}: {e}") from None
-        except RecursionError:  # tomllib recurses per nesting level: [[[[... a thousand deep
-            raise ConfigError(f"{path}: arrays or tables nested too deeply") from None
-        except ValueError as e:  # tomllib's int() of an integer of more than 4300 digits
-            raise ConfigError(f"{path}: {e}") from None
-        apply_table(cfg, table, "")
+        apply_table(cfg, read_toml(path), "")
     validate(cfg)
     return cfg

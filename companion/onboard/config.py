@@ -6,7 +6,6 @@ import dataclasses
 import json
 import os
 import re
-import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -19,7 +18,7 @@ from companion.nav.config import FilterConfig
 from companion.onboard.config_schema import problem
 from companion.onboard.gcs_config import DiagnosticsConfig, GcsConfig, SigningConfig
 from companion.onboard.gcs_config import validate as validate_gcs
-from companion.onboard.tomlconf import ConfigError, apply_table
+from companion.onboard.tomlconf import ConfigError, apply_table, read_toml
 
 
 @dataclass
@@ -195,19 +194,7 @@ def load_config(path: Path | None) -> ServiceConfig:
     """Defaults, overlaid with the TOML file when given. Raises :class:`ConfigError` naming the key."""
     cfg = ServiceConfig()
     if path is not None:
-        try:
-            table = tomllib.loads(Path(path).read_text())
-        except FileNotFoundError:
-            raise ConfigError(f"config file not found: {path}") from None
-        except tomllib.TOMLDecodeError as e:
-            raise ConfigError(f"{path}: {e}") from None
-        except (OSError, UnicodeDecodeError) as e:  # a directory, no permission, not UTF-8
-            raise ConfigError(f"cannot read {path}: {e}") from None
-        except RecursionError:  # tomllib recurses per nesting level: [[[[... a thousand deep
-            raise ConfigError(f"{path}: arrays or tables nested too deeply") from None
-        except ValueError as e:  # tomllib's int() of an integer of more than 4300 digits
-            raise ConfigError(f"{path}: {e}") from None
-        apply_table(cfg, table, "")
+        apply_table(cfg, read_toml(path), "")
     resolve_directories(cfg)
     validate(cfg)
     return cfg

@@ -5,7 +5,9 @@ so loading a configuration imports none of the service's adapters."""
 from __future__ import annotations
 
 import dataclasses
+import tomllib
 import typing
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -13,6 +15,22 @@ import numpy as np
 
 class ConfigError(ValueError):
     """A configuration problem, with the offending key in the message."""
+
+
+def read_toml(path: Path | str) -> dict[str, Any]:
+    """The file's top-level table; every way reading it can fail is one :class:`ConfigError` naming the file."""
+    try:
+        return tomllib.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"config file not found: {path}") from None
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{path}: {e}") from None
+    except (OSError, UnicodeDecodeError) as e:  # a directory, no permission, not UTF-8
+        raise ConfigError(f"cannot read {path}: {e}") from None
+    except RecursionError:  # tomllib recurses per nesting level: [[[[... a thousand deep
+        raise ConfigError(f"{path}: arrays or tables nested too deeply") from None
+    except ValueError as e:  # tomllib's int() of an integer of more than 4300 digits
+        raise ConfigError(f"{path}: {e}") from None
 
 
 def apply_table(obj: Any, table: dict[str, Any], path: str) -> None:
