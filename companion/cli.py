@@ -19,7 +19,10 @@ class _Parser(argparse.ArgumentParser):
 
 
 def _parser() -> argparse.ArgumentParser:
+    from companion import __version__
+
     p = _Parser(prog="companion", description="Vision-aided GPS/INS companion for UAVs.")
+    p.add_argument("--version", action="version", version=f"companion {__version__}")
     sub = p.add_subparsers(dest="cmd", required=True, parser_class=_Parser)
     ex = sub.add_parser("experiment", help="reproduce an experiment")
     exs = ex.add_subparsers(dest="which", required=True, parser_class=_Parser)

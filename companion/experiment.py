@@ -8,6 +8,7 @@ fixed sensor biases; further runs (Monte Carlo) draw all initial errors from P0 
 from __future__ import annotations
 
 import json
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -135,7 +136,7 @@ def run_experiment(out: Path, vision: bool, seed: int, runs: int, progress: bool
     out.mkdir(parents=True, exist_ok=True)
     results: list[RunResult] = []
     it = range(runs)
-    if progress and runs > 1:
+    if progress and runs > 1 and sys.stderr.isatty():  # a bar only on a terminal, never into a file or pipe
         from tqdm import tqdm
 
         it = tqdm(it, desc="monte carlo", unit="run")

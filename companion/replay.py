@@ -145,6 +145,14 @@ class _NoBar:
         return None
 
 
+def _is_tty(stream) -> bool:
+    """Whether ``stream`` is a terminal (a closed or replaced stream is not)."""
+    try:
+        return bool(stream.isatty())
+    except (AttributeError, ValueError):
+        return False
+
+
 def detect_kind(path: Path) -> str:
     try:
         with path.open("rb") as f:
@@ -320,7 +328,9 @@ class Replayer:
         return items if self.speed <= 0 else _pace(items, res.imu, self.speed)
 
     def _bar(self, total: int, unit: str):
-        if not self.progress or missing("tqdm"):  # tqdm is the [tools] extra's: without it, no bar
+        # tqdm is the [tools] extra's: without it, no bar. Only a terminal gets one: into a file or a pipe its
+        # carriage-return updates are noise before the lines that matter.
+        if not self.progress or missing("tqdm") or not _is_tty(sys.stderr):
             return _NoBar()
         from tqdm import tqdm
 
