@@ -110,6 +110,8 @@ def _parser() -> argparse.ArgumentParser:
         "the biases and their σ",
     )
     rp.add_argument("--plot", default=None, help="write PNG figures into this directory")
+    rp.add_argument("--report", default=None, metavar="DIR",
+                    help="write a self-contained HTML report of the run (summary and figures) into DIR")  # fmt: skip
     rp.add_argument("--imu-message", default=None, help="tlog/MCAP: the IMU message (default from the config)")
     rp.add_argument(
         "--imu-instance",

@@ -928,6 +928,8 @@ def run_replay(args) -> int:
                 return EXIT_REFUSED
     if args.plot and not require("--plot", "matplotlib"):
         return EXIT_REFUSED
+    if getattr(args, "report", None) and not require("--report", "matplotlib"):
+        return EXIT_REFUSED
     held = _HeldWarnings()
     root = logging.getLogger()
     root.addHandler(held)
@@ -942,13 +944,17 @@ def run_replay(args) -> int:
         print(f"companion: {line}", file=sys.stderr)
     if len(held.lines) > 20:
         print(f"companion: ... and {len(held.lines) - 20} more warnings", file=sys.stderr)
-    for line in summary_lines(res, path):
+    summary = summary_lines(res, path)
+    for line in summary:
         print(line)
     min_rate = r.cfg.imu.min_rate_hz  # an MCAP recording brings its own configuration
+    degraded = None
     if args.allow_slow_imu and not res.imu.hz >= min_rate:
-        print(f"  DEGRADED: IMU at {_hz(res.imu)} is below {min_rate:.0f} Hz; estimates are not trustworthy")
-    for name in res.reference:
-        d = reference_difference(res, name, args.compare_after, args.compare_until)
+        degraded = f"IMU at {_hz(res.imu)} is below {min_rate:.0f} Hz; estimates are not trustworthy"
+        print(f"  DEGRADED: {degraded}")
+    references = {name: reference_difference(res, name, args.compare_after, args.compare_until)
+                  for name in res.reference}  # fmt: skip
+    for name, d in references.items():
         if d:
             parts = [
                 f"{a} {d[a + '_rms_deg']:.2f}° RMS ({d[a + '_max_deg']:.2f}° max)" for a in ("roll", "pitch", "yaw")
@@ -963,8 +969,14 @@ def run_replay(args) -> int:
     if args.plot:
         from companion.replay_plots import plot_all
 
-        files = plot_all(res, Path(args.plot), args.compare_after)
+        files = plot_all(res, Path(args.plot), args.compare_after, path.name, degraded)
         print(f"  wrote {len(files)} figures to {args.plot}")
+    if getattr(args, "report", None):
+        from companion.report import replay_report
+
+        page = replay_report(res, path, Path(args.report), summary=summary, references=references,
+                             compare_after=args.compare_after, degraded=degraded)  # fmt: skip
+        print(f"  wrote {page}")
     if res.truncated:  # last, after everything was written: one line, and a status scripts can tell apart
         print(f"companion: error: {path}: {res.truncated}", file=sys.stderr)
         return EXIT_TRUNCATED

@@ -3,9 +3,13 @@ self-explaining figures, and the decoded MAVLink channels of a recording with th
 
 from __future__ import annotations
 
+import re
 import subprocess
 import tomllib
 from pathlib import Path
+
+import numpy as np
+import pytest
 
 from .conftest import shared_data
 from .e2e_util import BIN
@@ -50,3 +54,151 @@ def _tiny_run(experiment):
         return cache["r"]
 
     return run
+
+
+# ---- the report page ------------------------------------------------------------------------------------------
+VTOL = "sitl_vtol.tlog"  # RAW_IMU at 3.8 Hz: run with --allow-slow-imu, it is a DEGRADED run
+
+
+@pytest.fixture(scope="module")
+def vtol_report(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("report")
+    path = shared_data("mavlink", VTOL)
+    r = subprocess.run([str(BIN / "companion"), "replay", str(path), "--allow-slow-imu", "--quiet", "--report",
+                        str(out)], capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    pages = list(out.glob("*.html"))
+    assert len(pages) == 1 and f"wrote {pages[0]}" in r.stdout, (pages, r.stdout)
+    return pages[0]
+
+
+def test_report_page_is_self_contained_names_the_log_and_shows_degraded(vtol_report: Path) -> None:
+    text = vtol_report.read_text()
+    assert f"<title>companion replay: {VTOL}</title>" in text and f"<h1>companion replay: {VTOL}</h1>" in text
+    assert '<p class="degraded">DEGRADED: IMU at 3.8 Hz is below 40 Hz' in text
+    assert not re.search(r"https?://", text), re.search(r".{60}https?://.{60}", text)  # nothing from a network
+    srcs = re.findall(r'<(?:img|script|link|iframe)[^>]*(?:src|href)="([^"]*)"', text)
+    assert len(srcs) >= 5 and all(s.startswith("data:image/png;base64,") for s in srcs), [s[:40] for s in srcs]
+    for want in ("IMU</td><td>795 samples, 3.8 Hz (RAW_IMU)", "<td>gps_pos</td>", "gated 308", "yaw (heading)",
+                 "filter resets", "North–east track"):  # fmt: skip
+        assert want in text, want
+
+
+def test_report_of_a_normal_run_has_no_degraded_mark() -> None:
+    from companion import report
+
+    text = report.page("companion replay: x.tlog", facts=[("log", "x.tlog")], degraded=None)
+    assert "DEGRADED" not in text and "<h1>companion replay: x.tlog</h1>" in text
+
+
+def test_report_in_a_headless_browser(vtol_report: Path, tmp_path: Path) -> None:
+    """The page in a real Chromium (Debian's package; `.ci/run` installs it): it loads with no console error, no
+    failed load and no exception, every figure decodes, and a screenshot is saved beside it."""
+    from .browser_util import find_chromium, load_page
+
+    exe = find_chromium()
+    if exe is None:
+        pytest.skip("no Chromium installed (apt-get install chromium; .ci/run does)")
+    shot = vtol_report.with_suffix(".png")
+    got = load_page(exe, vtol_report, shot)
+    assert got["errors"] == [], got["errors"]
+    assert len(got["images"]) >= 5 and all(got["images"]), got["images"]
+    assert f"companion replay: {VTOL}" in got["text"] and "DEGRADED: IMU at 3.8 Hz" in got["text"]
+    assert shot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and shot.stat().st_size > 10_000
+
+
+def test_the_browser_check_sees_errors(tmp_path: Path) -> None:
+    """The check above can fail: a console error and a missing image are reported."""
+    from .browser_util import find_chromium, load_page
+
+    exe = find_chromium()
+    if exe is None:
+        pytest.skip("no Chromium installed (apt-get install chromium; .ci/run does)")
+    bad = tmp_path / "bad.html"
+    bad.write_text('<html><body><script>console.error("boom")</script><img src="missing.png"></body></html>')
+    got = load_page(exe, bad, tmp_path / "bad.png")
+    assert "console: boom" in got["errors"] and any("missing.png" in e for e in got["errors"]), got
+    assert got["images"] == [False]
+
+
+# ---- figures that explain themselves -------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def vtol_replay():
+    from companion.config import load_config
+    from companion.replay import Replayer
+
+    return Replayer(load_config(None), allow_slow_imu=True, progress=False).run(shared_data("mavlink", VTOL))
+
+
+UNIT = re.compile(r"\[[^\]]+\]")
+
+
+def _check_figure(name: str, fig) -> None:
+    """Every axes: a y label with a unit, an x label with a unit unless it shares the bottom panel's; every
+    coloured artist in the legend (by its label, or by colour and line style for the repeats of one)."""
+    from matplotlib.colors import to_hex
+
+    legends = [lg for lg in [*fig.legends, *(ax.get_legend() for ax in fig.axes)] if lg is not None]
+    assert fig.get_suptitle(), name
+    for ax in fig.axes:
+        where = f"{name}: {ax.get_title()!r}"
+        assert UNIT.search(ax.get_ylabel()), (where, ax.get_ylabel())
+        shared = len(ax.get_shared_x_axes().get_siblings(ax)) > 1
+        if not shared or ax.get_subplotspec().is_last_row():
+            assert UNIT.search(ax.get_xlabel()), (where, ax.get_xlabel())
+        lg = ax.get_legend()
+        assert lg is not None, where
+        in_legend = {t.get_text() for t in lg.get_texts()}
+        artists = [*ax.lines, *ax.collections]
+        keys = {}
+        for a in artists:
+            c = a.get_color() if hasattr(a, "get_linestyle") and a in ax.lines else a.get_facecolor()
+            key = (to_hex(np.atleast_2d(c)[0] if not isinstance(c, str) else c),
+                   a.get_linestyle() if a in ax.lines else "band", a.get_marker() if a in ax.lines else "")
+            if not a.get_label().startswith("_"):
+                assert a.get_label() in in_legend, (where, a.get_label(), in_legend)
+                keys[key] = a.get_label()
+        for a in artists:
+            if a.get_label().startswith("_"):
+                c = a.get_color() if a in ax.lines else np.atleast_2d(a.get_facecolor())[0]
+                key = (to_hex(c), a.get_linestyle() if a in ax.lines else "band", a.get_marker() if a in ax.lines
+                       else "")  # fmt: skip
+                assert key in keys, (where, "an unlabelled artist of a colour the legend does not explain", key)
+    assert legends
+
+
+def test_every_figure_explains_itself(vtol_replay) -> None:
+    from companion.replay_plots import figures
+
+    figs = figures(vtol_replay, 60.0, VTOL, "IMU at 3.8 Hz")
+    assert set(figs) == {"state", "position", "track", "innovations", "reference_difference"}
+    for name, fig in figs.items():
+        _check_figure(name, fig)
+        assert VTOL in fig.get_suptitle() and any("DEGRADED" in t.get_text() for t in fig.texts), name
+    # Orange/red mean one thing each: "rejected" is not the colour of any innovation component.
+    inn = figs["innovations"]
+    from matplotlib.colors import to_hex
+
+    comp = {to_hex(ln.get_color()) for ax in inn.axes[0::2] for ln in ax.lines}
+    rej = {to_hex(ln.get_color()) for ax in inn.axes[1::2] for ln in ax.lines if ln.get_label() == "rejected"}
+    assert rej and not rej & comp, (rej, comp)
+    labels = {t.get_text() for t in figs["track"].axes[0].get_legend().get_texts()}
+    assert {"GPS fix, fused", "GPS fix, gated", "estimate"} <= labels, labels
+
+
+def test_state_figure_yaw_unwrapped_and_limits_robust_to_resets(vtol_replay) -> None:
+    """Yaw is drawn without ±180° jumps; the velocity-down panel is not swamped by the band of a reset (here the
+    ±300 m/s after GPS-velocity gate timeouts): its limits stay near the curve, the resets are marked."""
+    from companion.replay_plots import state_figure
+
+    t = np.array([x for x, _ in vtol_replay.estimates])
+    E = [e for _, e in vtol_replay.estimates]
+    _check_figure("state", state_figure(t, E)[0])  # the figure as the tests of the filter make it, too
+    _, axes = state_figure(t, E, statuses=vtol_replay.statuses)
+    yaw = axes[0, 2].lines[0].get_ydata()
+    assert np.max(np.abs(np.diff(yaw))) < 180 and np.ptp(yaw) > 360  # turns more than once, no wrap drawn (~360)
+    vd = axes[1, 2]
+    band = vd.collections[0].get_paths()[0].vertices[:, 1]
+    lo, hi = vd.get_ylim()
+    assert np.ptp(band) > 500 and hi - lo < 0.5 * np.ptp(band), (np.ptp(band), (lo, hi))
+    assert "reset to a fix after a gate timeout" in {t.get_text() for t in vd.get_legend().get_texts()}
