@@ -47,6 +47,8 @@ from foxglove.messages import (
 )
 from google.protobuf import descriptor_pb2
 
+from companion.adapters import mavlink_json
+from companion.adapters.mavlink_io import mavlink
 from companion.config import RecordingConfig
 from companion.nav.rotation import dcm_to_quat
 from companion.proto import recording_pb2, tracks_pb2
@@ -59,7 +61,9 @@ TOPIC_MAVLINK_OUT = "/mavlink/out"
 # Accepted parameter changes and commands (RawFrame, link "control", data: one JSON object): what the ground
 # station decided to do to the navigator, in the same sequence as the other inputs, so that replay repeats it.
 TOPIC_CONTROL_IN = "/control/in"
-TOPIC_TF = "/tf"  # foxglove.FrameTransform: parent "ned" (the origin) → child "base_link" (the body, FRD)
+TOPIC_TF = "/tf"  # foxglove.FrameTransform: "enu" → "ned" (the origin) → "base_link" (the body, FRD)
+# Decoded MAVLink beside the raw frames, one JSON-schema channel per message type: /mavlink/in/RAW_IMU, ...
+TOPIC_MAVLINK_DECODED = {"in": TOPIC_MAVLINK_IN, "out": TOPIC_MAVLINK_OUT}
 # The service loop calls tick() every 50 ms: flushing this much early keeps every message older than
 # flush_interval_s on disk even when a tick comes late.
 FLUSH_MARGIN_S = 0.1
@@ -94,6 +98,26 @@ STATUS_SCHEMA = {
     },
 }
 HEALTH_SCHEMA = {"type": "object", "title": "companion.Health"}
+TOPIC_ESTIMATE = "/estimate"
+_NUM = {"type": "number"}
+_VEC3 = {"type": "array", "items": _NUM, "minItems": 3, "maxItems": 3}
+ESTIMATE_SCHEMA = {
+    "type": "object",
+    "title": "companion.Estimate",
+    "description": "the estimate and its 1σ at the estimate rate; angles in degrees, vectors north, east, down",
+    "properties": {
+        "time_s": {"type": "number", "description": "sensor time [s]"},
+        "lat_deg": _NUM, "lon_deg": _NUM, "alt_m": _NUM,
+        "roll_deg": _NUM, "pitch_deg": _NUM, "yaw_deg": _NUM,
+        "sd_roll_deg": _NUM, "sd_pitch_deg": _NUM, "sd_yaw_deg": {"type": "number", "description": "heading 1σ [deg]"},
+        "vel_ned_mps": _VEC3, "sd_vel_ned_mps": _VEC3, "pos_ned_m": _VEC3, "sd_pos_ned_m": _VEC3,
+        "bias_gyro_dps": _VEC3, "sd_bias_gyro_dps": _VEC3, "bias_accel_mps2": _VEC3, "sd_bias_accel_mps2": _VEC3,
+        "reset_counter": {"type": "integer"},
+    },
+}  # fmt: skip
+# Foxglove's 3D panel takes its world as ENU (x east, y north, z up): "enu" is the root of /tf, "ned" its child (a
+# half turn about the north-east diagonal), so the panel can show the vehicle in either frame.
+ENU_TO_NED = Quaternion(x=math.sqrt(0.5), y=math.sqrt(0.5), z=0.0, w=0.0)
 
 
 class _SinkErrors(logging.Filter):
@@ -168,6 +192,9 @@ class Recorder:
         self.ch_pose = PoseInFrameChannel("/estimate/pose_ned", context=c)
         self.ch_tf = FrameTransformChannel(TOPIC_TF, context=c)
         self.ch_log = LogChannel("/log", context=c)
+        self.ch_estimate = foxglove.Channel(TOPIC_ESTIMATE, schema=ESTIMATE_SCHEMA, context=c)
+        self.ch_decoded: dict[tuple[str, str], foxglove.Channel] = {}
+        self.decode_errors = 0  # frames recorded raw whose decoded copy could not be written
         self._writer = None
         self._path: Path | None = None
         self._opened_mono = 0.0
@@ -332,6 +359,7 @@ class Recorder:
             "write_errors": self.write_errors,
             "unrecorded_frames": self.unrecorded_frames,
             "dropped_messages": self.dropped_messages,
+            "decode_errors": self.decode_errors,
             "last_error": self.last_error,
         }
 
@@ -345,9 +373,31 @@ class Recorder:
         if self._stopped:
             self.unrecorded_frames += 1
 
-    def mavlink_in(self, data: bytes, recv_mono_ns: int | None = None) -> None:
-        """A received MAVLink frame; ``recv_mono_ns``: the host time the service's decisions used for it."""
+    def mavlink_in(self, data: bytes, recv_mono_ns: int | None = None, msg=None) -> None:
+        """A received MAVLink frame; ``recv_mono_ns``: the host time the service's decisions used for it; ``msg``:
+        the frame parsed already (else it is parsed here) for its decoded channel."""
         self._raw(self.ch_in, "mavlink", data, recv_mono_ns)
+        self._decoded("in", data, msg)
+
+    def _decoded(self, direction: str, data: bytes, msg) -> None:
+        """The frame's fields on /mavlink/<direction>/<TYPE>: every type we send, the received types that matter
+        (mavlink_json.DECODED_IN). A failure here is counted, never raised: the raw frame is recorded already."""
+        try:
+            msgs = [msg] if msg is not None else mavlink.MAVLink(None).parse_buffer(data) or []
+            for m in msgs:
+                mtype = m.get_type()
+                if mtype == "BAD_DATA" or (direction == "in" and mtype not in mavlink_json.DECODED_IN):
+                    continue
+                ch = self.ch_decoded.get((direction, mtype))
+                if ch is None:
+                    sch = mavlink_json.schema(mtype)
+                    if sch is None:
+                        continue
+                    ch = foxglove.Channel(f"{TOPIC_MAVLINK_DECODED[direction]}/{mtype}", schema=sch, context=self.ctx)
+                    self.ch_decoded[(direction, mtype)] = ch
+                ch.log(mavlink_json.to_json(m, self.seq), log_time=time.time_ns())
+        except Exception:  # a frame pymavlink cannot take apart: the raw copy is the record
+            self.decode_errors += 1
 
     def control_in(self, event: dict) -> None:
         """A parameter change or command the service carries out (see TOPIC_CONTROL_IN)."""
@@ -357,8 +407,9 @@ class Recorder:
         self._raw(self.ch_tracks, "tracks", payload)
         self.ch_tracks_decoded.log(payload, log_time=time.time_ns())
 
-    def mavlink_out(self, data: bytes) -> None:
+    def mavlink_out(self, data: bytes, msg=None) -> None:
         self._raw(self.ch_out, "mavlink_out", data)
+        self._decoded("out", data, msg)
 
     def status(self, s) -> None:
         ch = self.ch_status.get(s.source)
@@ -389,6 +440,8 @@ class Recorder:
     def estimate(self, t_s: float, est, ned) -> None:
         ts = Timestamp(int(t_s), round((t_s % 1.0) * 1e9) % 1_000_000_000)
 
+        now = time.time_ns()
+        self.ch_estimate.log(self._estimate_json(t_s, est, ned), log_time=now)
         sp = est.sd_pos_n_m**2
         self.ch_fix.log(
             LocationFix(
@@ -414,6 +467,11 @@ class Recorder:
                 log_time=time.time_ns(),
             )
             self.ch_tf.log(
+                FrameTransform(timestamp=ts, parent_frame_id="enu", child_frame_id="ned",
+                               translation=Vector3(x=0.0, y=0.0, z=0.0), rotation=ENU_TO_NED),
+                log_time=time.time_ns(),
+            )  # fmt: skip
+            self.ch_tf.log(
                 FrameTransform(
                     timestamp=ts,
                     parent_frame_id="ned",
@@ -423,6 +481,25 @@ class Recorder:
                 ),
                 log_time=time.time_ns(),
             )
+
+    @staticmethod
+    def _estimate_json(t_s: float, est, ned) -> dict:
+        def vec(v, scale: float = 1.0) -> list[float | None]:
+            return [float(x) * scale if math.isfinite(x) else None for x in v]
+
+        deg = math.degrees(1.0)
+        r, p, y = (math.degrees(float(a)) for a in est.euler_rad)
+        sr, sp, sy = (math.degrees(float(a)) for a in est.sd_euler_rad)
+        return {
+            "time_s": t_s, "lat_deg": math.degrees(est.lat_rad), "lon_deg": math.degrees(est.lon_rad),
+            "alt_m": est.alt_m, "roll_deg": r, "pitch_deg": p, "yaw_deg": y,
+            "sd_roll_deg": sr, "sd_pitch_deg": sp, "sd_yaw_deg": sy,
+            "vel_ned_mps": vec(est.vel_n_mps), "sd_vel_ned_mps": vec(est.sd_vel_n_mps),
+            "pos_ned_m": None if ned is None else vec(ned), "sd_pos_ned_m": vec(est.sd_pos_n_m),
+            "bias_gyro_dps": vec(est.bias_gyro_rps, deg), "sd_bias_gyro_dps": vec(est.sd_bias_gyro_rps, deg),
+            "bias_accel_mps2": vec(est.bias_accel_mps2), "sd_bias_accel_mps2": vec(est.sd_bias_accel_mps2),
+            "reset_counter": int(est.reset_counter),
+        }  # fmt: skip
 
     def log_line(self, level: int, name: str, text: str) -> None:
         lv = (
@@ -465,8 +542,6 @@ def recorded_outputs(
     """Every MAVLink message of ``types`` that the service sent (TOPIC_MAVLINK_OUT) in file order, as (type, field
     values): what a replay of the recording must reproduce bit for bit. Streamed: an hour is 300,000 of them."""
     from mcap.reader import make_reader
-
-    from companion.adapters.mavlink_io import mavlink
 
     parser = mavlink.MAVLink(None)
     with Path(path).open("rb") as f:

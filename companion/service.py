@@ -136,7 +136,7 @@ class CompanionService:
         c = self.counters
         now = time.monotonic() if now_s is None else now_s
         if self.rec is not None:
-            self.rec.mavlink_in(bytes(msg.get_msgbuf()), round(now * 1e9))
+            self.rec.mavlink_in(bytes(msg.get_msgbuf()), round(now * 1e9), msg)
         mtype = msg.get_type()
         if mtype == "BAD_DATA":
             # pymavlink's reason tells a whole frame whose CRC fails ("invalid MAVLink CRC in msgID ...") from
@@ -524,7 +524,7 @@ class CompanionService:
             self.conn.mav.send(msg)
             self.counters[f"tx.{msg.get_type()}"] += 1
             if self.rec is not None:
-                self.rec.mavlink_out(bytes(msg.get_msgbuf()))
+                self.rec.mavlink_out(bytes(msg.get_msgbuf()), msg)
         except OSError as e:  # a vanished peer must not stop the pipeline
             self.counters["tx.error"] += 1
             log.debug("send failed: %s", e)

@@ -202,3 +202,121 @@ def test_state_figure_yaw_unwrapped_and_limits_robust_to_resets(vtol_replay) -> 
     lo, hi = vd.get_ylim()
     assert np.ptp(band) > 500 and hi - lo < 0.5 * np.ptp(band), (np.ptp(band), (lo, hi))
     assert "reset to a fix after a gate timeout" in {t.get_text() for t in vd.get_legend().get_texts()}
+
+
+# ---- Foxglove: decoded MAVLink, the estimate with σ, ENU, the layout -----------------------------------------
+@pytest.fixture(scope="module")
+def vtol_recording(tmp_path_factory) -> Path:
+    """The replay of the VTOL tlog through the service, recorded (the same recorder as `companion run`)."""
+    from companion.config import load_config
+    from companion.replay import Replayer
+
+    out = tmp_path_factory.mktemp("rec") / "vtol.mcap"
+    Replayer(load_config(None), allow_slow_imu=True, progress=False, out_mcap=out).run(shared_data("mavlink", VTOL))
+    return out
+
+
+def _read(path: Path) -> tuple[dict, dict[str, list]]:
+    """(topic → (schema name, schema encoding, message encoding, schema)), topic → decoded messages."""
+    import json
+
+    from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+    from mcap.reader import make_reader
+
+    channels: dict = {}
+    msgs: dict[str, list] = {}
+    classes: dict = {}
+    with path.open("rb") as f:
+        for schema, ch, m in make_reader(f).iter_messages():
+            if ch.topic not in channels:
+                body = json.loads(schema.data) if schema.encoding == "jsonschema" else None
+                channels[ch.topic] = (schema.name, schema.encoding, ch.message_encoding, body)
+            if ch.message_encoding == "json":
+                msgs.setdefault(ch.topic, []).append(json.loads(m.data))
+            else:
+                if schema.id not in classes:
+                    pool = descriptor_pool.DescriptorPool()
+                    for fd in descriptor_pb2.FileDescriptorSet.FromString(schema.data).file:
+                        pool.Add(fd)
+                    classes[schema.id] = message_factory.GetMessageClass(pool.FindMessageTypeByName(schema.name))
+                msgs.setdefault(ch.topic, []).append(classes[schema.id].FromString(m.data))
+    return channels, msgs
+
+
+def test_recording_has_decoded_mavlink_channels_with_schemas(vtol_recording: Path) -> None:
+    from companion.adapters.mavlink_io import mavlink
+    from companion.proto import recording_pb2
+
+    channels, msgs = _read(vtol_recording)
+    for topic in ("/mavlink/in/RAW_IMU", "/mavlink/in/GPS_RAW_INT", "/mavlink/in/HEARTBEAT",
+                  "/mavlink/out/ATTITUDE", "/mavlink/out/VISION_POSITION_ESTIMATE"):  # fmt: skip
+        mtype = topic.rsplit("/", 1)[1]
+        assert channels[topic][:3] == (f"mavlink.{mtype}", "jsonschema", "json"), channels.get(topic)
+        props = channels[topic][3]["properties"]
+        assert all(set(m) == set(props) for m in msgs[topic]), topic
+    assert channels["/mavlink/in/RAW_IMU"][3]["properties"]["xgyro"]["description"] == "[mrad/s]"
+    assert len(msgs["/mavlink/in/RAW_IMU"]) == 795 and len(msgs["/mavlink/in/GPS_RAW_INT"]) == 799
+    # Beside the raw frames replay reads, and the same: each decoded RAW_IMU is its raw frame (by seq), field by field.
+    raw = {f.seq: f.data for f in (recording_pb2.RawFrame.FromString(x.SerializeToString())
+                                   for x in msgs["/mavlink/in"])}  # fmt: skip
+    parser = mavlink.MAVLink(None)
+    for d in msgs["/mavlink/in/RAW_IMU"][::50]:
+        m = parser.parse_buffer(raw[d["seq"]])[0]
+        assert m.get_type() == "RAW_IMU" and all(d[k] == getattr(m, k) for k in m.get_fieldnames()), d
+    assert len(msgs["/mavlink/out/ATTITUDE"]) == 668  # every ATTITUDE we sent
+
+
+def test_recording_has_the_estimate_with_sigma_and_an_enu_frame(vtol_recording: Path) -> None:
+    from scipy.spatial.transform import Rotation
+
+    channels, msgs = _read(vtol_recording)
+    est = msgs["/estimate"]
+    assert channels["/estimate"][:3] == ("companion.Estimate", "jsonschema", "json")
+    assert len(est) == len(msgs["/estimate/location"]) > 600  # at the estimate rate
+    assert all(e["sd_yaw_deg"] > 0 for e in est) and len(est[-1]["sd_pos_ned_m"]) == 3
+    assert est[-1]["sd_yaw_deg"] == pytest.approx(8.56, abs=0.01)  # the replay summary's final yaw σ
+    tf = msgs["/tf"]
+    pairs = {(t.parent_frame_id, t.child_frame_id) for t in tf}
+    assert pairs == {("enu", "ned"), ("ned", "base_link")}
+    q = next(t.rotation for t in tf if t.parent_frame_id == "enu")
+    R = Rotation.from_quat([q.x, q.y, q.z, q.w]).as_matrix()  # columns: the ned axes in enu
+    np.testing.assert_allclose(R, [[0, 1, 0], [1, 0, 0], [0, 0, -1]], atol=1e-12)  # north = y, east = x, down = -z
+
+
+def _layout_refs(layout: dict) -> tuple[set[str], set[tuple[str, str]], set[str]]:
+    """(topics, (topic, field) of message paths, tf frames) that the layout's panels name."""
+    topics: set[str] = set()
+    fields: set[tuple[str, str]] = set()
+    frames: set[str] = set()
+    for panel, cfg in layout["configById"].items():
+        for p in cfg.get("paths", []):
+            topic, _, field = p["value"].partition(".")
+            topics.add(topic)
+            fields.add((topic, re.sub(r"\[\d+\]$", "", field)))
+        if "topicPath" in cfg:
+            topics.add(cfg["topicPath"])
+        topics |= set(cfg.get("topicColors", {})) | set(cfg.get("topics", {}))
+        if panel.startswith("3D!"):
+            frames.add(cfg["followTf"])
+            frames |= {k.removeprefix("frame:") for k in cfg.get("transforms", {})}
+    return topics, fields, frames
+
+
+def test_foxglove_layout_names_channels_that_exist(vtol_recording: Path) -> None:
+    import json
+
+    layout = json.loads((ROOT / "docs" / "foxglove_layout.json").read_text())
+    topics, fields, frames = _layout_refs(layout)
+    channels, msgs = _read(vtol_recording)
+    assert topics and topics <= {t for t in channels if msgs.get(t)}, topics - set(channels)
+    for topic, field in fields:
+        assert field in channels[topic][3]["properties"], (topic, field)
+    tf_frames = {f for t in msgs["/tf"] for f in (t.parent_frame_id, t.child_frame_id)}
+    assert frames <= tf_frames, frames - tf_frames
+    panels = {k.split("!")[0] for k in layout["configById"]}
+    assert {"3D", "Map", "Plot", "RawMessages"} <= panels
+
+    def leaves(node) -> set[str]:
+        return {node} if isinstance(node, str) else leaves(node["first"]) | leaves(node["second"])
+
+    assert leaves(layout["layout"]) == set(layout["configById"])  # every configured panel is placed, no other
