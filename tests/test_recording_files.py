@@ -128,19 +128,28 @@ def test_flush_margin_keeps_data_older_than_the_interval(tmp_path: Path, monkeyp
 
 
 def test_frame_transform_channel(tmp_path: Path) -> None:
-    """The estimate goes out as foxglove.FrameTransform ned → base_link: NED position and the body attitude."""
+    """The estimate goes out as foxglove.FrameTransform ned → base_link: NED position and the body attitude,
+    under the enu → ned transform that Foxglove's 3D panel (an ENU world) starts from."""
     from foxglove.messages import FrameTransform, Quaternion, Timestamp, Vector3
     from mcap.reader import make_reader
 
     from companion.nav.rotation import dcm_to_quat, euler_to_dcm
 
     C = euler_to_dcm(0.1, -0.2, 1.3)
-    est = type("E", (), {"lat_rad": 0.5, "lon_rad": 2.0, "alt_m": 50.0, "C_b_n": C, "sd_pos_n_m": np.ones(3)})()
+    v3 = np.zeros(3)
+    est = type("E", (), {"lat_rad": 0.5, "lon_rad": 2.0, "alt_m": 50.0, "C_b_n": C, "sd_pos_n_m": np.ones(3),
+                         "euler_rad": np.array([0.1, -0.2, 1.3]), "sd_euler_rad": v3, "vel_n_mps": v3,
+                         "sd_vel_n_mps": v3, "bias_gyro_rps": v3, "sd_bias_gyro_rps": v3, "bias_accel_mps2": v3,
+                         "sd_bias_accel_mps2": v3, "reset_counter": 0})()  # fmt: skip
     rec = Recorder(RecordingConfig(directory=str(tmp_path)))
     rec.estimate(12.25, est, np.array([1.0, -2.0, -3.5]))
     rec.close()
     with rec.path.open("rb") as f:
-        [(schema, _, msg)] = list(make_reader(f).iter_messages(topics=["/tf"]))
+        [(_, _, enu), (schema, _, msg)] = list(make_reader(f).iter_messages(topics=["/tf"]))
+    h = 0.5**0.5
+    assert enu.data == FrameTransform(timestamp=Timestamp(12, 250_000_000), parent_frame_id="enu",
+                                      child_frame_id="ned", translation=Vector3(x=0.0, y=0.0, z=0.0),
+                                      rotation=Quaternion(x=h, y=h, z=0.0, w=0.0)).encode()  # fmt: skip
     assert schema.name == "foxglove.FrameTransform" and schema.encoding == "protobuf" and schema.data
     w, x, y, z = dcm_to_quat(C).tolist()
     expected = FrameTransform(
