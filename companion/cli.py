@@ -31,6 +31,8 @@ def _parser() -> argparse.ArgumentParser:
     pe.add_argument("--no-vision", action="store_true", help="GPS/INS only (the paper's Fig. 6)")
     pe.add_argument("--seed", type=int, default=0, help="seed of the first run (default 0)")
     pe.add_argument("--runs", type=int, default=1, help="Monte Carlo runs (default 1)")
+    pe.add_argument("--report", type=Path, default=None, metavar="DIR",
+                    help="also write a self-contained HTML page of the run (metrics, figure) into DIR")  # fmt: skip
     va = sub.add_parser("validate", help="validation on the real recordings (see `companion data where`)")
     vas = va.add_subparsers(dest="which", required=True, parser_class=_Parser)  # rtk here, euroc next to it
     # `validate rtk` owns its options (companion.validation.rtk.main): with '+' as its only prefix every argument,
@@ -351,12 +353,14 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         if not make_out_dir(args.out):
             return 2
-        from companion.experiment import print_summary, run_experiment
+        from companion.experiment import print_summary, run_experiment, write_report
 
         m = run_experiment(args.out, vision=not args.no_vision, seed=args.seed, runs=args.runs)
         print_summary(m)
         fig = "fig6.png" if args.no_vision else "fig7.png"
         print(f"wrote {args.out / 'metrics.json'}, {args.out / 'errors.csv'}, {args.out / fig}")
+        if args.report is not None:
+            print(f"wrote {write_report(args.report, m, args.out)}")
         return 0
     return 2
 

@@ -16,6 +16,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.stats import chi2
 
+from companion import report
 from companion.nav import state as st
 from companion.nav.config import FilterConfig
 from companion.nav.filter import initial_covariance
@@ -227,3 +228,13 @@ def print_summary(m: dict) -> None:
         lo, hi = s["anees_att_bounds"]
         print(f"  {'attitude ANEES (20–60 s)':<30} {s['anees_att']:8.3f}   95% bounds [{lo:.3f}, {hi:.3f}]")
         print(f"  {'attitude ANEES (10–20 s)':<30} {s['anees_att_10_20']:8.3f}   (convergence transient)")
+
+
+def write_report(out_dir: Path, m: dict, figures_dir: Path) -> Path:
+    """`experiment paper --report DIR`: the metrics and the figure of the run as one self-contained page."""
+    vision = bool(m["summary"]["vision"])
+    return report.metrics_report(
+        out_dir, "experiment_paper_" + ("vision" if vision else "no_vision"),
+        f"companion experiment paper ({'GPS/INS with vision' if vision else 'GPS/INS only'})", m,
+        sorted(figures_dir.glob("*.png")), facts=[("runs", m["summary"]["runs"]), ("vision", vision)],
+    )  # fmt: skip

@@ -185,8 +185,10 @@ def replay_report(res, log: Path, out_dir: Path, *, summary: Sequence[str], refe
 
 
 def metrics_report(out_dir: Path, stem: str, title: str, metrics: Mapping[str, object], figures: Sequence[Path],
-                   degraded: str | None = None, facts: Sequence[tuple[str, object]] = ()) -> Path:  # fmt: skip
-    """A page for `validate` and `experiment`: their facts, their metrics (flattened) and the figures they wrote."""
+                   degraded: str | None = None, facts: Sequence[tuple[str, object]] = (),
+                   text: str = "") -> Path:  # fmt: skip
+    """A page for `validate` and `experiment`: their facts, the table they printed (``text``), their metrics
+    (flattened) and the figures they wrote."""
     rows: list[Row] = []
 
     def flat(prefix: str, v: object) -> None:
@@ -199,6 +201,7 @@ def metrics_report(out_dir: Path, stem: str, title: str, metrics: Mapping[str, o
             rows.append((prefix, v if isinstance(v, int | float | str) else str(v)))
 
     flat("", metrics)
-    figs = {p.name: p for p in figures if Path(p).exists()}
-    return write(out_dir, stem, page(title, facts=facts, sections=[("Metrics", table(("metric", "value"), rows))],
-                                     figures=figs, degraded=degraded))  # fmt: skip
+    figs = {Path(p).name: p for p in figures if Path(p).exists()}
+    sections = [("Summary as printed", f"<pre>{html.escape(text)}</pre>")] if text else []
+    sections.append(("Metrics", table(("metric", "value"), rows)))
+    return write(out_dir, stem, page(title, facts=facts, sections=sections, figures=figs, degraded=degraded))

@@ -320,3 +320,34 @@ def test_foxglove_layout_names_channels_that_exist(vtol_recording: Path) -> None
         return {node} if isinstance(node, str) else leaves(node["first"]) | leaves(node["second"])
 
     assert leaves(layout["layout"]) == set(layout["configById"])  # every configured panel is placed, no other
+
+
+# ---- --report of experiment and validate ------------------------------------------------------------------------
+def _self_contained(page: Path, title: str, n_figures: int) -> str:
+    text = page.read_text()
+    assert f"<h1>{title}</h1>" in text and not re.search(r"https?://", text)
+    srcs = re.findall(r'(?:src|href)="([^"]*)"', text)
+    assert len(srcs) == n_figures and all(s.startswith("data:image/png;base64,") for s in srcs), len(srcs)
+    return text
+
+
+def test_experiment_report(tmp_path: Path) -> None:
+    r = subprocess.run([str(BIN / "companion"), "experiment", "paper", "--out", str(tmp_path / "out"), "--report",
+                        str(tmp_path / "rep")], capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    page = tmp_path / "rep" / "experiment_paper_vision.html"
+    assert f"wrote {page}" in r.stdout
+    text = _self_contained(page, "companion experiment paper (GPS/INS with vision)", 1)
+    assert "summary.heading_sd_deg_60s" in text and "fig7.png" in text
+
+
+def test_validate_rtk_report(tmp_path: Path, capsys) -> None:
+    from companion.validation import rtk
+
+    shared_data("rtk_drive", "imu_1934.csv")
+    assert rtk.main(["--out", str(tmp_path / "out"), "--duration", "110", "--no-peer", "--report",
+                     str(tmp_path / "rep")]) == 0  # fmt: skip
+    page = tmp_path / "rep" / "validate_rtk.html"
+    assert f"wrote {page}" in capsys.readouterr().out
+    text = _self_contained(page, "companion validate rtk: the rtklibexplorer car drive", 5)
+    assert "outage-end horizontal RMS" in text  # the printed table

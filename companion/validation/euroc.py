@@ -85,6 +85,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.stats import chi2
 
+from companion import report
 from companion.camera.model import CameraModel
 from companion.data import euroc, paths
 from companion.nav import earth
@@ -911,6 +912,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-peer", action="store_true", help="do not run pyins")
     p.add_argument("--runs", type=int, default=1, help="Monte Carlo runs with vision for the heading ANEES")
     p.add_argument("--data", type=Path, default=None, help="the euroc_v1_01 folder (default: `companion data where`)")
+    p.add_argument("--report", type=Path, default=None, metavar="DIR",
+                   help="also write a self-contained HTML page of the run (metrics, figures) into DIR")  # fmt: skip
 
 
 def run_args(args: argparse.Namespace) -> int:
@@ -940,6 +943,11 @@ def run_args(args: argparse.Namespace) -> int:
     m = run_validation(args.out, args.seed, args.duration, peer, args.runs, args.data)
     print_table(m)
     print(f"wrote {args.out / 'metrics.json'} and figures")
+    if getattr(args, "report", None) is not None:
+        page = report.metrics_report(args.report, "validate_euroc", "companion validate euroc: EuRoC V1_01", m,
+                                     sorted(args.out.glob("*.png")), facts=[("data", str(args.data)),
+                                     ("seed", args.seed), ("runs", args.runs)])  # fmt: skip
+        print(f"wrote {page}")
     return 0
 
 

@@ -52,6 +52,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from companion import report
 from companion.data import paths, rtk_drive
 from companion.nav import earth
 from companion.nav.config import FilterConfig
@@ -889,6 +890,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--no-peer", action="store_true", help="run our filter only (pyins not needed)")
     p.add_argument("--config", type=Path, default=DEFAULT_CONFIG, help=f"filter settings (default {DEFAULT_CONFIG})")
     p.add_argument("--data", type=Path, default=None, help="the recording (default: `companion data where`)")
+    p.add_argument("--report", type=Path, default=None, metavar="DIR",
+                   help="also write a self-contained HTML page of the run (metrics, figures) into DIR")  # fmt: skip
     return p
 
 
@@ -943,6 +946,12 @@ def main(argv: list[str] | None = None) -> int:
     )
     print(format_table(m["results"]))
     print(f"wrote {args.out / 'metrics.json'}, " + ", ".join(str(p) for p in plots))
+    if args.report is not None:
+        title = "companion validate rtk: the rtklibexplorer car drive"
+        facts = [("data", str(args.data)), ("seed", args.seed)]
+        page = report.metrics_report(args.report, "validate_rtk", title, m, plots, facts=facts,
+                                     text=format_table(m["results"]))
+        print(f"wrote {page}")
     return 0
 
 
