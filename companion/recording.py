@@ -3,8 +3,10 @@ health snapshots and log lines — self-describing, rotated by size and time, pr
 
 Inputs are stored byte for byte with a global sequence number (``companion.v1.RawFrame``), so replay feeds the
 service exactly what it handled, in the same order (ArduPilot EKF3's data-abstraction idea: record at the
-boundary). Estimates use Foxglove's well-known schemas (LocationFix, PoseInFrame, and FrameTransform ned →
-base_link); log lines use Log. The writer is flushed often enough (checked each service loop tick, 50 ms) that
+boundary); beside them the MAVLink is written decoded, one JSON-schema channel per message type
+(``/mavlink/in/RAW_IMU``, ``/mavlink/out/ATTITUDE``, ...) for plotting. Estimates use Foxglove's well-known schemas
+(LocationFix, PoseInFrame, and FrameTransform enu → ned → base_link) and ``/estimate`` with their σ; log lines use
+Log. The writer is flushed often enough (checked each service loop tick, 50 ms) that
 nothing older than ``flush_interval_s`` is lost when the process is killed.
 
 A write error (a full disk, a failing SD card) never reaches the service: the recorder stops, counts it, queues one

@@ -351,3 +351,14 @@ def test_validate_rtk_report(tmp_path: Path, capsys) -> None:
     assert f"wrote {page}" in capsys.readouterr().out
     text = _self_contained(page, "companion validate rtk: the rtklibexplorer car drive", 5)
     assert "outage-end horizontal RMS" in text  # the printed table
+
+
+def test_validate_euroc_report(tmp_path: Path) -> None:
+    from companion.cli import main
+
+    shared_data("euroc_v1_01", "imu0.csv")
+    assert main(["validate", "euroc", "--out", str(tmp_path / "out"), "--duration", "25", "--no-peer", "--report",
+                 str(tmp_path / "rep")]) == 0  # fmt: skip
+    n = len(list((tmp_path / "out").glob("*.png")))
+    text = _self_contained(tmp_path / "rep" / "validate_euroc.html", "companion validate euroc: EuRoC V1_01", n)
+    assert n >= 3 and "heading_nees.png" in text

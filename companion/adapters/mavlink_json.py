@@ -68,9 +68,27 @@ def _clean(v):
     return v
 
 
+_PLANS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {}
+
+
+def _plan(msg) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """(fields taken as they are: integers and text, fields that need _clean: floats, arrays) of a type."""
+    mtype = msg.get_type()
+    p = _PLANS.get(mtype)
+    if p is None:
+        lengths = dict(zip(msg.ordered_fieldnames, msg.array_lengths, strict=True))
+        types = dict(zip(msg.fieldnames, msg.fieldtypes, strict=True))
+        plain = tuple(n for n in msg.fieldnames if types[n] == "char" or (types[n] in _INT and not lengths[n]))
+        p = _PLANS[mtype] = (plain, tuple(n for n in msg.fieldnames if n not in plain))
+    return p
+
+
 def to_json(msg, seq: int) -> dict:
     """One message's fields (and where it came from) as a JSON object."""
+    plain, rest = _plan(msg)
     d = {"seq": seq, "sys_id": msg.get_srcSystem(), "comp_id": msg.get_srcComponent()}
-    for name in msg.get_fieldnames():
+    for name in plain:
+        d[name] = getattr(msg, name)
+    for name in rest:
         d[name] = _clean(getattr(msg, name))
     return d
