@@ -19,7 +19,10 @@ class _Parser(argparse.ArgumentParser):
 
 
 def _parser() -> argparse.ArgumentParser:
+    from companion import __version__
+
     p = _Parser(prog="companion", description="Vision-aided GPS/INS companion for UAVs.")
+    p.add_argument("--version", action="version", version=f"companion {__version__}")
     sub = p.add_subparsers(dest="cmd", required=True, parser_class=_Parser)
     ex = sub.add_parser("experiment", help="reproduce an experiment")
     exs = ex.add_subparsers(dest="which", required=True, parser_class=_Parser)
@@ -28,6 +31,8 @@ def _parser() -> argparse.ArgumentParser:
     pe.add_argument("--no-vision", action="store_true", help="GPS/INS only (the paper's Fig. 6)")
     pe.add_argument("--seed", type=int, default=0, help="seed of the first run (default 0)")
     pe.add_argument("--runs", type=int, default=1, help="Monte Carlo runs (default 1)")
+    pe.add_argument("--report", type=Path, default=None, metavar="DIR",
+                    help="also write a self-contained HTML page of the run (metrics, figure) into DIR")  # fmt: skip
     va = sub.add_parser("validate", help="validation on the real recordings (see `companion data where`)")
     vas = va.add_subparsers(dest="which", required=True, parser_class=_Parser)  # rtk here, euroc next to it
     # `validate rtk` owns its options (companion.analysis.validation.rtk.main): with '+' as its only prefix every
@@ -109,6 +114,8 @@ def _parser() -> argparse.ArgumentParser:
         "the biases and their σ",
     )
     rp.add_argument("--plot", default=None, help="write PNG figures into this directory")
+    rp.add_argument("--report", default=None, metavar="DIR",
+                    help="write a self-contained HTML report of the run (summary and figures) into DIR")  # fmt: skip
     rp.add_argument("--imu-message", default=None, help="tlog/MCAP: the IMU message (default from the config)")
     rp.add_argument(
         "--imu-instance",
@@ -348,12 +355,14 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         if not make_out_dir(args.out):
             return 2
-        from companion.analysis.experiment import print_summary, run_experiment
+        from companion.analysis.experiment import print_summary, run_experiment, write_report
 
         m = run_experiment(args.out, vision=not args.no_vision, seed=args.seed, runs=args.runs)
         print_summary(m)
         fig = "fig6.png" if args.no_vision else "fig7.png"
         print(f"wrote {args.out / 'metrics.json'}, {args.out / 'errors.csv'}, {args.out / fig}")
+        if args.report is not None:
+            print(f"wrote {write_report(args.report, m, args.out)}")
         return 0
     return 2
 

@@ -8,6 +8,7 @@ fixed sensor biases; further runs (Monte Carlo) draw all initial errors from P0 
 from __future__ import annotations
 
 import json
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -15,6 +16,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.stats import chi2
 
+from companion.analysis import report
 from companion.nav import state as st
 from companion.nav.config import FilterConfig
 from companion.nav.filter import initial_covariance
@@ -135,7 +137,7 @@ def run_experiment(out: Path, vision: bool, seed: int, runs: int, progress: bool
     out.mkdir(parents=True, exist_ok=True)
     results: list[RunResult] = []
     it = range(runs)
-    if progress and runs > 1:
+    if progress and runs > 1 and sys.stderr.isatty():  # a bar only on a terminal, never into a file or pipe
         from tqdm import tqdm
 
         it = tqdm(it, desc="monte carlo", unit="run")
@@ -226,3 +228,13 @@ def print_summary(m: dict) -> None:
         lo, hi = s["anees_att_bounds"]
         print(f"  {'attitude ANEES (20–60 s)':<30} {s['anees_att']:8.3f}   95% bounds [{lo:.3f}, {hi:.3f}]")
         print(f"  {'attitude ANEES (10–20 s)':<30} {s['anees_att_10_20']:8.3f}   (convergence transient)")
+
+
+def write_report(out_dir: Path, m: dict, figures_dir: Path) -> Path:
+    """`experiment paper --report DIR`: the metrics and the figure of the run as one self-contained page."""
+    vision = bool(m["summary"]["vision"])
+    return report.metrics_report(
+        out_dir, "experiment_paper_" + ("vision" if vision else "no_vision"),
+        f"companion experiment paper ({'GPS/INS with vision' if vision else 'GPS/INS only'})", m,
+        sorted(figures_dir.glob("*.png")), facts=[("runs", m["summary"]["runs"]), ("vision", vision)],
+    )  # fmt: skip
