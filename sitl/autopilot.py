@@ -27,6 +27,7 @@ from . import mavlink_io as mio
 from . import score as sc
 from .mavlink_io import mavlink
 from .scenarios import Scenario, make_scenario, sensor_streams
+from .trajectory import MultirotorTrajectory
 
 if TYPE_CHECKING:
     from .camera_stream import CameraStream
@@ -135,6 +136,7 @@ class MockAutopilot:
         self.w, self.pacer, self.out = mio.Writer(conn), mio.Pacer(speedup), out or sys.stdout
         self.imu_msg, self.imu_name = imu_msg, IMU_MSGS[imu_msg]
         self.autopilot = autopilot  # what the HEARTBEAT announces: "ardupilot" or "px4"
+        self.multirotor = isinstance(scenario.trajectory, MultirotorTrajectory)  # HEARTBEAT: a quadrotor
         self.score_after_s, self.wait_for_peer = score_after_s, wait_for_peer
         self.truth, self.imu_sim, self._imu_iter, self._gps = sensor_streams(scenario, seed)
         self.camera = camera(self.truth) if camera is not None else None  # shares our truth: one integration
@@ -146,7 +148,7 @@ class MockAutopilot:
         self.origin_e7 = self.start_e7  # scoring origin: the companion's once it sets a different one
         self.faults = [
             _FaultState(f, np.random.default_rng(np.random.SeedSequence([seed, _STREAM_FAULT, i])))
-            for i, f in enumerate(faults)
+            for i, f in enumerate([*(Fault.parse(x) for x in scenario.faults), *faults])  # the flight's own first
         ]
         self._att_rng = np.random.default_rng(np.random.SeedSequence([seed, _STREAM_ATT]))
         self._att_err, self._att_err_t = self._att_rng.normal(0.0, _ATT_ERR_RAD, 3), 0.0
@@ -383,7 +385,7 @@ class MockAutopilot:
             if quiet:
                 continue
             if name == "HEARTBEAT":
-                self.w.send(mio.heartbeat(self.mav, self.autopilot))
+                self.w.send(mio.heartbeat(self.mav, self.autopilot, self.multirotor))
             elif name == "SYSTEM_TIME":
                 self.w.send(mio.system_time(self.mav, round(t * 1e6), boot_us))
             elif name == "ATTITUDE" and st is not None:

@@ -9,7 +9,8 @@ import os
 import re
 import sys
 
-SCENARIOS = ("paper", "turn", "climb", "crosswind")
+# Fixed-wing at 11 m/s, then the multirotor flights of sitl.trajectory.MULTIROTOR (docs/multirotor.md).
+SCENARIOS = ("paper", "turn", "climb", "crosswind", "hover", "sideways", "yaw_spin", "survey", "battery_swap")
 ZENOH_CONNECT, ZENOH_LISTEN = "tcp/127.0.0.1:7447", "tcp/127.0.0.1:7448"
 CAMERA_RATE_HZ = (10.0, 30.0)  # allowed --camera-rate
 _VEHICLE = re.compile(r"[A-Za-z0-9_-]+")  # one Zenoh key chunk, no wildcards or separators

@@ -187,12 +187,12 @@ def gps_nofix(mav: Any, boot_us: int) -> Any:
 AUTOPILOTS = {"ardupilot": mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, "px4": mavlink.MAV_AUTOPILOT_PX4}
 
 
-def heartbeat(mav: Any, autopilot: str = "ardupilot") -> Any:
-    """The vehicle's HEARTBEAT, announcing ArduPilot (custom mode 10 = Plane AUTO) or PX4 (custom mode: main
-    mode AUTO = 4 in bits 16–23, sub mode MISSION = 4 in bits 24–31)."""
+def heartbeat(mav: Any, autopilot: str = "ardupilot", multirotor: bool = False) -> Any:
+    """The vehicle's HEARTBEAT, announcing ArduPilot (custom mode 10 = Plane AUTO, or 3 = Copter AUTO for a
+    quadrotor) or PX4 (custom mode: main mode AUTO = 4 in bits 16–23, sub mode MISSION = 4 in bits 24–31)."""
     base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink.MAV_MODE_FLAG_SAFETY_ARMED  # flying
-    mode = 10 if autopilot == "ardupilot" else (4 << 16) | (4 << 24)
-    kind = mavlink.MAV_TYPE_FIXED_WING
+    mode = (3 if multirotor else 10) if autopilot == "ardupilot" else (4 << 16) | (4 << 24)
+    kind = mavlink.MAV_TYPE_QUADROTOR if multirotor else mavlink.MAV_TYPE_FIXED_WING
     return mav.heartbeat_encode(kind, AUTOPILOTS[autopilot], base, mode, mavlink.MAV_STATE_ACTIVE)
 
 

@@ -30,7 +30,7 @@ from numpy.typing import NDArray
 from companion.nav import earth
 
 from . import geo
-from .sensors import GROUND_BELOW_START_M, CameraModel
+from .sensors import CameraModel
 from .trajectory import TruthSamples
 
 if TYPE_CHECKING:
@@ -224,7 +224,7 @@ class Renderer:
     def for_scenario(cls, scenario: Scenario, landmarks_ecef: Arr, seed: int, **kw: Any) -> Renderer:
         """The renderer of a scenario's world: its camera, landmark walls and ground level."""
         traj, per = scenario.trajectory, len(scenario.landmarks.heights_agl_m)
-        ground = traj.alt0_m - GROUND_BELOW_START_M
+        ground = traj.ground_alt_m
         return cls(scenario.camera, landmarks_ecef, per, ground, (traj.lat0_rad, traj.lon0_rad), seed, **kw)
 
     # ---- world ----------------------------------------------------------------------------------------------

@@ -12,8 +12,17 @@ from numpy.typing import NDArray
 
 from companion.nav.types import GpsFix, ImuSample, TrackFrame
 
-from .sensors import CameraModel, CameraSim, GpsModel, GpsSim, ImuErrorModel, ImuSim, make_landmarks
-from .trajectory import Trajectory, Truth, make_trajectory
+from .sensors import (
+    CameraModel,
+    CameraSim,
+    GpsModel,
+    GpsSim,
+    ImuErrorModel,
+    ImuSim,
+    make_landmark_field,
+    make_landmarks,
+)
+from .trajectory import MULTIROTOR, AnyTrajectory, Truth, make_trajectory
 
 MG_MPS2 = 9.80665e-3
 # Generator index per sensor: SeedSequence([seed, index]) keeps each stream independent of the others' use.
@@ -31,21 +40,39 @@ class LandmarkModel:
 
 
 @dataclass
+class LandmarkField:
+    """Landmark columns on a grid over the flight area (multirotor flights), see :func:`make_landmark_field`."""
+
+    spacing_m: float = 25.0
+    heights_agl_m: tuple[float, ...] = tuple(range(2, 63, 6))
+    margin_m: float = 150.0
+    clearance_m: float = 8.0
+
+
+# The battery swap: the autopilot is off for 30 s on the ground (no IMU, GPS or HEARTBEAT), then boots again.
+BATTERY_SWAP_FAULT = "reboot:60:30"
+
+
+@dataclass
 class Scenario:
     name: str
-    trajectory: Trajectory
+    trajectory: AnyTrajectory
     imu: ImuErrorModel
     gps: GpsModel
     camera: CameraModel
-    landmarks: LandmarkModel = dataclasses.field(default_factory=LandmarkModel)
+    landmarks: LandmarkModel | LandmarkField = dataclasses.field(default_factory=LandmarkModel)
+    # Faults that belong to the flight (``KIND:START:DURATION`` as ``companion-sitl --fault``), always injected.
+    faults: tuple[str, ...] = ()
 
 
 def make_scenario(name: str, **overrides: Any) -> Scenario:
-    """Scenario for one of the four trajectories with the paper's sensors.
+    """Scenario for one of the named trajectories with the paper's sensors.
 
-    ``overrides``: ``duration_s``, or a field of :class:`Scenario` given either as a whole object or as a dict
-    of field changes, e.g. ``make_scenario("turn", imu={"rate_hz": 400.0})``. In "paper" the IMU biases are the
-    paper's deterministic +0.001 rad/s and +1 mg on every axis; elsewhere they are drawn.
+    Multirotor flights (:data:`sitl.trajectory.MULTIROTOR`) get a landmark field instead of the two walls, and
+    "battery_swap" its autopilot reboot (:data:`BATTERY_SWAP_FAULT`). ``overrides``: ``duration_s``, or a field
+    of :class:`Scenario` given either as a whole object or as a dict of field changes, e.g.
+    ``make_scenario("turn", imu={"rate_hz": 400.0})``. In "paper" the IMU biases are the paper's deterministic
+    +0.001 rad/s and +1 mg on every axis; elsewhere they are drawn.
     """
     fixed = {"gyro_bias_rps": (1e-3,) * 3, "accel_bias_mps2": (MG_MPS2,) * 3} if name == "paper" else {}
     sc = Scenario(
@@ -55,6 +82,9 @@ def make_scenario(name: str, **overrides: Any) -> Scenario:
         GpsModel(rate_hz=1.0, sigma_ne_m=3.7, sigma_d_m=1.0, sigma_vel_mps=0.1),
         CameraModel(rate_hz=10.0, width_px=640, height_px=480, hfov_deg=40.0, pixel_sigma=2.0, max_range_m=150.0),
     )
+    if name in MULTIROTOR:
+        sc.landmarks = LandmarkField()
+        sc.faults = (BATTERY_SWAP_FAULT,) if name == "battery_swap" else ()
     for key, value in overrides.items():
         if key not in {f.name for f in dataclasses.fields(Scenario)} - {"name"}:
             raise TypeError(f"unknown scenario override {key!r}")
@@ -103,7 +133,9 @@ def camera_world(scenario: Scenario, seed: int, truth: Truth) -> tuple[NDArray[n
     """The landmarks (M, 3) ECEF and the camera's noise generator, drawn exactly as :func:`simulate` draws them,
     so a live camera stream (``sitl.camera_stream``) sees the same world and the same pixel noise."""
     gen = [np.random.default_rng(np.random.SeedSequence([seed, i])) for i in (_CAMERA, _LANDMARKS)]
-    landmarks = make_landmarks(truth, gen[1], **dataclasses.asdict(scenario.landmarks))
+    lm = scenario.landmarks
+    make = make_landmark_field if isinstance(lm, LandmarkField) else make_landmarks
+    landmarks = make(truth, gen[1], **dataclasses.asdict(lm))
     return landmarks, gen[0]
 
 

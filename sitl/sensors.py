@@ -22,7 +22,6 @@ from .trajectory import Truth, TruthSamples
 
 Arr = NDArray[np.float64]
 Tuple3 = tuple[float, float, float]
-GROUND_BELOW_START_M = 50.0  # the ground (landmark bases, rendered ground) lies this far below the start altitude
 
 
 def epochs_us(rate_hz: float, t_start_s: float, t_end_s: float, include_start: bool = True) -> NDArray[np.int64]:
@@ -255,7 +254,7 @@ def make_landmarks(
     """Two walls of points flanking the ground track (the paper's Fig. 5), (M, 3) ECEF.
 
     Columns every ``spacing_m`` along the track (extended ``ahead_m`` straight on beyond its end) at
-    ±``lateral_offset_m`` across the local course, points at ground (alt0 − 50 m) + ``heights_agl_m``,
+    ±``lateral_offset_m`` across the local course, points at the trajectory's ground + ``heights_agl_m``,
     each jittered uniformly by ±1 m per axis. Ordered along the track, so ids grow along the path.
     """
     tr = truth.traj
@@ -278,7 +277,43 @@ def make_landmarks(
     dr = across[:, None, None, :] * side[None, :, None, None] + np.zeros((P, S, H, 3))
     dr[..., 2] = -heights[None, None, :]
     dr += rng.uniform(-1.0, 1.0, dr.shape)
-    ground = tr.alt0_m - GROUND_BELOW_START_M
+    ground = tr.ground_alt_m
     b = np.broadcast_to
     la, lo, al = geo.displace(b(lat[:, None, None], (P, S, H)), b(lon[:, None, None], (P, S, H)), ground, dr)
+    return geo.geodetic_to_ecef(la, lo, al).reshape(-1, 3)
+
+
+def make_landmark_field(
+    truth: Truth,
+    rng: np.random.Generator,
+    spacing_m: float = 25.0,
+    heights_agl_m: tuple[float, ...] = tuple(range(2, 63, 6)),
+    margin_m: float = 150.0,
+    clearance_m: float = 8.0,
+) -> Arr:
+    """Columns of points on a square grid over the flight area, (M, 3) ECEF: for a multirotor, which hovers,
+    spins and flies sideways, so a camera facing any way sees landmarks (walls along the track would not do).
+
+    The grid spans the horizontal extent of the flight plus ``margin_m`` on every side, every ``spacing_m``,
+    offset by half a spacing; columns closer than ``clearance_m`` to the ground track are left out (the vehicle
+    does not fly through them); points at ground + ``heights_agl_m``, jittered ±1 m per axis. Ordered column by
+    column, each column's points consecutive (as :func:`make_landmarks`, which ``sitl.render`` relies on).
+    """
+    tr = truth.traj
+    s = truth.state(np.linspace(0.0, tr.duration_s, int(tr.duration_s * 10) + 2))  # ≤ 0.6 m apart
+    ned = np.stack([earth.geodetic_to_ned(la, lo, al, tr.lat0_rad, tr.lon0_rad, tr.alt0_m)
+                    for la, lo, al in zip(s.lat_rad, s.lon_rad, s.alt_m, strict=True)])  # fmt: skip
+    lo_ne, hi_ne = ned[:, :2].min(0) - margin_m, ned[:, :2].max(0) + margin_m
+    half = 0.5 * spacing_m
+    n_ax = np.arange(np.floor(lo_ne[0] / spacing_m), np.ceil(hi_ne[0] / spacing_m) + 1) * spacing_m + half
+    e_ax = np.arange(np.floor(lo_ne[1] / spacing_m), np.ceil(hi_ne[1] / spacing_m) + 1) * spacing_m + half
+    cols = np.stack(np.meshgrid(n_ax, e_ax, indexing="ij"), -1).reshape(-1, 2)
+    cols = cols[cKDTree(ned[:, :2]).query(cols)[0] >= clearance_m]
+    heights = np.asarray(heights_agl_m, float)
+    C, H = len(cols), len(heights)
+    dr = np.zeros((C, H, 3))
+    dr[..., :2] = cols[:, None, :]
+    dr[..., 2] = -heights[None, :]
+    dr += rng.uniform(-1.0, 1.0, dr.shape)
+    la, lo, al = geo.displace(np.full((C, H), tr.lat0_rad), np.full((C, H), tr.lon0_rad), tr.ground_alt_m, dr)
     return geo.geodetic_to_ecef(la, lo, al).reshape(-1, 3)

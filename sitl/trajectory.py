@@ -7,6 +7,8 @@ Position is the integral of velocity over the WGS-84 ellipsoid, solved once to 1
 
 from __future__ import annotations
 
+import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -21,6 +23,7 @@ from . import geo
 
 Arr = NDArray[np.float64]
 G0_MPS2 = 9.80665  # only sets the bank angle of a coordinated turn; the physics uses normal gravity
+GROUND_BELOW_START_M = 50.0  # fixed-wing: the ground (landmark bases, rendered ground) lies this far below the start
 _H_CS = 1e-20  # complex step
 
 
@@ -60,6 +63,11 @@ class Trajectory:
     gamma_rad: float = 0.0
     manoeuvre_s: tuple[float, float, float] = (10.0, 30.0, 2.0)
 
+    @property
+    def ground_alt_m(self) -> float:
+        """Height of the ground [m] (landmark bases, rendered ground)."""
+        return self.alt0_m - GROUND_BELOW_START_M
+
     def __post_init__(self) -> None:
         start, dur, blend = self.manoeuvre_s
         if 16.0 / blend * (start + dur + blend) > 700.0:
@@ -82,8 +90,11 @@ class Trajectory:
         return np.stack([v * cg * np.cos(chi), v * cg * np.sin(chi), -v * np.sin(gamma)], axis=-1)
 
 
-def make_trajectory(name: str, duration_s: float | None = None) -> Trajectory:
-    """The named reference trajectories: "paper", "turn", "climb", "crosswind" (default 60 s each)."""
+def make_trajectory(name: str, duration_s: float | None = None) -> Trajectory | MultirotorTrajectory:
+    """The named reference trajectories: fixed-wing "paper", "turn", "climb", "crosswind" (default 60 s each) and
+    the multirotor flights of :data:`MULTIROTOR` (their own default durations, see :func:`make_multirotor`)."""
+    if name in MULTIROTOR:
+        return make_multirotor(name, duration_s)
     d = 60.0 if duration_s is None else float(duration_s)
     kinds: dict[str, dict[str, object]] = {
         "paper": {},
@@ -92,8 +103,175 @@ def make_trajectory(name: str, duration_s: float | None = None) -> Trajectory:
         "crosswind": {"crab_rad": float(np.deg2rad(12.0))},
     }
     if name not in kinds:
-        raise ValueError(f"unknown trajectory {name!r}; choose from {sorted(kinds)}")
+        raise ValueError(f"unknown trajectory {name!r}; choose from {sorted(kinds) + sorted(MULTIROTOR)}")
     return Trajectory(name=name, duration_s=d, **kinds[name])  # type: ignore[arg-type]
+
+
+def _smoothstep(t: NDArray, t0: float, dur: float) -> tuple[NDArray, NDArray]:
+    """S((t − t0)/dur) and dS/dt for the nonic smoothstep S(s) = s⁵(126 − 420s + 540s² − 315s³ + 70s⁴).
+
+    S rises from 0 to 1 over [t0, t0 + dur] with S' = 630 s⁴(1 − s)⁴, so its first four derivatives vanish at both
+    ends: a velocity built from it leaves attitude C³ and body rates C². Exactly 0 or 1 outside (a hover is a
+    hover); the pieces are chosen on the real part, so complex-step differentiation applies within each piece.
+    """
+    s = (t - t0) / dur
+    inside = (s.real > 0.0) & (s.real < 1.0)
+    si = np.where(inside, s, 0.0)
+    poly = si**5 * (126.0 + si * (-420.0 + si * (540.0 + si * (-315.0 + 70.0 * si))))
+    step = np.where(inside, poly, np.where(s.real >= 1.0, 1.0, 0.0))
+    return step, np.where(inside, 630.0 * si**4 * (1.0 - si) ** 4 / dur, 0.0)
+
+
+@dataclass(frozen=True)
+class MultirotorTrajectory:
+    """A multirotor: velocity and yaw as sums of smooth steps, roll and pitch from the thrust direction.
+
+    ``vel_steps`` (start, duration [s], ΔvN, ΔvE, ΔvD [m/s]) add up to the NED velocity, ``yaw_steps`` (start,
+    duration [s], Δyaw [rad]) to the yaw from ``yaw0_rad``; yaw is commanded independently of the course
+    (sideways or backwards flight, spins in hover). The thrust is along body −z, so body z points along
+    g·[0, 0, 1] − a (a the NED acceleration, g normal gravity at the start): roll = atan(a_y / √(a_x² + T²)),
+    pitch = atan(−a_x / T) with T = g − a_D and a_x, a_y the acceleration forward and to the right of the heading.
+    That ignores Coriolis, transport rate and the change of gravity with height (below 1e-3 m/s² here): the
+    specific force is along −z to that level. The vehicle starts at rest on the ground at ``alt0_m``.
+    """
+
+    name: str
+    duration_s: float
+    vel_steps: tuple[tuple[float, float, float, float, float], ...] = ()
+    yaw_steps: tuple[tuple[float, float, float], ...] = ()
+    yaw0_rad: float = float(np.deg2rad(30.0))
+    lat0_rad: float = float(np.deg2rad(30.0))
+    lon0_rad: float = float(np.deg2rad(114.0))
+    alt0_m: float = 50.0
+
+    @property
+    def ground_alt_m(self) -> float:
+        """Height of the ground [m]: the take-off point."""
+        return self.alt0_m
+
+    def _vel_acc(self, t: NDArray) -> tuple[NDArray, NDArray]:
+        v = np.zeros((*t.shape, 3), dtype=t.dtype)
+        a = np.zeros_like(v)
+        for t0, dur, *dv in self.vel_steps:
+            step, rate = _smoothstep(t, t0, dur)
+            v += step[..., None] * np.array(dv)
+            a += rate[..., None] * np.array(dv)
+        return v, a
+
+    def yaw_rad(self, t: ArrayLike) -> NDArray:
+        """Yaw [rad] (not wrapped) at times t [s] (real or complex)."""
+        t = np.asarray(t)
+        yaw = np.full(t.shape, self.yaw0_rad, dtype=np.result_type(t.dtype, float))
+        for t0, dur, dyaw in self.yaw_steps:
+            yaw = yaw + dyaw * _smoothstep(t, t0, dur)[0]
+        return yaw
+
+    def euler_rad(self, t: ArrayLike) -> NDArray:
+        """(N, 3) roll, pitch, yaw [rad] (ZYX) at times t [s] (real or complex)."""
+        t = np.asarray(t)
+        _, a = self._vel_acc(t)
+        yaw = self.yaw_rad(t)
+        cy, sy = np.cos(yaw), np.sin(yaw)
+        ax, ay = cy * a[..., 0] + sy * a[..., 1], -sy * a[..., 0] + cy * a[..., 1]
+        thrust = float(geo.gravity(self.lat0_rad, self.alt0_m)) - a[..., 2]
+        return np.stack([np.arctan(ay / np.sqrt(ax**2 + thrust**2)), np.arctan(-ax / thrust), yaw], axis=-1)
+
+    def vel_n_mps(self, t: ArrayLike) -> NDArray:
+        """(N, 3) NED velocity [m/s] at times t [s] (real or complex)."""
+        return self._vel_acc(np.asarray(t))[0]
+
+
+class _FlightPlan:
+    """Builds a :class:`MultirotorTrajectory` leg by leg: each leg starts when the one before it has ended."""
+
+    def __init__(self, yaw0_deg: float = 30.0) -> None:
+        self.t, self.yaw = 0.0, math.radians(yaw0_deg)
+        self.yaw0 = self.yaw
+        self.vel: list[tuple[float, float, float, float, float]] = []
+        self.yaws: list[tuple[float, float, float]] = []
+
+    def wait(self, dur_s: float) -> _FlightPlan:
+        self.t += dur_s
+        return self
+
+    def until(self, t_s: float) -> _FlightPlan:
+        if t_s < self.t:
+            raise ValueError(f"flight plan already at {self.t:.1f} s, later than {t_s:.1f} s")
+        self.t = t_s
+        return self
+
+    def move(self, rel_deg: float, dist_m: float, speed_mps: float, accel_s: float, up_m: float = 0.0) -> _FlightPlan:
+        """Fly ``dist_m`` horizontally towards heading + ``rel_deg`` (90: sideways right, 180: backwards) and
+        ``up_m`` up, at ``speed_mps`` along the path, from rest to rest: accelerate over ``accel_s``, cruise,
+        stop over ``accel_s`` (the same ramp twice, so the displacement is exact)."""
+        course = self.yaw + math.radians(rel_deg)
+        d = np.array([dist_m * math.cos(course), dist_m * math.sin(course), -up_m])
+        cruise = float(np.linalg.norm(d)) / speed_mps
+        v = d / cruise
+        self.vel += [(self.t, accel_s, *v.tolist()), (self.t + cruise, accel_s, *(-v).tolist())]  # type: ignore[list-item]
+        self.t += cruise + accel_s
+        return self
+
+    def climb(self, up_m: float, speed_mps: float = 2.5, accel_s: float = 3.0) -> _FlightPlan:
+        return self.move(0.0, 0.0, speed_mps, accel_s, up_m)
+
+    def turn(self, dyaw_deg: float, dur_s: float) -> _FlightPlan:
+        """Yaw by ``dyaw_deg`` in place (or while moving) over ``dur_s``; peak rate 2.46 × the mean."""
+        self.yaws.append((self.t, dur_s, math.radians(dyaw_deg)))
+        self.yaw += math.radians(dyaw_deg)
+        self.t += dur_s
+        return self
+
+    def build(self, name: str, duration_s: float) -> MultirotorTrajectory:
+        return MultirotorTrajectory(name, duration_s, tuple(self.vel), tuple(self.yaws), self.yaw0)
+
+
+def _take_off() -> _FlightPlan:
+    """On the ground 5 s, climb 25 m at 2.5 m/s (13 s), hover 2 s: airborne and still from t = 20 s."""
+    return _FlightPlan().wait(5.0).climb(25.0).wait(2.0)
+
+
+def _survey() -> _FlightPlan:
+    p = _take_off()
+    for k in range(4):  # 80 m legs at 6 m/s, 20 m steps across at 4 m/s; stop, then face the next leg
+        p.move(0.0, 80.0, 6.0, 4.0).wait(3.0)
+        if k < 3:
+            side = 90.0 if k % 2 == 0 else -90.0
+            p.turn(side, 4.0).move(0.0, 20.0, 4.0, 3.0).wait(2.0).turn(side, 4.0)
+    return p
+
+
+# name → (flight plan, default duration [s]); docs/multirotor.md describes each one
+MULTIROTOR: dict[str, tuple[Callable[[], _FlightPlan], float]] = {
+    "hover": (lambda: _take_off(), 60.0),
+    "sideways": (
+        lambda: _take_off()
+        .move(90.0, 60.0, 5.0, 4.0).wait(3.0).move(180.0, 60.0, 5.0, 4.0).wait(3.0)
+        .move(-90.0, 60.0, 5.0, 4.0).wait(3.0).move(0.0, 60.0, 5.0, 4.0),
+        110.0,
+    ),
+    "yaw_spin": (
+        lambda: _take_off().turn(360.0, 10.0).wait(5.0).turn(-360.0, 10.0).wait(5.0).turn(360.0, 8.0).wait(2.0)
+        .move(0.0, 60.0, 5.0, 4.0),
+        85.0,
+    ),
+    "survey": (_survey, 170.0),
+    # Land, sit on the ground through the swap (the autopilot's reboot fault, see sitl/scenarios.py), fly again.
+    "battery_swap": (
+        lambda: _take_off().move(0.0, 60.0, 5.0, 4.0).wait(2.0).climb(-25.0, 2.0, 3.0).until(95.0).climb(25.0)
+        .wait(2.0).move(90.0, 60.0, 5.0, 4.0),
+        135.0,
+    ),
+}  # fmt: skip
+
+
+def make_multirotor(name: str, duration_s: float | None = None) -> MultirotorTrajectory:
+    """A multirotor flight of :data:`MULTIROTOR`; ``duration_s`` cuts it short or hovers on (default its own)."""
+    plan, default_s = MULTIROTOR[name]
+    return plan().build(name, default_s if duration_s is None else float(duration_s))
+
+
+AnyTrajectory = Trajectory | MultirotorTrajectory
 
 
 @dataclass(frozen=True)
@@ -119,7 +297,7 @@ class TruthSamples:
 class Truth:
     """Position by integration of the trajectory's velocity; attitude, rates and specific force in closed form."""
 
-    def __init__(self, traj: Trajectory) -> None:
+    def __init__(self, traj: AnyTrajectory) -> None:
         self.traj = traj
 
         def rhs(_t: float, y: Arr) -> list[float]:
