@@ -107,7 +107,7 @@ def make_trajectory(name: str, duration_s: float | None = None) -> Trajectory | 
     return Trajectory(name=name, duration_s=d, **kinds[name])  # type: ignore[arg-type]
 
 
-def _smoothstep(t: NDArray, t0: float, dur: float) -> tuple[NDArray, NDArray]:
+def _smoothstep(t: NDArray, t0: ArrayLike, dur: ArrayLike) -> tuple[NDArray, NDArray]:
     """S((t − t0)/dur) and dS/dt for the nonic smoothstep S(s) = s⁵(126 − 420s + 540s² − 315s³ + 70s⁴).
 
     S rises from 0 to 1 over [t0, t0 + dur] with S' = 630 s⁴(1 − s)⁴, so its first four derivatives vanish at both
@@ -150,21 +150,14 @@ class MultirotorTrajectory:
         return self.alt0_m
 
     def _vel_acc(self, t: NDArray) -> tuple[NDArray, NDArray]:
-        v = np.zeros((*t.shape, 3), dtype=t.dtype)
-        a = np.zeros_like(v)
-        for t0, dur, *dv in self.vel_steps:
-            step, rate = _smoothstep(t, t0, dur)
-            v += step[..., None] * np.array(dv)
-            a += rate[..., None] * np.array(dv)
-        return v, a
+        steps = np.array(self.vel_steps, float).reshape(-1, 5)
+        step, rate = _smoothstep(t[..., None], steps[:, 0], steps[:, 1])  # all steps at once: Truth calls this a lot
+        return step @ steps[:, 2:], rate @ steps[:, 2:]
 
     def yaw_rad(self, t: ArrayLike) -> NDArray:
         """Yaw [rad] (not wrapped) at times t [s] (real or complex)."""
-        t = np.asarray(t)
-        yaw = np.full(t.shape, self.yaw0_rad, dtype=np.result_type(t.dtype, float))
-        for t0, dur, dyaw in self.yaw_steps:
-            yaw = yaw + dyaw * _smoothstep(t, t0, dur)[0]
-        return yaw
+        steps = np.array(self.yaw_steps, float).reshape(-1, 3)
+        return self.yaw0_rad + _smoothstep(np.asarray(t)[..., None], steps[:, 0], steps[:, 1])[0] @ steps[:, 2]
 
     def euler_rad(self, t: ArrayLike) -> NDArray:
         """(N, 3) roll, pitch, yaw [rad] (ZYX) at times t [s] (real or complex)."""
