@@ -132,11 +132,11 @@ def test_body_rate_is_the_dcm_derivative() -> None:
 @pytest.mark.parametrize("name", NAMES)
 def test_thrust_is_along_body_minus_z(name: str) -> None:
     """A multirotor's only force besides gravity is its thrust: the specific force lies along body −z, up to the
-    Coriolis and transport-rate terms the attitude leaves out (2Ω·v < 1e-3 m/s² at 6 m/s)."""
+    Coriolis and transport-rate terms the attitude leaves out (2Ω·v < 9e-4 m/s² at 6 m/s; 4.4e-4 measured)."""
     truth = _truth(name)
     s = truth.state(np.arange(0.0, truth.traj.duration_s, 0.02))
     f = s.f_b_mps2
-    assert np.hypot(f[:, 0], f[:, 1]).max() < 1.2e-3
+    assert np.hypot(f[:, 0], f[:, 1]).max() < 6e-4
     assert (f[:, 2] < -7.5).all()  # at most 2 m/s² of downward acceleration (the end of a climb)
     tilt = np.degrees(np.arccos(np.cos(s.euler_rad[:, 0]) * np.cos(s.euler_rad[:, 1])))
     assert 15.0 < tilt.max() < 25.0 or name == "hover"  # the legs lean the vehicle; the hover never does
