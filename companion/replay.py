@@ -120,6 +120,9 @@ class ReplayResult:
     gps: Rate = field(default_factory=Rate)  # GPS messages (GPS_RAW_INT; DataFlash GPS), stamped by the receiver
     imu_other_instances: Counter = field(default_factory=Counter)  # the IMU message with another instance id
     truncated: str | None = None  # where the log is cut off and how much of it was read
+    # ArduPilot's AHRS_TRIM_X/Y [rad]: its ATT/AHR2 are of the vehicle body, trimmed from the IMU frame we estimate;
+    # added back to the reference so both describe the IMU frame
+    reference_trim_rad: tuple[float, float] = (0.0, 0.0)
     wall_s: float = 0.0
     service: object = None
 
@@ -446,7 +449,8 @@ class Replayer:
         svc = self._service(self.cfg, res)
         imu = DataflashImu(self.imu_instance, nominal_rate_hz=50.0)
         self._accepts = imu.accepts
-        types = ["IMU", "IMU2", "IMU3", "GPS", "ATT", "AHR2"]
+        types = ["IMU", "IMU2", "IMU3", "GPS", "ATT", "AHR2", "PARM"]
+        trim = {"AHRS_TRIM_X": 0.0, "AHRS_TRIM_Y": 0.0}
         imu_add, gps_add = res.imu.add, res.gps.add
         with self._bar(sum(res.inputs[t] for t in types), "msg") as bar:
             for msg in self._paced(_messages(conn, res, types), res):
@@ -473,7 +477,15 @@ class Replayer:
                     t = boot_time_s(msg)
                     if t is not None:
                         r, p, y = (math.radians(float(v)) for v in (msg.Roll, msg.Pitch, msg.Yaw))
+                        # EKF1 reports euler − trim and DCM rotates by it; to first order in the trim (≈1°) the
+                        # same: adding it back gives the IMU frame's attitude
+                        r, p = r + trim["AHRS_TRIM_X"], p + trim["AHRS_TRIM_Y"]
                         res.reference.setdefault(f"autopilot {mtype}", []).append((t, r, p, y))
+                elif mtype == "PARM":
+                    name, value = getattr(msg, "Name", ""), getattr(msg, "Value", None)
+                    if name in trim and isinstance(value, int | float) and math.isfinite(value) and abs(value) < 0.2:
+                        trim[name] = float(value)
+                        res.reference_trim_rad = (trim["AHRS_TRIM_X"], trim["AHRS_TRIM_Y"])
                 elif mtype == "IMU":  # newer logs: every instance in IMU, with an instance field I
                     res.imu_other_instances[getattr(msg, "I", 0)] += 1
 
@@ -946,7 +958,9 @@ def run_replay(args) -> int:
             span = f"{args.compare_after:.0f} s after the first estimate" + (
                 f" to t = {args.compare_until:.0f} s" if math.isfinite(args.compare_until) else ""
             )
-            print(f"  vs {name}, {span}: " + ", ".join(parts))
+            tx, ty = np.degrees(res.reference_trim_rad)
+            trim = f" (its AHRS_TRIM {tx:.2f}°/{ty:.2f}° added back)" if tx or ty else ""
+            print(f"  vs {name}{trim}, {span}: " + ", ".join(parts))
     if args.csv:
         write_csv(Path(args.csv), res)
         print(f"  wrote {args.csv}")

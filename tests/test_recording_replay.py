@@ -248,6 +248,25 @@ def test_real_arducopter_log_replays_against_its_own_attitude(tmp_path: Path) ->
     assert {f.name for f in files} >= {"state.png", "position.png", "innovations.png", "reference_difference.png"}
 
 
+def test_dataflash_reference_is_rotated_back_by_ahrs_trim() -> None:
+    """ArduPilot's ATT and AHR2 are euler − AHRS_TRIM (the vehicle body, not the IMU frame the filter estimates;
+    this log's trim is 1.18° roll, 0.30° pitch): the replay's reference adds the logged trim back."""
+    from pymavlink.DFReader import DFReader_binary
+
+    path = shared_data("mavlink", "arducopter_real_log171.bin")
+    log = DFReader_binary(str(path))
+    first = log.recv_match(type="ATT")
+    log.rewind()
+    trim = {m.Name: m.Value for m in iter(lambda: log.recv_match(type="PARM"), None) if m.Name.startswith("AHRS_TRIM")}
+    cfg = load_config(Path(__file__).resolve().parents[1] / "config" / "arducopter_log.toml")
+    res = Replayer(cfg, progress=False).run(path)
+    _, roll, pitch, yaw = res.reference["autopilot ATT"][0]
+    assert roll == pytest.approx(np.radians(first.Roll) + trim["AHRS_TRIM_X"], abs=1e-9)
+    assert pitch == pytest.approx(np.radians(first.Pitch) + trim["AHRS_TRIM_Y"], abs=1e-9)
+    assert yaw == pytest.approx(np.radians(first.Yaw), abs=1e-9)
+    assert res.reference_trim_rad == pytest.approx((trim["AHRS_TRIM_X"], trim["AHRS_TRIM_Y"]))
+
+
 @pytest.fixture(scope="module")
 def sim_tlog(tmp_path_factory) -> tuple[Path, Path, object]:
     """A 40 s simulated flight as a tlog (RAW_IMU 100 Hz, GPS_RAW_INT 1 Hz) and its feature tracks (10 Hz) in an
