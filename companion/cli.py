@@ -56,6 +56,7 @@ def _parser() -> argparse.ArgumentParser:
         "--gcs", default=None, metavar="URL", help="ground-station endpoint, enables gcs (e.g. udpout:10.0.0.2:14550)"
     )
     rn.add_argument("--imu-message", default=None, help="override imu.message (auto, RAW_IMU, HIGHRES_IMU, ...)")
+    _imu_profile_option(rn)
     rn.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     rn.add_argument("--health-file", default=None, help="write counters and rates as JSON here on exit")
     rn.add_argument("--zenoh-listen", action="append", default=None, help="override zenoh.listen (repeatable)")
@@ -108,6 +109,7 @@ def _parser() -> argparse.ArgumentParser:
     )
     rp.add_argument("--plot", default=None, help="write PNG figures into this directory")
     rp.add_argument("--imu-message", default=None, help="tlog/MCAP: the IMU message (default from the config)")
+    _imu_profile_option(rp)
     rp.add_argument(
         "--imu-instance",
         type=int,
@@ -137,7 +139,23 @@ def _parser() -> argparse.ArgumentParser:
     isd.add_argument(
         "--executable", default=None, metavar="PATH", help="ExecStart= executable (default: this companion script)"
     )
+    isd.add_argument(
+        "--profile", default=None, metavar="NAME",
+        help="IMU profile written into a new companion.toml: pixhawk (default), multirotor-vibration, paper, "
+        "paper-raw-imu (companion/nav/imu_profiles.py); unknown: exit 2, nothing written",
+    )  # fmt: skip
     return p
+
+
+def _imu_profile_option(p: argparse.ArgumentParser) -> None:
+    """``--imu-profile NAME``, the same for run and replay: as if the configuration said [filter.imu] profile."""
+    from companion.nav.imu_profiles import PROFILES
+
+    p.add_argument(
+        "--imu-profile", default=None, choices=tuple(PROFILES), metavar="NAME",
+        help=f"the IMU the filter assumes, as [filter.imu] profile ({', '.join(PROFILES)}); the file's explicit "
+        "densities still override (MCAP: the recorded configuration)",
+    )  # fmt: skip
 
 
 def _foxglove_option(p: argparse.ArgumentParser) -> None:
@@ -211,7 +229,7 @@ def _run(args: argparse.Namespace) -> int:
     from companion.config import ConfigError, load_config
 
     try:
-        cfg = load_config(args.config)
+        cfg = load_config(args.config, args.imu_profile)
     except ConfigError as e:
         print(f"companion: error: {e}", file=sys.stderr)
         return 2

@@ -18,7 +18,8 @@ from companion.adapters.mavlink_ingest import IMU_AUTO, IMU_MESSAGES
 from companion.config_schema import problem
 from companion.gcs_config import DiagnosticsConfig, GcsConfig, SigningConfig
 from companion.gcs_config import validate as validate_gcs
-from companion.nav.config import FilterConfig
+from companion.nav.config import FilterConfig, apply_imu_profile
+from companion.nav.imu_profiles import DEFAULT_PROFILE, PROFILES
 from companion.tomlconf import ConfigError, apply_table
 
 
@@ -94,10 +95,8 @@ class RecordingConfig:
 
 
 def _service_filter() -> FilterConfig:
-    """The paper's IMU noise plus RAW_IMU's quantization (1 mG, 1 mrad/s at 100 Hz), as in config/companion.toml."""
-    f = FilterConfig()
-    f.imu.gyro_noise_rps_per_sqrt_hz = 1e-3
-    f.imu.accel_noise_mps2_per_sqrt_hz = 3e-4
+    """A Pixhawk-class IMU (the ``pixhawk`` profile, companion/nav/imu_profiles.py), as in config/companion.toml."""
+    f = apply_imu_profile(FilterConfig(), DEFAULT_PROFILE)
     # For receivers that report no accuracy (DataFlash logs, old GPS_RAW_INT): a real u-blox, not the paper.
     f.gps.sigma_pos_ne_m = 2.5
     f.gps.sigma_pos_d_m = 5.0
@@ -172,6 +171,8 @@ def validate(cfg: ServiceConfig) -> None:
     """Everything a configuration must satisfy (ranges, endpoints, IMU message, ground-station tables); raises
     :class:`ConfigError` naming the key."""
     validate_schema(cfg)
+    if cfg.filter.imu.profile not in PROFILES:
+        raise ConfigError(f"'filter.imu.profile' must be one of {', '.join(PROFILES)} (got {cfg.filter.imu.profile!r})")
     for key in ("listen", "connect"):
         for ep in getattr(cfg.zenoh, key):
             if not re.fullmatch(r"[a-z0-9]+/[^\s]+", ep):
@@ -183,17 +184,32 @@ def validate(cfg: ServiceConfig) -> None:
     validate_gcs(cfg)
 
 
+def apply_imu_profile_key(cfg: ServiceConfig, table: dict[str, Any]) -> None:
+    """``[filter.imu] profile``, if the table has one, onto ``cfg`` before the table's other keys, so that explicit
+    densities in the same table override single values of the profile whatever their order."""
+    imu = table.get("filter", {}).get("imu", {}) if isinstance(table.get("filter"), dict) else {}
+    if not isinstance(imu, dict) or "profile" not in imu:
+        return
+    name = imu["profile"]
+    if not isinstance(name, str) or name not in PROFILES:
+        raise ConfigError(f"'filter.imu.profile' must be one of {', '.join(PROFILES)} (got {name!r})")
+    apply_imu_profile(cfg.filter, name)
+
+
 def config_from_dict(table: dict[str, Any]) -> ServiceConfig:
     """A configuration from a plain table (e.g. the one stored in a recording), validated like a file."""
     cfg = ServiceConfig()
+    apply_imu_profile_key(cfg, table)
     apply_table(cfg, table, "")
     validate(cfg)
     return cfg
 
 
-def load_config(path: Path | None) -> ServiceConfig:
-    """Defaults, overlaid with the TOML file when given. Raises :class:`ConfigError` naming the key."""
+def load_config(path: Path | None, imu_profile: str | None = None) -> ServiceConfig:
+    """Defaults, overlaid with the TOML file when given. ``imu_profile``: as if the file's ``[filter.imu]`` said
+    ``profile = NAME`` (its explicit densities still override). Raises :class:`ConfigError` naming the key."""
     cfg = ServiceConfig()
+    table: dict[str, Any] = {}
     if path is not None:
         try:
             table = tomllib.loads(Path(path).read_text())
@@ -207,7 +223,12 @@ def load_config(path: Path | None) -> ServiceConfig:
             raise ConfigError(f"{path}: arrays or tables nested too deeply") from None
         except ValueError as e:  # tomllib's int() of an integer of more than 4300 digits
             raise ConfigError(f"{path}: {e}") from None
-        apply_table(cfg, table, "")
+    if imu_profile is not None:
+        imu = table.setdefault("filter", {}).setdefault("imu", {}) if isinstance(table.get("filter", {}), dict) else {}
+        if isinstance(imu, dict):
+            imu["profile"] = imu_profile
+    apply_imu_profile_key(cfg, table)
+    apply_table(cfg, table, "")
     resolve_directories(cfg)
     validate(cfg)
     return cfg

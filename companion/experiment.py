@@ -16,7 +16,7 @@ from numpy.typing import NDArray
 from scipy.stats import chi2
 
 from companion.nav import state as st
-from companion.nav.config import FilterConfig
+from companion.nav.config import FilterConfig, apply_imu_profile
 from companion.nav.filter import initial_covariance
 from companion.nav.navigator import Navigator
 from companion.nav.rotation import wrap_pi
@@ -50,7 +50,7 @@ class RunResult:
 
 def run_once(seed: int, vision: bool, paper_case: bool, cfg: FilterConfig | None = None) -> RunResult:
     """One simulated flight of the paper scenario through the navigator; errors sampled at 10 Hz."""
-    cfg = cfg or FilterConfig()
+    cfg = cfg or apply_imu_profile(FilterConfig(), "paper")  # the IMU the paper scenario flies
     cfg.vision.enabled = vision
     overrides = {} if paper_case else {"imu": {"gyro_bias_rps": None, "accel_bias_mps2": None}}
     sim = simulate(make_scenario("paper", **overrides), seed, camera=vision)

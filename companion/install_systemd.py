@@ -6,6 +6,8 @@
   drop-in (``systemctl edit companion``).
 - ``/etc/companion/companion.toml`` and ``camera.toml`` from ``config/`` only when absent: an existing
   configuration is never overwritten.
+- ``--profile NAME`` sets ``[filter.imu] profile`` in a newly written ``companion.toml`` (the IMU the filter
+  assumes, companion/nav/imu_profiles.py); an unknown name is refused before anything is written.
 - ``--dest DIR`` puts everything under DIR (a staging root, like DESTDIR: the paths inside the units stay
   ``/etc/companion/...``); ``--dry-run`` writes nothing and shows what would be written.
 """
@@ -21,6 +23,7 @@ UNITS = ("companion.service", "companion-camera.service")
 CONFIGS = ("companion.toml", "camera.toml")
 ROOT = Path(__file__).resolve().parents[1]  # the source checkout (editable install)
 _EXEC = re.compile(r"^(ExecStart=[-@:+!]*)(\S*/companion)(?=\s|$)", re.MULTILINE)
+_PROFILE = re.compile(r'^(profile\s*=\s*)"[^"]*"', re.MULTILINE)
 
 
 class InstallError(Exception):
@@ -50,6 +53,20 @@ def render_unit(text: str, executable: Path | str) -> str:
     return out
 
 
+def render_config(text: str, profile: str | None) -> str:
+    """companion.toml with its ``[filter.imu] profile = "..."`` line set to ``profile`` (None: unchanged)."""
+    from companion.nav.imu_profiles import PROFILES
+
+    if profile is None:
+        return text
+    if profile not in PROFILES:
+        raise InstallError(f"unknown IMU profile {profile!r} for --profile: one of {', '.join(PROFILES)}")
+    out, n = _PROFILE.subn(lambda m: f'{m.group(1)}"{profile}"', text, count=1)
+    if n == 0:
+        raise InstallError('no `profile = "..."` line in config/companion.toml')
+    return out
+
+
 def _source(*parts: str) -> Path:
     p = ROOT.joinpath(*parts)
     if not p.is_file():
@@ -57,18 +74,21 @@ def _source(*parts: str) -> Path:
     return p
 
 
-def install(dest: Path, executable: Path, dry_run: bool = False, out=print) -> int:
+def install(dest: Path, executable: Path, dry_run: bool = False, out=print, profile: str | None = None) -> int:
     unit_dir = dest / "etc" / "systemd" / "system"
     conf_dir = dest / "etc" / "companion"
     planned: list[tuple[Path, str, str]] = []  # (path, text, what)
     for unit in UNITS:
         planned.append((unit_dir / unit, render_unit(_source("systemd", unit).read_text(), executable), "unit"))
     for conf in CONFIGS:
-        planned.append((conf_dir / conf, _source("config", conf).read_text(), "config"))
+        text = _source("config", conf).read_text()
+        planned.append((conf_dir / conf, render_config(text, profile) if conf == "companion.toml" else text, "config"))
     verb = "would write" if dry_run else "wrote"
     for path, text, what in planned:
         if what == "config" and path.exists():
             out(f"kept     {path} (exists; never overwritten)")
+            if profile is not None and path.name == "companion.toml":
+                out(f'           --profile {profile} not applied: set [filter.imu] profile = "{profile}" there')
             continue
         if not dry_run:
             try:
@@ -91,7 +111,8 @@ def install(dest: Path, executable: Path, dry_run: bool = False, out=print) -> i
         )
     out("")
     out("next steps:")
-    out('  1. edit /etc/companion/companion.toml: [link] url (e.g. "/dev/ttyAMA0") and baud, vehicle, [zenoh]')
+    out('  1. edit /etc/companion/companion.toml: [link] url (e.g. "/dev/ttyAMA0") and baud, vehicle, [zenoh],')
+    out("     [filter.imu] profile (the IMU the filter assumes; --profile NAME sets it at install)")
     out("     and /etc/companion/camera.toml: source (v4l2:/dev/video0 by default), intrinsics, vehicle")
     out("  2. sudo systemctl daemon-reload")
     out("  3. sudo systemctl enable --now --no-block companion.service companion-camera.service")
@@ -107,7 +128,7 @@ def run_install_systemd(args: argparse.Namespace) -> int:
         exe = Path(args.executable).absolute() if args.executable else companion_executable()
         if args.executable and not exe.is_file():
             raise InstallError(f"--executable {exe} is not a file")
-        return install(Path(args.dest or "/"), exe, dry_run=args.dry_run)
+        return install(Path(args.dest or "/"), exe, dry_run=args.dry_run, profile=getattr(args, "profile", None))
     except InstallError as e:
         print(f"companion: error: {e}", file=sys.stderr)
         return 2

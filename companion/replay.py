@@ -898,7 +898,7 @@ class _HeldWarnings(logging.Handler):
 def run_replay(args) -> int:
     path = Path(args.log)
     try:
-        cfg = load_config(args.config)
+        cfg = load_config(args.config, getattr(args, "imu_profile", None))
     except ValueError as e:
         print(f"companion: error: {e}", file=sys.stderr)
         return EXIT_REFUSED

@@ -683,6 +683,8 @@ def run(args: argparse.Namespace) -> int:
     kw: dict[str, Any] = {"imu": {"rate_hz": float(args.imu_rate)}}
     if args.duration is not None:
         kw["duration_s"] = args.duration
+    if getattr(args, "imu_profile", None):
+        kw["imu_profile"] = args.imu_profile
     scenario = make_scenario(args.scenario, **kw)
     links = [conn]  # link_drop reopens: the last one is closed at the end
 

@@ -9,6 +9,8 @@ import os
 import re
 import sys
 
+from companion.nav.imu_profiles import PROFILES
+
 SCENARIOS = ("paper", "turn", "climb", "crosswind")
 ZENOH_CONNECT, ZENOH_LISTEN = "tcp/127.0.0.1:7447", "tcp/127.0.0.1:7448"
 CAMERA_RATE_HZ = (10.0, 30.0)  # allowed --camera-rate
@@ -78,6 +80,9 @@ def _parser() -> _Parser:
                    help="autopilot type the HEARTBEAT announces (MAV_AUTOPILOT_ARDUPILOTMEGA or _PX4); the stream "
                    "is the same, --imu-msg picks its IMU message (PX4: highres); default ardupilot")  # fmt: skip
     p.add_argument("--imu-rate", type=float, default=100.0, metavar="HZ", help="simulated IMU rate (default 100)")
+    p.add_argument("--imu-profile", choices=tuple(PROFILES), default=None, metavar="NAME",
+                   help="fly this IMU profile (companion/nav/imu_profiles.py: "
+                   f"{', '.join(PROFILES)}) instead of the paper's IMU")  # fmt: skip
     p.add_argument("--fault", type=_fault, action="append", metavar="KIND[:START[:DURATION]]", help="see below")
     p.add_argument("--describe", action="store_true", help="summarise the scenario's sensors offline and exit")
     c = p.add_argument_group("camera (Zenoh)")

@@ -12,7 +12,7 @@ from numpy.typing import NDArray
 
 from companion.nav.types import GpsFix, ImuSample, TrackFrame
 
-from .sensors import CameraModel, CameraSim, GpsModel, GpsSim, ImuErrorModel, ImuSim, make_landmarks
+from .sensors import CameraModel, CameraSim, GpsModel, GpsSim, ImuErrorModel, ImuSim, imu_model_fields, make_landmarks
 from .trajectory import Trajectory, Truth, make_trajectory
 
 MG_MPS2 = 9.80665e-3
@@ -45,13 +45,21 @@ def make_scenario(name: str, **overrides: Any) -> Scenario:
 
     ``overrides``: ``duration_s``, or a field of :class:`Scenario` given either as a whole object or as a dict
     of field changes, e.g. ``make_scenario("turn", imu={"rate_hz": 400.0})``. In "paper" the IMU biases are the
-    paper's deterministic +0.001 rad/s and +1 mg on every axis; elsewhere they are drawn.
+    paper's deterministic +0.001 rad/s and +1 mg on every axis; elsewhere they are drawn. ``imu_profile``: fly
+    that IMU profile of companion/nav/imu_profiles.py instead of the paper's IMU (noise, bias random walks, biases
+    drawn with its initial σ, also in "paper"), so the flight matches what a filter with that profile assumes.
     """
+    imu_profile = overrides.pop("imu_profile", None)
     fixed = {"gyro_bias_rps": (1e-3,) * 3, "accel_bias_mps2": (MG_MPS2,) * 3} if name == "paper" else {}
+    imu: dict[str, Any] = {"gyro_noise_rps": 0.01, "accel_noise_mps2": 0.1 * MG_MPS2, **fixed}
+    if imu_profile is not None:
+        imu_over = overrides.get("imu")
+        rate = float(imu_over.get("rate_hz", 100.0)) if isinstance(imu_over, dict) else 100.0
+        imu = imu_model_fields(imu_profile, rate)  # per-sample σ at the rate it will run
     sc = Scenario(
         name,
         make_trajectory(name, overrides.pop("duration_s", None)),
-        ImuErrorModel(rate_hz=100.0, gyro_noise_rps=0.01, accel_noise_mps2=0.1 * MG_MPS2, **fixed),
+        ImuErrorModel(rate_hz=100.0, **imu),
         GpsModel(rate_hz=1.0, sigma_ne_m=3.7, sigma_d_m=1.0, sigma_vel_mps=0.1),
         CameraModel(rate_hz=10.0, width_px=640, height_px=480, hfov_deg=40.0, pixel_sigma=2.0, max_range_m=150.0),
     )

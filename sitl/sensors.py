@@ -48,6 +48,22 @@ class ImuErrorModel:
     accel_bias_rw_mps2_per_sqrt_s: float = 0.0
 
 
+def imu_model_fields(profile_name: str, rate_hz: float) -> dict[str, float]:
+    """The :class:`ImuErrorModel` fields that fly the named profile of companion/nav/imu_profiles.py at ``rate_hz``:
+    per-sample σ = density·√rate, the bias random walks, and biases drawn with the profile's initial σ."""
+    from companion.nav.imu_profiles import profile
+
+    p = profile(profile_name)
+    return {
+        "gyro_noise_rps": p.gyro_noise_rps_per_sqrt_hz * rate_hz**0.5,
+        "accel_noise_mps2": p.accel_noise_mps2_per_sqrt_hz * rate_hz**0.5,
+        "gyro_bias_sigma_rps": p.gyro_bias_sigma_rps,
+        "accel_bias_sigma_mps2": p.accel_bias_sigma_mps2,
+        "gyro_bias_rw_rps_per_sqrt_s": p.gyro_bias_rw_rps_per_sqrt_s,
+        "accel_bias_rw_mps2_per_sqrt_s": p.accel_bias_rw_mps2_per_sqrt_s,
+    }
+
+
 class ImuSim:
     """An integrating IMU: ideal increments from the truth plus the error model."""
 

@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from .imu_profiles import PAPER, profile
 from .rotation import C_B_C_NOSE
 
 G0 = 9.80665
@@ -14,12 +14,14 @@ G0 = 9.80665
 
 @dataclass
 class ImuNoiseConfig:
-    """Continuous-time IMU noise densities. The paper's 0.01 rad/s and 0.1 mg per 100 Hz sample are σ·√dt."""
+    """Continuous-time IMU noise densities; by default the paper's (companion/nav/imu_profiles.py). ``profile``
+    names the profile they were set from (explicit values may since have overridden single ones)."""
 
-    gyro_noise_rps_per_sqrt_hz: float = 0.01 / math.sqrt(100.0)
-    accel_noise_mps2_per_sqrt_hz: float = 0.1e-3 * G0 / math.sqrt(100.0)
-    gyro_bias_rw_rps_per_sqrt_s: float = 1e-6
-    accel_bias_rw_mps2_per_sqrt_s: float = 1e-5
+    profile: str = "paper"
+    gyro_noise_rps_per_sqrt_hz: float = PAPER.gyro_noise_rps_per_sqrt_hz
+    accel_noise_mps2_per_sqrt_hz: float = PAPER.accel_noise_mps2_per_sqrt_hz
+    gyro_bias_rw_rps_per_sqrt_s: float = PAPER.gyro_bias_rw_rps_per_sqrt_s
+    accel_bias_rw_mps2_per_sqrt_s: float = PAPER.accel_bias_rw_mps2_per_sqrt_s
 
 
 @dataclass
@@ -31,8 +33,8 @@ class InitialSigmaConfig:
     vel_mps: float = 2.0
     roll_pitch_rad: float = 0.2
     yaw_rad: float = 0.2
-    gyro_bias_rps: float = 1.0e-3
-    accel_bias_mps2: float = 1.0e-3 * G0
+    gyro_bias_rps: float = PAPER.gyro_bias_sigma_rps
+    accel_bias_mps2: float = PAPER.accel_bias_sigma_mps2
     # Initialization from a GPS fix (not used when the initial state is given, as in the experiment):
     vel_d_unmeasured_mps: float = 1.0  # vertical velocity when the receiver gives none (taken as 0)
     # Heading comes from the course over ground, so initialize only once the vehicle moves this fast [m/s]
@@ -87,3 +89,18 @@ class FilterConfig:
     vision: VisionConfig = field(default_factory=VisionConfig)
     cov_interval_s: float = 0.1  # covariance propagated in steps this long (paper run vs 0.05 s: 1e-5 deg)
     max_imu_gap_s: float = 0.5  # a longer gap is reported and the strapdown history dropped
+
+
+def apply_imu_profile(cfg: FilterConfig, name: str) -> FilterConfig:
+    """Set the IMU densities, bias random walks and initial bias σ of ``cfg`` from the named profile (in place;
+    returns ``cfg``). ValueError for an unknown name."""
+    p = profile(name)
+    imu = cfg.imu
+    imu.profile = name
+    imu.gyro_noise_rps_per_sqrt_hz = p.gyro_noise_rps_per_sqrt_hz
+    imu.accel_noise_mps2_per_sqrt_hz = p.accel_noise_mps2_per_sqrt_hz
+    imu.gyro_bias_rw_rps_per_sqrt_s = p.gyro_bias_rw_rps_per_sqrt_s
+    imu.accel_bias_rw_mps2_per_sqrt_s = p.accel_bias_rw_mps2_per_sqrt_s
+    cfg.init.gyro_bias_rps = p.gyro_bias_sigma_rps
+    cfg.init.accel_bias_mps2 = p.accel_bias_sigma_mps2
+    return cfg
