@@ -300,6 +300,8 @@ def write_config(out: Path, imu_rate: float) -> Path:
     cfg.write_text(
         f'state_directory = "{out}"\n'
         "summary_interval_s = 1.0\n"
+        "[filter.imu]\n"
+        'profile = "paper-raw-imu"\n'  # the paper scenario's IMU, as the simulator flies it
         "[imu]\n"
         f"rate_hz = {float(imu_rate)}\n"
         "[recording]\n"

@@ -51,7 +51,8 @@ def main(argv: list[str] | None = None) -> int:
     comp = subprocess.Popen(
         [str(BIN / "companion"), "run", "--link", f"udpin:127.0.0.1:{port}", "--health-file", str(health),
          "--record-dir", str(args.out / "recordings"), "--zenoh-listen", f"tcp/127.0.0.1:{zport}",
-         "--gcs", f"udpout:127.0.0.1:{gport}", "--foxglove", str(fport)],
+         "--gcs", f"udpout:127.0.0.1:{gport}", "--foxglove", str(fport),
+         "--imu-profile", "paper-raw-imu"],  # every scenario flies the paper's IMU through RAW_IMU
         stdout=logs["companion"], stderr=subprocess.STDOUT,
     )  # fmt: skip
     cam = None

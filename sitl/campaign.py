@@ -166,7 +166,8 @@ def fly(run: Run, out: Path) -> dict[str, Any]:
     for f in (score, health):
         f.unlink(missing_ok=True)
     zport, sport = free_port(socket.SOCK_STREAM), free_port(socket.SOCK_STREAM)
-    comp = [str(BIN / "companion"), "run", "--health-file", str(health), "--record-dir", str(out / "rec")]
+    comp = [str(BIN / "companion"), "run", "--health-file", str(health), "--record-dir", str(out / "rec"),
+            "--imu-profile", "paper-raw-imu"]  # the paper scenario's IMU through RAW_IMU
     comp += ["--zenoh-listen", f"tcp/127.0.0.1:{zport}"] if run.vision else ["--no-zenoh"]
     sim = [str(BIN / "companion-sitl"), "--scenario", "paper", "--speedup", f"{run.speedup:g}", "--duration",
            f"{run.duration_s:g}", "--seed", str(run.seed), "--score", str(score), "--trace", str(out / "trace.csv"),

@@ -33,6 +33,7 @@ def _fly(
     faults: list[str],
     tcp: bool = False,
     sim_args: tuple[str, ...] = (),
+    imu_profile: str | None = "paper-raw-imu",  # the paper's IMU through RAW_IMU, as the simulator flies it
 ) -> tuple:
     score, health = tmp / "score.json", tmp / "health.json"
     comp = [
@@ -45,6 +46,7 @@ def _fly(
         "--no-zenoh",
         "--record-dir",
         str(tmp / "rec"),
+        *(("--imu-profile", imu_profile) if imu_profile else ()),
     ]
     sim = [
         str(BIN / "companion-sitl"),
@@ -109,7 +111,8 @@ def test_udp_with_bad_input(tmp_path: Path) -> None:
 @pytest.mark.live
 def test_px4_style_flight_with_the_default_config(tmp_path: Path) -> None:
     """PX4 streams HIGHRES_IMU and no RAW_IMU: with the default configuration and no option the service takes
-    HIGHRES_IMU from the PX4 HEARTBEAT, asks for it at 100 Hz, and navigates."""
+    HIGHRES_IMU from the PX4 HEARTBEAT, asks for it at 100 Hz, and navigates (the IMU profile aside: like every
+    flight here, the filter assumes the paper's IMU that the simulator flies)."""
     port = free_port()
     s, h = _fly(tmp_path, f"udpout:127.0.0.1:{port}", f"udpin:127.0.0.1:{port}", 40.0, [],
                 sim_args=("--imu-msg", "highres", "--autopilot", "px4"))  # fmt: skip

@@ -79,7 +79,7 @@ def _ports() -> tuple[int, int, int]:
 def _companion(tmp: Path, mport: int, zport: int) -> list[str]:
     return [str(BIN / "companion"), "run", "--link", f"udpin:127.0.0.1:{mport}", "--zenoh-listen",
             f"tcp/127.0.0.1:{zport}", "--record-dir", str(tmp / "rec"),
-            "--health-file", str(tmp / "health.json")]  # fmt: skip
+            "--health-file", str(tmp / "health.json"), "--imu-profile", "paper-raw-imu"]  # fmt: skip
 
 
 def _sitl(tmp: Path, mport: int, zport: int, sport: int, camera: str, speedup: float) -> list[str]:

@@ -301,7 +301,8 @@ def sim_tlog(tmp_path_factory) -> tuple[Path, Path, object]:
 @pytest.fixture(scope="module")
 def sim_replay(sim_tlog):
     tlog, tracks, _ = sim_tlog
-    return Replayer(load_config(None), progress=False).run(tlog, tracks)
+    # The paper scenario's IMU through RAW_IMU: the filter assumes what the simulator flies
+    return Replayer(load_config(None, "paper-raw-imu"), progress=False).run(tlog, tracks)
 
 
 def test_tlog_with_tracks_from_mcap(sim_tlog, sim_replay) -> None:

@@ -86,6 +86,10 @@ def write_ulog(path: Path, rows: list[tuple[int, str, tuple]], formats: dict | N
     path.write_bytes(bytes(out))
 
 
+# The paper scenario flies the paper's IMU; the filter assumes it (the service's previous default densities).
+SIM_PROFILE = "paper-raw-imu"
+
+
 @pytest.fixture(scope="module")
 def sim():
     return simulate(make_scenario("paper", duration_s=60.0), 11, camera=False)
@@ -115,7 +119,7 @@ def _rows(sim, imu_topic: str, gps_topic: str) -> list[tuple[int, str, tuple]]:
 
 def _direct(sim) -> list:
     """The same flight's samples handed to the service in the core's types, in arrival order: the reference."""
-    cfg = load_config(None)
+    cfg = load_config(None, SIM_PROFILE)
     cfg.zenoh.enabled = False
     svc = CompanionService(cfg, _SinkConn(pack=False), None, replay=True)
     out: list = []
@@ -149,7 +153,7 @@ def test_ulog_replay_tracks_the_truth(sim, tmp_path: Path, imu_topic: str, gps_t
     delay and PX4's already coning-corrected increments are all that differs; measured: 0.23°, 0.9° of 10°)."""
     path = tmp_path / "f.ulg"
     write_ulog(path, _rows(sim, imu_topic, gps_topic))
-    res = Replayer(load_config(None), progress=False).run(path)
+    res = Replayer(load_config(None, SIM_PROFILE), progress=False).run(path)
     assert res.kind == "ulog" and res.truncated is None
     assert res.imu.n == len(sim.imu) and res.gps.n == len(sim.gps)
     assert res.inputs[imu_topic] == len(sim.imu) and res.inputs[gps_topic] == len(sim.gps)
