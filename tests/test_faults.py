@@ -353,7 +353,7 @@ def test_fault_windows_recovery() -> None:
 # ---- in process: the navigator on an IMU gap and on duplicated GPS fixes ---------------------------------------
 def _navigate(seed: int, gap: tuple[float, float] | None = None, dup_gps: bool = False) -> tuple[Navigator, list]:
     cfg = FilterConfig()
-    cfg.imu.gyro_noise_rps_per_sqrt_hz, cfg.imu.accel_noise_mps2_per_sqrt_hz = 0.001, 0.0003  # the service's
+    cfg.imu.gyro_noise_rps_per_sqrt_hz, cfg.imu.accel_noise_mps2_per_sqrt_hz = 0.001, 0.0003  # paper-raw-imu
     cfg.vision.enabled = False
     sim = simulate(make_scenario("paper", duration_s=45.0), seed, camera=False)
     nav, out = Navigator(cfg), []

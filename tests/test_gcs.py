@@ -229,10 +229,12 @@ def test_live_parameters_reach_the_running_filter(tmp_path: Path) -> None:
     """In process, requests arriving over the autopilot link (a ground station behind the autopilot): live
     parameters change what the running navigator uses, and a PX4 autopilot switches INT32 to bytewise."""
     from companion.config import ServiceConfig
+    from companion.nav.config import apply_imu_profile
 
     from .test_service import _Conn
 
     cfg = ServiceConfig()
+    apply_imu_profile(cfg.filter, "paper-raw-imu")  # the paper flight's IMU, as the simulator flies it
     cfg.state_directory = str(tmp_path)
     conn = _Conn()
     svc, ap = _flying_service(cfg, conn)
@@ -251,7 +253,7 @@ def test_live_parameters_reach_the_running_filter(tmp_path: Path) -> None:
 
     from companion.nav.filter import ErrorStateFilter
 
-    set_("CMP_GYR_NSD", 0.004)  # 4× the default: the yaw variance must grow accordingly from now on
+    set_("CMP_GYR_NSD", 0.004)  # above the default 0.003: the yaw variance must grow accordingly from now on
     assert svc.nav.cfg.imu.gyro_noise_rps_per_sqrt_hz == 0.004
     f = svc.nav.filter
     f.flush()  # both start a covariance interval here
