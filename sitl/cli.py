@@ -112,7 +112,9 @@ def _describe(args: argparse.Namespace) -> int:
 
     from .scenarios import make_scenario, simulate
 
-    kw = {} if args.duration is None else {"duration_s": args.duration}
+    kw: dict = {} if args.duration is None else {"duration_s": args.duration}
+    if args.imu_profile:
+        kw |= {"imu": {"rate_hz": float(args.imu_rate)}, "imu_profile": args.imu_profile}
     sim = simulate(make_scenario(args.scenario, **kw), args.seed, camera=True)
     tr = sim.truth.state(np.array([0.0, sim.truth.traj.duration_s]))
     n_tracks = [len(f.ids) for f in sim.frames]
