@@ -9,6 +9,8 @@ import os
 import re
 import sys
 
+from companion.nav.imu_profiles import PROFILES
+
 # Fixed-wing at 11 m/s, then the multirotor flights of sitl.trajectory.MULTIROTOR (docs/multirotor.md).
 SCENARIOS = ("paper", "turn", "climb", "crosswind", "hover", "sideways", "yaw_spin", "survey", "battery_swap")
 ZENOH_CONNECT, ZENOH_LISTEN = "tcp/127.0.0.1:7447", "tcp/127.0.0.1:7448"
@@ -79,6 +81,9 @@ def _parser() -> _Parser:
                    help="autopilot type the HEARTBEAT announces (MAV_AUTOPILOT_ARDUPILOTMEGA or _PX4); the stream "
                    "is the same, --imu-msg picks its IMU message (PX4: highres); default ardupilot")  # fmt: skip
     p.add_argument("--imu-rate", type=float, default=100.0, metavar="HZ", help="simulated IMU rate (default 100)")
+    p.add_argument("--imu-profile", choices=tuple(PROFILES), default=None, metavar="NAME",
+                   help="fly this IMU profile (companion/nav/imu_profiles.py: "
+                   f"{', '.join(PROFILES)}) instead of the paper's IMU")  # fmt: skip
     p.add_argument("--fault", type=_fault, action="append", metavar="KIND[:START[:DURATION]]", help="see below")
     p.add_argument("--describe", action="store_true", help="summarise the scenario's sensors offline and exit")
     c = p.add_argument_group("camera (Zenoh)")
@@ -108,7 +113,9 @@ def _describe(args: argparse.Namespace) -> int:
 
     from .scenarios import make_scenario, simulate
 
-    kw = {} if args.duration is None else {"duration_s": args.duration}
+    kw: dict = {} if args.duration is None else {"duration_s": args.duration}
+    if args.imu_profile:
+        kw |= {"imu": {"rate_hz": float(args.imu_rate)}, "imu_profile": args.imu_profile}
     sim = simulate(make_scenario(args.scenario, **kw), args.seed, camera=True)
     tr = sim.truth.state(np.array([0.0, sim.truth.traj.duration_s]))
     n_tracks = [len(f.ids) for f in sim.frames]
