@@ -181,7 +181,7 @@ def test_initial_yaw_is_course_over_ground() -> None:
 @pytest.mark.parametrize("min_speed_mps", [1.0, 3.0])
 def test_configured_min_speed_initializes_with_the_course(min_speed_mps: float) -> None:
     """A flight at 1.5 m/s: with a configured 1.0 m/s the navigator initializes with its heading from the course
-    (σ the configured yaw σ); with the default 3.0 it waits for motion."""
+    (σ the configured yaw σ); with the default 3.0 it starts at once, tilt only: the heading unknown, announced."""
     cfg = _cfg(False)
     cfg.init.min_speed_mps = min_speed_mps
     nav = _InitNavigator(cfg)
@@ -196,10 +196,12 @@ def test_configured_min_speed_initializes_with_the_course(min_speed_mps: float) 
         if nav.initialized or item.time_s > 3.0:
             break
     assert first_fix is not None
-    if min_speed_mps > 1.5:
-        assert not nav.initialized and nav.counters["gps.waiting_for_motion"] >= 3
-        return
     e = nav.at_init
+    if min_speed_mps > 1.5:
+        assert e is not None and not e.heading_known and nav.heading.source == "unknown"
+        assert e.sd_euler_rad[2] > math.radians(90.0)  # the placeholder's σ, never a guess that looks known
+        assert any("heading unknown: tilt only" in ev for ev in nav.events)
+        return
     assert e is not None
     assert e.euler_rad[2] == pytest.approx(math.atan2(first_fix.vel_n_mps[1], first_fix.vel_n_mps[0]), abs=1e-12)
     assert e.sd_euler_rad[2] < 2.0 * cfg.init.yaw_rad  # not the unknown heading's π

@@ -35,9 +35,12 @@ class InitialSigmaConfig:
     accel_bias_mps2: float = 1.0e-3 * G0
     # Initialization from a GPS fix (not used when the initial state is given, as in the experiment):
     vel_d_unmeasured_mps: float = 1.0  # vertical velocity when the receiver gives none (taken as 0)
-    # Heading comes from the course over ground, so initialize only once the vehicle moves this fast [m/s]
-    # (0: initialize at once, heading unknown until it moves).
+    # The filter starts at the first 3D fix, with its heading unknown (tilt only) until a heading source gives
+    # it (FilterConfig.heading). A first fix faster than this [m/s] gives it from the course over ground when
+    # heading.from_course is on (fixed-wing; 0: never from the course).
     min_speed_mps: float = 3.0
+    # 1σ of roll and pitch levelled from the mean specific force at a start slower than that (tilt only) [rad]
+    levelled_roll_pitch_rad: float = 0.01
     from_fix_sigma_scale: float = 1.5  # position/velocity σ = this × the fix's accuracy
 
 
@@ -80,10 +83,41 @@ class VisionConfig:
 
 
 @dataclass
+class GsfConfig:
+    """The Gaussian-sum yaw estimator (:mod:`.yaw_gsf`): PX4 EKF2's values, as densities at its 100 Hz rate."""
+
+    enabled: bool = True
+    models: int = 5
+    accel_noise_mps2_per_sqrt_hz: float = 0.2  # PX4: 2 m/s² per 10 ms sample
+    gyro_noise_rps_per_sqrt_hz: float = 0.01  # PX4: 0.1 rad/s per 10 ms sample
+    min_sigma_vel_mps: float = 0.05  # floor on the GPS velocity σ
+    step_s: float = 0.1  # the bank steps over IMU increments summed this long
+    innovation_clip: float = 5.0  # innovations beyond this many σ are shortened to it (GPS spikes)
+    min_weight: float = 1e-5  # no model's weight falls below this, so a wrongly favoured bank recovers
+    accept_sd_rad: float = 0.087  # its yaw becomes the heading once its 1σ is below this (5°)
+
+
+@dataclass
+class HeadingConfig:
+    """Where the heading comes from while it is unknown, in this order: a vision keyframe pair, the Gaussian-sum
+    yaw estimator, the autopilot's ATTITUDE yaw (off by default), the course over ground (fixed-wing)."""
+
+    # sd of the heading while unknown: the filter runs tilt only, its heading kept uncorrelated at this σ
+    unknown_sd_rad: float = math.pi
+    from_vision: bool = True  # a keyframe pair's translation direction against the GPS/INS displacement
+    vision_min_sd_rad: float = 0.0175  # floor on that heading's 1σ (1°)
+    gsf: GsfConfig = field(default_factory=GsfConfig)
+    from_prior: bool = False  # the autopilot's ATTITUDE yaw (its compass), with prior_sd_rad
+    prior_sd_rad: float = 0.26  # 15°: a compass on a drone is disturbed by its motors
+    from_course: bool = True  # a first fix faster than init.min_speed_mps: the course (not for multirotors)
+
+
+@dataclass
 class FilterConfig:
     imu: ImuNoiseConfig = field(default_factory=ImuNoiseConfig)
     init: InitialSigmaConfig = field(default_factory=InitialSigmaConfig)
     gps: GpsConfig = field(default_factory=GpsConfig)
     vision: VisionConfig = field(default_factory=VisionConfig)
+    heading: HeadingConfig = field(default_factory=HeadingConfig)
     cov_interval_s: float = 0.1  # covariance propagated in steps this long (paper run vs 0.05 s: 1e-5 deg)
     max_imu_gap_s: float = 0.5  # a longer gap is reported and the strapdown history dropped

@@ -1,10 +1,10 @@
 """The error covariance P and the only operations that write it (the idea of OpenVINS' ``StateHelper``).
 
 :class:`Covariance` is the one owner of P: every change goes through a named operation here (``propagate``,
-``update``, ``clone``, ``drop_clone``, ``forget``, ``reset``, ``set_process_noise``); ``P`` reads as a read-only
-view, so no other module or test can write it. filterpy's ``KalmanFilter`` stays the engine of the update.
-The caller (:class:`companion.nav.filter.ErrorStateFilter`) owns the nominal state and decides when to call
-which operation; the index layout is :mod:`companion.nav.state`'s.
+``update``, ``clone``, ``drop_clone``, ``forget``, ``inflate``, ``reset``, ``reset_heading``,
+``set_process_noise``); ``P`` reads as a read-only view, so no other module or test can write it. filterpy's
+``KalmanFilter`` stays the engine of the update. The caller (:class:`companion.nav.filter.ErrorStateFilter`) owns
+the nominal state and decides when to call which operation; the index layout is :mod:`companion.nav.state`'s.
 """
 
 from __future__ import annotations
@@ -139,6 +139,25 @@ class Covariance:
         P[:, idx] = 0.0
         P[idx, idx] = np.square(sd)
         self._kf.P = P
+
+    def inflate(self, idx: list[int], var: list[float]) -> None:
+        """Variance ``var`` added to states ``idx`` (a model error the process noise does not hold)."""
+        P = self._kf.P.copy()
+        P[idx, idx] += np.asarray(var, float)
+        self._kf.P = P
+
+    def reset_heading(self, dpsi: float, sd: float, has_clone: bool) -> None:
+        """After the nominal attitude (and clone) was rotated by ``dpsi`` about down, C⁺ = Rz(dpsi) C: the
+        attitude errors rotate with it, φ⁺ = Rz φ (so do the clone's), and the heading error φ_D is then set to
+        1σ ``sd``, uncorrelated with every other state (what the filter knew of it is replaced)."""
+        c, s_ = math.cos(dpsi), math.sin(dpsi)
+        Rz = np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]])
+        P = self._kf.P.copy()
+        for b in [st.ATT, st.CATT] if has_clone else [st.ATT]:
+            P[b, :] = Rz @ P[b, :]
+            P[:, b] = P[:, b] @ Rz.T
+        self._kf.P = 0.5 * (P + P.T)
+        self.forget([st.HEADING], [sd])
 
     def healthy(self) -> bool:
         """A finite P with a non-negative diagonal (checked once per change of P: this runs per IMU sample)."""

@@ -61,7 +61,8 @@ class ErrorStateFilter:
     """15-state ESKF plus a 6-state clone (position and attitude at the vision keyframe).
 
     The nominal state is the strapdown's; the covariance is :class:`Covariance`'s, changed only through the
-    operations here (propagate/flush, fuse, clone, drop_clone, forget, set_process_noise) and read as ``P``."""
+    operations here (propagate/flush, fuse, clone, drop_clone, forget, inflate, reset_heading, set_process_noise)
+    and read as ``P``."""
 
     def __init__(self, cfg: FilterConfig, nav: NavState, P0: Array | None = None) -> None:
         self.cfg = cfg
@@ -178,6 +179,23 @@ class ErrorStateFilter:
             raise ValueError(f"{len(idx)} states but {len(sds)} standard deviations")
         self.flush()
         self._cov.forget(idx, sds)
+
+    def inflate(self, states: list[int], var: list[float]) -> None:
+        """Add variance ``var`` to ``states`` (indices of :mod:`.state`): a model error the IMU noise does not hold,
+        e.g. the velocity error of integrating the acceleration along an unknown heading."""
+        self.flush()
+        self._cov.inflate(list(states), list(var))
+
+    def reset_heading(self, dpsi: float, sd: float) -> None:
+        """Turn the solution by ``dpsi`` about down (a heading from another source: vision, the yaw estimator, a
+        prior): the nominal attitude and the clone's, C⁺ = Rz(dpsi) C, then the heading's 1σ set to ``sd``
+        (:meth:`Covariance.reset_heading`). Position and velocity stay: they never depended on it."""
+        self.flush()
+        Rz = rotvec_to_dcm(np.array([0.0, 0.0, dpsi]))
+        self.nav.C_b_n = Rz @ self.nav.C_b_n
+        if self.clone_nav is not None:
+            self.clone_nav.C_b_n = Rz @ self.clone_nav.C_b_n
+        self._cov.reset_heading(dpsi, sd, self.clone_nav is not None)
 
     # -- cloning -----------------------------------------------------------------------------------------
     def clone(self, dt_back: float = 0.0) -> NavState:

@@ -23,8 +23,9 @@ from .filter import ErrorStateFilter, initial_covariance
 from .gps import gps_position, gps_velocity
 from .imu_guard import ImuGuard
 from .rotation import dcm_to_euler, euler_jacobian_rows, euler_to_dcm
-from .types import AidStatus, GpsFix, ImuSample, NavState, TrackFrame
+from .types import AidStatus, GpsFix, HeadingSource, HeadingState, ImuSample, NavState, TrackFrame
 from .vision import VisionAid
+from .yaw_gsf import YawGsf
 
 Array = NDArray[np.float64]
 
@@ -50,6 +51,7 @@ class Estimate:
     # 1σ of the bias estimates (square roots of the covariance diagonal); NaN when not given (hand-made estimates)
     sd_bias_gyro_rps: Array = dataclasses.field(default_factory=lambda: np.full(3, np.nan))
     sd_bias_accel_mps2: Array = dataclasses.field(default_factory=lambda: np.full(3, np.nan))
+    heading_known: bool = True  # False: tilt only, the heading a placeholder (Navigator.heading says why)
 
 
 class Navigator:
@@ -61,6 +63,7 @@ class Navigator:
     # σ the measured states are released to at a GPS gate timeout, before the fix is fused (far wider than any
     # fix, so the fix sets them): one value for the horizontal axes, one for down.
     RELEASE_SD: ClassVar[dict[str, tuple[float, float]]] = {"gps_pos": (1000.0, 1000.0), "gps_vel": (100.0, 100.0)}
+    LEVEL_SAMPLES = 25  # IMU samples averaged for the tilt of a start without the course (0.25 s at 100 Hz)
     MAX_BRIDGED_GAP_S = 60.0  # a forward IMU time step larger than this resets the filter instead of integrating
 
     def __init__(self, cfg: FilterConfig | None = None, initial: NavState | None = None, P0: Array | None = None):
@@ -81,6 +84,10 @@ class Navigator:
         self._last_gps_t: float | None = None  # time of the last fix taken: a second one then is a duplicate
         self._gps_lost = False
         self._bias_prior: tuple[Array, Array, Array, Array] | None = None
+        self.gsf = YawGsf(self.cfg.heading.gsf)
+        # A given initial state (experiment, tests) brings its heading: from_course stands for "given".
+        self._heading: tuple[HeadingSource, float] = ("from_course", 0.0)  # source, time of the last change
+        self._dv_unknown = [0.0, 0.0]  # horizontal Δv (n) since the last fix while the heading is unknown
         if initial is not None:
             self.filter = ErrorStateFilter(self.cfg, initial.copy(), P0)
             self._last_imu_t = initial.time_s
@@ -154,6 +161,8 @@ class Navigator:
             self._drain(s.time_s)
             return False
         f.propagate(s)
+        if self._heading[0] == "unknown" or (self._heading[0] == "from_prior" and self.gsf.started):
+            self._unknown_heading_imu(f, s.dt_s)
         self._check_gps_timeout(s.time_s)
         if not f.healthy():
             c["filter.diverged"] += 1
@@ -232,9 +241,11 @@ class Navigator:
         c = self.counters
         f = self.filter
         if f is None:
-            speed = math.hypot(fix.vel_n_mps[0], fix.vel_n_mps[1])
-            if not speed >= self.cfg.init.min_speed_mps:  # NaN (no velocity) waits too
-                c["gps.waiting_for_motion"] += 1
+            if math.isnan(fix.vel_n_mps[0]):  # the velocity is needed for the state (and the yaw estimator)
+                c["gps.waiting_for_velocity"] += 1
+                return
+            if not self._course_usable(fix) and len(self._accel_hist) < self.LEVEL_SAMPLES:
+                c["gps.waiting_for_levelling"] += 1  # tilt only: the tilt is all it has, so level on enough IMU
                 return
             self._initialize(fix)
             return
@@ -247,6 +258,17 @@ class Navigator:
                 self._record(AidStatus("gps_vel", fix.time_s, False, "stale"))
             return
         dt_back = max(dt_back, 0.0)
+        if self._heading[0] == "unknown":
+            # Tilt only: the heading stays uncorrelated at its placeholder σ, so no fix turns it on a model
+            # linearized about a heading that may be wrong by anything (K's heading row is then zero). The
+            # horizontal velocity change since the last fix went along that heading: turned by any angle it is off
+            # by up to 2|Δv| in any horizontal direction, which the linear model (one direction) does not hold.
+            dn, de = self._dv_unknown
+            self._dv_unknown = [0.0, 0.0]
+            var = 4.0 * (dn * dn + de * de)
+            f.forget([st.HEADING], self.cfg.heading.unknown_sd_rad)
+            if var > 0.0:
+                f.inflate([st.VEL.start, st.VEL.start + 1], [var, var])
         # Each measurement is built just before it is fused: the position update corrects the state first.
         builders = [lambda: gps_position(f.nav, fix, self.cfg.gps, dt_back)]
         if not math.isnan(fix.vel_n_mps[0]):  # a fix without velocity (see gps()) gives its position only
@@ -279,11 +301,87 @@ class Navigator:
                     self.events.append("GPS regained")
             self._record(status)
             c[f"{meas.source}.{status.reason}"] += 1
+        if self._heading[0] in ("unknown", "from_prior") and self.gsf.started and not math.isnan(fix.vel_n_mps[0]):
+            self._gsf_fix(fix)
+
+    def _unknown_heading_imu(self, f: ErrorStateFilter, dt: float) -> None:
+        """The last IMU interval while the heading is not yet known well: the horizontal Δv summed (see
+        _apply_gps), and to the yaw estimator Δv levelled (its n-frame horizontal part turned back by the nominal
+        yaw, which cancels: only roll and pitch act) with the rotation about down, (C Δθ)_D."""
+        (c00, c01, c02), (c10, c11, c12), (c20, c21, c22) = f.nav.C_b_n.tolist()
+        v0, v1, v2 = f.ins.dvel_c
+        dn, de = c00 * v0 + c01 * v1 + c02 * v2, c10 * v0 + c11 * v1 + c12 * v2
+        acc = self._dv_unknown
+        acc[0] += dn
+        acc[1] += de
+        if not self.gsf.started:
+            return
+        t0, t1, t2 = f.ins.dtheta_c
+        h = math.hypot(c00, c10)
+        cy, sy = (c00 / h, c10 / h) if h > 1e-9 else (1.0, 0.0)
+        self.gsf.imu(cy * dn + sy * de, -sy * dn + cy * de, c20 * t0 + c21 * t1 + c22 * t2, dt)
+
+    def _gsf_fix(self, fix: GpsFix) -> None:
+        g = self.cfg.gps
+        self.gsf.gps_velocity(fix.vel_n_mps[:2], max(fix.vel_acc_mps or g.sigma_vel_mps, g.min_sigma_vel_mps))
+        gsf, prior = self.gsf, self._heading[0] == "from_prior"
+        if gsf.sd_rad < self.cfg.heading.gsf.accept_sd_rad and not (prior and gsf.sd_rad >= self.heading.sd_rad):
+            self._set_heading(gsf.yaw_rad, gsf.sd_rad, "from_gsf")
+
+    def yaw_prior(self, time_s: float, yaw_rad: float) -> None:
+        """The autopilot's own yaw (ATTITUDE: its compass), taken as the heading with σ heading.prior_sd_rad while
+        the heading is unknown and heading.from_prior is on. Its time is not checked against the filter's: a
+        prior's σ (15°) is far beyond the yaw change of one message's delay."""
+        c = self.counters
+        if not self.cfg.heading.from_prior or self.filter is None or self._heading[0] != "unknown":
+            return
+        if not (math.isfinite(time_s) and math.isfinite(yaw_rad)):
+            c["heading.prior_malformed"] += 1
+            return
+        self._set_heading(yaw_rad, self.cfg.heading.prior_sd_rad, "from_prior")
+
+    def _set_heading(self, yaw_rad: float, sd_rad: float, source: HeadingSource) -> None:
+        """Turn the solution to ``yaw_rad`` (ZYX yaw) with 1σ ``sd_rad`` and announce where it came from. A
+        vision keyframe pair in progress was predicted with the old heading: it is dropped."""
+        f = self.filter
+        assert f is not None
+        yaw_now = dcm_to_euler(f.nav.C_b_n)[2]
+        dpsi = (yaw_rad - yaw_now + math.pi) % (2.0 * math.pi) - math.pi
+        f.drop_clone()
+        self.vision.reset()
+        f.reset_heading(dpsi, sd_rad)
+        was = self._heading
+        self._heading = (source, f.time_s)
+        self.counters[f"heading.{source}"] += 1
+        self.events.append(
+            f"heading {source.replace('_', ' ')}: {math.degrees(yaw_rad) % 360.0:.1f}° ± {math.degrees(sd_rad):.1f}°"
+            + (f", {f.time_s - was[1]:.1f} s after the first fix" if was[0] == "unknown" else "")
+        )
+
+    @property
+    def heading(self) -> HeadingState:
+        """The heading's source and 1σ (σ of φ_D; the placeholder σ while unknown), for health and outputs."""
+        f = self.filter
+        src, since = self._heading
+        if f is None:
+            return HeadingState("unknown", math.inf, since)
+        return HeadingState(src, math.sqrt(float(f.P[st.HEADING, st.HEADING])), since)
 
     def _apply_frame(self, fr: TrackFrame) -> None:
         f = self.filter
         if f is None:
             self.counters["frame.before_init"] += 1
+            return
+        if self._heading[0] == "unknown":
+            if not self.cfg.heading.from_vision:
+                status = AidStatus("vision", fr.time_s, False, "heading_unknown")
+            else:
+                status = self.vision.align_heading(f, fr)
+                if status.reason == "heading_aligned":
+                    yaw, sd = status.extra["heading_rad"], status.extra["heading_sd_rad"]
+                    self._set_heading(yaw, max(sd, self.cfg.heading.vision_min_sd_rad), "from_vision")
+            self._record(status)
+            self.counters[f"vision.{status.reason}"] += 1
             return
         status = self.vision.on_frame(f, fr, self.cfg.init.yaw_rad)
         self._record(status)
@@ -303,8 +401,16 @@ class Navigator:
             self.counters["gps.lost"] += 1
             self.events.append(f"GPS lost (no fix fused for {t - last:.0f} s)")
 
+    def _course_usable(self, fix: GpsFix) -> bool:
+        """The course gives the heading above the configured speed (fixed-wing: the nose along the velocity)."""
+        cfg = self.cfg
+        speed = math.hypot(fix.vel_n_mps[0], fix.vel_n_mps[1])
+        return cfg.heading.from_course and cfg.init.min_speed_mps > 0.0 and speed > cfg.init.min_speed_mps
+
     def _initialize(self, fix: GpsFix) -> None:
-        """Start from a GPS fix: roll/pitch from the mean specific force, yaw from course over ground."""
+        """Start from a GPS fix: roll/pitch from the mean specific force; the yaw from the course over ground when
+        heading.from_course is on and the fix is faster than init.min_speed_mps, else unknown (tilt only) until a
+        heading source gives it (see _set_heading)."""
         cfg = self.cfg
         if self._accel_hist:
             f_b = np.mean(np.array(self._accel_hist), axis=0)
@@ -315,8 +421,7 @@ class Navigator:
         v = np.array(fix.vel_n_mps, float)
         if not np.isfinite(v[2]):
             v[2] = 0.0
-        # The course gives the heading above the configured speed; at 0 (initialize at once) it is unknown.
-        from_course = cfg.init.min_speed_mps > 0.0 and math.hypot(v[0], v[1]) > cfg.init.min_speed_mps
+        from_course = self._course_usable(fix)
         yaw = math.atan2(v[1], v[0]) if from_course else 0.0
         C = euler_to_dcm(roll, pitch, yaw)
         lever_n = C @ np.asarray(cfg.gps.lever_arm_b_m, float)
@@ -324,6 +429,11 @@ class Navigator:
         t0 = self._last_imu_t if self._last_imu_t is not None else fix.time_s
         nav = NavState(t0, lat, lon, alt, v, C)
         P0 = initial_covariance(cfg)
+        if not from_course and len(self._accel_hist) >= self.LEVEL_SAMPLES:
+            # Slower than forward flight: the mean specific force is gravity (a hover holding against wind is
+            # tilted, not accelerating), so the levelled tilt is good to the accelerometer bias and the motion.
+            tilt = slice(st.ATT.start, st.ATT.start + 2)
+            P0[tilt, tilt] = np.eye(2) * cfg.init.levelled_roll_pitch_rad**2
         g, k = cfg.gps, cfg.init.from_fix_sigma_scale
         s_ne = k * (fix.h_acc_m or g.sigma_pos_ne_m)
         s_d = k * (fix.v_acc_m or g.sigma_pos_d_m)
@@ -332,7 +442,7 @@ class Navigator:
         P0[st.POS, st.POS] = np.diag([s_ne**2, s_ne**2, s_d**2])
         P0[st.VEL, st.VEL] = np.diag([s_v**2, s_v**2, s_vd**2])
         if not from_course:
-            P0[st.HEADING, st.HEADING] = math.pi**2  # heading unknown until the vehicle moves or vision sees it
+            P0[st.HEADING, st.HEADING] = cfg.heading.unknown_sd_rad**2  # until a heading source gives it
         if self._bias_prior is not None:
             nav.bias_gyro_rps, nav.bias_accel_mps2, P0[st.BG, st.BG], P0[st.BA, st.BA] = (
                 x.copy() for x in self._bias_prior
@@ -342,7 +452,13 @@ class Navigator:
         self._last_gps_fused_t = fix.time_s
         self._gps_lost = False
         self.counters["filter.initialized"] += 1
-        self.events.append("initialized from GPS (yaw from " + ("course)" if from_course else "default)"))
+        self._heading = ("from_course" if from_course else "unknown", nav.time_s)
+        self._dv_unknown = [0.0, 0.0]
+        self.gsf.reset()
+        if not from_course and cfg.heading.gsf.enabled:
+            self.gsf.gps_velocity(v[:2], max(fix.vel_acc_mps or g.sigma_vel_mps, g.min_sigma_vel_mps))
+        how = "yaw from course" if from_course else "heading unknown: tilt only"
+        self.events.append(f"initialized from GPS ({how})")
 
     def reset(self, reason: str) -> None:
         """Drop the solution; it re-initializes from the next good GPS fix. Bumps ``reset_counter``.
@@ -360,6 +476,7 @@ class Navigator:
             )
         self.filter = None
         self.vision.reset()
+        self.gsf.reset()
         self._gps_rejected_since.clear()
         self._last_gps_t = None
         self._pending.clear()
@@ -410,6 +527,7 @@ class Navigator:
             self.reset_counter,
             d[st.BG],
             d[st.BA],
+            self._heading[0] != "unknown",
         )
 
     def pop_statuses(self) -> list[AidStatus]:

@@ -88,10 +88,31 @@ AidReason = Literal[
     "degenerate_geometry",
     "too_few_inliers",
     "ill_conditioned",
+    # vision while the heading is unknown: the pair set the heading (Navigator); not used (heading.from_vision off)
+    "heading_aligned",
+    "heading_unknown",
 ]
 SolutionReason = Literal["ok"] | AidReason  # a geometric solution's verdict (vision, epipolar): "ok" or why not
 AID_SOURCES: frozenset[str] = frozenset(get_args(AidSource))
 AID_REASONS: frozenset[str] = frozenset(get_args(AidReason))
+
+
+HeadingSource = Literal["unknown", "from_vision", "from_gsf", "from_prior", "from_course"]
+HEADING_SOURCES: tuple[str, ...] = get_args(HeadingSource)  # their order is HEARTBEAT.custom_mode's code
+
+
+@dataclass(frozen=True, slots=True)
+class HeadingState:
+    """Where the filter's heading came from and its 1σ now. "unknown": tilt only, the heading a placeholder
+    (σ = heading.unknown_sd_rad) until a source gives it; ``since_s`` is when the state last changed."""
+
+    source: HeadingSource
+    sd_rad: float
+    since_s: float
+
+    @property
+    def known(self) -> bool:
+        return self.source != "unknown"
 
 
 @dataclass(frozen=True, slots=True)
