@@ -76,6 +76,9 @@ class OutputConfig:
     vision_position_hz: float = 30.0  # VISION_POSITION_ESTIMATE and VISION_SPEED_ESTIMATE
     odometry: bool = False
     heartbeat_hz: float = 1.0
+    # VISION_POSITION_ESTIMATE, VISION_SPEED_ESTIMATE and ODOMETRY are held while the heading is unknown (tilt
+    # only) or its 1σ is at or above this [deg]: an EKF taking yaw from us (EK3_SRC1_YAW = 6) never gets a wrong one
+    max_heading_sd_deg: float = 15.0
     component_id: int = 197  # MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY
 
 

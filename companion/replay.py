@@ -859,6 +859,7 @@ def summary_lines(res: ReplayResult, path: Path) -> list[str]:
     dropped |= {f"log.{k}": v for k, v in res.bad.items() if v}
     if dropped:
         lines.append("  dropped: " + ", ".join(f"{k} {v}" for k, v in sorted(dropped.items())))
+    lines.append(heading_line(res))
     if res.estimates:
         e = res.estimates[-1][1]
         sd = np.degrees(e.sd_euler_rad)
@@ -869,6 +870,40 @@ def summary_lines(res: ReplayResult, path: Path) -> list[str]:
             f"accelerometer bias {np.linalg.norm(e.sd_bias_accel_mps2) * 1e3:.1f} mm/s²"
         )
     return lines
+
+
+def heading_line(res: ReplayResult) -> str:
+    """Where the heading came from, and how long the estimates were tilt only (roll, pitch, velocity and position
+    good; the heading a placeholder, VISION_POSITION_ESTIMATE held) and why, from the sources' own counters."""
+    nav = res.service.nav
+    tilt_only = [t for t, e in res.estimates if not e.heading_known]
+    hd = nav.heading
+    if not res.estimates:
+        return "  heading: no estimates (no 3D GPS fix with velocity)"
+    if hd.known and not tilt_only:
+        return f"  heading: {hd.source}, σ {math.degrees(hd.sd_rad):.2f}° at the end"
+    span = f"{len(tilt_only)} estimates tilt only ({tilt_only[-1] - tilt_only[0]:.1f} s from t = {tilt_only[0]:.1f} s)"
+    if hd.known:
+        return f"  heading: {hd.source} at t = {hd.since_s:.1f} s, σ {math.degrees(hd.sd_rad):.2f}° at the end; {span}"
+    h, c = nav.cfg.heading, nav.counters
+    why = []
+    if not h.from_vision:
+        why.append("vision pairs off (filter.heading.from_vision)")
+    elif res.service.counters["tracks.received"] == 0:
+        why.append("no camera tracks")
+    else:
+        why.append(f"no vision pair solved ({c['vision.keyframe']} keyframes, {c['vision.low_baseline']} too short)")
+    if not h.gsf.enabled:
+        why.append("yaw estimator off")
+    elif nav.gsf.started:
+        why.append(
+            f"yaw estimator σ {math.degrees(nav.gsf.sd_rad):.0f}° (needs < {math.degrees(h.gsf.accept_sd_rad):.0f}°: "
+            "a horizontal manoeuvre)"
+        )
+    why.append("ATTITUDE prior off" if not h.from_prior else "no ATTITUDE yaw")
+    if h.from_course:
+        why.append(f"first fix slower than {nav.cfg.init.min_speed_mps:g} m/s (course)")
+    return f"  heading: unknown, {span}: " + "; ".join(why)
 
 
 class _HeldWarnings(logging.Handler):

@@ -30,7 +30,7 @@ from companion.fault_watch import FaultWatch
 from companion.gcs import event_severity, statustext_chunks
 from companion.nav import earth
 from companion.nav.navigator import Navigator
-from companion.nav.types import TrackFrame
+from companion.nav.types import HEADING_SOURCES, TrackFrame
 
 log = logging.getLogger("companion")
 
@@ -216,6 +216,9 @@ class CompanionService:
             return
         if mtype == "GPS_RAW_INT":
             self._on_gps(msg)
+            return
+        if mtype == "ATTITUDE" and self.nav.cfg.heading.from_prior and self.nav.filter is not None:
+            self.nav.yaw_prior(self.nav.filter.time_s, float(msg.yaw))  # the autopilot's compass, opted in
 
     def _choose_imu(self, message: str, why: str) -> bool:
         """imu.message "auto": take ``message`` from now on; True if that is a change."""
@@ -459,6 +462,9 @@ class CompanionService:
         self._next_vpe = max(self._next_vpe + 1.0 / out.vision_position_hz, t - 0.5 / out.vision_position_hz)
         if self.on_estimate is not None:
             self.on_estimate(t, est)
+        if not self.heading_usable(est):
+            self.counters["tx.held_heading"] += 1  # no position or pose with a heading that is not known well
+            return
         if self.origin is not None:
             ned = earth.geodetic_to_ned(est.lat_rad, est.lon_rad, est.alt_m, *self.origin)
             r, p, y = est.euler_rad.tolist()
@@ -476,6 +482,11 @@ class CompanionService:
             self.out_rate["VISION_POSITION_ESTIMATE"].add(t)
             if self.rec is not None:
                 self.rec.estimate(t, est, ned)
+
+    def heading_usable(self, est) -> bool:
+        """The heading is known (not tilt only) and its σ below outputs.max_heading_sd_deg: the gate of
+        VISION_POSITION_ESTIMATE, VISION_SPEED_ESTIMATE and ODOMETRY (an EKF using our yaw never gets a wrong one)."""
+        return est.heading_known and float(est.sd_euler_rad[2]) < math.radians(self.cfg.outputs.max_heading_sd_deg)
 
     def _send_odometry(self, est, ned, usec: int, rc: int) -> None:
         from companion.nav.rotation import dcm_to_quat
@@ -586,27 +597,31 @@ class CompanionService:
             return True, True, f"no IMU for {silent:.0f} s: autopilot off? (no {ours}){link}"
         f = self.nav.filter
         if f is None:
-            return True, True, f"aligning: waiting for a GPS fix and {self.nav.cfg.init.min_speed_mps:g} m/s"
+            return True, True, "aligning: waiting for a 3D GPS fix with velocity"
         if not f.healthy():
             return True, False, "filter state not finite"
         vision = "off"
         if self.nav.cfg.vision.enabled:
             last = self._last_track_t
             vision = "on" if last is not None and f.time_s - last <= self.TRACK_GAP_S else "no tracks"
-        est = self.nav.estimate()
-        sd = f", heading σ {math.degrees(float(est.sd_euler_rad[2])):.2f}°" if est is not None else ""
-        return True, True, f"navigating, vision {vision}{sd}"
+        hd = self.nav.heading
+        if not hd.known:
+            return True, True, f"tilt only, heading unknown (outputs held), vision {vision}"
+        return True, True, f"navigating, vision {vision}, heading {hd.source} σ {math.degrees(hd.sd_rad):.2f}°"
 
     def heartbeat(self) -> None:
         """Our HEARTBEAT, from the moment the link is open, so that a ground station sees the component (and can
-        read its parameters) on the ground: STANDBY until the filter is usable (healthy, heading σ < 5°), ACTIVE
-        after. The outputs themselves stay gated on the filter (ATTITUDE, VISION_POSITION_ESTIMATE)."""
+        read its parameters) on the ground: STANDBY until the filter is usable (healthy, heading known with σ < 5°
+        and within outputs.max_heading_sd_deg), ACTIVE after. ``custom_mode`` is the heading's state, its index in
+        HEADING_SOURCES (0 unknown: tilt only, 1 from_vision, 2 from_gsf, 3 from_prior, 4 from_course). The outputs
+        themselves stay gated on the filter (ATTITUDE) and on the heading (VISION_POSITION_ESTIMATE, ODOMETRY)."""
         est = self.nav.estimate() if self.healthy() else None
-        usable = est is not None and float(est.sd_euler_rad[2]) < math.radians(5.0)
+        usable = est is not None and self.heading_usable(est) and float(est.sd_euler_rad[2]) < math.radians(5.0)
         status = mavlink.MAV_STATE_ACTIVE if usable else mavlink.MAV_STATE_STANDBY
+        mode = HEADING_SOURCES.index(self.nav.heading.source)
         self._send(
             self.conn.mav.heartbeat_encode(
-                mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, status
+                mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID, 0, mode, status
             )
         )
 
@@ -672,6 +687,7 @@ class CompanionService:
             # Host seconds the IMU has been silent beyond imu.timeout_s (autopilot off?), else None
             "imu_silent_s": self.imu_silent_s(time.monotonic()) if self.host_clock else None,
             "sd_yaw_deg": None if est is None else math.degrees(float(est.sd_euler_rad[2])),
+            "heading": self._heading_health(),
             "vision_latency_ms": None
             if not self.vision_latency_ms
             else {
@@ -696,6 +712,17 @@ class CompanionService:
                 "vision_latency_ms": len(self.vision_latency_ms),
                 "counter_names": len(self.counters) + len(self.nav.counters),
             },
+        }
+
+    def _heading_health(self) -> dict:
+        hd = self.nav.heading
+        return {
+            "source": hd.source,  # unknown (tilt only), from_vision, from_gsf, from_prior, from_course
+            "sd_deg": math.degrees(hd.sd_rad) if math.isfinite(hd.sd_rad) else None,
+            "since_s": hd.since_s,
+            "outputs_held": self.counters["tx.held_heading"],
+            "gsf_yaw_deg": math.degrees(self.nav.gsf.yaw_rad) if self.nav.gsf.started else None,
+            "gsf_sd_deg": math.degrees(self.nav.gsf.sd_rad) if self.nav.gsf.started else None,
         }
 
     def link_health(self) -> dict:
@@ -728,7 +755,9 @@ class CompanionService:
             f"resets {self.nav.reset_counter}",
             f"tracks {c['tracks.received']} vision fused {nc['vision.fused']}",
         ]
-        if est is not None:
+        if est is not None and not est.heading_known:
+            parts.append("heading unknown (tilt only)")
+        elif est is not None:
             parts.append(f"yaw {math.degrees(est.euler_rad[2]):.1f}±{math.degrees(est.sd_euler_rad[2]):.2f}°")
         tr = " ".join(
             f"{k} {v.test_ratio:.2f}" for k, v in sorted(self.nav.last_status.items()) if v.test_ratio == v.test_ratio
