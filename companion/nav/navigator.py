@@ -87,7 +87,7 @@ class Navigator:
         self.gsf = YawGsf(self.cfg.heading.gsf)
         # A given initial state (experiment, tests) brings its heading: from_course stands for "given".
         self._heading: tuple[HeadingSource, float] = ("from_course", 0.0)  # source, time of the last change
-        self._dv_unknown = [0.0, 0.0]  # horizontal Δv (n) since the last fix while the heading is unknown
+        self._unknown_fix: tuple[float, float, float] | None = None  # (t, v_N, v_E) of the last fix, heading unknown
         if initial is not None:
             self.filter = ErrorStateFilter(self.cfg, initial.copy(), P0)
             self._last_imu_t = initial.time_s
@@ -161,8 +161,8 @@ class Navigator:
             self._drain(s.time_s)
             return False
         f.propagate(s)
-        if self._heading[0] == "unknown" or (self._heading[0] == "from_prior" and self.gsf.started):
-            self._unknown_heading_imu(f, s.dt_s)
+        if self._heading[0] in ("unknown", "from_prior") and self.gsf.started:
+            self._gsf_imu(f, s.dt_s)
         self._check_gps_timeout(s.time_s)
         if not f.healthy():
             c["filter.diverged"] += 1
@@ -261,14 +261,22 @@ class Navigator:
         if self._heading[0] == "unknown":
             # Tilt only: the heading stays uncorrelated at its placeholder σ, so no fix turns it on a model
             # linearized about a heading that may be wrong by anything (K's heading row is then zero). The
-            # horizontal velocity change since the last fix went along that heading: turned by any angle it is off
-            # by up to 2|Δv| in any horizontal direction, which the linear model (one direction) does not hold.
-            dn, de = self._dv_unknown
-            self._dv_unknown = [0.0, 0.0]
-            var = 4.0 * (dn * dn + de * de)
-            f.forget([st.HEADING], self.cfg.heading.unknown_sd_rad)
-            if var > 0.0:
-                f.inflate([st.VEL.start, st.VEL.start + 1], [var, var])
+            # horizontal velocity change since the last fix was integrated along that heading: turned by any angle
+            # it is off by up to 2|Δv| in any direction, which the linear model (one direction) does not hold. |Δv|
+            # is the receiver's, beyond its noise: the INS's own would hold the tilt error it is to measure.
+            var = var_r = 0.0
+            prev, vn, ve = self._unknown_fix, float(fix.vel_n_mps[0]), float(fix.vel_n_mps[1])
+            if not math.isnan(vn):
+                if prev is not None:
+                    s_v = max(fix.vel_acc_mps or self.cfg.gps.sigma_vel_mps, self.cfg.gps.min_sigma_vel_mps)
+                    var = 4.0 * max(0.0, (vn - prev[1]) ** 2 + (ve - prev[2]) ** 2 - 4.0 * s_v * s_v)
+                    var_r = var * (fix.time_s - prev[0]) ** 2 / 3.0
+                self._unknown_fix = (fix.time_s, vn, ve)
+            sd_unknown = self.cfg.heading.unknown_sd_rad
+            # The keyframe clone's heading too: the vision pair's rotation between the frames is read from it.
+            f.forget([st.HEADING] if f.clone_nav is None else [st.HEADING, st.CATT.start + 2], sd_unknown)
+            if var > 0.0:  # and the position by the integral of that velocity error
+                f.inflate([st.POS.start, st.POS.start + 1, st.VEL.start, st.VEL.start + 1], [var_r, var_r, var, var])
         # Each measurement is built just before it is fused: the position update corrects the state first.
         builders = [lambda: gps_position(f.nav, fix, self.cfg.gps, dt_back)]
         if not math.isnan(fix.vel_n_mps[0]):  # a fix without velocity (see gps()) gives its position only
@@ -304,18 +312,12 @@ class Navigator:
         if self._heading[0] in ("unknown", "from_prior") and self.gsf.started and not math.isnan(fix.vel_n_mps[0]):
             self._gsf_fix(fix)
 
-    def _unknown_heading_imu(self, f: ErrorStateFilter, dt: float) -> None:
-        """The last IMU interval while the heading is not yet known well: the horizontal Δv summed (see
-        _apply_gps), and to the yaw estimator Δv levelled (its n-frame horizontal part turned back by the nominal
-        yaw, which cancels: only roll and pitch act) with the rotation about down, (C Δθ)_D."""
+    def _gsf_imu(self, f: ErrorStateFilter, dt: float) -> None:
+        """The last IMU interval to the yaw estimator: Δv levelled (its n-frame horizontal part turned back by the
+        nominal yaw, which cancels: only roll and pitch act) and the rotation about down, (C Δθ)_D."""
         (c00, c01, c02), (c10, c11, c12), (c20, c21, c22) = f.nav.C_b_n.tolist()
         v0, v1, v2 = f.ins.dvel_c
         dn, de = c00 * v0 + c01 * v1 + c02 * v2, c10 * v0 + c11 * v1 + c12 * v2
-        acc = self._dv_unknown
-        acc[0] += dn
-        acc[1] += de
-        if not self.gsf.started:
-            return
         t0, t1, t2 = f.ins.dtheta_c
         h = math.hypot(c00, c10)
         cy, sy = (c00 / h, c10 / h) if h > 1e-9 else (1.0, 0.0)
@@ -453,7 +455,7 @@ class Navigator:
         self._gps_lost = False
         self.counters["filter.initialized"] += 1
         self._heading = ("from_course" if from_course else "unknown", nav.time_s)
-        self._dv_unknown = [0.0, 0.0]
+        self._unknown_fix = None
         self.gsf.reset()
         if not from_course and cfg.heading.gsf.enabled:
             self.gsf.gps_velocity(v[:2], max(fix.vel_acc_mps or g.sigma_vel_mps, g.min_sigma_vel_mps))
