@@ -71,7 +71,8 @@ def _fly(nav: Navigator, run: SimRun, every_s: float = 0.5) -> list[tuple[float,
         (nav.imu, nav.gps, nav.frame)[kind](item)
         if kind == run.IMU and nav.initialized and t >= next_t:
             next_t = t + every_s
-            out.append((t, nav.heading.source, _errors_deg(nav, run)))
+            source = nav.heading.source if hasattr(nav, "heading") else "n/a"  # (older navigators: no such state)
+            out.append((t, source, _errors_deg(nav, run)))
     return out
 
 
@@ -87,13 +88,13 @@ def test_gsf_turns_a_wrong_heading_right_on_a_sideways_manoeuvre(seed: int) -> N
     nav = Navigator(cfg)
     log = _fly(nav, run)
     t_fast = next(t for t in np.arange(0.0, 30.0, 0.01) if np.hypot(*traj.vel_n_mps(np.array([t]))[0][:2]) > 2.0)
+    late = [(t, float(err[2])) for t, _, err in log if t >= t_fast + 15.0]
+    assert late and max(e for _, e in late) < 2.0, late
     assert all(src == "unknown" for t, src, _ in log if t < 5.0)  # hover: every model predicts the same
     known = [(t, err) for t, src, err in log if src == "from_gsf"]
     assert known, "the GSF never gave the heading"
     t_known = known[0][0]
     assert t_known < t_fast + 15.0
-    late = [(t, float(err[2])) for t, err in known if t >= t_fast + 15.0]
-    assert late and max(e for _, e in late) < 2.0, late
     assert nav.counters["heading.from_gsf"] == 1
     assert any(ev.startswith("heading from gsf") for ev in nav.events)
 
