@@ -201,3 +201,62 @@ def test_slow_log_replays_to_tilt_only_estimates_and_says_why(tmp_path: Path) ->
     assert "unknown" in line and "tilt only" in line, line
     assert "no camera tracks" in line and "yaw estimator" in line and "ATTITUDE prior off" in line, line
     assert res.service.health()["heading"]["source"] == "unknown"
+
+
+def test_service_holds_position_outputs_until_the_heading_is_known() -> None:
+    """The sideways flight through the service (PX4: HIGHRES_IMU): while the heading is unknown no
+    VISION_POSITION_ESTIMATE, VISION_SPEED_ESTIMATE or ODOMETRY goes out (counted as held), HEARTBEAT is STANDBY
+    with custom_mode 0 (unknown); once the GSF gives the heading, a STATUSTEXT says so, the outputs flow, and
+    HEARTBEAT carries custom_mode 2 (from_gsf), as health does."""
+    from companion.nav.types import HEADING_SOURCES
+    from companion.service import CompanionService
+
+    from .test_service import _Conn
+
+    traj = Multirotor(name="sideways", duration_s=30.0, manoeuvre_s=(5.0, 10.0, 3.0))
+    run = _sim(traj, seed=1)
+    cfg = load_config(None)
+    cfg.filter.vision.enabled = False
+    cfg.zenoh.enabled = False
+    cfg.outputs.odometry = True
+    conn = _Conn()
+    svc = CompanionService(cfg, conn)
+    enc = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    parser, out = mavlink.MAVLink(None), []
+
+    def sent() -> None:
+        out.extend(parser.parse_buffer(bytes(conn.sink.buf)) or [])
+        conn.sink.buf.clear()
+
+    beats: list[tuple[float, int, int]] = []  # (sensor time, custom_mode, system_status)
+    next_hb = 0.0
+    for t, kind, item in run.events():
+        if t >= next_hb:
+            svc.handle(heartbeat(enc, "px4"))
+            svc.heartbeat()
+            sent()
+            beats += [(t, m.custom_mode, m.system_status) for m in out if m.get_type() == "HEARTBEAT"]
+            out = [m for m in out if m.get_type() != "HEARTBEAT"]
+            next_hb += 1.0
+        if kind == run.IMU:
+            us = round(item.time_s * 1e6)
+            msg = imu_message(enc, "highres", us, item.dvel_b_mps / item.dt_s, item.dtheta_b_rad / item.dt_s)
+        elif kind == run.GPS:
+            msg = gps_raw_int(enc, round(item.time_s * 1e6), item)
+        else:
+            continue
+        for m in parser.parse_buffer(msg.pack(enc)) or []:
+            svc.handle(m)
+    sent()
+    t_known = svc.nav.heading.since_s
+    assert svc.nav.heading.source == "from_gsf" and 5.0 < t_known < 20.0
+    positions = [m for m in out if m.get_type() in ("VISION_POSITION_ESTIMATE", "VISION_SPEED_ESTIMATE", "ODOMETRY")]
+    assert positions and min(m.usec if hasattr(m, "usec") else m.time_usec for m in positions) >= t_known * 1e6
+    assert {m.get_type() for m in positions} == {"VISION_POSITION_ESTIMATE", "VISION_SPEED_ESTIMATE", "ODOMETRY"}
+    assert svc.counters["tx.held_heading"] > 0
+    assert any(m.get_type() == "STATUSTEXT" and "heading from gsf" in m.text for m in out)
+    unknown = HEADING_SOURCES.index("unknown")
+    assert all(mode == unknown and status == mavlink.MAV_STATE_STANDBY for t, mode, status in beats if t < 5.0)
+    assert beats[-1][1] == HEADING_SOURCES.index("from_gsf")
+    h = svc.health()["heading"]
+    assert h["source"] == "from_gsf" and h["sd_deg"] < 5.0 and h["outputs_held"] == svc.counters["tx.held_heading"]
