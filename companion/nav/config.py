@@ -39,6 +39,9 @@ class InitialSigmaConfig:
     # it (FilterConfig.heading). A first fix faster than this [m/s] gives it from the course over ground when
     # heading.from_course is on (fixed-wing; 0: never from the course).
     min_speed_mps: float = 3.0
+    # Wait for such a fix instead (no tilt-only start): for vehicles whose course is their heading and whose
+    # evaluation starts from it (the RTK car drive, companion/validation/rtk.py).
+    wait_for_course: bool = False
     # 1σ of roll and pitch levelled from the mean specific force at a start slower than that (tilt only) [rad]
     levelled_roll_pitch_rad: float = 0.01
     from_fix_sigma_scale: float = 1.5  # position/velocity σ = this × the fix's accuracy

@@ -244,6 +244,9 @@ class Navigator:
             if math.isnan(fix.vel_n_mps[0]):  # the velocity is needed for the state (and the yaw estimator)
                 c["gps.waiting_for_velocity"] += 1
                 return
+            if self.cfg.init.wait_for_course and not self._course_usable(fix):
+                c["gps.waiting_for_motion"] += 1
+                return
             if not self._course_usable(fix) and len(self._accel_hist) < self.LEVEL_SAMPLES:
                 c["gps.waiting_for_levelling"] += 1  # tilt only: the tilt is all it has, so level on enough IMU
                 return

@@ -244,6 +244,7 @@ def load_filter_config(path: Path | None = DEFAULT_CONFIG, lever_arm_b_m: Array 
 
     cfg = load_config(path).filter
     cfg.vision.enabled = False
+    cfg.init.wait_for_course = True  # a car: its course is its heading, and both filters start from it
     lever = DriveGeometry().lever_arm_b_m if lever_arm_b_m is None else lever_arm_b_m
     cfg.gps.lever_arm_b_m = (float(lever[0]), float(lever[1]), float(lever[2]))
     return cfg
