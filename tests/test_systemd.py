@@ -337,9 +337,10 @@ def test_service_state_strings() -> None:
         ap.feed_bytes(ap.raw_imu(x) if kind == 0 else ap.gps(x))
         n_imu += kind == 0
         if n_imu == 20:
-            assert svc.systemd_state(now()) == (True, True, "aligning: waiting for a GPS fix and 3 m/s")  # healthy
+            assert svc.systemd_state(now()) == (True, True, "aligning: waiting for a 3D GPS fix with velocity")
     ready, healthy, status = svc.systemd_state(now())
-    assert ready and healthy and status.startswith("navigating, vision off, heading σ ") and status.endswith("°")
+    assert ready and healthy and status.startswith("navigating, vision off, heading from_course σ "), status
+    assert status.endswith("°")
     svc.nav.cfg.vision.enabled = True
     assert "vision no tracks" in svc.systemd_state(now())[2]
     assert svc.systemd_state(now() + 3.0) == (True, True, "no IMU for 3 s: autopilot off? (no RAW_IMU)")
