@@ -260,3 +260,26 @@ def test_service_holds_position_outputs_until_the_heading_is_known() -> None:
     assert beats[-1][1] == HEADING_SOURCES.index("from_gsf")
     h = svc.health()["heading"]
     assert h["source"] == "from_gsf" and h["sd_deg"] < 5.0 and h["outputs_held"] == svc.counters["tx.held_heading"]
+
+
+def test_attitude_prior_is_opt_in_and_then_gives_the_heading() -> None:
+    """The autopilot's ATTITUDE yaw: ignored by default (the heading stays unknown), taken with its configured σ
+    when filter.heading.from_prior is on."""
+    traj = Multirotor(name="hover", duration_s=4.0, side_speed_mps=0.0)
+    run = _sim(traj, seed=6)
+    for on in (False, True):
+        cfg = FilterConfig()
+        cfg.vision.enabled = False
+        cfg.heading.from_prior = on
+        nav = Navigator(cfg)
+        for t, kind, item in run.events():
+            (nav.imu, nav.gps, nav.frame)[kind](item)
+            if nav.initialized:
+                nav.yaw_prior(t, traj.yaw0_rad + 0.01)
+        assert nav.heading.source == ("from_prior" if on else "unknown")
+        if on:
+            assert nav.counters["heading.from_prior"] == 1
+            assert nav.heading.sd_rad == pytest.approx(cfg.heading.prior_sd_rad, rel=0.1)
+            assert _errors_deg(nav, run)[2] < 1.0
+    nav.yaw_prior(run.imu[-1].time_s, float("nan"))  # known already: nothing to take
+    assert nav.counters["heading.prior_malformed"] == 0
