@@ -130,7 +130,7 @@ def _parser() -> argparse.ArgumentParser:
         "--compare-after",
         type=float,
         default=60.0,
-        help="compare with the log's reference this many s after the first estimate (convergence)",
+        help="compare with the log's reference this many s after the heading was known (convergence)",
     )
     rp.add_argument("--compare-until", type=float, default=float("inf"), help="... and up to this sensor time [s]")
     rp.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -155,7 +155,7 @@ def real_default_replay():
 
 
 def _figures(res) -> tuple[dict[str, float], dict[str, tuple[int, int]]]:
-    """Attitude vs ATT (45 s after the first estimate to 238 s; the log ends in a crash at 239 s) and, per GPS
+    """Attitude vs ATT (45 s after the heading was known to 238 s; the log ends in a crash at 239 s) and, per GPS
     source, (gated, considered) up to the same 238 s."""
     from companion.record.replay import reference_difference
 

@@ -60,8 +60,9 @@ class _Autopilot:
 
 def _gps_ins_service(duration: float):
     """A GPS/INS service (vision off) over an in-memory link, its test autopilot already heard (an ArduPilot
-    HEARTBEAT), and the paper flight to feed it: (service, link, autopilot, simulation)."""
-    cfg = load_config(None)
+    HEARTBEAT), and the paper flight to feed it: (service, link, autopilot, simulation). The filter assumes the
+    IMU the simulation flies (the paper's, through RAW_IMU's rounding)."""
+    cfg = load_config(None, imu_profile="paper-raw-imu")
     cfg.filter.vision.enabled = False
     conn = _Conn()
     svc = CompanionService(cfg, conn)

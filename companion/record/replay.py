@@ -822,12 +822,14 @@ def reference_difference(
     res: ReplayResult, name: str, after_s: float, until_s: float = math.inf
 ) -> dict[str, float] | None:
     """Our attitude minus a reference (interpolated at the reference times), RMS and max [deg], from ``after_s``
-    after the first estimate to ``until_s`` of sensor time."""
+    after the first estimate with a known heading (a tilt-only estimate's yaw is a placeholder) to ``until_s`` of
+    sensor time."""
     ref = res.reference.get(name)
-    if not ref or not res.estimates:
+    known = [(t, e) for t, e in res.estimates if e.heading_known]
+    if not ref or not known:
         return None
-    te = np.array([t for t, _ in res.estimates])
-    eul = np.array([e.euler_rad for _, e in res.estimates])
+    te = np.array([t for t, _ in known])
+    eul = np.array([e.euler_rad for _, e in known])
     r = np.array(ref, dtype=float)
     r = r[np.isfinite(r[:, 0]) & (r[:, 0] >= te[0] + after_s) & (r[:, 0] <= min(te[-1], until_s))]
     if len(r) == 0:
@@ -881,6 +883,7 @@ def summary_lines(res: ReplayResult, path: Path) -> list[str]:
     dropped |= {f"log.{k}": v for k, v in res.bad.items() if v}
     if dropped:
         lines.append("  dropped: " + ", ".join(f"{k} {v}" for k, v in sorted(dropped.items())))
+    lines.append(heading_line(res))
     if res.estimates:
         e = res.estimates[-1][1]
         sd = np.degrees(e.sd_euler_rad)
@@ -891,6 +894,40 @@ def summary_lines(res: ReplayResult, path: Path) -> list[str]:
             f"accelerometer bias {np.linalg.norm(e.sd_bias_accel_mps2) * 1e3:.1f} mm/s²"
         )
     return lines
+
+
+def heading_line(res: ReplayResult) -> str:
+    """Where the heading came from, and how long the estimates were tilt only (roll, pitch, velocity and position
+    good; the heading a placeholder, VISION_POSITION_ESTIMATE held) and why, from the sources' own counters."""
+    nav = res.service.nav
+    tilt_only = [t for t, e in res.estimates if not e.heading_known]
+    hd = nav.heading
+    if not res.estimates:
+        return "  heading: no estimates (no 3D GPS fix with velocity)"
+    if hd.known and not tilt_only:
+        return f"  heading: {hd.source}, σ {math.degrees(hd.sd_rad):.2f}° at the end"
+    span = f"{len(tilt_only)} estimates tilt only ({tilt_only[-1] - tilt_only[0]:.1f} s from t = {tilt_only[0]:.1f} s)"
+    if hd.known:
+        return f"  heading: {hd.source} at t = {hd.since_s:.1f} s, σ {math.degrees(hd.sd_rad):.2f}° at the end; {span}"
+    h, c = nav.cfg.heading, nav.counters
+    why = []
+    if not h.from_vision:
+        why.append("vision pairs off (filter.heading.from_vision)")
+    elif res.service.counters["tracks.received"] == 0:
+        why.append("no camera tracks")
+    else:
+        why.append(f"no vision pair solved ({c['vision.keyframe']} keyframes, {c['vision.low_baseline']} too short)")
+    if not h.gsf.enabled:
+        why.append("yaw estimator off")
+    elif nav.gsf.started:
+        why.append(
+            f"yaw estimator σ {math.degrees(nav.gsf.sd_rad):.0f}° (needs < {math.degrees(h.gsf.accept_sd_rad):.0f}°: "
+            "a horizontal manoeuvre)"
+        )
+    why.append("ATTITUDE prior off" if not h.from_prior else "no ATTITUDE yaw")
+    if h.from_course:
+        why.append(f"first fix slower than {nav.cfg.init.min_speed_mps:g} m/s (course)")
+    return f"  heading: unknown, {span}: " + "; ".join(why)
 
 
 class _HeldWarnings(logging.Handler):
@@ -971,7 +1008,7 @@ def run_replay(args) -> int:
             parts = [
                 f"{a} {d[a + '_rms_deg']:.2f}° RMS ({d[a + '_max_deg']:.2f}° max)" for a in ("roll", "pitch", "yaw")
             ]
-            span = f"{args.compare_after:.0f} s after the first estimate" + (
+            span = f"{args.compare_after:.0f} s after the heading was known" + (
                 f" to t = {args.compare_until:.0f} s" if math.isfinite(args.compare_until) else ""
             )
             tx, ty = np.degrees(res.reference_trim_rad)
