@@ -431,7 +431,7 @@ class Replayer:
     def _run_bin(self, path: Path, res: ReplayResult, tracks: Path | None) -> None:
         from pymavlink.DFReader import DFReader_binary
 
-        from companion.adapters.dataflash_ingest import DataflashImu, boot_time_s, dataflash_gps
+        from companion.adapters.dataflash_ingest import DataflashImu, boot_time_s, dataflash_gps, gps_time_s
 
         try:
             with contextlib.redirect_stderr(io.StringIO()), contextlib.redirect_stdout(io.StringIO()):
@@ -453,22 +453,15 @@ class Replayer:
                 mtype = msg.get_type()
                 bar.update()
                 if imu.accepts(msg):
-                    s = imu.convert(msg)
-                    if s is None:
-                        svc.counters["imu.malformed"] += 1
-                        continue
-                    imu_add(s.time_s)
-                    svc.process_imu(s)
+                    got = imu.convert(msg)
+                    if got.sample is not None:
+                        imu_add(got.sample.time_s)
+                    svc.take("imu", got)
                 elif mtype == "GPS":
-                    fix = dataflash_gps(msg, self.cfg.gps.epoch_delay_s)
-                    if fix is None:
-                        svc.counters["gps.malformed"] += 1
-                        continue
-                    gps_add(fix.time_s)
-                    if fix.fix_type < 3:
-                        svc.counters["gps.no_3d_fix"] += 1
-                    else:
-                        svc.process_gps(fix)
+                    t = gps_time_s(msg, self.cfg.gps.epoch_delay_s)
+                    if t is not None:
+                        gps_add(t)
+                    svc.take("gps", dataflash_gps(msg, self.cfg.gps.epoch_delay_s))
                 elif mtype in ("ATT", "AHR2"):
                     t = boot_time_s(msg)
                     if t is not None:
@@ -510,9 +503,9 @@ class Replayer:
         svc = self._service(self.cfg, res)
         try:
             imu = [] if imu_topic is None else u.imu_samples(imu_topic, topics[(imu_topic, self.imu_instance)])
-            imu_events = ((s.time_s if s is not None else -math.inf, 0, s) for s in imu)
+            imu_events = ((r.sample.time_s if r.sample is not None else -math.inf, 0, r) for r in imu)
             gps = [] if gps_topic is None else u.gps_fixes(topics[(gps_topic, 0)], self.cfg.gps.epoch_delay_s)
-            gps_events = ((pub, 1, fix) for pub, fix in gps)
+            gps_events = ((pub, 1, r) for pub, r in gps)
             if (u.ATTITUDE_TOPIC, 0) in topics:
                 att = res.reference.setdefault(f"autopilot {u.ATTITUDE_TOPIC}", [])
                 att.extend(u.attitude_euler(topics[(u.ATTITUDE_TOPIC, 0)]))
@@ -522,22 +515,16 @@ class Replayer:
         total = sum(res.inputs[t] for t in (imu_topic, gps_topic) if t is not None)
         with self._bar(total, "msg") as bar:
             # GPS by its publication time: when the fix was there to be used live
-            for _, kind, x in self._paced(heapq.merge(imu_events, gps_events, key=lambda e: e[:2]), res):
+            for pub, kind, got in self._paced(heapq.merge(imu_events, gps_events, key=lambda e: e[:2]), res):
                 bar.update()
                 if kind == 0:
-                    if x is None:
-                        svc.counters["imu.malformed"] += 1
-                        continue
-                    imu_add(x.time_s)
-                    svc.process_imu(x)
-                elif x is None:
-                    svc.counters["gps.malformed"] += 1
+                    if got.sample is not None:
+                        imu_add(got.sample.time_s)
+                    svc.take("imu", got)
                 else:
-                    gps_add(x.time_s)
-                    if x.fix_type < 3:
-                        svc.counters["gps.no_3d_fix"] += 1
-                    else:
-                        svc.process_gps(x)
+                    if got.reason != "malformed":
+                        gps_add(pub - self.cfg.gps.epoch_delay_s)
+                    svc.take("gps", got)
 
 
 def _ulog_cut(data: bytes) -> str | None:

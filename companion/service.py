@@ -24,6 +24,7 @@ import numpy as np
 from companion.adapters import tcpin
 from companion.adapters.mavlink_ingest import IMU_AUTO, IMU_MESSAGES, ImuIngest, gps_fix, imu_time_s
 from companion.adapters.mavlink_io import mavlink, open_link, udp_drops
+from companion.adapters.samples import IngestResult
 from companion.adapters.tracks_codec import TrackDecodeError, decode_tracks
 from companion.config import ServiceConfig, as_json
 from companion.fault_watch import FaultWatch
@@ -261,14 +262,21 @@ class CompanionService:
             self._statustext(f"no {ours}, {mtype} arrives", mavlink.MAV_SEVERITY_WARNING, logged=True)
 
     def _on_imu(self, msg) -> None:
-        res = self.ingest.convert(msg)
+        self.take("imu", self.ingest.convert(msg))
+
+    def take(self, source: str, res: IngestResult) -> None:
+        """One converted input, ``source`` "imu" or "gps", from any adapter (MAVLink here, a DataFlash or ULog log
+        in replay): a dropped one is counted as ``<source>.<reason>``, a sample goes to the filter. The one place
+        where inputs are counted and taken, so that a log's replay decides as the flight did."""
         if res.sample is None:
-            self.counters[f"imu.{res.reason}"] += 1
-            return
-        self.process_imu(res.sample)
+            self.counters[f"{source}.{res.reason}"] += 1
+        elif source == "imu":
+            self.process_imu(res.sample)
+        else:
+            self.process_gps(res.sample)
 
     def process_imu(self, s) -> None:
-        """One IMU sample in the core's type: from MAVLink here, from a DataFlash log in replay."""
+        """One IMU sample in the core's type, already taken (:meth:`take`)."""
         host = self.host_clock
         if host:
             wall_ns = time.monotonic_ns()
@@ -293,11 +301,7 @@ class CompanionService:
             self._emit(s.time_s)
 
     def _on_gps(self, msg) -> None:
-        res = gps_fix(msg, self.nav.filter.time_s if self.nav.filter else None, self.cfg.gps.epoch_delay_s)
-        if res.reason != "ok":
-            self.counters[f"gps.{res.reason}"] += 1
-            return
-        self.process_gps(res.sample)
+        self.take("gps", gps_fix(msg, self.nav.filter.time_s if self.nav.filter else None, self.cfg.gps.epoch_delay_s))
 
     def process_gps(self, fix) -> None:
         """One GPS fix in the core's type (see :meth:`process_imu`)."""

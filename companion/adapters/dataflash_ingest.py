@@ -12,6 +12,7 @@ import math
 
 import numpy as np
 
+from companion.adapters.samples import IngestResult, imu_reason
 from companion.nav.types import GpsFix, ImuSample
 
 IMU_TYPES = ("IMU", "IMU2", "IMU3")
@@ -30,7 +31,8 @@ def boot_time_s(msg) -> float | None:
 
 
 class DataflashImu:
-    """IMU records of one instance → :class:`ImuSample` (rates × interval from the timestamps)."""
+    """IMU records of one instance → :class:`ImuSample` (rates × interval from the timestamps), gated as the
+    MAVLink IMU is (:func:`companion.adapters.samples.imu_reason`)."""
 
     def __init__(self, instance: int = 0, nominal_rate_hz: float = 50.0) -> None:
         self.type = IMU_TYPES[instance] if instance < len(IMU_TYPES) else "IMU"
@@ -45,31 +47,40 @@ class DataflashImu:
         # Newer logs put every instance in IMU with an instance field I.
         return getattr(msg, "I", 0) == self.instance if self.type == "IMU" or hasattr(msg, "I") else False
 
-    def convert(self, msg) -> ImuSample | None:
+    def convert(self, msg) -> IngestResult:
         t = boot_time_s(msg)
         g = (msg.GyrX, msg.GyrY, msg.GyrZ)
         a = (msg.AccX, msg.AccY, msg.AccZ)
-        if t is None or not all(math.isfinite(v) for v in (*g, *a)):
-            return None
+        why = "malformed" if t is None else imu_reason(t, *a, *g)
+        if why != "ok":
+            return IngestResult(None, why)
         dt = t - self._last if self._last is not None else self._nominal
         if not 0.0 < dt <= 0.5:
             dt = self._nominal
         if self._last is None or t > self._last:
             self._last = t
-        return ImuSample.from_rate_sample(t, dt, np.array(g, float), np.array(a, float))
+        return IngestResult(ImuSample.from_rate_sample(t, dt, np.array(g, float), np.array(a, float)), "ok")
 
 
-def dataflash_gps(msg, delay_s: float = 0.2) -> GpsFix | None:
-    """A GPS record → GpsFix (None when the record has no boot time). The record is stamped when the autopilot
-    received it; the fix is ``delay_s`` older (ArduPilot's GPS_DELAY_MS is 220 ms for u-blox receivers)."""
+def gps_time_s(msg, delay_s: float = 0.2) -> float | None:
+    """The time of a GPS record's fix [s, boot]: the record is stamped when the autopilot received it, the fix is
+    ``delay_s`` older (ArduPilot's GPS_DELAY_MS is 220 ms for u-blox receivers). None: the record has no time."""
     t = boot_time_s(msg)
+    return None if t is None else t - delay_s
+
+
+def dataflash_gps(msg, delay_s: float = 0.2) -> IngestResult:
+    """A GPS record → GpsFix at :func:`gps_time_s`; dropped (the reason) without a time ("malformed") or without
+    a 3D fix ("no_3d_fix"), as GPS_RAW_INT is."""
+    t = gps_time_s(msg, delay_s)
     if t is None:
-        return None
-    t -= delay_s
+        return IngestResult(None, "malformed")
+    if int(msg.Status) < 3:
+        return IngestResult(None, "no_3d_fix")
     spd, crs = float(msg.Spd), math.radians(float(msg.GCrs))
     vz = float(getattr(msg, "VZ", float("nan")))
     hacc = getattr(msg, "HAcc", None)
-    return GpsFix(
+    fix = GpsFix(
         t,
         math.radians(float(msg.Lat)),
         math.radians(float(msg.Lng)),
@@ -81,3 +92,4 @@ def dataflash_gps(msg, delay_s: float = 0.2) -> GpsFix | None:
         None,
         int(getattr(msg, "NSats", 0)),
     )
+    return IngestResult(fix, "ok")

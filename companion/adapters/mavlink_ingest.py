@@ -10,23 +10,20 @@ ground speed cm/s and course cdeg (no vertical velocity: the fix says so with Na
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
 
 import numpy as np
 
+from companion.adapters.samples import MAX_ACCEL_MPS2, MAX_GYRO_RPS, MAX_IMU_TIME_S, IngestResult, imu_reason
+from companion.nav.earth import G0_MPS2
 from companion.nav.types import GpsFix, ImuSample
 
-G0 = 9.80665
-MG_TO_MPS2 = G0 / 1000.0
+__all__ = ["MAX_ACCEL_MPS2", "MAX_GYRO_RPS", "MAX_IMU_TIME_S", "ImuIngest", "IngestResult", "gps_fix", "imu_time_s"]
+
+MG_TO_MPS2 = G0_MPS2 / 1000.0
 MRAD_TO_RAD = 1e-3
 DEGE7_TO_RAD = math.radians(1e-7)
 UINT16_UNKNOWN = 65535
-MAX_ACCEL_MPS2 = 16 * G0  # beyond the range of any flight IMU setting: a corrupt sample
-MAX_GYRO_RPS = 30.0  # rad/s: RAW_IMU saturates at 32.8; real rates beyond 1700 deg/s are corrupt samples
 EPOCH_LIKE_US = 10**15  # ≈ 2001 in UNIX µs; boot times are far smaller
-# No IMU clock (boot or UNIX) gets near 2^53 µs (285 years); beyond it float seconds lose microseconds and the
-# outputs stamped in µs (uint64) or ns (TIMESYNC, int64) overflow a little later: a corrupt time_usec.
-MAX_IMU_TIME_S = 2**53 * 1e-6
 
 IMU_MESSAGES = ("RAW_IMU", "SCALED_IMU", "SCALED_IMU2", "SCALED_IMU3", "HIGHRES_IMU")
 IMU_AUTO = "auto"  # imu.message: chosen from the autopilot's HEARTBEAT and from what arrives
@@ -35,11 +32,6 @@ IMU_AUTO = "auto"  # imu.message: chosen from the autopilot's HEARTBEAT and from
 def imu_time_s(msg) -> float:
     """The sensor time [s] of any IMU message of :data:`IMU_MESSAGES` (RAW_IMU, HIGHRES_IMU: µs; SCALED_*: ms)."""
     return msg.time_usec * 1e-6 if msg.get_type() in ("RAW_IMU", "HIGHRES_IMU") else msg.time_boot_ms * 1e-3
-
-
-class IngestResult(NamedTuple):  # a tuple: made for every sample, and cheaper than a dataclass
-    sample: ImuSample | GpsFix | None
-    reason: str  # "ok" or why the message was dropped
 
 
 class ImuIngest:
@@ -73,12 +65,9 @@ class ImuIngest:
             t = msg.time_usec * 1e-6 if kind == "RAW_IMU" else msg.time_boot_ms * 1e-3
             ax, ay, az = msg.xacc * MG_TO_MPS2, msg.yacc * MG_TO_MPS2, msg.zacc * MG_TO_MPS2
             gx, gy, gz = msg.xgyro * MRAD_TO_RAD, msg.ygyro * MRAD_TO_RAD, msg.zgyro * MRAD_TO_RAD
-        if not math.isfinite(ax + ay + az + gx + gy + gz):  # a sum is finite only if every term is (inf − inf: NaN)
-            return IngestResult(None, "malformed")
-        if max(abs(ax), abs(ay), abs(az)) > MAX_ACCEL_MPS2 or max(abs(gx), abs(gy), abs(gz)) > MAX_GYRO_RPS:
-            return IngestResult(None, "absurd")
-        if t > MAX_IMU_TIME_S:
-            return IngestResult(None, "bad_time")
+        why = imu_reason(t, ax, ay, az, gx, gy, gz)
+        if why != "ok":
+            return IngestResult(None, why)
         last = self._last_t
         dt = t - last if last is not None else self.nominal_dt_s
         if not 0.0 < dt <= 0.5:

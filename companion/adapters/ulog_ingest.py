@@ -25,6 +25,7 @@ from collections.abc import Iterator, Mapping
 
 import numpy as np
 
+from companion.adapters.samples import IngestResult, imu_reason
 from companion.nav.types import GpsFix, ImuSample
 
 IMU_TOPICS = ("sensor_combined", "vehicle_imu")
@@ -49,9 +50,10 @@ def _dt(col: np.ndarray | None, t_s: np.ndarray, nominal_s: float) -> np.ndarray
     return np.where((dt > 0.0) & (dt <= MAX_DT_S), dt, nominal_s)
 
 
-def imu_samples(topic: str, d: Fields, nominal_rate_hz: float = 200.0) -> Iterator[ImuSample | None]:
-    """The rows of an IMU topic as :class:`ImuSample`, in log order; None for a row with a non-finite value.
-    Raises KeyError for a topic without the fields needed."""
+def imu_samples(topic: str, d: Fields, nominal_rate_hz: float = 200.0) -> Iterator[IngestResult]:
+    """The rows of an IMU topic as :class:`ImuSample`, in log order, or the reason a row is dropped: the MAVLink
+    IMU's gate (:func:`companion.adapters.samples.imu_reason`) on its mean rates. Raises KeyError for a topic
+    without the fields needed."""
     nominal = 1.0 / nominal_rate_hz
     if topic == "sensor_combined":
         t = np.asarray(d["timestamp"], float) * 1e-6
@@ -68,9 +70,16 @@ def imu_samples(topic: str, d: Fields, nominal_rate_hz: float = 200.0) -> Iterat
         dvel = _vec(d, "delta_velocity") * (dt / dt_v)[:, None]
     else:
         raise ValueError(f"not an IMU topic: {topic}")
-    ok = np.isfinite(t) & np.isfinite(dtheta).all(axis=1) & np.isfinite(dvel).all(axis=1)
+    gyro, accel = dtheta / dt[:, None], dvel / dt[:, None]
+
+    def row(i: int) -> IngestResult:
+        why = imu_reason(float(t[i]), *accel[i].tolist(), *gyro[i].tolist())
+        return IngestResult(
+            ImuSample(float(t[i]), float(dt[i]), dtheta[i], dvel[i], True) if why == "ok" else None, why
+        )
+
     # The columns are read above, at the call (a missing field raises there); the samples are made as consumed
-    return (ImuSample(float(t[i]), float(dt[i]), dtheta[i], dvel[i], True) if ok[i] else None for i in range(len(t)))
+    return (row(i) for i in range(len(t)))
 
 
 def _column(d: Fields, *names: str) -> tuple[str, np.ndarray] | None:
@@ -80,9 +89,10 @@ def _column(d: Fields, *names: str) -> tuple[str, np.ndarray] | None:
     return None
 
 
-def gps_fixes(d: Fields, delay_s: float = 0.2) -> Iterator[tuple[float, GpsFix | None]]:
-    """The rows of a GPS topic as (publication time [s], :class:`GpsFix` or None when malformed), in log order.
-    Raises KeyError / ValueError for a topic without the fields needed."""
+def gps_fixes(d: Fields, delay_s: float = 0.2) -> Iterator[tuple[float, IngestResult]]:
+    """The rows of a GPS topic as (publication time [s], :class:`GpsFix` or why it is dropped: "malformed", or
+    "no_3d_fix" as for GPS_RAW_INT), in log order. Raises KeyError / ValueError for a topic without the fields
+    needed."""
     pub = np.asarray(d["timestamp"], float) * 1e-6
     lat, lon, alt = (
         _column(d, "latitude_deg", "lat"),
@@ -109,20 +119,25 @@ def gps_fixes(d: Fields, delay_s: float = 0.2) -> Iterator[tuple[float, GpsFix |
     def opt(x: float) -> float | None:
         return None if math.isnan(x) else float(x)
 
-    def fix(i: int) -> GpsFix | None:
+    def fix(i: int) -> IngestResult:
         if not (math.isfinite(pub[i]) and math.isfinite(lat_rad[i] + lon_rad[i] + alt_m[i])):
-            return None
-        return GpsFix(
-            float(pub[i]) - delay_s,
-            float(lat_rad[i]),
-            float(lon_rad[i]),
-            float(alt_m[i]),
-            vel[i].copy(),
-            int(fix_type[i]),
-            opt(eph[i]),
-            opt(epv[i]),
-            opt(sacc[i]),
-            int(sats[i]),
+            return IngestResult(None, "malformed")
+        if fix_type[i] < 3:
+            return IngestResult(None, "no_3d_fix")
+        return IngestResult(
+            GpsFix(
+                float(pub[i]) - delay_s,
+                float(lat_rad[i]),
+                float(lon_rad[i]),
+                float(alt_m[i]),
+                vel[i].copy(),
+                int(fix_type[i]),
+                opt(eph[i]),
+                opt(epv[i]),
+                opt(sacc[i]),
+                int(sats[i]),
+            ),
+            "ok",
         )
 
     # The columns are read above, at the call (a missing field raises there); the fixes are made as consumed
