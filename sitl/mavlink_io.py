@@ -14,12 +14,13 @@ from typing import Any
 os.environ["MAVLINK20"] = "1"  # pymavlink picks its wire protocol from the environment when the dialect loads
 from pymavlink import mavutil
 
+from companion.nav.earth import G0_MPS2  # RAW_IMU's mG
+
 mavutil.set_dialect("ardupilotmega")  # reloads the v2 module if mavutil was imported earlier without MAVLINK20
 mavlink: Any = mavutil.mavlink
 
 SYSID, COMPID = 1, 1  # as ArduPilot
 DEFAULT_LINK = "udpout:127.0.0.1:14550"
-G0_MPS2 = 9.80665  # RAW_IMU's mG
 FAKE_EPOCH_US = 1_704_067_200_000_000  # 2024-01-01T00:00:00Z: SYSTEM_TIME's Unix time at sim time 0
 _NET = ("udpout:", "udpin:", "udp:", "tcpin:", "tcp:")
 _PEER_FIRST = ("udpin:", "udp:", "tcpin:")  # links that can only write once a peer has shown up

@@ -10,12 +10,13 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from companion.nav.earth import G0_MPS2
 from companion.nav.types import GpsFix, ImuSample, TrackFrame
 
 from .sensors import CameraModel, CameraSim, GpsModel, GpsSim, ImuErrorModel, ImuSim, make_landmarks
 from .trajectory import Trajectory, Truth, make_trajectory
 
-MG_MPS2 = 9.80665e-3
+MG_MPS2 = G0_MPS2 / 1000.0
 # Generator index per sensor: SeedSequence([seed, index]) keeps each stream independent of the others' use.
 _IMU, _GPS, _CAMERA, _LANDMARKS = range(4)
 

@@ -14,6 +14,7 @@ from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
 from companion.nav import earth
+from companion.nav.earth import G0_MPS2
 from companion.nav.rotation import C_B_C_NOSE
 from companion.nav.types import GpsFix, ImuSample, TrackFrame
 
@@ -42,8 +43,8 @@ class ImuErrorModel:
     gyro_bias_sigma_rps: float = 0.001
     gyro_noise_rps: float = 0.01
     accel_bias_mps2: Tuple3 | None = None
-    accel_bias_sigma_mps2: float = 9.80665e-3
-    accel_noise_mps2: float = 9.80665e-4
+    accel_bias_sigma_mps2: float = G0_MPS2 / 1000.0
+    accel_noise_mps2: float = G0_MPS2 / 10000.0
     gyro_bias_rw_rps_per_sqrt_s: float = 0.0
     accel_bias_rw_mps2_per_sqrt_s: float = 0.0
 

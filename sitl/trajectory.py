@@ -14,13 +14,13 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.integrate import solve_ivp
 
 from companion.nav import earth
+from companion.nav.earth import G0_MPS2  # only the bank angle of a coordinated turn; the physics: normal gravity
 from companion.nav.rotation import wrap_pi
 from companion.nav.types import NavState
 
 from . import geo
 
 Arr = NDArray[np.float64]
-G0_MPS2 = 9.80665  # only sets the bank angle of a coordinated turn; the physics uses normal gravity
 _H_CS = 1e-20  # complex step
 
 

@@ -17,7 +17,8 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-G0 = 9.80665
+from companion.nav.earth import G0_MPS2
+
 Array = NDArray[np.float64]
 
 
@@ -67,7 +68,7 @@ def load_imu(csv_path: Path, tag_path: Path | None = None) -> ImuLog:
     span_tag = (tag_ticks[-1] - tag_ticks[0]) / 1000.0
     span_csv = (tick[-1] - tick[0]) / 1000.0
     t = start + (tick - tick[0]) / 1000.0 * (span_tag / span_csv)
-    return ImuLog(t, raw[:, 0:3] * G0, np.radians(raw[:, 3:6]))
+    return ImuLog(t, raw[:, 0:3] * G0_MPS2, np.radians(raw[:, 3:6]))
 
 
 def _gpst(date: str, clock: str) -> float:

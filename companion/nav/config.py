@@ -7,9 +7,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .earth import G0_MPS2
 from .rotation import C_B_C_NOSE
-
-G0 = 9.80665
 
 
 @dataclass
@@ -17,7 +16,7 @@ class ImuNoiseConfig:
     """Continuous-time IMU noise densities. The paper's 0.01 rad/s and 0.1 mg per 100 Hz sample are σ·√dt."""
 
     gyro_noise_rps_per_sqrt_hz: float = 0.01 / math.sqrt(100.0)
-    accel_noise_mps2_per_sqrt_hz: float = 0.1e-3 * G0 / math.sqrt(100.0)
+    accel_noise_mps2_per_sqrt_hz: float = 0.1e-3 * G0_MPS2 / math.sqrt(100.0)
     gyro_bias_rw_rps_per_sqrt_s: float = 1e-6
     accel_bias_rw_mps2_per_sqrt_s: float = 1e-5
 
@@ -32,7 +31,7 @@ class InitialSigmaConfig:
     roll_pitch_rad: float = 0.2
     yaw_rad: float = 0.2
     gyro_bias_rps: float = 1.0e-3
-    accel_bias_mps2: float = 1.0e-3 * G0
+    accel_bias_mps2: float = 1.0e-3 * G0_MPS2
     # Initialization from a GPS fix (not used when the initial state is given, as in the experiment):
     vel_d_unmeasured_mps: float = 1.0  # vertical velocity when the receiver gives none (taken as 0)
     # Heading comes from the course over ground, so initialize only once the vehicle moves this fast [m/s]

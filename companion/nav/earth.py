@@ -22,6 +22,8 @@ OMEGA_IE_RPS: float = 7.292115e-5  #: Earth rotation rate [rad/s] (WGS-84)
 GM_M3PS2: float = 3.986004418e14  #: Earth's gravitational constant [m³/s²]
 GAMMA_E_MPS2: float = 9.7803253359  #: normal gravity at the equator [m/s²]
 GAMMA_P_MPS2: float = 9.8321849378  #: normal gravity at the poles [m/s²]
+#: standard gravity [m/s²]: the unit "g" of data sheets and of mG (sensor units), not the local gravity above
+G0_MPS2: float = 9.80665
 _K_SOMIGLIANA: float = (B_M * GAMMA_P_MPS2 - A_M * GAMMA_E_MPS2) / (A_M * GAMMA_E_MPS2)
 _M: float = OMEGA_IE_RPS**2 * A_M**2 * B_M / GM_M3PS2
 
