@@ -13,11 +13,11 @@ from pathlib import Path
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.stats import chi2
 
 from companion.nav import state as st
 from companion.nav.config import FilterConfig
 from companion.nav.filter import initial_covariance
+from companion.nav.metrics import anees_bounds, rms
 from companion.nav.navigator import Navigator
 from companion.nav.rotation import wrap_pi
 from sitl.scenarios import make_scenario, simulate
@@ -104,10 +104,6 @@ def _record(nav: Navigator, truth: Truth, recs: dict[str, list], t: float) -> No
     recs["nees"].append(float(phi @ np.linalg.solve(f.P[st.ATT, st.ATT], phi)))
 
 
-def _rms(x: Array) -> float:
-    return float(np.sqrt(np.mean(np.square(x))))
-
-
 def summarize(r: RunResult) -> dict[str, float]:
     t, e = r.t, r.err
 
@@ -121,11 +117,11 @@ def summarize(r: RunResult) -> dict[str, float]:
         "heading_err_deg_10s": at(10.0),
         "heading_err_deg_20s": at(20.0),
         "heading_err_deg_60s": at(60.0),
-        "heading_rms_deg_20_60": _rms(e[w2060, 2]),
-        "roll_rms_deg_10_60": _rms(e[w1060, 0]),
-        "pitch_rms_deg_10_60": _rms(e[w1060, 1]),
-        "vel_rms_mps_10_60": _rms(np.linalg.norm(e[w1060, 3:6], axis=1)),
-        "pos_rms_m_10_60": _rms(np.linalg.norm(e[w1060, 6:9], axis=1)),
+        "heading_rms_deg_20_60": rms(e[w2060, 2]),
+        "roll_rms_deg_10_60": rms(e[w1060, 0]),
+        "pitch_rms_deg_10_60": rms(e[w1060, 1]),
+        "vel_rms_mps_10_60": rms(np.linalg.norm(e[w1060, 3:6], axis=1)),
+        "pos_rms_m_10_60": rms(np.linalg.norm(e[w1060, 6:9], axis=1)),
         "heading_sd_deg_0s": float(r.sd[0, 2]),
         "heading_sd_deg_60s": float(r.sd[-1, 2]),
     }
@@ -152,7 +148,7 @@ def run_experiment(out: Path, vision: bool, seed: int, runs: int, progress: bool
         # the heading is overconfident (the GPS-only phase with large tilt errors, see README), reported apart.
         win = (t >= 20.0) & (t <= 60.0)
         nees = np.mean([r.nees_att for r in results], axis=0)  # per-epoch ANEES over the runs
-        lo, hi = chi2.ppf([0.025, 0.975], 3 * runs) / runs
+        lo, hi = anees_bounds(runs, 3)
         summary["anees_att"] = float(np.mean(nees[win]))
         summary["anees_att_window_s"] = [20.0, 60.0]
         summary["anees_att_bounds"] = [float(lo), float(hi)]

@@ -35,7 +35,7 @@ from companion.adapters.mavlink_ingest import imu_time_s
 from companion.adapters.mavlink_io import mavlink
 from companion.config import ServiceConfig, config_from_dict, load_config, validate
 from companion.extras import missing, need, require
-from companion.nav.rotation import wrap_pi
+from companion.nav.metrics import angle_diff, max_abs, rms
 from companion.recover import same_file
 
 CSV_COLUMNS = [
@@ -799,10 +799,9 @@ def reference_difference(
         return None
     out = {}
     for k, axis in enumerate(("roll", "pitch", "yaw")):
-        d = wrap_pi(np.interp(r[:, 0], te, np.unwrap(eul[:, k])) - r[:, k + 1])
-        d = np.degrees(d)
-        out[f"{axis}_rms_deg"] = float(np.sqrt(np.mean(d**2)))
-        out[f"{axis}_max_deg"] = float(np.max(np.abs(d)))
+        d = np.degrees(angle_diff(np.interp(r[:, 0], te, np.unwrap(eul[:, k])), r[:, k + 1]))
+        out[f"{axis}_rms_deg"] = rms(d)
+        out[f"{axis}_max_deg"] = max_abs(d)
         out[f"{axis}_mean_deg"] = float(np.mean(d))
     out["n"] = len(r)
     return out

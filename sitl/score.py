@@ -8,12 +8,10 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from companion.nav import metrics
+from companion.nav.metrics import wrap_deg
+
 Arr = NDArray[np.float64]
-
-
-def wrap_deg(a: ArrayLike) -> Arr:
-    """Angles [deg] wrapped to [−180, 180)."""
-    return (np.asarray(a, float) + 180.0) % 360.0 - 180.0
 
 
 def attitude_errors_deg(est_rad: ArrayLike, truth_rad: ArrayLike) -> Arr:
@@ -23,8 +21,7 @@ def attitude_errors_deg(est_rad: ArrayLike, truth_rad: ArrayLike) -> Arr:
 
 def rms(x: ArrayLike) -> float | None:
     """Root mean square, None when there is nothing to average (JSON null rather than NaN)."""
-    x = np.asarray(x, float)
-    return float(np.sqrt(np.mean(x**2))) if x.size else None
+    return metrics.rms(x) if np.size(x) else None
 
 
 def in_window(t: ArrayLike, after_s: float, end_s: float = math.inf) -> NDArray[np.bool_]:

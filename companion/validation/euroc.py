@@ -90,6 +90,7 @@ from companion.data import euroc, paths
 from companion.nav import earth
 from companion.nav import state as st
 from companion.nav.config import FilterConfig, GpsConfig, ImuNoiseConfig, InitialSigmaConfig, VisionConfig
+from companion.nav.metrics import anees_bounds, rms
 from companion.nav.navigator import Navigator
 from companion.nav.rotation import dcm_to_euler, euler_to_dcm, quat_to_dcm, wrap_pi
 from companion.nav.types import AidStatus, GpsFix, ImuSample, NavState, TrackFrame
@@ -655,10 +656,6 @@ def run_real_frames(seq: Sequence, rng: np.random.Generator, data_dir: Path | No
 
 
 # -- scoring, figures, command --------------------------------------------------------------------------
-def _rms(x: Array) -> float:
-    return float(np.sqrt(np.mean(np.square(x)))) if len(x) else float("nan")
-
-
 def summarize(r: RunResult, after_s: float = SCORE_AFTER_S) -> dict[str, float | int | str]:
     w = r.t >= after_s
     nees = r.heading_nees[w]
@@ -667,19 +664,19 @@ def summarize(r: RunResult, after_s: float = SCORE_AFTER_S) -> dict[str, float |
         "scored_from_s": after_s,
         "scored_to_s": float(r.t[-1]),
         "epochs": int(w.sum()),
-        "heading_rms_deg": _rms(r.err[w, 2]),
+        "heading_rms_deg": rms(r.err[w, 2]),
         "heading_max_deg": float(np.max(np.abs(r.err[w, 2]))) if w.any() else float("nan"),
-        "roll_rms_deg": _rms(r.err[w, 0]),
-        "pitch_rms_deg": _rms(r.err[w, 1]),
-        "velocity_rms_mps": _rms(np.linalg.norm(r.err[w, 3:6], axis=1)),
-        "position_rms_m": _rms(np.linalg.norm(r.err[w, 6:9], axis=1)),
+        "roll_rms_deg": rms(r.err[w, 0]),
+        "pitch_rms_deg": rms(r.err[w, 1]),
+        "velocity_rms_mps": rms(np.linalg.norm(r.err[w, 3:6], axis=1)),
+        "position_rms_m": rms(np.linalg.norm(r.err[w, 6:9], axis=1)),
         "heading_sd_median_deg": float(np.median(r.sd[w, 2])) if w.any() else float("nan"),
         "heading_nees_mean": float(np.mean(nees)) if w.any() else float("nan"),
         "heading_nees_frac_below_chi2_95": float(np.mean(nees <= CHI2_1_95)) if w.any() else float("nan"),
         "runtime_s": r.runtime_s,
     }
     if r.bias_gyro_err is not None and w.any():
-        out["gyro_bias_err_rms_rps"] = [_rms(r.bias_gyro_err[w, i]) for i in range(3)]  # type: ignore[assignment]
+        out["gyro_bias_err_rms_rps"] = [rms(r.bias_gyro_err[w, i]) for i in range(3)]  # type: ignore[assignment]
     if r.counters:
         out["counters"] = r.counters  # type: ignore[assignment]
     return out
@@ -691,14 +688,14 @@ def monte_carlo_anees(results: list[RunResult], after_s: float = SCORE_AFTER_S) 
     t = results[0].t[:n]
     nees = np.mean([r.heading_nees[:n] for r in results], axis=0)
     m = len(results)
-    lo, hi = chi2.ppf([0.025, 0.975], m) / m
+    lo, hi = anees_bounds(m, 1)
     w = t >= after_s
     return {
         "runs": m,
         "heading_anees": float(np.mean(nees[w])),
         "heading_anees_bounds_95": [float(lo), float(hi)],
         "heading_anees_frac_in_bounds": float(np.mean((nees[w] >= lo) & (nees[w] <= hi))),
-        "heading_rms_deg_per_run": [_rms(r.err[r.t >= after_s, 2]) for r in results],
+        "heading_rms_deg_per_run": [rms(r.err[r.t >= after_s, 2]) for r in results],
         "window_s": [after_s, float(t[-1])],
     }
 

@@ -55,6 +55,7 @@ from numpy.typing import NDArray
 from companion.data import paths, rtk_drive
 from companion.nav import earth
 from companion.nav.config import FilterConfig
+from companion.nav.metrics import anees_bounds, angle_diff, max_abs, rms
 from companion.nav.rotation import dcm_to_euler, euler_to_dcm
 from companion.nav.types import GpsFix, ImuSample, NavState
 from companion.outdir import make_out_dir
@@ -526,26 +527,6 @@ def track_errors(track: Track, inp: DriveInputs) -> Errors:
     )  # fmt: skip
 
 
-def _rms(x: Array) -> float:
-    return float(np.sqrt(np.mean(np.square(x)))) if len(x) else float("nan")
-
-
-def _max(x: Array) -> float:
-    return float(np.max(np.abs(x))) if len(x) else float("nan")
-
-
-def _anees_bounds(n: int, dof: int) -> list[float]:
-    from scipy.stats import chi2
-
-    if n == 0:
-        return [float("nan"), float("nan")]
-    return [float(chi2.ppf(0.025, n * dof) / n), float(chi2.ppf(0.975, n * dof) / n)]
-
-
-def wrap_pi_array(a: Array) -> Array:
-    return (a + np.pi) % (2.0 * np.pi) - np.pi
-
-
 def evaluate(track: Track, inp: DriveInputs, t_start_s: float) -> dict[str, Any]:
     """The figures of one filter: outage-end position errors, velocity and heading statistics, NEES.
 
@@ -583,40 +564,40 @@ def evaluate(track: Track, inp: DriveInputs, t_start_s: float) -> dict[str, Any]
     aided = w & ~in_outage
 
     hd = w & (e.speed_mps > HEADING_MIN_SPEED_MPS) & (np.abs(e.yaw_rate_rps) < HEADING_MAX_YAW_RATE_RPS)
-    dpsi = wrap_pi_array(e.yaw_rad[hd] - e.cog_rad[hd])
+    dpsi = angle_diff(e.yaw_rad[hd], e.cog_rad[hd])
     sd_psi = e.sd_yaw_rad[hd]
     return {
         "outage_end": {
             "count": len(ends),
-            "horizontal_rms_m": _rms(h),
-            "horizontal_max_m": _max(h),
-            "vertical_rms_m": _rms(v),
-            "vertical_max_m": _max(v),
+            "horizontal_rms_m": rms(h),
+            "horizontal_max_m": max_abs(h),
+            "vertical_rms_m": rms(v),
+            "vertical_max_m": max_abs(v),
             "anees_pos": float(np.mean(nees_pos)) if len(ends) else float("nan"),
-            "anees_pos_95pct_bounds": _anees_bounds(len(ends), 3),
+            "anees_pos_95pct_bounds": anees_bounds(len(ends), 3),
             "per_outage": ends,
         },
         "aided": {
-            "horizontal_pos_rms_m": _rms(np.hypot(e.pos_n_m[aided, 0], e.pos_n_m[aided, 1])),
-            "vertical_pos_rms_m": _rms(e.pos_n_m[aided, 2]),
+            "horizontal_pos_rms_m": rms(np.hypot(e.pos_n_m[aided, 0], e.pos_n_m[aided, 1])),
+            "vertical_pos_rms_m": rms(e.pos_n_m[aided, 2]),
         },
         "velocity": {
             "epochs": int(w.sum()),
-            "horizontal_rms_mps": _rms(np.hypot(ev[:, 0], ev[:, 1])),
-            "vertical_rms_mps": _rms(ev[:, 2]),
-            "rms_vel_n_mps": [_rms(ev[:, i]) for i in range(3)],
-            "horizontal_rms_in_outages_mps": _rms(np.hypot(*e.vel_n_mps[w & in_outage, :2].T)),
-            "horizontal_rms_with_gps_mps": _rms(np.hypot(*e.vel_n_mps[aided, :2].T)),
+            "horizontal_rms_mps": rms(np.hypot(ev[:, 0], ev[:, 1])),
+            "vertical_rms_mps": rms(ev[:, 2]),
+            "rms_vel_n_mps": [rms(ev[:, i]) for i in range(3)],
+            "horizontal_rms_in_outages_mps": rms(np.hypot(*e.vel_n_mps[w & in_outage, :2].T)),
+            "horizontal_rms_with_gps_mps": rms(np.hypot(*e.vel_n_mps[aided, :2].T)),
             "anees_vel": float(np.mean(nees_vel)) if len(nees_vel) else float("nan"),
-            "anees_vel_95pct_bounds_if_independent": _anees_bounds(len(nees_vel), 3),
+            "anees_vel_95pct_bounds_if_independent": anees_bounds(len(nees_vel), 3),
         },
         "heading": {
             "epochs": int(hd.sum()),
             "criteria": f"speed > {HEADING_MIN_SPEED_MPS} m/s, "
             f"|yaw rate| < {math.degrees(HEADING_MAX_YAW_RATE_RPS):.0f} deg/s",
             "minus_cog_mean_deg": float(np.degrees(np.mean(dpsi))) if len(dpsi) else float("nan"),
-            "minus_cog_rms_deg": float(np.degrees(_rms(dpsi))),
-            "minus_cog_max_deg": float(np.degrees(_max(dpsi))),
+            "minus_cog_rms_deg": float(np.degrees(rms(dpsi))),
+            "minus_cog_max_deg": float(np.degrees(max_abs(dpsi))),
             "sd_median_deg": float(np.degrees(np.median(sd_psi))) if len(sd_psi) else float("nan"),
             "nees_vs_cog": float(np.mean((dpsi / sd_psi) ** 2)) if len(dpsi) else float("nan"),
             "within_2sd_fraction": float(np.mean(np.abs(dpsi) < 2.0 * sd_psi)) if len(dpsi) else float("nan"),
@@ -725,7 +706,7 @@ def write_plots(out: Path, inp: DriveInputs, tracks: list[Track], errors: list[E
     for tr, e in zip(tracks, errors, strict=True):
         c = colours.get(tr.name)
         ok = (e.speed_mps > HEADING_MIN_SPEED_MPS) & (np.abs(e.yaw_rate_rps) < HEADING_MAX_YAW_RATE_RPS)
-        d = np.degrees(wrap_pi_array(e.yaw_rad - e.cog_rad))
+        d = np.degrees(angle_diff(e.yaw_rad, e.cog_rad))
         axes[0].plot(e.t_s[ok], d[ok], ".", ms=2, color=c, label=f"{tr.name}: heading − course over ground")
         axes[0].plot(e.t_s, 3 * np.degrees(e.sd_yaw_rad), color=c, lw=0.7, ls="--", label=f"{tr.name} ±3σ heading")
         axes[0].plot(e.t_s, -3 * np.degrees(e.sd_yaw_rad), color=c, lw=0.7, ls="--")
