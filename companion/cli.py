@@ -305,7 +305,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.cmd == "replay":
         if args.foxglove is not None and not _foxglove_port_usable(args.foxglove):
             return 2
-        from companion.replay import run_replay
+        from companion.replay_cli import run_replay
 
         return run_replay(args)
     if args.cmd == "recover":

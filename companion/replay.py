@@ -10,52 +10,64 @@ A log that ends in a cut-off record (a power cut, an interrupted download, a rec
 is replayed up to the cut; the run then ends with one line saying where the log is cut and how much was read,
 and exit status 3 (:data:`EXIT_TRUNCATED`). An unreadable or empty log, one without IMU or GPS, or an IMU too
 slow for the filter is refused with one line and exit status 2.
+
+This module is the driver (:class:`Replayer`: every format's inputs into the service); the formats' readers are
+:mod:`companion.replay_logs`, the CSV and summary :mod:`companion.replay_summary`, the command
+:mod:`companion.replay_cli`.
 """
 
 from __future__ import annotations
 
 import contextlib
-import csv
 import heapq
 import io
 import json
-import logging
 import math
 import sys
 import time
-from collections import Counter
 from collections.abc import Iterable, Iterator
-from dataclasses import dataclass, field
 from pathlib import Path
-
-import numpy as np
 
 from companion.adapters import ulog_ingest
 from companion.adapters.mavlink_ingest import imu_time_s
 from companion.adapters.mavlink_io import mavlink
-from companion.config import ServiceConfig, config_from_dict, load_config, validate
-from companion.extras import missing, need, require
-from companion.nav.metrics import angle_diff, max_abs, rms
+from companion.config import ServiceConfig, config_from_dict
+from companion.extras import missing, need
 from companion.recover import same_file
+from companion.replay_logs import (
+    DATAFLASH_MAGIC,
+    MCAP_MAGIC,
+    ULOG_MAGIC,
+    Rate,
+    ReplayError,
+    ReplayResult,
+    add_cut,
+    dataflash_cut,
+    dataflash_messages,
+    detect_kind,
+    raw_frames,
+    read_mcap,
+    timed_tracks,
+    tlog_messages,
+    ulog_cut,
+)
+from companion.replay_summary import (
+    CSV_COLUMNS,
+    DESIGN_CSV_COLUMNS,
+    listing,
+    reference_difference,
+    summary_lines,
+    write_csv,
+)
 
-CSV_COLUMNS = [
-    "time_s", "lat_deg", "lon_deg", "alt_m", "vn_mps", "ve_mps", "vd_mps", "roll_deg", "pitch_deg", "yaw_deg",
-    "sd_roll_deg", "sd_pitch_deg", "sd_yaw_deg", "sd_n_m", "sd_e_m", "sd_d_m", "sd_vn_mps", "sd_ve_mps", "sd_vd_mps",
-    "bgx_rps", "bgy_rps", "bgz_rps", "bax_mps2", "bay_mps2", "baz_mps2",
-    "sd_bgx_rps", "sd_bgy_rps", "sd_bgz_rps", "sd_bax_mps2", "sd_bay_mps2", "sd_baz_mps2",
+# The names the replay's users import from here (the command, tests, benches)
+__all__ = [
+    "CSV_COLUMNS", "DATAFLASH_MAGIC", "DESIGN_CSV_COLUMNS", "EXIT_REFUSED", "EXIT_TRUNCATED", "MCAP_MAGIC",
+    "ULOG_MAGIC", "Rate", "ReplayError", "ReplayResult", "Replayer", "detect_kind", "reference_difference",
+    "summary_lines", "write_csv",
 ]  # fmt: skip
-# docs/design.md §5: these first, exactly so; the others follow them.
-DESIGN_CSV_COLUMNS = CSV_COLUMNS[:13]
-MCAP_MAGIC = b"\x89MCAP0\r\n"
-DATAFLASH_MAGIC = b"\xa3\x95"
-ULOG_MAGIC = b"ULog\x01\x12\x35"
 EXIT_REFUSED = 2  # unreadable, empty, no IMU, no GPS, IMU too slow: nothing written
 EXIT_TRUNCATED = 3  # the log is cut off: its readable part was replayed (summary, CSV, plots written)
-MAX_RATE_STEP_S = 60.0  # a longer forward time step is a clock jump (to UNIX time, a reboot), not a sample interval
-
-
-class ReplayError(Exception):
-    """A log that cannot be replayed; the message is one line for the user."""
 
 
 class _Sink:
@@ -75,63 +87,6 @@ class _SinkConn:
         pass
 
 
-class Rate:
-    """Rate of one input over the whole log, from its own timestamps: sample intervals over their total length.
-
-    Only forward steps of at most :data:`MAX_RATE_STEP_S` count: a repeated stamp is not a new sample, and a step
-    backwards (reboot) or a huge one (a clock switching to UNIX time) is not an interval. Gaps in the stream do
-    count, so a log with pauses shows its true mean rate."""
-
-    __slots__ = ("first", "intervals", "last", "n", "span_s")
-
-    def __init__(self) -> None:
-        self.n = 0
-        self.intervals = 0
-        self.span_s = 0.0
-        self.first = math.nan
-        self.last = math.nan
-
-    def add(self, t: float) -> None:
-        if self.n == 0:
-            self.first = t
-        else:
-            d = t - self.last
-            if 0.0 < d <= MAX_RATE_STEP_S:
-                self.intervals += 1
-                self.span_s += d
-        self.n += 1
-        self.last = t
-
-    @property
-    def hz(self) -> float:
-        return self.intervals / self.span_s if self.span_s > 0 else math.nan
-
-
-@dataclass
-class ReplayResult:
-    kind: str
-    estimates: list[tuple[float, object]] = field(default_factory=list)
-    reference: dict[str, list[tuple[float, float, float, float]]] = field(default_factory=dict)  # name → (t, r, p, y)
-    statuses: list = field(default_factory=list)
-    inputs: Counter = field(default_factory=Counter)  # messages per type (DataFlash: the whole file's index)
-    links: Counter = field(default_factory=Counter)  # MCAP: recorded inputs per link (mavlink, tracks)
-    bad: Counter = field(default_factory=Counter)  # undecodable input: unparsable bytes, bad frames
-    imu: Rate = field(default_factory=Rate)  # the IMU samples the service takes (configured message and instance)
-    gps: Rate = field(default_factory=Rate)  # GPS messages (GPS_RAW_INT; DataFlash GPS), stamped by the receiver
-    imu_other_instances: Counter = field(default_factory=Counter)  # the IMU message with another instance id
-    truncated: str | None = None  # where the log is cut off and how much of it was read
-    wall_s: float = 0.0
-    service: object = None
-
-    @property
-    def imu_samples(self) -> int:
-        return self.imu.n
-
-    @property
-    def last_t(self) -> float:
-        return self.imu.last
-
-
 class _NoBar:
     """A progress bar that shows nothing (--quiet, or tqdm not installed)."""
 
@@ -143,25 +98,6 @@ class _NoBar:
 
     def update(self, n: int = 1) -> None:
         return None
-
-
-def detect_kind(path: Path) -> str:
-    try:
-        with path.open("rb") as f:
-            head = f.read(8)
-    except OSError as e:
-        raise ReplayError(f"cannot read {path}: {e.strerror}") from None
-    if not head:
-        raise ReplayError(f"{path} is empty")
-    if head.startswith(MCAP_MAGIC[:5]):
-        return "mcap"
-    if head.startswith(ULOG_MAGIC[:4]) or path.suffix.lower() == ".ulg":
-        return "ulog"
-    if head.startswith(DATAFLASH_MAGIC) or path.suffix.lower() == ".bin":
-        return "bin"
-    if path.suffix.lower() in (".tlog", ".mavlink", ".log"):
-        return "tlog"
-    raise ReplayError(f"{path}: not a .tlog, DataFlash .bin, PX4 .ulg or MCAP file")
 
 
 class Replayer:
@@ -284,7 +220,7 @@ class Replayer:
                 reasons = ", ".join(f"{k[4:]} {v}" for k, v in sorted(c.items()) if k.startswith("gps.") and v)
                 why = f"{res.gps.n} GPS messages, none usable ({reasons})"
             else:
-                like = _listing(res.inputs, lambda k: "GPS" in k.upper() or "GLOBAL_POSITION" in k.upper()) or "none"
+                like = listing(res.inputs, lambda k: "GPS" in k.upper() or "GLOBAL_POSITION" in k.upper()) or "none"
                 gps = {"bin": "GPS", "ulog": "vehicle_gps_position or sensor_gps"}.get(res.kind, "GPS_RAW_INT")
                 why = f"no {gps} messages (GPS-like ones found: {like})"
             raise ReplayError(f"{path}: {why}; {res.imu.n} IMU samples, nothing to align with{cut}")
@@ -297,10 +233,10 @@ class Replayer:
             ids = ", ".join(f"id {i}: {n}" for i, n in sorted(res.imu_other_instances.items()))
             mine = self.imu_instance if res.kind in ("bin", "ulog") else self.cfg.imu.instance
             inst = f" of instance {mine} ({want} of other instances: {ids})"
-        like = _listing(res.inputs, lambda k: "IMU" in k) or "none"
-        other = _listing(res.inputs, lambda k: "IMU" not in k, 6)
+        like = listing(res.inputs, lambda k: "IMU" in k) or "none"
+        other = listing(res.inputs, lambda k: "IMU" not in k, 6)
         if res.kind == "ulog":
-            return f"no {want} data{inst}; topics read: {_listing(res.inputs, lambda k: True) or 'none'}"
+            return f"no {want} data{inst}; topics read: {listing(res.inputs, lambda k: True) or 'none'}"
         hint = "--imu-instance N" if res.kind == "bin" else "--imu-message NAME (imu.instance: the instance)"
         return (
             f"no {want} messages{inst}; IMU-like ones found: {like}; other messages: {other} "
@@ -331,8 +267,8 @@ class Replayer:
         from companion.gcs import GroundStation
         from companion.recording import TOPIC_CONTROL_IN, TOPIC_MAVLINK_IN, TOPIC_TRACKS_IN
 
-        read = _read_mcap(path, (TOPIC_MAVLINK_IN, TOPIC_TRACKS_IN, TOPIC_CONTROL_IN))
-        _cut(res, read.truncated)
+        read = read_mcap(path, (TOPIC_MAVLINK_IN, TOPIC_TRACKS_IN, TOPIC_CONTROL_IN))
+        add_cut(res, read.truncated)
         cfg = self.cfg
         if "config" in read.metadata and not self.config_given:
             try:
@@ -340,9 +276,9 @@ class Replayer:
             except ValueError as e:  # ConfigError, JSONDecodeError: e.g. a recording by another version
                 raise ReplayError(f"{path}: its recorded configuration is not usable ({e}); --config FILE replays "
                                   "it with another") from None  # fmt: skip
-        frames = [(r.seq, r.link, r.data, r.recv_mono_ns * 1e-9) for r in _raw_frames(read.messages, res)]
+        frames = [(r.seq, r.link, r.data, r.recv_mono_ns * 1e-9) for r in raw_frames(read.messages, res)]
         frames.sort(key=lambda x: x[0])
-        extra = _timed(self._tracks_from_mcap(tracks, res)) if tracks is not None else []
+        extra = timed_tracks(self._tracks_from_mcap(tracks, res)) if tracks is not None else []
         self.cfg = cfg
         svc = self._service(cfg, res)
         control = GroundStation.for_replay(cfg, svc)
@@ -387,10 +323,10 @@ class Replayer:
     def _tracks_from_mcap(self, path: Path, res: ReplayResult) -> list[bytes]:
         from companion.recording import TOPIC_TRACKS_IN
 
-        read = _read_mcap(path, (TOPIC_TRACKS_IN,))
+        read = read_mcap(path, (TOPIC_TRACKS_IN,))
         if read.truncated:
-            _cut(res, f"--tracks {path}: {read.truncated}")
-        return [r.data for r in _raw_frames(read.messages, res)]
+            add_cut(res, f"--tracks {path}: {read.truncated}")
+        return [r.data for r in raw_frames(read.messages, res)]
 
     # -- tlog ------------------------------------------------------------------------------------------
     def _run_tlog(self, path: Path, res: ReplayResult, tracks: Path | None) -> None:
@@ -398,13 +334,13 @@ class Replayer:
             data = path.read_bytes()
         except OSError as e:
             raise ReplayError(f"{path}: cannot read: {e.strerror}") from None
-        track_payloads = _timed(self._tracks_from_mcap(tracks, res)) if tracks is not None else []
+        track_payloads = timed_tracks(self._tracks_from_mcap(tracks, res)) if tracks is not None else []
         svc = self._service(self.cfg, res)
         ti = 0
         inputs, gps_add, count_imu = res.inputs, res.gps.add, self._count_imu
         with self._bar(len(data), "B") as bar:
             last_pos = 0
-            for pos, msg in self._paced(_tlog_messages(data, res), res):
+            for pos, msg in self._paced(tlog_messages(data, res), res):
                 mtype = msg.get_type()
                 inputs[mtype] += 1
                 if mtype == svc.ingest.message:
@@ -442,14 +378,14 @@ class Replayer:
         names = getattr(conn, "id_to_name", {})
         counts = getattr(conn, "counts", None) or []
         res.inputs.update({names.get(i, f"type {i}"): n for i, n in enumerate(counts) if n > 0})
-        _cut(res, _dataflash_cut(conn))
+        add_cut(res, dataflash_cut(conn))
         svc = self._service(self.cfg, res)
         imu = DataflashImu(self.imu_instance, nominal_rate_hz=50.0)
         self._accepts = imu.accepts
         types = ["IMU", "IMU2", "IMU3", "GPS", "ATT", "AHR2"]
         imu_add, gps_add = res.imu.add, res.gps.add
         with self._bar(sum(res.inputs[t] for t in types), "msg") as bar:
-            for msg in self._paced(_messages(conn, res, types), res):
+            for msg in self._paced(dataflash_messages(conn, res, types), res):
                 mtype = msg.get_type()
                 bar.update()
                 if imu.accepts(msg):
@@ -487,7 +423,7 @@ class Replayer:
                 log = ULog(io.BytesIO(data), [*u.IMU_TOPICS, *u.GPS_TOPICS, u.ATTITUDE_TOPIC])  # it prints doubts
         except Exception as e:  # ULogException, and a damaged definitions section's struct/Index/ValueError
             raise ReplayError(f"{path}: cannot read as a PX4 ULog ({type(e).__name__}: {e})") from None
-        _cut(res, _ulog_cut(data))
+        add_cut(res, ulog_cut(data))
         if log.file_corruption:
             res.bad["ulog_corruption"] += 1  # pyulog skipped bytes to the next sync marker
         topics = {}
@@ -527,142 +463,6 @@ class Replayer:
                     svc.take("gps", got)
 
 
-def _ulog_cut(data: bytes) -> str | None:
-    """Where a ULog's last message runs past the end of the file (every message: size u16, type u8, payload)."""
-    pos, n, end = 16, 0, len(data)
-    if end < 16:
-        return f"truncated in its 16-byte header ({end} bytes)"
-    size = 3
-    while pos + 3 <= end:
-        size = 3 + (data[pos] | data[pos + 1] << 8)
-        if pos + size > end:
-            break
-        pos, n = pos + size, n + 1
-    if pos == end:
-        return None
-    left = f"{end - pos} of its {size} bytes" if end - pos >= 3 else f"in its header, {end - pos} of 3 bytes"
-    return (
-        f"truncated at byte {pos:,} of {end:,}: its last message is cut off ({left}); the {n:,} messages before it "
-        "were replayed"
-    )
-
-
-def _raw_frames(messages: list[tuple[str, bytes]], res: ReplayResult) -> list:
-    """The ``companion.v1.RawFrame`` records of an MCAP's (topic, data) messages; a damaged one is counted
-    (``bad_records``) and skipped."""
-    from companion.proto import recording_pb2
-
-    out = []
-    for _, data in messages:
-        try:
-            out.append(recording_pb2.RawFrame.FromString(data))
-        except Exception:  # protobuf's DecodeError and friends
-            res.bad["bad_records"] += 1
-    return out
-
-
-def _cut(res: ReplayResult, text: str | None) -> None:
-    if text:
-        res.truncated = text if res.truncated is None else f"{res.truncated}; {text}"
-
-
-def _tlog_messages(data: bytes, res: ReplayResult) -> Iterator[tuple[int, object]]:
-    """(offset, message) of a telemetry log: records of an 8-byte big-endian µs timestamp and one MAVLink 1 or 2
-    frame, as MAVProxy and QGroundControl write them. Frames are decoded whole (pymavlink's ``decode``, CRC
-    checked), four times faster than its byte-wise stream parser; a record that does not decode is counted and
-    the reader resynchronises on the next frame start. When the log does not end with a complete record,
-    ``res.truncated`` says where it is cut and how much was read."""
-    mav = mavlink.MAVLink(None)
-    mav.robust_parsing = True
-    i, n = 0, len(data)
-    good = 0  # end of the last record that decoded
-    skipped = bad_frames = 0  # since that record: counted as undecodable only if a good record follows
-    while i + 8 < n:
-        j = i + 8
-        magic = data[j]
-        if magic == 0xFD and j + 3 <= n:
-            size = 12 + data[j + 1] + (13 if data[j + 2] & 1 else 0)
-        elif magic == 0xFE and j + 2 <= n:
-            size = 8 + data[j + 1]
-        else:
-            skipped += 1
-            i += 1
-            continue
-        if j + size > n:  # runs past the end: the cut-off last record, or a false frame start close to the end
-            skipped += 1
-            i += 1
-            continue
-        try:
-            msg = mav.decode(bytearray(data[j : j + size]))
-        except Exception:  # bad CRC or an unknown message: count and resynchronise
-            bad_frames += 1
-            i += 1
-            continue
-        if skipped or bad_frames:
-            res.bad["unparsable_bytes"] += skipped
-            res.bad["bad_frames"] += bad_frames
-            skipped = bad_frames = 0
-        msg._timestamp = int.from_bytes(data[i : i + 8], "big") * 1e-6  # the record's host time (pymavlink's field)
-        i = good = j + size
-        yield i, msg
-    if good < n:
-        _cut(res, _tlog_cut(data, good, res.inputs.total()))
-
-
-def _tlog_cut(data: bytes, good: int, n_msgs: int) -> str:
-    n = len(data)
-    tail, j = n - good, good + 8
-    if tail <= 8:
-        what = f"its last record is cut off in its timestamp ({tail} of 8 bytes)"
-    elif data[j] == 0xFD and j + 3 <= n:
-        size = 8 + 12 + data[j + 1] + (13 if data[j + 2] & 1 else 0)
-        what = f"its last record is cut off ({tail} of its {size} bytes)"
-    elif data[j] == 0xFE and j + 2 <= n:
-        what = f"its last record is cut off ({tail} of its {8 + 8 + data[j + 1]} bytes)"
-    else:
-        what = f"its last {tail:,} bytes are not a MAVLink record"
-    return f"truncated at byte {good:,} of {n:,}: {what}; the {n_msgs:,} messages before it were replayed"
-
-
-def _dataflash_cut(conn) -> str | None:
-    """Where a DataFlash log is cut, from pymavlink's index: a last record shorter than its format, or a record
-    header begun after the last complete one. Padding after the last record (block logs) is not a cut."""
-    offsets = getattr(conn, "offsets", None)
-    if not offsets or not any(offsets):
-        return None
-    size = conn.data_len
-    ofs, t = max((o[-1], t) for t, o in enumerate(offsets) if o)
-    fmt = conn.formats.get(t)
-    if fmt is None:
-        return None
-    n = sum(conn.counts)
-    end = ofs + fmt.len
-    if end > size:
-        name = conn.id_to_name.get(t, f"type {t}")
-        return (f"truncated at byte {ofs:,} of {size:,}: its last record ({name}, {fmt.len} bytes) has only "
-                f"{size - ofs} of them; the {n - 1:,} records before it were read")  # fmt: skip
-    rest = bytes(conn.data_map[end:size]) if size - end <= 3 else b""
-    if rest and DATAFLASH_MAGIC.startswith(rest[:2]):
-        return (f"truncated at byte {end:,} of {size:,}: a record begins there with {len(rest)} of its "
-                f"3 header bytes; the {n:,} records before it were read")  # fmt: skip
-    return None
-
-
-def _messages(conn, res: ReplayResult, types: list[str] | None = None):
-    """pymavlink's messages of a log until its end; a record it cannot parse ends the replay and is reported."""
-    while True:
-        try:
-            msg = conn.recv_match(type=types)
-        except Exception as e:  # pymavlink raises assorted errors on a damaged record
-            where = getattr(conn, "offset", None)
-            at = f" at byte {where:,} of {conn.data_len:,}" if where is not None else ""
-            _cut(res, f"unreadable record{at} ({type(e).__name__}); the records before it were replayed")
-            return
-        if msg is None:
-            return
-        yield msg
-
-
 def _pace(items: Iterable, clock: Rate, speed: float) -> Iterator:
     """Releases ``items`` so that the log's sensor time (the latest IMU stamp) runs at ``speed`` × wall time. A
     step backwards or more than 5 s off the pace (a gap in the log, a slow stretch) re-anchors instead of waiting."""
@@ -679,70 +479,6 @@ def _pace(items: Iterable, clock: Rate, speed: float) -> Iterator:
         yield x
 
 
-@dataclass
-class _McapRead:
-    metadata: dict[str, str]  # the "companion" metadata record
-    messages: list[tuple[str, bytes]]  # (topic, data) of the topics asked for, in file order
-    truncated: str | None
-
-
-class _CountingReader:
-    def __init__(self, f) -> None:
-        self.f = f
-        self.n = 0
-
-    def read(self, k: int = -1) -> bytes:
-        b = self.f.read(k)
-        self.n += len(b)
-        return b
-
-
-def _read_mcap(path: Path, topics: tuple[str, ...]) -> _McapRead:
-    """An MCAP file record by record (no summary or index needed): a recording whose writer was killed reads up
-    to its last complete chunk, and ``truncated`` says where it stops. Unreadable from the start: ReplayError."""
-    from mcap.records import Channel, Footer, Message, Metadata
-    from mcap.stream_reader import StreamReader
-
-    out = _McapRead({}, [], None)
-    channels: dict[int, str] = {}
-    records = messages = good = 0
-    footer = False
-    try:
-        size = path.stat().st_size
-        with path.open("rb") as f:
-            cr = _CountingReader(f)
-            try:
-                for rec in StreamReader(cr).records:
-                    good = cr.n
-                    records += 1
-                    if isinstance(rec, Message):
-                        messages += 1
-                        topic = channels.get(rec.channel_id)
-                        if topic is not None:
-                            out.messages.append((topic, rec.data))
-                    elif isinstance(rec, Channel):
-                        if rec.topic in topics:
-                            channels[rec.id] = rec.topic
-                    elif isinstance(rec, Metadata):
-                        if rec.name == "companion":
-                            out.metadata.update(rec.metadata)
-                    elif isinstance(rec, Footer):
-                        footer = True
-            except Exception as e:  # mcap's EndOfFile, InvalidMagic, RecordLengthLimitExceeded, struct errors, ...
-                if records == 0:
-                    raise ReplayError(f"{path}: unreadable MCAP ({type(e).__name__} at byte {cr.n:,} of {size:,}); "
-                                      "not one record could be read") from None  # fmt: skip
-    except OSError as e:
-        raise ReplayError(f"{path}: cannot read: {e.strerror}") from None
-    if not footer:
-        out.truncated = (
-            f"truncated at byte {good:,} of {size:,}: no footer (its writer did not close it) and the last "
-            f"{size - good:,} bytes are an incomplete record; the {messages:,} messages before it were read "
-            "(`companion recover` makes it a valid MCAP for other tools)"
-        )
-    return out
-
-
 def _last_t(svc) -> float:
     f = svc.nav.filter
     return f.time_s if f is not None else math.nan
@@ -751,197 +487,3 @@ def _last_t(svc) -> float:
 def _config_table(d: dict) -> dict:
     """The recorded (asdict) configuration back into a TOML-like table: tuples and arrays as lists."""
     return json.loads(json.dumps(d))
-
-
-def _timed(payloads: list[bytes]) -> list[tuple[float, bytes]]:
-    """(frame time, payload) sorted by time; undecodable payloads keep their place at time 0 (and get counted)."""
-    from companion.adapters.tracks_codec import TrackDecodeError, decode_tracks
-
-    out = []
-    for p in payloads:
-        try:
-            out.append((decode_tracks(p).time_s, p))
-        except TrackDecodeError:
-            out.append((0.0, p))
-    return sorted(out, key=lambda x: x[0])
-
-
-def write_csv(path: Path, res: ReplayResult) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with path.open("w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(CSV_COLUMNS)
-        for t, e in res.estimates:
-            r, p, y = np.degrees(e.euler_rad)
-            sr, sp, sy = np.degrees(e.sd_euler_rad)
-            w.writerow(
-                [f"{t:.6f}", f"{math.degrees(e.lat_rad):.9f}", f"{math.degrees(e.lon_rad):.9f}", f"{e.alt_m:.3f}",
-                 *(f"{v:.4f}" for v in e.vel_n_mps), f"{r:.4f}", f"{p:.4f}", f"{y:.4f}", f"{sr:.4f}", f"{sp:.4f}",
-                 f"{sy:.4f}", *(f"{v:.3f}" for v in e.sd_pos_n_m), *(f"{v:.4f}" for v in e.sd_vel_n_mps),
-                 *(f"{v:.3e}" for v in e.bias_gyro_rps), *(f"{v:.3e}" for v in e.bias_accel_mps2),
-                 *(f"{v:.3e}" for v in e.sd_bias_gyro_rps), *(f"{v:.3e}" for v in e.sd_bias_accel_mps2)]
-            )  # fmt: skip
-
-
-def reference_difference(
-    res: ReplayResult, name: str, after_s: float, until_s: float = math.inf
-) -> dict[str, float] | None:
-    """Our attitude minus a reference (interpolated at the reference times), RMS and max [deg], from ``after_s``
-    after the first estimate to ``until_s`` of sensor time."""
-    ref = res.reference.get(name)
-    if not ref or not res.estimates:
-        return None
-    te = np.array([t for t, _ in res.estimates])
-    eul = np.array([e.euler_rad for _, e in res.estimates])
-    r = np.array(ref, dtype=float)
-    r = r[np.isfinite(r[:, 0]) & (r[:, 0] >= te[0] + after_s) & (r[:, 0] <= min(te[-1], until_s))]
-    if len(r) == 0:
-        return None
-    out = {}
-    for k, axis in enumerate(("roll", "pitch", "yaw")):
-        d = np.degrees(angle_diff(np.interp(r[:, 0], te, np.unwrap(eul[:, k])), r[:, k + 1]))
-        out[f"{axis}_rms_deg"] = rms(d)
-        out[f"{axis}_max_deg"] = max_abs(d)
-        out[f"{axis}_mean_deg"] = float(np.mean(d))
-    out["n"] = len(r)
-    return out
-
-
-def _hz(r: Rate) -> str:
-    return f"{r.hz:.1f} Hz" if math.isfinite(r.hz) else "no rate"
-
-
-def _listing(counts: Counter, keep, top: int = 8) -> str:
-    """'NAME count, ...' of the most frequent names that ``keep`` accepts (and how many more there are)."""
-    items = [(k, n) for k, n in counts.most_common() if keep(k) and k != "BAD_DATA"]
-    text = ", ".join(f"{k} {n:,}" for k, n in items[:top])
-    return text + (f" and {len(items) - top} more types" if len(items) > top else "")
-
-
-def summary_lines(res: ReplayResult, path: Path) -> list[str]:
-    svc = res.service
-    nav = svc.nav
-    dur = res.imu.span_s
-    tracks = svc.counters["tracks.received"]
-    lines = [
-        f"{path.name} ({res.kind}): {dur:.1f} s of sensor time replayed in {res.wall_s:.1f} s "
-        f"({res.imu_samples / max(res.wall_s, 1e-9):,.0f} IMU samples/s)",
-        f"  IMU {res.imu.n} samples ({_hz(res.imu)}), GPS {res.gps.n} messages ({_hz(res.gps)}; "
-        f"{nav.counters['gps.received']} fixes to the filter), tracks {tracks} frames"
-        f"{f' ({tracks / dur:.1f} Hz mean)' if tracks and dur > 0 else ''}, {len(res.estimates)} estimates, "
-        f"resets {nav.reset_counter}",
-    ]
-    rej: dict[str, Counter] = {}
-    for k, v in nav.counters.items():
-        src, _, reason = k.partition(".")
-        if src in ("gps_pos", "gps_vel", "vision") and reason not in ("fused", "keyframe", "waiting_baseline"):
-            rej.setdefault(src, Counter())[reason] += v
-    for src in ("gps_pos", "gps_vel", "vision"):
-        fused = nav.counters[f"{src}.fused"]
-        why = ", ".join(f"{r} {n}" for r, n in rej.get(src, Counter()).most_common()) or "none rejected"
-        lines.append(f"  {src}: fused {fused}; {why}")
-    words = ("malformed", "duplicate", "out_of_order", "absurd", "no_3d_fix", "gap", "bad_data", "bad_crc")
-    dropped = {k: v for k, v in {**svc.counters, **nav.counters}.items() if any(w in k for w in words)}
-    dropped |= {f"log.{k}": v for k, v in res.bad.items() if v}
-    if dropped:
-        lines.append("  dropped: " + ", ".join(f"{k} {v}" for k, v in sorted(dropped.items())))
-    if res.estimates:
-        e = res.estimates[-1][1]
-        sd = np.degrees(e.sd_euler_rad)
-        lines.append(
-            f"  final σ: roll {sd[0]:.2f}° pitch {sd[1]:.2f}° yaw {sd[2]:.2f}°, "
-            f"position {np.linalg.norm(e.sd_pos_n_m):.2f} m, velocity {np.linalg.norm(e.sd_vel_n_mps):.3f} m/s, "
-            f"gyro bias {np.degrees(np.linalg.norm(e.sd_bias_gyro_rps)) * 3600:.1f}°/h, "
-            f"accelerometer bias {np.linalg.norm(e.sd_bias_accel_mps2) * 1e3:.1f} mm/s²"
-        )
-    return lines
-
-
-class _HeldWarnings(logging.Handler):
-    """The service's warnings during a replay, held back and printed after it: a refusal stays one line, and the
-    progress bar is not broken up."""
-
-    def __init__(self) -> None:
-        super().__init__(logging.WARNING)
-        self.lines: list[str] = []
-
-    def emit(self, record: logging.LogRecord) -> None:
-        self.lines.append(f"{record.levelname.lower()}: {record.getMessage()}")
-
-
-def run_replay(args) -> int:
-    path = Path(args.log)
-    try:
-        cfg = load_config(args.config)
-    except ValueError as e:
-        print(f"companion: error: {e}", file=sys.stderr)
-        return EXIT_REFUSED
-    if args.imu_message:
-        cfg.imu.message = args.imu_message
-        try:
-            validate(cfg)
-        except ValueError as e:  # ConfigError, naming imu.message and what it may be
-            print(f"companion: error: --imu-message: {e}", file=sys.stderr)
-            return EXIT_REFUSED
-    port = getattr(args, "foxglove", None) or 0
-    speed = getattr(args, "speed", None)
-    if speed is None:
-        speed = 1.0 if port else 0.0  # a live view is watched in real time unless --speed says otherwise
-    if not 0 <= port <= 65535 or not speed >= 0:
-        print("companion: error: --foxglove PORT must be 1..65535 and --speed X at least 0", file=sys.stderr)
-        return EXIT_REFUSED
-    r = Replayer(cfg, allow_slow_imu=args.allow_slow_imu, progress=not args.quiet,
-                 out_mcap=Path(args.out) if args.out else None, imu_instance=args.imu_instance,
-                 config_given=args.config is not None, foxglove_port=port, speed=speed)  # fmt: skip
-    pace = "as fast as it can" if speed == 0 or math.isinf(speed) else f"at {speed:g}× real time"
-    r.on_server = lambda p: print(f"live Foxglove view on ws://127.0.0.1:{p}, replaying {pace}", file=sys.stderr,
-                                  flush=True)  # fmt: skip
-    if args.csv:
-        for given in (args.log, args.tracks):
-            if given and same_file(Path(given), Path(args.csv)):
-                print(f"companion: error: --csv {args.csv} is the input {given} itself; give another output",
-                      file=sys.stderr)  # fmt: skip
-                return EXIT_REFUSED
-    if args.plot and not require("--plot", "matplotlib"):
-        return EXIT_REFUSED
-    held = _HeldWarnings()
-    root = logging.getLogger()
-    root.addHandler(held)
-    try:
-        res = r.run(path, Path(args.tracks) if args.tracks else None)
-    except ReplayError as e:
-        print(f"companion: error: {e}", file=sys.stderr)
-        return EXIT_REFUSED
-    finally:
-        root.removeHandler(held)
-    for line in held.lines[:20]:
-        print(f"companion: {line}", file=sys.stderr)
-    if len(held.lines) > 20:
-        print(f"companion: ... and {len(held.lines) - 20} more warnings", file=sys.stderr)
-    for line in summary_lines(res, path):
-        print(line)
-    min_rate = r.cfg.imu.min_rate_hz  # an MCAP recording brings its own configuration
-    if args.allow_slow_imu and not res.imu.hz >= min_rate:
-        print(f"  DEGRADED: IMU at {_hz(res.imu)} is below {min_rate:.0f} Hz; estimates are not trustworthy")
-    for name in res.reference:
-        d = reference_difference(res, name, args.compare_after, args.compare_until)
-        if d:
-            parts = [
-                f"{a} {d[a + '_rms_deg']:.2f}° RMS ({d[a + '_max_deg']:.2f}° max)" for a in ("roll", "pitch", "yaw")
-            ]
-            span = f"{args.compare_after:.0f} s after the first estimate" + (
-                f" to t = {args.compare_until:.0f} s" if math.isfinite(args.compare_until) else ""
-            )
-            print(f"  vs {name}, {span}: " + ", ".join(parts))
-    if args.csv:
-        write_csv(Path(args.csv), res)
-        print(f"  wrote {args.csv}")
-    if args.plot:
-        from companion.replay_plots import plot_all
-
-        files = plot_all(res, Path(args.plot), args.compare_after)
-        print(f"  wrote {len(files)} figures to {args.plot}")
-    if res.truncated:  # last, after everything was written: one line, and a status scripts can tell apart
-        print(f"companion: error: {path}: {res.truncated}", file=sys.stderr)
-        return EXIT_TRUNCATED
-    return 0

@@ -342,9 +342,9 @@ def test_bias_sigma_in_estimate_csv_and_plot(sim_replay, tmp_path: Path) -> None
 
 
 def _record_ends(data: bytes) -> list[int]:
-    from companion.replay import ReplayResult, _tlog_messages
+    from companion.replay_logs import ReplayResult, tlog_messages
 
-    return [end for end, _ in _tlog_messages(data, ReplayResult("tlog"))]
+    return [end for end, _ in tlog_messages(data, ReplayResult("tlog"))]
 
 
 def test_truncated_tlog_replays_to_the_cut_and_says_where(sim_tlog, tmp_path: Path) -> None:
@@ -419,7 +419,7 @@ def test_host_time_decisions_replay_on_the_recorded_receive_times(tmp_path: Path
     passes it back: system 2 takes over after 6 s of silence of system 1, live and replayed, although the replay
     runs in milliseconds (on the replay's own clock system 2 would be refused)."""
     from companion.recording import TOPIC_MAVLINK_IN, Recorder, RecordingConfig
-    from companion.replay import ReplayResult, _raw_frames, _read_mcap
+    from companion.replay_logs import ReplayResult, raw_frames, read_mcap
     from companion.service import CompanionService
 
     def link():  # somewhere to send the stream requests: the discard port on loopback
@@ -439,7 +439,7 @@ def test_host_time_decisions_replay_on_the_recorded_receive_times(tmp_path: Path
     (path,) = (tmp_path / "rec").glob("*.mcap")
     # The replayer's MAVLink loop, without its IMU checks (a recording of heartbeats alone is refused as a log).
     again = CompanionService(load_config(None), link(), None, replay=True)
-    records = _raw_frames(_read_mcap(path, (TOPIC_MAVLINK_IN,)).messages, ReplayResult("mcap"))
+    records = raw_frames(read_mcap(path, (TOPIC_MAVLINK_IN,)).messages, ReplayResult("mcap"))
     for r in sorted(records, key=lambda r: r.seq):
         for msg in parser.parse_buffer(r.data) or []:
             again.handle(msg, r.recv_mono_ns * 1e-9)

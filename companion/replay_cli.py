@@ -1,0 +1,106 @@
+"""`companion replay LOG`'s command: arguments to a :class:`companion.replay.Replayer`, its summary, CSV and
+figures written, the exit status (0; 2 refused; 3 cut off)."""
+
+from __future__ import annotations
+
+import logging
+import math
+import sys
+from pathlib import Path
+
+from companion.config import load_config, validate
+from companion.extras import require
+from companion.recover import same_file
+from companion.replay import EXIT_REFUSED, EXIT_TRUNCATED, Replayer
+from companion.replay_logs import ReplayError
+from companion.replay_summary import hz_text, reference_difference, summary_lines, write_csv
+
+
+class _HeldWarnings(logging.Handler):
+    """The service's warnings during a replay, held back and printed after it: a refusal stays one line, and the
+    progress bar is not broken up."""
+
+    def __init__(self) -> None:
+        super().__init__(logging.WARNING)
+        self.lines: list[str] = []
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.lines.append(f"{record.levelname.lower()}: {record.getMessage()}")
+
+
+def run_replay(args) -> int:
+    path = Path(args.log)
+    try:
+        cfg = load_config(args.config)
+    except ValueError as e:
+        print(f"companion: error: {e}", file=sys.stderr)
+        return EXIT_REFUSED
+    if args.imu_message:
+        cfg.imu.message = args.imu_message
+        try:
+            validate(cfg)
+        except ValueError as e:  # ConfigError, naming imu.message and what it may be
+            print(f"companion: error: --imu-message: {e}", file=sys.stderr)
+            return EXIT_REFUSED
+    port = getattr(args, "foxglove", None) or 0
+    speed = getattr(args, "speed", None)
+    if speed is None:
+        speed = 1.0 if port else 0.0  # a live view is watched in real time unless --speed says otherwise
+    if not 0 <= port <= 65535 or not speed >= 0:
+        print("companion: error: --foxglove PORT must be 1..65535 and --speed X at least 0", file=sys.stderr)
+        return EXIT_REFUSED
+    r = Replayer(cfg, allow_slow_imu=args.allow_slow_imu, progress=not args.quiet,
+                 out_mcap=Path(args.out) if args.out else None, imu_instance=args.imu_instance,
+                 config_given=args.config is not None, foxglove_port=port, speed=speed)  # fmt: skip
+    pace = "as fast as it can" if speed == 0 or math.isinf(speed) else f"at {speed:g}× real time"
+    r.on_server = lambda p: print(f"live Foxglove view on ws://127.0.0.1:{p}, replaying {pace}", file=sys.stderr,
+                                  flush=True)  # fmt: skip
+    if args.csv:
+        for given in (args.log, args.tracks):
+            if given and same_file(Path(given), Path(args.csv)):
+                print(f"companion: error: --csv {args.csv} is the input {given} itself; give another output",
+                      file=sys.stderr)  # fmt: skip
+                return EXIT_REFUSED
+    if args.plot and not require("--plot", "matplotlib"):
+        return EXIT_REFUSED
+    held = _HeldWarnings()
+    root = logging.getLogger()
+    root.addHandler(held)
+    try:
+        res = r.run(path, Path(args.tracks) if args.tracks else None)
+    except ReplayError as e:
+        print(f"companion: error: {e}", file=sys.stderr)
+        return EXIT_REFUSED
+    finally:
+        root.removeHandler(held)
+    for line in held.lines[:20]:
+        print(f"companion: {line}", file=sys.stderr)
+    if len(held.lines) > 20:
+        print(f"companion: ... and {len(held.lines) - 20} more warnings", file=sys.stderr)
+    for line in summary_lines(res, path):
+        print(line)
+    min_rate = r.cfg.imu.min_rate_hz  # an MCAP recording brings its own configuration
+    if args.allow_slow_imu and not res.imu.hz >= min_rate:
+        print(f"  DEGRADED: IMU at {hz_text(res.imu)} is below {min_rate:.0f} Hz; estimates are not trustworthy")
+    for name in res.reference:
+        d = reference_difference(res, name, args.compare_after, args.compare_until)
+        if d:
+            parts = [
+                f"{a} {d[a + '_rms_deg']:.2f}° RMS ({d[a + '_max_deg']:.2f}° max)" for a in ("roll", "pitch", "yaw")
+            ]
+            span = f"{args.compare_after:.0f} s after the first estimate" + (
+                f" to t = {args.compare_until:.0f} s" if math.isfinite(args.compare_until) else ""
+            )
+            print(f"  vs {name}, {span}: " + ", ".join(parts))
+    if args.csv:
+        write_csv(Path(args.csv), res)
+        print(f"  wrote {args.csv}")
+    if args.plot:
+        from companion.replay_plots import plot_all
+
+        files = plot_all(res, Path(args.plot), args.compare_after)
+        print(f"  wrote {len(files)} figures to {args.plot}")
+    if res.truncated:  # last, after everything was written: one line, and a status scripts can tell apart
+        print(f"companion: error: {path}: {res.truncated}", file=sys.stderr)
+        return EXIT_TRUNCATED
+    return 0
