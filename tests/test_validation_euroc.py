@@ -37,7 +37,7 @@ def seq(v):
 @pytest.fixture(scope="module")
 def window(v, seq):
     """Synthesized GPS and tracks for the window, and our filter with and without vision on them."""
-    g = v._generators(SEED)
+    g = v.generators(SEED)
     gps = v.synthesize_gps(seq, g["gps"], WINDOW_S)
     tracks = v.synthesize_tracks(seq, v.room_landmarks(g["landmarks"]), g["pixels"], WINDOW_S)
     yaw0 = math.radians(v.INITIAL_YAW_ERROR_DEG)

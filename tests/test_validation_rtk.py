@@ -119,8 +119,8 @@ def test_degraded_gps_is_seeded_decimated_and_has_outages(logs) -> None:
     lat0, lon0, h0 = float(ref.lat_rad[0]), float(ref.lon_rad[0]), float(ref.alt_m[0])
     fx = np.array([[f.lat_rad, f.lon_rad, f.alt_m] for f, _ in pairs])
     k = np.array([j for _, j in pairs])
-    r = rtk._ned_from(fx[:, 0], fx[:, 1], fx[:, 2], lat0, lon0, h0)
-    r -= rtk._ned_from(ref.lat_rad[k], ref.lon_rad[k], ref.alt_m[k], lat0, lon0, h0)
+    r = rtk.ned_from(fx[:, 0], fx[:, 1], fx[:, 2], lat0, lon0, h0)
+    r -= rtk.ned_from(ref.lat_rad[k], ref.lon_rad[k], ref.alt_m[k], lat0, lon0, h0)
     assert len(pairs) > 400
     np.testing.assert_allclose(r.std(axis=0), [1.5, 1.5, 3.0], rtol=0.15)
     dv = np.array([f.vel_n_mps for f, _ in pairs]) - ref.vel_n_mps[k]

@@ -1,0 +1,229 @@
+"""The whole validation (:func:`run_validation`), its table and ``companion validate euroc``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from companion.data import paths
+from companion.outdir import make_out_dir
+
+from .data import (
+    DATASET,
+    GPS_RATE_HZ,
+    GPS_SIGMA_POS_M,
+    GPS_SIGMA_VEL_MPS,
+    HEADING_RMS_BAR_DEG,
+    INITIAL_YAW_ERROR_DEG,
+    INITIAL_YAW_SIGMA_RAD,
+    ORIGIN_ALT_M,
+    ORIGIN_LAT_DEG,
+    ORIGIN_LON_DEG,
+    PIXEL_SIGMA_PX,
+    SCORE_AFTER_S,
+    VISION_MIN_BASELINE_M,
+    load_sequence,
+)
+from .frames import run_real_frames
+from .peer import run_pyins
+from .plots import plot_nees, plot_run
+from .run import run_navigator, validation_config
+from .scoring import monte_carlo_anees, summarize
+from .synthesis import room_landmarks, synthesize_gps, synthesize_tracks
+
+
+def generators(seed: int) -> dict[str, np.random.Generator]:
+    names = ("gps", "landmarks", "pixels", "initial", "real_gps")
+    return {n: np.random.default_rng(np.random.SeedSequence([seed, i])) for i, n in enumerate(names)}
+
+
+def run_validation(
+    out: Path,
+    seed: int = 0,
+    duration_s: float | None = None,
+    peer: bool = True,
+    runs: int = 1,
+    data_dir: Path | None = None,
+    progress: bool = True,
+) -> dict:
+    """Everything the command reports: writes ``metrics.json`` and the figures into ``out``."""
+    out.mkdir(parents=True, exist_ok=True)
+    seq = load_sequence(data_dir)
+    t_end = float(seq.t_s[-1]) if duration_s is None else min(float(duration_s), float(seq.t_s[-1]))
+    log = print if progress else (lambda *a, **k: None)
+    yaw0 = math.radians(INITIAL_YAW_ERROR_DEG)
+
+    g = generators(seed)
+    gps = synthesize_gps(seq, g["gps"], t_end)
+    t0 = time.perf_counter()
+    tracks = synthesize_tracks(seq, room_landmarks(g["landmarks"]), g["pixels"], t_end)
+    synth_s = time.perf_counter() - t0
+    n_tracks = [len(f.ids) for f in tracks.frames]
+    log(f"synthesized {len(gps)} GPS fixes, {len(tracks.frames)} frames ({synth_s:.1f} s)")
+
+    results = [
+        run_navigator(seq, validation_config(seq, True), gps, tracks.frames, t_end, yaw0, "ours, vision"),
+        run_navigator(seq, validation_config(seq, False), gps, tracks.frames, t_end, yaw0, "ours, no vision"),
+    ]
+    log(f"ours: vision {results[0].runtime_s:.1f} s, no vision {results[1].runtime_s:.1f} s")
+    if peer:
+        for vel in (False, True):
+            results.append(run_pyins(seq, validation_config(seq, False), gps, t_end, yaw0, vel))
+            log(f"{results[-1].name}: {results[-1].runtime_s:.1f} s")
+
+    mc = None
+    mc_nees = None
+    if runs > 1:
+        mc_results = [results[0]]
+        for k in range(1, runs):
+            gk = generators(seed + k)
+            yaw_k = float(gk["initial"].normal(0.0, INITIAL_YAW_SIGMA_RAD))
+            gps_k = synthesize_gps(seq, gk["gps"], t_end)
+            tr_k = synthesize_tracks(seq, room_landmarks(gk["landmarks"]), gk["pixels"], t_end)
+            mc_results.append(
+                run_navigator(seq, validation_config(seq, True), gps_k, tr_k.frames, t_end, yaw_k, f"run {k}")
+            )
+            log(f"monte carlo run {k}/{runs - 1}: heading RMS {summarize(mc_results[-1])['heading_rms_deg']:.2f}°")
+        mc = monte_carlo_anees(mc_results)
+        n = min(len(r.t) for r in mc_results)
+        mc_nees = (mc_results[0].t[:n], np.mean([r.heading_nees[:n] for r in mc_results], axis=0))
+
+    real = run_real_frames(seq, g["real_gps"], data_dir)
+    real_vision = [s for s in real.statuses if s.source == "vision"]
+    real_reasons: dict[str, int] = {}
+    for s in real_vision:
+        real_reasons[s.reason] = real_reasons.get(s.reason, 0) + 1
+    real_attempts = [
+        {"time_s": s.time_s, "reason": s.reason, **s.extra}
+        for s in real_vision
+        if s.reason not in ("keyframe", "waiting_baseline")
+    ]
+
+    summaries = [summarize(r) for r in results]
+    metrics = {
+        "dataset": "EuRoC MAV V1_01 (Vicon Room 1 01 easy)",
+        "seed": seed,
+        "duration_s": t_end,
+        "score_after_s": SCORE_AFTER_S,
+        "origin_deg_m": [ORIGIN_LAT_DEG, ORIGIN_LON_DEG, ORIGIN_ALT_M],
+        "initial_yaw_error_deg": INITIAL_YAW_ERROR_DEG,
+        "gps": {"rate_hz": GPS_RATE_HZ, "sigma_pos_m": GPS_SIGMA_POS_M, "sigma_vel_mps": GPS_SIGMA_VEL_MPS},
+        "tracks": {
+            "pixel_sigma_px": PIXEL_SIGMA_PX,
+            "landmarks": len(tracks.landmarks_w),
+            "per_frame_min_median_max": [int(np.min(n_tracks)), int(np.median(n_tracks)), int(np.max(n_tracks))],
+            "synthesis_s": synth_s,
+        },
+        "heading_rms_bar_deg": HEADING_RMS_BAR_DEG,
+        "bar_met": bool(summaries[0]["heading_rms_deg"] <= HEADING_RMS_BAR_DEG),
+        "runs": summaries,
+        "monte_carlo": mc,
+        "real_frames": {
+            "frames": sum(1 for s in real_vision),
+            "fused": sum(1 for s in real_vision if s.fused),
+            "reasons": real_reasons,
+            "attempts": real_attempts,
+            "min_baseline_m": VISION_MIN_BASELINE_M,
+        },
+    }
+    (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
+    for r in results:
+        slug = r.name.replace(",", "").replace("(", "").replace(")", "").replace("+", "").replace(" ", "_")
+        plot_run(r, out / f"{'_'.join(filter(None, slug.split('_')))}.png")
+    plot_nees(results[0], out / "heading_nees.png", mc, mc_nees)
+    return metrics
+
+
+def print_table(m: dict) -> None:
+    print(
+        f"EuRoC V1_01, real IMU, synthesized GPS (1 Hz, {GPS_SIGMA_POS_M} m) and cam0 tracks; "
+        f"{m['duration_s']:.1f} s, scored after {m['score_after_s']:.0f} s, seed {m['seed']}"
+    )
+    hdr = f"  {'run':<34} {'heading':>8} {'roll':>7} {'pitch':>7} {'hdg NEES':>9} {'≤χ²95':>6} {'time':>7}"
+    print(hdr)
+    print(f"  {'':<34} {'RMS [°]':>8} {'RMS [°]':>7} {'RMS [°]':>7} {'mean':>9} {'frac':>6} {'[s]':>7}")
+    for s in m["runs"]:
+        print(
+            f"  {s['name']:<34} {s['heading_rms_deg']:8.2f} {s['roll_rms_deg']:7.2f} {s['pitch_rms_deg']:7.2f} "
+            f"{s['heading_nees_mean']:9.2f} {s['heading_nees_frac_below_chi2_95']:6.2f} {s['runtime_s']:7.1f}"
+        )
+    mc = m.get("monte_carlo")
+    if mc:
+        lo, hi = mc["heading_anees_bounds_95"]
+        print(
+            f"  heading ANEES over {mc['runs']} runs: {mc['heading_anees']:.2f} (95% bounds [{lo:.2f}, {hi:.2f}], "
+            f"{mc['heading_anees_frac_in_bounds']:.0%} of epochs inside); heading RMS per run "
+            + " ".join(f"{x:.2f}" for x in mc["heading_rms_deg_per_run"])
+        )
+    rf = m["real_frames"]
+    print(
+        f"  real cam0 frames: {rf['frames']} vision records, {rf['fused']} fused; "
+        + ", ".join(f"{k} {v}" for k, v in sorted(rf["reasons"].items()))
+    )
+    verdict = "met" if m["bar_met"] else "NOT met"
+    bar, after = m["heading_rms_bar_deg"], m["score_after_s"]
+    print(f"  bar: heading RMS with vision ≤ {bar:.1f}° after {after:.0f} s: {verdict}")
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # type: ignore[override]
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--out", type=Path, required=True, help="output directory (metrics.json, figures)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the synthesized GPS, landmarks and pixel noise")
+    p.add_argument("--duration", type=float, default=None, metavar="S", help="use the first S seconds only")
+    p.add_argument("--no-peer", action="store_true", help="do not run pyins")
+    p.add_argument("--runs", type=int, default=1, help="Monte Carlo runs with vision for the heading ANEES")
+    p.add_argument("--data", type=Path, default=None, help="the euroc_v1_01 folder (default: `companion data where`)")
+
+
+def run_args(args: argparse.Namespace) -> int:
+    if args.duration is not None and args.duration <= SCORE_AFTER_S:
+        print(f"companion: error: --duration must exceed {SCORE_AFTER_S:.0f} s (scored after)", file=sys.stderr)
+        return 2
+    if args.runs < 1:
+        print("companion: error: --runs must be at least 1", file=sys.stderr)
+        return 2
+    try:
+        args.data = paths.given_or_found(args.data, DATASET, "imu0.csv")
+    except paths.DataNotFoundError as e:
+        print(f"companion: error: {e}", file=sys.stderr)
+        return 2
+    if not (args.data / "imu0.csv").is_file():
+        print(f"companion: error: EuRoC data not found in {args.data}", file=sys.stderr)
+        return 2
+    if not make_out_dir(args.out):
+        return 2
+    peer = not args.no_peer
+    if peer:
+        try:
+            import pyins  # noqa: F401
+        except ImportError:
+            print("companion: error: pyins (python-ins) is not installed; use --no-peer", file=sys.stderr)
+            return 2
+    m = run_validation(args.out, args.seed, args.duration, peer, args.runs, args.data)
+    print_table(m)
+    print(f"wrote {args.out / 'metrics.json'} and figures")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = _Parser(
+        prog="companion validate euroc",
+        description="Vision-aided INS on the real EuRoC V1_01 IMU with synthesized GPS and cam0 tracks: our filter "
+        "with and without vision, pyins as peer, scored against the Vicon truth.",
+    )
+    add_arguments(p)
+    return run_args(p.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
