@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 DEMO_OUT ?= out/demo
 
-.PHONY: demo test lint bench clean mc faults validate fuzz soak data
+.PHONY: demo test lint bench clean mc faults validate fuzz soak data results
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -39,6 +39,11 @@ data: $(STAMP)
 validate: $(STAMP)
 	$(BIN)/companion validate rtk --out out/validate/rtk
 	$(BIN)/companion validate euroc --out out/validate/euroc --runs 10
+
+# The measured tables of docs/results.md (those between <!-- results:NAME --> markers) rewritten from fresh runs of
+# both validations and the real DataFlash replay (bench/results.py; RESULTS_ARGS="--from out/results" reuses them).
+results: $(STAMP)
+	$(BIN)/python bench/results.py $(RESULTS_ARGS)
 
 FUZZ_N ?= 1000000
 fuzz: $(STAMP)

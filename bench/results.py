@@ -1,0 +1,157 @@
+"""Regenerates the measured tables of docs/results.md from runs: ``make results``.
+
+Runs the two validations (``companion validate rtk``, ``companion validate euroc --runs 10``) and the replay of
+the real ArduCopter log, then rewrites each table of docs/results.md that stands between the markers
+``<!-- results:NAME -->`` and ``<!-- /results:NAME -->`` (NAME: rtk, euroc, dataflash). The prose around them is
+written by hand and is not touched. ``--from DIR`` reuses the validations' outputs of an earlier run (DIR/rtk,
+DIR/euroc); ``--check`` writes nothing and exits 1 when a table in the document differs from the runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+DOC = ROOT / "docs" / "results.md"
+DATAFLASH_LOG = ("mavlink", "arducopter_real_log171.bin")
+DATAFLASH_CONFIG = ROOT / "config" / "arducopter_log.toml"
+DATAFLASH_COMPARE_S = (45.0, 238.0)  # from 45 s after our first estimate to the crash at 239 s
+EUROC_NAMES = {
+    "ours, vision": "ours, GPS + vision",
+    "ours, no vision": "ours, GPS only",
+    "pyins (GPS position)": "pyins, GPS position",
+    "pyins (GPS position + velocity)": "pyins, GPS position + velocity",
+}
+
+
+def _companion(*args: str) -> None:
+    exe = Path(sys.executable).with_name("companion")
+    cmd = [str(exe), *args] if exe.exists() else [sys.executable, "-m", "companion.cli", *args]
+    subprocess.run(cmd, check=True, env=os.environ | {"PYTHONPATH": str(ROOT)})
+
+
+def _seconds(t: float) -> str:
+    return f"{t:.1f} s" if t < 10 else f"{t:.0f} s"
+
+
+def _fig(x: float) -> str:
+    """Three significant figures above 10, two decimals below (as the tables were written)."""
+    return f"{x:.3g}" if abs(x) >= 10 else f"{x:.2f}"
+
+
+def rtk_table(m: dict[str, Any]) -> str:
+    r = m["results"]
+    o = {k: r[k]["outage_end"] for k in ("ours", "pyins")}
+    v = {k: r[k]["velocity"] for k in ("ours", "pyins")}
+    h = {k: r[k]["heading"] for k in ("ours", "pyins")}
+    lo, hi = o["ours"]["anees_pos_95pct_bounds"]
+    ratio = r["pyins"]["run_time_s"] / r["ours"]["run_time_s"]
+
+    def row(label: str, f) -> str:
+        return f"| {label} | {f('ours')} | {f('pyins')} |"
+
+    return "\n".join([
+        f"| seed {m['seed']}, {o['ours']['count']} outages | ours | pyins |",
+        "|---|---|---|",
+        row("outage-end horizontal RMS / max",
+            lambda k: f"{o[k]['horizontal_rms_m']:.2f} / {o[k]['horizontal_max_m']:.2f} m"),
+        row("outage-end vertical RMS / max",
+            lambda k: f"{o[k]['vertical_rms_m']:.2f} / {o[k]['vertical_max_m']:.2f} m"),
+        row(f"outage-end position ANEES (3 dof; 95% bounds {lo:.2f}–{hi:.2f})", lambda k: f"{o[k]['anees_pos']:.2f}"),
+        row(f"velocity RMS horizontal / vertical (all epochs after {m['statistics_from_s']:.0f} s)",
+            lambda k: f"{v[k]['horizontal_rms_mps']:.2f} / {v[k]['vertical_rms_mps']:.3f} m/s"),
+        row("velocity ANEES (3 dof)", lambda k: f"{v[k]['anees_vel']:.2f}"),
+        row("heading − course over ground, mean / RMS (> 5 m/s, < 3°/s yaw rate)",
+            lambda k: f"{h[k]['minus_cog_mean_deg']:.2f}° / {h[k]['minus_cog_rms_deg']:.2f}°".replace("-", "−")),
+        row("heading σ median; NEES against the course over ground",
+            lambda k: f"{h[k]['sd_median_deg']:.2f}°; {h[k]['nees_vs_cog']:.2f}"),
+        row("filter run time (same process, one BLAS thread)",
+            lambda k: _seconds(r[k]["run_time_s"]) + (f" ({ratio:.0f}× ours)" if k == "pyins" else "")),
+    ])  # fmt: skip
+
+
+def euroc_table(m: dict[str, Any]) -> str:
+    lines = [
+        "| run | heading RMS | roll RMS | pitch RMS | heading NEES mean (χ²₁ 95% = 3.84) | epochs ≤ 3.84 | run time |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    best = min(s["heading_rms_deg"] for s in m["runs"])
+    for s in m["runs"]:
+        hdg = f"{_fig(s['heading_rms_deg'])}°"
+        if s["heading_rms_deg"] == best:
+            hdg = f"**{hdg}**"
+        t = s["runtime_s"]
+        lines.append(
+            f"| {EUROC_NAMES.get(s['name'], s['name'])} | {hdg} | {s['roll_rms_deg']:.2f}° | {s['pitch_rms_deg']:.2f}° "
+            f"| {_fig(s['heading_nees_mean'])} | {s['heading_nees_frac_below_chi2_95']:.0%} | {_seconds(t)} |"
+        )
+    return "\n".join(lines)
+
+
+def dataflash_table(data: Path | None = None) -> str:
+    from companion.config import load_config
+    from companion.data import paths
+    from companion.replay import Replayer, reference_difference
+
+    log = data / Path(*DATAFLASH_LOG) if data else paths.require(*DATAFLASH_LOG)
+    res = Replayer(load_config(DATAFLASH_CONFIG), progress=False).run(log)
+    rows = ["| | roll | pitch | yaw |", "|---|---|---|---|"]
+    for name, label in (("autopilot ATT", "vs ATT (EKF output)"), ("autopilot AHR2", "vs AHR2 (DCM backup)")):
+        d = reference_difference(res, name, *DATAFLASH_COMPARE_S)
+        if d is None:
+            raise SystemExit(f"results: the replay of {log} has no {name} to compare with")
+        cells = " | ".join(f"{d[a + '_rms_deg']:.2f}° / {d[a + '_max_deg']:.1f}°" for a in ("roll", "pitch", "yaw"))
+        rows.append(f"| {label}, RMS / max | {cells} |")
+    return "\n".join(rows)
+
+
+def replace_tables(doc: str, tables: dict[str, str]) -> str:
+    """``doc`` with each marked table replaced; a marker pair missing from it is an error, not a silent skip."""
+    for name, table in tables.items():
+        pat = re.compile(rf"(<!-- results:{name} -->\n).*?(\n<!-- /results:{name} -->)", re.S)
+        if not pat.search(doc):
+            raise SystemExit(f"results: {DOC.name} has no <!-- results:{name} --> … <!-- /results:{name} --> block")
+        doc = pat.sub(lambda mo, t=table: mo.group(1) + t + mo.group(2), doc)
+    return doc
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument(
+        "--out", type=Path, default=ROOT / "out" / "results", help="where the runs write (default out/results)"
+    )
+    p.add_argument("--from", dest="reuse", type=Path, help="reuse the validation outputs in this directory")
+    p.add_argument("--data", type=Path, help="the real recordings' folder (default: `companion data where`)")
+    p.add_argument("--check", action="store_true", help="write nothing; exit 1 when docs/results.md differs")
+    args = p.parse_args(argv)
+    base = args.reuse or args.out
+    if args.reuse is None:
+        extra = ["--data", str(args.data / "rtk_drive")] if args.data else []
+        _companion("validate", "rtk", "--out", str(base / "rtk"), *extra)
+        extra = ["--data", str(args.data / "euroc_v1_01")] if args.data else []
+        _companion("validate", "euroc", "--out", str(base / "euroc"), "--runs", "10", *extra)
+    tables = {
+        "rtk": rtk_table(json.loads((base / "rtk" / "metrics.json").read_text())),
+        "euroc": euroc_table(json.loads((base / "euroc" / "metrics.json").read_text())),
+        "dataflash": dataflash_table(args.data),
+    }
+    old = DOC.read_text()
+    new = replace_tables(old, tables)
+    if args.check:
+        print("docs/results.md is up to date" if new == old else "docs/results.md differs from the runs")
+        return 0 if new == old else 1
+    DOC.write_text(new)
+    print(f"wrote {len(tables)} tables into {DOC}: {', '.join(tables)}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
