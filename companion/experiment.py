@@ -20,6 +20,7 @@ from companion.nav.filter import initial_covariance
 from companion.nav.metrics import anees_bounds, rms
 from companion.nav.navigator import Navigator
 from companion.nav.rotation import wrap_pi
+from companion.validation.error_grid import draw_error_grid
 from sitl.scenarios import make_scenario, simulate
 from sitl.trajectory import Truth
 
@@ -182,20 +183,7 @@ def plot_errors(r: RunResult, path: Path, vision: bool) -> None:
         ("velocity error [m/s]", [3, 4, 5], ["north", "east", "down"]),
         ("attitude error [deg]", [0, 1, 2], ["roll", "pitch", "yaw"]),
     ]
-    for row, (label, idx, names) in enumerate(groups):
-        for col, (i, name) in enumerate(zip(idx, names, strict=True)):
-            ax = axes[row, col]
-            ax.fill_between(r.t, -3 * r.sd[:, i], 3 * r.sd[:, i], color="tab:blue", alpha=0.15, label="±3σ")
-            ax.plot(r.t, r.err[:, i], color="tab:red", lw=1.0, label="error")
-            ax.axhline(0, color="k", lw=0.5)
-            ax.set_title(f"{name}", fontsize=9)
-            if col == 0:
-                ax.set_ylabel(label)
-            lim = max(np.percentile(np.abs(r.err[r.t > 5, i]), 99) * 1.5, 1e-3)
-            ax.set_ylim(-max(lim, 3 * np.median(r.sd[r.t > 5, i])), max(lim, 3 * np.median(r.sd[r.t > 5, i])))
-        axes[row, 0].legend(loc="upper right", fontsize=7)
-    for ax in axes[-1]:
-        ax.set_xlabel("time [s]")
+    draw_error_grid(axes, r.t, r.err, r.sd, groups, lw=1.0)
     title = "Fig. 7 — vision-aided GPS/SINS" if vision else "Fig. 6 — GPS/SINS (no vision)"
     fig.suptitle(f"{title}: errors against truth, paper scenario (level, 50 m, 11 m/s)")
     fig.tight_layout()

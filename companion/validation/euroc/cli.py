@@ -13,6 +13,7 @@ import numpy as np
 
 from companion.data import paths
 from companion.outdir import make_out_dir
+from companion.validation.parser import OneLineParser
 
 from .data import (
     DATASET,
@@ -171,11 +172,6 @@ def print_table(m: dict) -> None:
     print(f"  bar: heading RMS with vision ≤ {bar:.1f}° after {after:.0f} s: {verdict}")
 
 
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str) -> None:  # type: ignore[override]
-        self.exit(2, f"{self.prog}: error: {message}\n")
-
-
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", type=Path, required=True, help="output directory (metrics.json, figures)")
     p.add_argument("--seed", type=int, default=0, help="seed of the synthesized GPS, landmarks and pixel noise")
@@ -216,7 +212,7 @@ def run_args(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = _Parser(
+    p = OneLineParser(
         prog="companion validate euroc",
         description="Vision-aided INS on the real EuRoC V1_01 IMU with synthesized GPS and cam0 tracks: our filter "
         "with and without vision, pyins as peer, scored against the Vicon truth.",

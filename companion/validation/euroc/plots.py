@@ -6,6 +6,8 @@ from pathlib import Path
 
 import numpy as np
 
+from companion.validation.error_grid import draw_error_grid
+
 from .data import CHI2_1_95, SCORE_AFTER_S, Array
 from .run import RunResult
 from .scoring import summarize
@@ -24,23 +26,7 @@ def plot_run(r: RunResult, path: Path) -> None:
         ("velocity error [m/s]", [3, 4, 5], ["north", "east", "down"]),
         ("position error [m]", [6, 7, 8], ["north", "east", "down"]),
     ]
-    late = r.t > 5.0
-    for row, (label, idx, names) in enumerate(groups):
-        for col, (i, nm) in enumerate(zip(idx, names, strict=True)):
-            ax = axes[row, col]
-            ax.fill_between(r.t, -3 * r.sd[:, i], 3 * r.sd[:, i], color="tab:blue", alpha=0.15, label="±3σ")
-            ax.plot(r.t, r.err[:, i], color="tab:red", lw=0.9, label="error")
-            ax.axhline(0, color="k", lw=0.5)
-            ax.axvline(SCORE_AFTER_S, color="grey", lw=0.5, ls=":")
-            ax.set_title(nm, fontsize=9)
-            if col == 0:
-                ax.set_ylabel(label)
-            if late.any():
-                lim = max(np.percentile(np.abs(r.err[late, i]), 99) * 1.5, 3 * np.median(r.sd[late, i]), 1e-3)
-                ax.set_ylim(-lim, lim)
-        axes[row, 0].legend(loc="upper right", fontsize=7)
-    for ax in axes[-1]:
-        ax.set_xlabel("time [s]")
+    draw_error_grid(axes, r.t, r.err, r.sd, groups, lw=0.9, mark_s=SCORE_AFTER_S)
     s = summarize(r)
     fig.suptitle(
         f"EuRoC V1_01, real IMU: {r.name} — heading RMS after {SCORE_AFTER_S:.0f} s {s['heading_rms_deg']:.2f}°, "

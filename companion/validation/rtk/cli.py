@@ -14,6 +14,7 @@ import numpy as np
 
 from companion.data import paths, rtk_drive
 from companion.outdir import make_out_dir
+from companion.validation.parser import OneLineParser
 
 from .inputs import (
     DATASET,
@@ -131,15 +132,8 @@ def validate(
     return ValidationResult(metrics, inp, tracks, errors)
 
 
-class _Parser(argparse.ArgumentParser):
-    """argparse that fails with one clear line and exit status 2 (as ``companion``'s own)."""
-
-    def error(self, message: str) -> None:  # type: ignore[override]
-        self.exit(2, f"{self.prog}: error: {message}\n")
-
-
 def _parser() -> argparse.ArgumentParser:
-    p = _Parser(
+    p = OneLineParser(
         prog="companion validate rtk",
         description="GPS/INS on the rtklibexplorer car drive: our filter and pyins on the same degraded GPS "
         "(1 Hz, σ 1.5 m, 15 s outages every 60 s), scored against the withheld RTK fixes.",

@@ -16,6 +16,14 @@ from .scoring import Errors
 
 
 # -- plots, table, command ----------------------------------------------------------------------------------
+def _save(fig: Any, path: Path) -> Path:
+    import matplotlib.pyplot as plt
+
+    fig.savefig(path, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    return path
+
+
 def _shade_outages(ax: Any, inp: DriveInputs) -> None:
     for k, o in enumerate(inp.outages):
         ax.axvspan(o.start_s, o.end_s, color="0.85", lw=0, label="GPS outage" if k == 0 else None)
@@ -51,9 +59,7 @@ def write_plots(out: Path, inp: DriveInputs, tracks: list[Track], errors: list[E
     ax.set_aspect("equal")
     ax.legend(loc="best", fontsize=8)
     ax.set_title("car drive: RTK path and the 15 s GPS outages")
-    paths.append(out / "map.png")
-    fig.savefig(paths[-1], dpi=110, bbox_inches="tight")
-    plt.close(fig)
+    paths.append(_save(fig, out / "map.png"))
 
     fig, axes = plt.subplots(2, 1, figsize=(12, 7), sharex=True)
     for tr, e in zip(tracks, errors, strict=True):
@@ -72,9 +78,7 @@ def write_plots(out: Path, inp: DriveInputs, tracks: list[Track], errors: list[E
     axes[0].set_ylim(0, None)
     axes[0].legend(loc="upper left", fontsize=8, ncol=3)
     axes[0].set_title("antenna position minus RTK (degraded 1 Hz GPS, 15 s outages)")
-    paths.append(out / "position_error.png")
-    fig.savefig(paths[-1], dpi=110, bbox_inches="tight")
-    plt.close(fig)
+    paths.append(_save(fig, out / "position_error.png"))
 
     fig, axes = plt.subplots(3, 1, figsize=(12, 8), sharex=True)
     for tr, e in zip(tracks, errors, strict=True):
@@ -86,9 +90,7 @@ def write_plots(out: Path, inp: DriveInputs, tracks: list[Track], errors: list[E
     axes[0].legend(loc="upper left", fontsize=8)
     axes[0].set_title("velocity minus RTK velocity")
     axes[2].set_xlabel("time from the first RTK epoch [s]")
-    paths.append(out / "velocity_error.png")
-    fig.savefig(paths[-1], dpi=110, bbox_inches="tight")
-    plt.close(fig)
+    paths.append(_save(fig, out / "velocity_error.png"))
 
     fig, axes = plt.subplots(2, 1, figsize=(12, 7), sharex=True)
     for tr, e in zip(tracks, errors, strict=True):
@@ -111,9 +113,7 @@ def write_plots(out: Path, inp: DriveInputs, tracks: list[Track], errors: list[E
     axes[1].set_ylabel("heading σ [deg]")
     axes[1].set_xlabel("time from the first RTK epoch [s]")
     axes[1].legend(loc="upper right", fontsize=8)
-    paths.append(out / "heading.png")
-    fig.savefig(paths[-1], dpi=110, bbox_inches="tight")
-    plt.close(fig)
+    paths.append(_save(fig, out / "heading.png"))
 
     fig, axes = plt.subplots(1, 2, figsize=(12, 4))
     width = 0.8 / max(len(tracks), 1)
@@ -133,7 +133,5 @@ def write_plots(out: Path, inp: DriveInputs, tracks: list[Track], errors: list[E
         ax.set_ylabel(f"{what} error at the outage end [m]")
         ax.set_xlabel("outage start")
         ax.legend(fontsize=8)
-    paths.append(out / "outage_errors.png")
-    fig.savefig(paths[-1], dpi=110, bbox_inches="tight")
-    plt.close(fig)
+    paths.append(_save(fig, out / "outage_errors.png"))
     return paths
