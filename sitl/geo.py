@@ -9,12 +9,9 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from companion.nav.earth import A_M, B_M, E2, GAMMA_E_MPS2, GAMMA_P_MPS2, GM_M3PS2, OMEGA_IE_RPS, F
+from companion.nav.earth import A_M, E2, GAMMA_E_MPS2, K_SOMIGLIANA, M_GEODETIC, OMEGA_IE_RPS, F
 
 Arr = NDArray[np.float64]
-
-_K = (B_M * GAMMA_P_MPS2 - A_M * GAMMA_E_MPS2) / (A_M * GAMMA_E_MPS2)
-_M = OMEGA_IE_RPS**2 * A_M**2 * B_M / GM_M3PS2
 
 
 def radii(lat: ArrayLike) -> tuple[Arr, Arr]:
@@ -27,8 +24,8 @@ def gravity(lat: ArrayLike, alt: ArrayLike) -> Arr:
     """Normal gravity [m/s²], as :func:`companion.nav.earth.gravity`."""
     s2 = np.sin(lat) ** 2
     alt = np.asarray(alt)
-    g0 = GAMMA_E_MPS2 * (1.0 + _K * s2) / np.sqrt(1.0 - E2 * s2)
-    return g0 * (1.0 - 2.0 / A_M * (1.0 + F + _M - 2.0 * F * s2) * alt + 3.0 * alt**2 / A_M**2)
+    g0 = GAMMA_E_MPS2 * (1.0 + K_SOMIGLIANA * s2) / np.sqrt(1.0 - E2 * s2)
+    return g0 * (1.0 - 2.0 / A_M * (1.0 + F + M_GEODETIC - 2.0 * F * s2) * alt + 3.0 * alt**2 / A_M**2)
 
 
 def earth_rate_n(lat: ArrayLike) -> Arr:

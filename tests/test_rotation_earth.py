@@ -221,7 +221,7 @@ def test_wgs84_constants() -> None:
     assert earth.A_M == 6378137.0
     np.testing.assert_allclose(1.0 / earth.F, 298.257223563, rtol=1e-12)
     np.testing.assert_allclose(earth.B_M, 6356752.314245, atol=1e-6)
-    np.testing.assert_allclose(earth._M, 0.00344978650684, rtol=1e-11)  # m = ω²a²b/GM
+    np.testing.assert_allclose(earth.M_GEODETIC, 0.00344978650684, rtol=1e-11)  # m = ω²a²b/GM
     np.testing.assert_allclose(earth.E2, 6.69437999014e-3, rtol=1e-11)
     assert earth.OMEGA_IE_RPS == 7.292115e-5
     assert earth.GM_M3PS2 == 3.986004418e14

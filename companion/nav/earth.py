@@ -24,8 +24,8 @@ GAMMA_E_MPS2: float = 9.7803253359  #: normal gravity at the equator [m/s²]
 GAMMA_P_MPS2: float = 9.8321849378  #: normal gravity at the poles [m/s²]
 #: standard gravity [m/s²]: the unit "g" of data sheets and of mG (sensor units), not the local gravity above
 G0_MPS2: float = 9.80665
-_K_SOMIGLIANA: float = (B_M * GAMMA_P_MPS2 - A_M * GAMMA_E_MPS2) / (A_M * GAMMA_E_MPS2)
-_M: float = OMEGA_IE_RPS**2 * A_M**2 * B_M / GM_M3PS2
+K_SOMIGLIANA: float = (B_M * GAMMA_P_MPS2 - A_M * GAMMA_E_MPS2) / (A_M * GAMMA_E_MPS2)  #: Somigliana k
+M_GEODETIC: float = OMEGA_IE_RPS**2 * A_M**2 * B_M / GM_M3PS2  #: m = ω²a²b/GM of the height correction
 
 Vec3 = NDArray[np.float64]
 
@@ -49,8 +49,8 @@ def radii_dlat(lat_rad: float) -> tuple[float, float]:
 def gravity(lat_rad: float, alt_m: float) -> float:
     """Normal gravity magnitude [m/s²] (Somigliana with the second-order height correction), down in n."""
     s2 = math.sin(lat_rad) ** 2
-    g0 = GAMMA_E_MPS2 * (1.0 + _K_SOMIGLIANA * s2) / math.sqrt(1.0 - E2 * s2)
-    return g0 * (1.0 - 2.0 / A_M * (1.0 + F + _M - 2.0 * F * s2) * alt_m + 3.0 * alt_m**2 / A_M**2)
+    g0 = GAMMA_E_MPS2 * (1.0 + K_SOMIGLIANA * s2) / math.sqrt(1.0 - E2 * s2)
+    return g0 * (1.0 - 2.0 / A_M * (1.0 + F + M_GEODETIC - 2.0 * F * s2) * alt_m + 3.0 * alt_m**2 / A_M**2)
 
 
 def gravity_partials(lat_rad: float, alt_m: float) -> tuple[float, float]:
@@ -58,10 +58,10 @@ def gravity_partials(lat_rad: float, alt_m: float) -> tuple[float, float]:
     s, c = math.sin(lat_rad), math.cos(lat_rad)
     s2 = s * s
     w2 = 1.0 - E2 * s2
-    num = 1.0 + _K_SOMIGLIANA * s2
+    num = 1.0 + K_SOMIGLIANA * s2
     g0 = GAMMA_E_MPS2 * num / math.sqrt(w2)
-    dg0 = GAMMA_E_MPS2 * (2.0 * _K_SOMIGLIANA * s * c / math.sqrt(w2) + num * E2 * s * c / w2**1.5)
-    k = 1.0 + F + _M - 2.0 * F * s2
+    dg0 = GAMMA_E_MPS2 * (2.0 * K_SOMIGLIANA * s * c / math.sqrt(w2) + num * E2 * s * c / w2**1.5)
+    k = 1.0 + F + M_GEODETIC - 2.0 * F * s2
     hc = 1.0 - 2.0 / A_M * k * alt_m + 3.0 * alt_m**2 / A_M**2
     dhc_dlat = 2.0 / A_M * 4.0 * F * s * c * alt_m
     dg_dlat = dg0 * hc + g0 * dhc_dlat
