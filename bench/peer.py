@@ -2,7 +2,7 @@
 
     python bench/peer.py [--duration 200] [--seed 0]
 
-The data and both runners are the validation's (``companion/validation/rtk.py``): the first DURATION seconds of
+The data and both runners are the validation's (``companion/validation/rtk/``): the first DURATION seconds of
 the car drive in ``../shared/data/rtk_drive`` (MEMS IMU at 100 Hz, RTK fixes degraded to a drone-class 1 Hz
 receiver with 15 s outages every 60 s from 90 s), the same samples, fixes, initial state and settings for both, in
 this process with OpenBLAS limited to one thread. Both filters start at our initialization (first fix faster
