@@ -11,9 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
-from companion.data import paths
 from companion.outdir import make_out_dir
-from companion.validation.parser import OneLineParser
+from companion.validation.parser import OneLineParser, data_dir
 
 from .data import (
     DATASET,
@@ -188,13 +187,8 @@ def run_args(args: argparse.Namespace) -> int:
     if args.runs < 1:
         print("companion: error: --runs must be at least 1", file=sys.stderr)
         return 2
-    try:
-        args.data = paths.given_or_found(args.data, DATASET, "imu0.csv")
-    except paths.DataNotFoundError as e:
-        print(f"companion: error: {e}", file=sys.stderr)
-        return 2
-    if not (args.data / "imu0.csv").is_file():
-        print(f"companion: error: EuRoC data not found in {args.data}", file=sys.stderr)
+    args.data = data_dir(args.data, DATASET, ("imu0.csv",), "companion")
+    if args.data is None:
         return 2
     if not make_out_dir(args.out):
         return 2

@@ -14,7 +14,7 @@ import numpy as np
 
 from companion.data import paths, rtk_drive
 from companion.outdir import make_out_dir
-from companion.validation.parser import OneLineParser
+from companion.validation.parser import OneLineParser, data_dir
 
 from .inputs import (
     DATASET,
@@ -162,15 +162,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.duration is not None and not args.duration > 0:
         print(f"{prog}: error: --duration must be positive", file=sys.stderr)
         return 2
-    try:
-        args.data = paths.given_or_found(args.data, DATASET, "imu_1934.csv")
-    except paths.DataNotFoundError as e:
-        print(f"{prog}: error: {e}", file=sys.stderr)
+    args.data = data_dir(args.data, DATASET, ("imu_1934.csv", "imu_1934.csv.tag", "gnss_1934_sf.pos"), prog)
+    if args.data is None:
         return 2
-    for name in ("imu_1934.csv", "imu_1934.csv.tag", "gnss_1934_sf.pos"):
-        if not (args.data / name).is_file():
-            print(f"{prog}: error: {args.data / name} not found (run `make data`)", file=sys.stderr)
-            return 2
     if args.config is not None and not args.config.is_file():
         print(f"{prog}: error: config file not found: {args.config}", file=sys.stderr)
         return 2
