@@ -332,7 +332,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.cmd == "replay":
         if args.foxglove is not None and not _foxglove_port_usable(args.foxglove):
             return 2
-        from companion.record.replay import run_replay
+        from companion.record.replay_cli import run_replay
 
         return run_replay(args)
     if args.cmd == "recover":

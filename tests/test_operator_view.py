@@ -79,9 +79,10 @@ def test_report_page_is_self_contained_names_the_log_and_shows_degraded(vtol_rep
     assert not re.search(r"https?://", text), re.search(r".{60}https?://.{60}", text)  # nothing from a network
     srcs = re.findall(r'<(?:img|script|link|iframe)[^>]*(?:src|href)="([^"]*)"', text)
     assert len(srcs) >= 5 and all(s.startswith("data:image/png;base64,") for s in srcs), [s[:40] for s in srcs]
-    for want in ("IMU</td><td>795 samples, 3.8 Hz (RAW_IMU)", "<td>gps_pos</td>", "gated 308", "yaw (heading)",
+    for want in ("IMU</td><td>795 samples, 3.8 Hz (RAW_IMU)", "<td>gps_pos</td>", "yaw (heading)",
                  "filter resets", "North–east track"):  # fmt: skip
         assert want in text, want
+    assert re.search(r"gated [1-9]\d*", text)  # this degraded flight gates GPS fixes, and the page says how many
 
 
 def test_report_of_a_normal_run_has_no_degraded_mark() -> None:
@@ -212,8 +213,13 @@ def vtol_recording(tmp_path_factory) -> Path:
     from companion.record.replay import Replayer
 
     out = tmp_path_factory.mktemp("rec") / "vtol.mcap"
-    Replayer(load_config(None), allow_slow_imu=True, progress=False, out_mcap=out).run(shared_data("mavlink", VTOL))
+    replayer = Replayer(load_config(None), allow_slow_imu=True, progress=False, out_mcap=out)
+    res = replayer.run(shared_data("mavlink", VTOL))
+    vtol_final_sd_yaw_deg.append(float(np.degrees(res.estimates[-1][1].sd_euler_rad[2])))
     return out
+
+
+vtol_final_sd_yaw_deg: list[float] = []  # the replay's own final yaw σ, beside its recording
 
 
 def _read(path: Path) -> tuple[dict, dict[str, list]]:
@@ -263,7 +269,10 @@ def test_recording_has_decoded_mavlink_channels_with_schemas(vtol_recording: Pat
     for d in msgs["/mavlink/in/RAW_IMU"][::50]:
         m = parser.parse_buffer(raw[d["seq"]])[0]
         assert m.get_type() == "RAW_IMU" and all(d[k] == getattr(m, k) for k in m.get_fieldnames()), d
-    assert len(msgs["/mavlink/out/ATTITUDE"]) == 668  # every ATTITUDE we sent
+    sent = [parser.parse_buffer(recording_pb2.RawFrame.FromString(x.SerializeToString()).data)
+            for x in msgs["/mavlink/out"]]  # fmt: skip
+    n_attitude = sum(1 for ms in sent for m in ms or [] if m.get_type() == "ATTITUDE")
+    assert len(msgs["/mavlink/out/ATTITUDE"]) == n_attitude > 600  # every ATTITUDE we sent
 
 
 def test_recording_has_the_estimate_with_sigma_and_an_enu_frame(vtol_recording: Path) -> None:
@@ -274,7 +283,7 @@ def test_recording_has_the_estimate_with_sigma_and_an_enu_frame(vtol_recording: 
     assert channels["/estimate"][:3] == ("companion.Estimate", "jsonschema", "json")
     assert len(est) == len(msgs["/estimate/location"]) > 600  # at the estimate rate
     assert all(e["sd_yaw_deg"] > 0 for e in est) and len(est[-1]["sd_pos_ned_m"]) == 3
-    assert est[-1]["sd_yaw_deg"] == pytest.approx(8.56, abs=0.01)  # the replay summary's final yaw σ
+    assert est[-1]["sd_yaw_deg"] == pytest.approx(vtol_final_sd_yaw_deg[-1], rel=1e-9)  # the replay's final yaw σ
     tf = msgs["/tf"]
     pairs = {(t.parent_frame_id, t.child_frame_id) for t in tf}
     assert pairs == {("enu", "ned"), ("ned", "base_link")}

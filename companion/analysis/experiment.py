@@ -14,12 +14,13 @@ from pathlib import Path
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.stats import chi2
 
 from companion.analysis import report
+from companion.analysis.validation.error_grid import draw_error_grid
 from companion.nav import state as st
 from companion.nav.config import FilterConfig, apply_imu_profile
 from companion.nav.filter import initial_covariance
+from companion.nav.metrics import anees_bounds, rms
 from companion.nav.navigator import Navigator
 from companion.nav.rotation import wrap_pi
 from sitl.scenarios import make_scenario, simulate
@@ -106,10 +107,6 @@ def _record(nav: Navigator, truth: Truth, recs: dict[str, list], t: float) -> No
     recs["nees"].append(float(phi @ np.linalg.solve(f.P[st.ATT, st.ATT], phi)))
 
 
-def _rms(x: Array) -> float:
-    return float(np.sqrt(np.mean(np.square(x))))
-
-
 def summarize(r: RunResult) -> dict[str, float]:
     t, e = r.t, r.err
 
@@ -123,11 +120,11 @@ def summarize(r: RunResult) -> dict[str, float]:
         "heading_err_deg_10s": at(10.0),
         "heading_err_deg_20s": at(20.0),
         "heading_err_deg_60s": at(60.0),
-        "heading_rms_deg_20_60": _rms(e[w2060, 2]),
-        "roll_rms_deg_10_60": _rms(e[w1060, 0]),
-        "pitch_rms_deg_10_60": _rms(e[w1060, 1]),
-        "vel_rms_mps_10_60": _rms(np.linalg.norm(e[w1060, 3:6], axis=1)),
-        "pos_rms_m_10_60": _rms(np.linalg.norm(e[w1060, 6:9], axis=1)),
+        "heading_rms_deg_20_60": rms(e[w2060, 2]),
+        "roll_rms_deg_10_60": rms(e[w1060, 0]),
+        "pitch_rms_deg_10_60": rms(e[w1060, 1]),
+        "vel_rms_mps_10_60": rms(np.linalg.norm(e[w1060, 3:6], axis=1)),
+        "pos_rms_m_10_60": rms(np.linalg.norm(e[w1060, 6:9], axis=1)),
         "heading_sd_deg_0s": float(r.sd[0, 2]),
         "heading_sd_deg_60s": float(r.sd[-1, 2]),
     }
@@ -154,7 +151,7 @@ def run_experiment(out: Path, vision: bool, seed: int, runs: int, progress: bool
         # the heading is overconfident (the GPS-only phase with large tilt errors, see README), reported apart.
         win = (t >= 20.0) & (t <= 60.0)
         nees = np.mean([r.nees_att for r in results], axis=0)  # per-epoch ANEES over the runs
-        lo, hi = chi2.ppf([0.025, 0.975], 3 * runs) / runs
+        lo, hi = anees_bounds(runs, 3)
         summary["anees_att"] = float(np.mean(nees[win]))
         summary["anees_att_window_s"] = [20.0, 60.0]
         summary["anees_att_bounds"] = [float(lo), float(hi)]
@@ -188,20 +185,7 @@ def plot_errors(r: RunResult, path: Path, vision: bool) -> None:
         ("velocity error [m/s]", [3, 4, 5], ["north", "east", "down"]),
         ("attitude error [deg]", [0, 1, 2], ["roll", "pitch", "yaw"]),
     ]
-    for row, (label, idx, names) in enumerate(groups):
-        for col, (i, name) in enumerate(zip(idx, names, strict=True)):
-            ax = axes[row, col]
-            ax.fill_between(r.t, -3 * r.sd[:, i], 3 * r.sd[:, i], color="tab:blue", alpha=0.15, label="±3σ")
-            ax.plot(r.t, r.err[:, i], color="tab:red", lw=1.0, label="error")
-            ax.axhline(0, color="k", lw=0.5)
-            ax.set_title(f"{name}", fontsize=9)
-            if col == 0:
-                ax.set_ylabel(label)
-            lim = max(np.percentile(np.abs(r.err[r.t > 5, i]), 99) * 1.5, 1e-3)
-            ax.set_ylim(-max(lim, 3 * np.median(r.sd[r.t > 5, i])), max(lim, 3 * np.median(r.sd[r.t > 5, i])))
-        axes[row, 0].legend(loc="upper right", fontsize=7)
-    for ax in axes[-1]:
-        ax.set_xlabel("time [s]")
+    draw_error_grid(axes, r.t, r.err, r.sd, groups, lw=1.0)
     title = "Fig. 7 — vision-aided GPS/SINS" if vision else "Fig. 6 — GPS/SINS (no vision)"
     fig.suptitle(f"{title}: errors against truth, paper scenario (level, 50 m, 11 m/s)")
     fig.tight_layout()

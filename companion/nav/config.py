@@ -10,8 +10,6 @@ import numpy as np
 from .imu_profiles import PAPER, profile
 from .rotation import C_B_C_NOSE
 
-G0 = 9.80665
-
 
 @dataclass
 class ImuNoiseConfig:

@@ -13,7 +13,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-G0 = 9.80665
+from .earth import G0_MPS2
+
 DEG = math.pi / 180.0
 
 
@@ -34,11 +35,11 @@ class ImuProfile:
 PAPER = ImuProfile(
     summary="the paper's IMU (simulation, experiment)",
     gyro_noise_rps_per_sqrt_hz=0.01 * math.sqrt(0.01),  # 1.0e-3
-    accel_noise_mps2_per_sqrt_hz=0.1e-3 * G0 * math.sqrt(0.01),  # 9.8e-5
+    accel_noise_mps2_per_sqrt_hz=0.1e-3 * G0_MPS2 * math.sqrt(0.01),  # 9.8e-5
     gyro_bias_rw_rps_per_sqrt_s=1e-6,
     accel_bias_rw_mps2_per_sqrt_s=1e-5,
     gyro_bias_sigma_rps=1.0e-3,
-    accel_bias_sigma_mps2=1.0e-3 * G0,
+    accel_bias_sigma_mps2=1.0e-3 * G0_MPS2,
 )
 
 PROFILES: dict[str, ImuProfile] = {
