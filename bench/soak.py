@@ -637,11 +637,7 @@ def queue_caps() -> dict[str, int]:
         "nav.pending": svc.nav.MAX_PENDING,
         "nav.statuses": svc.nav.statuses.maxlen,
         "nav.events": svc.nav.events.maxlen,
-        "imu_rx_wall": 512,  # trimmed to 512 entries in CompanionService.process_imu
-        "clock_offsets": svc._offset_ns.maxlen,
-        "latency_ms": svc.latency_ms.maxlen,
-        "processing_ms": svc.processing_ms.maxlen,
-        "vision_latency_ms": svc.vision_latency_ms.maxlen,
+        **svc.clock.caps(),
     }
 
 

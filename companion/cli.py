@@ -258,7 +258,7 @@ def _run(args: argparse.Namespace) -> int:
     from companion.logsetup import setup_logging
 
     setup_logging(args.log_level)  # journald-friendly under systemd
-    from companion.service import run_service
+    from companion.daemon import run_service
 
     return run_service(cfg, args.health_file, early_stop)
 

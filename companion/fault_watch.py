@@ -32,34 +32,35 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Callable
 
-from companion.adapters.mavlink_io import mavlink
+from companion.health import IMU_REJECTED, Nav, Severity, Svc
 
 RATE_WINDOW_S = 2.0  # IMU rate over at least this much sensor time
 REPEAT_S = 5.0  # the same counter-driven flag at most this often [s of sensor time]
 BLIND_S = 1.0  # vision records all too_few_tracks this long: the camera sees nothing
 
-_WARN, _NOTICE = mavlink.MAV_SEVERITY_WARNING, mavlink.MAV_SEVERITY_NOTICE
-_REJECTED = (
-    "imu.duplicate", "imu.out_of_order", "imu.malformed", "imu.time_backward", "imu.time_outlier", "imu.spike",
-)  # fmt: skip
+_WARN, _NOTICE = Severity.WARNING, Severity.NOTICE
 # Navigator counters flagged when they grow (at most every REPEAT_S), and the text (n: the increase since).
 COUNTED = (
-    ("imu.duplicate", "IMU: {n} duplicate samples dropped"),
-    ("imu.out_of_order", "IMU: {n} out-of-order samples dropped"),
-    ("imu.time_outlier", "IMU: {n} samples stamped off the stream dropped"),
-    ("imu.spike", "IMU: {n} spikes dropped"),
-    ("gps.duplicate", "GPS: {n} duplicate fixes dropped"),
-    ("gps_pos.gated", "GPS position rejected{ratio}"),
-    ("gps_vel.gated", "GPS velocity rejected{ratio}"),
+    (Nav.IMU_DUPLICATE, "IMU: {n} duplicate samples dropped"),
+    (Nav.IMU_OUT_OF_ORDER, "IMU: {n} out-of-order samples dropped"),
+    (Nav.IMU_TIME_OUTLIER, "IMU: {n} samples stamped off the stream dropped"),
+    (Nav.IMU_SPIKE, "IMU: {n} spikes dropped"),
+    (Nav.GPS_DUPLICATE, "GPS: {n} duplicate fixes dropped"),
+    (Nav.GPS_POS_GATED, "GPS position rejected{ratio}"),
+    (Nav.GPS_VEL_GATED, "GPS velocity rejected{ratio}"),
 )
 
 
 class FaultWatch:
-    """Call :meth:`tick` from the service loop; it sends through ``svc._statustext``."""
+    """Call :meth:`tick` from the service loop; it says what it finds through ``say(text, severity)`` (the
+    service's :class:`~companion.status.StatusText`) and reads the service's public state (navigator, counters,
+    ``last_imu_host``, ``last_track_t``, ``imu_silent_s``)."""
 
-    def __init__(self, svc) -> None:
+    def __init__(self, svc, say: Callable[[str, int], None]) -> None:
         self.svc = svc
+        self.say = say
         self._rate: deque[tuple[float, int]] = deque(maxlen=512)  # (sensor time, accepted IMU samples)
         self._rate_low = False
         self._seen: dict[str, int] = {}  # counter values at the last flag
@@ -76,8 +77,8 @@ class FaultWatch:
         nav = svc.nav
         self._stall(now)
         nc = nav.counters
-        if nc["imu.time_backward"] != self._backward:  # a reboot: the autopilot forgot our stream requests
-            self._backward = nc["imu.time_backward"]
+        if nc[Nav.IMU_TIME_BACKWARD] != self._backward:  # a reboot: the autopilot forgot our stream requests
+            self._backward = nc[Nav.IMU_TIME_BACKWARD]
             self._rate.clear()
             svc.request_streams()
         f = nav.filter
@@ -93,23 +94,23 @@ class FaultWatch:
 
     # -- flags ------------------------------------------------------------------------------------------------
     def _say(self, text: str, severity: int = _WARN) -> None:
-        self.svc._statustext(text, severity)
+        self.say(text, severity)
 
     def _stall(self, now: float) -> None:
         svc = self.svc
         silent = svc.imu_silent_s(now)
         if silent is not None and self._stalled_since is None:
             self._stalled_since = now - silent
-            svc.counters["imu.stalled"] += 1
+            svc.counters[Svc.IMU_STALLED] += 1
             self._say(f"no IMU for {silent:.1f} s: autopilot off?")
-        elif silent is None and self._stalled_since is not None and math.isfinite(now - svc._last_imu_wall):
-            self._say(f"IMU back after {svc._last_imu_wall - self._stalled_since:.0f} s", _NOTICE)
+        elif silent is None and self._stalled_since is not None and math.isfinite(now - svc.last_imu_host):
+            self._say(f"IMU back after {svc.last_imu_host - self._stalled_since:.0f} s", _NOTICE)
             self._stalled_since = None
 
     def _imu_rate(self, t: float, nc) -> None:
-        n = nc["imu.received"] - sum(nc[k] for k in _REJECTED)
-        if nc["imu.gap"] != self._gap:  # a gap is flagged by the navigator; it is not a low rate
-            self._gap = nc["imu.gap"]
+        n = nc[Nav.IMU_RECEIVED] - sum(nc[k] for k in IMU_REJECTED)
+        if nc[Nav.IMU_GAP] != self._gap:  # a gap is flagged by the navigator; it is not a low rate
+            self._gap = nc[Nav.IMU_GAP]
             self._rate.clear()
         if self._rate and t < self._rate[-1][0]:
             self._rate.clear()
@@ -124,7 +125,7 @@ class FaultWatch:
         lo = self.svc.cfg.imu.min_rate_hz
         if rate < lo and not self._rate_low:
             self._rate_low = True
-            self.svc.counters["imu.rate_low"] += 1
+            self.svc.counters[Svc.IMU_RATE_LOW] += 1
             self._say(f"IMU at {rate:.1f} Hz, below {lo:g} Hz")
         elif rate >= lo and self._rate_low:
             self._rate_low = False
@@ -142,7 +143,7 @@ class FaultWatch:
             self._say(text.format(n=total - seen, ratio=ratio))
 
     def _tracks(self, t: float) -> None:
-        last = self.svc._last_track_t
+        last = self.svc.last_track_t
         if last is None:
             return
         if last != self._tracks_t:
@@ -150,7 +151,7 @@ class FaultWatch:
         gap = self.svc.TRACK_GAP_S
         if not self._silent_flagged and t - last > gap:
             self._silent_flagged = True
-            self.svc.counters["tracks.silent"] += 1
+            self.svc.counters[Svc.TRACKS_SILENT] += 1
             self._say(f"camera tracks silent for {gap:.1f} s")
 
     def _vision(self, t: float) -> None:
@@ -169,5 +170,5 @@ class FaultWatch:
             self._blind_since = st.time_s
         if not self._blind and st.time_s - self._blind_since >= BLIND_S:
             self._blind = True
-            self.svc.counters["vision.blind"] += 1
+            self.svc.counters[Svc.VISION_BLIND] += 1
             self._say(f"camera: too few tracks for {BLIND_S:.1f} s")

@@ -1,6 +1,7 @@
 """A fleet over Zenoh: what each companion publishes for the ground, the ground router, and the fleet viewer.
 
-- :class:`FleetPublisher` runs in the periodic part of ``companion run``: ``companion/<vehicle>/nav/estimate``
+- ``companion.fleet_publisher.FleetPublisher`` runs in the periodic part of ``companion run``:
+  ``companion/<vehicle>/nav/estimate``
   (:class:`NavEstimate`, ``fleet.estimate_hz``) and ``companion/<vehicle>/health`` (:class:`HealthSummary`,
   ``fleet.health_hz``), protobuf (``companion/proto/fleet.proto``), congestion control DROP, low priority: a slow
   radio link loses fleet messages, it never holds up the service.
@@ -26,6 +27,7 @@ from collections import Counter
 from dataclasses import dataclass
 from typing import Any
 
+from companion.health import nav_active
 from companion.proto import fleet_pb2
 
 log = logging.getLogger("companion.fleet")
@@ -34,8 +36,7 @@ SCHEMA_VERSION = 1
 ESTIMATE_PATTERN = "companion/*/nav/estimate"
 HEALTH_PATTERN = "companion/*/health"
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"  # zenohd's port; on the ground, listen on the radio interface instead
-VISION_ACTIVE_S = 2.0  # a vision update fused within this much sensor time counts as "vision active"
-ACTIVE_SD_YAW_RAD = math.radians(5.0)  # as the service's HEARTBEAT: ACTIVE once heading σ is below 5°
+
 
 NavEstimate = fleet_pb2.NavEstimate
 HealthSummary = fleet_pb2.HealthSummary
@@ -113,135 +114,6 @@ def decode_estimate(payload: bytes) -> NavEstimate:
 def decode_health(payload: bytes) -> HealthSummary:
     """Bytes → :class:`HealthSummary`, or :class:`FleetDecodeError` (decode, version, no_vehicle)."""
     return _parse(HealthSummary, payload)
-
-
-# -- the publisher in the service -----------------------------------------------------------------------------
-class FleetPublisher:
-    """Publishes the service's estimate and health summary at their configured rates.
-
-    Called from the periodic part of the service loop (:meth:`tick`), never from the per-sample path. ``put`` with
-    congestion control DROP does not block: on a congested link Zenoh drops the message.
-    """
-
-    def __init__(self, session, svc) -> None:
-        import zenoh
-
-        from companion.adapters.zenoh_io import estimate_key, health_key
-
-        self.svc = svc
-        self.cfg = svc.cfg.fleet
-        self.vehicle = svc.cfg.vehicle
-        self.vision_enabled = bool(svc.cfg.zenoh.enabled and svc.cfg.filter.vision.enabled)
-        self._seq = {"estimate": 0, "health": 0}
-        self._vision_fused = 0
-        self._vision_fused_t = -math.inf
-        self._next = {"estimate": 0.0, "health": 0.0}
-        self._pubs = {}
-        enc = zenoh.Encoding.APPLICATION_PROTOBUF
-        for kind, key, schema in (
-            ("estimate", estimate_key(self.vehicle), "companion.v1.NavEstimate"),
-            ("health", health_key(self.vehicle), "companion.v1.HealthSummary"),
-        ):
-            self._pubs[kind] = session.declare_publisher(
-                key,
-                encoding=enc.with_schema(schema),
-                congestion_control=zenoh.CongestionControl.DROP,
-                priority=zenoh.Priority.DATA_LOW,  # behind anything the vehicle itself needs on a shared link
-            )
-        log.info(
-            "fleet: %s at %g Hz, %s at %g Hz",
-            estimate_key(self.vehicle),
-            self.cfg.estimate_hz,
-            health_key(self.vehicle),
-            self.cfg.health_hz,
-        )
-
-    def tick(self, now: float) -> None:
-        """Publish whatever is due at host monotonic time ``now``."""
-        for kind, hz, payload in (
-            ("estimate", self.cfg.estimate_hz, self.estimate_payload),
-            ("health", self.cfg.health_hz, self.health_payload),
-        ):
-            if now < self._next[kind]:
-                continue
-            self._next[kind] = now + 1.0 / hz
-            try:
-                data = payload()
-            except Exception as e:  # a bug here must not stop the service: count it, say it once
-                self.svc.counters["fleet.error"] += 1
-                if self.svc.counters["fleet.error"] == 1:
-                    log.exception("fleet %s not published: %s", kind, e)
-                continue
-            self._put(kind, data)
-
-    def _put(self, kind: str, payload: bytes) -> None:
-        try:
-            self._pubs[kind].put(payload)
-            self.svc.counters[f"fleet.{kind}"] += 1
-        except Exception as e:  # a closing session: count, never stop the service
-            self.svc.counters["fleet.put_error"] += 1
-            log.debug("fleet put failed: %s", e)
-
-    def _next_seq(self, kind: str) -> int:
-        self._seq[kind] += 1
-        return self._seq[kind]
-
-    def estimate_payload(self) -> bytes:
-        svc = self.svc
-        est = svc.nav.estimate()
-        fused = svc.nav.counters["vision.fused"]
-        if fused != self._vision_fused:
-            self._vision_fused = fused
-            self._vision_fused_t = est.time_s if est is not None else -math.inf
-        active = est is not None and est.time_s - self._vision_fused_t <= VISION_ACTIVE_S
-        return estimate_message(
-            self.vehicle,
-            self._next_seq("estimate"),
-            est,
-            healthy=svc.healthy(),
-            vision_enabled=self.vision_enabled,
-            vision_active=active,
-            reset_counter=svc.nav.reset_counter,
-        ).SerializeToString()
-
-    def health_payload(self) -> bytes:
-        svc = self.svc
-        c, nc = svc.counters, svc.nav.counters
-        f = svc.nav.filter
-        dropped = sum(v for k, v in nc.items() if k.startswith("imu.") and k != "imu.received") + c["imu.absurd"]
-        lat = sorted(svc.latency_ms)
-        m = HealthSummary(
-            version=SCHEMA_VERSION,
-            vehicle=self.vehicle,
-            seq=self._next_seq("health"),
-            time_usec=max(0, round(f.time_s * 1e6)) if f is not None else 0,
-            link_up=bool(getattr(svc, "_link_up", False)),
-            autopilot_heard=svc.target_system is not None,
-            system_id=svc.target_system or 0,
-            healthy=svc.healthy(),
-            imu_rate_hz=svc.imu_rate.rate(),
-            imu_received=nc["imu.received"],
-            imu_dropped=dropped,
-            gps_fused=nc["gps_pos.fused"],
-            gps_rejected=nc["gps_pos.gated"] + nc["gps.no_3d_fix"] + c["gps.no_3d_fix"],
-            tracks_received=c["tracks.received"],
-            vision_fused=nc["vision.fused"],
-            mavlink_bad=c["mavlink.bad_data"] + c["mavlink.bad_crc"] + c["mavlink.parse_error"],
-            resets=svc.nav.reset_counter,
-            link_lost=c["link.lost"],
-            attitude_hz=svc.out_rate["ATTITUDE"].rate(),
-            vision_position_hz=svc.out_rate["VISION_POSITION_ESTIMATE"].rate(),
-            latency_median_ms=lat[len(lat) // 2] if lat else math.nan,
-        )
-        return m.SerializeToString()
-
-    def close(self) -> None:
-        for pub in self._pubs.values():
-            try:
-                pub.undeclare()
-            except Exception as e:  # the session may already be closing
-                log.debug("fleet undeclare: %s", e)
-        self._pubs.clear()
 
 
 # -- the viewer's state ----------------------------------------------------------------------------------------
@@ -378,7 +250,7 @@ def _state(r: dict[str, Any]) -> str:
         return "waiting"  # for GPS and motion
     if not r["healthy"]:
         return "unhealthy"
-    s = "active" if r["sd_yaw_deg"] < math.degrees(ACTIVE_SD_YAW_RAD) else "standby"
+    s = "active" if nav_active(r["healthy"], math.radians(r["sd_yaw_deg"])) else "standby"
     return s + (" +vision" if r["vision_active"] else "")
 
 

@@ -207,9 +207,7 @@ class GroundStation:
         }
         self._own_next: dict[int, tuple[float, float]] = {}  # message id → (next time due, last time sent)
         self._next_nval = 0.0
-        self._vision_fused = 0
-        self._vision_fused_t: float | None = None
-        self._vision_active = False
+        self._vision_announced = False  # "vision fusing" said, "vision lost" not yet
         self._latest: dict[str, tuple[float, float]] = {}  # NAMED_VALUE_FLOAT name → (sensor time, value)
         self._nval_t: float | None = None
         self._last_reset_cmd = -math.inf
@@ -228,14 +226,7 @@ class GroundStation:
     def bind(self, svc) -> None:
         self.svc = svc
         self.counters = svc.counters
-        chained = svc.status_sink  # every aid-source record: a fused update is not missed between two ticks
-
-        def sink(st) -> None:
-            self._on_status(st)
-            if chained is not None:
-                chained(st)
-
-        svc.status_sink = sink
+        svc.add_status_listener(self._on_status)  # every aid-source record: none missed between two ticks
         if self.endpoint is not None:
             self.endpoint.counters = svc.counters
 
@@ -383,7 +374,7 @@ class GroundStation:
 
     def _to_autopilot(self, frame) -> None:
         svc, c = self.svc, self.counters
-        if not svc._link_up or svc.conn is None:
+        if not svc.link_up or svc.conn is None:
             c["gcs.relay_link_down"] += 1
             return
         if self.ap_signing is not None:
@@ -436,14 +427,14 @@ class GroundStation:
     def _param_list(self) -> None:
         self.counters["params.list"] += 1
         for i, p in enumerate(PARAMS):
-            self.svc._send(self._param_value(p, i))
+            self.svc.send(self._param_value(p, i))
 
     def _param_read(self, msg, exclusive: bool) -> None:
         i = msg.param_index
         if i != -1:  # by index (the name is then ignored, says the protocol)
             if exclusive and 0 <= i < len(PARAMS):  # an index means something only to the component addressed
                 self.counters["params.read"] += 1
-                self.svc._send(self._param_value(PARAMS[i], i))
+                self.svc.send(self._param_value(PARAMS[i], i))
             return
         p = BY_NAME.get(msg.param_id)
         if p is None:
@@ -451,7 +442,7 @@ class GroundStation:
                 self.counters["params.unknown"] += 1
             return
         self.counters["params.read"] += 1
-        self.svc._send(self._param_value(p, PARAMS.index(p)))
+        self.svc.send(self._param_value(p, PARAMS.index(p)))
 
     def _param_set(self, msg, exclusive: bool, refusal) -> None:
         p = BY_NAME.get(msg.param_id)
@@ -478,7 +469,7 @@ class GroundStation:
                 self._statustext(f"{p.name} = {v:g}", M.MAV_SEVERITY_NOTICE)
             else:
                 self._statustext(f"{p.name} = {v:g} after a restart", M.MAV_SEVERITY_NOTICE)
-        self.svc._send(self._param_value(p, PARAMS.index(p)))  # the answer to a PARAM_SET, accepted or not
+        self.svc.send(self._param_value(p, PARAMS.index(p)))  # the answer to a PARAM_SET, accepted or not
 
     # -- what changes the navigator: recorded here, so that a replay makes the same change at the same point ----
     def apply_param(self, p: ParamDef, v) -> bool:
@@ -497,7 +488,7 @@ class GroundStation:
         if self.svc.rec is not None:
             self.svc.rec.control_in({"op": "reset", "why": why})
         self.svc.nav.reset(why)
-        self.svc._drain_events()
+        self.svc.drain_events()
 
     def apply_recorded(self, event: object) -> bool:
         """Replay one ``/control/in`` record (see :meth:`apply_param`); False (nothing done) when it is not one
@@ -526,7 +517,8 @@ class GroundStation:
                 nav.vision.reset()
                 if nav.filter is not None:
                     nav.filter.drop_clone()
-                self._vision_active = False
+                self.svc.vision.reset()
+                self._vision_announced = False
             self._statustext(f"vision {'enabled' if v else 'disabled'} by {p.name}", M.MAV_SEVERITY_NOTICE)
 
     # -- commands --------------------------------------------------------------------------------------
@@ -553,9 +545,9 @@ class GroundStation:
             result = M.MAV_RESULT_ACCEPTED
         else:
             self.counters["command.unsupported"] += 1
-        self.svc._send(M.MAVLink_command_ack_message(cmd, result, 0, 0, src[0], src[1]))
+        self.svc.send(M.MAVLink_command_ack_message(cmd, result, 0, 0, src[0], src[1]))
         if cmd == M.MAV_CMD_REQUEST_MESSAGE and result == M.MAV_RESULT_ACCEPTED:
-            self.svc._send(self._autopilot_version())
+            self.svc.send(self._autopilot_version())
 
     def _autopilot_version(self):
         caps = M.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | (
@@ -572,7 +564,7 @@ class GroundStation:
         err = FTP_ERR_FILE_NOT_FOUND if opcode in FTP_OPEN_OPS else FTP_ERR_UNKNOWN_COMMAND
         hdr = struct.pack("<HBBBBBBI", (seq + 1) & 0xFFFF, session, FTP_NAK, 1, opcode, 0, 0, 0) + bytes([err])
         self.counters["ftp.refused"] += 1
-        self.svc._send(
+        self.svc.send(
             M.MAVLink_file_transfer_protocol_message(
                 0, msg.get_srcSystem(), msg.get_srcComponent(), list(hdr) + [0] * (251 - len(hdr))
             )
@@ -591,19 +583,20 @@ class GroundStation:
             self._named_values(nav)
 
     def _vision_state(self, nav) -> None:
+        """Announces the service's "vision active" (``health.VisionActivity``) turning on and off."""
         f = nav.filter
         if f is None:
             return
-        fused = nav.counters["vision.fused"]
-        if fused != self._vision_fused:
-            self._vision_fused = fused
-            self._vision_fused_t = f.time_s
-            if not self._vision_active:
-                self._vision_active = True
-                self._statustext("vision fusing", M.MAV_SEVERITY_NOTICE)
-        elif self._vision_active and f.time_s - self._vision_fused_t > self.cfg.diagnostics.vision_lost_s:
-            self._vision_active = False
-            self._statustext(f"vision lost: none fused for {f.time_s - self._vision_fused_t:.0f} s", 4)
+        vision = self.svc.vision
+        active = vision.active(f.time_s)
+        if active and not self._vision_announced:
+            self._vision_announced = True
+            self._statustext("vision fusing", M.MAV_SEVERITY_NOTICE)
+        elif self._vision_announced and not active:
+            self._vision_announced = False
+            silent = vision.silent_s(f.time_s)
+            if silent is not None:
+                self._statustext(f"vision lost: none fused for {silent:.0f} s", M.MAV_SEVERITY_WARNING)
 
     def _on_status(self, st) -> None:
         if st.source == "vision" and "inliers" in st.extra:
@@ -626,10 +619,10 @@ class GroundStation:
         recent = self.cfg.diagnostics.vision_lost_s
         values += [(k, v) for k, (t, v) in self._latest.items() if 0 <= f.time_s - t <= recent]
         for name, v in values:
-            self.svc._send(M.MAVLink_named_value_float_message(t_ms, name.encode(), float(v)))
+            self.svc.send(M.MAVLink_named_value_float_message(t_ms, name.encode(), float(v)))
 
     def _statustext(self, text: str, severity: int) -> None:
-        self.svc._statustext(text, severity)
+        self.svc.say(text, severity)
 
     def _warn_limited(self, key: str, fmt: str, *args) -> None:
         now = time.monotonic()

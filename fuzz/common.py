@@ -154,10 +154,4 @@ def scratch_dir(prefix: str) -> str:
 def trim_observability(svc) -> None:
     """Keep only the recent end of a service's observability buffers (latency, clock offsets): a fork per input
     copies them, and after a warm-up they are long."""
-    for name in ("_offset_ns", "latency_ms", "processing_ms", "vision_latency_ms"):
-        buf = getattr(svc, name)
-        while len(buf) > 8:
-            buf.popleft()
-    keys = svc._imu_rx_keys
-    while len(keys) > 8:
-        svc._imu_rx_wall.pop(keys.popleft(), None)
+    svc.clock.trim(8)

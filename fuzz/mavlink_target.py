@@ -2,7 +2,7 @@
 Navigator/filter, with the ground-station hooks (PARAM_SET, COMMAND_LONG, ... addressed to component 197) bound.
 
 The service reads a :class:`MemLink` (a pymavlink ``mavfile`` over a byte buffer) through its own
-``_read_available``, exactly as it reads a TCP or serial link. A :class:`Program` is a list of :class:`Op`: raw
+``link.read_available``, exactly as it reads a TCP or serial link. A :class:`Program` is a list of :class:`Op`: raw
 byte soup, frames that look like MAVLink but are not, any dialect message with a random payload and a valid CRC,
 and structurally valid frames of the messages the service acts on, with adversarial field values and timestamps
 (NaN, ±inf, float32 extremes, integer extremes, time repeated, going back a little or a lot, jumping ahead,
@@ -336,7 +336,7 @@ def template(imu_message: str, warm: bool) -> Template:
             else:
                 conn.inbox += gps_raw_int(enc, round(x.time_s * 1e6), x).pack(enc)
             while conn.inbox:
-                svc._read_available()
+                svc.link.read_available()
         if imu_message in MS_TIME:
             last_us = last_us // 1000 * 1000
         assert svc.nav.initialized and svc.origin is not None and svc.target_system == 1, "warm-up failed"
@@ -611,9 +611,9 @@ def _drain(svc: CompanionService) -> None:
     conn = svc.conn
     inbox = conn.port.inbox if isinstance(conn, MemUdp) else conn.inbox
     for _ in range(10_000):
-        svc._read_available()  # returns when the link has nothing more, after 1000 messages, or after line noise
+        svc.link.read_available()  # returns when the link has nothing more, after 1000 messages, or after line noise
         if not inbox:
-            svc._read_available()  # parse_char may still hold a complete frame in its own buffer
+            svc.link.read_available()  # parse_char may still hold a complete frame in its own buffer
             return
     raise AssertionError("the service did not drain its link")
 

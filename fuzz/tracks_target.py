@@ -287,7 +287,7 @@ def run_program(prog: TracksProgram) -> object:
         if p.direct:
             if fr is not None:
                 svc.nav.frame(fr)
-                svc._drain_events()
+                svc.drain_events()
                 assert svc.nav.counters["frame.received"] == n0["frame.received"] + 1
         else:
             svc.handle_tracks(payload)

@@ -18,7 +18,6 @@ from companion.fleet import (
     ESTIMATE_PATTERN,
     HEALTH_PATTERN,
     FleetDecodeError,
-    FleetPublisher,
     FleetState,
     HealthSummary,
     NavEstimate,
@@ -27,6 +26,7 @@ from companion.fleet import (
     estimate_message,
     format_table,
 )
+from companion.fleet_publisher import FleetPublisher
 from companion.nav.navigator import Estimate, Navigator
 from companion.nav.rotation import euler_to_dcm
 from companion.nav.types import NavState
@@ -177,7 +177,7 @@ def test_publisher_rates_and_content_over_zenoh() -> None:
         ground.declare_subscriber(ESTIMATE_PATTERN, lambda s: got["estimate"].append(s.payload.to_bytes())),
         ground.declare_subscriber(HEALTH_PATTERN, lambda s: got["health"].append(s.payload.to_bytes())),
     ]
-    pub = FleetPublisher(vehicle_side, svc)
+    pub = FleetPublisher(vehicle_side, svc.cfg, svc.counters, svc.report.snapshot, lambda: svc.nav.estimate())
     try:
         # Wait until the subscription has reached the publisher's side (bounded, no timing assert).
         deadline = time.monotonic() + 20.0

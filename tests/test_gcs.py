@@ -366,14 +366,14 @@ def test_without_signing_only_ground_stations_via_the_autopilot_address_may_writ
         ap_sock.sendto(_heartbeat().pack(M.MAVLink(None, srcSystem=1, srcComponent=1)), dest)
         svc, _ = _flying_service(cfg, conn)  # the flight in memory; the link has heard the autopilot's HEARTBEAT
         for _ in range(5):
-            svc._read_available()
+            svc.link.read_available()
         gcs = M.MAVLink(None, srcSystem=GCS[0], srcComponent=GCS[1])
         stranger = M.MAVLink(None, srcSystem=42, srcComponent=1)
 
         def via(sock, enc, msg) -> None:
             sock.sendto(msg.pack(enc), dest)
             for _ in range(3):
-                svc._read_available()
+                svc.link.read_available()
 
         def set_att(hz: float):
             return M.MAVLink_param_set_message(1, 197, b"CMP_ATT_HZ", hz, REAL32)
@@ -538,7 +538,7 @@ def test_endpoint_udpin_with_signing_answers_only_signed_ground_stations(tmp_pat
             s_.sendto(gcs_hb.pack(plain), ("127.0.0.1", port))
         while svc.counters["gcs.rx_bytes"] < 200 + len(gcs_hb.pack(plain)) * 41:
             await asyncio.sleep(0.01)
-        svc._statustext("to the ground station")
+        svc.say("to the ground station")
         await asyncio.sleep(0.05)
         got = []
         with contextlib.suppress(BlockingIOError):
@@ -1057,7 +1057,7 @@ def test_ground_station_link_fits_a_radio(tmp_path: Path) -> None:
             ap.feed_bytes(ap.frame(_heartbeat()))
             ap.feed_bytes(ap.frame(M.MAVLink_statustext_message(M.MAV_SEVERITY_INFO, f"ap {n_texts}".encode())))
             svc.heartbeat()
-            svc._statustext(f"note {n_texts}")
+            svc.say(f"note {n_texts}")
             n_texts += 1
     assert svc.nav.filter is not None
     frames = radio.frames()
@@ -1133,7 +1133,7 @@ def test_long_statustext_goes_in_chunks(tmp_path: Path, length: int) -> None:
     text = head + "".join(chr(ord("a") + i % 26) for i in range(length - len(head.encode())))
     assert len(text.encode()) == length
     svc.conn.sink.buf.clear()
-    svc._statustext(text[len("companion: ") :], M.MAV_SEVERITY_WARNING)
+    svc.say(text[len("companion: ") :], M.MAV_SEVERITY_WARNING)
     to_ap = [m for m in M.MAVLink(None).parse_buffer(bytes(svc.conn.sink.buf)) or [] if m.get_type() == "STATUSTEXT"]
     to_gcs = [m for _, m in radio.frames() if _is(m, "STATUSTEXT", (1, 197))]
     for msgs in (to_ap, to_gcs):
@@ -1148,7 +1148,7 @@ def test_long_statustext_goes_in_chunks(tmp_path: Path, length: int) -> None:
             assert whole.decode() == text
         else:
             assert len(msgs) == MAX_STATUSTEXT_CHUNKS and text.startswith(whole.decode())
-    svc._statustext("another " + "x" * 60)
+    svc.say("another " + "x" * 60)
     ids = {m.id for m in M.MAVLink(None).parse_buffer(bytes(svc.conn.sink.buf)) or [] if m.get_type() == "STATUSTEXT"}
     assert len(ids - {0}) == (2 if length > 50 else 1)  # a new id for the next long text
 

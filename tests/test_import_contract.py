@@ -39,6 +39,8 @@ MEMBERS: dict[str, tuple[str, ...]] = {
         "companion.service", "companion.gcs", "companion.gcs_config", "companion.params", "companion.fault_watch",
         "companion.fleet", "companion.config", "companion.config_schema", "companion.tomlconf",
         "companion.recording", "companion.logsetup", "companion.adapters", "companion.camera", "companion.proto",
+        "companion.health", "companion.health_report", "companion.link", "companion.daemon", "companion.status",
+        "companion.host_clock", "companion.tracks_in", "companion.fleet_publisher",
     ),
     "offline": ("companion.replay", "companion.recover", "companion.data", "companion.install_systemd",
                 "companion.outdir"),

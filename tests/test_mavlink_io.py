@@ -179,7 +179,7 @@ def _read_all(svc: CompanionService) -> None:
     for _ in range(1000):
         if _pending([svc.conn.port]) == 0 and not svc.conn.mav.buf_len():
             return
-        svc._read_available()
+        svc.link.read_available()
 
 
 def test_udpin_link_answers_only_the_autopilot_it_follows() -> None:
@@ -214,7 +214,7 @@ def test_udpin_link_answers_only_the_autopilot_it_follows() -> None:
         spoof.sendto(hb.pack(enc), (host, port))  # the autopilot's system id, from another port
         strangers.append(spoof)
         _read_all(svc)
-        svc._statustext("hello")
+        svc.say("hello")
         got = _drain(ap)
         assert {m.get_type() for m in got} >= {"COMMAND_LONG", "STATUSTEXT"}  # stream requests on the first HEARTBEAT
         assert _pending(strangers) == 0  # pymavlink's UDP server: every one of the 201 had our frames
@@ -227,12 +227,12 @@ def test_udpin_link_answers_only_the_autopilot_it_follows() -> None:
         back.sendto(hb.pack(enc), (host, port))
         now[0] += silent_s / 2
         _read_all(svc)
-        svc._statustext("still the old address")
+        svc.say("still the old address")
         assert _drain(back) == [] and svc.counters["link.heartbeat_other_address"] == 2
         now[0] += silent_s
         back.sendto(mavlink.MAVLink_raw_imu_message(1_000_000, 0, 0, -1000, 0, 0, 0, 0, 0, 0).pack(enc), (host, port))
         _read_all(svc)  # its first frame moves the link, HEARTBEAT or not: an "IMU gap" STATUSTEXT reaches it
-        svc._statustext("again")
+        svc.say("again")
         assert [m.text for m in _drain(back) if m.get_type() == "STATUSTEXT"] == ["companion: again"]
         assert svc.health()["link"]["udp_peer_moves"] == 1 and _pending(strangers) == 0
     finally:

@@ -188,7 +188,8 @@ def test_timesync_answered_on_the_autopilot_clock() -> None:
 
 
 class _HostClock:
-    """Stands in for the ``time`` module of companion.service: host monotonic time as the test sets it."""
+    """Stands in for the ``time`` module of companion.service and companion.host_clock: host monotonic time as the
+    test sets it."""
 
     def __init__(self) -> None:
         self.ns = 0
@@ -204,10 +205,12 @@ def test_latency_counts_time_queued_before_the_service_reads(monkeypatch) -> Non
     """Health latency runs from a sample's own (autopilot) time to its output, through the least-delayed arrival's
     clock offset: two seconds of samples that waited in the socket (a service behind its input) read as up to 2 s,
     although each was sent the moment it was read; after an autopilot reboot the new clock starts afresh."""
+    import companion.host_clock as host_clock_module
     import companion.service as service_module
 
     clock = _HostClock()
     monkeypatch.setattr(service_module, "time", clock)
+    monkeypatch.setattr(host_clock_module, "time", clock)
     cfg = load_config(None)
     cfg.filter.vision.enabled = False
     svc = CompanionService(cfg, _Conn())
@@ -433,11 +436,11 @@ def test_tracks_decoded_on_the_zenoh_thread(monkeypatch) -> None:
     """The loop receives decoded, bounded frames: decoding runs in the thread that delivered the payload."""
     import threading
 
-    import companion.service as service_mod
+    import companion.tracks_in as service_mod
 
     cfg = load_config(None)
     svc = CompanionService(cfg, _Conn())
-    loop = svc._loop = _Loop()
+    loop = svc.loop = _Loop()
     decoders: list[int] = []
     real = service_mod.decode_tracks
     monkeypatch.setattr(service_mod, "decode_tracks", lambda *a: decoders.append(threading.get_ident()) or real(*a))
@@ -454,7 +457,7 @@ def test_tracks_decoded_on_the_zenoh_thread(monkeypatch) -> None:
 def test_oversized_track_message_counted_dropped_not_recorded() -> None:
     cfg = load_config(None)
     svc = CompanionService(cfg, _Conn(), recorder=_Rec())
-    svc._loop = loop = _Loop()
+    svc.loop = loop = _Loop()
     # 100,000 tracks (refused by size), 1001 (under the size bound, over the count), 1000 (the cap: taken)
     for n in (100_000, 1001, 1000):
         svc.on_tracks_payload(_track_payload(n))
@@ -496,7 +499,7 @@ def test_heartbeat_from_start_up_standby_until_usable_then_active() -> None:
     n = len(svc.conn.sink.buf)
     svc.heartbeat()
     assert [m.system_status for m in _sent(svc.conn, n) if m.get_type() == "HEARTBEAT"] == [mavlink.MAV_STATE_ACTIVE]
-    svc._last_imu_wall -= cfg.imu.timeout_s + 1.0  # the autopilot went quiet
+    svc.last_imu_host -= cfg.imu.timeout_s + 1.0  # the autopilot went quiet
     n = len(svc.conn.sink.buf)
     svc.heartbeat()
     assert [m.system_status for m in _sent(svc.conn, n) if m.get_type() == "HEARTBEAT"] == [mavlink.MAV_STATE_STANDBY]
@@ -509,7 +512,7 @@ def test_imu_silence_is_a_state_announced_once_per_episode() -> None:
 
     svc, _, _ = _run(faults=False, duration=5.0)
     svc.cfg.zenoh.enabled = False  # ready once the autopilot is heard
-    base = svc._last_imu_wall
+    base = svc.last_imu_host
     n = len(svc.conn.sink.buf)
     for dt in (0.5, 3.0, 4.0, 12.0):
         svc.fault_watch.tick(base + dt)
@@ -517,13 +520,13 @@ def test_imu_silence_is_a_state_announced_once_per_episode() -> None:
     assert texts == ["companion: no IMU for 3.0 s: autopilot off?"] and svc.counters["imu.stalled"] == 1
     ready, healthy, status = svc.systemd_state(base + 12.0)
     assert ready and healthy and status == "no IMU for 12 s: autopilot off? (no RAW_IMU)"
-    svc._last_imu_wall = base - 100.0  # silent for long (health reads the host clock)
+    svc.last_imu_host = base - 100.0  # silent for long (health reads the host clock)
     assert svc.health()["imu_silent_s"] > 100.0
-    svc._last_imu_wall = base + 20.0  # a sample again
+    svc.last_imu_host = base + 20.0  # a sample again
     n = len(svc.conn.sink.buf)
     svc.fault_watch.tick(base + 20.1)
     svc.fault_watch.tick(base + 20.2)
     texts = [m.text for m in _sent(svc.conn, n) if m.get_type() == "STATUSTEXT"]
     assert texts == ["companion: IMU back after 20 s"]
-    svc._last_imu_wall = time.monotonic()
+    svc.last_imu_host = time.monotonic()
     assert svc.health()["imu_silent_s"] is None

@@ -347,7 +347,7 @@ def test_service_state_strings() -> None:
     svc.nav.filter.nav.vel_n_mps = np.full(3, np.nan)
     assert svc.systemd_state(now()) == (True, False, "filter state not finite")
     svc.cfg.zenoh.enabled = True  # enabled but the session never opened: not ready, start-up cannot succeed
-    svc._zenoh_open = False
+    svc.zenoh_open = False
     assert svc.systemd_state(now()) == (False, False, "Zenoh session not open (see the log)")
 
 

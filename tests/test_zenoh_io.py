@@ -119,6 +119,7 @@ def test_shared_memory_must_be_a_boolean(value) -> None:
 
 @pytest.mark.parametrize("shm", [False, True])
 def test_the_service_session_follows_zenoh_shared_memory(monkeypatch, shm: bool) -> None:
+    from companion.daemon import open_zenoh
     from companion.service import CompanionService
 
     class Session:
@@ -129,6 +130,6 @@ def test_the_service_session_follows_zenoh_shared_memory(monkeypatch, shm: bool)
     monkeypatch.setattr(zenoh_io, "open_session", lambda conf: seen.append(conf) or Session())
     cfg = load_config(None)
     cfg.zenoh.shared_memory = shm
-    assert CompanionService(cfg)._open_zenoh()[1] == "subscriber"
+    assert open_zenoh(CompanionService(cfg))[1] == "subscriber"
     (conf,) = seen
     assert conf.shared_memory is shm and conf.connect_timeout_ms == -1 and conf.listen == cfg.zenoh.listen
