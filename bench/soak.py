@@ -49,6 +49,7 @@ from pathlib import Path
 sys.path[:0] = [str(Path(__file__).resolve().parent), str(Path(__file__).resolve().parents[1])]
 from benchlib import BIN, ROOT, free_port, proc_cpu_s, proc_memory_kb, process  # noqa: E402
 
+from companion.health import Nav, Svc  # noqa: E402
 from companion.recording import recorded_outputs  # noqa: E402
 
 PACKAGES = ("companion", "sitl")  # copied to OUT/src at the start of a flight
@@ -58,41 +59,19 @@ OUTPUTS = ("ATTITUDE", "VISION_POSITION_ESTIMATE")
 _SIM_LINE = re.compile(rb"^sim\s+([0-9.]+) s", re.M)
 _SUMMARY_RX = re.compile(rb"\| imu \S+Hz rx (\d+)|: imu \S+Hz rx (\d+)")
 # Counters that stay zero on a clean link (service / navigator health).
+# The names are companion/health.py's (StrEnum: each member is its counter string).
 ZERO_SERVICE = (
-    "mavlink.bad_data",
-    "mavlink.bad_crc",
-    "mavlink.parse_error",
-    "imu.absurd",
-    "imu.malformed",
-    "gps.malformed",
-    "gps.no_3d_fix",
-    "tracks.time_far",
-    "tracks.gap",
-    "tracks.silent",
-    "tx.error",
-    "imu.rate_low",
-    "fleet.error",
-    "fleet.put_error",
-    "timesync.no_clock",
-)
+    Svc.MAVLINK_BAD_DATA, Svc.MAVLINK_BAD_CRC, Svc.MAVLINK_PARSE_ERROR, Svc.IMU_ABSURD, Svc.IMU_MALFORMED,
+    Svc.GPS_MALFORMED, Svc.GPS_NO_3D_FIX, Svc.TRACKS_TIME_FAR, Svc.TRACKS_GAP, Svc.TRACKS_SILENT, Svc.TX_ERROR,
+    Svc.IMU_RATE_LOW, Svc.FLEET_ERROR, Svc.FLEET_PUT_ERROR, Svc.TIMESYNC_NO_CLOCK,
+)  # fmt: skip
 ZERO_NAV = (
-    "imu.malformed",
-    "imu.duplicate",
-    "imu.out_of_order",
-    "imu.gap",
-    "imu.time_backward",
-    "imu.time_forward",
-    "gps.malformed",
-    "gps.duplicate",
-    "gps.stale",
-    "gps.lost",
-    "pending.overflow",
-    "filter.reset",
-    "filter.diverged",
-    "frame.malformed",
-)
+    Nav.IMU_MALFORMED, Nav.IMU_DUPLICATE, Nav.IMU_OUT_OF_ORDER, Nav.IMU_GAP, Nav.IMU_TIME_BACKWARD,
+    Nav.IMU_TIME_FORWARD, Nav.GPS_MALFORMED, Nav.GPS_DUPLICATE, Nav.GPS_STALE, Nav.GPS_LOST, Nav.PENDING_OVERFLOW,
+    Nav.FILTER_RESET, Nav.FILTER_DIVERGED, Nav.FRAME_MALFORMED,
+)  # fmt: skip
 # Once the simulator has stopped the service notices: no IMU for imu.timeout_s (and over TCP the peer's EOF).
-AT_END = {"imu.stalled": 1, "link.lost": 1}
+AT_END = {Svc.IMU_STALLED: 1, Svc.LINK_LOST: 1}
 # The STATUSTEXT a clean flight sends (the simulator logs each with its sim time); anything else fails. Over TCP
 # the service starts first and connects on a retry: "link up again". A GPS fix rejected by the χ² gate is flagged
 # too; how many may be is the gps_gated check's business.

@@ -96,6 +96,14 @@ class Nav(StrEnum):
     GPS_POS_GATED = "gps_pos.gated"
     GPS_VEL_GATED = "gps_vel.gated"
     VISION_FUSED = "vision.fused"
+    IMU_TIME_FORWARD = "imu.time_forward"
+    GPS_MALFORMED = "gps.malformed"
+    GPS_STALE = "gps.stale"
+    GPS_LOST = "gps.lost"
+    PENDING_OVERFLOW = "pending.overflow"
+    FILTER_RESET = "filter.reset"
+    FILTER_DIVERGED = "filter.diverged"
+    FRAME_MALFORMED = "frame.malformed"
 
 
 # Navigator IMU counters that are samples it refused (the rest of imu.* are statistics of accepted ones).
@@ -183,6 +191,7 @@ class HostRate:
         self._t: deque[float] = deque(maxlen=cap)
         self.add = self._t.append
         self._first: float | None = None
+        self._last: float | None = None
 
     def rate(self, now: float) -> float:
         t = self._t
@@ -190,6 +199,7 @@ class HostRate:
             return 0.0
         if self._first is None:
             self._first = t[0]
+        self._last = t[-1]  # what age_s reads once the window has emptied
         start = now - self.window_s
         while t and t[0] < start:
             t.popleft()
@@ -203,7 +213,8 @@ class HostRate:
 
     def age_s(self, now: float) -> float | None:
         """Host seconds since the last event (None: none yet)."""
-        return now - self._t[-1] if self._t else None
+        last = self._t[-1] if self._t else self._last
+        return None if last is None else now - last
 
 
 def age_text(age_s: float | None) -> str:

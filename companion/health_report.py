@@ -136,18 +136,17 @@ class HealthReport:
         rates, ages = self.rates_hz(now), self.ages_s(now)
         stale = svc.cfg.imu.timeout_s
 
-        def rate(key: str, label: str) -> str:
+        def since(key: str) -> str:
             age = ages[key]
-            text = f"{label} {rates[key]:.0f}Hz"
-            return text + f" (last {age_text(age)})" if age is not None and age > stale else text
+            return f" (last {age_text(age)})" if age is not None and age > stale else ""
 
         lat = f"{np.median(svc.latency_ms):.1f}ms" if svc.latency_ms else "-"
         parts = [
-            f"{rate('imu', 'imu')} rx {nc[Nav.IMU_RECEIVED]} drop {imu_dropped(c, nc)}",
+            f"imu {rates['imu']:.0f}Hz rx {nc[Nav.IMU_RECEIVED]} drop {imu_dropped(c, nc)}{since('imu')}",
             f"gps fused {nc[Nav.GPS_POS_FUSED]} rej {gps_rejected(c, nc)}",
             f"bad {c[Svc.MAVLINK_BAD_DATA]}+{c[Svc.MAVLINK_BAD_CRC]} crc",
-            rate("ATTITUDE", "att"),
-            rate("VISION_POSITION_ESTIMATE", "vpe"),
+            f"att {rates['ATTITUDE']:.0f}Hz{since('ATTITUDE')}",
+            f"vpe {rates['VISION_POSITION_ESTIMATE']:.0f}Hz{since('VISION_POSITION_ESTIMATE')}",
             f"latency {lat}",
             f"resets {svc.nav.reset_counter}",
             f"tracks {c[Svc.TRACKS_RECEIVED]} vision fused {nc[Nav.VISION_FUSED]}",
