@@ -107,7 +107,19 @@ class HealthReport:
             },
             "link": self.link_health(),
             "recording": None if svc.rec is None else svc.rec.state(),
-            "queues": svc.queue_sizes(),
+            "queues": self.queue_sizes(),
+        }
+
+    def queue_sizes(self) -> dict[str, int]:
+        """Sizes of the buffers that live as long as the process (each capped in code; bench/soak.py checks them)."""
+        svc = self.svc
+        nav = svc.nav
+        return {
+            "nav.pending": len(nav._pending),
+            "nav.statuses": len(nav.statuses),
+            "nav.events": len(nav.events),
+            **svc.clock.queue_sizes(),
+            "counter_names": len(svc.counters) + len(nav.counters),
         }
 
     def link_health(self) -> dict:

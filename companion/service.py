@@ -77,9 +77,9 @@ class CompanionService:
         self._other_imu: dict[str, tuple[float, int]] = {}  # (first sensor time, messages)
         self.imu_instead: str | None = None  # the IMU message warned about, arriving instead of the configured
         self.counters: Counter[str] = Counter()
-        self.link = AutopilotLink(cfg, conn, self.counters, self.handle, self._on_link_lost, self._on_link_up)
-        self.out = MavlinkOut(lambda: self.link.conn.mav)
-        self.say = StatusText(self.send, lambda: self.link.conn is not None)
+        self.link = AutopilotLink(cfg, conn, self.counters, self._received, self._on_link_lost, self._on_link_up)
+        self.out = MavlinkOut(self._mav)
+        self.say = StatusText(self.send, self._has_conn)
         self._rx_keys: dict[str, str] = {}  # message type → its counter name (not formatted per message)
         self.target_system: int | None = None
         self._target_hb_mono = -math.inf  # host monotonic time of the followed autopilot's last HEARTBEAT
@@ -103,6 +103,15 @@ class CompanionService:
         )
         self.report = HealthReport(self)
         self.fault_watch = FaultWatch(self, self.say)  # flags from the loop (companion/fault_watch.py)
+
+    def _mav(self):  # bound methods, not lambdas: the fuzzers pickle a warmed-up service
+        return self.link.conn.mav
+
+    def _received(self, msg) -> None:  # looked up per message: a wrapped handle (the fuzzers' spy) is called
+        self.handle(msg)
+
+    def _has_conn(self) -> bool:
+        return self.link.conn is not None
 
     @property
     def conn(self):
@@ -136,7 +145,8 @@ class CompanionService:
 
     def add_status_listener(self, listener: Callable[[AidStatus], None]) -> None:
         """``listener(AidStatus)`` for every aid-source record, after the recording and ``status_sink``."""
-        self._status_listeners.append(listener)
+        if listener not in self._status_listeners:  # binding twice (a restored service) is binding once
+            self._status_listeners.append(listener)
 
     # -- input ------------------------------------------------------------------------------------------
     def handle(self, msg, now_s: float | None = None) -> None:
@@ -493,16 +503,6 @@ class CompanionService:
 
     def systemd_state(self, now: float) -> tuple[bool, bool, str]:
         return self.report.systemd_state(now)
-
-    def queue_sizes(self) -> dict[str, int]:
-        """Sizes of the buffers that live as long as the process (each capped in code; bench/soak.py checks them)."""
-        return {
-            "nav.pending": len(self.nav._pending),
-            "nav.statuses": len(self.nav.statuses),
-            "nav.events": len(self.nav.events),
-            **self.clock.queue_sizes(),
-            "counter_names": len(self.counters) + len(self.nav.counters),
-        }
 
     # -- the link (companion/link.py) -------------------------------------------------------------------
     def _on_link_lost(self, why: str) -> None:

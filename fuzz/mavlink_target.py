@@ -246,14 +246,10 @@ class _Unpickler(pickle.Unpickler):
 
 def snapshot(svc: CompanionService) -> bytes:
     """The service as bytes, to be restored any number of times by :func:`restore`. Unpickling costs half what
-    ``copy.deepcopy`` does, and deepcopy would share closures (``status_sink``) with the original."""
-    sink, svc.status_sink = svc.status_sink, None  # GroundStation.bind's closure: rebuilt on restore
-    try:
-        buf = io.BytesIO()
-        _Pickler(buf, {id(svc.conn): "conn", id(svc.ground._mav): "gcs_mav"}).dump(svc)
-        return buf.getvalue()
-    finally:
-        svc.status_sink = sink
+    ``copy.deepcopy`` does."""
+    buf = io.BytesIO()
+    _Pickler(buf, {id(svc.conn): "conn", id(svc.ground._mav): "gcs_mav"}).dump(svc)
+    return buf.getvalue()
 
 
 def restore(blob: bytes, src_system: int, udp: bool = False) -> CompanionService:
