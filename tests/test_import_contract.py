@@ -42,7 +42,7 @@ MEMBERS: dict[str, tuple[str, ...]] = {
     "boundary": ("companion.adapters", "companion.proto"),
     # the package's __init__, two stdlib-only helpers, and the recorder (it runs onboard; its folder is record/)
     "onboard": ("companion", "companion.onboard", "companion.record.recording", "companion.extras",
-                "companion.outdir", "companion.ground.fleet"),
+                "companion.outdir"),
     "camera": ("companion.camera",),
     "offline": ("companion.record",),
     "ground": ("companion.ground",),
