@@ -21,6 +21,15 @@ def attitude_errors_deg(est_rad: ArrayLike, truth_rad: ArrayLike) -> Arr:
     return wrap_deg(np.degrees(np.asarray(est_rad, float) - np.asarray(truth_rad, float)))
 
 
+def interp_euler(t: ArrayLike, euler_rad: ArrayLike, t_query: ArrayLike) -> Arr:
+    """(N, 3) roll, pitch, yaw [rad] of a truth series (t increasing) linearly interpolated at ``t_query``; yaw is
+    unwrapped first, so that a query between −179° and 179° lands near ±180°, not near 0°."""
+    e = np.asarray(euler_rad, float).reshape(-1, 3)
+    tq = np.asarray(t_query, float)
+    u = np.column_stack([e[:, 0], e[:, 1], np.unwrap(e[:, 2])])
+    return np.column_stack([np.interp(tq, np.asarray(t, float), u[:, k]) for k in range(3)])
+
+
 def rms(x: ArrayLike) -> float | None:
     """Root mean square, None when there is nothing to average (JSON null rather than NaN)."""
     x = np.asarray(x, float)
