@@ -45,6 +45,16 @@ IMU_MSG_IDS = {
 
 
 LATENCY_REF_DECAY = 10_000  # the latency reference forgets 1 ns per this many ns: 100 µs per second
+# ArduPilot's EKF3 drops an external-nav sample that comes less than this after the one it took (extNavIntervalMin).
+EXTNAV_MIN_INTERVAL_S = 0.020
+
+
+def next_vpe_time(scheduled: float, sent: float, hz: float) -> float:
+    """When the VISION_POSITION_ESTIMATE after the one sent at sensor time ``sent`` is due: on the ``hz`` grid,
+    never less than EXTNAV_MIN_INTERVAL_S after ``sent``. Outputs go out on IMU epochs, so after a hole in the IMU
+    stream the late one is followed by the next on the grid; without the floor that one came 10 ms later and
+    EKF3 dropped it."""
+    return max(scheduled + 1.0 / hz, sent + EXTNAV_MIN_INTERVAL_S)
 
 
 class RateMeter:
@@ -434,8 +444,7 @@ class CompanionService:
         if not self.mavlink_out:
             # Nobody reads the MAVLink outputs (a replay without --out): only the estimate at their epochs.
             if t >= self._next_vpe and self.on_estimate is not None and (est := self.nav.estimate()) is not None:
-                hz = self.cfg.outputs.vision_position_hz
-                self._next_vpe = max(self._next_vpe + 1.0 / hz, t - 0.5 / hz)
+                self._next_vpe = next_vpe_time(self._next_vpe, t, self.cfg.outputs.vision_position_hz)
                 self.on_estimate(t, est)
             return
         out = self.cfg.outputs
@@ -456,7 +465,7 @@ class CompanionService:
         est = self.nav.estimate()
         if est is None:
             return
-        self._next_vpe = max(self._next_vpe + 1.0 / out.vision_position_hz, t - 0.5 / out.vision_position_hz)
+        self._next_vpe = next_vpe_time(self._next_vpe, t, out.vision_position_hz)
         if self.on_estimate is not None:
             self.on_estimate(t, est)
         if self.origin is not None:

@@ -347,6 +347,22 @@ def test_time_offset_file_for_live_cameras(tmp_path) -> None:
     assert d["source"] == "IMU" and d["updated_mono_ns"] > 0
 
 
+def test_vision_position_estimates_at_least_20ms_apart_after_imu_holes() -> None:
+    """EKF3 drops an external-nav sample < 20 ms after the previous one. Outputs go out on IMU epochs: after a hole
+    in the IMU stream (copter SITL under load) a late VISION_POSITION_ESTIMATE was followed 10 ms later by the next
+    one on the 30 Hz grid. Now they stay ≥ 20 ms apart, at about the asked rate."""
+    svc, conn, ap, sim = _gps_ins_service(40.0)
+    for t, kind, x in sim.events():
+        if kind == sim.IMU and t > 20.0 and round(t * 100) % 7 in (1, 2, 3):
+            continue  # 40 ms holes every 70 ms
+        ap.feed_bytes(ap.raw_imu(x) if kind == sim.IMU else ap.gps(x))
+    msgs = mavlink.MAVLink(None).parse_buffer(bytes(conn.sink.buf)) or []
+    us = np.array([m.usec for m in msgs if m.get_type() == "VISION_POSITION_ESTIMATE"])
+    assert len(us) > 500
+    assert np.min(np.diff(us)) >= 20_000
+    assert np.mean(np.diff(us[us > 20_000_000])) < 40_000
+
+
 def test_origin_change_bumps_reset_counter() -> None:
     """An autopilot origin arriving after ours moves every position: VISION_POSITION_ESTIMATE says so."""
     cfg = load_config(None)
