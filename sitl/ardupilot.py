@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import itertools
 import math
 import os
 import signal
@@ -162,8 +163,10 @@ class Recorder:
     mission_seq: list[tuple[float, int]] = field(default_factory=list)
     modes: list[tuple[float, int, bool]] = field(default_factory=list)  # (t, custom_mode, armed)
     relative_alt_m: list[tuple[float, float]] = field(default_factory=list)
+    vpe: list[tuple[float, float, int]] = field(default_factory=list)  # companion VPE (boot t, usec [s], reset)
+    timesync: dict[str, int] = field(default_factory=dict)  # TIMESYNC seen per "sys:comp tc1=0|tc1>0"
     t_boot_s: float = 0.0  # the newest autopilot time heard
-    land_seq: int | None = None  # the mission's NAV_LAND item
+    mission_cmds: list[int] = field(default_factory=list)  # the uploaded mission's commands, by sequence number
     _last_att_ms: int | None = None
 
     def on_message(self, m: Any) -> None:
@@ -196,6 +199,11 @@ class Recorder:
         elif t == "MISSION_CURRENT":
             if not self.mission_seq or self.mission_seq[-1][1] != m.seq:
                 self.mission_seq.append((self.t_boot_s, m.seq))
+        elif t == "VISION_POSITION_ESTIMATE" and comp == COMPANION_COMPONENT:
+            self.vpe.append((self.t_boot_s, m.usec * 1e-6, int(getattr(m, "reset_counter", 0))))
+        elif t == "TIMESYNC":
+            key = f"{m.get_srcSystem()}:{comp} {'answer' if m.tc1 else 'request'}"
+            self.timesync[key] = self.timesync.get(key, 0) + 1
         elif t == "GLOBAL_POSITION_INT" and comp == 1:
             self.relative_alt_m.append((m.time_boot_ms * 1e-3, m.relative_alt * 1e-3))
 
@@ -354,14 +362,14 @@ def plane_mission(home: Sequence[float] = CANBERRA, alt_m: float = 60.0, laps: i
     return items
 
 
-def copter_mission(home: Sequence[float] = CANBERRA, alt_m: float = 20.0, side_m: float = 60.0) -> list[tuple]:
-    """Take off to ``alt_m``, hover 10 s, fly a square (with WP_YAW_BEHAVIOR 0 the nose stays put, so two legs
-    are sideways and one backwards), hover 5 s and land."""
+def copter_mission(home: Sequence[float] = CANBERRA, alt_m: float = 20.0, side_m: float = 100.0) -> list[tuple]:
+    """Take off to ``alt_m``, hover 15 s, fly a square (with WP_YAW_BEHAVIOR 0 the nose stays put, so two legs
+    are sideways and one backwards), hover 10 s and land."""
     items: list[tuple] = [(NAV_WAYPOINT, 0, 0, home[0], home[1], 0.0), (NAV_TAKEOFF, 0, 0, home[0], home[1], alt_m),
-                          (NAV_LOITER_TIME, 10, 0, home[0], home[1], alt_m)]  # fmt: skip
+                          (NAV_LOITER_TIME, 15, 0, home[0], home[1], alt_m)]  # fmt: skip
     for n, e in [(side_m, 0.0), (side_m, side_m), (0.0, side_m), (0.0, 0.0)]:
         items.append((NAV_WAYPOINT, 0, 0, *offset(home, n, e), alt_m))
-    items.append((NAV_LOITER_TIME, 5, 0, home[0], home[1], alt_m))
+    items.append((NAV_LOITER_TIME, 10, 0, home[0], home[1], alt_m))
     items.append((NAV_LAND, 0, 0, home[0], home[1], 0.0))
     return items
 
@@ -431,6 +439,39 @@ class FlightPlan:
     params: dict[str, float] = field(default_factory=dict)  # more parameters, last word
 
 
+EKF_POS_HORIZ_ABS = 16
+
+
+def hand_takeoff(gcs: GroundStation, say: Callable[[str], None], alt_m: float = 15.0, timeout_s: float = 120.0) -> None:
+    """A copter without a compass: EKF3 has no yaw on the ground, so no position and no AUTO. Arm in ALT_HOLD,
+    climb on RC override, fly forward and back (the accelerations let EKF3's GSF find the yaw, and the companion
+    its heading from the course) until EKF3 reports an absolute horizontal position, then hand over to AUTO."""
+    rec = gcs.rec
+
+    def rc(roll: int = 1500, pitch: int = 1500, throttle: int = 1500) -> None:
+        gcs.conn.mav.rc_channels_override_send(*gcs.target, roll, pitch, throttle, 1500, 0, 0, 0, 0)
+
+    gcs.set_mode("ALT_HOLD")
+    gcs.arm()
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end and not (rec.relative_alt_m and rec.relative_alt_m[-1][1] >= alt_m):
+        rc(throttle=1800)
+        time.sleep(0.1)
+    say(f"climbed to {alt_m} m at {rec.t_boot_s:.1f} s")
+    t0 = rec.t_boot_s
+    while time.monotonic() < end and not (rec.ekf_flags and rec.ekf_flags[-1][1] & EKF_POS_HORIZ_ABS):
+        rc(pitch=1300 if int((rec.t_boot_s - t0) // 8.0) % 2 == 0 else 1700)  # 8 s forward, 8 s back (sim time)
+        time.sleep(0.1)
+    for _ in range(5):
+        rc()
+        time.sleep(0.1)
+    if not (rec.ekf_flags and rec.ekf_flags[-1][1] & EKF_POS_HORIZ_ABS):
+        raise TimeoutError(f"EKF3 had no horizontal position in {timeout_s} s of hand flying")
+    gcs.set_mode("AUTO")
+    gcs.conn.mav.rc_channels_override_send(*gcs.target, 0, 0, 0, 0, 0, 0, 0, 0)  # 0: back to the RC input
+    say(f"EKF3 position at {rec.t_boot_s:.1f} s, AUTO")
+
+
 def companion_cmd(link_port: int, zenoh_port: int, workdir: Path) -> list[str]:
     exe = Path(sys.executable).parent / "companion"
     base = [str(exe)] if exe.exists() else [sys.executable, "-m", "companion.cli"]
@@ -461,11 +502,14 @@ def fly(plan: FlightPlan, workdir: Path, home: Sequence[float] = CANBERRA,
         if plan.extnav:
             gcs.command(MAV_CMD_SET_EKF_SOURCE_SET, 2)
         gcs.upload_mission(mission)
-        gcs.rec.land_seq = next(i for i, it in enumerate(mission) if it[0] == NAV_LAND)
+        gcs.rec.mission_cmds = [int(it[0]) for it in mission]
         say("mission uploaded")
-        gcs.set_mode("AUTO")
-        gcs.arm()
         rec = gcs.rec
+        if plan.vehicle == "copter" and plan.extnav:
+            hand_takeoff(gcs, say)
+        else:
+            gcs.set_mode("AUTO")
+            gcs.arm()
         say(f"armed at {rec.t_boot_s:.1f} s")
         if plan.vehicle == "plane":
             gcs.command(mavutil.mavlink.MAV_CMD_MISSION_START, 0, 0)
@@ -496,23 +540,55 @@ def flight_window(rec: Recorder, vehicle: str, after_arm_s: float = 60.0) -> tup
     """The scored window [arm + after_arm_s, end]: the end is the start of the landing (the mission reaching its
     NAV_LAND item) for a plane (its flare and roll-out are not the cruise we compare), touch-down for a copter."""
     t_arm = next((t for t, _, armed in rec.modes if armed), math.nan)
-    land_seq = math.inf if rec.land_seq is None else rec.land_seq
+    land_seq = rec.mission_cmds.index(NAV_LAND) if NAV_LAND in rec.mission_cmds else math.inf
     t_land = next((t for t, q in rec.mission_seq if q >= land_seq), rec.t_boot_s)
     if vehicle == "copter":
         t_land = next((t for t, h in rec.relative_alt_m if t > t_land and h < 0.5), rec.t_boot_s)
     return t_arm + after_arm_s, t_land
 
 
+def _segments(rec: Recorder, cmd: int) -> list[tuple[float, float]]:
+    """Boot-time spans during which the mission's current item had command ``cmd``."""
+    out, seq = [], [*rec.mission_seq, (rec.t_boot_s, -1)]
+    for (t0, q), (t1, _) in itertools.pairwise(seq):
+        if 0 <= q < len(rec.mission_cmds) and rec.mission_cmds[q] == cmd:
+            out.append((t0, t1))
+    return out
+
+
+def vpe_spacing_ms(rec: Recorder) -> float | None:
+    """The smallest interval between the companion's VISION_POSITION_ESTIMATE stamps [ms] (EKF3 drops samples
+    < 20 ms apart), within each reset_counter."""
+    gaps = []
+    for rc in {r for _, _, r in rec.vpe}:
+        us = np.sort([u for _, u, r in rec.vpe if r == rc])
+        gaps += np.diff(us).tolist()
+    return 1e3 * min(gaps) if gaps else None
+
+
 def summarize(rec: Recorder, vehicle: str, after_arm_s: float = 60.0) -> dict[str, Any]:
     """EKF3's and the companion's attitude errors over :func:`flight_window`, and what the autopilot said."""
     lo, hi = flight_window(rec, vehicle, after_arm_s)
-    bad = ("bad ahrs", "ext nav", "failsafe", "lane switch", "switched to", "yaw reset", "emergency")
+    bad = ("bad ahrs", "ext nav", "failsafe", "lane switch", "switched to", "yaw reset", "emergency", "visodom")
+    t_arm = next((t for t, _, armed in rec.modes if armed), math.nan)
+    t_air = next((t for t, h in rec.relative_alt_m if t > t_arm and h > 1.0), None)
+    t_active = next((t for t, st in rec.companion_heartbeat if st == 4), None)
+    t_usable = math.inf if t_active is None else t_active
+    hover = [score_attitude(rec, "companion", max(a, t_usable), b) for a, b in _segments(rec, NAV_LOITER_TIME)]
     return {
         "window_s": [lo, hi],
         "autopilot": score_attitude(rec, "autopilot", lo, hi),
         "companion": score_attitude(rec, "companion", lo, hi),
         "autopilot_texts": [f"{t:.1f} {s}" for t, s in rec.statustext if any(b in s.lower() for b in bad)],
-        "companion_active_s": next((t for t, st in rec.companion_heartbeat if st == 4), None),
+        "armed_s": t_arm,
+        "airborne_s": t_air,
+        "companion_active_s": t_active,
+        "heading_after_takeoff_s": None if t_air is None or t_active is None else t_active - t_air,
+        "hover": hover,
+        "vpe_min_spacing_ms": vpe_spacing_ms(rec),
+        "vpe_reset_counters": sorted({r for _, _, r in rec.vpe}),
+        "timesync": rec.timesync,
+        "landed": bool(rec.modes and not rec.modes[-1][2]),
     }
 
 

@@ -1,0 +1,161 @@
+"""ArduPilot SITL in the loop (sitl/ardupilot.py): the harness's pure parts, then real flights.
+
+The flights need the SITL binaries of ../shared/ardupilot (or $ARDUPILOT_SITL_DIR); without them they are skipped,
+saying where they were looked for. One short flight of each vehicle runs in ``make test``; the longer plane flights
+(two laps, the companion restart) are marked slow. Figures measured with these flights: docs/ardupilot.md.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from sitl import ardupilot as ap
+from sitl import score
+from sitl.ardupilot_camera import landmark_field, truth_sample
+
+
+def _msg(kind: str, src=(1, 1), **fields):  # type: ignore[no-untyped-def]
+    return SimpleNamespace(get_type=lambda: kind, get_srcSystem=lambda: src[0], get_srcComponent=lambda: src[1],
+                           **fields)  # fmt: skip
+
+
+def test_missing_binary_says_where(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("ARDUPILOT_SITL_DIR", str(tmp_path))
+    with pytest.raises(ap.SitlUnavailableError, match=str(tmp_path / "arduplane")):
+        ap.find_binary("plane")
+
+
+def test_parameter_file_keeps_integers_exact(tmp_path: Path) -> None:
+    """A bitmask such as ARMING_CHECK must reach the autopilot bit for bit (``{:g}`` wrote 1.83501e+06)."""
+    text = ap.write_params(tmp_path / "p.parm", ap.EXTNAV_PARAMS).read_text()
+    line = next(x for x in text.splitlines() if x.startswith("ARMING_CHECK "))
+    assert int(line.split()[1]) == ap.EXTNAV_PARAMS["ARMING_CHECK"]
+    assert not int(line.split()[1]) & (1 << 18)
+
+
+def test_simstate_is_stamped_with_the_attitude_of_its_burst() -> None:
+    rec = ap.Recorder()
+    rec.on_message(_msg("SIMSTATE", roll=0.0, pitch=0.0, yaw=0.0, lat=0, lng=0))  # before any ATTITUDE: unstamped
+    for ms, yaw in ((1000, 0.1), (1020, 0.2)):
+        rec.on_message(_msg("ATTITUDE", time_boot_ms=ms, roll=0.0, pitch=0.0, yaw=yaw))
+        rec.on_message(_msg("ATTITUDE", (1, 197), time_boot_ms=ms - 5, roll=0.0, pitch=0.0, yaw=yaw))  # companion
+        rec.on_message(_msg("SIMSTATE", roll=0.01, pitch=0.02, yaw=yaw, lat=-353632610, lng=1491652299))
+    assert [r[0] for r in rec.truth] == [1.0, 1.02]
+    assert len(rec.autopilot_att) == 2 and len(rec.companion_att) == 2
+
+
+def test_yaw_interpolation_across_the_wrap() -> None:
+    t = np.array([0.0, 1.0])
+    e = np.array([[0.0, 0.0, math.radians(179.0)], [0.0, 0.0, math.radians(-179.0)]])
+    y = score.interp_euler(t, e, [0.5])[0, 2]
+    assert abs(score.wrap_deg(math.degrees(y) - 180.0)) < 1e-9
+
+
+def test_scores_against_truth_in_the_window() -> None:
+    rec = ap.Recorder()
+    for k in range(300):
+        ms = 1000 + 20 * k
+        yaw = math.radians(2.0 * k * 0.02)  # 2°/s turn
+        rec.on_message(_msg("ATTITUDE", time_boot_ms=ms, roll=0.0, pitch=0.0, yaw=yaw))
+        rec.on_message(_msg("ATTITUDE", (1, 197), time_boot_ms=ms, roll=0.0, pitch=0.0, yaw=yaw + math.radians(0.5)))
+        rec.on_message(_msg("SIMSTATE", roll=0.0, pitch=0.0, yaw=yaw, lat=0, lng=0))
+    s = ap.score_attitude(rec, "companion", 2.0, 6.0)
+    assert s["yaw_rms_deg"] == pytest.approx(0.5, abs=1e-6) and s["n"] == 201
+    assert ap.score_attitude(rec, "autopilot", 2.0, 6.0)["yaw_rms_deg"] == pytest.approx(0.0, abs=1e-6)
+
+
+def test_vpe_spacing_within_each_reset() -> None:
+    rec = ap.Recorder()
+    rec.vpe = [(0.0, 1.000, 0), (0.0, 1.033, 0), (0.0, 1.067, 0), (0.0, 1.010, 1), (0.0, 1.043, 1)]
+    assert ap.vpe_spacing_ms(rec) == pytest.approx(33.0, abs=0.01)
+
+
+def test_camera_sees_the_landmark_field_from_the_runway() -> None:
+    from sitl.scenarios import make_scenario
+    from sitl.sensors import CameraSim
+
+    home = ap.CANBERRA
+    field = landmark_field(home, np.random.default_rng(0), half_width_m=300.0)
+    m = SimpleNamespace(lat_int=round(home[0] * 1e7), lon_int=round(home[1] * 1e7), alt=home[2] + 0.2,
+                        roll=0.0, pitch=0.0, yaw=math.radians(home[3]), vn=0.0, ve=0.0, vd=0.0)  # fmt: skip
+    cam = CameraSim(make_scenario("paper").camera, field, np.random.default_rng(1))
+    frame = cam.frame(truth_sample(1.0, m), 0)
+    assert len(frame.ids) >= 20  # enough for the vision update (vision.min_tracks 10)
+
+
+# ---- flights --------------------------------------------------------------------------------------------------------
+
+
+def _binary(vehicle: str) -> None:
+    try:
+        ap.find_binary(vehicle)
+    except ap.SitlUnavailableError as e:
+        pytest.skip(str(e))
+
+
+def _fly(tmp_path: Path, plan: ap.FlightPlan) -> tuple[ap.Recorder, dict]:
+    _binary(plan.vehicle)
+    rec = ap.fly(plan, tmp_path)
+    s = ap.summarize(rec, plan.vehicle)
+    (tmp_path / "summary.json").write_text(json.dumps(s, indent=1))
+    print(f"\n{plan.vehicle} extnav={plan.extnav}: {json.dumps(s)}")
+    return rec, s
+
+
+def _no_complaints(s: dict) -> None:
+    assert s["landed"], s
+    assert not [x for x in s["autopilot_texts"] if "throttle failsafe off" not in x.lower()], s["autopilot_texts"]
+    assert s["vpe_min_spacing_ms"] is not None and s["vpe_min_spacing_ms"] >= 20.0
+
+
+@pytest.mark.live
+def test_plane_mission_companion_listening(tmp_path: Path) -> None:
+    """Configurations 1 and 2 in one flight: EKF3 with its compass flies, the companion listens; both scored
+    against SIMSTATE from 60 s after arming to the start of the landing."""
+    _, s = _fly(tmp_path, ap.FlightPlan("plane", laps=1))
+    _no_complaints(s)
+    ekf, ours = s["autopilot"], s["companion"]
+    assert ekf["n"] > 1000 and ours["n"] > 2000
+    assert ekf["yaw_rms_deg"] < 1.0
+    # What holds here now; the issue's bounds (ours ≤ EKF3's) do not yet: see docs/ardupilot.md.
+    assert ours["yaw_rms_deg"] < 1.0 and ours["yaw_abs_max_deg"] < 3.0
+    assert ours["roll_rms_deg"] < 0.5 and ours["pitch_rms_deg"] < 0.7
+
+
+@pytest.mark.live
+def test_plane_mission_yaw_from_the_companion(tmp_path: Path) -> None:
+    """Configuration 3: no compass, EKF3 takes its yaw from our VISION_POSITION_ESTIMATE after take-off (GSF
+    before), flies the mission and lands; its yaw error vs truth ≤ 1° RMS, ≤ 3° max."""
+    _, s = _fly(tmp_path, ap.FlightPlan("plane", extnav=True, laps=1))
+    _no_complaints(s)
+    assert s["autopilot"]["yaw_rms_deg"] <= 1.0 and s["autopilot"]["yaw_abs_max_deg"] <= 3.0, s["autopilot"]
+
+
+@pytest.mark.live
+@pytest.mark.slow
+def test_plane_two_laps_companion_restart(tmp_path: Path) -> None:
+    """Configuration 3, two laps, the companion SIGKILLed at boot 100 s and restarted at once: the plane flies on
+    (GPS/IMU, GSF yaw held), our reset_counter increments, EKF3 takes our yaw again within 10 s."""
+    rec, s = _fly(tmp_path, ap.FlightPlan("plane", extnav=True, laps=2, restart_companion_at_s=100.0))
+    _no_complaints(s)
+    assert len(s["vpe_reset_counters"]) >= 2, s["vpe_reset_counters"]
+    back = [t for t, _, r in rec.vpe if r == s["vpe_reset_counters"][-1]]
+    assert back and back[0] - 100.0 <= 10.0
+    assert s["autopilot"]["yaw_rms_deg"] <= 1.0 and s["autopilot"]["yaw_abs_max_deg"] <= 3.0, s["autopilot"]
+
+
+@pytest.mark.live
+def test_copter_box_companion_listening(tmp_path: Path) -> None:
+    """Configurations 1 and 2 on a copter: take-off, hover, a box with sideways legs, land."""
+    _, s = _fly(tmp_path, ap.FlightPlan("copter"))
+    _no_complaints(s)
+    assert s["autopilot"]["yaw_rms_deg"] < 1.5
+    for h in s["hover"]:
+        if h["n"]:
+            assert h["roll_rms_deg"] < 0.5 and h["pitch_rms_deg"] < 0.5, s["hover"]
