@@ -47,6 +47,7 @@ IMU_MSG_IDS = {
 LATENCY_REF_DECAY = 10_000  # the latency reference forgets 1 ns per this many ns: 100 µs per second
 # ArduPilot's EKF3 drops an external-nav sample that comes less than this after the one it took (extNavIntervalMin).
 EXTNAV_MIN_INTERVAL_S = 0.020
+RESET_COUNTER_FILE = "vpe_reset_counter"  # in the state directory: the last VISION_POSITION_ESTIMATE.reset_counter
 
 
 def next_vpe_time(scheduled: float, sent: float, hz: float) -> float:
@@ -131,6 +132,11 @@ class CompanionService:
         self._tracks_pending: tuple[bytes, TrackFrame | TrackDecodeError] | None = None
         self._last_track_t: float | None = None
         self._origin_jumps = 0
+        # VISION_POSITION_ESTIMATE.reset_counter goes on from the last one a previous process sent (kept in the
+        # state directory): after a crash and restart it changes, so the autopilot knows that our positions jumped.
+        self._rc_file = Path(cfg.state_directory) / RESET_COUNTER_FILE if cfg.state_directory else None
+        self._rc_base = self._load_reset_counter() + 1
+        self._rc_sent: int | None = None
         self._tracks_scheduled = False
         self._warn_next: dict[str, float] = {}
         self._statustext_id = 0  # the id of the last chunked STATUSTEXT
@@ -404,6 +410,30 @@ class CompanionService:
                 self.vision_latency_ms.append((time.monotonic() - rx) * 1e3)
         self._drain_events()
 
+    def _load_reset_counter(self) -> int:
+        """The last reset_counter a previous process sent, −1 when none did (or its file is unreadable: counted)."""
+        if self._rc_file is None or not self._rc_file.exists():
+            return -1
+        try:
+            return int(self._rc_file.read_text().strip()) & 0xFF
+        except (OSError, ValueError) as e:
+            self.counters["reset_counter_file.bad"] += 1
+            log.warning("cannot read %s (%s): reset_counter starts at 0", self._rc_file, e)
+            return -1
+
+    def _store_reset_counter(self, rc: int) -> None:
+        self._rc_sent = rc
+        if self._rc_file is None:
+            return
+        tmp = self._rc_file.with_suffix(".tmp")
+        try:
+            self._rc_file.parent.mkdir(parents=True, exist_ok=True)
+            tmp.write_text(f"{rc}\n")
+            tmp.replace(self._rc_file)  # a reader (the next process) never sees half a number
+        except OSError as e:
+            self.counters["reset_counter_file.write_failed"] += 1
+            self._warn_limited("reset_counter_file", "cannot write %s: %s", self._rc_file, e)
+
     def _warn_limited(self, key: str, fmt: str, *args) -> None:
         now = time.monotonic()
         if now >= self._warn_next.get(key, 0.0):
@@ -475,7 +505,9 @@ class CompanionService:
             cov = [0.0] * 21
             cov[0], cov[6], cov[11], cov[15], cov[18], cov[20] = (*sp.tolist(), *se.tolist())
             usec = round(t * 1e6)
-            rc = (est.reset_counter + self._origin_jumps) & 0xFF
+            rc = (self._rc_base + est.reset_counter + self._origin_jumps) & 0xFF
+            if rc != self._rc_sent:
+                self._store_reset_counter(rc)
             self._send(mav.vision_position_estimate_encode(usec, *ned.tolist(), r, p, y, cov, rc))
             sv = (est.sd_vel_n_mps**2).tolist()
             vcov = [sv[0], 0.0, 0.0, 0.0, sv[1], 0.0, 0.0, 0.0, sv[2]]

@@ -376,9 +376,36 @@ def test_origin_change_bumps_reset_counter() -> None:
         ap.feed_bytes(ap.raw_imu(x) if kind == sim.IMU else ap.gps(x))
     vpe = [m for m in mavlink.MAVLink(None).parse_buffer(bytes(svc.conn.sink.buf)) or []
            if m.get_type() == "VISION_POSITION_ESTIMATE"]  # fmt: skip
-    before = [m.reset_counter for m in vpe if m.usec < 8_000_000]
-    after = [m.reset_counter for m in vpe if m.usec > 8_100_000]
-    assert set(before) == {0} and set(after) == {1}
+    before = {m.reset_counter for m in vpe if m.usec < 8_000_000}
+    after = {m.reset_counter for m in vpe if m.usec > 8_100_000}
+    assert len(before) == 1 and after == {(min(before) + 1) & 0xFF}
+
+
+def _vpe_counters(state_dir, duration_s: float = 12.0) -> list[int]:
+    cfg = load_config(None)
+    cfg.zenoh.enabled = False
+    cfg.state_directory = str(state_dir)
+    svc = CompanionService(cfg, _Conn())
+    ap = _Autopilot(svc)
+    for _, kind, x in simulate(make_scenario("paper", duration_s=duration_s), 3, camera=False).events():
+        ap.feed_bytes(ap.raw_imu(x) if kind == 0 else ap.gps(x))
+    return [m.reset_counter for m in mavlink.MAVLink(None).parse_buffer(bytes(svc.conn.sink.buf)) or []
+            if m.get_type() == "VISION_POSITION_ESTIMATE"]  # fmt: skip
+
+
+def test_reset_counter_changes_across_a_restart(tmp_path) -> None:
+    """A companion killed and started again (systemd Restart=) must not go on with the reset_counter the autopilot
+    last saw: ArduPilot takes an unchanged counter to mean that positions and yaw continue, and would fuse the new
+    process's jump. The counter goes on from the last one sent, kept in the state directory; a bad file is counted."""
+    first = _vpe_counters(tmp_path)
+    second = _vpe_counters(tmp_path)
+    assert first and second
+    assert second[0] != first[-1] and second[0] == (first[-1] + 1) & 0xFF
+    (tmp_path / "vpe_reset_counter").write_text("garbage")
+    cfg = load_config(None)
+    cfg.zenoh.enabled = False
+    cfg.state_directory = str(tmp_path)
+    assert CompanionService(cfg, _Conn()).counters["reset_counter_file.bad"] == 1
 
 
 def test_origin_out_of_range_is_counted_and_ignored() -> None:
