@@ -351,7 +351,7 @@ def test_vision_position_estimates_at_least_20ms_apart_after_imu_holes() -> None
     """EKF3 drops an external-nav sample < 20 ms after the previous one. Outputs go out on IMU epochs: after a hole
     in the IMU stream (copter SITL under load) a late VISION_POSITION_ESTIMATE was followed 10 ms later by the next
     one on the 30 Hz grid. Now they stay ≥ 20 ms apart, at about the asked rate."""
-    svc, conn, ap, sim = _gps_ins_service(40.0)
+    _, conn, ap, sim = _gps_ins_service(40.0)
     for t, kind, x in sim.events():
         if kind == sim.IMU and t > 20.0 and round(t * 100) % 7 in (1, 2, 3):
             continue  # 40 ms holes every 70 ms
