@@ -17,6 +17,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import itertools
+import json
 import math
 import os
 import signal
@@ -167,6 +168,7 @@ class Recorder:
     timesync: dict[str, int] = field(default_factory=dict)  # TIMESYNC seen per "sys:comp tc1=0|tc1>0"
     t_boot_s: float = 0.0  # the newest autopilot time heard
     mission_cmds: list[int] = field(default_factory=list)  # the uploaded mission's commands, by sequence number
+    restart_s: float | None = None  # when the companion was killed and started again
     _last_att_ms: int | None = None
 
     def on_message(self, m: Any) -> None:
@@ -473,10 +475,13 @@ def hand_takeoff(gcs: GroundStation, say: Callable[[str], None], alt_m: float = 
 
 
 def companion_cmd(link_port: int, zenoh_port: int, workdir: Path) -> list[str]:
+    """``companion run`` on the SITL's SERIAL1, its state (persisted parameters, reset_counter) in ``workdir``."""
     exe = Path(sys.executable).parent / "companion"
     base = [str(exe)] if exe.exists() else [sys.executable, "-m", "companion.cli"]
-    return [*base, "run", "--link", f"tcp:127.0.0.1:{link_port}", "--zenoh-listen", f"tcp/127.0.0.1:{zenoh_port}",
-            "--no-record", "--health-file", str(workdir / "health.json")]  # fmt: skip
+    conf = workdir / "companion.toml"
+    conf.write_text(f"state_directory = {json.dumps(str(workdir / 'state'))}\n")
+    return [*base, "run", "--config", str(conf), "--link", f"tcp:127.0.0.1:{link_port}", "--zenoh-listen",
+            f"tcp/127.0.0.1:{zenoh_port}", "--no-record", "--health-file", str(workdir / "health.json")]  # fmt: skip
 
 
 def camera_cmd(port: int, zenoh_port: int, home: Sequence[float]) -> list[str]:
@@ -513,7 +518,8 @@ def fly(plan: FlightPlan, workdir: Path, home: Sequence[float] = CANBERRA,
         say(f"armed at {rec.t_boot_s:.1f} s")
         if plan.vehicle == "plane":
             gcs.command(mavutil.mavlink.MAV_CMD_MISSION_START, 0, 0)
-        switched = restarted = False
+        switched = restarted = sped_up = False
+        rc_before: int | None = None
         end = time.monotonic() + plan.max_wall_s
         while time.monotonic() < end:
             time.sleep(0.2)
@@ -522,12 +528,21 @@ def fly(plan: FlightPlan, workdir: Path, home: Sequence[float] = CANBERRA,
                 switched = True
                 rec.statustext.append((rec.t_boot_s, "test: EKF source set 1 (yaw from ExternalNav)"))
             if not restarted and rec.t_boot_s >= (plan.restart_companion_at_s or math.inf):
-                restarted = True  # a crash and a systemd-style restart: SIGKILL, then a new process at once
+                # A crash and a systemd-style restart: SIGKILL, then a new process at once. The new process takes
+                # seconds of wall time to import and start, which the speed-up would multiply: real time until
+                # its estimates are back.
+                restarted = True
+                gcs.set_param("SIM_SPEEDUP", 1)
                 os.killpg(comp.pid, signal.SIGKILL)
                 comp.wait()
+                rec.restart_s = rec.t_boot_s
                 rec.statustext.append((rec.t_boot_s, "test: companion killed and restarted"))
                 log = workdir / "companion-restarted.log"
                 comp = stack.enter_context(process(companion_cmd(s.port(1), zport, workdir), log))
+                rc_before = rec.vpe[-1][2] if rec.vpe else None
+            if restarted and not sped_up and rec.vpe and rec.vpe[-1][2] != rc_before:
+                sped_up = True
+                gcs.set_param("SIM_SPEEDUP", plan.speedup)
             if rec.modes and rec.modes[-1][2] is False and any(a for _, _, a in rec.modes):
                 say(f"disarmed at {rec.t_boot_s:.1f} s")
                 break
@@ -566,6 +581,14 @@ def vpe_spacing_ms(rec: Recorder) -> float | None:
     return 1e3 * min(gaps) if gaps else None
 
 
+def _vpe_back_s(rec: Recorder) -> float | None:
+    """From the restart to the first VISION_POSITION_ESTIMATE of the new process (a new reset_counter) [s]."""
+    if rec.restart_s is None:
+        return None
+    old = {r for t, _, r in rec.vpe if t <= rec.restart_s}
+    return next((t - rec.restart_s for t, _, r in rec.vpe if t > rec.restart_s and r not in old), None)
+
+
 def summarize(rec: Recorder, vehicle: str, after_arm_s: float = 60.0) -> dict[str, Any]:
     """EKF3's and the companion's attitude errors over :func:`flight_window`, and what the autopilot said."""
     lo, hi = flight_window(rec, vehicle, after_arm_s)
@@ -587,6 +610,8 @@ def summarize(rec: Recorder, vehicle: str, after_arm_s: float = 60.0) -> dict[st
         "hover": hover,
         "vpe_min_spacing_ms": vpe_spacing_ms(rec),
         "vpe_reset_counters": sorted({r for _, _, r in rec.vpe}),
+        "restart_s": rec.restart_s,
+        "vpe_back_after_restart_s": _vpe_back_s(rec),
         "timesync": rec.timesync,
         "landed": bool(rec.modes and not rec.modes[-1][2]),
     }

@@ -142,11 +142,10 @@ def test_plane_mission_yaw_from_the_companion(tmp_path: Path) -> None:
 def test_plane_two_laps_companion_restart(tmp_path: Path) -> None:
     """Configuration 3, two laps, the companion SIGKILLed at boot 100 s and restarted at once: the plane flies on
     (GPS/IMU, GSF yaw held), our reset_counter increments, EKF3 takes our yaw again within 10 s."""
-    rec, s = _fly(tmp_path, ap.FlightPlan("plane", extnav=True, laps=2, restart_companion_at_s=100.0))
+    _, s = _fly(tmp_path, ap.FlightPlan("plane", extnav=True, laps=2, restart_companion_at_s=100.0))
     _no_complaints(s)
-    assert len(s["vpe_reset_counters"]) >= 2, s["vpe_reset_counters"]
-    back = [t for t, _, r in rec.vpe if r == s["vpe_reset_counters"][-1]]
-    assert back and back[0] - 100.0 <= 10.0
+    assert len(s["vpe_reset_counters"]) == 2, s["vpe_reset_counters"]
+    assert s["vpe_back_after_restart_s"] is not None and s["vpe_back_after_restart_s"] <= 10.0, s
     assert s["autopilot"]["yaw_rms_deg"] <= 1.0 and s["autopilot"]["yaw_abs_max_deg"] <= 3.0, s["autopilot"]
 
 
