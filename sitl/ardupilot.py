@@ -396,7 +396,9 @@ def score_attitude(rec: Recorder, which: str, after_s: float, end_s: float = mat
     est = est[(est[:, 0] >= max(after_s, t_tr[0] if len(t_tr) else 0.0)) & (est[:, 0] <= min(end_s, t_tr[-1]))]
     truth = score.interp_euler(t_tr, e_tr, est[:, 0]) if len(est) else np.zeros((0, 3))
     err = score.attitude_errors_deg(est[:, 1:4], truth)
-    return score.attitude_summary(est[:, 0], err, after_s)
+    out = score.attitude_summary(est[:, 0], err, after_s)
+    out["roll_pitch_abs_max_deg"] = float(np.max(np.abs(err[:, :2]))) if len(err) else None
+    return out
 
 
 # ---- one flight ---------------------------------------------------------------------------------------------------

@@ -155,6 +155,17 @@ def test_copter_box_companion_listening(tmp_path: Path) -> None:
     _, s = _fly(tmp_path, ap.FlightPlan("copter"))
     _no_complaints(s)
     assert s["autopilot"]["yaw_rms_deg"] < 1.5
-    for h in s["hover"]:
-        if h["n"]:
-            assert h["roll_rms_deg"] < 0.5 and h["pitch_rms_deg"] < 0.5, s["hover"]
+    hovers = [h for h in s["hover"] if h["n"]]
+    assert hovers, s["hover"]  # our heading comes on the first leg (before the GSF): only the last hover counts
+    assert all(h["roll_pitch_abs_max_deg"] <= 0.5 for h in hovers), s["hover"]
+
+
+@pytest.mark.live
+@pytest.mark.slow
+def test_copter_box_yaw_from_the_companion(tmp_path: Path) -> None:
+    """Configuration 3 on a copter: no compass, so EKF3 has no position on the ground; a hand take-off in ALT_HOLD
+    (GSF yaw) hands over to AUTO, EKF3 then takes its yaw from us. The mission completes, nothing complains, the
+    yaw stays within 3°; its RMS is not yet the issue's 1° (docs/ardupilot.md: our copter heading)."""
+    _, s = _fly(tmp_path, ap.FlightPlan("copter", extnav=True))
+    _no_complaints(s)
+    assert s["autopilot"]["yaw_abs_max_deg"] <= 3.0 and s["autopilot"]["yaw_rms_deg"] <= 2.5, s["autopilot"]
