@@ -1,8 +1,8 @@
 """ArduPilot SITL in the loop (sitl/ardupilot.py): the harness's pure parts, then real flights.
 
 The flights need the SITL binaries of ../shared/ardupilot (or $ARDUPILOT_SITL_DIR); without them they are skipped,
-saying where they were looked for. One short flight of each vehicle runs in ``make test``; the longer plane flights
-(two laps, the companion restart) are marked slow. Figures measured with these flights: docs/ardupilot.md.
+saying where they were looked for. One short flight of each vehicle runs in ``make test`` (plane: configuration 3,
+copter: 1 + 2, about a minute each at speed-up 4); the others are marked slow. Measured figures: docs/ardupilot.md.
 """
 
 from __future__ import annotations
@@ -115,6 +115,7 @@ def _no_complaints(s: dict) -> None:
 
 
 @pytest.mark.live
+@pytest.mark.slow
 def test_plane_mission_companion_listening(tmp_path: Path) -> None:
     """Configurations 1 and 2 in one flight: EKF3 with its compass flies, the companion listens; both scored
     against SIMSTATE from 60 s after arming to the start of the landing."""
