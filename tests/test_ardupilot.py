@@ -112,6 +112,7 @@ def _no_complaints(s: dict) -> None:
     assert s["landed"], s
     assert not [x for x in s["autopilot_texts"] if "throttle failsafe off" not in x.lower()], s["autopilot_texts"]
     assert s["vpe_min_spacing_ms"] is not None and s["vpe_min_spacing_ms"] >= 20.0
+    assert s["timesync"].get(f"1:{ap.COMPANION_COMPONENT} answer", 0) > 0, s["timesync"]  # ArduPilot's requests
 
 
 @pytest.mark.live
