@@ -619,26 +619,47 @@ def summarize(rec: Recorder, vehicle: str, after_arm_s: float = 60.0) -> dict[st
     }
 
 
+def comparison_table(rows: Sequence[tuple[str, Mapping[str, Any]]]) -> str:
+    """A Markdown table of (label, attitude summary) rows: roll, pitch, yaw RMS and max |yaw| [deg]."""
+    def f(x: float | None) -> str:
+        return "–" if x is None else f"{x:.2f}°"
+
+    out = ["| | roll RMS | pitch RMS | yaw RMS | yaw max |", "|---|---|---|---|---|"]
+    for label, a in rows:
+        out.append(f"| {label} | {f(a['roll_rms_deg'])} | {f(a['pitch_rms_deg'])} | {f(a['yaw_rms_deg'])} "
+                   f"| {f(a['yaw_abs_max_deg'])} |")  # fmt: skip
+    return "\n".join(out)
+
+
 def main(argv: list[str] | None = None) -> int:
     import argparse
-    import json
 
     p = argparse.ArgumentParser(prog="python -m sitl.ardupilot", description="Fly ArduPilot SITL with the companion.")
     p.add_argument("--vehicle", choices=sorted(VEHICLES), default="plane")
     p.add_argument("--extnav", action="store_true", help="configuration 3: compass off, EKF3 yaw from the companion")
+    p.add_argument("--compare", action="store_true",
+                   help="fly configurations 1 + 2 and then 3 with --vehicle and print the comparison")  # fmt: skip
     p.add_argument("--laps", type=int, default=1)
     p.add_argument("--speedup", type=float, default=4.0)
     p.add_argument("--no-camera", action="store_true")
     p.add_argument("--restart-at", type=float, default=None, metavar="S", help="SIGKILL + restart the companion")
     p.add_argument("--out", type=Path, required=True)
     a = p.parse_args(argv)
-    plan = FlightPlan(a.vehicle, a.extnav, a.speedup, a.laps, not a.no_camera, a.restart_at)
-    a.out.mkdir(parents=True, exist_ok=True)
-    rec = fly(plan, a.out, progress=print)
-    (a.out / "recorder.json").write_text(json.dumps(rec.to_json()))
-    summary = summarize(rec, a.vehicle)
-    (a.out / "summary.json").write_text(json.dumps(summary, indent=1))
-    print(json.dumps(summary, indent=1))
+    rows = []
+    for extnav in (False, True) if a.compare else (a.extnav,):
+        plan = FlightPlan(a.vehicle, extnav, a.speedup, a.laps, not a.no_camera, a.restart_at)
+        out = a.out / ("extnav" if extnav else "compass") if a.compare else a.out
+        out.mkdir(parents=True, exist_ok=True)
+        rec = fly(plan, out, progress=print)
+        (out / "recorder.json").write_text(json.dumps(rec.to_json()))
+        summary = summarize(rec, a.vehicle)
+        (out / "summary.json").write_text(json.dumps(summary, indent=1))
+        print(json.dumps(summary, indent=1))
+        if extnav:
+            rows.append(("(3) EKF3, compass off, yaw from the companion", summary["autopilot"]))
+        else:
+            rows += [("(1) EKF3 with its compass", summary["autopilot"]), ("(2) companion", summary["companion"])]
+    print(comparison_table(rows))
     return 0
 
 
