@@ -34,6 +34,7 @@ from companion.onboard.health import HostRate, RateMeter, Severity, VisionActivi
 from companion.onboard.health_report import HealthReport
 from companion.onboard.host_clock import HostClock
 from companion.onboard.link import AutopilotLink
+from companion.onboard.reset_counter import ResetCounterStore
 from companion.onboard.status import LimitedWarnings, StatusText
 from companion.onboard.tracks_in import TRACK_GAP_S, TrackInput
 
@@ -42,6 +43,17 @@ log = logging.getLogger("companion")
 IMU_BY_AUTOPILOT = {mavlink.MAV_AUTOPILOT_PX4: "HIGHRES_IMU"}  # imu.message "auto"; any other autopilot: RAW_IMU
 HOST_RATE_WINDOW_S = 5.0  # the health rates: over this much host time, so they fall to 0 when a stream stops
 
+
+# ArduPilot's EKF3 drops an external-nav sample that comes less than this after the one it took (extNavIntervalMin).
+EXTNAV_MIN_INTERVAL_S = 0.020
+
+
+def next_vpe_time(scheduled: float, sent: float, hz: float) -> float:
+    """When the VISION_POSITION_ESTIMATE after the one sent at sensor time ``sent`` is due: on the ``hz`` grid,
+    never less than EXTNAV_MIN_INTERVAL_S after ``sent``. Outputs go out on IMU epochs, so after a hole in the IMU
+    stream the late one is followed by the next on the grid; without the floor that one came 10 ms later and
+    EKF3 dropped it."""
+    return max(scheduled + 1.0 / hz, sent + EXTNAV_MIN_INTERVAL_S)
 
 class CompanionService:
     """Reads the autopilot, runs the navigator, writes estimates. See the module docstring."""
@@ -99,6 +111,7 @@ class CompanionService:
         self.zenoh_open = False  # the daemon's Zenoh session is open
         self._origin_jumps = 0
         self._warnings = LimitedWarnings(log)
+        self.reset_counter = ResetCounterStore(cfg.state_directory, self.counters, self._warnings.warn)
         self.tracks = TrackInput(
             cfg, self.counters, self._on_frame, self._filter_time, self.say, self._warnings.warn, recorder
         )
@@ -386,7 +399,7 @@ class CompanionService:
             # Nobody reads the MAVLink outputs (a replay without --out): only the estimate at their epochs.
             if t >= self._next_vpe and self.on_estimate is not None and (est := self.nav.estimate()) is not None:
                 hz = self.cfg.outputs.vision_position_hz
-                self._next_vpe = max(self._next_vpe + 1.0 / hz, t - 0.5 / hz)
+                self._next_vpe = next_vpe_time(self._next_vpe, t, hz)
                 self.on_estimate(t, est)
             return
         out = self.cfg.outputs
@@ -407,14 +420,15 @@ class CompanionService:
         est = self.nav.estimate()
         if est is None:
             return
-        self._next_vpe = max(self._next_vpe + 1.0 / out.vision_position_hz, t - 0.5 / out.vision_position_hz)
+        self._next_vpe = next_vpe_time(self._next_vpe, t, out.vision_position_hz)
         if self.on_estimate is not None:
             self.on_estimate(t, est)
         if not self.heading_usable(est):
             self.counters["tx.held_heading"] += 1  # no position or pose with a heading that is not known well
             return
         if self.origin is not None:
-            rc = est.reset_counter + self._origin_jumps
+            rc = (self.reset_counter.base + est.reset_counter + self._origin_jumps) & 0xFF
+            self.reset_counter.sent(rc)
             ned, msgs = self.out.estimate(t, est, self.origin, rc, out.odometry)
             for m in msgs:
                 self.send(m)

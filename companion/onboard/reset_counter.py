@@ -1,0 +1,52 @@
+"""VISION_POSITION_ESTIMATE.reset_counter across processes: it goes on from the last one a previous process sent
+(kept in the state directory), so that after a crash and restart it changes and the autopilot knows that our
+positions jumped (ArduPilot EKF3 resets its external-nav state on a new counter)."""
+
+from __future__ import annotations
+
+import logging
+from collections import Counter
+from collections.abc import Callable
+from pathlib import Path
+
+log = logging.getLogger(__name__)
+
+RESET_COUNTER_FILE = "vpe_reset_counter"  # in the state directory: the last reset_counter sent
+
+
+class ResetCounterStore:
+    """``base``: what this process adds to its own resets; :meth:`sent` records each new value sent (atomically, so
+    the next process never reads half a number). Unreadable or unwritable files are counted, never fatal."""
+
+    def __init__(self, state_directory: str, counters: Counter, warn: Callable[..., None]) -> None:
+        self._file = Path(state_directory) / RESET_COUNTER_FILE if state_directory else None
+        self._counters = counters
+        self._warn = warn
+        self._sent: int | None = None
+        self.base = self._load() + 1
+
+    def _load(self) -> int:
+        """The last reset_counter a previous process sent, −1 when none did (or its file is unreadable: counted)."""
+        if self._file is None or not self._file.exists():
+            return -1
+        try:
+            return int(self._file.read_text().strip()) & 0xFF
+        except (OSError, ValueError) as e:
+            self._counters["reset_counter_file.bad"] += 1
+            log.warning("cannot read %s (%s): reset_counter starts at 0", self._file, e)
+            return -1
+
+    def sent(self, rc: int) -> None:
+        if rc == self._sent:
+            return
+        self._sent = rc
+        if self._file is None:
+            return
+        tmp = self._file.with_suffix(".tmp")
+        try:
+            self._file.parent.mkdir(parents=True, exist_ok=True)
+            tmp.write_text(f"{rc}\n")
+            tmp.replace(self._file)
+        except OSError as e:
+            self._counters["reset_counter_file.write_failed"] += 1
+            self._warn("reset_counter_file", "cannot write %s: %s", self._file, e)
