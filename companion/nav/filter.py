@@ -15,10 +15,10 @@ from functools import lru_cache
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.stats import chi2
 
 from . import earth
 from . import state as st
+from .chi2 import chi2_ppf
 from .config import FilterConfig
 from .covariance import Covariance
 from .gps import Measurement
@@ -31,7 +31,7 @@ Array = NDArray[np.float64]
 
 @lru_cache(maxsize=64)
 def chi2_gate(prob: float, dof: int) -> float:
-    return float(chi2.ppf(prob, dof))
+    return chi2_ppf(prob, dof)
 
 
 def process_noise(imu) -> Array:

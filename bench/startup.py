@@ -1,0 +1,103 @@
+"""Start-up: what a fresh interpreter spends importing the `companion run` and `companion replay` paths.
+
+    python bench/startup.py [--repeat 5]
+
+Each figure is the best of ``--repeat`` fresh interpreters, wall clock and CPU (user + system of the child), and
+is printed as a ratio against ``python -c pass`` measured in the same run: on a shared machine the absolute
+seconds move with the load, the ratio much less. The last rows split the run path's import (``-X importtime``,
+cumulative microseconds of one import) into its heaviest parts.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+PATHS: dict[str, str] = {
+    "python -c pass (baseline)": "pass",
+    "import numpy": "import numpy",
+    "companion run path (cli, config, service)": (
+        "import companion.cli, companion.onboard.config, companion.onboard.logsetup, companion.onboard.service"
+    ),
+    "companion replay path (cli, replay, service)": (
+        "import companion.cli, companion.record.replay, companion.onboard.service"
+    ),
+    # What-if, for the design decision only: filterpy replaced by a stub before the import (the figure a
+    # numpy-only Kalman update in companion/nav/covariance.py would give; nothing runs with the stub).
+    "run path, filterpy stubbed (what-if)": (
+        "import sys, types; sys.modules['filterpy'] = types.ModuleType('filterpy'); "
+        "sys.modules['filterpy.kalman'] = types.SimpleNamespace(KalmanFilter=object); "
+        "import companion.cli, companion.onboard.config, companion.onboard.logsetup, companion.onboard.service; "
+        "assert not any(m.startswith('scipy') for m in sys.modules), 'scipy loaded without filterpy'"
+    ),
+    "import filterpy.kalman (alone)": "import filterpy.kalman",
+    "import scipy.stats (alone)": "import scipy.stats",
+}
+
+# -X importtime rows of the run path reported as parts of it (cumulative: each includes what it imports first).
+PARTS = ("companion.onboard.service", "companion.nav.navigator", "filterpy", "scipy.stats", "pymavlink.mavutil",
+         "numpy", "companion.adapters.tracks_codec")  # fmt: skip
+
+
+def _env() -> dict[str, str]:
+    return {**os.environ, "PYTHONPATH": str(ROOT), "OPENBLAS_NUM_THREADS": "1"}
+
+
+def fresh(code: str, repeat: int) -> dict[str, float]:
+    """Best wall-clock and best CPU seconds of ``repeat`` fresh interpreters running ``code``."""
+    wall, cpu = float("inf"), float("inf")
+    for _ in range(max(1, repeat)):
+        r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+        t0 = time.perf_counter()
+        subprocess.run([sys.executable, "-c", code], check=True, env=_env(), cwd=ROOT)
+        wall = min(wall, time.perf_counter() - t0)
+        r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+        cpu = min(cpu, (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime))
+    return {"wall_s": wall, "cpu_s": cpu}
+
+
+def import_parts(code: str) -> dict[str, float]:
+    """Cumulative import seconds of :data:`PARTS` in one ``-X importtime`` run of ``code``."""
+    r = subprocess.run([sys.executable, "-X", "importtime", "-c", code], check=True, env=_env(), cwd=ROOT,
+                       capture_output=True, text=True)  # fmt: skip
+    out: dict[str, float] = {}
+    for line in r.stderr.splitlines():
+        if not line.startswith("import time:") or "|" not in line:
+            continue
+        _, cum, name = (f.strip() for f in line.split(":", 1)[1].split("|"))
+        if name in PARTS and name not in out and cum.isdigit():
+            out[name] = int(cum) / 1e6
+    return out
+
+
+def bench(repeat: int = 5) -> dict:
+    times = {name: fresh(code, repeat) for name, code in PATHS.items()}
+    return {"repeat": repeat, "times": times, "parts": import_parts(PATHS["companion run path (cli, config, service)"])}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeat", type=int, default=5, help="best of this many fresh interpreters (default 5)")
+    a = ap.parse_args()
+    r = bench(a.repeat)
+    base = r["times"]["python -c pass (baseline)"]
+    print(f"machine: {platform.machine()} python {platform.python_version()}, load average {os.getloadavg()[0]:.1f}")
+    print(f"best of {r['repeat']} fresh interpreters      wall s   CPU s   CPU / baseline")
+    for name, t in r["times"].items():
+        print(f"{name:<46} {t['wall_s']:6.2f}  {t['cpu_s']:6.2f}   {t['cpu_s'] / base['cpu_s']:6.1f}")
+    print("parts of the run path's import (-X importtime, cumulative, one run):")
+    total = r["parts"].get("companion.onboard.service", float("nan"))
+    for name, s in sorted(r["parts"].items(), key=lambda kv: -kv[1]):
+        print(f"  {name:<44} {s:6.2f} s  ({100 * s / total:4.0f}% of the service's import)")
+
+
+if __name__ == "__main__":
+    main()
