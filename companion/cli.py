@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
@@ -200,6 +201,12 @@ def _fleet_parsers(sub) -> None:
     fl.add_argument("--log-level", default="WARNING", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
 
 
+def _numba_cache(state_directory: str) -> None:
+    """The compiled per-sample kernel's cache under the state directory, so a restart loads it instead of compiling
+    (seconds on a Pi). Before anything imports numba, which reads it once; an explicit setting wins."""
+    os.environ.setdefault("NUMBA_CACHE_DIR", str(Path(state_directory) / "numba-cache"))
+
+
 def _run(args: argparse.Namespace) -> int:
     import os
     import signal
@@ -217,6 +224,7 @@ def _run(args: argparse.Namespace) -> int:
     except ConfigError as e:
         print(f"companion: error: {e}", file=sys.stderr)
         return 2
+    _numba_cache(cfg.state_directory)
     url = args.link or os.environ.get("COMPANION_LINK")
     if url:
         cfg.link.url = url
@@ -307,6 +315,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.cmd == "replay":
         if args.foxglove is not None and not _foxglove_port_usable(args.foxglove):
             return 2
+        from companion.onboard.config import default_state_directory
+
+        _numba_cache(default_state_directory())
         from companion.record.replay import run_replay
 
         return run_replay(args)

@@ -4,7 +4,7 @@ optional extras.
 
 The rooms (one folder each, docs/layout.md):
 
-- core (``companion/nav/``): the navigation math. Pure: numpy, scipy, filterpy, pymap3d and side-effect-free
+- core (``companion/nav/``): the navigation math. Pure: numpy, scipy, filterpy, pymap3d, numba and side-effect-free
   standard library only; no clock, socket, file, logger, thread or process; nothing of ours outside itself.
 - boundary (``companion/adapters/``, ``companion/proto/``): MAVLink, DataFlash, ULog, tracks, Zenoh, sd_notify,
   signing; the only unit conversions. The core and itself only.
@@ -71,9 +71,9 @@ MAY_IMPORT: dict[str, frozenset[str]] = {
 
 # The core's whole outside world: third-party math and the standard library's pure modules.
 CORE_EXTERNAL = frozenset({
-    "numpy", "scipy", "filterpy", "pymap3d",
+    "numpy", "scipy", "filterpy", "pymap3d", "numba",
     "__future__", "abc", "bisect", "cmath", "collections", "copy", "dataclasses", "enum", "functools", "heapq",
-    "itertools", "math", "numbers", "operator", "typing",
+    "itertools", "math", "numbers", "operator", "types", "typing",
 })  # fmt: skip
 
 # Third-party packages only the [tools] / [test] extras install: the flight computer's rooms must not import them.

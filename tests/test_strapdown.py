@@ -68,7 +68,7 @@ def test_mechanization_without_earth_rate_fails(monkeypatch: pytest.MonkeyPatch)
     t = np.arange(12001) / 100.0
     dth, dv = truth.imu_increments(t[:-1], t[1:])
     monkeypatch.setattr(earth, "OMEGA_IE_RPS", 0.0)
-    ins = Strapdown(truth.nav_state(0.0))
+    ins = Strapdown(truth.nav_state(0.0), compiled=False)  # the compiled kernel took the constant when compiled
     for i in range(12000):
         ins.step(ImuSample(float(t[i + 1]), 0.01, dth[i], dv[i]))
     e = st.error(ins.state, truth.nav_state(120.0))

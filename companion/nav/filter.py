@@ -68,8 +68,7 @@ class ErrorStateFilter:
         self.ins = Strapdown(nav)
         self._cov = Covariance(initial_covariance(cfg) if P0 is None else P0)
         self.set_process_noise(cfg.imu)
-        self._acc_dt = 0.0
-        self._acc = (0.0,) * 6  # Σ bias-corrected Δθ (3) and Δv (3) since the last covariance step
+        self._acc = (0.0,) * 7  # Σ bias-corrected Δθ (3), Δv (3) and dt since the last covariance step
         self.clone_nav: NavState | None = None
         self._gap: tuple[float, float] | None = None  # an IMU gap the next covariance step bridges (s, sample dt)
 
@@ -124,18 +123,14 @@ class ErrorStateFilter:
         return self.ins.omega_ib_b_rps
 
     def propagate(self, imu: ImuSample) -> None:
-        ins = self.ins
-        ins.step(imu)
-        # Bias-corrected increments summed in floats for the covariance step (numpy costs more on 3-vectors).
-        t, v, a = ins.dtheta_c, ins.dvel_c, self._acc
-        self._acc = (a[0] + t[0], a[1] + t[1], a[2] + t[2], a[3] + v[0], a[4] + v[1], a[5] + v[2])
-        self._acc_dt += imu.dt_s
-        if self._acc_dt >= self.cfg.cov_interval_s - 1e-9:
+        # The strapdown step also sums the bias-corrected increments for the covariance step (one kernel call).
+        self._acc = self.ins.step_accumulate(imu, self._acc)
+        if self._acc[6] >= self.cfg.cov_interval_s - 1e-9:
             self.flush()
 
     def flush(self) -> None:
         """Propagate the covariance over the IMU intervals integrated since the last call."""
-        dt = self._acc_dt
+        dt = self._acc[6]
         if dt <= 0.0:
             return
         a = self._acc
@@ -146,8 +141,7 @@ class ErrorStateFilter:
             gap = self._gap_noise(F * (1.0 / dt), *self._gap)
             self._gap = None
         self._cov.propagate(F, dt, self.clone_nav is not None, gap)
-        self._acc_dt = 0.0
-        self._acc = (0.0,) * 6
+        self._acc = (0.0,) * 7
 
     def bridge_gap(self, gap_s: float, sample_dt_s: float) -> None:
         """Call before an IMU gap of ``gap_s`` is bridged by holding one sample of ``sample_dt_s`` (its rates

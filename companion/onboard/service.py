@@ -25,7 +25,7 @@ from companion.adapters import tcpin
 from companion.adapters.mavlink_ingest import IMU_AUTO, IMU_MESSAGES, ImuIngest, gps_fix, imu_time_s
 from companion.adapters.mavlink_io import mavlink, open_link, udp_drops
 from companion.adapters.tracks_codec import TrackDecodeError, decode_tracks
-from companion.nav import earth
+from companion.nav import earth, kernel
 from companion.nav.navigator import Navigator
 from companion.nav.types import TrackFrame
 from companion.onboard.config import ServiceConfig, as_json
@@ -667,6 +667,7 @@ class CompanionService:
                 "p99": float(np.percentile(self.processing_ms, 99)),
             },
             "reset_counter": self.nav.reset_counter,
+            "kernel": kernel.STATUS,  # "numba <version>", or "python: <why the compiled one is not in use>"
             "initialized": self.nav.initialized,
             "healthy": self.healthy(),
             # Host seconds the IMU has been silent beyond imu.timeout_s (autopilot off?), else None
@@ -816,6 +817,7 @@ class CompanionService:
         self._loop = asyncio.get_running_loop()
         cfg = self.cfg
         log.info("configuration: %s", as_json(cfg))
+        log.info("per-sample kernel: %s", kernel.STATUS)
         if self.conn is not None:
             self._attach(self.conn)
         if self.ground is not None:
