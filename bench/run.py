@@ -27,6 +27,7 @@ def core(repeat: int = 3, duration_s: float = 60.0) -> dict:
     import numpy as np
     from filterpy.kalman import KalmanFilter
 
+    from companion.nav import kernel
     from companion.nav.config import FilterConfig
     from companion.nav.navigator import Navigator
     from companion.nav.strapdown import Strapdown
@@ -37,10 +38,20 @@ def core(repeat: int = 3, duration_s: float = 60.0) -> dict:
     n = len(imu)
     t0 = sim.truth.nav_state(0.0)
 
-    def mech() -> None:
-        ins = Strapdown(t0.copy())
+    def mech(compiled: bool = True) -> None:
+        ins = Strapdown(t0.copy(), compiled)
         for s in imu:
             ins.step(s)
+
+    def nav_path_python() -> None:
+        """The navigator with the Python step (what runs without numba)."""
+        from companion.nav import strapdown
+
+        step, strapdown.STEP = strapdown.STEP, strapdown.step_floats
+        try:
+            nav_path()
+        finally:
+            strapdown.STEP = step
 
     def nav_path() -> None:
         nav = Navigator(FilterConfig(), initial=t0.copy())
@@ -60,6 +71,9 @@ def core(repeat: int = 3, duration_s: float = 60.0) -> dict:
         "cov_interval_s": FilterConfig().cov_interval_s,
         "mechanization": rates(n, timed(mech, repeat)),
         "navigator_imu_path": rates(n, timed(nav_path, repeat)),
+        "kernel": kernel.STATUS,
+        "mechanization_python": rates(n, timed(lambda: mech(False), repeat)),
+        "navigator_imu_path_python": rates(n, timed(nav_path_python, repeat)),
         "filterpy_predict": rates(n, timed(filterpy_predict, repeat)),
     }
 
@@ -76,6 +90,12 @@ def main() -> None:
     print("                                      samples/s (wall)   per CPU second")
     print(f"  strapdown mechanization only        {m['per_s']:10.0f}       {m['per_cpu_s']:10.0f}")
     print(f"  mechanization + covariance (nav)    {nav['per_s']:10.0f}       {nav['per_cpu_s']:10.0f}")
+    mp, navp = r["mechanization_python"], r["navigator_imu_path_python"]
+    print(f"  the same with the Python step (no compiled kernel; the kernel above: {r['kernel']})")
+    print(f"  strapdown mechanization only        {mp['per_s']:10.0f}       {mp['per_cpu_s']:10.0f}"
+          f"   (compiled / Python {m['per_cpu_s'] / mp['per_cpu_s']:.2f})")  # fmt: skip
+    print(f"  mechanization + covariance (nav)    {navp['per_s']:10.0f}       {navp['per_cpu_s']:10.0f}"
+          f"   (compiled / Python {nav['per_cpu_s'] / navp['per_cpu_s']:.2f})")  # fmt: skip
     print(f"  baseline: filterpy predict per step {fp['per_s']:10.0f}       {fp['per_cpu_s']:10.0f}")
     print(f"  ratio nav / filterpy-per-step       {nav['per_s'] / fp['per_s']:10.2f}       "
           f"{nav['per_cpu_s'] / fp['per_cpu_s']:10.2f}")  # fmt: skip
