@@ -3,6 +3,7 @@ branches, on simulated flights through the whole navigator (vision included), an
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -126,3 +127,19 @@ def test_a_compiler_failure_falls_back_to_python(monkeypatch) -> None:
     step = kernel.compile_step(untypable_step, strapdown._rotate, strapdown._exp_coeffs, strapdown.earth)
     assert step is untypable_step
     assert kernel.STATUS.startswith("python: numba failed"), kernel.STATUS
+
+
+@needs_numba
+def test_the_command_line_caches_the_kernel_under_the_state_directory(tmp_path: Path) -> None:
+    """`companion replay` (as `companion run`) puts numba's cache under the state directory: the first start
+    compiles and writes it, the second loads it (the index files are not rewritten)."""
+    log = shared_data("mavlink", "sitl_vtol.tlog")
+    env = {k: v for k, v in os.environ.items() if k not in ("NUMBA_CACHE_DIR", "STATE_DIRECTORY", "NUMBA_DISABLE_JIT")}
+    env |= {"XDG_DATA_HOME": str(tmp_path), "PYTHONPATH": str(REPO)}
+    cmd = [sys.executable, "-m", "companion.cli", "replay", str(log), "--quiet", "--allow-slow-imu"]
+    cache = tmp_path / "companion" / "numba-cache"
+    subprocess.run(cmd, env=env, cwd=REPO, check=True, capture_output=True, timeout=300)
+    first = {p: p.stat().st_mtime_ns for p in cache.rglob("*.nbi")}
+    assert any("step_floats" in p.name for p in first), sorted(cache.rglob("*"))
+    subprocess.run(cmd, env=env, cwd=REPO, check=True, capture_output=True, timeout=300)
+    assert {p: p.stat().st_mtime_ns for p in cache.rglob("*.nbi")} == first
