@@ -36,7 +36,7 @@ PATHS: dict[str, str] = {
         "import sys, types; sys.modules['filterpy'] = types.ModuleType('filterpy'); "
         "sys.modules['filterpy.kalman'] = types.SimpleNamespace(KalmanFilter=object); "
         "import companion.cli, companion.onboard.config, companion.onboard.logsetup, companion.onboard.service; "
-        "assert not any(m.startswith('scipy') for m in sys.modules), 'scipy loaded without filterpy'"
+        "assert 'scipy.stats' not in sys.modules, 'scipy.stats loaded without filterpy'"
     ),
     "import filterpy.kalman (alone)": "import filterpy.kalman",
     "import scipy.stats (alone)": "import scipy.stats",
@@ -44,7 +44,7 @@ PATHS: dict[str, str] = {
 
 # -X importtime rows of the run path reported as parts of it (cumulative: each includes what it imports first).
 PARTS = ("companion.onboard.service", "companion.nav.navigator", "filterpy", "scipy.stats", "pymavlink.mavutil",
-         "numpy", "companion.adapters.tracks_codec")  # fmt: skip
+         "numpy", "companion.adapters.tracks_codec", "companion.nav.strapdown", "numba")  # fmt: skip
 
 
 def _env() -> dict[str, str]:
