@@ -144,15 +144,7 @@ class CompanionService:
             crc = "invalid MAVLink CRC" in str(getattr(msg, "reason", ""))
             c["mavlink.bad_crc" if crc else "mavlink.bad_data"] += 1
             return
-        key = self._rx_keys.get(mtype)
-        if key is None:
-            if mtype.startswith("UNKNOWN_"):
-                # An id outside the dialect (24 bits, and no CRC to fail without its crc_extra): one counter for
-                # all of them, or line noise grows the counters and this cache without bound.
-                key = "rx.unknown"
-            else:
-                key = self._rx_keys[mtype] = f"rx.{mtype}"
-        c[key] += 1
+        self._count_rx(mtype)
         if self.ground is not None and self.ground.from_autopilot(msg):  # forwards it; True: a request for us
             return
         src = msg.get_srcSystem()
@@ -181,8 +173,7 @@ class CompanionService:
                 if first or changed:  # ask at once: until then the autopilot streams at its own (often lower) rate
                     self.request_streams()
             return
-        if self.target_system is not None and src != self.target_system:
-            c["rx.other_system"] += 1
+        if self._other_system(src):
             return
         if mtype == self.ingest.message:  # the bulk of the traffic first
             if not self._imu_seen:
@@ -216,6 +207,39 @@ class CompanionService:
             return
         if mtype == "GPS_RAW_INT":
             self._on_gps(msg)
+
+    #: the message types :meth:`handle` acts on; every other one it only counts (and records, and forwards to a
+    #: ground station); tests/test_recording_replay.py checks this against handle's source
+    HANDLED = frozenset({"HEARTBEAT", *IMU_MESSAGES, "TIMESYNC", "GPS_GLOBAL_ORIGIN", "GPS_RAW_INT"})
+
+    def only_counts(self) -> bool:
+        """True when a message of a type outside :data:`HANDLED` is only counted: nothing records or forwards
+        it, so a reader may skip decoding it and call :meth:`count_unhandled` instead (replay)."""
+        return self.rec is None and self.ground is None
+
+    def count_unhandled(self, mtype: str, src: int) -> None:
+        """What :meth:`handle` does with a valid message of type ``mtype`` (not in :data:`HANDLED`) from system
+        ``src`` when :meth:`only_counts`: its counters, without the message decoded."""
+        self._count_rx(mtype)
+        self._other_system(src)
+
+    def _count_rx(self, mtype: str) -> None:
+        key = self._rx_keys.get(mtype)
+        if key is None:
+            if mtype.startswith("UNKNOWN_"):
+                # An id outside the dialect (24 bits, and no CRC to fail without its crc_extra): one counter for
+                # all of them, or line noise grows the counters and this cache without bound.
+                key = "rx.unknown"
+            else:
+                key = self._rx_keys[mtype] = f"rx.{mtype}"
+        self.counters[key] += 1
+
+    def _other_system(self, src: int) -> bool:
+        """A message from another system than the autopilot followed: counted, True (it is then ignored)."""
+        if self.target_system is not None and src != self.target_system:
+            self.counters["rx.other_system"] += 1
+            return True
+        return False
 
     def _choose_imu(self, message: str, why: str) -> bool:
         """imu.message "auto": take ``message`` from now on; True if that is a change."""

@@ -24,7 +24,7 @@ import math
 import sys
 import time
 from collections import Counter
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -402,9 +402,16 @@ class Replayer:
         svc = self._service(self.cfg, res)
         ti = 0
         inputs, gps_add, count_imu = res.inputs, res.gps.add, self._count_imu
+        skip = None
+        if svc.only_counts():
+            def on_skip(name: str, src: int) -> None:
+                inputs[name] += 1
+                svc.count_unhandled(name, src)
+
+            skip = (skipped_ids(svc.HANDLED | REPLAY_REFERENCES), on_skip)
         with self._bar(len(data), "B") as bar:
             last_pos = 0
-            for pos, msg in self._paced(_tlog_messages(data, res), res):
+            for pos, msg in self._paced(_tlog_messages(data, res, skip), res):
                 mtype = msg.get_type()
                 inputs[mtype] += 1
                 if mtype == svc.ingest.message:
@@ -579,12 +586,14 @@ def _cut(res: ReplayResult, text: str | None) -> None:
         res.truncated = text if res.truncated is None else f"{res.truncated}; {text}"
 
 
-def _tlog_messages(data: bytes, res: ReplayResult) -> Iterator[tuple[int, object]]:
+def _tlog_messages(data: bytes, res: ReplayResult, skip: Skip | None = None) -> Iterator[tuple[int, object]]:
     """(offset, message) of a telemetry log: records of an 8-byte big-endian µs timestamp and one MAVLink 1 or 2
     frame, as MAVProxy and QGroundControl write them. Frames are decoded whole (pymavlink's ``decode``, CRC
     checked), four times faster than its byte-wise stream parser; a record that does not decode is counted and
     the reader resynchronises on the next frame start. When the log does not end with a complete record,
-    ``res.truncated`` says where it is cut and how much was read."""
+    ``res.truncated`` says where it is cut and how much was read. ``skip``: (message ids, callback): a frame with
+    one of those ids is not decoded, only CRC-checked (:func:`skippable_frame`), and passed to the callback as
+    (message name, source system) instead of being yielded."""
     mav = mavlink.MAVLink(None)
     mav.robust_parsing = True
     i, n = 0, len(data)
@@ -605,6 +614,14 @@ def _tlog_messages(data: bytes, res: ReplayResult) -> Iterator[tuple[int, object
             skipped += 1
             i += 1
             continue
+        if skip is not None and (hit := skippable_frame(data, j, size, skip[0])) is not None:
+            if skipped or bad_frames:
+                res.bad["unparsable_bytes"] += skipped
+                res.bad["bad_frames"] += bad_frames
+                skipped = bad_frames = 0
+            i = good = j + size
+            skip[1](*hit)
+            continue
         try:
             msg = mav.decode(bytearray(data[j : j + size]))
         except Exception:  # bad CRC or an unknown message: count and resynchronise
@@ -620,6 +637,34 @@ def _tlog_messages(data: bytes, res: ReplayResult) -> Iterator[tuple[int, object
         yield i, msg
     if good < n:
         _cut(res, _tlog_cut(data, good, res.inputs.total()))
+
+
+# Messages the replay itself reads (the autopilot's attitude and the simulator's truth, for the comparison).
+REPLAY_REFERENCES = frozenset({"SIMSTATE", "ATTITUDE", "AHRS2"})
+Skip = tuple[frozenset[int], Callable[[str, int], None]]
+
+
+def skipped_ids(keep: frozenset[str]) -> frozenset[int]:
+    """The message ids of the dialect whose names are not in ``keep``."""
+    return frozenset(i for i, cls in mavlink.mavlink_map.items() if cls.msgname not in keep)
+
+
+def skippable_frame(data: bytes, j: int, size: int, ids: frozenset[int]) -> tuple[str, int] | None:
+    """(name, source system) of the MAVLink frame ``data[j : j + size]`` when its id is in ``ids`` and its CRC
+    (pymavlink's, with the message's crc_extra) is right; else None, and the frame goes to pymavlink's decode (an
+    id we keep, or a bad frame: decode counts it as it always did). A peek at the header, no unpacking."""
+    if data[j] == 0xFD:
+        msgid = data[j + 7] | data[j + 8] << 8 | data[j + 9] << 16
+        src, end = data[j + 5], j + size - (13 if data[j + 2] & 1 else 0)  # the signature follows the CRC
+    else:
+        msgid, src, end = data[j + 5], data[j + 3], j + size
+    if msgid not in ids:
+        return None
+    cls = mavlink.mavlink_map[msgid]
+    crc = mavlink.x25crc(data[j + 1 : end - 2] + bytes((cls.crc_extra,))).crc
+    if crc != data[end - 2] | data[end - 1] << 8:
+        return None
+    return cls.msgname, src
 
 
 def _tlog_cut(data: bytes, good: int, n_msgs: int) -> str:
