@@ -31,9 +31,11 @@ def _simulation(minutes: float):
     return simulate(make_scenario("paper", duration_s=minutes * 60.0), 0, camera=False)
 
 
-def write_tlog(path: Path, minutes: float, sim=None) -> int:
+def write_tlog(path: Path, minutes: float, sim=None, telemetry: bool = False) -> int:
     """A tlog of the paper scenario stretched to ``minutes`` (HEARTBEAT, RAW_IMU at 100 Hz, GPS_RAW_INT); returns
-    the number of RAW_IMU messages. ``sim``: the simulation to write (made here otherwise)."""
+    the number of RAW_IMU messages. ``sim``: the simulation to write (made here otherwise). ``telemetry``: with
+    what an autopilot streams to a ground station beside it, which the service only counts (VFR_HUD,
+    GLOBAL_POSITION_INT, SERVO_OUTPUT_RAW and RC_CHANNELS at 10 Hz, SYS_STATUS at 2 Hz)."""
     from companion.adapters.mavlink_io import mavlink
     from sitl.mavlink_io import gps_raw_int, heartbeat, imu_message
 
@@ -50,6 +52,16 @@ def write_tlog(path: Path, minutes: float, sim=None) -> int:
             else:
                 m = gps_raw_int(enc, t_us, x)
             f.write(struct.pack(">Q", t_us) + m.pack(enc))
+            if telemetry and kind == sim.IMU and n % 10 == 0:
+                ms = t_us // 1000
+                extra = [enc.vfr_hud_encode(11.0, 11.0, 90, 40, 50.0, 0.0),
+                         enc.global_position_int_encode(ms, 473977420, 85455940, 50000, 50000, 1100, 0, 0, 9000),
+                         enc.servo_output_raw_encode(t_us & 0xFFFFFFFF, 0, *[1500] * 8),
+                         enc.rc_channels_encode(ms, 8, *[1500] * 18, 255)]  # fmt: skip
+                if n % 50 == 0:
+                    extra.append(enc.sys_status_encode(0, 0, 0, 500, 12000, -1, 90, 0, 0, 0, 0, 0, 0))
+                for m in extra:
+                    f.write(struct.pack(">Q", t_us) + m.pack(enc))
     return n
 
 
@@ -59,7 +71,7 @@ def bench(minutes: float = 10.0, repeat: int = 3) -> dict:
     disturbed by other load)."""
     from companion.nav.navigator import Navigator
     from companion.onboard.config import load_config
-    from companion.onboard.service import CompanionService  # noqa: F401  (imported by replay on first use: start-up)
+    from companion.onboard.service import CompanionService  # imported by replay on first use: start-up
     from companion.record.replay import Replayer
 
     sim = _simulation(minutes)
@@ -77,6 +89,20 @@ def bench(minutes: float = 10.0, repeat: int = 3) -> dict:
     assert res is not None
     events = list(sim.events())
 
+    # The same flight with an autopilot's telemetry beside it: frames the service only counts are CRC-checked and
+    # counted, not decoded; the baseline decodes every frame (the replay before that), same run.
+    with tempfile.TemporaryDirectory() as d:
+        path = Path(d) / "telemetry.tlog"
+        write_tlog(path, minutes, sim, telemetry=True)
+        tele_size = path.stat().st_size
+        t_skip = timed(lambda: Replayer(load_config(None), progress=False).run(path), repeat)
+        only_counts = CompanionService.only_counts
+        CompanionService.only_counts = lambda self: False  # type: ignore[method-assign]
+        try:
+            t_all = timed(lambda: Replayer(load_config(None), progress=False).run(path), repeat)
+        finally:
+            CompanionService.only_counts = only_counts  # type: ignore[method-assign]
+
     def nav_only() -> None:
         nav = Navigator(load_config(None).filter)
         for _, kind, x in events:
@@ -90,6 +116,9 @@ def bench(minutes: float = 10.0, repeat: int = 3) -> dict:
         "replay_imu_samples": res.imu_samples,
         "replay": rates(n, t_replay),
         "navigator": rates(n, timed(nav_only, repeat)),
+        "telemetry_tlog_bytes": tele_size,
+        "replay_telemetry": rates(n, t_skip),
+        "replay_telemetry_decode_all": rates(n, t_all),
         "repeat": repeat,
     }
 
@@ -107,6 +136,11 @@ def main() -> None:
     print(f"companion replay (parse, adapters, service, filter): {rp['per_s']:9.0f}   {rp['per_cpu_s']:9.0f}")
     print(f"navigator alone on the same samples (baseline):      {nv['per_s']:9.0f}   {nv['per_cpu_s']:9.0f}"
           f"   (replay / baseline {rp['per_cpu_s'] / nv['per_cpu_s']:.2f})")  # fmt: skip
+    sk, al = r["replay_telemetry"], r["replay_telemetry_decode_all"]
+    print(f"with an autopilot's telemetry beside it ({r['telemetry_tlog_bytes'] / r['tlog_bytes']:.1f}× the bytes):")
+    print(f"  companion replay (only-counted frames not decoded):  {sk['per_s']:9.0f}   {sk['per_cpu_s']:9.0f}")
+    print(f"  every frame decoded (baseline, same run):           {al['per_s']:9.0f}   {al['per_cpu_s']:9.0f}"
+          f"   (skipping / decoding {sk['per_cpu_s'] / al['per_cpu_s']:.2f})")  # fmt: skip
 
 
 if __name__ == "__main__":
