@@ -143,3 +143,33 @@ def test_the_command_line_caches_the_kernel_under_the_state_directory(tmp_path: 
     assert any("step_floats" in p.name for p in first), sorted(cache.rglob("*"))
     subprocess.run(cmd, env=env, cwd=REPO, check=True, capture_output=True, timeout=300)
     assert {p: p.stat().st_mtime_ns for p in cache.rglob("*.nbi")} == first
+
+
+@needs_numba
+def test_a_stale_cached_kernel_is_compiled_afresh(tmp_path: Path) -> None:
+    """numba checks only a kernel's own file: an Earth constant changed in earth.py (here: patched before the
+    import) leaves the cached strapdown kernel stale. The start-up check sees it and recompiles, not Python."""
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path), "PYTHONPATH": str(REPO)}
+    env.pop("NUMBA_DISABLE_JIT", None)
+    first = "from companion.nav import kernel, strapdown; print(kernel.STATUS)"
+    patched = ("import companion.nav.earth as e; e.OMEGA_IE_RPS *= 1.0 + 1e-9\n"
+               "from companion.nav import kernel, strapdown\n"
+               "assert strapdown.STEP is not strapdown.step_floats, kernel.STATUS\n"
+               "args = kernel.check_args()\n"
+               "assert strapdown.STEP(*args) == strapdown.step_floats(*args)\n"
+               "print(kernel.STATUS)")  # fmt: skip
+    outs = []
+    for code in (first, patched, patched):
+        r = subprocess.run([sys.executable, "-c", code], env=env, cwd=REPO, capture_output=True, text=True,
+                           timeout=300)  # fmt: skip
+        assert r.returncode == 0, r.stderr[-2000:]
+        outs.append(r.stdout.strip())
+    assert outs[0] == f"numba {numba_version()}"
+    assert outs[1].endswith("(its cache was stale: recompiled)"), outs
+    assert outs[2] == outs[0]  # the fresh kernel went into the cache
+
+
+def numba_version() -> str:
+    import numba
+
+    return numba.__version__

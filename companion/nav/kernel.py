@@ -6,7 +6,9 @@ path agree to the bit (the compiler keeps IEEE semantics: no fastmath, no contra
 tests/test_kernel.py compares them on simulated and real flights). numba missing, failing to compile, or the
 compiled kernel disagreeing with the Python one on a check sample: the Python function, with the reason in
 :data:`STATUS`. ``NUMBA_DISABLE_JIT=1`` selects the Python path too. Compiled code is cached where
-``NUMBA_CACHE_DIR`` says (the command line puts it under the state directory), so a restart loads, not compiles.
+``NUMBA_CACHE_DIR`` says (the command line puts it under the state directory), so a restart loads, not compiles;
+numba checks only each function's own file, so a cached kernel that fails the check sample (a constant changed in
+earth.py) is cleared and compiled afresh once.
 """
 
 from __future__ import annotations
@@ -33,22 +35,36 @@ def compile_step(step: Callable, rotate: Callable, exp_coeffs: Callable, earth: 
     if numba.config.DISABLE_JIT:
         STATUS = "python: NUMBA_DISABLE_JIT is set"
         return step
+    args, note = check_args(), ""
     try:
-        jit = numba.njit(cache=True, fastmath=False, nogil=True)
-        j_earth = types.ModuleType(earth.__name__ + "_compiled")
-        j_earth.radii, j_earth.gravity = jit(earth.radii), jit(earth.gravity)
-        j_earth.OMEGA_IE_RPS = earth.OMEGA_IE_RPS
-        j_rotate = jit(_rebind(rotate, {exp_coeffs.__name__: jit(exp_coeffs)}))
-        compiled = jit(_rebind(step, {"earth": j_earth, rotate.__name__: j_rotate}))
-        args = check_args()
+        compiled, parts = _build(step, rotate, exp_coeffs, earth)
         if compiled(*args) != step(*args):
-            STATUS = "python: the compiled kernel differs from the Python one on the check sample"
-            return step
+            # numba keys each cached kernel by its own file: a constant changed in another module (earth.py) leaves
+            # a stale kernel in the cache. Clear it and compile afresh, once.
+            for d in parts:
+                d._cache.flush()
+            compiled, parts = _build(step, rotate, exp_coeffs, earth)
+            note = " (its cache was stale: recompiled)"
+            if compiled(*args) != step(*args):
+                STATUS = "python: the compiled kernel differs from the Python one on the check sample"
+                return step
     except Exception as e:  # any compiler failure: the Python path, and the reason kept
         STATUS = f"python: numba failed ({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''})"
         return step
-    STATUS = f"numba {numba.__version__}"
+    STATUS = f"numba {numba.__version__}{note}"
     return compiled
+
+
+def _build(step: Callable, rotate: Callable, exp_coeffs: Callable, earth: types.ModuleType) -> tuple[Callable, list]:
+    """The compiled step and every dispatcher it is made of (loaded from numba's cache when there)."""
+    jit = numba.njit(cache=True, fastmath=False, nogil=True)
+    j_earth = types.ModuleType(earth.__name__ + "_compiled")
+    j_earth.radii, j_earth.gravity = jit(earth.radii), jit(earth.gravity)
+    j_earth.OMEGA_IE_RPS = earth.OMEGA_IE_RPS
+    j_exp = jit(exp_coeffs)
+    j_rotate = jit(_rebind(rotate, {exp_coeffs.__name__: j_exp}))
+    compiled = jit(_rebind(step, {"earth": j_earth, rotate.__name__: j_rotate}))
+    return compiled, [j_earth.radii, j_earth.gravity, j_exp, j_rotate, compiled]
 
 
 def _rebind(fn: Callable, names: dict[str, object]) -> Callable:
