@@ -7,7 +7,6 @@ import math
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.stats import chi2
 
 from .rotation import wrap_pi
 
@@ -43,5 +42,7 @@ def anees_bounds(n: int, dof: int, quantiles: tuple[float, float] = (0.025, 0.97
     freedom each: χ² with n·dof degrees of freedom, divided by n. NaN bounds for n = 0."""
     if n <= 0:
         return [math.nan, math.nan]
+    from scipy.stats import chi2  # only the analysis asks for these: the flight's and replay's imports stay light
+
     lo, hi = chi2.ppf(list(quantiles), n * dof) / n
     return [float(lo), float(hi)]

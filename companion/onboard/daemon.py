@@ -16,6 +16,7 @@ import time
 from pathlib import Path
 
 from companion.adapters.sdnotify import SdNotify, SystemdReporter
+from companion.nav import kernel
 from companion.onboard.config import ServiceConfig, as_json
 from companion.onboard.health import Severity, Svc
 from companion.onboard.link import open_autopilot_link
@@ -30,6 +31,7 @@ async def run(svc: CompanionService, stop: asyncio.Event) -> None:
     cfg = svc.cfg
     link = svc.link
     log.info("configuration: %s", as_json(cfg))
+    log.info("per-sample kernel: %s", kernel.STATUS)
     if link.conn is not None:
         svc.attach(link.conn)
     if svc.ground is not None:

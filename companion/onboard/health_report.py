@@ -12,6 +12,7 @@ import time
 import numpy as np
 
 from companion.adapters.mavlink_io import udp_drops
+from companion.nav import kernel
 from companion.onboard.health import (
     Nav,
     Snapshot,
@@ -92,6 +93,7 @@ class HealthReport:
             "latency_ms": _stats(svc.latency_ms),
             "processing_ms": _stats(svc.processing_ms),
             "reset_counter": svc.nav.reset_counter,
+            "kernel": kernel.STATUS,  # "numba <version>", or "python: <why the compiled one is not in use>"
             "initialized": svc.nav.initialized,
             "healthy": svc.healthy(),
             "active": svc.active(),

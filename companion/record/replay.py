@@ -37,6 +37,7 @@ from companion.record.recover import same_file
 from companion.record.replay_logs import (
     DATAFLASH_MAGIC,
     MCAP_MAGIC,
+    REPLAY_REFERENCES,
     ULOG_MAGIC,
     Rate,
     ReplayError,
@@ -47,6 +48,7 @@ from companion.record.replay_logs import (
     detect_kind,
     raw_frames,
     read_mcap,
+    skipped_ids,
     timed_tracks,
     tlog_messages,
     ulog_cut,
@@ -348,9 +350,16 @@ class Replayer:
         svc = self._service(self.cfg, res)
         ti = 0
         inputs, gps_add, count_imu = res.inputs, res.gps.add, self._count_imu
+        skip = None
+        if svc.only_counts():
+            def on_skip(name: str, src: int) -> None:
+                inputs[name] += 1
+                svc.count_unhandled(name, src)
+
+            skip = (skipped_ids(svc.HANDLED | REPLAY_REFERENCES), on_skip)
         with self._bar(len(data), "B") as bar:
             last_pos = 0
-            for pos, msg in self._paced(tlog_messages(data, res), res):
+            for pos, msg in self._paced(tlog_messages(data, res, skip), res):
                 mtype = msg.get_type()
                 inputs[mtype] += 1
                 if mtype == svc.ingest.message:
