@@ -13,7 +13,7 @@ import pytest
 from scipy.integrate import solve_ivp
 
 from companion.nav import earth, rotation
-from companion.nav.config import FilterConfig, InitialSigmaConfig, VisionConfig
+from companion.nav.config import FilterConfig, VisionConfig
 from sitl import geo
 from sitl import mavlink_io as mio
 from sitl.autopilot import MockAutopilot
@@ -290,16 +290,19 @@ def test_multirotor_scenario_streams_through_companion_sitl(tmp_path: Path) -> N
     assert gps and all(m.vel < 60 for m in gps)  # no horizontal motion yet (σ 0.1 m/s noise)
 
 
-# ---- today's navigator ---------------------------------------------------------------------------------------
-# The navigator as a multirotor would run it: initialize at once (on the ground, heading unknown), no vision
-# except on one flight (vision rarely fuses on these: keyframes wait for baseline, sideways legs are off-axis).
-def _cfg(vision: bool, min_speed_mps: float = 0.0) -> FilterConfig:
-    return FilterConfig(vision=VisionConfig(enabled=vision), init=InitialSigmaConfig(min_speed_mps=min_speed_mps))
+# ---- the navigator on multirotor flights ---------------------------------------------------------------------
+# The navigator as a multirotor runs it: from the first fix, tilt only until the heading is known (the course over
+# ground is not a multirotor's heading: filter.heading.from_course off), its heading from the Gaussian-sum yaw
+# estimator during any horizontal manoeuvre, or from a vision pair on the flight with the camera.
+def _cfg(vision: bool) -> FilterConfig:
+    cfg = FilterConfig(vision=VisionConfig(enabled=vision))
+    cfg.heading.from_course = False
+    return cfg
 
 
 @cache
-def _nav_run(name: str, vision: bool = False, min_speed_mps: float = 0.0) -> NavRun:
-    return run_navigator(make_scenario(name), seed=1, cfg=_cfg(vision, min_speed_mps), camera=vision)
+def _nav_run(name: str, vision: bool = False) -> NavRun:
+    return run_navigator(make_scenario(name), seed=1, cfg=_cfg(vision), camera=vision)
 
 
 def _init_times(run: NavRun) -> np.ndarray:
@@ -307,54 +310,65 @@ def _init_times(run: NavRun) -> np.ndarray:
     return run.t_s[np.r_[0, np.flatnonzero(np.diff(run.t_s) > 0.5) + 1]]
 
 
-def _since_init_s(run: NavRun) -> np.ndarray:
-    starts = _init_times(run)
-    return run.t_s - starts[np.searchsorted(starts, run.t_s, side="right") - 1]
-
-
 NAV_CASES = [(n, n == "yaw_spin") for n in NAMES]
+# Measured worst roll/pitch error (seed 1, the paper's sensors): hover 0.47°, yaw_spin 0.42°, sideways 0.59°,
+# survey 0.62°, battery_swap 0.56° (docs/multirotor.md): the 0.5° bar holds in hover and the spins only.
+ABOVE_HALF_A_DEGREE = {"sideways", "survey", "battery_swap"}
 
 
 @pytest.mark.parametrize(("name", "vision"), NAV_CASES)
 def test_navigator_keeps_roll_and_pitch_on_multirotor_flights(name: str, vision: bool) -> None:
-    """Today's navigator (no yaw estimator) on the paper's sensors: roll/pitch stay within 2.5° of truth once
-    initialized and within 1.2° from 5 s after each initialization (docs/multirotor.md has the measured figures;
-    the 0.5° bar is the next test)."""
+    """Roll/pitch within 0.7° of truth from the first fix on, hover and the battery swap included; a solution
+    from the first second (tilt only until the heading is known)."""
     run = _nav_run(name, vision)
-    assert run.t_s[0] < 0.5  # initialized on the ground
-    e = run.roll_pitch_error_deg().max(axis=1)
-    assert e.max() < 2.5
-    assert e[_since_init_s(run) >= 5.0].max() < 1.2
+    assert run.t_s[0] < 1.5  # the first 1 Hz fix, levelled
+    assert run.roll_pitch_error_deg().max() < 0.7
     nav = run.navigator
     if reboots(make_scenario(name)):  # the battery swap: one reset on the time jump, flying again after it
         assert nav.counters["imu.time_backward"] == 1 and nav.counters["filter.initialized"] == 2
-        assert _init_times(run)[1] == pytest.approx(90.0, abs=0.2)
+        assert _init_times(run)[1] == pytest.approx(90.0, abs=1.5)
     else:
         assert nav.counters["filter.reset"] == 0
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="today's navigator: 0.7–1.9° in the first 2 s (tilt σ 0.2 rad at levelling "
-    "lets the first GPS velocities pull it) and 0.5–0.8° later on this gyro; see docs/multirotor.md",
-)
-@pytest.mark.parametrize(("name", "vision"), NAV_CASES)
+@pytest.mark.parametrize(
+    ("name", "vision"),
+    [pytest.param(n, v, marks=pytest.mark.xfail(strict=True, reason="0.56–0.62° during the legs' accelerations "
+                                                  "(docs/multirotor.md)")) if n in ABOVE_HALF_A_DEGREE else (n, v)
+     for n, v in NAV_CASES],
+)  # fmt: skip
 def test_navigator_roll_pitch_within_half_a_degree(name: str, vision: bool) -> None:
-    """The issue's bar: roll/pitch within 0.5° of truth throughout once initialized, hover included."""
-    e = _nav_run(name, vision).roll_pitch_error_deg()
-    assert e.max() <= 0.5
+    """The bar: roll/pitch within 0.5° of truth throughout once initialized, hover included."""
+    assert _nav_run(name, vision).roll_pitch_error_deg().max() <= 0.5
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="today's navigator waits for 3 m/s, then levels from the specific force of "
-    "an accelerating vehicle (20° off) and takes the course for the heading; see docs/multirotor.md",
-)
-def test_navigator_default_init_on_a_survey() -> None:
-    """With the default initialization (at 3 m/s, yaw from the course) the first leg's acceleration is in the
-    levelling: the bar still applies."""
-    e = _nav_run("survey", False, 3.0).roll_pitch_error_deg()
-    assert e.max() <= 2.5
+@pytest.mark.parametrize(("name", "after_s"), [("sideways", 0.0), ("survey", 0.0), ("yaw_spin", 0.0),
+                                               ("battery_swap", 90.0)])  # fmt: skip
+def test_heading_from_the_yaw_estimator_within_15_s_of_motion(name: str, after_s: float) -> None:
+    """No camera: the heading within 2° of truth from 15 s after the first horizontal motion above 2 m/s (after
+    the battery swap's reboot: the first motion after it), from the Gaussian-sum yaw estimator."""
+    run = _nav_run(name, False)
+    t0, err = heading_error_after_motion_deg(run, after_s=after_s)
+    assert t0 is not None and len(err) > 50  # epochs at 10 Hz to the end of the flight
+    assert err.max() <= 2.0, (t0, float(err.max()))
+    assert run.navigator.heading.source == "from_gsf"
+
+
+def test_heading_with_the_camera_within_5_s_of_the_first_fused_pair() -> None:
+    """With the camera (the survey: its first pair fuses at 25 s): the heading within 2° of truth from 5 s after
+    the first fused vision pair on."""
+    run = _nav_run("survey", True)
+    fv = first_fused_vision_s(run.statuses)
+    assert fv is not None
+    err = np.abs(run.heading_error_deg()[run.t_s >= fv + 5.0])
+    assert len(err) > 100 and err.max() <= 2.0, (fv, float(err.max()))
+
+
+def test_hover_alone_leaves_the_heading_unknown() -> None:
+    """Without horizontal motion or a vision pair nothing makes the heading observable: it stays unknown (tilt
+    only, position outputs held), never a guess."""
+    run = _nav_run("hover", False)
+    assert run.navigator.heading.source == "unknown" and not run.navigator.heading.known
 
 
 def test_heading_helpers() -> None:
