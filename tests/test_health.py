@@ -11,20 +11,8 @@ import pytest
 from companion.adapters.mavlink_io import mavlink
 from companion.onboard.health import HostRate, Severity, VisionActivity, nav_active
 
+from .fake_clock import HostClock
 from .test_service import _gps_ins_service, _sent
-
-
-class _HostClock:
-    """Host monotonic time as the test sets it (for companion.onboard.service and companion.onboard.host_clock)."""
-
-    def __init__(self) -> None:
-        self.ns = 0
-
-    def monotonic_ns(self) -> int:
-        return self.ns
-
-    def monotonic(self) -> float:
-        return self.ns * 1e-9
 
 
 def _fly(monkeypatch, duration: float = 12.0):
@@ -32,7 +20,7 @@ def _fly(monkeypatch, duration: float = 12.0):
     import companion.onboard.host_clock as host_clock_module
     import companion.onboard.service as service_module
 
-    clock = _HostClock()
+    clock = HostClock()
     monkeypatch.setattr(service_module, "time", clock)
     monkeypatch.setattr(host_clock_module, "time", clock)
     svc, conn, ap, sim = _gps_ins_service(duration)

@@ -16,6 +16,8 @@ from companion.onboard.service import CompanionService
 from sitl.mavlink_io import gps_nofix, gps_raw_int, imu_message
 from sitl.scenarios import make_scenario, simulate
 
+from .fake_clock import HostClock
+
 
 class _Sink:
     def __init__(self) -> None:
@@ -188,18 +190,6 @@ def test_timesync_answered_on_the_autopilot_clock() -> None:
     assert r.ts1 == 123456789 and abs(r.tc1 * 1e-9 - last_t) < 0.5, (r.tc1 * 1e-9, last_t)
 
 
-class _HostClock:
-    """Stands in for the ``time`` module of companion.onboard.service and companion.onboard.host_clock: host
-    monotonic time as the test sets it."""
-
-    def __init__(self) -> None:
-        self.ns = 0
-
-    def monotonic_ns(self) -> int:
-        return self.ns
-
-    def monotonic(self) -> float:
-        return self.ns * 1e-9
 
 
 def test_latency_counts_time_queued_before_the_service_reads(monkeypatch) -> None:
@@ -209,7 +199,7 @@ def test_latency_counts_time_queued_before_the_service_reads(monkeypatch) -> Non
     import companion.onboard.host_clock as host_clock_module
     import companion.onboard.service as service_module
 
-    clock = _HostClock()
+    clock = HostClock()
     monkeypatch.setattr(service_module, "time", clock)
     monkeypatch.setattr(host_clock_module, "time", clock)
     cfg = load_config(None)

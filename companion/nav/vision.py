@@ -141,12 +141,18 @@ class VisionAid:
         self._last_frame_t = None
         self._gated_since, self._n_gated = None, 0
 
+    def _delay(self, filt, frame: TrackFrame) -> float | AidStatus:
+        """How long ago the frame was taken (≥ 0), or the verdict on a frame too old or from the future."""
+        dt_back = filt.time_s - frame.time_s
+        if dt_back < -1e-9 or dt_back > self.cfg.max_delay_s:
+            return AidStatus("vision", frame.time_s, False, "stale" if dt_back > 0 else "future")
+        return max(dt_back, 0.0)
+
     def on_frame(self, filt, frame: TrackFrame, heading_sd_rad: float = 0.2) -> AidStatus:  # filt: ErrorStateFilter
         cfg = self.cfg
-        dt_back = filt.time_s - frame.time_s
-        if dt_back < -1e-9 or dt_back > cfg.max_delay_s:
-            return AidStatus("vision", frame.time_s, False, "stale" if dt_back > 0 else "future")
-        dt_back = max(dt_back, 0.0)
+        dt_back = self._delay(filt, frame)
+        if isinstance(dt_back, AidStatus):
+            return dt_back
         key = self.key_frame
         last_t, self._last_frame_t = self._last_frame_t, frame.time_s
         if key is None or filt.clone_nav is None:
@@ -218,10 +224,9 @@ class VisionAid:
         frame: the paper's own measurement, solved for the heading instead of linearized about a guess. The
         verdict "heading_aligned" carries ``heading_rad`` and ``heading_sd_rad`` in ``extra``."""
         cfg = self.cfg
-        dt_back = filt.time_s - frame.time_s
-        if dt_back < -1e-9 or dt_back > cfg.max_delay_s:
-            return AidStatus("vision", frame.time_s, False, "stale" if dt_back > 0 else "future")
-        dt_back = max(dt_back, 0.0)
+        dt_back = self._delay(filt, frame)
+        if isinstance(dt_back, AidStatus):
+            return dt_back
         key = self.key_frame
         self._last_frame_t = frame.time_s
         if key is None or filt.clone_nav is None:
