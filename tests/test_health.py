@@ -125,3 +125,20 @@ def test_ground_station_listens_to_aid_records_without_replacing_the_services_si
     for _, kind, x in sim.events():
         ap.feed_bytes(ap.raw_imu(x) if kind == 0 else ap.gps(x))
     assert mine and heard == mine
+
+
+def test_statustext_severity_is_the_navigators_own_level() -> None:
+    """Each navigator event carries its level (the core's EventLevel, MAV_SEVERITY's numbering): the service sends
+    and logs it at that severity, never one guessed back from the text."""
+    from companion.nav.types import EventLevel, NavEvent
+
+    svc, _, _, _ = _gps_ins_service(1.0)
+    said: list[tuple[str, int]] = []
+    svc.say = lambda text, severity=Severity.INFO, **_: said.append((text, int(severity)))
+    svc.nav.events.append(NavEvent("heading from gsf: 10.0° ± 2.0°", EventLevel.WARNING))
+    svc.nav.events.append(NavEvent("reset: commanded by 255:190", EventLevel.NOTICE))
+    svc.nav.reset("filter diverged", EventLevel.ERROR)
+    svc.drain_events()
+    assert said == [("heading from gsf: 10.0° ± 2.0°", Severity.WARNING),
+                    ("reset: commanded by 255:190", Severity.NOTICE),
+                    ("reset: filter diverged", Severity.ERROR)]  # fmt: skip

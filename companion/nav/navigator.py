@@ -23,7 +23,17 @@ from .filter import ErrorStateFilter, initial_covariance
 from .gps import gps_position, gps_velocity
 from .imu_guard import ImuGuard
 from .rotation import dcm_to_euler, euler_jacobian_rows, euler_to_dcm
-from .types import AidStatus, GpsFix, HeadingSource, HeadingState, ImuSample, NavState, TrackFrame
+from .types import (
+    AidStatus,
+    EventLevel,
+    GpsFix,
+    HeadingSource,
+    HeadingState,
+    ImuSample,
+    NavEvent,
+    NavState,
+    TrackFrame,
+)
 from .vision import VisionAid
 from .yaw_gsf import YawGsf
 
@@ -70,7 +80,7 @@ class Navigator:
         self.cfg = cfg or FilterConfig()
         self.counters: Counter[str] = Counter()
         self.statuses: deque[AidStatus] = deque(maxlen=1024)
-        self.events: deque[str] = deque(maxlen=256)  # state changes worth a STATUSTEXT
+        self.events: deque[NavEvent] = deque(maxlen=256)  # state changes worth a STATUSTEXT
         self.reset_counter = 0
         self.filter: ErrorStateFilter | None = None
         self.vision = VisionAid(self.cfg.vision)
@@ -147,7 +157,7 @@ class Navigator:
                         self.reset(f"IMU time jumped ahead {step:.0f} s")
                         self._last_imu_t = s.time_s
                         return False
-                    self.events.append(f"IMU gap {step:.2f} s")
+                    self.events.append(NavEvent(f"IMU gap {step:.2f} s", EventLevel.WARNING))
                     self.filter.ins.reset_history()
                     self.filter.bridge_gap(step, s.dt_s)  # the held sample's noise acts for the whole gap
             if abs(step - s.dt_s) > 1e-6:
@@ -166,7 +176,7 @@ class Navigator:
         self._check_gps_timeout(s.time_s)
         if not f.healthy():
             c["filter.diverged"] += 1
-            self.reset("filter diverged")
+            self.reset("filter diverged", EventLevel.ERROR)
             return False
         self._drain(s.time_s)
         return True
@@ -300,7 +310,7 @@ class Navigator:
                 status = f.fuse(meas, self.cfg.gps.gate_prob)  # same innovation and H: only P changed
                 if status.fused:
                     status = dataclasses.replace(status, reason="fused_reset")
-                    self.events.append(f"{meas.source}: gate timeout, reset to the fix")
+                    self.events.append(NavEvent(f"{meas.source}: gate timeout, reset to the fix", EventLevel.WARNING))
             if status.fused:
                 self._gps_rejected_since.pop(meas.source, None)
             elif first_reject is None:
@@ -309,7 +319,7 @@ class Navigator:
                 self._last_gps_fused_t = fix.time_s
                 if self._gps_lost:
                     self._gps_lost = False
-                    self.events.append("GPS regained")
+                    self.events.append(NavEvent("GPS regained", EventLevel.NOTICE))
             self._record(status)
             c[f"{meas.source}.{status.reason}"] += 1
         if self._heading[0] in ("unknown", "from_prior") and self.gsf.started and not math.isnan(fix.vel_n_mps[0]):
@@ -358,10 +368,10 @@ class Navigator:
         was = self._heading
         self._heading = (source, f.time_s)
         self.counters[f"heading.{source}"] += 1
-        self.events.append(
+        self.events.append(NavEvent(
             f"heading {source.replace('_', ' ')}: {math.degrees(yaw_rad) % 360.0:.1f}° ± {math.degrees(sd_rad):.1f}°"
             + (f", {f.time_s - was[1]:.1f} s after the first fix" if was[0] == "unknown" else "")
-        )
+        ))
 
     @property
     def heading(self) -> HeadingState:
@@ -393,7 +403,7 @@ class Navigator:
         self.counters[f"vision.{status.reason}"] += 1
         if status.extra.get("heading_reset"):
             self.counters["vision.heading_reset"] += 1
-            self.events.append("vision: gate timeout, heading uncertainty reset")
+            self.events.append(NavEvent("vision: gate timeout, heading uncertainty reset", EventLevel.WARNING))
 
     def _record(self, status: AidStatus) -> None:
         self.statuses.append(status)
@@ -404,7 +414,7 @@ class Navigator:
         if not self._gps_lost and last is not None and t - last > self.GPS_LOST_AFTER_S:
             self._gps_lost = True
             self.counters["gps.lost"] += 1
-            self.events.append(f"GPS lost (no fix fused for {t - last:.0f} s)")
+            self.events.append(NavEvent(f"GPS lost (no fix fused for {t - last:.0f} s)", EventLevel.WARNING))
 
     def _course_usable(self, fix: GpsFix) -> bool:
         """The course gives the heading above the configured speed (fixed-wing: the nose along the velocity)."""
@@ -463,9 +473,9 @@ class Navigator:
         if not from_course and cfg.heading.gsf.enabled:
             self.gsf.gps_velocity(v[:2], max(fix.vel_acc_mps or g.sigma_vel_mps, g.min_sigma_vel_mps))
         how = "yaw from course" if from_course else "heading unknown: tilt only"
-        self.events.append(f"initialized from GPS ({how})")
+        self.events.append(NavEvent(f"initialized from GPS ({how})", EventLevel.NOTICE))
 
-    def reset(self, reason: str) -> None:
+    def reset(self, reason: str, level: EventLevel = EventLevel.WARNING) -> None:
         """Drop the solution; it re-initializes from the next good GPS fix. Bumps ``reset_counter``.
 
         The IMU bias estimates and their covariance survive: they belong to the sensor, not to the autopilot's
@@ -488,7 +498,7 @@ class Navigator:
         self._accel_hist.clear()
         self.reset_counter += 1
         self.counters["filter.reset"] += 1
-        self.events.append("reset: " + reason)
+        self.events.append(NavEvent("reset: " + reason, level))
 
     # -- outputs ---------------------------------------------------------------------------------------
     def attitude(self) -> tuple[tuple[float, float, float], Array] | None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from enum import IntEnum
 from typing import Literal, get_args
 
 import numpy as np
@@ -113,6 +114,26 @@ class HeadingState:
     @property
     def known(self) -> bool:
         return self.source != "unknown"
+
+
+class EventLevel(IntEnum):
+    """How much a navigator event matters: syslog's levels (RFC 5424), the numbering MAVLink's MAV_SEVERITY uses."""
+
+    ERROR = 3
+    WARNING = 4
+    NOTICE = 5
+    INFO = 6
+
+
+class NavEvent(str):
+    """A state change of the navigator worth a STATUSTEXT: its text, carrying its :class:`EventLevel`."""
+
+    level: EventLevel
+
+    def __new__(cls, text: str, level: EventLevel = EventLevel.INFO) -> NavEvent:
+        event = super().__new__(cls, text)
+        event.level = level
+        return event
 
 
 @dataclass(frozen=True, slots=True)

@@ -46,6 +46,7 @@ from importlib import metadata
 from companion.adapters.gcs_endpoint import Endpoint
 from companion.adapters.mavlink_io import mavlink
 from companion.adapters.signing import LinkSigning, load_key, message_ids
+from companion.nav.types import EventLevel
 from companion.onboard.gcs_config import parse_ids
 from companion.onboard.params import BY_NAME, PARAMS, ParamDef, ParamStore, decode, encode, load_persisted, normalize
 
@@ -86,26 +87,6 @@ _SENSOR_TIME = {
     M.MAVLINK_MSG_ID_VISION_SPEED_ESTIMATE: ("usec", 1e-6),
     M.MAVLINK_MSG_ID_ODOMETRY: ("time_usec", 1e-6),
 }
-
-# State changes the navigator reports (STATUSTEXT), by prefix; anything else is INFO.
-_SEVERITY = (
-    ("reset: filter diverged", M.MAV_SEVERITY_ERROR),
-    ("reset: commanded", M.MAV_SEVERITY_NOTICE),
-    ("reset:", M.MAV_SEVERITY_WARNING),
-    ("GPS lost", M.MAV_SEVERITY_WARNING),
-    ("GPS regained", M.MAV_SEVERITY_NOTICE),
-    ("initialized", M.MAV_SEVERITY_NOTICE),
-    ("IMU gap", M.MAV_SEVERITY_WARNING),
-)
-
-
-def event_severity(text: str) -> int:
-    """MAV_SEVERITY of a navigator event text."""
-    for prefix, sev in _SEVERITY:
-        if text.startswith(prefix):
-            return sev
-    return M.MAV_SEVERITY_WARNING if "gate timeout" in text else M.MAV_SEVERITY_INFO
-
 
 STATUSTEXT_LEN = 50  # bytes of text in one STATUSTEXT
 MAX_STATUSTEXT_CHUNKS = 6  # a longer text is cut (the log has it whole): a radio link is not for essays
@@ -487,7 +468,7 @@ class GroundStation:
         """The commanded filter reset (recorded first, as :meth:`apply_param`)."""
         if self.svc.rec is not None:
             self.svc.rec.control_in({"op": "reset", "why": why})
-        self.svc.nav.reset(why)
+        self.svc.nav.reset(why, EventLevel.NOTICE)
         self.svc.drain_events()
 
     def apply_recorded(self, event: object) -> bool:

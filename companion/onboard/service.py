@@ -29,7 +29,6 @@ from companion.nav.navigator import Navigator
 from companion.nav.types import HEADING_SOURCES, AidStatus, TrackFrame
 from companion.onboard.config import ServiceConfig
 from companion.onboard.fault_watch import FaultWatch
-from companion.onboard.gcs import event_severity
 from companion.onboard.health import HostRate, RateMeter, Severity, VisionActivity, nav_active
 from companion.onboard.health_report import HealthReport
 from companion.onboard.host_clock import HostClock
@@ -498,7 +497,7 @@ class CompanionService:
                 listener(st_)
         while self.nav.events:
             ev = self.nav.events.popleft()
-            self.say(ev, event_severity(ev))
+            self.say(ev, Severity(ev.level))  # the navigator's level is MAV_SEVERITY's numbering
         f = self.nav.filter
         self.vision.update(self.nav.counters["vision.fused"], None if f is None else f.time_s)
         if self.nav.reset_counter != self._last_reset_counter:
