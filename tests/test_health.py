@@ -39,6 +39,8 @@ def test_health_line_rates_fall_to_zero_and_say_how_long_ago_when_the_autopilot_
     line = svc.report.summary(last)
     assert line.startswith("imu 100Hz") and "att 50Hz" in line and "vpe 30Hz" in line, line
     assert "ago" not in line
+    line = svc.report.summary(last + 2.0)  # the operator's bar: 0 Hz and the age within 2 s of the stop
+    assert line.startswith("imu 0Hz rx ") and "(last 2.0 s ago)" in line and "att 0Hz" in line, line
     stopped = last + 20.3
     line = svc.report.summary(stopped)
     assert line.startswith("imu 0Hz rx ") and "(last 20.3 s ago) | gps" in line, line

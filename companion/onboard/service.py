@@ -40,7 +40,7 @@ from companion.onboard.tracks_in import TRACK_GAP_S, TrackInput
 log = logging.getLogger("companion")
 
 IMU_BY_AUTOPILOT = {mavlink.MAV_AUTOPILOT_PX4: "HIGHRES_IMU"}  # imu.message "auto"; any other autopilot: RAW_IMU
-HOST_RATE_WINDOW_S = 5.0  # the health rates: over this much host time, so they fall to 0 when a stream stops
+HOST_RATE_WINDOW_S = 2.0  # the health rates: over this much host time, so they fall to 0 when a stream stops
 
 
 # ArduPilot's EKF3 drops an external-nav sample that comes less than this after the one it took (extNavIntervalMin).
