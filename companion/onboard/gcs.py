@@ -479,6 +479,14 @@ class GroundStation:
         if event.get("op") == "reset":
             self.apply_reset(str(event.get("why", "")))
             return True
+        if event.get("op") == "reset_counter_base":  # what the flight's process read from its state directory
+            value = event.get("value")
+            if not isinstance(value, int) or isinstance(value, bool) or not 0 <= value <= 256:
+                return False
+            self.svc.reset_counter.base = value
+            if self.svc.rec is not None:
+                self.svc.rec.control_in(event)
+            return True
         p = BY_NAME.get(event.get("name")) if event.get("op") == "param" else None
         value = event.get("value")
         v = normalize(p, value) if p is not None and isinstance(value, int | float) else None

@@ -16,14 +16,17 @@ RESET_COUNTER_FILE = "vpe_reset_counter"  # in the state directory: the last res
 
 class ResetCounterStore:
     """``base``: what this process adds to its own resets; :meth:`sent` records each new value sent (atomically, so
-    the next process never reads half a number). Unreadable or unwritable files are counted, never fatal."""
+    the next process never reads half a number). Unreadable or unwritable files are counted, never fatal. A replay
+    touches no file: its base is the one the flight recorded (``/control/in`` op ``reset_counter_base``)."""
 
-    def __init__(self, state_directory: str, counters: Counter, warn: Callable[..., None]) -> None:
-        self._file = Path(state_directory) / RESET_COUNTER_FILE if state_directory else None
+    def __init__(
+        self, state_directory: str, counters: Counter, warn: Callable[..., None], replay: bool = False
+    ) -> None:
+        self._file = Path(state_directory) / RESET_COUNTER_FILE if state_directory and not replay else None
         self._counters = counters
         self._warn = warn
         self._sent: int | None = None
-        self.base = self._load() + 1
+        self.base = self._load() + 1 if not replay else 0
 
     def _load(self) -> int:
         """The last reset_counter a previous process sent, −1 when none did (or its file is unreadable: counted)."""

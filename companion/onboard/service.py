@@ -110,7 +110,9 @@ class CompanionService:
         self.zenoh_open = False  # the daemon's Zenoh session is open
         self._origin_jumps = 0
         self._warnings = LimitedWarnings(log)
-        self.reset_counter = ResetCounterStore(cfg.state_directory, self.counters, self._warnings.warn)
+        self.reset_counter = ResetCounterStore(cfg.state_directory, self.counters, self._warnings.warn, replay)
+        if recorder is not None and not replay:  # read from the host: an input of the flight, recorded as one
+            recorder.control_in({"op": "reset_counter_base", "value": self.reset_counter.base})
         self.tracks = TrackInput(
             cfg, self.counters, self._on_frame, self._filter_time, self.say, self._warnings.warn, recorder
         )
