@@ -10,7 +10,7 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-from sitl.procs import free_port, process, stop  # noqa: F401  (the benchmarks import them from here)
+from sitl.procs import SERVICE_READY_LINE, free_port, process, stop, wait_for_line  # noqa: F401  (imported from here)
 
 BIN = Path(sys.executable).parent
 ROOT = Path(__file__).resolve().parents[1]

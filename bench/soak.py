@@ -47,7 +47,16 @@ from itertools import pairwise, zip_longest
 from pathlib import Path
 
 sys.path[:0] = [str(Path(__file__).resolve().parent), str(Path(__file__).resolve().parents[1])]
-from benchlib import BIN, ROOT, free_port, proc_cpu_s, proc_memory_kb, process  # noqa: E402
+from benchlib import (  # noqa: E402
+    BIN,
+    ROOT,
+    SERVICE_READY_LINE,
+    free_port,
+    proc_cpu_s,
+    proc_memory_kb,
+    process,
+    wait_for_line,
+)
 
 from companion.onboard.health import Nav, Svc  # noqa: E402
 from companion.record.recording import recorded_outputs  # noqa: E402
@@ -337,7 +346,7 @@ def fly(out: Path, fl: Flight) -> None:
         (out / "rss.csv").open("w") as csv,
     ):
         csv.write("wall_s,sim_s,rss_kb,cpu_s,anon_kb,file_kb,shmem_kb\n")
-        time.sleep(1.5)  # the service listens first
+        wait_for_line(out / "companion.log", SERVICE_READY_LINE, cp)  # the service listens first
         if cp.poll() is not None:
             raise RuntimeError(f"companion run exited: {(out / 'companion.log').read_text()[-2000:]}")
         rss0 = memory_kb(cp.pid).get("rss")

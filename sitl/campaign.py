@@ -27,7 +27,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from sitl.procs import free_port, process, pty_pair
+from sitl.procs import SERVICE_READY_LINE, free_port, process, pty_pair, wait_for_line
 
 BIN = Path(sys.executable).parent
 
@@ -194,7 +194,10 @@ def fly(run: Run, out: Path) -> dict[str, Any]:
         sim += ["--link", sim_link]
         listening_sim = run.link == "tcp"  # the listening side starts first
         p_first = stack.enter_context(process(sim if listening_sim else comp, out / "first.log"))
-        time.sleep(1.5)
+        if listening_sim:
+            time.sleep(1.5)
+        else:
+            wait_for_line(out / "first.log", SERVICE_READY_LINE, p_first)
         p_second = stack.enter_context(process(comp if listening_sim else sim, out / "second.log"))
         p_sim, p_comp = (p_first, p_second) if listening_sim else (p_second, p_first)
         if run.camera == "frames":

@@ -83,3 +83,25 @@ def pty_pair() -> Iterator[tuple[str, str]]:
         for fd in (m1, s1, m2, s2):
             with contextlib.suppress(OSError):
                 os.close(fd)
+
+
+# What `companion run` logs once its autopilot link is open and its loop runs (companion/onboard/daemon.py).
+SERVICE_READY_LINE = "per-sample kernel:"
+
+
+def wait_for_line(path: Path, needle: str, proc: subprocess.Popen, timeout_s: float = 60.0) -> None:
+    """Block until the log ``path`` (written by ``proc``) holds ``needle``: a process's own word that it is ready,
+    instead of a guess at how long its start-up takes on a loaded machine. Raises if ``proc`` exits first or
+    ``timeout_s`` passes."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            if needle in path.read_text(errors="replace"):
+                return
+        except FileNotFoundError:
+            pass
+        if proc.poll() is not None:
+            raise RuntimeError(f"{proc.args[0]} exited ({proc.returncode}) before logging {needle!r}")
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"{path} holds no {needle!r} after {timeout_s:.0f} s")
+        time.sleep(0.05)

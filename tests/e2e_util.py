@@ -5,7 +5,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from sitl.procs import free_port, process, pty_pair  # noqa: F401  (the tests import them from here)
+from sitl.procs import SERVICE_READY_LINE, free_port, process, pty_pair, wait_for_line  # noqa: F401  (imported from here)
 
 BIN = Path(sys.executable).parent
 

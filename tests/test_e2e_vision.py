@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from .e2e_util import BIN, free_port, process
+from .e2e_util import BIN, SERVICE_READY_LINE, free_port, process, wait_for_line
 
 
 class SimClock:
@@ -107,8 +107,8 @@ def test_ideal_tracks_yaw(tmp_path: Path) -> None:
     alone and 0.14–0.15° beside the file's other tests (-n 2), 34–37 fused. Without vision the heading does not
     converge (8° and more)."""
     mport, zport, sport = _ports()
-    with process(_companion(tmp_path, mport, zport), tmp_path / "companion.log"):
-        time.sleep(1.5)
+    with process(_companion(tmp_path, mport, zport), tmp_path / "companion.log") as comp:
+        wait_for_line(tmp_path / "companion.log", SERVICE_READY_LINE, comp)
         r = subprocess.run(_sitl(tmp_path, mport, zport, sport, "tracks", 4.0), capture_output=True, timeout=120)
         assert r.returncode == 0, r.stdout[-2000:]
         time.sleep(0.5)
@@ -136,8 +136,8 @@ def test_rendered_frames_through_the_real_tracker(tmp_path: Path, restart: bool)
     mport, zport, sport = _ports()
     speedup = 2.0
     kill_at = restart_at = None
-    with process(_companion(tmp_path, mport, zport), tmp_path / "companion.log"):
-        time.sleep(1.5)
+    with process(_companion(tmp_path, mport, zport), tmp_path / "companion.log") as comp:
+        wait_for_line(tmp_path / "companion.log", SERVICE_READY_LINE, comp)
         sim_log = tmp_path / "sitl.log"
         with process(_sitl(tmp_path, mport, zport, sport, "frames", speedup), sim_log) as sim:
             if not restart:

@@ -962,7 +962,7 @@ def test_replay_of_a_flight_with_parameter_changes_and_a_reset_is_identical(tmp_
     assert nav_live["filter.reset"] == 1 and res.service.nav.counters["filter.reset"] == 1
     assert list(recorded_outputs(out)) == live  # every field of every output, bit for bit
     controls = _raw_topic(rec, TOPIC_CONTROL_IN)
-    assert [c["op"] for c in controls] == ["param", "param", "reset"], controls
+    assert [c["op"] for c in controls] == ["reset_counter_base", "param", "param", "reset"], controls
 
 
 def _raw_topic(path: Path, topic: str) -> list[dict]:

@@ -58,7 +58,7 @@ def short(tmp_path_factory) -> dict:
 def assert_soak(res: dict) -> None:
     """Every load-independent check of bench/soak.py, and looser versions of the load-dependent ones."""
     failed = {k: c for k, c in res["checks"].items() if not c["ok"] and k not in LOAD_DEPENDENT}
-    assert not failed, failed
+    assert not failed, {k: (c["what"], str(c["detail"])[:300]) for k, c in failed.items()}
     soak = _soak()
     late = {k for k in res["buffers"]["new_counter_names_after_warmup"]
             if not soak.LATE_NAMES.match(k.removeprefix("nav."))}  # fmt: skip

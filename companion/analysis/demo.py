@@ -14,16 +14,11 @@ import signal
 import socket
 import subprocess
 import sys
-import time
 from pathlib import Path
 
+from sitl.procs import SERVICE_READY_LINE, free_port, wait_for_line
+
 BIN = Path(sys.executable).parent
-
-
-def _free_port(kind: int = socket.SOCK_DGRAM) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _stop(p: subprocess.Popen) -> None:
@@ -44,8 +39,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--scenario", default="paper")
     args = p.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
-    port, zport, sport = _free_port(), _free_port(socket.SOCK_STREAM), _free_port(socket.SOCK_STREAM)
-    gport, fport = _free_port(), _free_port(socket.SOCK_STREAM)
+    port, zport, sport = free_port(), free_port(socket.SOCK_STREAM), free_port(socket.SOCK_STREAM)
+    gport, fport = free_port(), free_port(socket.SOCK_STREAM)
     score, health = args.out / "score.json", args.out / "health.json"
     logs = {name: (args.out / f"{name}.log").open("w") for name in ("companion", "camera")}
     comp = subprocess.Popen(
@@ -57,7 +52,7 @@ def main(argv: list[str] | None = None) -> int:
     )  # fmt: skip
     cam = None
     try:
-        time.sleep(1.0)
+        wait_for_line(args.out / "companion.log", SERVICE_READY_LINE, comp)  # listening before the flight starts
         print(
             f"companion run: MAVLink udpin:127.0.0.1:{port}, Zenoh tcp/127.0.0.1:{zport} (log {args.out}/companion.log)"
         )
