@@ -451,9 +451,13 @@ class _Loop:
 class _Rec:
     def __init__(self) -> None:
         self.tracks: list[int] = []
+        self.control: list[dict] = []
 
     def tracks_in(self, payload: bytes) -> None:
         self.tracks.append(len(payload))
+
+    def control_in(self, event: dict) -> None:
+        self.control.append(event)
 
     def state(self) -> dict:
         return {"state": "recording"}
