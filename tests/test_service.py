@@ -570,19 +570,6 @@ def test_imu_silence_is_a_state_announced_once_per_episode() -> None:
     assert svc.health()["imu_silent_s"] is None
 
 
-class _ControlRecorder:
-    """Takes what the service records on /control/in; everything else it is given is dropped."""
-
-    def __init__(self) -> None:
-        self.control: list[dict] = []
-
-    def control_in(self, event: dict) -> None:
-        self.control.append(event)
-
-    def __getattr__(self, name: str):
-        return lambda *a, **k: None
-
-
 def test_replay_takes_the_reset_counter_base_the_flight_recorded(tmp_path) -> None:
     """The flight's reset_counter goes on from the state directory's file (an input from the host): it is recorded,
     and a replay takes the recorded base instead of reading the replaying machine's file, so its
@@ -592,7 +579,7 @@ def test_replay_takes_the_reset_counter_base_the_flight_recorded(tmp_path) -> No
     (tmp_path / "vpe_reset_counter").write_text("16\n")
     cfg = load_config(None)
     cfg.state_directory = str(tmp_path)
-    rec = _ControlRecorder()
+    rec = _Rec()
     live = CompanionService(cfg, _Conn(), recorder=rec)
     assert live.reset_counter.base == 17 and rec.control == [{"op": "reset_counter_base", "value": 17}]
     (tmp_path / "vpe_reset_counter").write_text("200\n")  # the replaying machine's own file: never read
