@@ -476,12 +476,16 @@ def hand_takeoff(gcs: GroundStation, say: Callable[[str], None], alt_m: float = 
     say(f"EKF3 position at {rec.t_boot_s:.1f} s, AUTO")
 
 
-def companion_cmd(link_port: int, zenoh_port: int, workdir: Path) -> list[str]:
-    """``companion run`` on the SITL's SERIAL1, its state (persisted parameters, reset_counter) in ``workdir``."""
+def companion_cmd(link_port: int, zenoh_port: int, workdir: Path, vehicle: str = "plane") -> list[str]:
+    """``companion run`` on the SITL's SERIAL1, its state (persisted parameters, reset_counter) in ``workdir``,
+    configured as the README says for the vehicle: a multirotor never takes its course for its heading."""
     exe = Path(sys.executable).parent / "companion"
     base = [str(exe)] if exe.exists() else [sys.executable, "-m", "companion.cli"]
     conf = workdir / "companion.toml"
-    conf.write_text(f"state_directory = {json.dumps(str(workdir / 'state'))}\n")
+    text = f"state_directory = {json.dumps(str(workdir / 'state'))}\n"
+    if vehicle == "copter":
+        text += "\n[filter.heading]\nfrom_course = false\n"
+    conf.write_text(text)
     return [*base, "run", "--config", str(conf), "--link", f"tcp:127.0.0.1:{link_port}", "--zenoh-listen",
             f"tcp/127.0.0.1:{zenoh_port}", "--no-record", "--health-file", str(workdir / "health.json")]  # fmt: skip
 
@@ -502,7 +506,8 @@ def fly(plan: FlightPlan, workdir: Path, home: Sequence[float] = CANBERRA,
         gcs = GroundStation(s.port(0))
         stack.callback(gcs.close)
         zport = free_port(socket.SOCK_STREAM)
-        comp = stack.enter_context(process(companion_cmd(s.port(1), zport, workdir), workdir / "companion.log"))
+        comp_cmd = companion_cmd(s.port(1), zport, workdir, plan.vehicle)
+        comp = stack.enter_context(process(comp_cmd, workdir / "companion.log"))
         if plan.camera:
             env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
             stack.enter_context(process(camera_cmd(s.port(2), zport, home), workdir / "camera.log", env=env))
@@ -540,7 +545,7 @@ def fly(plan: FlightPlan, workdir: Path, home: Sequence[float] = CANBERRA,
                 rec.restart_s = rec.t_boot_s
                 rec.statustext.append((rec.t_boot_s, "test: companion killed and restarted"))
                 log = workdir / "companion-restarted.log"
-                comp = stack.enter_context(process(companion_cmd(s.port(1), zport, workdir), log))
+                comp = stack.enter_context(process(companion_cmd(s.port(1), zport, workdir, plan.vehicle), log))
                 rc_before = rec.vpe[-1][2] if rec.vpe else None
             if restarted and not sped_up and rec.vpe and rec.vpe[-1][2] != rc_before:
                 sped_up = True
