@@ -217,7 +217,7 @@ class Recorder:
 
 
 class GroundStation:
-    """The SERIAL0 link: a reader thread feeds a :class:`Recorder`; helpers set parameters, upload missions, arm."""
+    """The SERIAL0 link: a reader thread feeds a :class:`Recorder`; its methods set parameters, upload missions, arm."""
 
     def __init__(self, port: int, streams_hz: Mapping[int, float] | None = None) -> None:
         self.conn = connect(port)
