@@ -159,7 +159,7 @@ class Recorder:
     autopilot_att: list[tuple[float, float, float, float]] = field(default_factory=list)
     companion_att: list[tuple[float, float, float, float]] = field(default_factory=list)
     statustext: list[tuple[float, str]] = field(default_factory=list)
-    companion_heartbeat: list[tuple[float, int]] = field(default_factory=list)  # (t, system_status)
+    companion_heartbeat: list[tuple[float, int, int]] = field(default_factory=list)  # (t, system_status, heading)
     ekf_flags: list[tuple[float, int]] = field(default_factory=list)
     mission_seq: list[tuple[float, int]] = field(default_factory=list)
     modes: list[tuple[float, int, bool]] = field(default_factory=list)  # (t, custom_mode, armed)
@@ -190,7 +190,7 @@ class Recorder:
             self.statustext.append((self.t_boot_s, f"{m.get_srcComponent()}: {m.text}"))
         elif t == "HEARTBEAT":
             if comp == COMPANION_COMPONENT:
-                self.companion_heartbeat.append((self.t_boot_s, m.system_status))
+                self.companion_heartbeat.append((self.t_boot_s, m.system_status, m.custom_mode))
             elif comp == 1:
                 armed = bool(m.base_mode & mavutil.mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
                 if not self.modes or self.modes[-1][1:] != (m.custom_mode, armed):
@@ -323,13 +323,14 @@ class GroundStation:
         mode = self.conn.mode_mapping()[name]
         self.command(mavutil.mavlink.MAV_CMD_DO_SET_MODE, mavutil.mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, mode)
 
-    def arm(self, timeout_s: float = 120.0) -> None:
-        """Arm as soon as the prearm checks allow it (retried every 2 s); raises TimeoutError with the last refusals."""
+    def arm(self, timeout_s: float = 120.0, retry_s: float = 0.5) -> None:
+        """Arm as soon as the prearm checks allow it (retried every ``retry_s`` of wall time, which the speed-up
+        multiplies); raises TimeoutError with the last refusals."""
         end = time.monotonic() + timeout_s
         while time.monotonic() < end:
             if self.command(mavutil.mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1) == 0:
                 return
-            time.sleep(2.0)
+            time.sleep(retry_s)
         raise TimeoutError(f"not armed in {timeout_s} s: {[s for _, s in self.rec.texts('arm')][-5:]}")
 
     def close(self) -> None:
@@ -349,10 +350,12 @@ def offset(home: Sequence[float], north_m: float, east_m: float) -> tuple[float,
     return lat, home[1] + math.degrees(east_m / (6378137.0 * math.cos(math.radians(home[0]))))
 
 
-def plane_mission(home: Sequence[float] = CANBERRA, alt_m: float = 60.0, laps: int = 2) -> list[tuple]:
-    """Take off north, fly ``laps`` of a 1200 m × 500 m rectangle (long straight legs, four 90° turns), then land
-    back on the runway from the south."""
-    pts = [(900.0, 0.0), (900.0, 500.0), (-300.0, 500.0), (-300.0, 0.0)]
+def plane_mission(home: Sequence[float] = CANBERRA, alt_m: float = 60.0, laps: int = 2,
+                  lap_m: tuple[float, float] = (1200.0, 500.0)) -> list[tuple]:  # fmt: skip
+    """Take off north, fly ``laps`` of a ``lap_m`` (north × east) rectangle from 300 m south of home (long straight
+    legs, four 90° turns), then land back on the runway from the south."""
+    length, width = lap_m
+    pts = [(length - 300.0, 0.0), (length - 300.0, width), (-300.0, width), (-300.0, 0.0)]
     items: list[tuple] = [(NAV_WAYPOINT, 0, 0, home[0], home[1], 0.0),
                           (NAV_TAKEOFF, 12, 0, *offset(home, 200, 0), alt_m)]  # fmt: skip
     first = len(items)
@@ -364,14 +367,15 @@ def plane_mission(home: Sequence[float] = CANBERRA, alt_m: float = 60.0, laps: i
     return items
 
 
-def copter_mission(home: Sequence[float] = CANBERRA, alt_m: float = 20.0, side_m: float = 100.0) -> list[tuple]:
-    """Take off to ``alt_m``, hover 15 s, fly a square (with WP_YAW_BEHAVIOR 0 the nose stays put, so two legs
-    are sideways and one backwards), hover 10 s and land."""
+def copter_mission(home: Sequence[float] = CANBERRA, alt_m: float = 20.0, side_m: float = 100.0,
+                   hover_s: tuple[float, float] = (15.0, 10.0)) -> list[tuple]:  # fmt: skip
+    """Take off to ``alt_m``, hover ``hover_s[0]``, fly a square (with WP_YAW_BEHAVIOR 0 the nose stays put, so two
+    legs are sideways and one backwards), hover ``hover_s[1]`` and land."""
     items: list[tuple] = [(NAV_WAYPOINT, 0, 0, home[0], home[1], 0.0), (NAV_TAKEOFF, 0, 0, home[0], home[1], alt_m),
-                          (NAV_LOITER_TIME, 15, 0, home[0], home[1], alt_m)]  # fmt: skip
+                          (NAV_LOITER_TIME, hover_s[0], 0, home[0], home[1], alt_m)]  # fmt: skip
     for n, e in [(side_m, 0.0), (side_m, side_m), (0.0, side_m), (0.0, 0.0)]:
         items.append((NAV_WAYPOINT, 0, 0, *offset(home, n, e), alt_m))
-    items.append((NAV_LOITER_TIME, 10, 0, home[0], home[1], alt_m))
+    items.append((NAV_LOITER_TIME, hover_s[1], 0, home[0], home[1], alt_m))
     items.append((NAV_LAND, 0, 0, home[0], home[1], 0.0))
     return items
 
@@ -429,6 +433,10 @@ EXTNAV_PARAMS: dict[str, float] = {
     "ARMING_CHECK": (1 << 21) - 2 - (1 << 18),
 }  # fmt: skip
 MAV_CMD_SET_EKF_SOURCE_SET = 42007
+# ArduPilot stamps GPS_RAW_INT with the boot time its driver took the fix in (time_usec ≪ UNIX time), and the SITL's
+# receiver (SIM_GPS1_LAG_MS 100, 5 Hz) measured the position that long before: matched along the SIMSTATE track
+# in straight flight, every fix lies on the truth 68 ms (±2 ms) before its stamp, 164 ms before it arrives.
+SITL_GPS_DELAY_S = 0.068
 
 
 @dataclass
@@ -437,9 +445,14 @@ class FlightPlan:
     extnav: bool = False  # configuration 3 (else 1 + 2: EKF3 with its compass, the companion listening)
     speedup: float = 4.0
     laps: int = 1  # plane: rectangles flown
+    lap_m: tuple[float, float] = (1200.0, 500.0)  # plane: the rectangle, north × east
+    box_m: float = 100.0  # copter: the square's side
+    hover_s: tuple[float, float] = (15.0, 10.0)  # copter: the hovers before and after the square
     camera: bool = True
     restart_companion_at_s: float | None = None  # SIGKILL the companion at this boot time [s], start a new one
     max_wall_s: float = 600.0
+    landing_speedup: float | None = None  # plane: the speed-up from the start of the landing (after the scored part)
+    gps_delay_s: float = SITL_GPS_DELAY_S  # the companion's gps.delay_s
     params: dict[str, float] = field(default_factory=dict)  # more parameters, last word
 
 
@@ -476,13 +489,15 @@ def hand_takeoff(gcs: GroundStation, say: Callable[[str], None], alt_m: float = 
     say(f"EKF3 position at {rec.t_boot_s:.1f} s, AUTO")
 
 
-def companion_cmd(link_port: int, zenoh_port: int, workdir: Path, vehicle: str = "plane") -> list[str]:
+def companion_cmd(link_port: int, zenoh_port: int, workdir: Path, vehicle: str = "plane",
+                  gps_delay_s: float = SITL_GPS_DELAY_S) -> list[str]:  # fmt: skip
     """``companion run`` on the SITL's SERIAL1, its state (persisted parameters, reset_counter) in ``workdir``,
-    configured as the README says for the vehicle: a multirotor never takes its course for its heading."""
+    configured as the README says for the vehicle (a multirotor never takes its course for its heading) and for
+    the receiver (``gps.delay_s``: the fix's age at its GPS_RAW_INT stamp)."""
     exe = Path(sys.executable).parent / "companion"
     base = [str(exe)] if exe.exists() else [sys.executable, "-m", "companion.cli"]
     conf = workdir / "companion.toml"
-    text = f"state_directory = {json.dumps(str(workdir / 'state'))}\n"
+    text = f"state_directory = {json.dumps(str(workdir / 'state'))}\n\n[gps]\ndelay_s = {gps_delay_s!r}\n"
     if vehicle == "copter":
         text += "\n[filter.heading]\nfrom_course = false\n"
     conf.write_text(text)
@@ -500,23 +515,31 @@ def fly(plan: FlightPlan, workdir: Path, home: Sequence[float] = CANBERRA,
     """Fly ``plan`` to the end of its mission (disarmed after landing) and return what the ground station heard."""
     say = progress or (lambda _s: None)
     params = {**COMMON_PARAMS, **VEHICLE_PARAMS[plan.vehicle], **(EXTNAV_PARAMS if plan.extnav else {}), **plan.params}
-    mission = plane_mission(home, laps=plan.laps) if plan.vehicle == "plane" else copter_mission(home)
+    if plan.vehicle == "plane":
+        mission = plane_mission(home, laps=plan.laps, lap_m=plan.lap_m)
+    else:
+        mission = copter_mission(home, side_m=plan.box_m, hover_s=plan.hover_s)
     with contextlib.ExitStack() as stack:
         s = stack.enter_context(run_sitl(plan.vehicle, workdir / "sitl", params, plan.speedup, home))
-        gcs = GroundStation(s.port(0))
-        stack.callback(gcs.close)
+        # The companion and the camera first: they take seconds of wall time to import and start, while the SITL
+        # boots (GPS lock, EKF3 checks) in sim time.
         zport = free_port(socket.SOCK_STREAM)
-        comp_cmd = companion_cmd(s.port(1), zport, workdir, plan.vehicle)
+        comp_cmd = companion_cmd(s.port(1), zport, workdir, plan.vehicle, plan.gps_delay_s)
         comp = stack.enter_context(process(comp_cmd, workdir / "companion.log"))
         if plan.camera:
             env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
             stack.enter_context(process(camera_cmd(s.port(2), zport, home), workdir / "camera.log", env=env))
+        gcs = GroundStation(s.port(0))
+        stack.callback(gcs.close)
         if plan.extnav:
             gcs.command(MAV_CMD_SET_EKF_SOURCE_SET, 2)
         gcs.upload_mission(mission)
         gcs.rec.mission_cmds = [int(it[0]) for it in mission]
         say("mission uploaded")
         rec = gcs.rec
+        if not rec.companion_heartbeat:  # the companion listens from before take-off
+            gcs.wait_for(lambda m: m.get_type() == "HEARTBEAT" and m.get_srcComponent() == COMPANION_COMPONENT, 90.0)
+        say(f"companion heard at {rec.t_boot_s:.1f} s")
         if plan.vehicle == "copter" and plan.extnav:
             hand_takeoff(gcs, say)
         else:
@@ -525,12 +548,13 @@ def fly(plan: FlightPlan, workdir: Path, home: Sequence[float] = CANBERRA,
         say(f"armed at {rec.t_boot_s:.1f} s")
         if plan.vehicle == "plane":
             gcs.command(mavutil.mavlink.MAV_CMD_MISSION_START, 0, 0)
-        switched = restarted = sped_up = False
+        switched = restarted = sped_up = landing = False
+        land_seq = rec.mission_cmds.index(NAV_LAND)
         rc_before: int | None = None
         end = time.monotonic() + plan.max_wall_s
         while time.monotonic() < end:
             time.sleep(0.2)
-            if plan.extnav and not switched and any(st == 4 for _, st in rec.companion_heartbeat):
+            if plan.extnav and not switched and any(st == 4 for _, st, _ in rec.companion_heartbeat):
                 gcs.command(MAV_CMD_SET_EKF_SOURCE_SET, 1)
                 switched = True
                 rec.statustext.append((rec.t_boot_s, "test: EKF source set 1 (yaw from ExternalNav)"))
@@ -545,11 +569,14 @@ def fly(plan: FlightPlan, workdir: Path, home: Sequence[float] = CANBERRA,
                 rec.restart_s = rec.t_boot_s
                 rec.statustext.append((rec.t_boot_s, "test: companion killed and restarted"))
                 log = workdir / "companion-restarted.log"
-                comp = stack.enter_context(process(companion_cmd(s.port(1), zport, workdir, plan.vehicle), log))
+                comp = stack.enter_context(process(comp_cmd, log))
                 rc_before = rec.vpe[-1][2] if rec.vpe else None
             if restarted and not sped_up and rec.vpe and rec.vpe[-1][2] != rc_before:
                 sped_up = True
                 gcs.set_param("SIM_SPEEDUP", plan.speedup)
+            if plan.landing_speedup and not landing and rec.mission_seq and rec.mission_seq[-1][1] >= land_seq:
+                landing = True  # the plane's scored window ends here (flight_window)
+                gcs.set_param("SIM_SPEEDUP", plan.landing_speedup)
             if rec.modes and rec.modes[-1][2] is False and any(a for _, _, a in rec.modes):
                 say(f"disarmed at {rec.t_boot_s:.1f} s")
                 break
@@ -602,7 +629,7 @@ def summarize(rec: Recorder, vehicle: str, after_arm_s: float = 60.0) -> dict[st
     bad = ("bad ahrs", "ext nav", "failsafe", "lane switch", "switched to", "yaw reset", "emergency", "visodom")
     t_arm = next((t for t, _, armed in rec.modes if armed), math.nan)
     t_air = next((t for t, h in rec.relative_alt_m if t > t_arm and h > 1.0), None)
-    t_active = next((t for t, st in rec.companion_heartbeat if st == 4), None)
+    t_active = next((t for t, st, _ in rec.companion_heartbeat if st == 4), None)
     t_usable = math.inf if t_active is None else t_active
     hover = [score_attitude(rec, "companion", max(a, t_usable), b) for a, b in _segments(rec, NAV_LOITER_TIME)]
     return {
@@ -652,7 +679,8 @@ def main(argv: list[str] | None = None) -> int:
     a = p.parse_args(argv)
     rows = []
     for extnav in (False, True) if a.compare else (a.extnav,):
-        plan = FlightPlan(a.vehicle, extnav, a.speedup, a.laps, not a.no_camera, a.restart_at)
+        plan = FlightPlan(a.vehicle, extnav, a.speedup, a.laps, camera=not a.no_camera,
+                          restart_companion_at_s=a.restart_at)
         out = a.out / ("extnav" if extnav else "compass") if a.compare else a.out
         out.mkdir(parents=True, exist_ok=True)
         rec = fly(plan, out, progress=print)

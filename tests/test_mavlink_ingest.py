@@ -97,6 +97,15 @@ def test_gps_no_fix_and_epoch_time() -> None:
     assert gps_fix(epoch, None).reason == "no_time_reference"
     f = gps_fix(epoch, imu_time_s=100.0, epoch_delay_s=0.2).sample
     assert f.time_s == pytest.approx(99.8)
+    assert gps_fix(epoch, imu_time_s=100.0, epoch_delay_s=0.2, delay_s=0.07).sample.time_s == pytest.approx(99.8)
+
+
+def test_gps_boot_stamp_is_the_reception() -> None:
+    """A boot-time stamp (ArduPilot: when its driver received the fix) is the fix's time plus the receiver's
+    latency ``delay_s``; the UNIX-time rule is not applied to it."""
+    boot = _gps(time_usec=31_663_000)
+    assert gps_fix(boot, None).sample.time_s == pytest.approx(31.663)
+    assert gps_fix(boot, 40.0, epoch_delay_s=0.2, delay_s=0.07).sample.time_s == pytest.approx(31.593)
 
 
 def test_sitl_tlog_agrees_with_simstate() -> None:

@@ -79,9 +79,10 @@ class ImuIngest:
         return IngestResult(sample, "ok")
 
 
-def gps_fix(msg, imu_time_s: float | None, epoch_delay_s: float = 0.2) -> IngestResult:
-    """GPS_RAW_INT → :class:`GpsFix`. ArduPilot stamps GPS_RAW_INT with UNIX time: such fixes are put on the
-    autopilot clock at the latest IMU time minus ``epoch_delay_s`` (the receiver's typical latency)."""
+def gps_fix(msg, imu_time_s: float | None, epoch_delay_s: float = 0.2, delay_s: float = 0.0) -> IngestResult:
+    """GPS_RAW_INT → :class:`GpsFix`. A fix stamped in boot time (ArduPilot: when its driver received it) is put
+    ``delay_s`` before its stamp (the receiver's latency: ArduPilot's GPS1_DELAY_MS, PX4's EKF2_GPS_DELAY; 0 for a
+    stamp at the measurement). A fix stamped with UNIX time is put at the latest IMU time minus ``epoch_delay_s``."""
     if msg.fix_type < 3:
         return IngestResult(None, "no_3d_fix")
     if msg.time_usec >= EPOCH_LIKE_US:
@@ -89,7 +90,7 @@ def gps_fix(msg, imu_time_s: float | None, epoch_delay_s: float = 0.2) -> Ingest
             return IngestResult(None, "no_time_reference")
         t = imu_time_s - epoch_delay_s
     else:
-        t = msg.time_usec * 1e-6
+        t = msg.time_usec * 1e-6 - delay_s
     if msg.vel == UINT16_UNKNOWN or msg.cog == UINT16_UNKNOWN:
         vel = np.array([np.nan, np.nan, np.nan])
     else:

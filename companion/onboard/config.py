@@ -44,7 +44,10 @@ class ImuInputConfig:
 @dataclass
 class GpsInputConfig:
     rate_hz: float = 5.0  # requested GPS_RAW_INT rate
-    epoch_delay_s: float = 0.2  # for fixes stamped in UNIX time (ArduPilot): assumed age at arrival [s]
+    epoch_delay_s: float = 0.2  # for fixes stamped in UNIX time: assumed age at arrival [s]
+    # for fixes stamped in boot time: their age at the stamp, the receiver's latency (ArduPilot stamps a fix when
+    # its driver receives it: GPS1_DELAY_MS; PX4: EKF2_GPS_DELAY); 0 for a stamp at the measurement [s]
+    delay_s: float = 0.0
 
 
 @dataclass

@@ -95,6 +95,7 @@ SCHEMA: dict[str, Spec] = {
     "imu.timeout_s": _pos(3600.0, "s"),
     "gps.rate_hz": Spec(1.0, 20.0, "Hz"),
     "gps.epoch_delay_s": Spec(0.0, 0.5, "s"),
+    "gps.delay_s": Spec(0.0, 0.5, "s"),
     "outputs.attitude_hz": Spec(1.0, 200.0, "Hz"),
     "outputs.vision_position_hz": Spec(1.0, 50.0, "Hz"),
     "outputs.heartbeat_hz": _pos(10.0, "Hz"),

@@ -354,7 +354,8 @@ class CompanionService:
             self._emit(s.time_s)
 
     def _on_gps(self, msg) -> None:
-        self.take("gps", gps_fix(msg, self.nav.filter.time_s if self.nav.filter else None, self.cfg.gps.epoch_delay_s))
+        g = self.cfg.gps
+        self.take("gps", gps_fix(msg, self.nav.filter.time_s if self.nav.filter else None, g.epoch_delay_s, g.delay_s))
 
     def process_gps(self, fix) -> None:
         """One GPS fix in the core's type (see :meth:`process_imu`)."""
