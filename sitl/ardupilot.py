@@ -1,22 +1,18 @@
-"""ArduPilot SITL in the loop: start and stop ArduPlane/ArduCopter SITL processes on free loopback ports, talk to
-them as a ground station (parameters, missions, arming, truth from SIMSTATE) and score estimates against that truth.
+"""ArduPilot SITL in the loop: start and stop ArduPlane/ArduCopter SITL processes on free loopback ports and fly
+them with the companion (:func:`fly`, ``python -m sitl.ardupilot``).
 
 The binaries come from ``../shared/ardupilot`` (or ``$ARDUPILOT_SITL_DIR``); :func:`find_binary` says why when they
 are missing. Each SITL runs in its own scratch folder (it writes ``eeprom.bin``, ``logs/``, ``terrain/`` there) with
 its parameter files given as ``--defaults``. Ports: instance ``-I N`` listens on TCP 5760/5762/5763 + 10·N (SERIAL0,
 1, 2) and UDP 5501 + 10·N; :func:`free_instance` picks an N whose ports are all free. SERIAL0 is the ground station
-(this module), SERIAL1 the companion (``SERIAL1_PROTOCOL 2``), SERIAL2 the camera driver (:mod:`sitl.ardupilot_camera`).
-
-Truth: SIMSTATE has no timestamp. It is asked for at the same interval as ATTITUDE, so both leave in the same
-stream bucket of one scheduler tick, and each SIMSTATE is stamped with the ``time_boot_ms`` of the autopilot's
-ATTITUDE sent just before it (:class:`Recorder`).
+(:mod:`sitl.ardupilot_link`), SERIAL1 the companion (``SERIAL1_PROTOCOL 2``), SERIAL2 the camera driver
+(:mod:`sitl.ardupilot_camera`). Missions: :mod:`sitl.ardupilot_mission`; scoring: :mod:`sitl.ardupilot_score`.
 """
 
 from __future__ import annotations
 
 import contextlib
 import dataclasses
-import itertools
 import json
 import math
 import os
@@ -24,26 +20,17 @@ import signal
 import socket
 import subprocess
 import sys
-import threading
 import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
-import numpy as np
-
-from . import score
+from .ardupilot_link import COMPANION_COMPONENT, GroundStation, Recorder, mavutil
+from .ardupilot_mission import CANBERRA, NAV_LAND, copter_mission, hand_takeoff, plane_mission
+from .ardupilot_score import comparison_table, summarize
 from .procs import free_port, process
 
-os.environ.setdefault("MAVLINK20", "1")
-from pymavlink import mavutil
-
 VEHICLES = {"plane": ("arduplane", "plane", "plane.parm"), "copter": ("arducopter", "+", "copter.parm")}
-CANBERRA = (-35.363261, 149.165230, 584.0, 353.0)  # ArduPilot's autotest home: lat, lon [deg], alt [m], heading
-COMPANION_COMPONENT = 197
-ATTITUDE, SIMSTATE, SIM_STATE, SYSTEM_TIME, GLOBAL_POSITION_INT = 30, 164, 108, 2, 33
-EKF_STATUS_REPORT, MISSION_CURRENT, HEARTBEAT = 193, 42, 0
 
 
 class SitlUnavailableError(RuntimeError):
@@ -136,275 +123,6 @@ def _wait_listening(s: Sitl, timeout_s: float) -> None:
     raise RuntimeError(f"ArduPilot SITL did not listen on {s.port(0)} within {timeout_s} s")
 
 
-def connect(port: int, source_system: int = 255, timeout_s: float = 20.0) -> Any:
-    """A pymavlink MAVLink 2 connection to a SITL serial port (retried while the SITL opens it)."""
-    end = time.monotonic() + timeout_s
-    while True:
-        try:
-            return mavutil.mavlink_connection(f"tcp:127.0.0.1:{port}", source_system=source_system, autoreconnect=True)
-        except OSError:
-            if time.monotonic() > end:
-                raise
-            time.sleep(0.2)
-
-
-# ---- the ground-station side ------------------------------------------------------------------------------------
-
-
-@dataclass
-class Recorder:
-    """Everything the ground-station link hears, stamped with autopilot boot time [s]."""
-
-    truth: list[tuple[float, float, float, float, float, float, float]] = field(default_factory=list)  # t r p y lat lon
-    autopilot_att: list[tuple[float, float, float, float]] = field(default_factory=list)
-    companion_att: list[tuple[float, float, float, float]] = field(default_factory=list)
-    statustext: list[tuple[float, str]] = field(default_factory=list)
-    companion_heartbeat: list[tuple[float, int, int]] = field(default_factory=list)  # (t, system_status, heading)
-    ekf_flags: list[tuple[float, int]] = field(default_factory=list)
-    mission_seq: list[tuple[float, int]] = field(default_factory=list)
-    modes: list[tuple[float, int, bool]] = field(default_factory=list)  # (t, custom_mode, armed)
-    relative_alt_m: list[tuple[float, float]] = field(default_factory=list)
-    vpe: list[tuple[float, float, int]] = field(default_factory=list)  # companion VPE (boot t, usec [s], reset)
-    timesync: dict[str, int] = field(default_factory=dict)  # TIMESYNC seen per "sys:comp tc1=0|tc1>0"
-    t_boot_s: float = 0.0  # the newest autopilot time heard
-    mission_cmds: list[int] = field(default_factory=list)  # the uploaded mission's commands, by sequence number
-    restart_s: float | None = None  # when the companion was killed and started again
-    _last_att_ms: int | None = None
-
-    def on_message(self, m: Any) -> None:
-        t = m.get_type()
-        comp = m.get_srcComponent()
-        if t == "ATTITUDE":
-            row = (m.time_boot_ms * 1e-3, m.roll, m.pitch, m.yaw)
-            if comp == COMPANION_COMPONENT:
-                self.companion_att.append(row)
-            elif comp == 1:
-                self._last_att_ms = m.time_boot_ms
-                self.t_boot_s = max(self.t_boot_s, row[0])
-                self.autopilot_att.append(row)
-        elif t == "SIMSTATE" and self._last_att_ms is not None:
-            self.truth.append((self._last_att_ms * 1e-3, m.roll, m.pitch, m.yaw, m.lat * 1e-7, m.lng * 1e-7, math.nan))
-        elif t == "SYSTEM_TIME" and comp == 1:
-            self.t_boot_s = max(self.t_boot_s, m.time_boot_ms * 1e-3)
-        elif t == "STATUSTEXT":
-            self.statustext.append((self.t_boot_s, f"{m.get_srcComponent()}: {m.text}"))
-        elif t == "HEARTBEAT":
-            if comp == COMPANION_COMPONENT:
-                self.companion_heartbeat.append((self.t_boot_s, m.system_status, m.custom_mode))
-            elif comp == 1:
-                armed = bool(m.base_mode & mavutil.mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
-                if not self.modes or self.modes[-1][1:] != (m.custom_mode, armed):
-                    self.modes.append((self.t_boot_s, m.custom_mode, armed))
-        elif t == "EKF_STATUS_REPORT":
-            if not self.ekf_flags or self.ekf_flags[-1][1] != m.flags:
-                self.ekf_flags.append((self.t_boot_s, m.flags))
-        elif t == "MISSION_CURRENT":
-            if not self.mission_seq or self.mission_seq[-1][1] != m.seq:
-                self.mission_seq.append((self.t_boot_s, m.seq))
-        elif t == "VISION_POSITION_ESTIMATE" and comp == COMPANION_COMPONENT:
-            self.vpe.append((self.t_boot_s, m.usec * 1e-6, int(getattr(m, "reset_counter", 0))))
-        elif t == "TIMESYNC":
-            key = f"{m.get_srcSystem()}:{comp} {'answer' if m.tc1 else 'request'}"
-            self.timesync[key] = self.timesync.get(key, 0) + 1
-        elif t == "GLOBAL_POSITION_INT" and comp == 1:
-            self.relative_alt_m.append((m.time_boot_ms * 1e-3, m.relative_alt * 1e-3))
-
-    def to_json(self) -> dict[str, Any]:
-        return {k: v for k, v in dataclasses.asdict(self).items() if not k.startswith("_")}
-
-    def texts(self, needle: str) -> list[tuple[float, str]]:
-        return [(t, s) for t, s in self.statustext if needle.lower() in s.lower()]
-
-
-class GroundStation:
-    """The SERIAL0 link: a reader thread feeds a :class:`Recorder`; its methods set parameters, upload missions, arm."""
-
-    def __init__(self, port: int, streams_hz: Mapping[int, float] | None = None) -> None:
-        self.conn = connect(port)
-        self.rec = Recorder()
-        self._lock = threading.Lock()
-        self._waiters: list[tuple[Callable[[Any], bool], list[Any], threading.Event]] = []
-        self._mission: list[Any] | None = None
-        self._stop = threading.Event()
-        self.target = (1, 1)
-        self._thread = threading.Thread(target=self._run, name="ardupilot-gcs", daemon=True)
-        self._thread.start()
-        self.wait_for(lambda m: m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1, 30.0)
-        rates = streams_hz or {ATTITUDE: 25.0, SIMSTATE: 25.0, SYSTEM_TIME: 2.0, EKF_STATUS_REPORT: 2.0,
-                               MISSION_CURRENT: 2.0, GLOBAL_POSITION_INT: 5.0}  # fmt: skip
-        self._rates = dict(rates)
-        self.request_streams()
-
-    def request_streams(self) -> None:
-        for msg_id, hz in self._rates.items():
-            self.command(mavutil.mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / hz, wait=False)
-
-    def _run(self) -> None:
-        while not self._stop.is_set():
-            try:
-                m = self.conn.recv_match(blocking=True, timeout=0.2)
-            except (OSError, ValueError):
-                time.sleep(0.05)
-                continue
-            if m is None or m.get_type() == "BAD_DATA":
-                continue
-            with self._lock:
-                self.rec.on_message(m)
-                for pred, box, ev in list(self._waiters):
-                    if not ev.is_set() and pred(m):
-                        box.append(m)
-                        ev.set()
-            mission = self._mission
-            if m.get_type() in ("MISSION_REQUEST_INT", "MISSION_REQUEST") and mission and m.seq < len(mission):
-                self.conn.mav.send(mission[m.seq])
-
-    def wait_for(self, pred: Callable[[Any], bool], timeout_s: float) -> Any:
-        """The first message from now on for which ``pred`` holds; raises TimeoutError (wall time)."""
-        box: list[Any] = []
-        ev = threading.Event()
-        with self._lock:
-            self._waiters.append((pred, box, ev))
-        try:
-            if not ev.wait(timeout_s):
-                raise TimeoutError(f"no matching message in {timeout_s} s")
-            return box[0]
-        finally:
-            with self._lock:
-                self._waiters.remove((pred, box, ev))
-
-    def command(self, cmd: int, *params: float, wait: bool = True, timeout_s: float = 5.0) -> int | None:
-        """COMMAND_LONG to the autopilot; with ``wait`` its COMMAND_ACK result."""
-        p = [float(x) for x in params] + [0.0] * (7 - len(params))
-        if not wait:
-            self.conn.mav.command_long_send(*self.target, cmd, 0, *p)
-            return None
-        for _ in range(3):
-            self.conn.mav.command_long_send(*self.target, cmd, 0, *p)
-            try:
-                ack = self.wait_for(lambda m: m.get_type() == "COMMAND_ACK" and m.command == cmd, timeout_s)
-                return int(ack.result)
-            except TimeoutError:
-                continue
-        raise TimeoutError(f"no COMMAND_ACK for command {cmd}")
-
-    def set_param(self, name: str, value: float, timeout_s: float = 5.0) -> None:
-        for _ in range(3):
-            self.conn.mav.param_set_send(*self.target, name.encode(), float(value),
-                                         mavutil.mavlink.MAV_PARAM_TYPE_REAL32)  # fmt: skip
-            with contextlib.suppress(TimeoutError):
-                self.wait_for(lambda m: m.get_type() == "PARAM_VALUE" and m.param_id == name, timeout_s)
-                return
-        raise TimeoutError(f"parameter {name} not acknowledged")
-
-    def upload_mission(self, items: Sequence[tuple], timeout_s: float = 60.0) -> None:
-        """Upload (command, p1, p2, lat [deg], lon [deg], alt [m, relative]) items; item 0 is home (ignored)."""
-        msgs = []
-        for seq, (cmd, p1, p2, lat, lon, alt) in enumerate(items):
-            msgs.append(self.conn.mav.mission_item_int_encode(
-                *self.target, seq, mavutil.mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, cmd, 0, 1, p1, p2, 0, 0,
-                round(lat * 1e7), round(lon * 1e7), alt, mavutil.mavlink.MAV_MISSION_TYPE_MISSION))  # fmt: skip
-        self._mission = msgs
-        end, last = time.monotonic() + timeout_s, None
-        try:
-            while time.monotonic() < end:
-                self.conn.mav.mission_count_send(*self.target, len(msgs), mavutil.mavlink.MAV_MISSION_TYPE_MISSION)
-                try:
-                    last = self.wait_for(lambda m: m.get_type() == "MISSION_ACK" and m.get_srcComponent() == 1, 10.0)
-                except TimeoutError:
-                    continue
-                if last.type == mavutil.mavlink.MAV_MISSION_ACCEPTED:
-                    return
-                time.sleep(2.0)  # NO_SPACE until the autopilot has loaded its mission storage after boot
-            raise TimeoutError(f"mission not accepted in {timeout_s} s (last answer {last})")
-        finally:
-            self._mission = None
-
-    def set_mode(self, name: str) -> None:
-        mode = self.conn.mode_mapping()[name]
-        self.command(mavutil.mavlink.MAV_CMD_DO_SET_MODE, mavutil.mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, mode)
-
-    def arm(self, timeout_s: float = 120.0, retry_s: float = 0.5) -> None:
-        """Arm as soon as the prearm checks allow it (retried every ``retry_s`` of wall time, which the speed-up
-        multiplies); raises TimeoutError with the last refusals."""
-        end = time.monotonic() + timeout_s
-        while time.monotonic() < end:
-            if self.command(mavutil.mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1) == 0:
-                return
-            time.sleep(retry_s)
-        raise TimeoutError(f"not armed in {timeout_s} s: {[s for _, s in self.rec.texts('arm')][-5:]}")
-
-    def close(self) -> None:
-        self._stop.set()
-        self._thread.join(timeout=2)
-        self.conn.close()
-
-
-# ---- missions ---------------------------------------------------------------------------------------------------
-
-NAV_WAYPOINT, NAV_LOITER_TIME, NAV_LAND, NAV_TAKEOFF, DO_JUMP = 16, 19, 21, 22, 177
-
-
-def offset(home: Sequence[float], north_m: float, east_m: float) -> tuple[float, float]:
-    """(lat, lon) [deg] of a point north/east of home (flat Earth: missions span a few km)."""
-    lat = home[0] + math.degrees(north_m / 6378137.0)
-    return lat, home[1] + math.degrees(east_m / (6378137.0 * math.cos(math.radians(home[0]))))
-
-
-def plane_mission(home: Sequence[float] = CANBERRA, alt_m: float = 60.0, laps: int = 2,
-                  lap_m: tuple[float, float] = (1200.0, 500.0)) -> list[tuple]:  # fmt: skip
-    """Take off north, fly ``laps`` of a ``lap_m`` (north × east) rectangle from 300 m south of home (long straight
-    legs, four 90° turns), then land back on the runway from the south."""
-    length, width = lap_m
-    pts = [(length - 300.0, 0.0), (length - 300.0, width), (-300.0, width), (-300.0, 0.0)]
-    items: list[tuple] = [(NAV_WAYPOINT, 0, 0, home[0], home[1], 0.0),
-                          (NAV_TAKEOFF, 12, 0, *offset(home, 200, 0), alt_m)]  # fmt: skip
-    first = len(items)
-    items += [(NAV_WAYPOINT, 0, 0, *offset(home, n, e), alt_m) for n, e in pts]
-    if laps > 1:
-        items.append((DO_JUMP, first, laps - 1, 0.0, 0.0, 0.0))
-    items.append((NAV_WAYPOINT, 0, 0, *offset(home, -500, 0), 30.0))
-    items.append((NAV_LAND, 0, 0, *offset(home, 300, 0), 0.0))
-    return items
-
-
-def copter_mission(home: Sequence[float] = CANBERRA, alt_m: float = 20.0, side_m: float = 100.0,
-                   hover_s: tuple[float, float] = (15.0, 10.0)) -> list[tuple]:  # fmt: skip
-    """Take off to ``alt_m``, hover ``hover_s[0]``, fly a square (with WP_YAW_BEHAVIOR 0 the nose stays put, so two
-    legs are sideways and one backwards), hover ``hover_s[1]`` and land."""
-    items: list[tuple] = [(NAV_WAYPOINT, 0, 0, home[0], home[1], 0.0), (NAV_TAKEOFF, 0, 0, home[0], home[1], alt_m),
-                          (NAV_LOITER_TIME, hover_s[0], 0, home[0], home[1], alt_m)]  # fmt: skip
-    for n, e in [(side_m, 0.0), (side_m, side_m), (0.0, side_m), (0.0, 0.0)]:
-        items.append((NAV_WAYPOINT, 0, 0, *offset(home, n, e), alt_m))
-    items.append((NAV_LOITER_TIME, hover_s[1], 0, home[0], home[1], alt_m))
-    items.append((NAV_LAND, 0, 0, home[0], home[1], 0.0))
-    return items
-
-
-# ---- scoring ----------------------------------------------------------------------------------------------------
-
-
-def truth_arrays(rec: Recorder) -> tuple[np.ndarray, np.ndarray]:
-    """(t, euler) of the SIMSTATE truth, t strictly increasing (repeats of one stamp dropped)."""
-    a = np.array([r[:4] for r in rec.truth], float).reshape(-1, 4)
-    keep = np.concatenate([[True], np.diff(a[:, 0]) > 0]) if len(a) else np.zeros(0, bool)
-    return a[keep, 0], a[keep, 1:4]
-
-
-def score_attitude(rec: Recorder, which: str, after_s: float, end_s: float = math.inf) -> dict[str, Any]:
-    """Roll/pitch/yaw RMS and max |yaw| of ``which`` ("autopilot" or "companion") vs truth over [after, end]."""
-    rows = rec.autopilot_att if which == "autopilot" else rec.companion_att
-    est = np.array(rows, float).reshape(-1, 4)
-    t_tr, e_tr = truth_arrays(rec)
-    if not len(t_tr):
-        est = est[:0]
-    est = est[(est[:, 0] >= max(after_s, t_tr[0] if len(t_tr) else 0.0)) & (est[:, 0] <= min(end_s, t_tr[-1]))]
-    truth = score.interp_euler(t_tr, e_tr, est[:, 0]) if len(est) else np.zeros((0, 3))
-    err = score.attitude_errors_deg(est[:, 1:4], truth)
-    out = score.attitude_summary(est[:, 0], err, after_s)
-    out["roll_pitch_abs_max_deg"] = float(np.max(np.abs(err[:, :2]))) if len(err) else None
-    return out
-
-
 # ---- one flight ---------------------------------------------------------------------------------------------------
 
 COMMON_PARAMS: dict[str, float] = {
@@ -433,10 +151,11 @@ EXTNAV_PARAMS: dict[str, float] = {
     "ARMING_CHECK": (1 << 21) - 2 - (1 << 18),
 }  # fmt: skip
 MAV_CMD_SET_EKF_SOURCE_SET = 42007
-# ArduPilot stamps GPS_RAW_INT with the boot time its driver took the fix in (time_usec ≪ UNIX time), and the SITL's
-# receiver (SIM_GPS1_LAG_MS 100, 5 Hz) measured the position that long before: matched along the SIMSTATE track
-# in straight flight, every fix lies on the truth 68 ms (±2 ms) before its stamp, 164 ms before it arrives.
-SITL_GPS_DELAY_S = 0.068
+# ArduPilot stamps GPS_RAW_INT with the boot time its driver took the fix in (time_usec ≪ UNIX time, not the UNIX
+# time MAVLink allows), and the SITL's receiver (SIM_GPS1_LAG_MS 100, 5 Hz) measured the position before that:
+# matched along the SIMSTATE track (gps_stamp_lag_s), 918 fixes of a plane lap lie on the truth 83 ms before their
+# stamp (78–85 ms), which is itself 81–121 ms before the fix reaches a link.
+SITL_GPS_DELAY_S = 0.083
 
 
 @dataclass
@@ -456,37 +175,15 @@ class FlightPlan:
     params: dict[str, float] = field(default_factory=dict)  # more parameters, last word
 
 
-EKF_POS_HORIZ_ABS = 16
-
-
-def hand_takeoff(gcs: GroundStation, say: Callable[[str], None], alt_m: float = 15.0, timeout_s: float = 120.0) -> None:
-    """A copter without a compass: EKF3 has no yaw on the ground, so no position and no AUTO. Arm in ALT_HOLD,
-    climb on RC override, fly forward and back (the accelerations let EKF3's GSF find the yaw, and the companion
-    its heading from the course) until EKF3 reports an absolute horizontal position, then hand over to AUTO."""
-    rec = gcs.rec
-
-    def rc(roll: int = 1500, pitch: int = 1500, throttle: int = 1500) -> None:
-        gcs.conn.mav.rc_channels_override_send(*gcs.target, roll, pitch, throttle, 1500, 0, 0, 0, 0)
-
-    gcs.set_mode("ALT_HOLD")
-    gcs.arm()
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end and not (rec.relative_alt_m and rec.relative_alt_m[-1][1] >= alt_m):
-        rc(throttle=1800)
-        time.sleep(0.1)
-    say(f"climbed to {alt_m} m at {rec.t_boot_s:.1f} s")
-    t0 = rec.t_boot_s
-    while time.monotonic() < end and not (rec.ekf_flags and rec.ekf_flags[-1][1] & EKF_POS_HORIZ_ABS):
-        rc(pitch=1300 if int((rec.t_boot_s - t0) // 8.0) % 2 == 0 else 1700)  # 8 s forward, 8 s back (sim time)
-        time.sleep(0.1)
-    for _ in range(5):
-        rc()
-        time.sleep(0.1)
-    if not (rec.ekf_flags and rec.ekf_flags[-1][1] & EKF_POS_HORIZ_ABS):
-        raise TimeoutError(f"EKF3 had no horizontal position in {timeout_s} s of hand flying")
-    gcs.set_mode("AUTO")
-    gcs.conn.mav.rc_channels_override_send(*gcs.target, 0, 0, 0, 0, 0, 0, 0, 0)  # 0: back to the RC input
-    say(f"EKF3 position at {rec.t_boot_s:.1f} s, AUTO")
+def short_plan(vehicle: str, extnav: bool = False) -> FlightPlan:
+    """The ``make test`` flight of ``vehicle``: the full flight's configuration on a smaller lap (900 m × 400 m) or
+    box (50 m, hovers of 10 s and 8 s, the slow final descent from 3 m instead of 10 m), the plane's landing (after
+    its scored window) at speed-up 12 and disarmed 2 s after touch-down. The flight itself stays at speed-up 4:
+    above it the companion's vision falls behind on a loaded 2-core machine (frames superseded)."""
+    if vehicle == "plane":
+        return FlightPlan(vehicle, extnav, lap_m=(900.0, 400.0), landing_speedup=12.0,
+                          params={"LAND_DISARMDELAY": 2})  # fmt: skip
+    return FlightPlan(vehicle, extnav, box_m=50.0, hover_s=(10.0, 8.0), params={"LAND_ALT_LOW": 300})
 
 
 def companion_cmd(link_port: int, zenoh_port: int, workdir: Path, vehicle: str = "plane",
@@ -526,9 +223,11 @@ def fly(plan: FlightPlan, workdir: Path, home: Sequence[float] = CANBERRA,
         zport = free_port(socket.SOCK_STREAM)
         comp_cmd = companion_cmd(s.port(1), zport, workdir, plan.vehicle, plan.gps_delay_s)
         comp = stack.enter_context(process(comp_cmd, workdir / "companion.log"))
+        others = [s.proc]
         if plan.camera:
             env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
-            stack.enter_context(process(camera_cmd(s.port(2), zport, home), workdir / "camera.log", env=env))
+            others.append(stack.enter_context(process(camera_cmd(s.port(2), zport, home), workdir / "camera.log",
+                                                      env=env)))  # fmt: skip
         gcs = GroundStation(s.port(0))
         stack.callback(gcs.close)
         if plan.extnav:
@@ -582,85 +281,10 @@ def fly(plan: FlightPlan, workdir: Path, home: Sequence[float] = CANBERRA,
                 break
         else:
             raise TimeoutError(f"the mission did not end in {plan.max_wall_s} s (boot time {rec.t_boot_s:.1f} s)")
+        for p in (comp, *others):  # all at once: each takes seconds to stop, which the exit would add up
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
         return rec
-
-
-def flight_window(rec: Recorder, vehicle: str, after_arm_s: float = 60.0) -> tuple[float, float]:
-    """The scored window [arm + after_arm_s, end]: the end is the start of the landing (the mission reaching its
-    NAV_LAND item) for a plane (its flare and roll-out are not the cruise we compare), touch-down for a copter."""
-    t_arm = next((t for t, _, armed in rec.modes if armed), math.nan)
-    land_seq = rec.mission_cmds.index(NAV_LAND) if NAV_LAND in rec.mission_cmds else math.inf
-    t_land = next((t for t, q in rec.mission_seq if q >= land_seq), rec.t_boot_s)
-    if vehicle == "copter":
-        t_land = next((t for t, h in rec.relative_alt_m if t > t_land and h < 0.5), rec.t_boot_s)
-    return t_arm + after_arm_s, t_land
-
-
-def _segments(rec: Recorder, cmd: int) -> list[tuple[float, float]]:
-    """Boot-time spans during which the mission's current item had command ``cmd``."""
-    out, seq = [], [*rec.mission_seq, (rec.t_boot_s, -1)]
-    for (t0, q), (t1, _) in itertools.pairwise(seq):
-        if 0 <= q < len(rec.mission_cmds) and rec.mission_cmds[q] == cmd:
-            out.append((t0, t1))
-    return out
-
-
-def vpe_spacing_ms(rec: Recorder) -> float | None:
-    """The smallest interval between the companion's VISION_POSITION_ESTIMATE stamps [ms] (EKF3 drops samples
-    < 20 ms apart), within each reset_counter."""
-    gaps = []
-    for rc in {r for _, _, r in rec.vpe}:
-        us = np.sort([u for _, u, r in rec.vpe if r == rc])
-        gaps += np.diff(us).tolist()
-    return 1e3 * min(gaps) if gaps else None
-
-
-def _vpe_back_s(rec: Recorder) -> float | None:
-    """From the restart to the first VISION_POSITION_ESTIMATE of the new process (a new reset_counter) [s]."""
-    if rec.restart_s is None:
-        return None
-    old = {r for t, _, r in rec.vpe if t <= rec.restart_s}
-    return next((t - rec.restart_s for t, _, r in rec.vpe if t > rec.restart_s and r not in old), None)
-
-
-def summarize(rec: Recorder, vehicle: str, after_arm_s: float = 60.0) -> dict[str, Any]:
-    """EKF3's and the companion's attitude errors over :func:`flight_window`, and what the autopilot said."""
-    lo, hi = flight_window(rec, vehicle, after_arm_s)
-    bad = ("bad ahrs", "ext nav", "failsafe", "lane switch", "switched to", "yaw reset", "emergency", "visodom")
-    t_arm = next((t for t, _, armed in rec.modes if armed), math.nan)
-    t_air = next((t for t, h in rec.relative_alt_m if t > t_arm and h > 1.0), None)
-    t_active = next((t for t, st, _ in rec.companion_heartbeat if st == 4), None)
-    t_usable = math.inf if t_active is None else t_active
-    hover = [score_attitude(rec, "companion", max(a, t_usable), b) for a, b in _segments(rec, NAV_LOITER_TIME)]
-    return {
-        "window_s": [lo, hi],
-        "autopilot": score_attitude(rec, "autopilot", lo, hi),
-        "companion": score_attitude(rec, "companion", lo, hi),
-        "autopilot_texts": [f"{t:.1f} {s}" for t, s in rec.statustext if any(b in s.lower() for b in bad)],
-        "armed_s": t_arm,
-        "airborne_s": t_air,
-        "companion_active_s": t_active,
-        "heading_after_takeoff_s": None if t_air is None or t_active is None else t_active - t_air,
-        "hover": hover,
-        "vpe_min_spacing_ms": vpe_spacing_ms(rec),
-        "vpe_reset_counters": sorted({r for _, _, r in rec.vpe}),
-        "restart_s": rec.restart_s,
-        "vpe_back_after_restart_s": _vpe_back_s(rec),
-        "timesync": rec.timesync,
-        "landed": bool(rec.modes and not rec.modes[-1][2]),
-    }
-
-
-def comparison_table(rows: Sequence[tuple[str, Mapping[str, Any]]]) -> str:
-    """A Markdown table of (label, attitude summary) rows: roll, pitch, yaw RMS and max |yaw| [deg]."""
-    def f(x: float | None) -> str:
-        return "–" if x is None else f"{x:.2f}°"
-
-    out = ["| | roll RMS | pitch RMS | yaw RMS | yaw max |", "|---|---|---|---|---|"]
-    for label, a in rows:
-        out.append(f"| {label} | {f(a['roll_rms_deg'])} | {f(a['pitch_rms_deg'])} | {f(a['yaw_rms_deg'])} "
-                   f"| {f(a['yaw_abs_max_deg'])} |")  # fmt: skip
-    return "\n".join(out)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -674,13 +298,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--laps", type=int, default=1)
     p.add_argument("--speedup", type=float, default=4.0)
     p.add_argument("--no-camera", action="store_true")
+    p.add_argument("--short", action="store_true", help="the make-test flight (short_plan): smaller lap or box")
     p.add_argument("--restart-at", type=float, default=None, metavar="S", help="SIGKILL + restart the companion")
     p.add_argument("--out", type=Path, required=True)
     a = p.parse_args(argv)
     rows = []
     for extnav in (False, True) if a.compare else (a.extnav,):
-        plan = FlightPlan(a.vehicle, extnav, a.speedup, a.laps, camera=not a.no_camera,
-                          restart_companion_at_s=a.restart_at)
+        plan = short_plan(a.vehicle, extnav) if a.short else FlightPlan(a.vehicle, extnav, laps=a.laps)
+        plan = dataclasses.replace(plan, speedup=a.speedup, camera=not a.no_camera, restart_companion_at_s=a.restart_at)
         out = a.out / ("extnav" if extnav else "compass") if a.compare else a.out
         out.mkdir(parents=True, exist_ok=True)
         rec = fly(plan, out, progress=print)

@@ -73,7 +73,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     home = [float(x) for x in args.home.split(",")[:3]]
 
-    from . import ardupilot
+    from . import ardupilot_link as ardupilot
 
     model = make_scenario("paper").camera
     rng = np.random.default_rng(np.random.SeedSequence([args.seed, 17]))

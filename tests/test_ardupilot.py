@@ -1,8 +1,8 @@
 """ArduPilot SITL in the loop (sitl/ardupilot.py): the harness's pure parts, then real flights.
 
 The flights need the SITL binaries of ../shared/ardupilot (or $ARDUPILOT_SITL_DIR); without them they are skipped,
-saying where they were looked for. One short flight of each vehicle runs in ``make test`` (plane: configuration 3,
-copter: 1 + 2, about a minute each at speed-up 4); the others are marked slow. Measured figures: docs/ardupilot.md.
+saying where they were looked for. One short flight of each vehicle runs in ``make test`` (``ap.short_plan``:
+plane configuration 3, copter 1 + 2); the full ones are marked slow. Measured figures: docs/ardupilot.md.
 """
 
 from __future__ import annotations
@@ -16,6 +16,9 @@ import numpy as np
 import pytest
 
 from sitl import ardupilot as ap
+from sitl import ardupilot_link as link
+from sitl import ardupilot_mission as mission
+from sitl import ardupilot_score as aps
 from sitl import score
 from sitl.ardupilot_camera import landmark_field, truth_sample
 
@@ -40,7 +43,7 @@ def test_parameter_file_keeps_integers_exact(tmp_path: Path) -> None:
 
 
 def test_simstate_is_stamped_with_the_attitude_of_its_burst() -> None:
-    rec = ap.Recorder()
+    rec = link.Recorder()
     rec.on_message(_msg("SIMSTATE", roll=0.0, pitch=0.0, yaw=0.0, lat=0, lng=0))  # before any ATTITUDE: unstamped
     for ms, yaw in ((1000, 0.1), (1020, 0.2)):
         rec.on_message(_msg("ATTITUDE", time_boot_ms=ms, roll=0.0, pitch=0.0, yaw=yaw))
@@ -58,29 +61,47 @@ def test_yaw_interpolation_across_the_wrap() -> None:
 
 
 def test_scores_against_truth_in_the_window() -> None:
-    rec = ap.Recorder()
+    rec = link.Recorder()
     for k in range(300):
         ms = 1000 + 20 * k
         yaw = math.radians(2.0 * k * 0.02)  # 2°/s turn
         rec.on_message(_msg("ATTITUDE", time_boot_ms=ms, roll=0.0, pitch=0.0, yaw=yaw))
         rec.on_message(_msg("ATTITUDE", (1, 197), time_boot_ms=ms, roll=0.0, pitch=0.0, yaw=yaw + math.radians(0.5)))
         rec.on_message(_msg("SIMSTATE", roll=0.0, pitch=0.0, yaw=yaw, lat=0, lng=0))
-    s = ap.score_attitude(rec, "companion", 2.0, 6.0)
+    s = aps.score_attitude(rec, "companion", 2.0, 6.0)
     assert s["yaw_rms_deg"] == pytest.approx(0.5, abs=1e-6) and s["n"] == 201
-    assert ap.score_attitude(rec, "autopilot", 2.0, 6.0)["yaw_rms_deg"] == pytest.approx(0.0, abs=1e-6)
+    assert aps.score_attitude(rec, "autopilot", 2.0, 6.0)["yaw_rms_deg"] == pytest.approx(0.0, abs=1e-6)
+
+
+def test_gps_stamp_lag_from_the_truth_track() -> None:
+    """A receiver that measures 83 ms before its stamp, flying north at 20 m/s (and east at 5 m/s): found to the
+    millisecond; slow fixes are left out."""
+    rec = link.Recorder()
+    lat0, lon0 = mission.CANBERRA[:2]
+    k_n = math.degrees(1.0 / 6378137.0)
+    k_e = k_n / math.cos(math.radians(lat0))
+
+    def pos(t: float) -> tuple[float, float]:
+        return lat0 + 20.0 * t * k_n, lon0 + 5.0 * t * k_e
+
+    rec.truth = [(0.02 * k, 0.0, 0.0, 0.0, *pos(0.02 * k), math.nan) for k in range(1000)]
+    rec.gps = [(t, *pos(t - 0.083), 20.6) for t in np.arange(1.0, 19.0, 0.2)] + [(19.5, lat0, lon0, 0.5)]
+    assert aps.gps_stamp_lag_s(rec) == pytest.approx(0.083, abs=0.0011)
+    rec.gps = rec.gps[-1:]
+    assert aps.gps_stamp_lag_s(rec) is None
 
 
 def test_vpe_spacing_within_each_reset() -> None:
-    rec = ap.Recorder()
+    rec = link.Recorder()
     rec.vpe = [(0.0, 1.000, 0), (0.0, 1.033, 0), (0.0, 1.067, 0), (0.0, 1.010, 1), (0.0, 1.043, 1)]
-    assert ap.vpe_spacing_ms(rec) == pytest.approx(33.0, abs=0.01)
+    assert aps.vpe_spacing_ms(rec) == pytest.approx(33.0, abs=0.01)
 
 
 def test_camera_sees_the_landmark_field_from_the_runway() -> None:
     from sitl.scenarios import make_scenario
     from sitl.sensors import CameraSim
 
-    home = ap.CANBERRA
+    home = mission.CANBERRA
     field = landmark_field(home, np.random.default_rng(0), half_width_m=300.0)
     m = SimpleNamespace(lat_int=round(home[0] * 1e7), lon_int=round(home[1] * 1e7), alt=home[2] + 0.2,
                         roll=0.0, pitch=0.0, yaw=math.radians(home[3]), vn=0.0, ve=0.0, vd=0.0)  # fmt: skip
@@ -99,10 +120,10 @@ def _binary(vehicle: str) -> None:
         pytest.skip(str(e))
 
 
-def _fly(tmp_path: Path, plan: ap.FlightPlan) -> tuple[ap.Recorder, dict]:
+def _fly(tmp_path: Path, plan: ap.FlightPlan) -> tuple[link.Recorder, dict]:
     _binary(plan.vehicle)
     rec = ap.fly(plan, tmp_path)
-    s = ap.summarize(rec, plan.vehicle)
+    s = aps.summarize(rec, plan.vehicle)
     (tmp_path / "summary.json").write_text(json.dumps(s, indent=1))
     print(f"\n{plan.vehicle} extnav={plan.extnav}: {json.dumps(s)}")
     return rec, s
@@ -112,7 +133,7 @@ def _no_complaints(s: dict) -> None:
     assert s["landed"], s
     assert not [x for x in s["autopilot_texts"] if "throttle failsafe off" not in x.lower()], s["autopilot_texts"]
     assert s["vpe_min_spacing_ms"] is not None and s["vpe_min_spacing_ms"] >= 20.0
-    assert s["timesync"].get(f"1:{ap.COMPANION_COMPONENT} answer", 0) > 0, s["timesync"]  # ArduPilot's requests
+    assert s["timesync"].get(f"1:{link.COMPANION_COMPONENT} answer", 0) > 0, s["timesync"]  # ArduPilot's requests
 
 
 @pytest.mark.live
@@ -134,8 +155,10 @@ def test_plane_mission_companion_listening(tmp_path: Path) -> None:
 def test_plane_mission_yaw_from_the_companion(tmp_path: Path) -> None:
     """Configuration 3: no compass, EKF3 takes its yaw from our VISION_POSITION_ESTIMATE after take-off (GSF
     before), flies the mission and lands; its yaw error vs truth ≤ 1° RMS, ≤ 3° max."""
-    _, s = _fly(tmp_path, ap.FlightPlan("plane", extnav=True, laps=1))
+    _, s = _fly(tmp_path, ap.short_plan("plane", extnav=True))
     _no_complaints(s)
+    # the receiver's latency the companion is configured with (gps.delay_s) is still the SITL's
+    assert s["gps_stamp_lag_s"] == pytest.approx(ap.SITL_GPS_DELAY_S, abs=0.005), s["gps_stamp_lag_s"]
     assert s["autopilot"]["yaw_rms_deg"] <= 1.0 and s["autopilot"]["yaw_abs_max_deg"] <= 3.0, s["autopilot"]
 
 
@@ -154,7 +177,7 @@ def test_plane_two_laps_companion_restart(tmp_path: Path) -> None:
 @pytest.mark.live
 def test_copter_box_companion_listening(tmp_path: Path) -> None:
     """Configurations 1 and 2 on a copter: take-off, hover, a box with sideways legs, land."""
-    _, s = _fly(tmp_path, ap.FlightPlan("copter"))
+    _, s = _fly(tmp_path, ap.short_plan("copter"))
     _no_complaints(s)
     assert s["autopilot"]["yaw_rms_deg"] < 1.5
     hovers = [h for h in s["hover"] if h["n"]]
