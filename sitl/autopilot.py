@@ -3,49 +3,34 @@ companion sends, injects link faults, and scores the estimates that come back ag
 
 from __future__ import annotations
 
-import argparse
 import bisect
 import contextlib
 import dataclasses
-import json
 import math
-import signal
 import sys
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, TextIO
 
 import numpy as np
 
-from companion.nav import earth
 from companion.nav.rotation import quat_to_dcm
 from companion.nav.types import GpsFix, ImuSample
 
 from . import geo
 from . import mavlink_io as mio
 from . import score as sc
+from .autopilot_score import ESTIMATES, score_flight
+from .faults import GPS_JUMP_M, IMU_RATE_FAULT_HZ, Fault, FaultState
 from .mavlink_io import mavlink
-from .scenarios import Scenario, make_scenario, sensor_streams
+from .scenarios import Scenario, sensor_streams
 from .trajectory import MultirotorTrajectory
 
 if TYPE_CHECKING:
     from .camera_stream import CameraStream
     from .trajectory import Truth
 
-# Fault kinds and their default DURATION [s of sim time] (START defaults to 30 s); see sitl/cli.py for each one.
-FAULT_DEFAULT_S = {
-    "garbage": 1.0, "crc": 1.0, "absurd_imu": 0.0, "duplicate": 1.0, "reorder": 1.0,
-    "gps_outage": 60.0, "gps_jump": 3.0, "imu_gap": 0.5, "imu_rate": 10.0, "reboot": 0.0,
-    "link_drop": 5.0, "camera_blackout": 10.0, "zenoh_restart": 5.0,
-}  # fmt: skip
-FAULT_KINDS = tuple(FAULT_DEFAULT_S)
-FAULT_ALIASES = {"gps_nofix": "gps_outage", "time_jump": "reboot"}  # earlier names, still accepted
-GPS_JUMP_M = 50.0  # gps_jump: horizontal offset of the reported position (multipath), bearing drawn from the seed
-IMU_RATE_FAULT_HZ = 20.0  # imu_rate: the IMU stream falls to this rate, whatever was requested
 IMU_MSGS = {"raw": "RAW_IMU", "scaled": "SCALED_IMU", "highres": "HIGHRES_IMU"}
-ESTIMATES = ("ATTITUDE", "VISION_POSITION_ESTIMATE", "VISION_SPEED_ESTIMATE", "ODOMETRY")
-SOURCE = {"VSE": "VISION_SPEED_ESTIMATE", "ODO": "ODOMETRY"}
 SHORT = {"ATTITUDE": "ATT", "VISION_POSITION_ESTIMATE": "VPE", "VISION_SPEED_ESTIMATE": "VSE", "ODOMETRY": "ODO"}
 DEFAULT_IMU_HZ = 50.0  # ArduPilot's default stream rate for the IMU group
 TELEMETRY_S = {"HEARTBEAT": 1.0, "SYSTEM_TIME": 1.0, "ATTITUDE": 0.1, "SIMSTATE": 0.1}
@@ -53,57 +38,7 @@ _TICK_US = 200_000  # cadence of garbage and crc frames
 _STREAM_ATT, _STREAM_FAULT = 10, 20  # SeedSequence indices, clear of the scenario's sensors (0–3)
 _ATT_ERR_RAD, _ATT_ERR_TAU_S = math.radians(1.0), 30.0
 _SENT_KEEP = 4096  # IMU send times kept for latency matching
-# The score's camera entry without a camera (the keys of sitl.camera_stream.CameraStream.summary).
-CAMERA_OFF = {"mode": "off", "key": None, "rate_hz": None, "published": 0, "skipped_before_reboot": 0,
-              "render_ms": None, "dark_frames": 0, "dropped_session_down": 0}  # fmt: skip
 
-
-@dataclass(frozen=True)
-class Fault:
-    """A fault from ``start_s`` for ``duration_s`` of sim time (default: the kind's, :data:`FAULT_DEFAULT_S`).
-    The earlier names ``gps_nofix`` and ``time_jump`` are taken as ``gps_outage`` and ``reboot``."""
-
-    kind: str
-    start_s: float = 30.0
-    duration_s: float | None = None  # None: the kind's default
-
-    def __post_init__(self) -> None:
-        kind = FAULT_ALIASES.get(self.kind, self.kind)
-        object.__setattr__(self, "kind", kind)
-        if self.duration_s is None:
-            object.__setattr__(self, "duration_s", FAULT_DEFAULT_S.get(kind, 1.0))
-
-    @property
-    def end_s(self) -> float:
-        return self.start_s + float(self.duration_s or 0.0)
-
-    @classmethod
-    def parse(cls, text: str) -> Fault:
-        """``KIND[:START[:DURATION]]``; raises ValueError with a one-line reason."""
-        kind, *rest = text.split(":")
-        if kind not in FAULT_KINDS and kind not in FAULT_ALIASES:
-            raise ValueError(f"unknown fault {kind!r}; choose from {', '.join(FAULT_KINDS)}")
-        try:
-            nums = [float(x) for x in rest]
-        except ValueError:
-            nums = []
-        if len(rest) > 2 or len(nums) != len(rest) or any(not (math.isfinite(x) and x >= 0) for x in nums):
-            raise ValueError(f"bad fault {text!r}: expected KIND[:START[:DURATION]] with seconds ≥ 0")
-        return cls(kind, *nums)
-
-    def active(self, t_s: float) -> bool:
-        start_us = round(self.start_s * 1e6)  # in µs like the epochs, so window ends are exact
-        return start_us <= round(t_s * 1e6) < start_us + round(float(self.duration_s or 0.0) * 1e6)
-
-
-class _FaultState:
-    def __init__(self, fault: Fault, rng: np.random.Generator) -> None:
-        self.fault, self.rng = fault, rng
-        self.tick_us = round(fault.start_s * 1e6)
-        self.end_us = round(fault.end_s * 1e6)
-        self.count = 0  # frames injected, replaced, doubled, held back or withheld (1 for absurd_imu, reboot, ...)
-        self.started = self.ended = False  # edge-triggered kinds (reboot, link_drop, zenoh_restart)
-        self.bearing: float | None = None  # gps_jump: direction of the offset [rad from north]
 
 
 class MockAutopilot:
@@ -147,7 +82,7 @@ class MockAutopilot:
         self.start_e7 = mio.origin_e7(traj.lat0_rad, traj.lon0_rad, traj.alt0_m)
         self.origin_e7 = self.start_e7  # scoring origin: the companion's once it sets a different one
         self.faults = [
-            _FaultState(f, np.random.default_rng(np.random.SeedSequence([seed, _STREAM_FAULT, i])))
+            FaultState(f, np.random.default_rng(np.random.SeedSequence([seed, _STREAM_FAULT, i])))
             for i, f in enumerate([*(Fault.parse(x) for x in scenario.faults), *faults])  # the flight's own first
         ]
         self._att_rng = np.random.default_rng(np.random.SeedSequence([seed, _STREAM_ATT]))
@@ -166,16 +101,16 @@ class MockAutopilot:
         self._sent_keys: list[int] = []  # boot µs of sent IMU messages, sorted
         self._sent_at: dict[int, float] = {}
         self.received: dict[str, int] = {}
-        self._rx_times: dict[str, list[float]] = {}
-        self._att: list[tuple[float, float, float, float]] = []
-        self._pos: list[tuple[float, ...]] = []  # t, x, y, z, origin lat, lon, alt
-        self._vel: dict[str, list[tuple[float, float, float, float]]] = {"VSE": [], "ODO": []}
-        self._lat_ms: list[float] = []
+        self.rx_times: dict[str, list[float]] = {}
+        self.att: list[tuple[float, float, float, float]] = []
+        self.pos: list[tuple[float, ...]] = []  # t, x, y, z, origin lat, lon, alt
+        self.vel: dict[str, list[tuple[float, float, float, float]]] = {"VSE": [], "ODO": []}
+        self.lat_ms: list[float] = []
         self.rx_bad = 0
         self._noted: set[str] = set()
-        self._wall0 = time.monotonic()
-        self._wall_end: float | None = None
-        self._st = (self._wall0, 0.0, 0)  # wall, sim, IMU count at the last status line
+        self.wall0 = time.monotonic()
+        self.wall_end: float | None = None
+        self._st = (self.wall0, 0.0, 0)  # wall, sim, IMU count at the last status line
 
     # ---- control --------------------------------------------------------------------------------------------
     def stop(self) -> None:
@@ -188,8 +123,8 @@ class MockAutopilot:
                 self._poll()
                 time.sleep(0.02)
         self.pacer.start()
-        self._wall0 = time.monotonic()
-        self._st = (self._wall0, 0.0, 0)
+        self.wall0 = time.monotonic()
+        self._st = (self.wall0, 0.0, 0)
         for s in self._imu_iter:
             self.pacer.wait(s.time_s, None if self.link_down else self.conn, self._poll, lambda: self._stopped)
             if self._stopped:
@@ -197,7 +132,7 @@ class MockAutopilot:
             self._epoch(s)
             self._status()
         self._flush_held()
-        self._wall_end = time.monotonic()
+        self.wall_end = time.monotonic()
         end = time.monotonic() + self.drain_s  # answers to the last samples are still on their way
         while time.monotonic() < end and not self._stopped:
             self._poll()
@@ -219,11 +154,11 @@ class MockAutopilot:
                 return True
         return False
 
-    def _fault_on(self, kind: str, t_s: float) -> _FaultState | None:
+    def _fault_on(self, kind: str, t_s: float) -> FaultState | None:
         """The first fault of this kind active at t (without counting a use)."""
         return next((f for f in self.faults if f.fault.kind == kind and f.fault.active(t_s)), None)
 
-    def _log(self, f: _FaultState, t: float, what: str) -> None:
+    def _log(self, f: FaultState, t: float, what: str) -> None:
         self.fault_log.append({"t_s": t, "kind": f.fault.kind, "event": what})
         self._say(f"fault {f.fault.kind}: {what} at sim {t:.3f} s")
 
@@ -261,7 +196,7 @@ class MockAutopilot:
                     self._log(f, t, "Zenoh session reopened")
                 f.ended = True
 
-    def _reboot(self, f: _FaultState, t: float) -> None:
+    def _reboot(self, f: FaultState, t: float) -> None:
         """Boot time and sequence numbers restart; stream rates fall back to their defaults (ArduPilot forgets
         SET_MESSAGE_INTERVAL); with a duration the autopilot is silent that long (boot time runs meanwhile)."""
         f.count, self.jump_s = 1, f.fault.start_s
@@ -275,7 +210,7 @@ class MockAutopilot:
         self._log(f, t, "autopilot reboot, boot time restarts at 0" + (
             f", silent for {f.fault.duration_s:g} s" if f.fault.duration_s else ""))  # fmt: skip
 
-    def _reconnect(self, f: _FaultState, t: float) -> bool:
+    def _reconnect(self, f: FaultState, t: float) -> bool:
         if self._reopen is None:
             return True  # nothing to reopen with: the link stays down
         try:
@@ -462,7 +397,7 @@ class MockAutopilot:
             t_rx = self._sim(m.usec * 1e-6)
         else:
             t_rx = self.now
-        self._rx_times.setdefault(name, []).append(t_rx)
+        self.rx_times.setdefault(name, []).append(t_rx)
         if name == "HEARTBEAT":
             self._note(f"hb{src}", f"heartbeat from {src[0]}:{src[1]} (type {m.type}, autopilot {m.autopilot})")
         elif name == "STATUSTEXT":
@@ -472,18 +407,18 @@ class MockAutopilot:
                 self.statustexts.append({"t_s": t_s, "severity": int(m.severity), "text": text})
                 self._say(f"STATUSTEXT {src[0]}:{src[1]} severity {m.severity}: {text}")
         elif name == "ATTITUDE":
-            self._att.append((self._sim(m.time_boot_ms * 1e-3), m.roll, m.pitch, m.yaw))
+            self.att.append((self._sim(m.time_boot_ms * 1e-3), m.roll, m.pitch, m.yaw))
             self._latency(m.time_boot_ms * 1000)
         elif name == "VISION_POSITION_ESTIMATE":
-            self._pos.append((self._sim(m.usec * 1e-6), m.x, m.y, m.z, *mio.origin_rad(self.origin_e7)))
+            self.pos.append((self._sim(m.usec * 1e-6), m.x, m.y, m.z, *mio.origin_rad(self.origin_e7)))
             self._latency(m.usec)
         elif name == "VISION_SPEED_ESTIMATE":
-            self._vel["VSE"].append((self._sim(m.usec * 1e-6), m.x, m.y, m.z))
+            self.vel["VSE"].append((self._sim(m.usec * 1e-6), m.x, m.y, m.z))
         elif name == "ODOMETRY":
             v = np.array([m.vx, m.vy, m.vz], float)
             if m.child_frame_id == mavlink.MAV_FRAME_BODY_FRD:  # else taken as NED already
                 v = quat_to_dcm(np.array(m.q, float)) @ v
-            self._vel["ODO"].append((self._sim(m.time_usec * 1e-6), *v.tolist()))
+            self.vel["ODO"].append((self._sim(m.time_usec * 1e-6), *v.tolist()))
 
     def _sim(self, t_boot_s: float) -> float:
         return sc.boot_to_sim(t_boot_s, self.now, self.jump_s)
@@ -512,7 +447,7 @@ class MockAutopilot:
         i = bisect.bisect_left(keys, t_us)
         near = [keys[j] for j in (i - 1, i) if 0 <= j < len(keys) and abs(keys[j] - t_us) <= half]
         if near:
-            self._lat_ms.append((now - self._sent_at[min(near, key=lambda k: abs(k - t_us))]) * 1e3)
+            self.lat_ms.append((now - self._sent_at[min(near, key=lambda k: abs(k - t_us))]) * 1e3)
 
     def _command(self, m: Any, src: tuple[int, int]) -> None:
         result, reply = mavlink.MAV_RESULT_UNSUPPORTED, None
@@ -562,9 +497,9 @@ class MockAutopilot:
             self._say(text)
 
     def _errors_now(self) -> str:
-        if not self._att or not 0.0 <= self._att[-1][0] <= self.truth.traj.duration_s:
+        if not self.att or not 0.0 <= self.att[-1][0] <= self.truth.traj.duration_s:
             return ""
-        t, *eul = self._att[-1]
+        t, *eul = self.att[-1]
         e = sc.attitude_errors_deg([eul], self.truth.state([t]).euler_rad)[0]
         return f"  err yaw {e[2]:+.2f} roll {e[0]:+.2f} pitch {e[1]:+.2f} deg"
 
@@ -584,160 +519,4 @@ class MockAutopilot:
 
     def score(self) -> dict[str, Any]:
         """Errors of the estimates over sim time ≥ score_after, counts, rates and latency (see the CLI help)."""
-        dur, after = self.truth.traj.duration_s, self.score_after_s
-
-        def with_truth(rows: Sequence[tuple[float, ...]], width: int) -> tuple[np.ndarray, Any]:
-            a = np.array(rows, float).reshape(-1, width)
-            a = a[(a[:, 0] >= 0.0) & (a[:, 0] <= dur)]
-            return a, (self.truth.state(a[:, 0]) if len(a) else None)
-
-        att, st = with_truth(self._att, 4)
-        err = sc.attitude_errors_deg(att[:, 1:], st.euler_rad) if st is not None else np.zeros((0, 3))
-        pos, sp = with_truth(self._pos, 7)
-        pos_rms, pos_h = None, np.zeros(0)
-        if sp is not None:
-            ned = earth.geodetic_to_ned(sp.lat_rad, sp.lon_rad, sp.alt_m, pos[:, 4], pos[:, 5], pos[:, 6])  # type: ignore[arg-type]
-            pos_rms = sc.norm_rms(pos[:, 0], pos[:, 1:4], np.asarray(ned).T, after)
-            pos_h = np.hypot(pos[:, 1] - ned[0], pos[:, 2] - ned[1])
-        vel, sv = with_truth(self._vel["VSE"] or self._vel["ODO"], 4)
-        vel_rms = sc.norm_rms(vel[:, 0], vel[:, 1:4], sv.vel_n_mps, after) if sv is not None else None
-        vel_e = np.linalg.norm(vel[:, 1:4] - sv.vel_n_mps, axis=1) if sv is not None else np.zeros(0)
-        wall = (self._wall_end or time.monotonic()) - self._wall0  # streaming only, without the final drain
-        o, faults = self.origin_e7, self.faults
-        origin = {"lat_e7": o[0], "lon_e7": o[1], "alt_mm": o[2], "set_by_companion": o != self.start_e7}
-        fl = [{"kind": f.fault.kind, "start_s": f.fault.start_s, "duration_s": f.fault.duration_s, "injected": f.count}
-              for f in faults]  # fmt: skip
-        bounds = dict(sc.RECOVERY_BOUNDS)
-        if self.camera is None:
-            bounds["yaw_deg"] = None  # heading is not observable without vision
-        series = {"roll": (att[:, 0], err[:, 0]), "pitch": (att[:, 0], err[:, 1]), "yaw": (att[:, 0], err[:, 2]),
-                  "pos_h": (pos[:, 0], pos_h), "vel": (vel[:, 0], vel_e)}  # fmt: skip
-        self.error_series = series  # for --trace
-        return {
-            "scenario": self.scenario.name,
-            "seed": self.seed,
-            "duration_s": self.now,
-            "score_after_s": after,
-            "wall_s": wall,
-            "speedup": self.now / wall if wall > 0 else None,
-            "attitude": sc.attitude_summary(att[:, 0], err, after),
-            "velocity_rms_mps": vel_rms,
-            "velocity_source": SOURCE["VSE" if self._vel["VSE"] else "ODO"] if vel_rms is not None else None,
-            "position_rms_m": pos_rms,
-            "received": dict(self.received),
-            "rates_hz": sc.rates_hz(self._rx_times, after, self.now),
-            "latency_ms": sc.latency_summary(self._lat_ms),
-            "heartbeat_max_gap_s": sc.max_gap_s(self._rx_times.get("HEARTBEAT", []), after, self.now),
-            "estimates": sum(self.received.get(k, 0) for k in ESTIMATES),
-            "rx_bad_frames": self.rx_bad,
-            "sent": dict(self.w.sent),
-            "imu": {"message": self.imu_name, "rate_hz": self.imu_rate_hz / self.imu_k if self.imu_k else 0.0},
-            "origin": origin,
-            "faults": fl,
-            "fault_windows": sc.fault_windows(fl, min(self.now, dur), series, bounds),
-            "recovery_bounds": bounds,
-            "fault_log": self.fault_log,
-            "statustext": self.statustexts,
-            "camera": self.camera.summary() if self.camera is not None else dict(CAMERA_OFF),
-        }
-
-
-def write_trace(path: str, series: dict[str, tuple[np.ndarray, np.ndarray]]) -> None:
-    """``--trace``: every error sample against truth as CSV rows ``quantity,t_s,error`` (deg, m, m/s)."""
-    with open(path, "w", encoding="utf-8") as f:
-        f.write("quantity,t_s,error\n")
-        for name, (t, e) in series.items():
-            f.writelines(f"{name},{ti:.4f},{ei:.5g}\n" for ti, ei in zip(t.tolist(), e.tolist(), strict=True))
-
-
-def _fmt(x: float | None, unit: str, digits: int = 2) -> str:
-    return "—" if x is None else f"{x:.{digits}f}{unit}"
-
-
-def summary_lines(r: dict[str, Any]) -> list[str]:
-    a, lat = r["attitude"], r["latency_ms"]
-    rx = ", ".join(f"{k} {v}" for k, v in sorted(r["received"].items())) or "nothing"
-    lines = [
-        f"{r['scenario']} seed {r['seed']}: {r['duration_s']:.1f} s sim in {r['wall_s']:.1f} s wall; received {rx}",
-        f"  attitude RMS over t ≥ {r['score_after_s']:g} s: roll {_fmt(a['roll_rms_deg'], '°')} "
-        f"pitch {_fmt(a['pitch_rms_deg'], '°')} yaw {_fmt(a['yaw_rms_deg'], '°')} "
-        f"(max |yaw| {_fmt(a['yaw_abs_max_deg'], '°')})",
-        f"  velocity RMS {_fmt(r['velocity_rms_mps'], ' m/s', 3)}, position RMS {_fmt(r['position_rms_m'], ' m')}, "
-        f"latency median {_fmt(lat['median'], ' ms', 1)} p99 {_fmt(lat['p99'], ' ms', 1)}",
-    ]
-    cam = r.get("camera") or CAMERA_OFF
-    if cam["mode"] != "off":
-        ms = cam["render_ms"] or {}
-        render = f", render median {_fmt(ms.get('median'), ' ms', 1)} p99 {_fmt(ms.get('p99'), ' ms', 1)}" if ms else ""
-        lines.append(f"  camera {cam['mode']}: {cam['published']} published on {cam['key']} at {cam['rate_hz']:g} Hz"
-                     f"{render}")  # fmt: skip
-    return lines
-
-
-def run(args: argparse.Namespace) -> int:
-    """The ``companion-sitl`` stream: 0 when estimates came back, 1 when none did, 2 for a bad link or Zenoh."""
-    sysid = getattr(args, "sysid", mio.SYSID)
-    try:
-        conn = mio.open_link(args.link, args.baud, sysid)
-    except mio.LinkError as e:
-        print(f"companion-sitl: error: {e}", file=sys.stderr)
-        return 2
-    kw: dict[str, Any] = {"imu": {"rate_hz": float(args.imu_rate)}}
-    if args.duration is not None:
-        kw["duration_s"] = args.duration
-    if getattr(args, "imu_profile", None):
-        kw["imu_profile"] = args.imu_profile
-    scenario = make_scenario(args.scenario, **kw)
-    links = [conn]  # link_drop reopens: the last one is closed at the end
-
-    def reopen() -> mio.Link:
-        links.append(mio.open_link(args.link, args.baud, sysid))
-        return links[-1]
-
-    with contextlib.ExitStack() as stack:
-        stack.callback(lambda: links[-1].close())  # runs last: the link outlives the camera and its session
-        camera: Callable[[Truth], CameraStream] | None = None
-        mode = getattr(args, "camera", "off")
-        if mode != "off":  # no Zenoh at all without a camera
-            from .camera_stream import CameraStream, open_zenoh
-
-            try:
-                session = open_zenoh(args.zenoh_connect, args.zenoh_listen)
-            except ValueError as e:
-                print(f"companion-sitl: error: {e}", file=sys.stderr)
-                return 2
-            cams: list[CameraStream] = []
-            # An open session with callbacks can hang the exit; zenoh_restart may have replaced the first one.
-            stack.callback(lambda: (cams[0].session if cams else session).close())
-
-            def make_camera(truth: Truth) -> CameraStream:
-                cam = CameraStream(session, scenario, args.seed, truth, mode, args.vehicle, args.camera_rate,
-                                   reopen=lambda: open_zenoh(args.zenoh_connect, args.zenoh_listen))  # fmt: skip
-                cams.append(cam)
-                stack.callback(cam.close)  # before the session
-                return cam
-
-            camera = make_camera
-
-        ap = MockAutopilot(
-            conn, scenario, args.seed, speedup=args.speedup, imu_msg=args.imu_msg,
-            autopilot=args.autopilot, faults=args.fault or (),
-            score_after_s=args.score_after, wait_for_peer=mio.needs_peer(args.link), camera=camera, reopen=reopen,
-        )  # fmt: skip
-        previous = {sig: signal.signal(sig, lambda *_: ap.stop()) for sig in (signal.SIGINT, signal.SIGTERM)}
-        try:
-            result = ap.run()
-        finally:
-            for sig, handler in previous.items():
-                signal.signal(sig, handler)
-    if args.score:
-        with open(args.score, "w", encoding="utf-8") as f:
-            json.dump(result, f, indent=2)
-    if getattr(args, "trace", None):
-        write_trace(args.trace, ap.error_series)
-    for line in summary_lines(result):
-        print(line, flush=True)
-    if not result["estimates"]:
-        print("companion-sitl: no estimate arrived", file=sys.stderr)
-        return 1
-    return 0
+        return score_flight(self)

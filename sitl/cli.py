@@ -49,7 +49,7 @@ class _Parser(argparse.ArgumentParser):
 
 
 def _fault(text: str) -> object:
-    from .autopilot import Fault
+    from .faults import Fault
 
     try:
         return Fault.parse(text)
@@ -156,7 +156,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.describe:
             return _describe(args)
-        from .autopilot import run
+        from .autopilot_run import run
 
         return run(args)
     except KeyboardInterrupt:  # before the stream's own handlers are installed

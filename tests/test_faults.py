@@ -28,8 +28,9 @@ from companion.nav.navigator import Navigator
 from sitl import campaign as cp
 from sitl import mavlink_io as mio
 from sitl import score as sc
-from sitl.autopilot import FAULT_DEFAULT_S, GPS_JUMP_M, Fault, MockAutopilot
+from sitl.autopilot import MockAutopilot
 from sitl.camera_stream import CameraStream
+from sitl.faults import FAULT_DEFAULT_S, GPS_JUMP_M, Fault
 from sitl.scenarios import make_scenario, simulate
 
 mav2 = mio.mavlink

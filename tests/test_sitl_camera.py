@@ -28,8 +28,10 @@ from companion.adapters import tracks_codec
 from companion.adapters.zenoh_io import ZenohConfig, image_key, open_session, tracks_key
 from companion.proto import tracks_pb2
 from sitl import mavlink_io as mio
-from sitl.autopilot import CAMERA_OFF, Fault, MockAutopilot
+from sitl.autopilot import MockAutopilot
+from sitl.autopilot_score import CAMERA_OFF
 from sitl.camera_stream import CameraStream
+from sitl.faults import Fault
 from sitl.render import GROUND, SKY, Pose, Renderer, RenderGeometry
 from sitl.scenarios import camera_world, make_scenario, simulate
 from sitl.sensors import project

@@ -28,7 +28,8 @@ from companion.nav.rotation import dcm_to_quat
 from companion.nav.types import GpsFix
 from sitl import mavlink_io as mio
 from sitl import score as sc
-from sitl.autopilot import Fault, MockAutopilot
+from sitl.autopilot import MockAutopilot
+from sitl.faults import Fault
 from sitl.scenarios import make_scenario, sensor_streams, simulate
 from sitl.trajectory import Truth, make_trajectory
 
