@@ -296,7 +296,7 @@ def test_sensor_streams_match_simulate() -> None:
     assert [f.lat_rad for _, f in gps] == [f.lat_rad for _, f in sim.gps]
 
 
-class _Capture:
+class CaptureLink:
     """A stand-in link that records every write: MockAutopilot in-process, unpaced."""
 
     fd = None
@@ -315,7 +315,7 @@ class _Capture:
 
 def test_stream_is_deterministic_for_a_seed() -> None:
     def frames(seed: int) -> list[bytes]:
-        link = _Capture()
+        link = CaptureLink()
         faults = [Fault("garbage", 1.0, 0.5), Fault("absurd_imu", 2.0)]
         scn = make_scenario("climb", duration_s=3.0)
         ap = MockAutopilot(link, scn, seed, speedup=0, faults=faults, out=io.StringIO())
@@ -335,7 +335,7 @@ def _from_companion(build: Any) -> Any:
 
 
 def test_commands_and_odometry_in_process() -> None:
-    link = _Capture()
+    link = CaptureLink()
     scn = make_scenario("paper", duration_s=10.0)
     ap = MockAutopilot(link, scn, 0, speedup=0, score_after_s=0.0, out=io.StringIO())
 
@@ -368,7 +368,7 @@ def test_commands_and_odometry_in_process() -> None:
 
 @pytest.mark.parametrize(("kind", "name"), [("scaled", "SCALED_IMU"), ("highres", "HIGHRES_IMU")])
 def test_imu_message_kinds(kind: str, name: str) -> None:
-    link = _Capture()
+    link = CaptureLink()
     ap = MockAutopilot(link, make_scenario("paper", duration_s=1.0), 0, speedup=0, imu_msg=kind, out=io.StringIO())
     ap.drain_s = 0.0
     ap.run()

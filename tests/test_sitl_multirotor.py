@@ -10,7 +10,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from scipy.integrate import solve_ivp
 
 from companion.nav import earth, rotation
 from companion.nav.config import FilterConfig, VisionConfig
@@ -30,7 +29,8 @@ from sitl.scenarios import BATTERY_SWAP_FAULT, LandmarkField, SimRun, make_scena
 from sitl.sensors import CameraSim
 from sitl.trajectory import MULTIROTOR, MultirotorTrajectory, Truth, make_trajectory
 
-from .test_sitl_mavlink import by_type, collect, free_port, sitl, udp_rx
+from .test_sitl_mavlink import CaptureLink, by_type, collect, free_port, sitl, udp_rx
+from .test_sitl_truth import assert_navigation_reproduces_truth
 
 NAMES = list(MULTIROTOR)
 mav2 = mio.mavlink
@@ -91,30 +91,7 @@ def test_navigation_equations_driven_by_truth_imu_reproduce_truth(name: str) -> 
     dur = min(70.0, make_trajectory(name).duration_s)
     truth = Truth(make_trajectory(name, dur))
 
-    def rhs(t: float, y: np.ndarray) -> np.ndarray:
-        s = truth.state([t])
-        lat, h, v, q = y[0], y[2], y[3:6], y[6:]
-        C = rotation.quat_to_dcm(q)
-        R_M, R_N = earth.radii(lat)
-        w_ie, w_en = earth.earth_rate_n(lat), earth.transport_rate_n(lat, h, v)
-        v_dot = C @ s.f_b_mps2[0] - np.cross(2 * w_ie + w_en, v) + np.array([0, 0, earth.gravity(lat, h)])
-        w = s.omega_ib_b_rps[0] - C.T @ (w_ie + w_en)
-        q_dot = 0.5 * np.array([-q[1:] @ w, *(q[0] * w + np.cross(q[1:], w))])
-        return np.r_[v[0] / (R_M + h), v[1] / ((R_N + h) * math.cos(lat)), -v[2], v_dot, q_dot]
-
-    s0 = truth.nav_state(0.0)
-    y0 = np.r_[s0.lat_rad, s0.lon_rad, s0.alt_m, s0.vel_n_mps, rotation.dcm_to_quat(s0.C_b_n)]
-    atol = np.r_[1e-15, 1e-15, 1e-9, 1e-11, 1e-11, 1e-11, np.full(4, 1e-13)]
-    t_eval = np.linspace(dur / 5, dur, 5)
-    sol = solve_ivp(rhs, (0.0, dur), y0, method="DOP853", rtol=1e-11, atol=atol, t_eval=t_eval)
-    assert sol.success
-    for k, t in enumerate(t_eval):
-        y, st = sol.y[:, k], truth.nav_state(t)
-        dp = earth.ned_offset(y[0], y[1], y[2], st.lat_rad, st.lon_rad, st.alt_m)
-        att = rotation.dcm_to_rotvec(rotation.quat_to_dcm(y[6:]) @ st.C_b_n.T)
-        assert np.abs(dp).max() < 1e-3
-        assert np.abs(y[3:6] - st.vel_n_mps).max() < 1e-5
-        assert np.abs(att).max() < 1e-7
+    assert_navigation_reproduces_truth(truth, np.linspace(dur / 5, dur, 5))
 
 
 def test_body_rate_is_the_dcm_derivative() -> None:
@@ -222,23 +199,8 @@ def test_landmark_field_gives_tracks_all_flight(name: str) -> None:
 
 
 # ---- the battery swap ----------------------------------------------------------------------------------------
-class _Capture:
-    fd = None
-    address = "capture"
-
-    def __init__(self) -> None:
-        self.mav = mav2.MAVLink(self, srcSystem=1, srcComponent=1)
-        self.frames: list[bytes] = []
-
-    def write(self, buf: bytes) -> None:
-        self.frames.append(bytes(buf))
-
-    def recv_msg(self) -> None:
-        return None
-
-
 def test_battery_swap_silences_the_autopilot_then_reboots_it() -> None:
-    link = _Capture()
+    link = CaptureLink()
     ap = MockAutopilot(link, make_scenario("battery_swap", duration_s=95.0), 0, speedup=0, out=io.StringIO())
     ap.drain_s = 0.0
     ap.run()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 import pytest
@@ -85,23 +86,9 @@ def _origin(s):  # type: ignore[no-untyped-def]
     return float(s.lat_rad[0]), float(s.lon_rad[0]), float(s.alt_m[0])
 
 
-def _qmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    w1, x1, y1, z1 = a
-    w2, x2, y2, z2 = b
-    return np.array(
-        [
-            w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
-            w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-            w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
-            w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
-        ]
-    )
-
-
-@pytest.mark.parametrize("name", [*NAMES, "combo"])
-def test_navigation_equations_driven_by_truth_imu_reproduce_truth(truths: dict[str, Truth], name: str) -> None:
-    """Integrate lat, lon, h, v_n, q_b_n from ω_ib^b and f^b with the nav core's own Earth model."""
-    truth = truths[name]
+def assert_navigation_reproduces_truth(truth: Truth, t_eval: Sequence[float]) -> None:
+    """Integrate lat, lon, h, v_n, q_b_n from ``truth``'s ω_ib^b and f^b with the nav core's own Earth model and
+    compare with its position, velocity and attitude at ``t_eval``."""
 
     def rhs(t: float, y: np.ndarray) -> np.ndarray:
         s = truth.state([t])
@@ -110,15 +97,14 @@ def test_navigation_equations_driven_by_truth_imu_reproduce_truth(truths: dict[s
         R_M, R_N = earth.radii(lat)
         w_ie, w_en = earth.earth_rate_n(lat), earth.transport_rate_n(lat, h, v)
         v_dot = C @ s.f_b_mps2[0] - np.cross(2 * w_ie + w_en, v) + np.array([0, 0, earth.gravity(lat, h)])
-        w_nb = s.omega_ib_b_rps[0] - C.T @ (w_ie + w_en)
-        q_dot = 0.5 * _qmul(q, np.r_[0.0, w_nb])
+        w = s.omega_ib_b_rps[0] - C.T @ (w_ie + w_en)
+        q_dot = 0.5 * np.array([-q[1:] @ w, *(q[0] * w + np.cross(q[1:], w))])  # q ⊗ (0, ω_nb^b)
         return np.r_[v[0] / (R_M + h), v[1] / ((R_N + h) * math.cos(lat)), -v[2], v_dot, q_dot]
 
     s0 = truth.nav_state(0.0)
     y0 = np.r_[s0.lat_rad, s0.lon_rad, s0.alt_m, s0.vel_n_mps, rotation.dcm_to_quat(s0.C_b_n)]
     atol = np.r_[1e-15, 1e-15, 1e-9, 1e-11, 1e-11, 1e-11, np.full(4, 1e-13)]
-    t_eval = [6.0, 11.0, 25.0, 41.0, 60.0]
-    sol = solve_ivp(rhs, (0.0, 60.0), y0, method="DOP853", rtol=1e-11, atol=atol, t_eval=t_eval)
+    sol = solve_ivp(rhs, (0.0, float(t_eval[-1])), y0, method="DOP853", rtol=1e-11, atol=atol, t_eval=t_eval)
     assert sol.success
     for k, t in enumerate(t_eval):
         y, st = sol.y[:, k], truth.nav_state(t)
@@ -127,6 +113,12 @@ def test_navigation_equations_driven_by_truth_imu_reproduce_truth(truths: dict[s
         assert np.abs(dp).max() < 1e-3
         assert np.abs(y[3:6] - st.vel_n_mps).max() < 1e-5
         assert np.abs(att).max() < 1e-7
+
+
+@pytest.mark.parametrize("name", [*NAMES, "combo"])
+def test_navigation_equations_driven_by_truth_imu_reproduce_truth(truths: dict[str, Truth], name: str) -> None:
+    """Integrate lat, lon, h, v_n, q_b_n from ω_ib^b and f^b with the nav core's own Earth model."""
+    assert_navigation_reproduces_truth(truths[name], [6.0, 11.0, 25.0, 41.0, 60.0])
 
 
 def test_imu_increments_of_a_constant_rate(truths: dict[str, Truth]) -> None:
