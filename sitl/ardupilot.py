@@ -172,31 +172,43 @@ class FlightPlan:
     max_wall_s: float = 600.0
     landing_speedup: float | None = None  # plane: the speed-up from the start of the landing (after the scored part)
     gps_delay_s: float = SITL_GPS_DELAY_S  # the companion's gps.delay_s
+    heading: dict[str, bool] = field(default_factory=dict)  # the companion's [filter.heading], on top of the vehicle's
     params: dict[str, float] = field(default_factory=dict)  # more parameters, last word
 
 
 def short_plan(vehicle: str, extnav: bool = False) -> FlightPlan:
     """The ``make test`` flight of ``vehicle``: the full flight's configuration on a smaller lap (900 m × 400 m) or
-    box (50 m, hovers of 10 s and 8 s, the slow final descent from 3 m instead of 10 m), the plane's landing (after
-    its scored window) at speed-up 12 and disarmed 2 s after touch-down. The flight itself stays at speed-up 4:
-    above it the companion's vision falls behind on a loaded 2-core machine (frames superseded)."""
+    box (50 m, straight from the take-off into the box, the last hover 8 s, the slow final descent from 3 m instead
+    of 10 m), the plane's landing (after its scored window) at speed-up 12 and disarmed 2 s after touch-down. The
+    flight itself stays at speed-up 4: above it the companion's vision falls behind on a loaded 2-core machine
+    (most frames superseded, EKF3's yaw on ours 0.9–1.1° RMS at 6 and 8)."""
     if vehicle == "plane":
         return FlightPlan(vehicle, extnav, lap_m=(900.0, 400.0), landing_speedup=12.0,
                           params={"LAND_DISARMDELAY": 2})  # fmt: skip
-    return FlightPlan(vehicle, extnav, box_m=50.0, hover_s=(10.0, 8.0), params={"LAND_ALT_LOW": 300})
+    return FlightPlan(vehicle, extnav, box_m=50.0, hover_s=(0.0, 8.0), params={"LAND_ALT_LOW": 300})
+
+
+# A copter's companion: its course is not its heading (the README's multirotor set-up), and the heading comes from
+# the yaw estimator, not from a vision pair: with the nose camera and the box's sideways and backward legs no pair
+# is fused (translation off the optical axis) and the one alignment made early on the first leg came out 90–130°
+# off with σ 10.6–11.6° (three flights), which GPS then took 10 s to pull in; with the estimator the heading is
+# within 1° (docs/ardupilot.md).
+MULTIROTOR_HEADING = {"from_course": False, "from_vision": False}
 
 
 def companion_cmd(link_port: int, zenoh_port: int, workdir: Path, vehicle: str = "plane",
-                  gps_delay_s: float = SITL_GPS_DELAY_S) -> list[str]:  # fmt: skip
+                  gps_delay_s: float = SITL_GPS_DELAY_S, heading: Mapping[str, bool] | None = None) -> list[str]:
     """``companion run`` on the SITL's SERIAL1, its state (persisted parameters, reset_counter) in ``workdir``,
     configured as the README says for the vehicle (a multirotor never takes its course for its heading) and for
-    the receiver (``gps.delay_s``: the fix's age at its GPS_RAW_INT stamp)."""
+    the receiver (``gps.delay_s``: the fix's age at its GPS_RAW_INT stamp); ``heading``: more of
+    ``[filter.heading]``."""
     exe = Path(sys.executable).parent / "companion"
     base = [str(exe)] if exe.exists() else [sys.executable, "-m", "companion.cli"]
     conf = workdir / "companion.toml"
     text = f"state_directory = {json.dumps(str(workdir / 'state'))}\n\n[gps]\ndelay_s = {gps_delay_s!r}\n"
-    if vehicle == "copter":
-        text += "\n[filter.heading]\nfrom_course = false\n"
+    head = {**(MULTIROTOR_HEADING if vehicle == "copter" else {}), **(heading or {})}
+    if head:
+        text += "\n[filter.heading]\n" + "".join(f"{k} = {str(v).lower()}\n" for k, v in head.items())
     conf.write_text(text)
     return [*base, "run", "--config", str(conf), "--link", f"tcp:127.0.0.1:{link_port}", "--zenoh-listen",
             f"tcp/127.0.0.1:{zenoh_port}", "--no-record", "--health-file", str(workdir / "health.json")]  # fmt: skip
@@ -221,7 +233,7 @@ def fly(plan: FlightPlan, workdir: Path, home: Sequence[float] = CANBERRA,
         # The companion and the camera first: they take seconds of wall time to import and start, while the SITL
         # boots (GPS lock, EKF3 checks) in sim time.
         zport = free_port(socket.SOCK_STREAM)
-        comp_cmd = companion_cmd(s.port(1), zport, workdir, plan.vehicle, plan.gps_delay_s)
+        comp_cmd = companion_cmd(s.port(1), zport, workdir, plan.vehicle, plan.gps_delay_s, plan.heading)
         comp = stack.enter_context(process(comp_cmd, workdir / "companion.log"))
         others = [s.proc]
         if plan.camera:

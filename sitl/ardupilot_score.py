@@ -116,6 +116,7 @@ def summarize(rec: Recorder, vehicle: str, after_arm_s: float = 60.0) -> dict[st
         "companion_active_s": t_active,
         "heading_after_takeoff_s": None if t_air is None or t_active is None else t_active - t_air,
         "hover": hover,
+        "first_vpe_s": rec.vpe[0][0] if rec.vpe else None,
         "vpe_min_spacing_ms": vpe_spacing_ms(rec),
         "gps_stamp_lag_s": gps_stamp_lag_s(rec),
         "vpe_reset_counters": sorted({r for _, _, r in rec.vpe}),

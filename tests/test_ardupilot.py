@@ -130,8 +130,16 @@ def _fly(tmp_path: Path, plan: ap.FlightPlan) -> tuple[link.Recorder, dict]:
 
 
 def _no_complaints(s: dict) -> None:
+    """Landed; nothing bad said (a lane switch before our first VISION_POSITION_ESTIMATE is EKF3's own: it comes
+    with its "yaw aligned using GPS" without a compass); our messages spaced and TIMESYNC answered."""
     assert s["landed"], s
-    assert not [x for x in s["autopilot_texts"] if "throttle failsafe off" not in x.lower()], s["autopilot_texts"]
+    ours_from = s["first_vpe_s"] if s["first_vpe_s"] is not None else math.inf
+
+    def ours(x: str) -> bool:
+        t, text = float(x.split()[0]), x.lower()
+        return "throttle failsafe off" not in text and not ("lane switch" in text and t < ours_from)
+
+    assert not [x for x in s["autopilot_texts"] if ours(x)], s["autopilot_texts"]
     assert s["vpe_min_spacing_ms"] is not None and s["vpe_min_spacing_ms"] >= 20.0
     assert s["timesync"].get(f"1:{link.COMPANION_COMPONENT} answer", 0) > 0, s["timesync"]  # ArduPilot's requests
 
@@ -176,12 +184,17 @@ def test_plane_two_laps_companion_restart(tmp_path: Path) -> None:
 
 @pytest.mark.live
 def test_copter_box_companion_listening(tmp_path: Path) -> None:
-    """Configurations 1 and 2 on a copter: take-off, hover, a box with sideways legs, land."""
+    """Configurations 1 and 2 on a copter: take-off, a box with sideways legs, hover, land. Our heading (from the
+    yaw estimator, on the first leg) within 1° RMS and 3° of truth, usable by 30 s after take-off (the issue asks
+    15 s: not yet, docs/ardupilot.md), roll and pitch within 0.5° in the hover."""
     _, s = _fly(tmp_path, ap.short_plan("copter"))
     _no_complaints(s)
     assert s["autopilot"]["yaw_rms_deg"] < 1.5
+    ours = s["companion"]
+    assert ours["yaw_rms_deg"] <= 1.0 and ours["yaw_abs_max_deg"] <= 3.0, ours
+    assert s["heading_after_takeoff_s"] is not None and s["heading_after_takeoff_s"] <= 30.0, s
     hovers = [h for h in s["hover"] if h["n"]]
-    assert hovers, s["hover"]  # our heading comes on the first leg (before the GSF): only the last hover counts
+    assert hovers, s["hover"]  # the hover after the box (the heading comes on its first leg)
     assert all(h["roll_pitch_abs_max_deg"] <= 0.5 for h in hovers), s["hover"]
 
 
