@@ -293,6 +293,7 @@ def fly(plan: FlightPlan, workdir: Path, home: Sequence[float] = CANBERRA,
                 break
         else:
             raise TimeoutError(f"the mission did not end in {plan.max_wall_s} s (boot time {rec.t_boot_s:.1f} s)")
+        gcs.close()  # before the SITL goes, or its reader would try to reconnect
         for p in (comp, *others):  # all at once: each takes seconds to stop, which the exit would add up
             if p.poll() is None:
                 p.send_signal(signal.SIGTERM)

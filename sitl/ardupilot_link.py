@@ -228,6 +228,11 @@ class GroundStation:
         raise TimeoutError(f"not armed in {timeout_s} s: {[s for _, s in self.rec.texts('arm')][-5:]}")
 
     def close(self) -> None:
+        """Stop the reader and close the link; again, or after the SITL has gone, nothing more happens."""
+        if self._stop.is_set():
+            return
         self._stop.set()
         self._thread.join(timeout=2)
-        self.conn.close()
+        # pymavlink's TCP link, reconnecting after the SITL closed it, has no socket to close (AttributeError)
+        with contextlib.suppress(AttributeError, OSError):
+            self.conn.close()
