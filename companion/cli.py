@@ -34,6 +34,7 @@ def _parser() -> argparse.ArgumentParser:
     pe.add_argument("--runs", type=int, default=1, help="Monte Carlo runs (default 1)")
     pe.add_argument("--report", type=Path, default=None, metavar="DIR",
                     help="also write a self-contained HTML page of the run (metrics, figure) into DIR")  # fmt: skip
+    _executor_options(pe, "runs")
     va = sub.add_parser("validate", help="validation on the real recordings (see `companion data where`)")
     vas = va.add_subparsers(dest="which", required=True, parser_class=_Parser)  # rtk here, euroc next to it
     # `validate rtk` owns its options (companion.analysis.validation.rtk.main): with '+' as its only prefix every
@@ -105,7 +106,9 @@ def _parser() -> argparse.ArgumentParser:
         "log is cut off (a power cut, an interrupted download, a killed recording): what precedes the cut is "
         "replayed and written, and a last line gives the byte where it is cut and how much was read.",
     )
-    rp.add_argument("log", help="the log file")
+    rp.add_argument("log", nargs="+", metavar="LOG",
+                    help="the log file; several, or a DIR (its .tlog, .bin, .ulg, .mcap files), replay a batch: one "
+                    "summary row each")  # fmt: skip
     rp.add_argument("--tracks", default=None, help="feature tracks from an MCAP recording")
     rp.add_argument("--config", type=Path, default=None, help="TOML configuration (MCAP: the recorded one)")
     rp.add_argument("--out", default=None, help="record the replay to this MCAP file")
@@ -139,6 +142,10 @@ def _parser() -> argparse.ArgumentParser:
     rp.add_argument("--speed", type=float, default=None, metavar="X",
                     help="pace the replay to X times the log's sensor time (default: as fast as it can; with "
                     "--foxglove: 1, real time; 0: as fast as it can)")  # fmt: skip
+    bt = rp.add_argument_group("a batch (several LOGs or a DIR)")
+    bt.add_argument("--summary-csv", default=None, metavar="FILE", help="write the batch's rows as CSV")
+    bt.add_argument("--summary-json", default=None, metavar="FILE", help="write the batch's rows as JSON")
+    _executor_options(bt, "logs")
     rc = sub.add_parser("recover", help="rewrite the readable part of a damaged MCAP recording")
     rc.add_argument("file")
     rc.add_argument("out", nargs="?", default=None, help="default: FILE with .recovered.mcap")
@@ -155,6 +162,14 @@ def _parser() -> argparse.ArgumentParser:
         "paper-raw-imu (companion/nav/imu_profiles.py); unknown: exit 2, nothing written",
     )  # fmt: skip
     return p
+
+
+def _executor_options(p, what: str) -> None:
+    """``--jobs N`` / ``--cluster ADDRESS``, the same for a replay batch and the Monte Carlo (Dask, [tools])."""
+    p.add_argument("--jobs", type=int, default=1, metavar="N",
+                   help=f"the {what} on N local worker processes (a Dask LocalCluster; default 1: in this process)")
+    p.add_argument("--cluster", default=None, metavar="tcp://HOST:8786",
+                   help=f"the {what} on an existing Dask distributed cluster (the files at the same paths there)")
 
 
 def _imu_profile_option(p: argparse.ArgumentParser) -> None:

@@ -14,24 +14,30 @@ from companion.extras import require
 from companion.onboard.config import load_config, validate
 from companion.record.recover import same_file
 from companion.record.replay import EXIT_REFUSED, EXIT_TRUNCATED, Replayer
+from companion.record.replay_batch import LOG_SUFFIXES, BatchOptions, find_logs, run_batch
 from companion.record.replay_logs import ReplayError
-from companion.record.replay_summary import hz_text, reference_difference, summary_lines, write_csv
+from companion.record.replay_summary import HeldWarnings, hz_text, reference_difference, summary_lines, write_csv
 
-
-class _HeldWarnings(logging.Handler):
-    """The service's warnings during a replay, held back and printed after it: a refusal stays one line, and the
-    progress bar is not broken up."""
-
-    def __init__(self) -> None:
-        super().__init__(logging.WARNING)
-        self.lines: list[str] = []
-
-    def emit(self, record: logging.LogRecord) -> None:
-        self.lines.append(f"{record.levelname.lower()}: {record.getMessage()}")
+# What only a replay of one log writes or does: refused in a batch
+SINGLE_ONLY = {"tracks": "--tracks", "out": "--out", "csv": "--csv", "plot": "--plot", "report": "--report",
+               "foxglove": "--foxglove", "speed": "--speed"}  # fmt: skip
 
 
 def run_replay(args) -> int:
-    path = Path(args.log)
+    logs = list(args.log) if isinstance(args.log, list | tuple) else [args.log]
+    batch = (len(logs) > 1 or Path(logs[0]).is_dir() or args.jobs != 1 or args.cluster is not None
+             or args.summary_csv is not None or args.summary_json is not None)  # fmt: skip
+    if batch:
+        given = [flag for key, flag in SINGLE_ONLY.items() if getattr(args, key, None) is not None]
+        if given:
+            print(f"companion: error: {', '.join(given)}: for one LOG only, not a batch", file=sys.stderr)
+            return EXIT_REFUSED
+        if args.jobs < 1:
+            print("companion: error: --jobs must be at least 1", file=sys.stderr)
+            return EXIT_REFUSED
+        if (args.jobs > 1 or args.cluster) and not require("--jobs / --cluster", "distributed"):
+            return EXIT_REFUSED
+    path = Path(logs[0])
     try:
         cfg = load_config(args.config, getattr(args, "imu_profile", None))
     except ValueError as e:
@@ -44,6 +50,15 @@ def run_replay(args) -> int:
         except ValueError as e:  # ConfigError, naming imu.message and what it may be
             print(f"companion: error: --imu-message: {e}", file=sys.stderr)
             return EXIT_REFUSED
+    if batch:
+        found = find_logs(logs)
+        if not found:
+            print(f"companion: error: no logs ({', '.join(LOG_SUFFIXES)}) in {', '.join(logs)}", file=sys.stderr)
+            return EXIT_REFUSED
+        opts = BatchOptions(cfg, config_given=args.config is not None, imu_instance=args.imu_instance,
+                            allow_slow_imu=args.allow_slow_imu, compare_after_s=args.compare_after,
+                            compare_until_s=args.compare_until)  # fmt: skip
+        return run_batch(args, found, opts)
     port = getattr(args, "foxglove", None) or 0
     speed = getattr(args, "speed", None)
     if speed is None:
@@ -58,7 +73,7 @@ def run_replay(args) -> int:
     r.on_server = lambda p: print(f"live Foxglove view on ws://127.0.0.1:{p}, replaying {pace}", file=sys.stderr,
                                   flush=True)  # fmt: skip
     if args.csv:
-        for given in (args.log, args.tracks):
+        for given in (logs[0], args.tracks):
             if given and same_file(Path(given), Path(args.csv)):
                 print(f"companion: error: --csv {args.csv} is the input {given} itself; give another output",
                       file=sys.stderr)  # fmt: skip
@@ -67,7 +82,7 @@ def run_replay(args) -> int:
         return EXIT_REFUSED
     if getattr(args, "report", None) and not require("--report", "matplotlib"):
         return EXIT_REFUSED
-    held = _HeldWarnings()
+    held = HeldWarnings()
     root = logging.getLogger()
     root.addHandler(held)
     try:

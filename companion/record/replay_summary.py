@@ -4,6 +4,7 @@ attitude difference from the log's own reference."""
 from __future__ import annotations
 
 import csv
+import logging
 import math
 from collections import Counter
 from pathlib import Path
@@ -12,6 +13,19 @@ import numpy as np
 
 from companion.nav.metrics import angle_diff, max_abs, rms
 from companion.record.replay_logs import Rate, ReplayResult
+
+
+class HeldWarnings(logging.Handler):
+    """The service's warnings during a replay, held back and printed after it: a refusal stays one line, and the
+    progress bar is not broken up."""
+
+    def __init__(self) -> None:
+        super().__init__(logging.WARNING)
+        self.lines: list[str] = []
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.lines.append(f"{record.levelname.lower()}: {record.getMessage()}")
+
 
 CSV_COLUMNS = [
     "time_s", "lat_deg", "lon_deg", "alt_m", "vn_mps", "ve_mps", "vd_mps", "roll_deg", "pitch_deg", "yaw_deg",
@@ -77,6 +91,21 @@ def listing(counts: Counter, keep, top: int = 8) -> str:
     return text + (f" and {len(items) - top} more types" if len(items) > top else "")
 
 
+NOT_A_VERDICT = ("keyframe", "waiting_baseline")  # vision's pairing steps: neither fused nor rejected
+
+
+def aid_counts(counters: Counter, sources: tuple[str, ...]) -> dict[str, tuple[int, int, int]]:
+    """Per aid source: (fused, gated, rejected) measurements, from the navigator's ``<source>.<reason>`` counters;
+    fused includes ``fused_reset``, rejected is every other verdict that is not fused (gated included)."""
+    out = {}
+    for src in sources:
+        fused = counters[f"{src}.fused"] + counters[f"{src}.fused_reset"]
+        rejected = sum(v for k, v in counters.items() if k.partition(".")[0] == src
+                       and k.partition(".")[2] not in ("fused", "fused_reset", *NOT_A_VERDICT))  # fmt: skip
+        out[src] = (fused, counters[f"{src}.gated"], rejected)
+    return out
+
+
 def summary_lines(res: ReplayResult, path: Path) -> list[str]:
     svc = res.service
     nav = svc.nav
@@ -93,7 +122,7 @@ def summary_lines(res: ReplayResult, path: Path) -> list[str]:
     rej: dict[str, Counter] = {}
     for k, v in nav.counters.items():
         src, _, reason = k.partition(".")
-        if src in ("gps_pos", "gps_vel", "vision") and reason not in ("fused", "keyframe", "waiting_baseline"):
+        if src in ("gps_pos", "gps_vel", "vision") and reason not in ("fused", *NOT_A_VERDICT):
             rej.setdefault(src, Counter())[reason] += v
     for src in ("gps_pos", "gps_vel", "vision"):
         fused = nav.counters[f"{src}.fused"]
