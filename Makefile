@@ -28,8 +28,11 @@ test: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -q -n 2 --dist loadgroup --prewarm-mavproxy -m "not slow" $(PYTEST_ARGS)
 
+# The 50 runs on two local worker processes (Dask); MC_ARGS="--jobs 1" runs them here, "--cluster tcp://HOST:8786"
+# on a cluster.
+MC_ARGS ?= --jobs 2
 mc: $(STAMP)
-	$(BIN)/companion experiment paper --out out/mc50 --runs 50
+	$(BIN)/companion experiment paper --out out/mc50 --runs 50 $(MC_ARGS)
 
 # The real recordings the validations and data tests use, downloaded from their public originals into the user
 # cache (checked by SHA-256); `companion data where` tells where each is found. DATA_ARGS="--mirror URL" etc.

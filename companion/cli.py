@@ -401,7 +401,19 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         from companion.analysis.experiment import print_summary, run_experiment, write_report
 
-        m = run_experiment(args.out, vision=not args.no_vision, seed=args.seed, runs=args.runs)
+        if args.jobs < 1:
+            print("companion: error: --jobs must be at least 1", file=sys.stderr)
+            return 2
+        if (args.jobs > 1 or args.cluster) and not require("--jobs / --cluster", "distributed"):
+            return 2
+        from companion.analysis.parallel import ClusterError
+
+        try:
+            m = run_experiment(args.out, vision=not args.no_vision, seed=args.seed, runs=args.runs, jobs=args.jobs,
+                               cluster=args.cluster)  # fmt: skip
+        except ClusterError as e:
+            print(f"companion: error: {e}", file=sys.stderr)
+            return 2
         print_summary(m)
         fig = "fig6.png" if args.no_vision else "fig7.png"
         print(f"wrote {args.out / 'metrics.json'}, {args.out / 'errors.csv'}, {args.out / fig}")

@@ -77,7 +77,8 @@ CORE_EXTERNAL = frozenset({
 })  # fmt: skip
 
 # Third-party packages only the [tools] / [test] extras install: the flight computer's rooms must not import them.
-EXTRAS = frozenset({"matplotlib", "tqdm", "mcap", "pyins", "pandas", "hypothesis", "atheris", "pytest"})
+EXTRAS = frozenset({"matplotlib", "tqdm", "mcap", "pyins", "pandas", "hypothesis", "atheris", "pytest", "distributed",
+                    "dask"})  # fmt: skip
 NO_EXTRAS = frozenset({"core", "boundary", "onboard", "camera"})
 
 # (module, imported top-level name) → why the exception is fine. Each must be a function-level import.
@@ -328,7 +329,8 @@ def test_the_contract_bites(tmp_path: Path) -> None:
 def _imported_extras(code: str, env: dict[str, str] | None = None) -> list[str]:
     probe = (
         f"{code}; import sys; print(sorted({{m.split('.')[0] for m in sys.modules}} & "
-        "{'matplotlib', 'tqdm', 'mcap', 'pyins', 'pandas', 'hypothesis', 'sitl', 'bench', 'fuzz'}))"
+        "{'matplotlib', 'tqdm', 'mcap', 'pyins', 'pandas', 'hypothesis', 'sitl', 'bench', 'fuzz', 'distributed', "
+        "'dask'}))"
     )
     run = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, cwd=REPO, env=env,
                          timeout=120, check=True)  # fmt: skip

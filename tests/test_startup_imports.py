@@ -56,7 +56,8 @@ def replay_path(log: Path) -> str:
 
 # Packages neither path uses: plotting, progress bars, MCAP reading, ULog, the peer filter, pandas, the camera's OpenCV,
 # the simulator, the test tools.
-NEVER = frozenset({"matplotlib", "tqdm", "mcap", "pyulog", "pyins", "pandas", "cv2", "sitl", "pytest", "hypothesis"})
+NEVER = frozenset({"matplotlib", "tqdm", "mcap", "pyulog", "pyins", "pandas", "cv2", "sitl", "pytest", "hypothesis",
+                   "distributed", "dask"})  # fmt: skip
 
 
 def import_graph(code: str) -> tuple[set[str], set[tuple[str, str]]]:

@@ -8,7 +8,6 @@ fixed sensor biases; further runs (Monte Carlo) draw all initial errors from P0 
 from __future__ import annotations
 
 import json
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -16,6 +15,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from companion.analysis import report
+from companion.analysis.parallel import run_all
 from companion.analysis.validation.error_grid import draw_error_grid
 from companion.nav import state as st
 from companion.nav.config import FilterConfig, apply_imu_profile
@@ -130,16 +130,14 @@ def summarize(r: RunResult) -> dict[str, float]:
     }
 
 
-def run_experiment(out: Path, vision: bool, seed: int, runs: int, progress: bool = True) -> dict:
+def run_experiment(out: Path, vision: bool, seed: int, runs: int, progress: bool = True, jobs: int = 1,
+                   cluster: str | None = None) -> dict:  # fmt: skip
+    """The runs one after another here, or on ``jobs`` local processes or a Dask ``cluster``
+    (:mod:`companion.analysis.parallel`): each run is seeded by its number alone, so the results are the same."""
     out.mkdir(parents=True, exist_ok=True)
-    results: list[RunResult] = []
-    it = range(runs)
-    if progress and runs > 1 and sys.stderr.isatty():  # a bar only on a terminal, never into a file or pipe
-        from tqdm import tqdm
-
-        it = tqdm(it, desc="monte carlo", unit="run")
-    for k in it:
-        results.append(run_once(seed + k, vision, paper_case=(k == 0)))
+    calls = [(seed + k, vision, k == 0) for k in range(runs)]
+    results: list[RunResult] = [f.result() for f in run_all(run_once, calls, jobs, cluster,
+                                                             "monte carlo" if progress else None)]  # fmt: skip
     per_run = [summarize(r) | {"seed": seed + k} for k, r in enumerate(results)]
     keys = [k for k in per_run[0] if k != "seed"]
     summary: dict[str, object] = {k: float(np.median([p[k] for p in per_run])) for k in keys}

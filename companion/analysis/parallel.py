@@ -19,6 +19,10 @@ from typing import Any
 from companion.extras import need
 
 CONNECT_TIMEOUT_S = 10.0
+# The scheduler's HTTP endpoint (health, metrics; no dashboard) on a free loopback port, not the default 8787 that a
+# second cluster on the machine would find taken. One thread per worker: the runs are single-threaded Python (the
+# GIL), processes give the parallelism.
+LOOPBACK_SCHEDULER = {"dashboard": False, "dashboard_address": "127.0.0.1:0"}
 
 
 class ClusterError(Exception):
@@ -43,10 +47,8 @@ def _executor(jobs: int, cluster: str | None) -> Iterator[cf.Executor]:
             if cluster:
                 client = stack.enter_context(Client(cluster, timeout=CONNECT_TIMEOUT_S))
             else:
-                # One thread per worker: the runs are single-threaded Python (the GIL), processes give the
-                # parallelism. No dashboard (no port beyond the scheduler's), loopback only.
                 local = LocalCluster(n_workers=jobs, threads_per_worker=1, processes=True, host="127.0.0.1",
-                                     dashboard_address=None, silence_logs=logging.ERROR)  # fmt: skip
+                                     silence_logs=logging.ERROR, scheduler_kwargs=LOOPBACK_SCHEDULER)  # fmt: skip
                 stack.enter_context(local)
                 client = stack.enter_context(Client(local))
         except (OSError, TimeoutError) as e:
