@@ -308,9 +308,30 @@ def _run(args: argparse.Namespace) -> int:
     from companion.onboard.logsetup import setup_logging
 
     setup_logging(args.log_level)  # journald-friendly under systemd
+    # The link first, the navigation core on a thread meanwhile (companion/onboard/early.py): the autopilot and
+    # systemd hear from us while filterpy, scipy and the compiled kernel load.
+    from companion.adapters.sdnotify import SdNotify
+    from companion.onboard.early import CoreLoader, EarlyLink, core_modules, open_first_link, wait_for_core
+
+    if early_stop.is_set():
+        return 0
+    try:
+        early = EarlyLink(cfg, open_first_link(cfg))
+    except ValueError as e:
+        print(f"companion: error: {e}", file=sys.stderr, flush=True)
+        return 2
+    notify = SdNotify()
+    try:
+        loaded = wait_for_core(early, CoreLoader(core_modules(cfg)), early_stop, notify)
+    finally:
+        notify.close()
+    if not loaded:
+        if early.conn is not None:
+            early.conn.close()
+        return 0
     from companion.onboard.daemon import run_service
 
-    return run_service(cfg, args.health_file, early_stop)
+    return run_service(cfg, args.health_file, early_stop, early)
 
 
 def _camera(args: argparse.Namespace) -> int:

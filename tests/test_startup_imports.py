@@ -89,6 +89,34 @@ def test_the_run_path_imports_no_scipy_of_its_own_and_no_tools() -> None:
     assert "companion.record.replay" not in modules and "foxglove" not in modules  # recorder: when recording only
 
 
+def until_first_heartbeat(port: int) -> str:
+    """``companion run`` itself, in-process, stopped when it sends its first HEARTBEAT (the link is open and the
+    autopilot awaited): what is loaded then is what waiting for the autopilot costs."""
+    return (
+        "import os, companion.onboard.early as early\n"
+        "def first(self, now):\n"
+        "    import json, sys\n"
+        "    print(json.dumps({'modules': sorted(sys.modules), 'edges': []}), flush=True)\n"
+        "    os._exit(0)\n"
+        "early.EarlyLink.heartbeat = first\n"
+        "import companion.cli\n"
+        f"companion.cli.main(['run', '--link', 'udpin:127.0.0.1:{port}', '--no-zenoh', '--no-record'])\n"
+    )
+
+
+def test_companion_run_waits_for_the_autopilot_before_the_navigation_core_loads() -> None:
+    """The first HEARTBEAT goes out with the link, the configuration and pymavlink loaded: not the service, the
+    filter, filterpy, scipy, numba or the recorder (they load on a thread meanwhile: companion/onboard/early.py)."""
+    from tests.e2e_util import free_port
+
+    modules, _ = import_graph(until_first_heartbeat(free_port()))
+    assert "companion.onboard.early" in modules and "pymavlink.mavutil" in modules  # the probe saw the path
+    heavy = {"companion.onboard.service", "companion.nav.filter", "companion.nav.kernel", "companion.onboard.gcs",
+             "companion.record.recording"}  # fmt: skip
+    assert sorted(heavy & modules) == []
+    assert sorted({m.split(".")[0] for m in modules} & {"filterpy", "scipy", "numba", "foxglove", "zenoh"}) == []
+
+
 def test_the_replay_path_of_a_tlog_imports_no_scipy_of_its_own_and_no_tools() -> None:
     modules, edges = import_graph(replay_path(shared_data("mavlink", "sitl_vtol.tlog")))
     assert "companion.record.replay" in modules and "companion.nav.filter" in modules

@@ -18,15 +18,26 @@ from pathlib import Path
 from companion.adapters.sdnotify import SdNotify, SystemdReporter
 from companion.nav import kernel
 from companion.onboard.config import ServiceConfig, as_json
+from companion.onboard.early import EarlyLink, open_first_link
 from companion.onboard.health import Severity, Svc
-from companion.onboard.link import open_autopilot_link
 from companion.onboard.service import CompanionService
 
 log = logging.getLogger("companion")
 
 
-async def run(svc: CompanionService, stop: asyncio.Event) -> None:
-    """Run ``svc`` on the current event loop until ``stop`` is set."""
+def hand_over(svc: CompanionService, early: EarlyLink) -> None:
+    """The frames held while the core loaded, to the service in their order and with their receive times (before
+    the loop reads any later frame), and the early counters into the service's."""
+    svc.counters.update(early.counters)
+    svc.counters["startup.held"] += len(early.held)
+    while early.held:
+        msg, recv_s = early.held.popleft()
+        svc.handle(msg, recv_s)
+
+
+async def run(svc: CompanionService, stop: asyncio.Event, early: EarlyLink | None = None) -> None:
+    """Run ``svc`` on the current event loop until ``stop`` is set; ``early``: the link's start-up, handed over
+    before the first frame the loop reads."""
     loop = svc.loop = asyncio.get_running_loop()
     cfg = svc.cfg
     link = svc.link
@@ -36,6 +47,8 @@ async def run(svc: CompanionService, stop: asyncio.Event) -> None:
         svc.attach(link.conn)
     if svc.ground is not None:
         svc.ground.start(loop)
+    if early is not None:
+        hand_over(svc, early)
     zsession = zsub = None
     if cfg.zenoh.enabled:
         zsession, zsub = open_zenoh(svc)
@@ -137,10 +150,11 @@ def open_zenoh(svc: CompanionService):
     return session, sub
 
 
-def run_service(cfg: ServiceConfig, health_file: str | None = None, early_stop: threading.Event | None = None) -> int:
-    """Open the link and run until SIGINT/SIGTERM. Returns the exit status. ``health_file`` receives the
-    final :meth:`CompanionService.health` as JSON; ``early_stop`` is a stop requested before the event loop's
-    own signal handlers exist."""
+def run_service(cfg: ServiceConfig, health_file: str | None = None, early_stop: threading.Event | None = None,
+                early: EarlyLink | None = None) -> int:  # fmt: skip
+    """Open the link (or take ``early``'s, opened while the core loaded) and run until SIGINT/SIGTERM. Returns the
+    exit status. ``health_file`` receives the final :meth:`CompanionService.health` as JSON; ``early_stop`` is a
+    stop requested before the event loop's own signal handlers exist."""
     early_stop = early_stop or threading.Event()
     if early_stop.is_set():
         return 0
@@ -151,15 +165,14 @@ def run_service(cfg: ServiceConfig, health_file: str | None = None, early_stop: 
     except ValueError as e:
         print(f"companion: error: {e}", file=sys.stderr, flush=True)
         return 2
-    conn = None
-    try:
-        conn = open_autopilot_link(cfg)
-    except ValueError as e:
-        if not cfg.link.url.startswith(("tcp:", "/dev/")):
+    if early is not None:
+        conn = early.conn
+    else:
+        try:
+            conn = open_first_link(cfg)
+        except ValueError as e:
             print(f"companion: error: {e}", file=sys.stderr, flush=True)
             return 2
-        # A TCP server or serial device that is not there yet: a daemon waits for it.
-        log.warning("%s; retrying every second", e)
     rec = None
     if cfg.recording.enabled:
         from companion.record.recording import Recorder, RecorderLogHandler
@@ -181,7 +194,7 @@ def run_service(cfg: ServiceConfig, health_file: str | None = None, early_stop: 
             loop.add_signal_handler(sig, stop.set)
         if early_stop.is_set():
             stop.set()
-        await run(svc, stop)
+        await run(svc, stop, early)
 
     try:
         asyncio.run(main())

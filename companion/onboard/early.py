@@ -1,0 +1,155 @@
+"""`companion run` while its navigation core loads: the autopilot link open, our HEARTBEAT sent and every frame that
+arrives held, in order, with its host receive time, until the service exists to take them.
+
+The core (the service, filterpy and scipy under it, the compiled per-sample kernel) is imported on a background
+thread; this thread imports nothing meanwhile, so the two never wait on each other's import locks. The frames held
+are handed to :meth:`CompanionService.handle` with the receive time read here, before any frame read later: the
+service records and uses them exactly as if it had read them itself, so the recording replays as the flight ran.
+The hold is bounded (:data:`MAX_HELD`): past it the oldest frame is dropped and counted (``startup.dropped``), never
+queued without limit. On a signed autopilot link the frames are not held (they were parsed before the key was installed,
+so unverified) but dropped and counted (``startup.unverified``).
+"""
+
+from __future__ import annotations
+
+import importlib
+import logging
+import select
+import threading
+import time
+from collections import Counter, deque
+from collections.abc import Callable
+
+from companion.adapters.mavlink_out import MavlinkOut
+from companion.adapters.sdnotify import SdNotify
+from companion.onboard.config import ServiceConfig
+from companion.onboard.health import Svc
+from companion.onboard.link import open_autopilot_link
+
+log = logging.getLogger("companion")
+
+# 10 s of 400 Hz IMU with its GPS: beyond a start-up that compiles the kernel afresh on a Pi, small in memory
+MAX_HELD = 4096
+POLL_S = 0.02  # the longest wait for a frame: HEARTBEAT, a stop request and the loader are checked this often
+
+
+def core_modules(cfg: ServiceConfig) -> tuple[str, ...]:
+    """What the daemon loads before its loop: the service and its core, the ground station, the recorder."""
+    return ("companion.onboard.daemon", "companion.onboard.gcs",
+            *(("companion.record.recording",) if cfg.recording.enabled else ()))  # fmt: skip
+
+
+def open_first_link(cfg: ServiceConfig):
+    """The autopilot link at start, or None for a TCP server or serial device that is not there yet (a daemon waits
+    for it: the service reopens it every second). Raises ValueError with one line for any other link that fails."""
+    try:
+        return open_autopilot_link(cfg)
+    except ValueError as e:
+        if not cfg.link.url.startswith(("tcp:", "/dev/")):
+            raise
+        log.warning("%s; retrying every second", e)
+        return None
+
+
+class EarlyLink:
+    """The autopilot link before the service: HEARTBEAT at ``outputs.heartbeat_hz``, frames held with their host
+    receive time (:attr:`held`), parse errors and drops counted (:attr:`counters`, merged into the service's)."""
+
+    def __init__(self, cfg: ServiceConfig, conn, max_held: int = MAX_HELD,
+                 clock: Callable[[], float] = time.monotonic) -> None:  # fmt: skip
+        self.cfg = cfg
+        self.conn = conn
+        self.max_held = max_held
+        self.clock = clock
+        self.held: deque[tuple[object, float]] = deque(maxlen=max_held)
+        self.counters: Counter[str] = Counter()
+        self.hold = not (cfg.signing.enabled and cfg.signing.autopilot)
+        self.out = MavlinkOut(lambda: self.conn.mav) if conn is not None else None
+        self._next_hb = -float("inf")
+
+    def heartbeat(self, now: float) -> None:
+        """Our HEARTBEAT (STANDBY, heading unknown), as the service sends it, when one is due."""
+        if self.out is None or now < self._next_hb:
+            return
+        self._next_hb = now + 1.0 / self.cfg.outputs.heartbeat_hz
+        try:
+            self.conn.mav.send(self.out.heartbeat(False, 0))
+            self.counters["startup.tx_heartbeat"] += 1
+        except OSError:
+            self.counters["tx.error"] += 1
+
+    def read(self, wait_s: float) -> None:
+        """What the link has, waiting up to ``wait_s`` for it (a descriptor: select; otherwise a short sleep)."""
+        if self.conn is None:
+            time.sleep(wait_s)
+            return
+        fd = getattr(self.conn, "fd", None)
+        if isinstance(fd, int) and fd >= 0:
+            try:
+                ready, _, _ = select.select([fd], [], [], wait_s)
+            except (OSError, ValueError):
+                ready = [fd]  # let recv_msg say what is wrong
+            if not ready:
+                return
+        else:
+            time.sleep(min(wait_s, 0.002))
+        for _ in range(1000):  # bounded, as the live reader
+            try:
+                msg = self.conn.recv_msg()
+            except OSError:
+                return  # the service's link supervision finds the loss and reopens
+            except Exception:  # pymavlink raises on some corrupt input, counted as the live reader counts it
+                self.counters[Svc.MAVLINK_PARSE_ERROR] += 1
+                continue
+            if msg is None:
+                return
+            self.take(msg, self.clock())
+
+    def take(self, msg, now: float) -> None:
+        """Hold one frame; when full, the oldest goes (counted): the service starts on the freshest inputs."""
+        if not self.hold:
+            self.counters["startup.unverified"] += 1
+            return
+        if len(self.held) == self.max_held:
+            self.counters["startup.dropped"] += 1
+        self.held.append((msg, now))
+
+
+class CoreLoader(threading.Thread):
+    """Imports ``modules`` in the background; :attr:`error` is the exception that stopped it, if any."""
+
+    def __init__(self, modules: tuple[str, ...]) -> None:
+        super().__init__(name="companion-core-import", daemon=True)
+        self.modules = modules
+        self.error: BaseException | None = None
+
+    def run(self) -> None:
+        try:
+            for m in self.modules:
+                importlib.import_module(m)
+        except BaseException as e:  # handed to the main thread, which raises it
+            self.error = e
+
+
+def wait_for_core(early: EarlyLink, loader: CoreLoader, stop: threading.Event, notify: SdNotify | None = None) -> bool:
+    """Serve the link until ``loader`` is done (True) or ``stop`` is set (False, once the loader is done: the
+    interpreter must not exit in the middle of an import). Raises what the loader raised. The first HEARTBEAT goes
+    out before the loader starts: what is loaded by then is what `companion run` needs to wait for the autopilot."""
+    status = f"starting: waiting for autopilot on {early.cfg.link.url} (navigation core loading)"
+    watchdog_s = notify.watchdog_interval_s if notify is not None else None
+    next_wd = -float("inf")
+    early.heartbeat(early.clock())
+    if notify is not None:
+        notify.status(status)
+    loader.start()
+    while loader.is_alive() and not stop.is_set():
+        now = early.clock()
+        early.heartbeat(now)
+        if notify is not None and watchdog_s is not None and now >= next_wd:
+            notify.watchdog()  # the loop is not running yet, but this process is making progress
+            next_wd = now + watchdog_s
+        early.read(POLL_S)
+    loader.join()
+    if loader.error is not None:
+        raise loader.error
+    return not stop.is_set()
