@@ -386,7 +386,7 @@ def test_companion_run_notifies_systemd(tmp_path: Path, notify_socket: NotifySoc
             assert ns.with_field("EXTEND_TIMEOUT_USEC=")  # waiting for the autopilot is not a start-up timeout
             assert "autopilot" in ns.statuses(since=t_up - 1)[-1]
             ap.heartbeat.set()
-            t_ready = ns.wait_for("READY=1", timeout=10)
+            t_ready = ns.wait_for("READY=1", timeout=60)  # the navigation core may still be loading: a while
             assert ap.first_heartbeat_at is not None and t_ready > ap.first_heartbeat_at
             ns.wait_for("WATCHDOG=1", since=t_ready, timeout=10)
             time.sleep(4 * ping_s)

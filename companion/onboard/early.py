@@ -21,7 +21,7 @@ from collections import Counter, deque
 from collections.abc import Callable
 
 from companion.adapters.mavlink_out import MavlinkOut
-from companion.adapters.sdnotify import SdNotify
+from companion.adapters.sdnotify import SdNotify, SystemdReporter
 from companion.onboard.config import ServiceConfig
 from companion.onboard.health import Svc
 from companion.onboard.link import open_autopilot_link
@@ -134,20 +134,17 @@ class CoreLoader(threading.Thread):
 def wait_for_core(early: EarlyLink, loader: CoreLoader, stop: threading.Event, notify: SdNotify | None = None) -> bool:
     """Serve the link until ``loader`` is done (True) or ``stop`` is set (False, once the loader is done: the
     interpreter must not exit in the middle of an import). Raises what the loader raised. The first HEARTBEAT goes
-    out before the loader starts: what is loaded by then is what `companion run` needs to wait for the autopilot."""
-    status = f"starting: waiting for autopilot on {early.cfg.link.url} (navigation core loading)"
-    watchdog_s = notify.watchdog_interval_s if notify is not None else None
-    next_wd = -float("inf")
+    out before the loader starts: what is loaded by then is what `companion run` needs to wait for the autopilot.
+    systemd hears the daemon's own start-up policy (:class:`SystemdReporter`: not ready, start-up progressing)."""
+    state = (False, True, f"waiting for autopilot on {early.cfg.link.url} (navigation core loading)")
+    sd = SystemdReporter(notify, lambda now: state) if notify is not None else None
     early.heartbeat(early.clock())
-    if notify is not None:
-        notify.status(status)
     loader.start()
     while loader.is_alive() and not stop.is_set():
         now = early.clock()
         early.heartbeat(now)
-        if notify is not None and watchdog_s is not None and now >= next_wd:
-            notify.watchdog()  # the loop is not running yet, but this process is making progress
-            next_wd = now + watchdog_s
+        if sd is not None:
+            sd.tick(now)
         early.read(POLL_S)
     loader.join()
     if loader.error is not None:
