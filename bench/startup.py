@@ -4,8 +4,10 @@
 
 Each figure is the best of ``--repeat`` fresh interpreters, wall clock and CPU (user + system of the child), and
 is printed as a ratio against ``python -c pass`` measured in the same run: on a shared machine the absolute
-seconds move with the load, the ratio much less. The last rows split the run path's import (``-X importtime``,
-cumulative microseconds of one import) into its heaviest parts.
+seconds move with the load, the ratio much less. Then `companion run` itself from exec: to its first HEARTBEAT on
+a loopback UDP link (it waits for the autopilot from then on, the navigation core loading on a thread) and to its
+loop. The last rows split the run path's import (``-X importtime``, cumulative microseconds of one import) into
+its heaviest parts.
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ import platform
 import resource
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -78,9 +81,43 @@ def import_parts(code: str) -> dict[str, float]:
     return out
 
 
+def run_start(repeat: int) -> dict[str, float]:
+    """``companion run`` from exec: to its first HEARTBEAT on the wire (the link open, the autopilot awaited) and to
+    its loop (the log's "per-sample kernel:" line, the navigation core loaded); the best of ``repeat`` starts."""
+    import socket
+
+    from benchlib import proc_cpu_s
+
+    first_hb, loop, hb_cpu, loop_cpu = (float("inf"),) * 4
+    for _ in range(max(1, repeat)):
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock, tempfile.TemporaryDirectory() as d:
+            sock.bind(("127.0.0.1", 0))
+            port = sock.getsockname()[1]
+            log = Path(d) / "run.log"
+            cmd = [sys.executable, "-m", "companion.cli", "run", "--link", f"udpout:127.0.0.1:{port}", "--no-zenoh",
+                   "--no-record"]  # fmt: skip
+            with log.open("w") as out:
+                t0 = time.perf_counter()
+                p = subprocess.Popen(cmd, env=_env(), cwd=ROOT, stdout=out, stderr=subprocess.STDOUT)
+            try:
+                sock.settimeout(60.0)
+                sock.recvfrom(2048)
+                first_hb = min(first_hb, time.perf_counter() - t0)
+                hb_cpu = min(hb_cpu, proc_cpu_s(p.pid))
+                while "per-sample kernel:" not in log.read_text() and p.poll() is None:
+                    time.sleep(0.005)
+                loop = min(loop, time.perf_counter() - t0)
+                loop_cpu = min(loop_cpu, proc_cpu_s(p.pid))
+            finally:
+                p.terminate()
+                p.wait(timeout=30)
+    return {"first_heartbeat_s": first_hb, "first_heartbeat_cpu_s": hb_cpu, "loop_s": loop, "loop_cpu_s": loop_cpu}
+
+
 def bench(repeat: int = 5) -> dict:
     times = {name: fresh(code, repeat) for name, code in PATHS.items()}
-    return {"repeat": repeat, "times": times, "parts": import_parts(PATHS["companion run path (cli, config, service)"])}
+    return {"repeat": repeat, "times": times, "parts": import_parts(PATHS["companion run path (cli, config, service)"]),
+            "run": run_start(repeat)}  # fmt: skip
 
 
 def main() -> None:
@@ -93,6 +130,11 @@ def main() -> None:
     print(f"best of {r['repeat']} fresh interpreters      wall s   CPU s   CPU / baseline")
     for name, t in r["times"].items():
         print(f"{name:<46} {t['wall_s']:6.2f}  {t['cpu_s']:6.2f}   {t['cpu_s'] / base['cpu_s']:6.1f}")
+    run = r["run"]
+    print(f"companion run, exec → first HEARTBEAT sent (waiting for the autopilot): {run['first_heartbeat_s']:5.2f} s "
+          f"wall, {run['first_heartbeat_cpu_s']:5.2f} CPU s (target ≤ 0.7 s)")
+    print(f"companion run, exec → its loop (the navigation core loaded):           {run['loop_s']:5.2f} s "
+          f"wall, {run['loop_cpu_s']:5.2f} CPU s")
     print("parts of the run path's import (-X importtime, cumulative, one run):")
     total = r["parts"].get("companion.onboard.service", float("nan"))
     for name, s in sorted(r["parts"].items(), key=lambda kv: -kv[1]):
