@@ -12,8 +12,9 @@ and exit status 3 (:data:`EXIT_TRUNCATED`). An unreadable or empty log, one with
 slow for the filter is refused with one line and exit status 2.
 
 This module is the driver (:class:`Replayer`: every format's inputs into the service); the formats' readers are
-:mod:`companion.record.replay_logs`, the CSV and summary :mod:`companion.record.replay_summary`, the command
-:mod:`companion.record.replay_cli`.
+:mod:`companion.record.replay_logs`, the refusals :mod:`companion.record.replay_checks`, the CSV and summary
+:mod:`companion.record.replay_summary`, the command :mod:`companion.record.replay_cli`, a batch of logs
+:mod:`companion.record.replay_batch`.
 """
 
 from __future__ import annotations
@@ -34,6 +35,7 @@ from companion.adapters.mavlink_io import mavlink
 from companion.extras import missing, need
 from companion.onboard.config import ServiceConfig, config_from_dict
 from companion.record.recover import same_file
+from companion.record.replay_checks import check_usable
 from companion.record.replay_logs import (
     DATAFLASH_MAGIC,
     MCAP_MAGIC,
@@ -56,7 +58,6 @@ from companion.record.replay_logs import (
 from companion.record.replay_summary import (
     CSV_COLUMNS,
     DESIGN_CSV_COLUMNS,
-    listing,
     reference_difference,
     summary_lines,
     write_csv,
@@ -198,68 +199,12 @@ class Replayer:
             raise ReplayError(f"--out {self.out_mcap}: cannot be written: {failed}")
         res.wall_s = time.perf_counter() - t0
         try:
-            self._check(path, res)
+            check_usable(path, res, self.cfg, self.imu_instance, self.allow_slow_imu)
         except ReplayError:
             if self.out_mcap is not None:
                 self.out_mcap.unlink(missing_ok=True)  # a refused log writes nothing
             raise
         return res
-
-    def _check(self, path: Path, res: ReplayResult) -> None:
-        cut = f"; the log is also {res.truncated}" if res.truncated else ""
-        if not res.inputs:
-            what = "no MAVLink input recorded in it" if res.kind == "mcap" else "nothing decodable in its "
-            what += "" if res.kind == "mcap" else f"{path.stat().st_size:,} bytes"
-            raise ReplayError(
-                f"{path}: no {self._imu_name(res.kind, res)} messages: {what}{cut if res.kind == 'mcap' else ''}"
-            )
-        if res.imu.n == 0:
-            raise ReplayError(f"{path}: {self._no_imu(res)}{cut}")
-        rate, need = res.imu.hz, self.cfg.imu.min_rate_hz
-        if not rate >= need and not self.allow_slow_imu:
-            what = self._imu_name(res.kind, res)
-            got = f"{rate:.1f} Hz" if math.isfinite(rate) else "no measurable rate"
-            raise ReplayError(
-                f"{path}: IMU ({what}) at {got} ({res.imu.n} samples over {res.imu.span_s:.1f} s), below the "
-                f"{need:.0f} Hz the filter needs; refused (--allow-slow-imu runs it anyway, labelled degraded){cut}"
-            )
-        svc = res.service
-        if svc.nav.counters["gps.received"] == 0:
-            if res.gps.n:
-                c = svc.counters + svc.nav.counters
-                reasons = ", ".join(f"{k[4:]} {v}" for k, v in sorted(c.items()) if k.startswith("gps.") and v)
-                why = f"{res.gps.n} GPS messages, none usable ({reasons})"
-            else:
-                like = listing(res.inputs, lambda k: "GPS" in k.upper() or "GLOBAL_POSITION" in k.upper()) or "none"
-                gps = {"bin": "GPS", "ulog": "vehicle_gps_position or sensor_gps"}.get(res.kind, "GPS_RAW_INT")
-                why = f"no {gps} messages (GPS-like ones found: {like})"
-            raise ReplayError(f"{path}: {why}; {res.imu.n} IMU samples, nothing to align with{cut}")
-
-    def _no_imu(self, res: ReplayResult) -> str:
-        """What the log has instead of the IMU asked for: IMU-like messages, the other instances, the rest."""
-        want = self._imu_name(res.kind, res)
-        inst = ""
-        if res.imu_other_instances:
-            ids = ", ".join(f"id {i}: {n}" for i, n in sorted(res.imu_other_instances.items()))
-            mine = self.imu_instance if res.kind in ("bin", "ulog") else self.cfg.imu.instance
-            inst = f" of instance {mine} ({want} of other instances: {ids})"
-        like = listing(res.inputs, lambda k: "IMU" in k) or "none"
-        other = listing(res.inputs, lambda k: "IMU" not in k, 6)
-        if res.kind == "ulog":
-            return f"no {want} data{inst}; topics read: {listing(res.inputs, lambda k: True) or 'none'}"
-        hint = "--imu-instance N" if res.kind == "bin" else "--imu-message NAME (imu.instance: the instance)"
-        return (
-            f"no {want} messages{inst}; IMU-like ones found: {like}; other messages: {other} "
-            f"({res.inputs.total():,} in all); {hint} picks another IMU"
-        )
-
-    def _imu_name(self, kind: str, res: ReplayResult | None = None) -> str:
-        if kind == "bin":
-            return f"IMU{'' if self.imu_instance == 0 else self.imu_instance + 1}"
-        if kind == "ulog":
-            return "sensor_combined or vehicle_imu"
-        svc = res.service if res is not None else None
-        return svc.ingest.message if svc is not None else self.cfg.imu.message
 
     def _paced(self, items: Iterable, res: ReplayResult) -> Iterable:
         """``items`` as they are, or (``--speed``) released no faster than the log's sensor time allows."""
