@@ -26,7 +26,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # as `companion` sets it (companion/cli.py), before numpy loads
 
-from replay import _simulation, write_tlog
+from replay import write_tlog
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -53,7 +53,7 @@ def bench(logs: int = 50, seconds: float = 60.0, repeat: int = 1, jobs: int = 2)
         archive = Path(d) / "archive"
         archive.mkdir()
         first = archive / "flight000.tlog"
-        samples = write_tlog(first, seconds / 60.0, _simulation(seconds / 60.0))
+        samples = write_tlog(first, seconds / 60.0)  # the paper flight stretched to ``seconds``
         for k in range(1, logs):
             shutil.copy(first, archive / f"flight{k:03d}.tlog")
         pairs = []

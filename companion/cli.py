@@ -310,7 +310,6 @@ def _run(args: argparse.Namespace) -> int:
     setup_logging(args.log_level)  # journald-friendly under systemd
     # The link first, the navigation core on a thread meanwhile (companion/onboard/early.py): the autopilot and
     # systemd hear from us while filterpy, scipy and the compiled kernel load.
-    from companion.adapters.sdnotify import SdNotify
     from companion.onboard.early import CoreLoader, EarlyLink, core_modules, open_first_link, wait_for_core
 
     if early_stop.is_set():
@@ -320,12 +319,7 @@ def _run(args: argparse.Namespace) -> int:
     except ValueError as e:
         print(f"companion: error: {e}", file=sys.stderr, flush=True)
         return 2
-    notify = SdNotify()
-    try:
-        loaded = wait_for_core(early, CoreLoader(core_modules(cfg)), early_stop, notify)
-    finally:
-        notify.close()
-    if not loaded:
+    if not wait_for_core(early, CoreLoader(core_modules(cfg)), early_stop):
         if early.conn is not None:
             early.conn.close()
         return 0
@@ -427,12 +421,10 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         if (args.jobs > 1 or args.cluster) and not require("--jobs / --cluster", "distributed"):
             return 2
-        from companion.analysis.parallel import ClusterError
-
         try:
             m = run_experiment(args.out, vision=not args.no_vision, seed=args.seed, runs=args.runs, jobs=args.jobs,
                                cluster=args.cluster)  # fmt: skip
-        except ClusterError as e:
+        except OSError as e:  # companion.analysis.parallel.ClusterError: no scheduler to run on
             print(f"companion: error: {e}", file=sys.stderr)
             return 2
         print_summary(m)

@@ -132,19 +132,29 @@ class CoreLoader(threading.Thread):
 
 
 def wait_for_core(early: EarlyLink, loader: CoreLoader, stop: threading.Event, notify: SdNotify | None = None) -> bool:
+    """:func:`serve_until_loaded`, telling systemd (``notify``: this process's notification socket by default)."""
+    own = notify is None
+    notify = SdNotify() if own else notify
+    try:
+        return serve_until_loaded(early, loader, stop, notify)
+    finally:
+        if own:
+            notify.close()
+
+
+def serve_until_loaded(early: EarlyLink, loader: CoreLoader, stop: threading.Event, notify: SdNotify) -> bool:
     """Serve the link until ``loader`` is done (True) or ``stop`` is set (False, once the loader is done: the
     interpreter must not exit in the middle of an import). Raises what the loader raised. The first HEARTBEAT goes
     out before the loader starts: what is loaded by then is what `companion run` needs to wait for the autopilot.
     systemd hears the daemon's own start-up policy (:class:`SystemdReporter`: not ready, start-up progressing)."""
     state = (False, True, f"waiting for autopilot on {early.cfg.link.url} (navigation core loading)")
-    sd = SystemdReporter(notify, lambda now: state) if notify is not None else None
+    sd = SystemdReporter(notify, lambda now: state)
     early.heartbeat(early.clock())
     loader.start()
     while loader.is_alive() and not stop.is_set():
         now = early.clock()
         early.heartbeat(now)
-        if sd is not None:
-            sd.tick(now)
+        sd.tick(now)
         early.read(POLL_S)
     loader.join()
     if loader.error is not None:
