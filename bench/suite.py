@@ -15,6 +15,11 @@ Rows (each with the baseline or peer measured in the same run where there is one
   6. GPS/INS run time per IMU sample, ours against pyins on the real car drive (bench/peer.py);
   7. frame time → vision fusion latency in `companion run`, median / p99, live on loopback: rendered frames through
      the real tracker (`companion camera`), and ideal tracks (bench/vision_latency.py).
+  8. the whole `companion replay FLIGHT.tlog --csv` process on a 200 s flight at 400 Hz IMU, start-up included,
+     against pyins' filter alone on the same flight (bench/replay_process.py);
+  9. `companion replay DIR` on an archive of 50 logs, --jobs 2 against serial, whole processes (bench/batch.py);
+ 10. start-up: `companion run` from exec to its first HEARTBEAT and to its loop, and the replay path's import,
+     against `python -c pass` (bench/startup.py).
 In-process figures (1, 2, 6) are per CPU second of this process where said: the machine is shared and wall-clock
 figures move with its load; OpenBLAS runs one thread, as `companion` sets it. The full run takes about 7 minutes
 (2 of them row 7's two real-time flights), ``--quick`` about one and a half (small sizes: a smoke run, not figures
@@ -58,11 +63,20 @@ class Sizes:
     peer_s: float = 200.0  # row 6: seconds of the car drive (the filters start at 43 s)
     vision_s: float = 60.0  # row 7: seconds of the paper flight per loop
     vision_speedup: float = 1.0  # row 7: simulator speed-up (real time)
+    process_s: float = 200.0  # row 8: seconds of flight replayed by the whole `companion replay --csv` process
+    process_rate_hz: float = 400.0  # row 8: its IMU rate
+    process_repeat: int = 3  # row 8: best of this many processes
+    process_peer_s: float = 200.0  # row 8: seconds of the same flight through pyins' filter
+    batch_logs: int = 50  # row 9: logs in the archive
+    batch_s: float = 60.0  # row 9: seconds of flight per log
+    batch_repeat: int = 1  # row 9: serial / --jobs 2 pairs
+    startup_repeat: int = 5  # row 10: best of this many fresh interpreters
 
 
 QUICK = Sizes(repeat=1, core_s=30.0, replay_min=1.0, latency_s=8.0, latency_after_s=3.0, camera_frames=60,
               camera_repeat=1, resources_s=10.0, resources_warmup_s=6.0, peer_s=60.0, vision_s=16.0,
-              vision_speedup=2.0)  # fmt: skip
+              vision_speedup=2.0, process_s=20.0, process_repeat=1, process_peer_s=10.0, batch_logs=6, batch_s=20.0,
+              startup_repeat=1)  # fmt: skip
 
 
 # -- the machine ------------------------------------------------------------------------------------------------
@@ -256,6 +270,43 @@ def rows_from(res: dict[str, Any], sz: Sizes) -> list[dict[str, Any]]:
                 notes=f"{lat['n']} fused updates over {r['seconds']:g} s of the paper flight (RAW_IMU of the frame's "
                 f"time received → update done){worker}",
             ))  # fmt: skip
+    pr = res.get("replay_process")
+    if pr:
+        o, p = pr["process"], pr["pyins"]
+        out.append(row(
+            "8", f"the whole `companion replay FLIGHT.tlog --csv` process, {pr['seconds']:g} s flight at "
+            f"{pr['rate_hz']:g} Hz IMU, start-up included, wall clock", o["per_s"], "IMU samples/s",
+            "pyins' filter alone (its run time only), same flight", p["per_s"],
+            f"{pr['samples']:,} RAW_IMU in {o['wall_s']:.2f} s wall, {o['cpu_s']:.2f} CPU s; pyins on "
+            f"{p['samples']:,} samples, numba compiled beforehand; best of {pr['repeat']}; targets ≥ 40,000/s, ≥ 50×",
+        ))  # fmt: skip
+    ba = res.get("batch")
+    if ba:
+        b = ba["best"]
+        out.append(row(
+            "9", f"`companion replay DIR` on {ba['logs']} logs of {ba['seconds']:g} s, --jobs {ba['jobs']} (Dask "
+            "LocalCluster), whole process, wall clock", b["jobs"]["wall_s"], "s", "the same, serial",
+            b["serial"]["wall_s"], f"CPU {b['jobs']['cpu_s']:.1f} vs {b['serial']['cpu_s']:.1f} s (workers included); "
+            f"median ratio of {len(ba['pairs'])} pair(s) {ba['median_ratio']:.2f}; target ≤ 0.6",
+        ))  # fmt: skip
+    st = res.get("startup")
+    if st:
+        base, run = st["times"]["python -c pass (baseline)"], st["run"]
+        out.append(row(
+            "10a", "`companion run` from exec to its first HEARTBEAT (link open, waiting for the autopilot), wall",
+            run["first_heartbeat_s"], "s", "`python -c pass`", base["wall_s"],
+            f"{run['first_heartbeat_cpu_s']:.2f} CPU s by then; target ≤ 0.7 s; best of {st['repeat']}",
+        ))  # fmt: skip
+        out.append(row(
+            "10b", "`companion run` from exec to its loop (navigation core loaded, kernel from its cache), wall",
+            run["loop_s"], "s", "`python -c pass`", base["wall_s"], f"{run['loop_cpu_s']:.2f} CPU s",
+        ))  # fmt: skip
+        rp = st["times"]["companion replay path (cli, replay, service)"]
+        out.append(row(
+            "10c", "import of the `companion replay` path (cli, replay, service: all a replay needs before its loop), "
+            "CPU", rp["cpu_s"], "CPU s", "`python -c pass`", base["cpu_s"],
+            f"wall {rp['wall_s']:.2f} s; target: the loop within 0.5 s",
+        ))  # fmt: skip
     return out
 
 
@@ -281,10 +332,13 @@ def table(rows: list[dict[str, Any]]) -> str:
 def run(sz: Sizes, progress=lambda s: print(s, file=sys.stderr, flush=True)) -> dict[str, Any]:
     """Every benchmark at sizes ``sz``: a dict of their results. The in-process CPU-time ones come first, the
     camera (its Zenoh sessions leave threads behind) and the ones with processes last."""
+    import batch
     import camera
     import peer
     import replay
+    import replay_process
     import service
+    import startup
     import vision_latency
     from run import core
 
@@ -309,6 +363,11 @@ def run(sz: Sizes, progress=lambda s: print(s, file=sys.stderr, flush=True)) -> 
          lambda: service.resources(sz.resources_s, sz.resources_warmup_s)),
         ("vision_latency", f"7 frame time → fusion, frames and tracks, {sz.vision_s:g} s at {sz.vision_speedup:g}×",
          lambda: vision_latency.bench(sz.vision_s, sz.vision_speedup)),
+        ("replay_process", f"8 the whole replay process, {sz.process_s:g} s at {sz.process_rate_hz:g} Hz, and pyins",
+         lambda: replay_process.bench(sz.process_s, sz.process_rate_hz, sz.process_repeat, sz.process_peer_s)),
+        ("batch", f"9 a batch of {sz.batch_logs} logs, --jobs 2 and serial",
+         lambda: batch.bench(sz.batch_logs, sz.batch_s, sz.batch_repeat)),
+        ("startup", "10 start-up", lambda: startup.bench(sz.startup_repeat)),
     ]  # fmt: skip
     errors: dict[str, str] = {}
     for key, what, fn in steps:
