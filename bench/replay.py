@@ -14,7 +14,6 @@ from __future__ import annotations
 import argparse
 import os
 import platform
-import struct
 import sys
 import tempfile
 from pathlib import Path
@@ -36,33 +35,22 @@ def write_tlog(path: Path, minutes: float, sim=None, telemetry: bool = False) ->
     the number of RAW_IMU messages. ``sim``: the simulation to write (made here otherwise). ``telemetry``: with
     what an autopilot streams to a ground station beside it, which the service only counts (VFR_HUD,
     GLOBAL_POSITION_INT, SERVO_OUTPUT_RAW and RC_CHANNELS at 10 Hz, SYS_STATUS at 2 Hz)."""
-    from companion.adapters.mavlink_io import mavlink
-    from sitl.mavlink_io import gps_raw_int, heartbeat, imu_message
+    from sitl import mavlink_io
+
+    def beside(enc, n: int, t_us: int) -> list:
+        if n % 10:
+            return []
+        ms = t_us // 1000
+        out = [enc.vfr_hud_encode(11.0, 11.0, 90, 40, 50.0, 0.0),
+               enc.global_position_int_encode(ms, 473977420, 85455940, 50000, 50000, 1100, 0, 0, 9000),
+               enc.servo_output_raw_encode(t_us & 0xFFFFFFFF, 0, *[1500] * 8),
+               enc.rc_channels_encode(ms, 8, *[1500] * 18, 255)]  # fmt: skip
+        if n % 50 == 0:
+            out.append(enc.sys_status_encode(0, 0, 0, 500, 12000, -1, 90, 0, 0, 0, 0, 0, 0))
+        return out
 
     sim = sim if sim is not None else _simulation(minutes)
-    enc = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
-    n = 0
-    with path.open("wb") as f:
-        f.write(struct.pack(">Q", 0) + heartbeat(enc).pack(enc))
-        for t, kind, x in sim.events():
-            t_us = round(t * 1e6)
-            if kind == sim.IMU:
-                m = imu_message(enc, "raw", t_us, x.dvel_b_mps / x.dt_s, x.dtheta_b_rad / x.dt_s)
-                n += 1
-            else:
-                m = gps_raw_int(enc, t_us, x)
-            f.write(struct.pack(">Q", t_us) + m.pack(enc))
-            if telemetry and kind == sim.IMU and n % 10 == 0:
-                ms = t_us // 1000
-                extra = [enc.vfr_hud_encode(11.0, 11.0, 90, 40, 50.0, 0.0),
-                         enc.global_position_int_encode(ms, 473977420, 85455940, 50000, 50000, 1100, 0, 0, 9000),
-                         enc.servo_output_raw_encode(t_us & 0xFFFFFFFF, 0, *[1500] * 8),
-                         enc.rc_channels_encode(ms, 8, *[1500] * 18, 255)]  # fmt: skip
-                if n % 50 == 0:
-                    extra.append(enc.sys_status_encode(0, 0, 0, 500, 12000, -1, 90, 0, 0, 0, 0, 0, 0))
-                for m in extra:
-                    f.write(struct.pack(">Q", t_us) + m.pack(enc))
-    return n
+    return mavlink_io.write_tlog(path, sim, beside if telemetry else None)
 
 
 def bench(minutes: float = 10.0, repeat: int = 3) -> dict:

@@ -226,3 +226,29 @@ def origin_rad(e7: tuple[int, int, int]) -> tuple[float, float, float]:
 
 def command_ack(mav: Any, command: int, result: int, target: tuple[int, int]) -> Any:
     return mav.command_ack_encode(command, result, 0, 0, *target)
+
+
+def write_tlog(path: Any, sim: Any, extra: Callable[[Any, int, int], list] | None = None) -> int:
+    """A simulated flight as a tlog (8-byte big-endian µs timestamp + MAVLink 2 frame, as MAVProxy and QGroundControl
+    write them): HEARTBEAT, then RAW_IMU and GPS_RAW_INT in arrival order. ``extra(enc, n, t_us)``: more messages
+    after the ``n``-th RAW_IMU (stamped ``t_us``), e.g. an autopilot's telemetry. Returns the number of RAW_IMU."""
+    import struct
+
+    enc = mavlink.MAVLink(None, srcSystem=SYSID, srcComponent=COMPID)
+    n = 0
+    with open(path, "wb") as f:
+        f.write(struct.pack(">Q", 0) + heartbeat(enc).pack(enc))
+        for t, kind, x in sim.events():
+            t_us = round(t * 1e6)
+            if kind == sim.IMU:
+                m = imu_message(enc, "raw", t_us, x.dvel_b_mps / x.dt_s, x.dtheta_b_rad / x.dt_s)
+                n += 1
+            elif kind == sim.GPS:
+                m = gps_raw_int(enc, t_us, x)
+            else:
+                continue
+            f.write(struct.pack(">Q", t_us) + m.pack(enc))
+            if extra is not None and kind == sim.IMU:
+                for e in extra(enc, n, t_us):
+                    f.write(struct.pack(">Q", t_us) + e.pack(enc))
+    return n

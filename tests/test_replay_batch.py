@@ -9,7 +9,6 @@ import io
 import json
 import math
 import shutil
-import struct
 from pathlib import Path
 
 import numpy as np
@@ -17,7 +16,6 @@ import pytest
 
 pytest.importorskip("distributed")
 
-from companion.adapters.mavlink_io import mavlink
 from companion.analysis import parallel
 from companion.cli import main
 from companion.onboard.config import load_config
@@ -30,27 +28,15 @@ PROFILE = "paper-raw-imu"  # the simulator's IMU
 def _write_tlog(path: Path, seed: int, duration_s: float) -> int:
     """A simulated flight as a tlog: HEARTBEAT, RAW_IMU 100 Hz, GPS_RAW_INT, and the truth's ATTITUDE at 10 Hz as
     the autopilot's own (the reference a row is scored against). Returns the number of RAW_IMU messages."""
-    from sitl.mavlink_io import attitude, gps_raw_int, heartbeat, imu_message
+    from sitl.mavlink_io import attitude, write_tlog
     from sitl.scenarios import make_scenario, simulate
 
     sim = simulate(make_scenario("paper", duration_s=duration_s), seed, camera=False)
-    enc = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
-    n = 0
-    with path.open("wb") as f:
-        f.write(struct.pack(">Q", 0) + heartbeat(enc).pack(enc))
-        for t, kind, x in sim.events():
-            t_us = round(t * 1e6)
-            if kind == sim.IMU:
-                m = imu_message(enc, "raw", t_us, x.dvel_b_mps / x.dt_s, x.dtheta_b_rad / x.dt_s)
-                n += 1
-            else:
-                m = gps_raw_int(enc, t_us, x)
-            f.write(struct.pack(">Q", t_us) + m.pack(enc))
-            if kind == sim.IMU and n % 10 == 0:
-                s = sim.truth.state([t])
-                a = attitude(enc, t_us, s.euler_rad[0], np.zeros(3))
-                f.write(struct.pack(">Q", t_us) + a.pack(enc))
-    return n
+
+    def truth_attitude(enc, n: int, t_us: int) -> list:
+        return [] if n % 10 else [attitude(enc, t_us, sim.truth.state([t_us * 1e-6]).euler_rad[0], np.zeros(3))]
+
+    return write_tlog(path, sim, truth_attitude)
 
 
 @pytest.fixture(scope="module")
