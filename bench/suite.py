@@ -22,7 +22,8 @@ Rows (each with the baseline or peer measured in the same run where there is one
      against `python -c pass` (bench/startup.py).
 In-process figures (1, 2, 6) are per CPU second of this process where said: the machine is shared and wall-clock
 figures move with its load; OpenBLAS runs one thread, as `companion` sets it. The full run takes about 7 minutes
-(2 of them row 7's two real-time flights), ``--quick`` about one and a half (small sizes: a smoke run, not figures
+(2 of them row 7's two real-time flights) before rows 8–10, which add several minutes (pyins' filter on 80,000
+samples, two batches of 50 logs), ``--quick`` about two (small sizes: a smoke run, not figures
 to quote). ``--set NAME=VALUE`` overrides one size (the names are those of :class:`Sizes`). Prints figures; never
 asserts timings. Progress goes to stderr, the header line and the table to stdout; ``--json OUT`` writes every
 figure.

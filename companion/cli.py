@@ -104,7 +104,10 @@ def _parser() -> argparse.ArgumentParser:
         "prints a summary. Exit status 0; 2 when the log is refused (unreadable or empty, no IMU or GPS "
         "messages, an IMU too slow for the filter: one line saying what was found, nothing written); 3 when the "
         "log is cut off (a power cut, an interrupted download, a killed recording): what precedes the cut is "
-        "replayed and written, and a last line gives the byte where it is cut and how much was read.",
+        "replayed and written, and a last line gives the byte where it is cut and how much was read. Several LOGs "
+        "or a DIR replay a batch, one summary row each (--summary-csv, --summary-json; --jobs N local processes or "
+        "--cluster on a Dask cluster): exit status 0 when every log replayed whole, 1 when a row is truncated, "
+        "refused or failed.",
     )
     rp.add_argument("log", nargs="+", metavar="LOG",
                     help="the log file; several, or a DIR (its .tlog, .bin, .ulg, .mcap files), replay a batch: one "
