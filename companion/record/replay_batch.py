@@ -72,8 +72,8 @@ def replay_row(path: str, opts: BatchOptions) -> dict:
     """One log replayed into its summary row; every failure of the replay is the row's status and error."""
     row: dict = dict.fromkeys(COLUMNS)
     row.update(file=path, warnings=0)
-    held = HeldWarnings()
-    root = logging.getLogger()
+    held = HeldWarnings()  # the service's own (a worker's scheduler logs are not the log's)
+    root = logging.getLogger("companion")
     root.addHandler(held)
     t0 = time.perf_counter()
     try:
