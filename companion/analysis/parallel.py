@@ -23,9 +23,6 @@ CONNECT_TIMEOUT_S = 10.0
 # second cluster on the machine would find taken. One thread per worker: the runs are single-threaded Python (the
 # GIL), processes give the parallelism.
 LOOPBACK_SCHEDULER = {"dashboard": False, "dashboard_address": "127.0.0.1:0"}
-# The local workers' statistical profiler samples every thread's stack every 10 ms: on runs that are pure Python it
-# costs CPU for a dashboard nobody looks at. (A --cluster's workers keep their own configuration.)
-LOCAL_WORKER_CONFIG = {"distributed.worker.profile.enabled": False}
 
 
 class ClusterError(OSError):
@@ -44,11 +41,9 @@ def _executor(jobs: int, cluster: str | None) -> Iterator[cf.Executor]:
     why = need("--jobs / --cluster", "distributed")
     if why is not None:
         raise ClusterError(why)
-    import dask
     from distributed import Client, LocalCluster
 
     with contextlib.ExitStack() as stack:
-        stack.enter_context(dask.config.set(LOCAL_WORKER_CONFIG))
         try:
             if cluster:
                 client = stack.enter_context(Client(cluster, timeout=CONNECT_TIMEOUT_S))
