@@ -34,6 +34,7 @@ def _parser() -> argparse.ArgumentParser:
     pe.add_argument("--runs", type=int, default=1, help="Monte Carlo runs (default 1)")
     pe.add_argument("--report", type=Path, default=None, metavar="DIR",
                     help="also write a self-contained HTML page of the run (metrics, figure) into DIR")  # fmt: skip
+    _executor_options(pe, "runs")
     va = sub.add_parser("validate", help="validation on the real recordings (see `companion data where`)")
     vas = va.add_subparsers(dest="which", required=True, parser_class=_Parser)  # rtk here, euroc next to it
     # `validate rtk` owns its options (companion.analysis.validation.rtk.main): with '+' as its only prefix every
@@ -103,9 +104,14 @@ def _parser() -> argparse.ArgumentParser:
         "prints a summary. Exit status 0; 2 when the log is refused (unreadable or empty, no IMU or GPS "
         "messages, an IMU too slow for the filter: one line saying what was found, nothing written); 3 when the "
         "log is cut off (a power cut, an interrupted download, a killed recording): what precedes the cut is "
-        "replayed and written, and a last line gives the byte where it is cut and how much was read.",
+        "replayed and written, and a last line gives the byte where it is cut and how much was read. Several LOGs "
+        "or a DIR replay a batch, one summary row each (--summary-csv, --summary-json; --jobs N local processes or "
+        "--cluster on a Dask cluster): exit status 0 when every log replayed whole, 1 when a row is truncated, "
+        "refused or failed.",
     )
-    rp.add_argument("log", help="the log file")
+    rp.add_argument("log", nargs="+", metavar="LOG",
+                    help="the log file; several, or a DIR (its .tlog, .bin, .ulg, .mcap files), replay a batch: one "
+                    "summary row each")  # fmt: skip
     rp.add_argument("--tracks", default=None, help="feature tracks from an MCAP recording")
     rp.add_argument("--config", type=Path, default=None, help="TOML configuration (MCAP: the recorded one)")
     rp.add_argument("--out", default=None, help="record the replay to this MCAP file")
@@ -139,6 +145,10 @@ def _parser() -> argparse.ArgumentParser:
     rp.add_argument("--speed", type=float, default=None, metavar="X",
                     help="pace the replay to X times the log's sensor time (default: as fast as it can; with "
                     "--foxglove: 1, real time; 0: as fast as it can)")  # fmt: skip
+    bt = rp.add_argument_group("a batch (several LOGs or a DIR)")
+    bt.add_argument("--summary-csv", default=None, metavar="FILE", help="write the batch's rows as CSV")
+    bt.add_argument("--summary-json", default=None, metavar="FILE", help="write the batch's rows as JSON")
+    _executor_options(bt, "logs")
     rc = sub.add_parser("recover", help="rewrite the readable part of a damaged MCAP recording")
     rc.add_argument("file")
     rc.add_argument("out", nargs="?", default=None, help="default: FILE with .recovered.mcap")
@@ -155,6 +165,14 @@ def _parser() -> argparse.ArgumentParser:
         "paper-raw-imu (companion/nav/imu_profiles.py); unknown: exit 2, nothing written",
     )  # fmt: skip
     return p
+
+
+def _executor_options(p, what: str) -> None:
+    """``--jobs N`` / ``--cluster ADDRESS``, the same for a replay batch and the Monte Carlo (Dask, [tools])."""
+    p.add_argument("--jobs", type=int, default=1, metavar="N",
+                   help=f"the {what} on N local worker processes (a Dask LocalCluster; default 1: in this process)")
+    p.add_argument("--cluster", default=None, metavar="tcp://HOST:8786",
+                   help=f"the {what} on an existing Dask distributed cluster (the files at the same paths there)")
 
 
 def _imu_profile_option(p: argparse.ArgumentParser) -> None:
@@ -293,9 +311,24 @@ def _run(args: argparse.Namespace) -> int:
     from companion.onboard.logsetup import setup_logging
 
     setup_logging(args.log_level)  # journald-friendly under systemd
+    # The link first, the navigation core on a thread meanwhile (companion/onboard/early.py): the autopilot and
+    # systemd hear from us while filterpy, scipy and the compiled kernel load.
+    from companion.onboard.early import CoreLoader, EarlyLink, core_modules, open_first_link, wait_for_core
+
+    if early_stop.is_set():
+        return 0
+    try:
+        early = EarlyLink(cfg, open_first_link(cfg))
+    except ValueError as e:
+        print(f"companion: error: {e}", file=sys.stderr, flush=True)
+        return 2
+    if not wait_for_core(early, CoreLoader(core_modules(cfg)), early_stop):
+        if early.conn is not None:
+            early.conn.close()
+        return 0
     from companion.onboard.daemon import run_service
 
-    return run_service(cfg, args.health_file, early_stop)
+    return run_service(cfg, args.health_file, early_stop, early)
 
 
 def _camera(args: argparse.Namespace) -> int:
@@ -386,7 +419,17 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         from companion.analysis.experiment import print_summary, run_experiment, write_report
 
-        m = run_experiment(args.out, vision=not args.no_vision, seed=args.seed, runs=args.runs)
+        if args.jobs < 1:
+            print("companion: error: --jobs must be at least 1", file=sys.stderr)
+            return 2
+        if (args.jobs > 1 or args.cluster) and not require("--jobs / --cluster", "distributed"):
+            return 2
+        try:
+            m = run_experiment(args.out, vision=not args.no_vision, seed=args.seed, runs=args.runs, jobs=args.jobs,
+                               cluster=args.cluster)  # fmt: skip
+        except OSError as e:  # companion.analysis.parallel.ClusterError: no scheduler to run on
+            print(f"companion: error: {e}", file=sys.stderr)
+            return 2
         print_summary(m)
         fig = "fig6.png" if args.no_vision else "fig7.png"
         print(f"wrote {args.out / 'metrics.json'}, {args.out / 'errors.csv'}, {args.out / fig}")
