@@ -123,8 +123,9 @@ def _parser() -> argparse.ArgumentParser:
     rp.add_argument(
         "--imu-instance",
         type=int,
-        default=0,
-        help="DataFlash: IMU instance (0 = IMU, 1 = IMU2, ...); ULog: vehicle_imu instance",
+        default=None,
+        help="DataFlash: IMU instance (0 = IMU, 1 = IMU2, ...; default: the instances a log has at the same "
+        "instants blended by their noise, else IMU); ULog: vehicle_imu instance (default 0)",
     )
     rp.add_argument("--allow-slow-imu", action="store_true", help="run a too-slow IMU anyway, labelled degraded")
     rp.add_argument(

@@ -1,9 +1,11 @@
 """ArduPilot DataFlash (.bin) records → core types: the one place their units and time fields are handled.
 
 IMU/IMU2/IMU3: GyrX.. [rad/s], AccX.. [m/s²] (SI already), time ``TimeUS`` or (older logs) ``TimeMS`` since
-boot. GPS: ``Status`` ≥ 3 is a 3D fix; Lat/Lng [deg], Alt [m above MSL], Spd [m/s] ground speed, GCrs [deg],
-VZ [m/s, down positive as in ArduPilot's NED]; boot time ``TimeUS`` or (older logs) ``T`` [ms] — in those
-logs ``TimeMS`` is the GPS time of week. ATT/AHR2 Roll/Pitch/Yaw [deg]: the autopilot's own attitude, a peer.
+boot; one instance (:class:`DataflashImu`) or, where a log has IMU, IMU2 and IMU3 records at the same
+instants, their blend (:class:`DataflashImuBlend`). GPS: ``Status`` ≥ 3 is a 3D fix; Lat/Lng [deg], Alt [m
+above MSL], Spd [m/s] ground speed, GCrs [deg], VZ [m/s, down positive as in ArduPilot's NED]; boot time
+``TimeUS`` or (older logs) ``T`` [ms] — in those logs ``TimeMS`` is the GPS time of week. ATT/AHR2
+Roll/Pitch/Yaw [deg]: the autopilot's own attitude, a peer.
 """
 
 from __future__ import annotations
@@ -93,3 +95,85 @@ def dataflash_gps(msg, delay_s: float = 0.2) -> IngestResult:
         int(getattr(msg, "NSats", 0)),
     )
     return IngestResult(fix, "ok")
+
+
+class DataflashImuBlend:
+    """IMU, IMU2 and IMU3 records of one instant → one :class:`ImuSample`: the instances aligned to the first and
+    weighted, per axis, by the inverse of their own noise.
+
+    DataFlash IMU records are snapshots of each sensor's filtered output at the logging rate (about 50 Hz), so the
+    vibration each sensor sees above half that rate is aliased into it; on a multirotor it differs from sensor to
+    sensor by an order of magnitude (docs/results.md: the real ArduCopter log's first gyro, x axis). Each
+    instance's noise variance per axis comes from the running variances of the pairwise differences
+    (three-cornered hat: σ₁² = (v₁₂ + v₁₃ − v₂₃)/2); with two instances they weigh equally. Each instance's
+    slowly varying offset to the first is removed before weighting, so a change of weights is not a step of
+    bias. A record set with an implausible instance is dropped with its reason (:func:`imu_reason`), as a
+    record set missing an instance is ("incomplete").
+    """
+
+    def __init__(self, types: tuple[str, ...] = IMU_TYPES, nominal_rate_hz: float = 50.0,
+                 noise_window_s: float = 10.0, offset_window_s: float = 30.0) -> None:  # fmt: skip
+        self.types = tuple(types)
+        self._index = {t: k for k, t in enumerate(self.types)}
+        n = len(self.types)
+        self._nominal = 1.0 / nominal_rate_hz
+        self._noise_window_s = noise_window_s
+        self._offset_window_s = offset_window_s
+        self._rows = np.full((n, 6), np.nan)  # the current instant's gyro, accelerometer per instance
+        self._time: float | None = None
+        self._last: float | None = None
+        self._offset = np.zeros((n, 6))  # each instance minus the first, slowly varying
+        self._pair_var = np.zeros((n, n, 6))  # running variance of the offset-free pairwise differences
+        self._n = 0  # record sets seen (the running means start as plain means)
+        self.weights = np.full((n, 6), 1.0 / n)
+
+    def accepts(self, msg) -> bool:
+        return msg.get_type() in self._index
+
+    def convert(self, msg) -> IngestResult | None:
+        """The blended sample once every instance of an instant has arrived; None while the set is incomplete.
+        A set left incomplete by a record of a later instant is dropped ("incomplete")."""
+        t = boot_time_s(msg)
+        if t is None:
+            return IngestResult(None, "malformed")
+        dropped = None
+        if self._time is not None and t != self._time:
+            dropped = IngestResult(None, "incomplete")
+            self._rows[:] = np.nan
+        self._time = t
+        self._rows[self._index[msg.get_type()]] = (msg.GyrX, msg.GyrY, msg.GyrZ, msg.AccX, msg.AccY, msg.AccZ)
+        if np.isnan(self._rows).any():
+            return dropped
+        rows, self._rows, self._time = self._rows, np.full_like(self._rows, np.nan), None
+        for r in rows:
+            why = imu_reason(t, *r[3:], *r[:3])
+            if why != "ok":
+                return IngestResult(None, why)
+        dt = t - self._last if self._last is not None else self._nominal
+        if not 0.0 < dt <= 0.5:
+            dt = self._nominal
+        if self._last is None or t > self._last:
+            self._last = t
+        out = self._blend(rows, dt)
+        return IngestResult(ImuSample.from_rate_sample(t, dt, out[:3], out[3:]), "ok")
+
+    def _blend(self, rows: np.ndarray, dt: float) -> np.ndarray:
+        self._n += 1
+        a_off = max(dt / self._offset_window_s, 1.0 / self._n)
+        a_var = max(dt / self._noise_window_s, 1.0 / self._n)
+        self._offset += a_off * ((rows - rows[0]) - self._offset)
+        aligned = rows - self._offset
+        d = aligned[:, None, :] - aligned[None, :, :]
+        self._pair_var += a_var * (d * d - self._pair_var)
+        n = len(self.types)
+        if n == 3:
+            v = self._pair_var
+            pairs = ((0, 1, 2), (1, 0, 2), (2, 0, 1))  # (i, j, k): σᵢ² = (vᵢⱼ + vᵢₖ − vⱼₖ)/2
+            var = np.array([0.5 * (v[i, j] + v[i, k] - v[j, k]) for i, j, k in pairs])
+            # Each σ² lies below its quietest pair's variance; beside one loud sensor the hat's σ² of the quiet
+            # two is a small difference of large running variances, noisy and often negative, so none is taken
+            # below half that pair's (as if the partner were as quiet): no instance gets all the weight on noise.
+            pair_min = np.array([np.minimum(v[i, j], v[i, k]) for i, j, k in pairs])
+            inv = 1.0 / (np.clip(var, 0.5 * pair_min, pair_min) + 1e-18)
+            self.weights = inv / inv.sum(axis=0)
+        return (self.weights * aligned).sum(axis=0)

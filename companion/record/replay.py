@@ -114,12 +114,13 @@ class Replayer:
     """Feeds a log into a :class:`companion.onboard.service.CompanionService` and collects what it produced."""
 
     def __init__(self, cfg: ServiceConfig, allow_slow_imu: bool = False, progress: bool = True,
-                 out_mcap: Path | None = None, imu_instance: int = 0, config_given: bool = False,
+                 out_mcap: Path | None = None, imu_instance: int | None = None, config_given: bool = False,
                  foxglove_port: int = 0, speed: float = 0.0) -> None:  # fmt: skip
         self.cfg = cfg
         self.allow_slow_imu = allow_slow_imu
         self.progress = progress
         self.out_mcap = out_mcap
+        # None: a DataFlash log's IMU instances blended where it has several (DataflashImuBlend), else the first
         self.imu_instance = imu_instance
         self.config_given = config_given  # an MCAP's recorded configuration is used unless one was given
         self.foxglove_port = foxglove_port  # > 0: serve the recording channels live on 127.0.0.1:<port>
@@ -241,7 +242,7 @@ class Replayer:
         inst = ""
         if res.imu_other_instances:
             ids = ", ".join(f"id {i}: {n}" for i, n in sorted(res.imu_other_instances.items()))
-            mine = self.imu_instance if res.kind in ("bin", "ulog") else self.cfg.imu.instance
+            mine = (self.imu_instance or 0) if res.kind in ("bin", "ulog") else self.cfg.imu.instance
             inst = f" of instance {mine} ({want} of other instances: {ids})"
         like = listing(res.inputs, lambda k: "IMU" in k) or "none"
         other = listing(res.inputs, lambda k: "IMU" not in k, 6)
@@ -255,7 +256,7 @@ class Replayer:
 
     def _imu_name(self, kind: str, res: ReplayResult | None = None) -> str:
         if kind == "bin":
-            return f"IMU{'' if self.imu_instance == 0 else self.imu_instance + 1}"
+            return f"IMU{'' if not self.imu_instance else self.imu_instance + 1}"
         if kind == "ulog":
             return "sensor_combined or vehicle_imu"
         svc = res.service if res is not None else None
@@ -386,7 +387,14 @@ class Replayer:
     def _run_bin(self, path: Path, res: ReplayResult, tracks: Path | None) -> None:
         from pymavlink.DFReader import DFReader_binary
 
-        from companion.adapters.dataflash_ingest import DataflashImu, boot_time_s, dataflash_gps, gps_time_s
+        from companion.adapters.dataflash_ingest import (
+            IMU_TYPES,
+            DataflashImu,
+            DataflashImuBlend,
+            boot_time_s,
+            dataflash_gps,
+            gps_time_s,
+        )
 
         try:
             with contextlib.redirect_stderr(io.StringIO()), contextlib.redirect_stdout(io.StringIO()):
@@ -399,7 +407,13 @@ class Replayer:
         res.inputs.update({names.get(i, f"type {i}"): n for i, n in enumerate(counts) if n > 0})
         add_cut(res, dataflash_cut(conn))
         svc = self._service(self.cfg, res)
-        imu = DataflashImu(self.imu_instance, nominal_rate_hz=50.0)
+        present = tuple(t for t in IMU_TYPES if res.inputs[t] > 0)  # newer logs: every instance in IMU
+        imu: DataflashImu | DataflashImuBlend
+        if self.imu_instance is None and len(present) > 1:
+            imu = DataflashImuBlend(present, nominal_rate_hz=50.0)
+            res.imu_blend = present
+        else:
+            imu = DataflashImu(self.imu_instance or 0, nominal_rate_hz=50.0)
         self._accepts = imu.accepts
         types = ["IMU", "IMU2", "IMU3", "GPS", "ATT", "AHR2", "PARM"]
         trim = {"AHRS_TRIM_X": 0.0, "AHRS_TRIM_Y": 0.0}
@@ -410,6 +424,8 @@ class Replayer:
                 bar.update()
                 if imu.accepts(msg):
                     got = imu.convert(msg)
+                    if got is None:  # a blend waiting for the instant's other instances
+                        continue
                     if got.sample is not None:
                         imu_add(got.sample.time_s)
                     svc.take("imu", got)
@@ -458,7 +474,7 @@ class Replayer:
         for d in log.data_list:
             topics[(d.name, d.multi_id)] = d.data
             res.inputs[d.name if d.multi_id == 0 else f"{d.name}[{d.multi_id}]"] += len(d.data["timestamp"])
-        imu_topic = next((t for t in u.IMU_TOPICS if (t, self.imu_instance) in topics), None)
+        imu_topic = next((t for t in u.IMU_TOPICS if (t, self.imu_instance or 0) in topics), None)
         if imu_topic is None:
             for (name, inst), d in topics.items():
                 if name in u.IMU_TOPICS:
@@ -466,7 +482,7 @@ class Replayer:
         gps_topic = next((t for t in u.GPS_TOPICS if (t, 0) in topics), None)
         svc = self._service(self.cfg, res)
         try:
-            imu = [] if imu_topic is None else u.imu_samples(imu_topic, topics[(imu_topic, self.imu_instance)])
+            imu = [] if imu_topic is None else u.imu_samples(imu_topic, topics[(imu_topic, self.imu_instance or 0)])
             imu_events = ((r.sample.time_s if r.sample is not None else -math.inf, 0, r) for r in imu)
             gps = [] if gps_topic is None else u.gps_fixes(topics[(gps_topic, 0)], self.cfg.gps.epoch_delay_s)
             gps_events = ((pub, 1, r) for pub, r in gps)

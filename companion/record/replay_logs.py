@@ -66,6 +66,7 @@ class ReplayResult:
     imu: Rate = field(default_factory=Rate)  # the IMU samples the service takes (configured message and instance)
     gps: Rate = field(default_factory=Rate)  # GPS messages (GPS_RAW_INT; DataFlash GPS), stamped by the receiver
     imu_other_instances: Counter = field(default_factory=Counter)  # the IMU message with another instance id
+    imu_blend: tuple[str, ...] = ()  # DataFlash: the IMU instances blended into one sample per instant
     truncated: str | None = None  # where the log is cut off and how much of it was read
     # ArduPilot's AHRS_TRIM_X/Y [rad]: its ATT/AHR2 are of the vehicle body, trimmed from the IMU frame we estimate;
     # added back to the reference so both describe the IMU frame

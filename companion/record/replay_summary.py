@@ -82,10 +82,11 @@ def summary_lines(res: ReplayResult, path: Path) -> list[str]:
     nav = svc.nav
     dur = res.imu.span_s
     tracks = svc.counters["tracks.received"]
+    blend = f"; {', '.join(res.imu_blend)} blended" if res.imu_blend else ""
     lines = [
         f"{path.name} ({res.kind}): {dur:.1f} s of sensor time replayed in {res.wall_s:.1f} s "
         f"({res.imu_samples / max(res.wall_s, 1e-9):,.0f} IMU samples/s)",
-        f"  IMU {res.imu.n} samples ({hz_text(res.imu)}), GPS {res.gps.n} messages ({hz_text(res.gps)}; "
+        f"  IMU {res.imu.n} samples ({hz_text(res.imu)}{blend}), GPS {res.gps.n} messages ({hz_text(res.gps)}; "
         f"{nav.counters['gps.received']} fixes to the filter), tracks {tracks} frames"
         f"{f' ({tracks / dur:.1f} Hz mean)' if tracks and dur > 0 else ''}, {len(res.estimates)} estimates, "
         f"resets {nav.reset_counter}",
@@ -99,7 +100,8 @@ def summary_lines(res: ReplayResult, path: Path) -> list[str]:
         fused = nav.counters[f"{src}.fused"]
         why = ", ".join(f"{r} {n}" for r, n in rej.get(src, Counter()).most_common()) or "none rejected"
         lines.append(f"  {src}: fused {fused}; {why}")
-    words = ("malformed", "duplicate", "out_of_order", "absurd", "no_3d_fix", "gap", "bad_data", "bad_crc")
+    words = ("malformed", "incomplete", "duplicate", "out_of_order", "absurd", "no_3d_fix", "gap", "bad_data",
+             "bad_crc")
     dropped = {k: v for k, v in {**svc.counters, **nav.counters}.items() if any(w in k for w in words)}
     dropped |= {f"log.{k}": v for k, v in res.bad.items() if v}
     if dropped:
