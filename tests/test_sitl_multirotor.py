@@ -311,9 +311,10 @@ def _init_times(run: NavRun) -> np.ndarray:
 
 
 NAV_CASES = [(n, n == "yaw_spin") for n in NAMES]
-# Measured worst roll/pitch error (seed 1, the paper's sensors): hover 0.47°, yaw_spin 0.42°, sideways 0.59°,
-# survey 0.62°, battery_swap 0.56° (docs/multirotor.md): the 0.5° bar holds in hover and the spins only.
-ABOVE_HALF_A_DEGREE = {"sideways", "survey", "battery_swap"}
+# Measured worst roll/pitch error (seed 1, the paper's sensors): hover 0.41°, yaw_spin 0.46°, battery_swap 0.49°,
+# sideways 0.53°, survey 0.53° (docs/multirotor.md); other seeds go higher (seeds 2, 3: 0.53-1.21°), the
+# filter's own tilt σ in these flights being 0.2-0.5°: the 0.5° bar is at the edge of what 1 Hz GPS gives.
+ABOVE_HALF_A_DEGREE = {"sideways", "survey"}
 
 
 @pytest.mark.parametrize(("name", "vision"), NAV_CASES)
@@ -333,8 +334,9 @@ def test_navigator_keeps_roll_and_pitch_on_multirotor_flights(name: str, vision:
 
 @pytest.mark.parametrize(
     ("name", "vision"),
-    [pytest.param(n, v, marks=pytest.mark.xfail(strict=True, reason="0.56–0.62° during the legs' accelerations "
-                                                  "(docs/multirotor.md)")) if n in ABOVE_HALF_A_DEGREE else (n, v)
+    [pytest.param(n, v, marks=pytest.mark.xfail(strict=True, reason="0.53° after the first leg's heading "
+                                                  "handover (docs/multirotor.md)"))
+     if n in ABOVE_HALF_A_DEGREE else (n, v)
      for n, v in NAV_CASES],
 )  # fmt: skip
 def test_navigator_roll_pitch_within_half_a_degree(name: str, vision: bool) -> None:

@@ -105,11 +105,11 @@ class Covariance:
 
     def reset(self, dx: Array, has_clone: bool) -> None:
         """ESKF reset after the closed-loop correction by ``dx``: P⁺ = G P Gᵀ with G the identity except its
-        attitude blocks (:func:`state.reset_jacobian`), applied to those rows and columns only."""
+        attitude blocks (:func:`state.reset_jacobian`; no heading term in the tilt rows while the heading is a
+        placeholder, variance ≥ ``state.PLACEHOLDER_HEADING_VAR``), applied to those rows and columns only."""
         P = self._kf.P.copy()
-        blocks = [(st.ATT, st.reset_jacobian(dx[st.ATT]))]
-        if has_clone:
-            blocks.append((st.CATT, st.reset_jacobian(dx[st.CATT])))
+        atts = [st.ATT, st.CATT] if has_clone else [st.ATT]
+        blocks = [(b, st.reset_jacobian(dx[b], P[b.stop - 1, b.stop - 1] >= st.PLACEHOLDER_HEADING_VAR)) for b in atts]
         for b, Gb in blocks:  # the blocks are disjoint: G P Gᵀ one block at a time
             P[b, :] = Gb @ P[b, :]
             P[:, b] = P[:, b] @ Gb.T

@@ -63,9 +63,21 @@ def correct(est: NavState, dx_hat: Array) -> None:
     est.bias_accel_mps2 = est.bias_accel_mps2 - dx_hat[BA]
 
 
-def reset_jacobian(phi_hat: Array) -> Array:
-    """G of the ESKF reset for the attitude block: φ⁺ ≈ (I + ½[φ̂×]) (φ − φ̂) (BCH to first order)."""
-    return EYE3 + 0.5 * skew(phi_hat)
+# A heading-error variance at or above this [rad²] is a placeholder: tilt only, the heading unknown (navigator)
+PLACEHOLDER_HEADING_VAR = 1.0
+
+
+def reset_jacobian(phi_hat: Array, heading_placeholder: bool = False) -> Array:
+    """G of the ESKF reset for the attitude block: φ⁺ ≈ (I + ½[φ̂×]) (φ − φ̂) (BCH to first order).
+
+    ``heading_placeholder``: the tilt rows get no heading term. BCH to first order holds for small angles; a
+    heading error of any size (σ of radians, uncorrelated) times ½φ̂ would put variance into the tilt that no
+    error has: a correction of the tilt about north and east rotates the attitude about those axes, whatever
+    its heading."""
+    G = EYE3 + 0.5 * skew(phi_hat)
+    if heading_placeholder:
+        G[0, 2] = G[1, 2] = 0.0
+    return G
 
 
 # The structurally non-zero entries of F, by row: the columns error_dynamics fills in rows 0–8 (the bias rows
