@@ -76,3 +76,21 @@ def test_initial_covariance_of_the_wrong_shape_is_refused(rng: np.random.Generat
     full[: st.N_CORE, : st.N_CORE] = initial_covariance(FilterConfig())
     cov = Covariance(full)
     np.testing.assert_array_equal(cov.P, full)
+
+
+def test_reset_keeps_a_placeholder_heading_out_of_the_tilt() -> None:
+    """The ESKF reset after a tilt correction: with a known heading (σ 2°) G P Gᵀ's first-order BCH term moves
+    a little heading variance into the tilt; with the heading a placeholder (σ π, tilt only) none, where the full
+    G would add (½·φ̂_E·π)² to the north tilt's variance, more than the tilt's own."""
+    dx = np.zeros(st.N_STATE)
+    dx[st.ATT] = (2e-3, 3e-3, 0.0)  # a 0.1-0.2° tilt correction
+    tilt_var = (0.2 * np.pi / 180) ** 2
+    for heading_sd, want_extra in ((np.radians(2.0), (0.5 * 3e-3 * np.radians(2.0)) ** 2), (np.pi, 0.0)):
+        P0 = np.eye(st.N_CORE) * 1e-6
+        P0[st.ATT, st.ATT] = np.diag([tilt_var, tilt_var, heading_sd**2])
+        cov = Covariance(P0)
+        cov.reset(dx, has_clone=False)
+        assert cov.P[st.ATT.start, st.ATT.start] == pytest.approx(tilt_var + want_extra, rel=1e-6)
+        assert cov.P[st.HEADING, st.HEADING] >= heading_sd**2
+    full = st.reset_jacobian(dx[st.ATT])
+    assert (full[0, 2] * np.pi) ** 2 > tilt_var  # what the full G would have added
