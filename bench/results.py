@@ -95,16 +95,17 @@ def euroc_table(m: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-DATAFLASH_PROFILES = (
-    ("pixhawk", "`pixhawk` (the default)"),
-    ("multirotor-vibration", "`multirotor-vibration` (`config/arducopter_log.toml`)"),
-    ("paper-raw-imu", "`paper-raw-imu` (the default before profiles)"),
+DATAFLASH_PROFILES = (  # (profile, IMU instance: None = the log's three blended, the default; label)
+    ("pixhawk", None, "`pixhawk` (the default)"),
+    ("pixhawk", 0, "`pixhawk`, first IMU alone (`--imu-instance 0`)"),
+    ("multirotor-vibration", None, "`multirotor-vibration` (`config/arducopter_log.toml`)"),
+    ("paper-raw-imu", None, "`paper-raw-imu` (the default before profiles)"),
 )
 
 
 def dataflash_table(data: Path | None = None) -> str:
-    """The real ArduCopter flight per IMU profile: attitude vs ATT (and AHR2) over DATAFLASH_COMPARE_S, and the GPS
-    fixes gated up to its end."""
+    """The real ArduCopter flight per IMU profile (and the first IMU alone): attitude vs ATT (and AHR2) over
+    DATAFLASH_COMPARE_S, and the GPS fixes gated up to its end."""
     from companion.analysis.data import paths
     from companion.onboard.config import load_config
     from companion.record.replay import Replayer, reference_difference
@@ -113,8 +114,8 @@ def dataflash_table(data: Path | None = None) -> str:
     until = DATAFLASH_COMPARE_S[1]
     rows = ["| IMU profile | roll RMS / max | pitch RMS / max | yaw RMS / max | gated position / velocity "
             "| vs AHR2 (DCM) roll / pitch / yaw RMS |", "|---|---|---|---|---|---|"]  # fmt: skip
-    for name, label in DATAFLASH_PROFILES:
-        res = Replayer(load_config(None, imu_profile=name), progress=False).run(log)
+    for name, instance, label in DATAFLASH_PROFILES:
+        res = Replayer(load_config(None, imu_profile=name), progress=False, imu_instance=instance).run(log)
         att = reference_difference(res, "autopilot ATT", *DATAFLASH_COMPARE_S)
         ahr = reference_difference(res, "autopilot AHR2", *DATAFLASH_COMPARE_S)
         if att is None or ahr is None:

@@ -191,7 +191,7 @@ def test_real_arducopter_flight_first_imu_alone_misses_the_roll_target() -> None
     assert d["roll_rms_deg"] > 1.5, d
 
 
-@pytest.mark.xfail(strict=True, reason="yaw 5.6° RMS vs ATT with the defaults, no compass (docs/results.md)")
+@pytest.mark.xfail(strict=True, reason="yaw 5.8° RMS vs ATT with the defaults, no compass (docs/results.md)")
 def test_real_arducopter_flight_meets_the_yaw_target(real_default_replay) -> None:
     d, _ = _figures(real_default_replay)
     assert d["yaw_rms_deg"] < 3.0, d

@@ -119,11 +119,12 @@ class DataflashImuBlend:
         self._nominal = 1.0 / nominal_rate_hz
         self._noise_window_s = noise_window_s
         self._offset_window_s = offset_window_s
-        self._rows = np.full((n, 6), np.nan)  # the current instant's gyro, accelerometer per instance
+        self._rows = np.empty((n, 6))  # the current instant's gyro, accelerometer per instance
+        self._seen: set[str] = set()  # the instances of it arrived
         self._time: float | None = None
         self._last: float | None = None
         self._offset = np.zeros((n, 6))  # each instance minus the first, slowly varying
-        self._pair_var = np.zeros((n, n, 6))  # running variance of the offset-free pairwise differences
+        self._pair_var = np.zeros((3, 6))  # running variances of the offset-free pair differences (_P0, _P1)
         self._n = 0  # record sets seen (the running means start as plain means)
         self.weights = np.full((n, 6), 1.0 / n)
 
@@ -139,13 +140,15 @@ class DataflashImuBlend:
         dropped = None
         if self._time is not None and t != self._time:
             dropped = IngestResult(None, "incomplete")
-            self._rows[:] = np.nan
+            self._seen.clear()
         self._time = t
         self._rows[self._index[msg.get_type()]] = (msg.GyrX, msg.GyrY, msg.GyrZ, msg.AccX, msg.AccY, msg.AccZ)
-        if np.isnan(self._rows).any():
+        self._seen.add(msg.get_type())
+        if len(self._seen) < len(self.types):
             return dropped
-        rows, self._rows, self._time = self._rows, np.full_like(self._rows, np.nan), None
-        for r in rows:
+        rows, self._rows, self._time = self._rows, np.empty_like(self._rows), None
+        self._seen.clear()
+        for r in rows.tolist():
             why = imu_reason(t, *r[3:], *r[:3])
             if why != "ok":
                 return IngestResult(None, why)
@@ -157,23 +160,27 @@ class DataflashImuBlend:
         out = self._blend(rows, dt)
         return IngestResult(ImuSample.from_rate_sample(t, dt, out[:3], out[3:]), "ok")
 
+    # The three pairs (0, 1), (0, 2), (1, 2), and per instance i its two pairs and the third: σᵢ² = (vᵢⱼ + vᵢₖ − vⱼₖ)/2
+    _P0, _P1 = np.array([0, 0, 1]), np.array([1, 2, 2])
+    _HAT = 0.5 * np.array([[1.0, 1.0, -1.0], [1.0, -1.0, 1.0], [-1.0, 1.0, 1.0]])
+    _OWN_A, _OWN_B = np.array([0, 0, 1]), np.array([1, 2, 2])  # instance 0: pairs 0, 1; 1: 0, 2; 2: 1, 2
+
     def _blend(self, rows: np.ndarray, dt: float) -> np.ndarray:
         self._n += 1
         a_off = max(dt / self._offset_window_s, 1.0 / self._n)
         a_var = max(dt / self._noise_window_s, 1.0 / self._n)
         self._offset += a_off * ((rows - rows[0]) - self._offset)
         aligned = rows - self._offset
-        d = aligned[:, None, :] - aligned[None, :, :]
-        self._pair_var += a_var * (d * d - self._pair_var)
-        n = len(self.types)
-        if n == 3:
-            v = self._pair_var
-            pairs = ((0, 1, 2), (1, 0, 2), (2, 0, 1))  # (i, j, k): σᵢ² = (vᵢⱼ + vᵢₖ − vⱼₖ)/2
-            var = np.array([0.5 * (v[i, j] + v[i, k] - v[j, k]) for i, j, k in pairs])
-            # Each σ² lies below its quietest pair's variance; beside one loud sensor the hat's σ² of the quiet
-            # two is a small difference of large running variances, noisy and often negative, so none is taken
-            # below half that pair's (as if the partner were as quiet): no instance gets all the weight on noise.
-            pair_min = np.array([np.minimum(v[i, j], v[i, k]) for i, j, k in pairs])
-            inv = 1.0 / (np.clip(var, 0.5 * pair_min, pair_min) + 1e-18)
-            self.weights = inv / inv.sum(axis=0)
+        if len(self.types) != 3:  # two instances: the hat cannot tell them apart, they weigh equally
+            return aligned.mean(axis=0)
+        d = aligned[self._P0] - aligned[self._P1]
+        v = self._pair_var
+        v += a_var * (d * d - v)
+        var = self._HAT @ v
+        # Each σ² lies below its quieter pair's variance; beside one loud sensor the hat's σ² of the quiet two is
+        # a small difference of large running variances, noisy and often negative, so none is taken below half
+        # that pair's (as if the partner were as quiet): no instance gets all the weight on noise.
+        pair_min = np.minimum(v[self._OWN_A], v[self._OWN_B])
+        inv = 1.0 / (np.clip(var, 0.5 * pair_min, pair_min) + 1e-18)
+        self.weights = inv / inv.sum(axis=0)
         return (self.weights * aligned).sum(axis=0)
