@@ -32,6 +32,15 @@ def boot_time_s(msg) -> float | None:
     return ms * 1e-3 if ms is not None else None
 
 
+def record_interval(t: float, last: float | None, nominal_s: float) -> tuple[float, float]:
+    """(the interval an IMU record at ``t`` covers, the new last time): since the last kept record, or the nominal
+    interval for the first record and for a gap out of (0, 0.5] s; a record older than the last keeps it."""
+    dt = t - last if last is not None else nominal_s
+    if not 0.0 < dt <= 0.5:
+        dt = nominal_s
+    return dt, t if last is None or t > last else last
+
+
 class DataflashImu:
     """IMU records of one instance → :class:`ImuSample` (rates × interval from the timestamps), gated as the
     MAVLink IMU is (:func:`companion.adapters.samples.imu_reason`)."""
@@ -56,11 +65,7 @@ class DataflashImu:
         why = "malformed" if t is None else imu_reason(t, *a, *g)
         if why != "ok":
             return IngestResult(None, why)
-        dt = t - self._last if self._last is not None else self._nominal
-        if not 0.0 < dt <= 0.5:
-            dt = self._nominal
-        if self._last is None or t > self._last:
-            self._last = t
+        dt, self._last = record_interval(t, self._last, self._nominal)
         return IngestResult(ImuSample.from_rate_sample(t, dt, np.array(g, float), np.array(a, float)), "ok")
 
 
@@ -152,11 +157,7 @@ class DataflashImuBlend:
             why = imu_reason(t, *r[3:], *r[:3])
             if why != "ok":
                 return IngestResult(None, why)
-        dt = t - self._last if self._last is not None else self._nominal
-        if not 0.0 < dt <= 0.5:
-            dt = self._nominal
-        if self._last is None or t > self._last:
-            self._last = t
+        dt, self._last = record_interval(t, self._last, self._nominal)
         out = self._blend(rows, dt)
         return IngestResult(ImuSample.from_rate_sample(t, dt, out[:3], out[3:]), "ok")
 
