@@ -49,7 +49,7 @@ class BatchOptions:
 
     cfg: ServiceConfig
     config_given: bool = False
-    imu_instance: int = 0
+    imu_instance: int | None = None  # None: a DataFlash log's IMU instances blended
     allow_slow_imu: bool = False
     compare_after_s: float = 60.0
     compare_until_s: float = math.inf

@@ -11,7 +11,9 @@ from companion.record.replay_logs import ReplayError, ReplayResult
 from companion.record.replay_summary import listing
 
 
-def check_usable(path: Path, res: ReplayResult, cfg: ServiceConfig, imu_instance: int, allow_slow_imu: bool) -> None:
+def check_usable(
+    path: Path, res: ReplayResult, cfg: ServiceConfig, imu_instance: int | None, allow_slow_imu: bool
+) -> None:
     """Raises :class:`ReplayError` (one line: what the log has instead) when the replay of ``path`` is no use: no
     input, no IMU of the one asked for, an IMU too slow for the filter (unless allowed), no usable GPS."""
     cut = f"; the log is also {res.truncated}" if res.truncated else ""
@@ -43,13 +45,13 @@ def check_usable(path: Path, res: ReplayResult, cfg: ServiceConfig, imu_instance
         raise ReplayError(f"{path}: {why}; {res.imu.n} IMU samples, nothing to align with{cut}")
 
 
-def no_imu(res: ReplayResult, cfg: ServiceConfig, imu_instance: int) -> str:
+def no_imu(res: ReplayResult, cfg: ServiceConfig, imu_instance: int | None) -> str:
     """What the log has instead of the IMU asked for: IMU-like messages, the other instances, the rest."""
     want = imu_name(res.kind, res, cfg, imu_instance)
     inst = ""
     if res.imu_other_instances:
         ids = ", ".join(f"id {i}: {n}" for i, n in sorted(res.imu_other_instances.items()))
-        mine = imu_instance if res.kind in ("bin", "ulog") else cfg.imu.instance
+        mine = (imu_instance or 0) if res.kind in ("bin", "ulog") else cfg.imu.instance
         inst = f" of instance {mine} ({want} of other instances: {ids})"
     like = listing(res.inputs, lambda k: "IMU" in k) or "none"
     other = listing(res.inputs, lambda k: "IMU" not in k, 6)
@@ -62,10 +64,10 @@ def no_imu(res: ReplayResult, cfg: ServiceConfig, imu_instance: int) -> str:
     )
 
 
-def imu_name(kind: str, res: ReplayResult | None, cfg: ServiceConfig, imu_instance: int) -> str:
+def imu_name(kind: str, res: ReplayResult | None, cfg: ServiceConfig, imu_instance: int | None) -> str:
     """The IMU the replay of a ``kind`` log takes, as the user names it."""
     if kind == "bin":
-        return f"IMU{'' if imu_instance == 0 else imu_instance + 1}"
+        return f"IMU{'' if not imu_instance else imu_instance + 1}"
     if kind == "ulog":
         return "sensor_combined or vehicle_imu"
     svc = res.service if res is not None else None
