@@ -30,6 +30,9 @@ def _parser() -> argparse.ArgumentParser:
     pe = exs.add_parser("paper", help="section 5 of the paper: level flight, 50 m, 11 m/s, 60 s")
     pe.add_argument("--out", type=Path, required=True, help="output directory")
     pe.add_argument("--no-vision", action="store_true", help="GPS/INS only (the paper's Fig. 6)")
+    pe.add_argument("--vision-mode", choices=("window", "pair"), default=None,
+                    help="window: the sliding window of clones; pair: the paper's one keyframe pair at a time "
+                    "(default: filter.vision.mode's default)")  # fmt: skip
     pe.add_argument("--seed", type=int, default=0, help="seed of the first run (default 0)")
     pe.add_argument("--runs", type=int, default=1, help="Monte Carlo runs (default 1)")
     pe.add_argument("--report", type=Path, default=None, metavar="DIR",
@@ -386,7 +389,9 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         from companion.analysis.experiment import print_summary, run_experiment, write_report
 
-        m = run_experiment(args.out, vision=not args.no_vision, seed=args.seed, runs=args.runs)
+        m = run_experiment(
+            args.out, vision=not args.no_vision, seed=args.seed, runs=args.runs, vision_mode=args.vision_mode
+        )
         print_summary(m)
         fig = "fig6.png" if args.no_vision else "fig7.png"
         print(f"wrote {args.out / 'metrics.json'}, {args.out / 'errors.csv'}, {args.out / fig}")

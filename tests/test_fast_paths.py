@@ -79,7 +79,7 @@ def test_reset_on_blocks_equals_g_p_gt(rng: np.random.Generator, clone: bool) ->
         if clone:
             G[st.CATT, st.CATT] = st.reset_jacobian(dx[st.CATT])
         want = G @ cov.P @ G.T
-        cov.reset(dx, has_clone=clone)
+        cov.reset(dx, [0] if clone else [])
         np.testing.assert_allclose(cov.P, 0.5 * (want + want.T), rtol=1e-12, atol=1e-15)
 
 

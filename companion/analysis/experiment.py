@@ -51,10 +51,15 @@ class RunResult:
     statuses: dict[str, int]
 
 
-def run_once(seed: int, vision: bool, paper_case: bool, cfg: FilterConfig | None = None) -> RunResult:
-    """One simulated flight of the paper scenario through the navigator; errors sampled at 10 Hz."""
+def run_once(
+    seed: int, vision: bool, paper_case: bool, cfg: FilterConfig | None = None, vision_mode: str | None = None
+) -> RunResult:
+    """One simulated flight of the paper scenario through the navigator; errors sampled at 10 Hz. ``vision_mode``
+    ("window" or "pair", the paper's) replaces the configuration's."""
     cfg = cfg or apply_imu_profile(FilterConfig(), "paper")  # the IMU the paper scenario flies
     cfg.vision.enabled = vision
+    if vision_mode is not None:
+        cfg.vision.mode = vision_mode
     overrides = {} if paper_case else {"imu": {"gyro_bias_rps": None, "accel_bias_mps2": None}}
     sim = simulate(make_scenario("paper", **overrides), seed, camera=vision)
     truth = sim.truth
@@ -130,7 +135,9 @@ def summarize(r: RunResult) -> dict[str, float]:
     }
 
 
-def run_experiment(out: Path, vision: bool, seed: int, runs: int, progress: bool = True) -> dict:
+def run_experiment(
+    out: Path, vision: bool, seed: int, runs: int, progress: bool = True, vision_mode: str | None = None
+) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     results: list[RunResult] = []
     it = range(runs)
@@ -139,12 +146,13 @@ def run_experiment(out: Path, vision: bool, seed: int, runs: int, progress: bool
 
         it = tqdm(it, desc="monte carlo", unit="run")
     for k in it:
-        results.append(run_once(seed + k, vision, paper_case=(k == 0)))
+        results.append(run_once(seed + k, vision, paper_case=(k == 0), vision_mode=vision_mode))
     per_run = [summarize(r) | {"seed": seed + k} for k, r in enumerate(results)]
     keys = [k for k in per_run[0] if k != "seed"]
     summary: dict[str, object] = {k: float(np.median([p[k] for p in per_run])) for k in keys}
     summary["runs"] = runs
     summary["vision"] = vision
+    summary["vision_mode"] = vision_mode or FilterConfig().vision.mode
     if runs > 1:
         t = results[0].t
         # Consistency after the convergence transient (the window of the heading bar): during the first 10–20 s
@@ -205,7 +213,8 @@ def print_summary(m: dict) -> None:
         ("velocity RMS 10–60 s [m/s]", "vel_rms_mps_10_60"),
         ("position RMS 10–60 s [m]", "pos_rms_m_10_60"),
     ]
-    print(f"paper scenario, vision {'on' if s['vision'] else 'off'}, runs {s['runs']}")
+    mode = f" ({s['vision_mode']})" if s["vision"] and "vision_mode" in s else ""
+    print(f"paper scenario, vision {'on' if s['vision'] else 'off'}{mode}, runs {s['runs']}")
     for label, key in rows:
         print(f"  {label:<30} {s[key]:8.3f}")
     if "anees_att" in s:

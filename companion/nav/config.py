@@ -61,16 +61,24 @@ class GpsConfig:
     gate_timeout_s: float = 3.0  # after this long rejected, fuse with inflated noise
 
 
+VISION_MODES = ("window", "pair")
+
+
 @dataclass
 class VisionConfig:
     enabled: bool = True
+    # "window": a sliding window of clones, every frame's tracks used once, cloned or paired with the clone one
+    # target baseline back (companion/nav/vision_control.py); "pair": the paper's one keyframe pair at a time.
+    mode: str = "pair"
+    window_length: int = 12  # clones the window holds at most (the oldest is marginalized to make room)
     C_b_c: np.ndarray = field(default_factory=lambda: C_B_C_NOSE.copy())
     lever_arm_b_m: tuple[float, float, float] = (0.3, 0.0, 0.0)
     min_tracks: int = 10
     min_inliers: int = 8
     min_baseline_m: float = 0.5  # below this the translation direction is meaningless (hover)
     target_baseline_m: float = 16.5  # fuse at the frame whose keyframe baseline is nearest this
-    max_interval_s: float = 2.0  # ... or once the keyframe is this old
+    max_interval_s: float = 2.0  # ... or once the keyframe is this old (window: a clone is marginalized then)
+    max_baseline_m: float = 60.0  # window: pairs longer than this are refused (tracks lost, the scene changed)
     max_off_axis_deg: float = 60.0  # refuse when the translation is this far from the optical axis (T_z ≈ 0)
     min_parallax: float = 1e-3
     min_flow_sigmas: float = 5.0  # tracks whose flow is below this many noise σ carry no direction

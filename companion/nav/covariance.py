@@ -10,6 +10,7 @@ the nominal state and decides when to call which operation; the index layout is 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 from filterpy.kalman import KalmanFilter
@@ -21,19 +22,22 @@ Array = NDArray[np.float64]
 
 
 class Covariance:
-    """P (21×21: the 15 core error states and the 6-state clone) and the operations that change it."""
+    """P (the 15 core error states and ``n_clones`` 6-state clones; 21×21 with the one clone of the single-pair
+    mode) and the operations that change it."""
 
-    def __init__(self, P0: Array) -> None:
-        """``P0``: the core block (15×15; the clone starts absent, its rows and columns zero) or all 21×21."""
+    def __init__(self, P0: Array, n_clones: int = 1) -> None:
+        """``P0``: the core block (15×15; the clones start absent, their rows and columns zero) or the whole P."""
         P0 = np.asarray(P0, float)
-        if P0.shape not in ((st.N_CORE, st.N_CORE), (st.N_STATE, st.N_STATE)):
-            raise ValueError(f"P0 must be {st.N_CORE}×{st.N_CORE} or {st.N_STATE}×{st.N_STATE}, not {P0.shape}")
-        kf = KalmanFilter(dim_x=st.N_STATE, dim_z=2)
-        kf.x = np.zeros((st.N_STATE, 1))
-        P = np.zeros((st.N_STATE, st.N_STATE))
+        n = st.n_state(n_clones)
+        if P0.shape not in ((st.N_CORE, st.N_CORE), (n, n)):
+            raise ValueError(f"P0 must be {st.N_CORE}×{st.N_CORE} or {n}×{n}, not {P0.shape}")
+        kf = KalmanFilter(dim_x=n, dim_z=2)
+        kf.x = np.zeros((n, 1))
+        P = np.zeros((n, n))
         P[: P0.shape[0], : P0.shape[1]] = P0
         kf.P = P
         self._kf = kf
+        self.n = n
         self._gqg_diag = np.zeros(st.N_CORE)
         self._ok = True
         self._checked: Array | None = None  # the P array _ok was computed for
@@ -54,7 +58,7 @@ class Covariance:
     def propagate(self, F_dt: Array, dt: float, has_clone: bool, extra_pva: Array | None = None) -> None:
         """One covariance step over ``dt`` with the error dynamics ``F_dt`` = FΔt (15×15, :func:`state.
         error_dynamics` times Δt): Φ = I + FΔt + ½(FΔt)² and Qd = ½(Φ Q Φᵀ + Q)Δt (trapezoidal), i.e.
-        P⁺ = Φ (P + ½QΔt) Φᵀ + ½QΔt on the core block and Φ P on the clone's columns. ``extra_pva`` (9×9) is
+        P⁺ = Φ (P + ½QΔt) Φᵀ + ½QΔt on the core block and Φ P on the clones' columns. ``extra_pva`` (9×9) is
         added to the position, velocity and attitude block afterwards (the noise of a bridged IMU gap)."""
         Phi = F_dt @ F_dt
         Phi *= 0.5
@@ -66,9 +70,9 @@ class Covariance:
         if not P.flags.c_contiguous:  # the diagonal view below needs it (every P made here is)
             P = kf.P = np.ascontiguousarray(P)
         n = st.N_CORE
-        diag = P.reshape(-1)[: n * (st.N_STATE + 1) : st.N_STATE + 1]  # a view: P is C-contiguous
+        diag = P.reshape(-1)[: n * (self.n + 1) : self.n + 1]  # a view: P is C-contiguous
         diag += half_q
-        if not has_clone:  # the clone's rows and columns are zero (drop_clone): the core block alone
+        if not has_clone:  # the clones' rows and columns are zero (drop_clone): the core block alone
             P[:n, :n] = Phi @ P[:n, :n] @ Phi.T
         else:
             T = Phi @ P[:n]
@@ -99,38 +103,43 @@ class Covariance:
         """Kalman update with the innovation ``y``; returns the estimated error δx̂ (21). The caller removes it
         from the nominal state and then calls :meth:`reset`."""
         kf = self._kf
-        kf.x = np.zeros((st.N_STATE, 1))
+        kf.x = np.zeros((self.n, 1))
         kf.update(y.reshape(-1, 1), R=R, H=H)
         return kf.x.ravel()
 
-    def reset(self, dx: Array, has_clone: bool) -> None:
+    def reset(self, dx: Array, clones: Sequence[int]) -> None:
         """ESKF reset after the closed-loop correction by ``dx``: P⁺ = G P Gᵀ with G the identity except its
-        attitude blocks (:func:`state.reset_jacobian`), applied to those rows and columns only."""
+        attitude blocks (:func:`state.reset_jacobian`; the core's and those of the present ``clones``), applied
+        to those rows and columns only."""
         P = self._kf.P.copy()
         blocks = [(st.ATT, st.reset_jacobian(dx[st.ATT]))]
-        if has_clone:
-            blocks.append((st.CATT, st.reset_jacobian(dx[st.CATT])))
+        for k in clones:
+            catt = st.clone_slices(k)[1]
+            blocks.append((catt, st.reset_jacobian(dx[catt])))
         for b, Gb in blocks:  # the blocks are disjoint: G P Gᵀ one block at a time
             P[b, :] = Gb @ P[b, :]
             P[:, b] = P[:, b] @ Gb.T
         self._kf.P = 0.5 * (P + P.T)
-        self._kf.x = np.zeros((st.N_STATE, 1))
+        self._kf.x = np.zeros((self.n, 1))
 
-    def clone(self, dt_back: float) -> None:
-        """Stochastic clone of the position and attitude errors ``dt_back`` before now: P⁺ = J P Jᵀ with the
-        clone rows of J picking δr − δv·dt_back and φ (and dropping any earlier clone)."""
-        J = np.eye(st.N_STATE)
-        J[st.N_CORE :, :] = 0.0
-        J[st.CPOS, st.POS] = np.eye(3)
-        J[st.CPOS, st.VEL] = -dt_back * np.eye(3)
-        J[st.CATT, st.ATT] = np.eye(3)
-        self._kf.P = J @ self._kf.P @ J.T
+    def clone(self, dt_back: float, slot: int = 0) -> None:
+        """Stochastic clone of the position and attitude errors ``dt_back`` before now into ``slot``: P⁺ = J P Jᵀ
+        with the slot's rows of J picking δr − δv·dt_back and φ (replacing what the slot held; with one slot,
+        any earlier clone is dropped)."""
+        c = slice(st.clone_slices(slot)[0].start, st.n_state(slot + 1))
+        P = self._kf.P.copy()
+        rows = np.vstack([P[st.POS] - dt_back * P[st.VEL], P[st.ATT]])  # the slot's rows of J P (6 × n)
+        P[c, :] = rows
+        P[:, c] = rows.T
+        P[c, c] = np.hstack([rows[:, st.POS] - dt_back * rows[:, st.VEL], rows[:, st.ATT]])  # J P Jᵀ's block
+        self._kf.P = P
 
-    def drop_clone(self) -> None:
-        """Marginalize the clone: its rows and columns zero."""
+    def drop_clone(self, slot: int | None = None) -> None:
+        """Marginalize clone ``slot`` (None: every clone): its rows and columns zero."""
+        b = slice(st.N_CORE, self.n) if slot is None else slice(st.clone_slices(slot)[0].start, st.n_state(slot + 1))
         P = self._kf.P
-        P[st.N_CORE :, :] = 0.0
-        P[:, st.N_CORE :] = 0.0
+        P[b, :] = 0.0
+        P[:, b] = 0.0
 
     def forget(self, idx: list[int], sd: list[float]) -> None:
         """States ``idx`` uncorrelated with every other, with 1σ ``sd``: their rows and columns cleared."""
@@ -146,14 +155,14 @@ class Covariance:
         P[idx, idx] += np.asarray(var, float)
         self._kf.P = P
 
-    def reset_heading(self, dpsi: float, sd: float, has_clone: bool) -> None:
-        """After the nominal attitude (and clone) was rotated by ``dpsi`` about down, C⁺ = Rz(dpsi) C: the
-        attitude errors rotate with it, φ⁺ = Rz φ (so do the clone's), and the heading error φ_D is then set to
+    def reset_heading(self, dpsi: float, sd: float, clones: Sequence[int]) -> None:
+        """After the nominal attitude (and the present ``clones``') was rotated by ``dpsi`` about down,
+        C⁺ = Rz(dpsi) C: the attitude errors rotate with it, φ⁺ = Rz φ, and the heading error φ_D is then set to
         1σ ``sd``, uncorrelated with every other state (what the filter knew of it is replaced)."""
         c, s_ = math.cos(dpsi), math.sin(dpsi)
         Rz = np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]])
         P = self._kf.P.copy()
-        for b in [st.ATT, st.CATT] if has_clone else [st.ATT]:
+        for b in [st.ATT] + [st.clone_slices(k)[1] for k in clones]:
             P[b, :] = Rz @ P[b, :]
             P[:, b] = P[:, b] @ Rz.T
         self._kf.P = 0.5 * (P + P.T)

@@ -24,6 +24,14 @@ from .types import SolutionReason
 Array = NDArray[np.float64]
 
 
+def _cross(x: Array, y: Array) -> Array:
+    """x × y along the last axis, broadcasting (N, 3) against (3,) or (N, 3): numpy's own formula, written out
+    (np.cross spends most of its time on axis handling for these short rows)."""
+    x0, x1, x2 = x[..., 0], x[..., 1], x[..., 2]
+    y0, y1, y2 = y[..., 0], y[..., 1], y[..., 2]
+    return np.stack([x1 * y2 - x2 * y1, x2 * y0 - x0 * y2, x0 * y1 - x1 * y0], axis=-1)
+
+
 def camera_rotation_from_gyro(dtheta_b_rad: Array, C_b_c: Array) -> Array:
     """R_c = C_c2^c1 from the bias-corrected body angle increments between the frames (eqs. 4–6).
 
@@ -52,14 +60,14 @@ class EpipolarSolution:
 def _rows(m1: Array, b: Array) -> Array:
     """c_i = b_i × a_i with a_i = [m1_i, 1]; the residual of track i is c_i · [u, v, 1]."""
     a = np.column_stack([m1, np.ones(len(m1))])
-    return np.cross(b, a)
+    return _cross(b, a)
 
 
 def _residual_var(m1: Array, b: Array, R_c: Array, t: Array, sigma: float) -> Array:
     """Variance of each residual r_i = a_i·(t×b_i) from σ on both image points (first-order propagation)."""
     a = np.column_stack([m1, np.ones(len(m1))])
-    d_a = np.cross(t, b)[:, :2]  # ∂r/∂a (a's third entry is fixed at 1)
-    d_m2 = (np.cross(a, t) @ R_c)[:, :2]  # ∂r/∂m2 = R_cᵀ (a × t)
+    d_a = _cross(t, b)[:, :2]  # ∂r/∂a (a's third entry is fixed at 1)
+    d_m2 = (_cross(a, t) @ R_c)[:, :2]  # ∂r/∂m2 = R_cᵀ (a × t)
     return sigma**2 * (np.sum(d_a**2, axis=1) + np.sum(d_m2**2, axis=1))
 
 
@@ -176,7 +184,7 @@ def solve_translation(
         return fail("ill_conditioned", parallax, cond)
     # Sensitivity of the solution to a rotation error: ∂r_i/∂δθ = b_i × (a_i × t).
     a = np.column_stack([m1, np.ones(n)])[inl]
-    D = np.cross(b[inl], np.cross(a, t))
+    D = _cross(b[inl], _cross(a, t))
     A = C[inl, :2]
     J_rot = -cov @ ((A.T / var[inl]) @ D)
     inliers = np.zeros(len(moving), dtype=bool)
@@ -221,7 +229,7 @@ def refine_motion(
         """Residuals divided by their σ (Sampson errors), and the pieces of their Jacobian."""
         b_ = h2 @ R_.T
         t_ = np.array([uv_[0], uv_[1], 1.0])
-        c_ = np.cross(b_, a)
+        c_ = _cross(b_, a)
         s_ = np.sqrt(_residual_var(a[:, :2], b_, R_, t_, sigma_norm))
         return (c_ @ t_) / s_, c_, b_, t_, s_
 
@@ -271,18 +279,18 @@ def _sampson_jacobian(a: Array, b: Array, c: Array, t: Array, e: Array, s: Array
     """∂e/∂(u_T, v_T, θ) (N×5) of the Sampson errors e_i = r_i/σ_i of :func:`refine_motion`, the rotation as a left
     perturbation R ← exp([δθ×]) R; ``a``, ``b``, ``c``, ``t``, ``s`` as there. Derivation: docs/derivations.md
     (refine_motion's Jacobian)."""
-    J_r = np.column_stack([c[:, :2], np.cross(b, np.cross(a, t))])
+    J_r = np.column_stack([c[:, :2], _cross(b, _cross(a, t))])
     # ∂σ_i/∂p from σ² = σ_n²(|P d_a|² + |P d_m|²), d_a = t × b, d_m = Rᵀ(a × t), P the first two rows.
-    w_a = np.cross(t, b)
+    w_a = _cross(t, b)
     w_a[:, 2] = 0.0
-    w_m = np.cross(a, t) @ R
+    w_m = _cross(a, t) @ R
     w_m[:, 2] = 0.0
     Rw_m = w_m @ R.T
     g = np.column_stack(
         [
-            np.sum(w_a * np.cross(_EX, b), axis=1) + np.sum(Rw_m * np.cross(a, _EX), axis=1),
-            np.sum(w_a * np.cross(_EY, b), axis=1) + np.sum(Rw_m * np.cross(a, _EY), axis=1),
-            -np.cross(np.cross(w_a, t), b) + np.cross(Rw_m, np.cross(a, t)),
+            np.sum(w_a * _cross(_EX, b), axis=1) + np.sum(Rw_m * _cross(a, _EX), axis=1),
+            np.sum(w_a * _cross(_EY, b), axis=1) + np.sum(Rw_m * _cross(a, _EY), axis=1),
+            -_cross(_cross(w_a, t), b) + _cross(Rw_m, _cross(a, t)),
         ]
     )
     J_s = (sigma_norm**2) * g / s[:, None]

@@ -57,8 +57,15 @@ def initial_covariance(cfg: FilterConfig) -> Array:
     return np.diag(sig**2)
 
 
+def clone_slots(cfg: FilterConfig) -> int:
+    """How many 6-state clones the error state holds: the sliding window's length, or the single-pair keyframe."""
+    v = cfg.vision
+    return max(1, v.window_length) if v.enabled and v.mode == "window" else 1
+
+
 class ErrorStateFilter:
-    """15-state ESKF plus a 6-state clone (position and attitude at the vision keyframe).
+    """15-state ESKF plus 6-state clones (position and attitude at past camera frames: the single-pair mode's
+    keyframe in slot 0, or the sliding window's clones, :func:`clone_slots`).
 
     The nominal state is the strapdown's; the covariance is :class:`Covariance`'s, changed only through the
     operations here (propagate/flush, fuse, clone, drop_clone, forget, inflate, reset_heading, set_process_noise)
@@ -67,10 +74,10 @@ class ErrorStateFilter:
     def __init__(self, cfg: FilterConfig, nav: NavState, P0: Array | None = None) -> None:
         self.cfg = cfg
         self.ins = Strapdown(nav)
-        self._cov = Covariance(initial_covariance(cfg) if P0 is None else P0)
+        self._cov = Covariance(initial_covariance(cfg) if P0 is None else P0, clone_slots(cfg))
         self.set_process_noise(cfg.imu)
         self._acc = (0.0,) * 7  # Σ bias-corrected Δθ (3), Δv (3) and dt since the last covariance step
-        self.clone_nav: NavState | None = None
+        self.clones: list[NavState | None] = [None] * clone_slots(cfg)  # each slot's nominal state at its frame
         self._gap: tuple[float, float] | None = None  # an IMU gap the next covariance step bridges (s, sample dt)
 
     def set_process_noise(self, imu) -> None:
@@ -89,8 +96,20 @@ class ErrorStateFilter:
 
     @property
     def P(self) -> Array:
-        """The error covariance (21×21), read-only: it changes only through the named operations."""
+        """The error covariance (n × n, :attr:`n_state`), read-only: it changes only through the named operations."""
         return self._cov.P
+
+    @property
+    def n_state(self) -> int:
+        return self._cov.n
+
+    @property
+    def clone_nav(self) -> NavState | None:
+        """The nominal state of clone slot 0 (the single-pair mode's keyframe)."""
+        return self.clones[0]
+
+    def _present(self) -> list[int]:
+        return [k for k, c in enumerate(self.clones) if c is not None]
 
     def accel_n_mps2(self) -> Array:
         """Kinematic acceleration in n (specific force plus gravity), for extrapolating back in time."""
@@ -141,7 +160,7 @@ class ErrorStateFilter:
         if self._gap is not None:  # this step bridged an IMU gap with one held sample (bridge_gap)
             gap = self._gap_noise(F * (1.0 / dt), *self._gap)
             self._gap = None
-        self._cov.propagate(F, dt, self.clone_nav is not None, gap)
+        self._cov.propagate(F, dt, any(c is not None for c in self.clones), gap)
         self._acc = (0.0,) * 7
 
     def bridge_gap(self, gap_s: float, sample_dt_s: float) -> None:
@@ -167,7 +186,7 @@ class ErrorStateFilter:
         """Forget what the filter knows about ``states`` (a slice of :mod:`.state` or indices): uncorrelated with
         every other state, with 1σ ``sd`` (one per state, or one for all). Used at gate timeouts: position or
         velocity before the fix is fused again (the fix then sets them), the heading error φ_D for vision."""
-        idx = list(range(st.N_STATE)[states]) if isinstance(states, slice) else list(states)
+        idx = list(range(self.n_state)[states]) if isinstance(states, slice) else list(states)
         sds = [float(sd)] * len(idx) if isinstance(sd, int | float) else list(sd)
         if len(sds) != len(idx):
             raise ValueError(f"{len(idx)} states but {len(sds)} standard deviations")
@@ -182,26 +201,29 @@ class ErrorStateFilter:
 
     def reset_heading(self, dpsi: float, sd: float) -> None:
         """Turn the solution by ``dpsi`` about down (a heading from another source: vision, the yaw estimator, a
-        prior): the nominal attitude and the clone's, C⁺ = Rz(dpsi) C, then the heading's 1σ set to ``sd``
+        prior): the nominal attitude and the clones', C⁺ = Rz(dpsi) C, then the heading's 1σ set to ``sd``
         (:meth:`Covariance.reset_heading`). Position and velocity stay: they never depended on it."""
         self.flush()
         Rz = rotvec_to_dcm(np.array([0.0, 0.0, dpsi]))
         self.nav.C_b_n = Rz @ self.nav.C_b_n
-        if self.clone_nav is not None:
-            self.clone_nav.C_b_n = Rz @ self.clone_nav.C_b_n
-        self._cov.reset_heading(dpsi, sd, self.clone_nav is not None)
+        for c in self.clones:
+            if c is not None:
+                c.C_b_n = Rz @ c.C_b_n
+        self._cov.reset_heading(dpsi, sd, self._present())
 
     # -- cloning -----------------------------------------------------------------------------------------
-    def clone(self, dt_back: float = 0.0) -> NavState:
-        """Clone position and attitude errors at ``dt_back`` before now (the vision keyframe)."""
+    def clone(self, dt_back: float = 0.0, slot: int = 0) -> NavState:
+        """Clone position and attitude errors at ``dt_back`` before now into ``slot`` (a camera frame)."""
         self.flush()
-        self._cov.clone(dt_back)
-        self.clone_nav = self.state_at(dt_back)
-        return self.clone_nav
+        self._cov.clone(dt_back, slot)
+        nav = self.clones[slot] = self.state_at(dt_back)
+        return nav
 
-    def drop_clone(self) -> None:
-        self.clone_nav = None
-        self._cov.drop_clone()
+    def drop_clone(self, slot: int | None = None) -> None:
+        """Marginalize clone ``slot`` (None: every clone)."""
+        for k in range(len(self.clones)) if slot is None else [slot]:
+            self.clones[k] = None
+        self._cov.drop_clone(slot)
 
     # -- measurement update ---------------------------------------------------------------------------
     def fuse(
@@ -210,15 +232,20 @@ class ErrorStateFilter:
         gate_prob: float,
         relinearize: Callable[[NavState, NavState | None], Measurement | None] | None = None,
         iterations: int = 1,
+        slot: int = 0,
     ) -> AidStatus:
         """χ²-gated Kalman update, closed-loop correction and reset. Returns the aid-source status record.
 
         With ``relinearize`` (the measurement function of the current and clone nominal states) the update is
         iterated (IEKF in error-state form): at iterate e_i the model is re-linearized about x̂ ⊖ e_i and
         e_{i+1} = K_i (y_i + H_i e_i). This matters for vision while the heading error is still tens of degrees.
+        ``slot``: the clone whose iterate ``relinearize`` is given. A measurement narrower than the state (GPS: the
+        21-state layout) has zero columns for the further clones.
         """
         self.flush()
         H, R, y = meas.H, meas.R, meas.y
+        if H.shape[1] < self.n_state:
+            H = np.pad(H, ((0, 0), (0, self.n_state - H.shape[1])))
         S, nis = self._cov.innovation(y, H, R)
         dof = len(y)
         ratio = nis / chi2_gate(gate_prob, dof)
@@ -229,14 +256,14 @@ class ErrorStateFilter:
             return AidStatus(meas.source, meas.time_s, False, "gated", **status)
         y_lin = y
         if relinearize is not None and iterations > 1:
-            e = np.zeros(st.N_STATE)
+            e = np.zeros(self.n_state)
             for _ in range(iterations - 1):
                 e_new = self._cov.gain_times(y_lin, H, R)
                 # Re-linearize only while the step is large enough to change the model (≈ 0.3° of attitude).
                 if np.max(np.abs(e_new[st.ATT] - e[st.ATT])) < 5e-3:
                     break
                 e = e_new
-                cur, key = self._iterate_states(e)
+                cur, key = self._iterate_states(e, slot)
                 m_i = relinearize(cur, key)
                 if m_i is None:
                     break
@@ -245,29 +272,23 @@ class ErrorStateFilter:
         self._inject(self._cov.update(y_lin, H, R))
         return AidStatus(meas.source, meas.time_s, True, "fused", **status)
 
-    def _iterate_states(self, e: Array) -> tuple[NavState, NavState | None]:
+    def _iterate_states(self, e: Array, slot: int = 0) -> tuple[NavState, NavState | None]:
         cur = self.nav.copy()
         st.correct(cur, e[: st.N_CORE])
-        key = None
-        if self.clone_nav is not None:
-            key = self.clone_nav.copy()
-            cdx = np.zeros(st.N_CORE)
-            cdx[st.POS] = e[st.CPOS]
-            cdx[st.ATT] = e[st.CATT]
-            st.correct(key, cdx)
+        key = self.clones[slot]
+        if key is not None:
+            key = key.copy()
+            _correct_clone(key, e, slot)
         return cur, key
 
     def _inject(self, dx: Array) -> None:
-        """Closed-loop correction: the estimated error ``dx`` removed from the nominal state (and the clone),
+        """Closed-loop correction: the estimated error ``dx`` removed from the nominal state (and the clones'),
         then the ESKF reset of the covariance (:meth:`Covariance.reset`)."""
         st.correct(self.nav, dx[: st.N_CORE])
-        has_clone = self.clone_nav is not None
-        if has_clone:
-            cdx = np.zeros(st.N_CORE)
-            cdx[st.POS] = dx[st.CPOS]
-            cdx[st.ATT] = dx[st.CATT]
-            st.correct(self.clone_nav, cdx)
-        self._cov.reset(dx, has_clone)
+        present = self._present()
+        for k in present:
+            _correct_clone(self.clones[k], dx, k)  # type: ignore[arg-type]
+        self._cov.reset(dx, present)
 
     def healthy(self) -> bool:
         """Finite nominal state and a finite covariance with a non-negative diagonal (cheap: the IMU path)."""
@@ -275,3 +296,12 @@ class ErrorStateFilter:
         if not (math.isfinite(s.lat_rad) and math.isfinite(s.alt_m) and math.isfinite(sum(s.vel_n_mps.tolist()))):
             return False
         return self._cov.healthy()
+
+
+def _correct_clone(nav: NavState, dx: Array, slot: int) -> None:
+    """Remove clone ``slot``'s estimated position and attitude errors from its nominal state."""
+    cpos, catt = st.clone_slices(slot)
+    cdx = np.zeros(st.N_CORE)
+    cdx[st.POS] = dx[cpos]
+    cdx[st.ATT] = dx[catt]
+    st.correct(nav, cdx)

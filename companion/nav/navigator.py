@@ -10,7 +10,6 @@ import bisect
 import dataclasses
 import math
 from collections import Counter, deque
-from dataclasses import dataclass
 from typing import ClassVar
 
 import numpy as np
@@ -19,10 +18,11 @@ from numpy.typing import NDArray
 from . import earth
 from . import state as st
 from .config import FilterConfig
+from .estimate import Estimate, estimate_of
 from .filter import ErrorStateFilter, initial_covariance
 from .gps import gps_position, gps_velocity
 from .imu_guard import ImuGuard
-from .rotation import dcm_to_euler, euler_jacobian_rows, euler_to_dcm
+from .rotation import dcm_to_euler, euler_to_dcm
 from .types import (
     AidStatus,
     EventLevel,
@@ -34,34 +34,10 @@ from .types import (
     NavState,
     TrackFrame,
 )
-from .vision import VisionAid
+from .vision_control import VisionAid
 from .yaw_gsf import YawGsf
 
 Array = NDArray[np.float64]
-
-
-@dataclass(slots=True)  # read-only by convention (not frozen: a frozen __init__ costs 4×, at every output epoch)
-class Estimate:
-    """One output epoch: the corrected solution and its 1σ."""
-
-    time_s: float
-    lat_rad: float
-    lon_rad: float
-    alt_m: float
-    vel_n_mps: Array
-    C_b_n: Array
-    euler_rad: Array  # roll, pitch, yaw
-    omega_b_rps: Array  # bias-corrected body rate
-    sd_pos_n_m: Array
-    sd_vel_n_mps: Array
-    sd_euler_rad: Array
-    bias_gyro_rps: Array
-    bias_accel_mps2: Array
-    reset_counter: int
-    # 1σ of the bias estimates (square roots of the covariance diagonal); NaN when not given (hand-made estimates)
-    sd_bias_gyro_rps: Array = dataclasses.field(default_factory=lambda: np.full(3, np.nan))
-    sd_bias_accel_mps2: Array = dataclasses.field(default_factory=lambda: np.full(3, np.nan))
-    heading_known: bool = True  # False: tilt only, the heading a placeholder (Navigator.heading says why)
 
 
 class Navigator:
@@ -387,18 +363,10 @@ class Navigator:
         if f is None:
             self.counters["frame.before_init"] += 1
             return
-        if self._heading[0] == "unknown":
-            if not self.cfg.heading.from_vision:
-                status = AidStatus("vision", fr.time_s, False, "heading_unknown")
-            else:
-                status = self.vision.align_heading(f, fr)
-                if status.reason == "heading_aligned":
-                    yaw, sd = status.extra["heading_rad"], status.extra["heading_sd_rad"]
-                    self._set_heading(yaw, max(sd, self.cfg.heading.vision_min_sd_rad), "from_vision")
-            self._record(status)
-            self.counters[f"vision.{status.reason}"] += 1
-            return
-        status = self.vision.on_frame(f, fr, self.cfg.init.yaw_rad)
+        status = self.vision.take(f, fr, self._heading[0] == "unknown", self.cfg.heading, self.cfg.init.yaw_rad)
+        if status.reason == "heading_aligned":
+            yaw, sd = status.extra["heading_rad"], status.extra["heading_sd_rad"]
+            self._set_heading(yaw, max(sd, self.cfg.heading.vision_min_sd_rad), "from_vision")
         self._record(status)
         self.counters[f"vision.{status.reason}"] += 1
         if status.extra.get("heading_reset"):
@@ -510,40 +478,7 @@ class Navigator:
 
     def estimate(self) -> Estimate | None:
         f = self.filter
-        if f is None:
-            return None
-        nav = f.nav
-        P = f.P
-        eul = dcm_to_euler(nav.C_b_n)
-        # diag(J P_φφ Jᵀ) on floats: four times cheaper than numpy on 3×3 blocks (this runs at every output epoch)
-        (p00, p01, p02), (p10, p11, p12), (p20, p21, p22) = P[st.ATT, st.ATT].tolist()
-        var = [
-            j0 * (p00 * j0 + p01 * j1 + p02 * j2) + j1 * (p10 * j0 + p11 * j1 + p12 * j2)
-            + j2 * (p20 * j0 + p21 * j1 + p22 * j2)
-            for j0, j1, j2 in euler_jacobian_rows(nav.C_b_n, eul)
-        ]  # fmt: skip
-        sd_eul = np.sqrt(var)
-        d = np.sqrt(P.diagonal()[: st.N_CORE])  # position, velocity, (attitude), gyro and accelerometer bias
-        # No copies: the nominal state's arrays are replaced, never modified in place, so these stay valid.
-        return Estimate(
-            nav.time_s,
-            nav.lat_rad,
-            nav.lon_rad,
-            nav.alt_m,
-            nav.vel_n_mps,
-            nav.C_b_n,
-            np.array(eul),
-            f.last_omega_ib_b_rps,
-            d[st.POS],
-            d[st.VEL],
-            sd_eul,
-            nav.bias_gyro_rps,
-            nav.bias_accel_mps2,
-            self.reset_counter,
-            d[st.BG],
-            d[st.BA],
-            self._heading[0] != "unknown",
-        )
+        return None if f is None else estimate_of(f, self.reset_counter, self._heading[0] != "unknown")
 
     def pop_statuses(self) -> list[AidStatus]:
         out = list(self.statuses)

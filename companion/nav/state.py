@@ -1,7 +1,8 @@
 """The filter's error definition (estimate minus truth, see the package docstring) and the error-state model.
 
-Index layout of the error state (21): ``dr_n`` 0:3, ``dv_n`` 3:6, ``phi`` 6:9, ``dbg`` 9:12, ``dba`` 12:15, and a
-stochastic clone of the position and attitude errors at the vision keyframe: ``dr_n`` 15:18, ``phi`` 18:21.
+Index layout of the error state: ``dr_n`` 0:3, ``dv_n`` 3:6, ``phi`` 6:9, ``dbg`` 9:12, ``dba`` 12:15, then
+stochastic clones of the position and attitude errors at past camera frames, six states each: slot 0 (the
+keyframe of the single-pair mode) ``dr_n`` 15:18, ``phi`` 18:21; slot i at 15 + 6i (the sliding window).
 """
 
 from __future__ import annotations
@@ -20,9 +21,22 @@ POS, VEL, ATT, BG, BA = slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12), sli
 CPOS, CATT = slice(15, 18), slice(18, 21)
 HEADING = ATT.start + 2  # φ_D, the rotation error about down: the heading error
 N_CORE = 15
-N_STATE = 21
+N_STATE = 21  # the core and one clone: the single-pair layout
 
 Array = NDArray[np.float64]
+
+
+def n_state(n_clones: int) -> int:
+    """Size of the error state with ``n_clones`` clone slots."""
+    return N_CORE + 6 * n_clones
+
+
+def clone_slices(slot: int) -> tuple[slice, slice]:
+    """(position, attitude) error indices of clone ``slot``; slot 0 is (CPOS, CATT)."""
+    a = N_CORE + 6 * slot
+    return slice(a, a + 3), slice(a + 3, a + 6)
+
+
 EYE3 = np.eye(3)  # read-only: np.eye is a Python-level call, and these run for every measurement
 EYE3.setflags(write=False)
 

@@ -78,12 +78,14 @@ AidReason = Literal[
     "invalid",
     "stale",
     "future",
-    # vision, the keyframe pairing: this frame became the keyframe; the baseline is still growing
+    # vision, the keyframe pairing: this frame became the keyframe (or a clone of the window); the baseline is still
+    # growing
     "keyframe",
     "waiting_baseline",
     # vision, refused by the geometry (vision.vision_measurement and epipolar's solutions)
     "too_few_tracks",
     "low_baseline",
+    "long_baseline",
     "translation_off_axis",
     "low_parallax",
     "degenerate_geometry",
