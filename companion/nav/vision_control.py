@@ -170,7 +170,7 @@ class VisionAid:
         if nearer_later and age < cfg.max_interval_s and n_common >= 2 * cfg.min_tracks:
             return AidStatus("vision", frame.time_s, False, "waiting_baseline", extra={"baseline_m": base[0]})
         slot, key = self.window[j]
-        extra = {"baseline_m": base[j], "window": float(len(self.window))}
+        extra = {"baseline_m": base[j], "window": float(len(self.window)), "key_time_s": key.time_s}
         # The chosen clone is used once; older ones would only pair at longer baselines than the target.
         for k, _ in self.window[:j]:
             filt.drop_clone(k)

@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 
 from companion.adapters.mavlink_ingest import IMU_AUTO, IMU_MESSAGES
-from companion.nav.config import FilterConfig, apply_imu_profile
+from companion.nav.config import VISION_MODES, FilterConfig, apply_imu_profile
 from companion.nav.imu_profiles import DEFAULT_PROFILE, PROFILES
 from companion.onboard.config_schema import problem
 from companion.onboard.gcs_config import DiagnosticsConfig, GcsConfig, SigningConfig
@@ -179,6 +179,9 @@ def validate(cfg: ServiceConfig) -> None:
         for ep in getattr(cfg.zenoh, key):
             if not re.fullmatch(r"[a-z0-9]+/[^\s]+", ep):
                 raise ConfigError(f"'zenoh.{key}' endpoint {ep!r} must look like tcp/127.0.0.1:7447")
+    if cfg.filter.vision.mode not in VISION_MODES:
+        modes = ", ".join(VISION_MODES)
+        raise ConfigError(f"'filter.vision.mode' must be one of {modes} (got {cfg.filter.vision.mode!r})")
     if cfg.imu.message not in (IMU_AUTO, *IMU_MESSAGES):
         raise ConfigError(
             f"'imu.message' must be {IMU_AUTO} or one of {', '.join(IMU_MESSAGES)} (got {cfg.imu.message!r})"
