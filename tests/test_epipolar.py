@@ -187,3 +187,25 @@ def test_sampson_jacobian_matches_finite_differences() -> None:
     assert np.max(np.abs(J - fd)) < 1e-8 * scale  # measured 7e-11: the differences' own error
     J_frozen = np.column_stack([c[:, :2], np.cross(b, np.cross(a, t))]) / s[:, None]  # σ held fixed
     assert np.max(np.abs(J_frozen - fd)) > 1e-3 * scale
+
+
+@pytest.mark.parametrize("off_axis_deg", [20.0, 35.0])
+def test_two_point_solution_is_not_pulled_towards_the_optical_axis(off_axis_deg: float) -> None:
+    """Off-axis motion with noise: the mean solved direction is the true one within 3 standard errors. Reweighted
+    least squares alone (each σ_i frozen at the previous iterate) lands short of it, towards the optical axis,
+    by about 0.9σ of one solution (17–21 standard errors over these 400 pairs)."""
+    rng = np.random.default_rng(7)
+    ang = np.radians(off_axis_deg)
+    errs = []
+    for _ in range(400):
+        T = 10.0 * np.array([np.sin(ang), 0.3 * np.sin(ang), np.cos(ang)])
+        m1, m2, R_c = _scene(rng, T, rng.normal(0, 0.02, 3), n=40)
+        sigma = 0.004
+        sol = solve_translation(m1 + rng.normal(0, sigma, m1.shape), m2 + rng.normal(0, sigma, m2.shape), R_c,
+                                sigma, rng)  # fmt: skip
+        if sol.ok:
+            errs.append(sol.uv_T - T[:2] / T[2])
+    e = np.array(errs)
+    assert len(e) > 350
+    se = e.std(axis=0) / np.sqrt(len(e))
+    assert np.all(np.abs(e.mean(axis=0)) < 3.0 * se), (e.mean(axis=0), se)

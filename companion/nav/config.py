@@ -133,6 +133,10 @@ class FilterConfig:
     heading: HeadingConfig = field(default_factory=HeadingConfig)
     cov_interval_s: float = 0.1  # covariance propagated in steps this long (paper run vs 0.05 s: 1e-5 deg)
     max_imu_gap_s: float = 0.5  # a longer gap is reported and the strapdown history dropped
+    # The velocity error's second-order term [δf×]φ as process noise: F_vφ = [f̂×] takes f̂ = Ĉ f from the
+    # estimated attitude, whose tilt error makes a horizontal specific force that is not there, and heading then
+    # looks observable from GPS velocity in straight flight (companion/nav/filter.py, ErrorStateFilter.flush).
+    tilt_heading_noise: bool = True
 
 
 def apply_imu_profile(cfg: FilterConfig, name: str) -> FilterConfig:

@@ -172,21 +172,21 @@ def solve_translation(
     if not np.isfinite(cond) or cond > max_cond:
         return fail("ill_conditioned", parallax, cond)
 
-    var = _residual_var(m1, b, R_c, t, sigma_norm)
-    sol = _wls(C[inl], 1.0 / var[inl])
-    if sol is None:
+    # The reweighted solution freezes each σ_i at the previous iterate, which converges to a point that is not
+    # the minimum of Σ (r_i/σ_i)² and pulls (u_T, v_T) towards the optical axis when the motion is off-axis: the
+    # minimum itself by Gauss–Newton with σ_i's dependence on (u_T, v_T) in the Jacobian, as refine_motion does.
+    a = np.column_stack([m1, np.ones(n)])[inl]
+    got = _sampson_minimum(a, b[inl], C[inl], t, R_c, sigma_norm)
+    if got is None:
         return fail("ill_conditioned", parallax, cond)
-    uv, N = sol
-    t = np.array([uv[0], uv[1], 1.0])
+    uv, J = got
+    N = J[:, :2].T @ J[:, :2]
     try:
         cov = np.linalg.inv(N)
     except np.linalg.LinAlgError:
         return fail("ill_conditioned", parallax, cond)
-    # Sensitivity of the solution to a rotation error: ∂r_i/∂δθ = b_i × (a_i × t).
-    a = np.column_stack([m1, np.ones(n)])[inl]
-    D = _cross(b[inl], _cross(a, t))
-    A = C[inl, :2]
-    J_rot = -cov @ ((A.T / var[inl]) @ D)
+    # Sensitivity of the solution to a rotation error R_c ← (I + [δθ×]) R_c: −N⁻¹ J_uvᵀ ∂e/∂δθ.
+    J_rot = -cov @ (J[:, :2].T @ J[:, 2:])
     inliers = np.zeros(len(moving), dtype=bool)
     inliers[idx[inl]] = True
     return EpipolarSolution(True, "ok", uv, cov, inliers, parallax, J_rot, cond)
@@ -273,6 +273,44 @@ def refine_motion(
 
 
 _EX, _EY = np.eye(3)[0], np.eye(3)[1]
+
+
+def _sampson_minimum(
+    a: Array, b: Array, c: Array, t: Array, R: Array, sigma_norm: float, iterations: int = 8
+) -> tuple[Array, Array] | None:
+    """(u_T, v_T) minimizing the Sampson cost Σ (r_i/σ_i)² over the given tracks with R fixed, by Gauss–Newton
+    from ``t`` with step halving, and the Jacobian ∂e/∂(u_T, v_T, θ) there; None when it is not finite."""
+
+    def errors(t_: Array) -> tuple[Array, Array]:
+        s_ = np.sqrt(_residual_var(a[:, :2], b, R, t_, sigma_norm))
+        return (c @ t_) / s_, s_
+
+    e, s = errors(t)
+    cost = float(e @ e)
+    for _ in range(iterations):
+        J = _sampson_jacobian(a, b, c, t, e, s, R, sigma_norm)[:, :2]
+        try:
+            step = -np.linalg.solve(J.T @ J, J.T @ e)
+        except np.linalg.LinAlgError:
+            return None
+        lam = 1.0
+        while lam > 1e-3:
+            t_n = np.array([t[0] + lam * step[0], t[1] + lam * step[1], 1.0])
+            e_n, s_n = errors(t_n)
+            cost_n = float(e_n @ e_n)
+            if cost_n <= cost:
+                break
+            lam *= 0.5
+        else:
+            break
+        done = np.max(np.abs(lam * step)) < 1e-12 or cost - cost_n <= 1e-12 * cost
+        t, e, s, cost = t_n, e_n, s_n, cost_n
+        if done:
+            break
+    J = _sampson_jacobian(a, b, c, t, e, s, R, sigma_norm)
+    if not (np.all(np.isfinite(J)) and np.all(np.isfinite(t))):
+        return None
+    return t[:2].copy(), J
 
 
 def _sampson_jacobian(a: Array, b: Array, c: Array, t: Array, e: Array, s: Array, R: Array, sigma_norm: float) -> Array:

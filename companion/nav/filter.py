@@ -156,12 +156,30 @@ class ErrorStateFilter:
         a = self._acc
         F = st.error_dynamics(self.nav, (a[3] / dt, a[4] / dt, a[5] / dt))  # F holds no body rate: a[0:3] unused
         F *= dt
-        gap = None
+        extra = None
         if self._gap is not None:  # this step bridged an IMU gap with one held sample (bridge_gap)
-            gap = self._gap_noise(F * (1.0 / dt), *self._gap)
+            extra = self._gap_noise(F * (1.0 / dt), *self._gap)
             self._gap = None
-        self._cov.propagate(F, dt, any(c is not None for c in self.clones), gap)
+        if self.cfg.tilt_heading_noise:
+            extra = self._tilt_heading_noise(dt, extra)
+        self._cov.propagate(F, dt, any(c is not None for c in self.clones), extra)
         self._acc = (0.0,) * 7
+
+    def _tilt_heading_noise(self, dt: float, extra: Array | None) -> Array | None:
+        """The first-order model's blind spot as horizontal velocity noise over ``dt``: F_vφ = [f̂×] with
+        f̂ = f + δf, δf ≈ g × (the tilt error), so the true δv̇ differs from the model's by [δf×]φ, whose
+        horizontal part is about g σ_tilt σ_heading. Taken as white (its variance rate that squared, per second):
+        large while the tilt is still degrees off and the heading unknown (it keeps the spurious specific force
+        from making the heading look observable), negligible once either is small."""
+        d = self._cov.P.diagonal()
+        a = st.ATT.start
+        var = earth.G0_MPS2**2 * (d[a] + d[a + 1]) * d[a + 2] * dt
+        if var <= 0.0:
+            return extra
+        out = np.zeros((9, 9)) if extra is None else extra
+        out[3, 3] += var
+        out[4, 4] += var
+        return out
 
     def bridge_gap(self, gap_s: float, sample_dt_s: float) -> None:
         """Call before an IMU gap of ``gap_s`` is bridged by holding one sample of ``sample_dt_s`` (its rates
