@@ -18,18 +18,26 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from .rotation import dcm_to_rotvec, rotvec_to_dcm
+from .rotation import dcm_to_rotvec, rotvec_to_dcm, skew
 from .types import SolutionReason
 
 Array = NDArray[np.float64]
 
 
 def _cross(x: Array, y: Array) -> Array:
-    """x × y along the last axis, broadcasting (N, 3) against (3,) or (N, 3): numpy's own formula, written out
-    (np.cross spends most of its time on axis handling for these short rows)."""
-    x0, x1, x2 = x[..., 0], x[..., 1], x[..., 2]
-    y0, y1, y2 = y[..., 0], y[..., 1], y[..., 2]
-    return np.stack([x1 * y2 - x2 * y1, x2 * y0 - x0 * y2, x0 * y1 - x1 * y0], axis=-1)
+    """x × y row by row for (N, 3) arrays, or against one 3-vector (a 3×3 product then): np.cross spends most
+    of its time on axis handling for these short rows."""
+    if x.ndim == 1:
+        return y @ skew(x).T  # x × y_i = [x×] y_i
+    if y.ndim == 1:
+        return x @ skew(y)  # x_i × y = −[y×] x_i
+    x0, x1, x2 = x[:, 0], x[:, 1], x[:, 2]
+    y0, y1, y2 = y[:, 0], y[:, 1], y[:, 2]
+    out = np.empty(x.shape)
+    out[:, 0] = x1 * y2 - x2 * y1
+    out[:, 1] = x2 * y0 - x0 * y2
+    out[:, 2] = x0 * y1 - x1 * y0
+    return out
 
 
 def camera_rotation_from_gyro(dtheta_b_rad: Array, C_b_c: Array) -> Array:
