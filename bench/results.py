@@ -1,10 +1,12 @@
 """Regenerates the measured tables of docs/results.md from runs: ``make results``.
 
-Runs the two validations (``companion validate rtk``, ``companion validate euroc --runs 10``) and the replay of
-the real ArduCopter log, then rewrites each table of docs/results.md that stands between the markers
-``<!-- results:NAME -->`` and ``<!-- /results:NAME -->`` (NAME: rtk, euroc, dataflash). The prose around them is
-written by hand and is not touched. ``--from DIR`` reuses the validations' outputs of an earlier run (DIR/rtk,
-DIR/euroc); ``--check`` writes nothing and exits 1 when a table in the document differs from the runs.
+Runs the two validations (``companion validate rtk``, ``companion validate euroc --runs 10``), the paper
+experiment's Monte Carlo in both vision modes (``companion experiment paper --runs 50 --vision-mode window|pair``)
+and the replay of the real ArduCopter log, then rewrites each table of docs/results.md that stands between the
+markers ``<!-- results:NAME -->`` and ``<!-- /results:NAME -->`` (NAME: rtk, euroc, dataflash, vision_window).
+The prose around them is written by hand and is not touched. ``--from DIR`` reuses the outputs of an earlier run
+(DIR/rtk, DIR/euroc, DIR/mc_window, DIR/mc_pair); ``--tables`` rewrites only the named ones; ``--check`` writes
+nothing and exits 1 when a table in the document differs from the runs.
 """
 
 from __future__ import annotations
@@ -131,6 +133,41 @@ def dataflash_table(data: Path | None = None) -> str:
     return "\n".join(rows)
 
 
+def vision_window_table(window: dict[str, Any], pair: dict[str, Any]) -> str:
+    """The paper scenario's Monte Carlo, the sliding window against the single pair (docs/vision_window.md)."""
+    import numpy as np
+
+    def heading(m: dict[str, Any]) -> Any:
+        return np.array([r["heading_rms_deg_20_60"] for r in m["runs"]])
+
+    def anees(m: dict[str, Any], key: str) -> str:
+        s = m["summary"]
+        lo, hi = s["anees_att_bounds"]
+        v = s[key]
+        return f"{v:.2f} ({'inside' if lo <= v <= hi else 'outside'})"
+
+    w, p = heading(window), heading(pair)
+    lo, hi = window["summary"]["anees_att_bounds"]
+    rows = [
+        "| paper scenario, 50 runs | window | pair (the paper's method) | bar |",
+        "|---|---|---|---|",
+        f"| heading RMS 20–60 s, median | {np.median(w):.3f}° | {np.median(p):.3f}° | ≤ 0.15° |",
+        f"| heading RMS 20–60 s, 90th percentile | {np.percentile(w, 90):.3f}° | {np.percentile(p, 90):.3f}° "
+        "| ≤ 0.3° |",
+        f"| heading RMS 20–60 s, max | {w.max():.3f}° | {p.max():.3f}° | ≤ 0.4° |",
+        f"| runs above 0.3° | {int((w > 0.3).sum())} | {int((p > 0.3).sum())} | |",
+        f"| heading σ at 60 s, median | {window['summary']['heading_sd_deg_60s']:.3f}° | "
+        f"{pair['summary']['heading_sd_deg_60s']:.3f}° | |",
+        f"| attitude ANEES 20–60 s | {anees(window, 'anees_att')} | {anees(pair, 'anees_att')} | "
+        f"[{lo:.2f}, {hi:.2f}] |",
+        f"| attitude ANEES 10–20 s | {anees(window, 'anees_att_10_20')} | {anees(pair, 'anees_att_10_20')} | "
+        f"[{lo:.2f}, {hi:.2f}] |",
+        f"| vision fused, run 0 | {window['vision_status_first_run'].get('vision.fused', 0)} | "
+        f"{pair['vision_status_first_run'].get('vision.fused', 0)} | |",
+    ]
+    return "\n".join(rows)
+
+
 def replace_tables(doc: str, tables: dict[str, str]) -> str:
     """``doc`` with each marked table replaced; a marker pair missing from it is an error, not a silent skip."""
     for name, table in tables.items():
@@ -149,18 +186,33 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--from", dest="reuse", type=Path, help="reuse the validation outputs in this directory")
     p.add_argument("--data", type=Path, help="the real recordings' folder (default: `companion data where`)")
     p.add_argument("--check", action="store_true", help="write nothing; exit 1 when docs/results.md differs")
+    names = ("rtk", "euroc", "dataflash", "vision_window")
+    p.add_argument("--tables", nargs="+", choices=names, default=list(names), help="only these tables (default all)")
     args = p.parse_args(argv)
     base = args.reuse or args.out
+    want = set(args.tables)
     if args.reuse is None:
-        extra = ["--data", str(args.data / "rtk_drive")] if args.data else []
-        _companion("validate", "rtk", "--out", str(base / "rtk"), *extra)
-        extra = ["--data", str(args.data / "euroc_v1_01")] if args.data else []
-        _companion("validate", "euroc", "--out", str(base / "euroc"), "--runs", "10", *extra)
-    tables = {
-        "rtk": rtk_table(json.loads((base / "rtk" / "metrics.json").read_text())),
-        "euroc": euroc_table(json.loads((base / "euroc" / "metrics.json").read_text())),
-        "dataflash": dataflash_table(args.data),
+        if "rtk" in want:
+            extra = ["--data", str(args.data / "rtk_drive")] if args.data else []
+            _companion("validate", "rtk", "--out", str(base / "rtk"), *extra)
+        if "euroc" in want:
+            extra = ["--data", str(args.data / "euroc_v1_01")] if args.data else []
+            _companion("validate", "euroc", "--out", str(base / "euroc"), "--runs", "10", *extra)
+        if "vision_window" in want:
+            for mode in ("window", "pair"):
+                out = str(base / f"mc_{mode}")
+                _companion("experiment", "paper", "--runs", "50", "--vision-mode", mode, "--out", out)
+
+    def metrics(name: str) -> dict[str, Any]:
+        return json.loads((base / name / "metrics.json").read_text())
+
+    build = {
+        "rtk": lambda: rtk_table(metrics("rtk")),
+        "euroc": lambda: euroc_table(metrics("euroc")),
+        "dataflash": lambda: dataflash_table(args.data),
+        "vision_window": lambda: vision_window_table(metrics("mc_window"), metrics("mc_pair")),
     }
+    tables = {name: build[name]() for name in names if name in want}
     old = DOC.read_text()
     new = replace_tables(old, tables)
     if args.check:

@@ -30,9 +30,9 @@ def _parser() -> argparse.ArgumentParser:
     pe = exs.add_parser("paper", help="section 5 of the paper: level flight, 50 m, 11 m/s, 60 s")
     pe.add_argument("--out", type=Path, required=True, help="output directory")
     pe.add_argument("--no-vision", action="store_true", help="GPS/INS only (the paper's Fig. 6)")
-    pe.add_argument("--vision-mode", choices=("window", "pair"), default=None,
-                    help="window: the sliding window of clones; pair: the paper's one keyframe pair at a time "
-                    "(default: filter.vision.mode's default)")  # fmt: skip
+    pe.add_argument("--vision-mode", choices=("window", "pair"), default="window",
+                    help="window (default): the sliding window of camera clones; pair: the paper's one keyframe "
+                    "pair at a time")  # fmt: skip
     pe.add_argument("--seed", type=int, default=0, help="seed of the first run (default 0)")
     pe.add_argument("--runs", type=int, default=1, help="Monte Carlo runs (default 1)")
     pe.add_argument("--report", type=Path, default=None, metavar="DIR",

@@ -21,7 +21,7 @@ def results():
 
 def test_every_marked_table_is_in_the_document(results) -> None:
     doc = (ROOT / "docs" / "results.md").read_text()
-    for name in ("rtk", "euroc", "dataflash"):
+    for name in ("rtk", "euroc", "dataflash", "vision_window"):
         block = re.search(rf"<!-- results:{name} -->\n(.*?)\n<!-- /results:{name} -->", doc, re.S)
         assert block and block.group(1).startswith("| "), name
 

@@ -28,6 +28,9 @@ from sitl.trajectory import Truth
 
 Array = NDArray[np.float64]
 OUTPUT_RATE_HZ = 10.0
+# The experiment flies the sliding window (docs/vision_window.md: it meets the heading bars the single pair
+# misses); `--vision-mode pair` reproduces the paper's method.
+VISION_MODE = "window"
 COLUMNS = [
     "t_s",
     "roll_err_deg",
@@ -52,10 +55,10 @@ class RunResult:
 
 
 def run_once(
-    seed: int, vision: bool, paper_case: bool, cfg: FilterConfig | None = None, vision_mode: str | None = None
+    seed: int, vision: bool, paper_case: bool, cfg: FilterConfig | None = None, vision_mode: str | None = VISION_MODE
 ) -> RunResult:
     """One simulated flight of the paper scenario through the navigator; errors sampled at 10 Hz. ``vision_mode``
-    ("window" or "pair", the paper's) replaces the configuration's."""
+    ("window" or "pair", the paper's) replaces the configuration's (None: keep it)."""
     cfg = cfg or apply_imu_profile(FilterConfig(), "paper")  # the IMU the paper scenario flies
     cfg.vision.enabled = vision
     if vision_mode is not None:
@@ -136,7 +139,7 @@ def summarize(r: RunResult) -> dict[str, float]:
 
 
 def run_experiment(
-    out: Path, vision: bool, seed: int, runs: int, progress: bool = True, vision_mode: str | None = None
+    out: Path, vision: bool, seed: int, runs: int, progress: bool = True, vision_mode: str = VISION_MODE
 ) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     results: list[RunResult] = []
@@ -152,7 +155,7 @@ def run_experiment(
     summary: dict[str, object] = {k: float(np.median([p[k] for p in per_run])) for k in keys}
     summary["runs"] = runs
     summary["vision"] = vision
-    summary["vision_mode"] = vision_mode or FilterConfig().vision.mode
+    summary["vision_mode"] = vision_mode
     if runs > 1:
         t = results[0].t
         # Consistency after the convergence transient (the window of the heading bar): during the first 10–20 s

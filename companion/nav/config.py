@@ -68,7 +68,8 @@ VISION_MODES = ("window", "pair")
 class VisionConfig:
     enabled: bool = True
     # "window": a sliding window of clones, every frame's tracks used once, cloned or paired with the clone one
-    # target baseline back (companion/nav/vision_control.py); "pair": the paper's one keyframe pair at a time.
+    # target baseline back (companion/nav/vision_control.py); "pair": the paper's one keyframe pair at a time (the
+    # service's default: the window is not yet held to the multirotor flights, docs/vision_window.md).
     mode: str = "pair"
     window_length: int = 12  # clones the window holds at most (the oldest is marginalized to make room)
     C_b_c: np.ndarray = field(default_factory=lambda: C_B_C_NOSE.copy())

@@ -78,6 +78,9 @@ class ErrorStateFilter:
         self.set_process_noise(cfg.imu)
         self._acc = (0.0,) * 7  # Σ bias-corrected Δθ (3), Δv (3) and dt since the last covariance step
         self.clones: list[NavState | None] = [None] * clone_slots(cfg)  # each slot's nominal state at its frame
+        # A heading at its placeholder σ is unknown (tilt only: the navigator keeps it uncorrelated) until a heading
+        # source sets it (reset_heading).
+        self.heading_known = bool(self._cov.P[st.HEADING, st.HEADING] < cfg.heading.unknown_sd_rad**2)
         self._gap: tuple[float, float] | None = None  # an IMU gap the next covariance step bridges (s, sample dt)
 
     def set_process_noise(self, imu) -> None:
@@ -160,7 +163,7 @@ class ErrorStateFilter:
         if self._gap is not None:  # this step bridged an IMU gap with one held sample (bridge_gap)
             extra = self._gap_noise(F * (1.0 / dt), *self._gap)
             self._gap = None
-        if self.cfg.tilt_heading_noise:
+        if self.cfg.tilt_heading_noise and self.heading_known:
             extra = self._tilt_heading_noise(dt, extra)
         self._cov.propagate(F, dt, any(c is not None for c in self.clones), extra)
         self._acc = (0.0,) * 7
@@ -169,8 +172,9 @@ class ErrorStateFilter:
         """The first-order model's blind spot as horizontal velocity noise over ``dt``: F_vφ = [f̂×] with
         f̂ = f + δf, δf ≈ g × (the tilt error), so the true δv̇ differs from the model's by [δf×]φ, whose
         horizontal part is about g σ_tilt σ_heading. Taken as white (its variance rate that squared, per second):
-        large while the tilt is still degrees off and the heading unknown (it keeps the spurious specific force
-        from making the heading look observable), negligible once either is small."""
+        large while the tilt is still degrees off and the heading uncertain (it keeps the spurious specific force
+        from making the heading look observable), negligible once either is small. Not while the heading is
+        unknown: the navigator then keeps it uncorrelated and holds the velocity error of an unknown heading."""
         d = self._cov.P.diagonal()
         a = st.ATT.start
         var = earth.G0_MPS2**2 * (d[a] + d[a + 1]) * d[a + 2] * dt
@@ -222,6 +226,7 @@ class ErrorStateFilter:
         prior): the nominal attitude and the clones', C⁺ = Rz(dpsi) C, then the heading's 1σ set to ``sd``
         (:meth:`Covariance.reset_heading`). Position and velocity stay: they never depended on it."""
         self.flush()
+        self.heading_known = True
         Rz = rotvec_to_dcm(np.array([0.0, 0.0, dpsi]))
         self.nav.C_b_n = Rz @ self.nav.C_b_n
         for c in self.clones:
