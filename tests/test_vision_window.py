@@ -152,3 +152,36 @@ def test_the_window_beats_the_single_pair_on_the_paper_run() -> None:
     assert w["heading_sd_deg_60s"] < 0.7 * p["heading_sd_deg_60s"], (w, p)
     assert w["roll_rms_deg_10_60"] <= 0.2 and w["pitch_rms_deg_10_60"] <= 0.2
     assert math.isfinite(p["heading_rms_deg_20_60"])
+
+
+@pytest.fixture(scope="module")
+def mc50() -> dict:
+    """`make mc`'s Monte Carlo (50 runs, seeds 0–49) with the window."""
+    from pathlib import Path
+    from tempfile import TemporaryDirectory
+
+    from companion.analysis.experiment import run_experiment
+
+    with TemporaryDirectory() as d:
+        return run_experiment(Path(d), vision=True, seed=0, runs=50, progress=False, vision_mode="window")
+
+
+@pytest.mark.slow
+def test_monte_carlo_heading_with_the_window(mc50: dict) -> None:
+    """Heading RMS over 20–60 s: median ≤ 0.15°, 90th percentile ≤ 0.3° (single pair: 0.24°, 0.40°); attitude
+    ANEES over 20–60 s inside its 95% bounds."""
+    h = np.array([r["heading_rms_deg_20_60"] for r in mc50["runs"]])
+    assert np.median(h) <= 0.15 and np.percentile(h, 90) <= 0.3, (np.median(h), np.percentile(h, 90))
+    s = mc50["summary"]
+    lo, hi = s["anees_att_bounds"]
+    assert lo <= s["anees_att"] <= hi, s
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="not met: seed 6 (initial attitude errors 18°, 19°, −30°) converges late, "
+                   "0.72° heading RMS and an attitude ANEES of 4.98 over 10–20 s (docs/vision_window.md)")  # fmt: skip
+def test_monte_carlo_every_run_and_the_transient_with_the_window(mc50: dict) -> None:
+    h = np.array([r["heading_rms_deg_20_60"] for r in mc50["runs"]])
+    s = mc50["summary"]
+    lo, hi = s["anees_att_bounds"]
+    assert h.max() <= 0.4 and lo <= s["anees_att_10_20"] <= hi, (h.max(), s["anees_att_10_20"])
