@@ -111,3 +111,21 @@ def test_cli_bad_arguments_one_line() -> None:
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1
     r = subprocess.run([sys.executable, "-m", "companion.cli", "experiment", "paper"], capture_output=True, text=True)
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1
+
+
+def test_tilt_heading_noise_keeps_the_heading_sigma_honest_without_vision() -> None:
+    """Without vision the tilt error's spurious specific force makes the heading look observable: its σ falls to
+    5.7° by 10 s while the error stays near 10°. With filter.tilt_heading_noise the σ stays above 9° and the
+    error within it; the heading still does not converge (the paper's negative result)."""
+    from companion.nav.config import FilterConfig, apply_imu_profile
+
+    runs = {}
+    for on in (False, True):
+        cfg = apply_imu_profile(FilterConfig(), "paper")
+        cfg.tilt_heading_noise = on
+        runs[on] = run_once(0, vision=False, paper_case=True, cfg=cfg)
+    w = (runs[True].t >= 10.0) & (runs[True].t <= 20.0)
+    assert runs[False].sd[w, 2].max() < 6.5
+    assert runs[True].sd[w, 2].min() > 9.0
+    assert np.mean((runs[True].err[w, 2] / runs[True].sd[w, 2]) ** 2) < 2.0
+    assert summarize(runs[True])["heading_err_deg_60s"] >= 0.8 * summarize(runs[True])["heading_err_deg_0s"]

@@ -168,20 +168,19 @@ def mc50() -> dict:
 
 @pytest.mark.slow
 def test_monte_carlo_heading_with_the_window(mc50: dict) -> None:
-    """Heading RMS over 20–60 s: median ≤ 0.15°, 90th percentile ≤ 0.3° (single pair: 0.24°, 0.40°); attitude
-    ANEES over 20–60 s inside its 95% bounds."""
+    """Heading RMS over 20–60 s: median ≤ 0.15°, 90th percentile ≤ 0.3°, every run ≤ 0.4° (single pair: 0.24°,
+    0.40°, 0.52°); attitude ANEES over 20–60 s inside its 95% bounds."""
     h = np.array([r["heading_rms_deg_20_60"] for r in mc50["runs"]])
-    assert np.median(h) <= 0.15 and np.percentile(h, 90) <= 0.3, (np.median(h), np.percentile(h, 90))
+    assert np.median(h) <= 0.15 and np.percentile(h, 90) <= 0.3 and h.max() <= 0.4, (np.median(h), h.max())
     s = mc50["summary"]
     lo, hi = s["anees_att_bounds"]
     assert lo <= s["anees_att"] <= hi, s
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="not met: seed 6 (initial attitude errors 18°, 19°, −30°) converges late, "
-                   "0.72° heading RMS and an attitude ANEES of 4.98 over 10–20 s (docs/vision_window.md)")  # fmt: skip
-def test_monte_carlo_every_run_and_the_transient_with_the_window(mc50: dict) -> None:
-    h = np.array([r["heading_rms_deg_20_60"] for r in mc50["runs"]])
+@pytest.mark.xfail(strict=True, reason="not met: attitude ANEES 4.31 over 10–20 s, the runs with the largest "
+                   "initial errors (up to 30°) still converging (docs/vision_window.md)")  # fmt: skip
+def test_monte_carlo_transient_with_the_window(mc50: dict) -> None:
     s = mc50["summary"]
     lo, hi = s["anees_att_bounds"]
-    assert h.max() <= 0.4 and lo <= s["anees_att_10_20"] <= hi, (h.max(), s["anees_att_10_20"])
+    assert lo <= s["anees_att_10_20"] <= hi, s

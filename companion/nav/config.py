@@ -136,8 +136,10 @@ class FilterConfig:
     max_imu_gap_s: float = 0.5  # a longer gap is reported and the strapdown history dropped
     # The velocity error's second-order term [δf×]φ as process noise: F_vφ = [f̂×] takes f̂ = Ĉ f from the
     # estimated attitude, whose tilt error makes a horizontal specific force that is not there, and heading then
-    # looks observable from GPS velocity in straight flight (companion/nav/filter.py, ErrorStateFilter.flush).
-    tilt_heading_noise: bool = True
+    # looks observable from GPS velocity in straight flight (companion/nav/filter.py, ErrorStateFilter.flush). Off:
+    # it makes the heading σ honest without vision, but with vision it slows the convergence from large initial
+    # errors (docs/vision_window.md).
+    tilt_heading_noise: bool = False
 
 
 def apply_imu_profile(cfg: FilterConfig, name: str) -> FilterConfig:

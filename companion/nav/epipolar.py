@@ -244,32 +244,18 @@ def refine_motion(
     # Gauss–Newton on the Sampson errors e_i = r_i/σ_i, rotation as a left perturbation R ← exp([δθ×]) R. σ_i
     # depends on the parameters: freezing it per iteration (plain reweighting) converges to a point that
     # is not the minimum and pulls (u_T, v_T) towards the optical axis when the motion is off-axis.
-    uv, R = start.uv_T.copy(), R_c.copy()
-    e, c, b, t, s = normalized(uv, R)
-    cost = float(e @ e)
-    N = np.eye(5)
-    for _ in range(iterations):
-        J = _sampson_jacobian(a, b, c, t, e, s, R, sigma_norm)
-        N = J.T @ J
-        try:
-            step = -np.linalg.solve(N, J.T @ e)
-        except np.linalg.LinAlgError:
-            nan55 = np.full((5, 5), np.nan)
-            return MotionSolution(False, "ill_conditioned", uv, dcm_to_rotvec(R @ R_c.T), nan55, math.inf)
-        lam = 1.0
-        while lam > 1e-3:  # step halving: never accept a step that increases the cost
-            uv_n, R_n = uv + lam * step[:2], rotvec_to_dcm(lam * step[2:]) @ R
-            e_n, c_n, b_n, t_n, s_n = normalized(uv_n, R_n)
-            cost_n = float(e_n @ e_n)
-            if cost_n <= cost:
-                break
-            lam *= 0.5
-        else:
-            break
-        done = np.max(np.abs(lam * step)) < 1e-12 or cost - cost_n <= 1e-12 * cost
-        uv, R, e, c, b, t, s, cost = uv_n, R_n, e_n, c_n, b_n, t_n, s_n, cost_n
-        if done:
-            break
+    got = _gauss_newton(
+        (start.uv_T.copy(), R_c.copy()),
+        lambda x: normalized(*x),
+        lambda x, r: _sampson_jacobian(a, r[2], r[1], r[3], r[0], r[4], x[1], sigma_norm),
+        lambda x, d: (x[0] + d[:2], rotvec_to_dcm(d[2:]) @ x[1]),
+        iterations,
+    )
+    if got is None:
+        nan55 = np.full((5, 5), np.nan)
+        return MotionSolution(False, "ill_conditioned", start.uv_T, np.zeros(3), nan55, math.inf)
+    (uv, R), _, N = got
+    N = np.eye(5) if N is None else N  # no iteration asked for
     theta = dcm_to_rotvec(R @ R_c.T)
     if not np.all(np.isfinite(N)):  # overflowing residuals (a coordinate of 1e28 got this far): NaN steps
         return MotionSolution(False, "ill_conditioned", uv, theta, np.full((5, 5), np.nan), math.inf)
@@ -283,6 +269,38 @@ def refine_motion(
 _EX, _EY = np.eye(3)[0], np.eye(3)[1]
 
 
+def _gauss_newton(x, residuals, jacobian, step_to, iterations: int):
+    """Gauss–Newton from ``x`` on the residual vector ``residuals(x)[0]`` (``residuals`` returns it first, with
+    whatever ``jacobian(x, r)`` needs after it), ``step_to(x, δ)`` applying a step, halving a step that would
+    increase the cost. Returns (x, its residuals' tuple, the last normal matrix JᵀJ), or None when one is
+    singular."""
+    r = residuals(x)
+    cost = float(r[0] @ r[0])
+    N = None
+    for _ in range(iterations):
+        J = jacobian(x, r)
+        N = J.T @ J
+        try:
+            step = -np.linalg.solve(N, J.T @ r[0])
+        except np.linalg.LinAlgError:
+            return None
+        lam = 1.0
+        while lam > 1e-3:  # step halving: never accept a step that increases the cost
+            x_n = step_to(x, lam * step)
+            r_n = residuals(x_n)
+            cost_n = float(r_n[0] @ r_n[0])
+            if cost_n <= cost:
+                break
+            lam *= 0.5
+        else:
+            break
+        done = np.max(np.abs(lam * step)) < 1e-12 or cost - cost_n <= 1e-12 * cost
+        x, r, cost = x_n, r_n, cost_n
+        if done:
+            break
+    return x, r, N
+
+
 def _sampson_minimum(
     a: Array, b: Array, c: Array, t: Array, R: Array, sigma_norm: float, iterations: int = 8
 ) -> tuple[Array, Array] | None:
@@ -293,28 +311,13 @@ def _sampson_minimum(
         s_ = np.sqrt(_residual_var(a[:, :2], b, R, t_, sigma_norm))
         return (c @ t_) / s_, s_
 
-    e, s = errors(t)
-    cost = float(e @ e)
-    for _ in range(iterations):
-        J = _sampson_jacobian(a, b, c, t, e, s, R, sigma_norm)[:, :2]
-        try:
-            step = -np.linalg.solve(J.T @ J, J.T @ e)
-        except np.linalg.LinAlgError:
-            return None
-        lam = 1.0
-        while lam > 1e-3:
-            t_n = np.array([t[0] + lam * step[0], t[1] + lam * step[1], 1.0])
-            e_n, s_n = errors(t_n)
-            cost_n = float(e_n @ e_n)
-            if cost_n <= cost:
-                break
-            lam *= 0.5
-        else:
-            break
-        done = np.max(np.abs(lam * step)) < 1e-12 or cost - cost_n <= 1e-12 * cost
-        t, e, s, cost = t_n, e_n, s_n, cost_n
-        if done:
-            break
+    got = _gauss_newton(
+        t, errors, lambda t_, r: _sampson_jacobian(a, b, c, t_, r[0], r[1], R, sigma_norm)[:, :2],
+        lambda t_, d: np.array([t_[0] + d[0], t_[1] + d[1], 1.0]), iterations,
+    )  # fmt: skip
+    if got is None:
+        return None
+    t, (e, s), _ = got
     J = _sampson_jacobian(a, b, c, t, e, s, R, sigma_norm)
     if not (np.all(np.isfinite(J)) and np.all(np.isfinite(t))):
         return None
