@@ -168,8 +168,8 @@ def mc50() -> dict:
 
 @pytest.mark.slow
 def test_monte_carlo_heading_with_the_window(mc50: dict) -> None:
-    """Heading RMS over 20–60 s: median ≤ 0.15°, 90th percentile ≤ 0.3°, every run ≤ 0.4° (single pair: 0.24°,
-    0.40°, 0.52°); attitude ANEES over 20–60 s inside its 95% bounds."""
+    """Heading RMS over 20–60 s: median ≤ 0.15°, 90th percentile ≤ 0.3°, every run ≤ 0.4° (single pair: 0.25°,
+    0.39°, 0.53°); attitude ANEES over 20–60 s inside its 95% bounds."""
     h = np.array([r["heading_rms_deg_20_60"] for r in mc50["runs"]])
     assert np.median(h) <= 0.15 and np.percentile(h, 90) <= 0.3 and h.max() <= 0.4, (np.median(h), h.max())
     s = mc50["summary"]
