@@ -30,6 +30,9 @@ def _parser() -> argparse.ArgumentParser:
     pe = exs.add_parser("paper", help="section 5 of the paper: level flight, 50 m, 11 m/s, 60 s")
     pe.add_argument("--out", type=Path, required=True, help="output directory")
     pe.add_argument("--no-vision", action="store_true", help="GPS/INS only (the paper's Fig. 6)")
+    pe.add_argument("--vision-mode", choices=("window", "pair"), default="window",
+                    help="window (default): the sliding window of camera clones; pair: the paper's one keyframe "
+                    "pair at a time")  # fmt: skip
     pe.add_argument("--seed", type=int, default=0, help="seed of the first run (default 0)")
     pe.add_argument("--runs", type=int, default=1, help="Monte Carlo runs (default 1)")
     pe.add_argument("--report", type=Path, default=None, metavar="DIR",
@@ -427,7 +430,7 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         try:
             m = run_experiment(args.out, vision=not args.no_vision, seed=args.seed, runs=args.runs, jobs=args.jobs,
-                               cluster=args.cluster)  # fmt: skip
+                               cluster=args.cluster, vision_mode=args.vision_mode)  # fmt: skip
         except OSError as e:  # companion.analysis.parallel.ClusterError: no scheduler to run on
             print(f"companion: error: {e}", file=sys.stderr)
             return 2

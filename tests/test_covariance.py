@@ -89,7 +89,7 @@ def test_reset_keeps_a_placeholder_heading_out_of_the_tilt() -> None:
         P0 = np.eye(st.N_CORE) * 1e-6
         P0[st.ATT, st.ATT] = np.diag([tilt_var, tilt_var, heading_sd**2])
         cov = Covariance(P0)
-        cov.reset(dx, has_clone=False)
+        cov.reset(dx, [])
         assert cov.P[st.ATT.start, st.ATT.start] == pytest.approx(tilt_var + want_extra, rel=1e-6)
         assert cov.P[st.HEADING, st.HEADING] >= heading_sd**2
     full = st.reset_jacobian(dx[st.ATT])

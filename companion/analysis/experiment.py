@@ -28,6 +28,9 @@ from sitl.trajectory import Truth
 
 Array = NDArray[np.float64]
 OUTPUT_RATE_HZ = 10.0
+# The experiment flies the sliding window (docs/vision_window.md: it meets the heading bars the single pair
+# misses); `--vision-mode pair` reproduces the paper's method.
+VISION_MODE = "window"
 COLUMNS = [
     "t_s",
     "roll_err_deg",
@@ -51,10 +54,15 @@ class RunResult:
     statuses: dict[str, int]
 
 
-def run_once(seed: int, vision: bool, paper_case: bool, cfg: FilterConfig | None = None) -> RunResult:
-    """One simulated flight of the paper scenario through the navigator; errors sampled at 10 Hz."""
+def run_once(
+    seed: int, vision: bool, paper_case: bool, cfg: FilterConfig | None = None, vision_mode: str | None = VISION_MODE
+) -> RunResult:
+    """One simulated flight of the paper scenario through the navigator; errors sampled at 10 Hz. ``vision_mode``
+    ("window" or "pair", the paper's) replaces the configuration's (None: keep it)."""
     cfg = cfg or apply_imu_profile(FilterConfig(), "paper")  # the IMU the paper scenario flies
     cfg.vision.enabled = vision
+    if vision_mode is not None:
+        cfg.vision.mode = vision_mode
     overrides = {} if paper_case else {"imu": {"gyro_bias_rps": None, "accel_bias_mps2": None}}
     sim = simulate(make_scenario("paper", **overrides), seed, camera=vision)
     truth = sim.truth
@@ -131,11 +139,11 @@ def summarize(r: RunResult) -> dict[str, float]:
 
 
 def run_experiment(out: Path, vision: bool, seed: int, runs: int, progress: bool = True, jobs: int = 1,
-                   cluster: str | None = None) -> dict:  # fmt: skip
+                   cluster: str | None = None, vision_mode: str = VISION_MODE) -> dict:  # fmt: skip
     """The runs one after another here, or on ``jobs`` local processes or a Dask ``cluster``
     (:mod:`companion.analysis.parallel`): each run is seeded by its number alone, so the results are the same."""
     out.mkdir(parents=True, exist_ok=True)
-    calls = [(seed + k, vision, k == 0) for k in range(runs)]
+    calls = [(seed + k, vision, k == 0, None, vision_mode) for k in range(runs)]
     results: list[RunResult] = [f.result() for f in run_all(run_once, calls, jobs, cluster,
                                                              "monte carlo" if progress else None)]  # fmt: skip
     per_run = [summarize(r) | {"seed": seed + k} for k, r in enumerate(results)]
@@ -143,6 +151,7 @@ def run_experiment(out: Path, vision: bool, seed: int, runs: int, progress: bool
     summary: dict[str, object] = {k: float(np.median([p[k] for p in per_run])) for k in keys}
     summary["runs"] = runs
     summary["vision"] = vision
+    summary["vision_mode"] = vision_mode
     if runs > 1:
         t = results[0].t
         # Consistency after the convergence transient (the window of the heading bar): during the first 10–20 s
@@ -203,7 +212,8 @@ def print_summary(m: dict) -> None:
         ("velocity RMS 10–60 s [m/s]", "vel_rms_mps_10_60"),
         ("position RMS 10–60 s [m]", "pos_rms_m_10_60"),
     ]
-    print(f"paper scenario, vision {'on' if s['vision'] else 'off'}, runs {s['runs']}")
+    mode = f" ({s['vision_mode']})" if s["vision"] and "vision_mode" in s else ""
+    print(f"paper scenario, vision {'on' if s['vision'] else 'off'}{mode}, runs {s['runs']}")
     for label, key in rows:
         print(f"  {label:<30} {s[key]:8.3f}")
     if "anees_att" in s:

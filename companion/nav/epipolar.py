@@ -18,10 +18,26 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from .rotation import dcm_to_rotvec, rotvec_to_dcm
+from .rotation import dcm_to_rotvec, rotvec_to_dcm, skew
 from .types import SolutionReason
 
 Array = NDArray[np.float64]
+
+
+def _cross(x: Array, y: Array) -> Array:
+    """x × y row by row for (N, 3) arrays, or against one 3-vector (a 3×3 product then): np.cross spends most
+    of its time on axis handling for these short rows."""
+    if x.ndim == 1:
+        return y @ skew(x).T  # x × y_i = [x×] y_i
+    if y.ndim == 1:
+        return x @ skew(y)  # x_i × y = −[y×] x_i
+    x0, x1, x2 = x[:, 0], x[:, 1], x[:, 2]
+    y0, y1, y2 = y[:, 0], y[:, 1], y[:, 2]
+    out = np.empty(x.shape)
+    out[:, 0] = x1 * y2 - x2 * y1
+    out[:, 1] = x2 * y0 - x0 * y2
+    out[:, 2] = x0 * y1 - x1 * y0
+    return out
 
 
 def camera_rotation_from_gyro(dtheta_b_rad: Array, C_b_c: Array) -> Array:
@@ -52,14 +68,14 @@ class EpipolarSolution:
 def _rows(m1: Array, b: Array) -> Array:
     """c_i = b_i × a_i with a_i = [m1_i, 1]; the residual of track i is c_i · [u, v, 1]."""
     a = np.column_stack([m1, np.ones(len(m1))])
-    return np.cross(b, a)
+    return _cross(b, a)
 
 
 def _residual_var(m1: Array, b: Array, R_c: Array, t: Array, sigma: float) -> Array:
     """Variance of each residual r_i = a_i·(t×b_i) from σ on both image points (first-order propagation)."""
     a = np.column_stack([m1, np.ones(len(m1))])
-    d_a = np.cross(t, b)[:, :2]  # ∂r/∂a (a's third entry is fixed at 1)
-    d_m2 = (np.cross(a, t) @ R_c)[:, :2]  # ∂r/∂m2 = R_cᵀ (a × t)
+    d_a = _cross(t, b)[:, :2]  # ∂r/∂a (a's third entry is fixed at 1)
+    d_m2 = (_cross(a, t) @ R_c)[:, :2]  # ∂r/∂m2 = R_cᵀ (a × t)
     return sigma**2 * (np.sum(d_a**2, axis=1) + np.sum(d_m2**2, axis=1))
 
 
@@ -164,21 +180,21 @@ def solve_translation(
     if not np.isfinite(cond) or cond > max_cond:
         return fail("ill_conditioned", parallax, cond)
 
-    var = _residual_var(m1, b, R_c, t, sigma_norm)
-    sol = _wls(C[inl], 1.0 / var[inl])
-    if sol is None:
+    # The reweighted solution freezes each σ_i at the previous iterate, which converges to a point that is not
+    # the minimum of Σ (r_i/σ_i)² and pulls (u_T, v_T) towards the optical axis when the motion is off-axis: the
+    # minimum itself by Gauss–Newton with σ_i's dependence on (u_T, v_T) in the Jacobian, as refine_motion does.
+    a = np.column_stack([m1, np.ones(n)])[inl]
+    got = _sampson_minimum(a, b[inl], C[inl], t, R_c, sigma_norm)
+    if got is None:
         return fail("ill_conditioned", parallax, cond)
-    uv, N = sol
-    t = np.array([uv[0], uv[1], 1.0])
+    uv, J = got
+    N = J[:, :2].T @ J[:, :2]
     try:
         cov = np.linalg.inv(N)
     except np.linalg.LinAlgError:
         return fail("ill_conditioned", parallax, cond)
-    # Sensitivity of the solution to a rotation error: ∂r_i/∂δθ = b_i × (a_i × t).
-    a = np.column_stack([m1, np.ones(n)])[inl]
-    D = np.cross(b[inl], np.cross(a, t))
-    A = C[inl, :2]
-    J_rot = -cov @ ((A.T / var[inl]) @ D)
+    # Sensitivity of the solution to a rotation error R_c ← (I + [δθ×]) R_c: −N⁻¹ J_uvᵀ ∂e/∂δθ.
+    J_rot = -cov @ (J[:, :2].T @ J[:, 2:])
     inliers = np.zeros(len(moving), dtype=bool)
     inliers[idx[inl]] = True
     return EpipolarSolution(True, "ok", uv, cov, inliers, parallax, J_rot, cond)
@@ -221,39 +237,25 @@ def refine_motion(
         """Residuals divided by their σ (Sampson errors), and the pieces of their Jacobian."""
         b_ = h2 @ R_.T
         t_ = np.array([uv_[0], uv_[1], 1.0])
-        c_ = np.cross(b_, a)
+        c_ = _cross(b_, a)
         s_ = np.sqrt(_residual_var(a[:, :2], b_, R_, t_, sigma_norm))
         return (c_ @ t_) / s_, c_, b_, t_, s_
 
     # Gauss–Newton on the Sampson errors e_i = r_i/σ_i, rotation as a left perturbation R ← exp([δθ×]) R. σ_i
     # depends on the parameters: freezing it per iteration (plain reweighting) converges to a point that
     # is not the minimum and pulls (u_T, v_T) towards the optical axis when the motion is off-axis.
-    uv, R = start.uv_T.copy(), R_c.copy()
-    e, c, b, t, s = normalized(uv, R)
-    cost = float(e @ e)
-    N = np.eye(5)
-    for _ in range(iterations):
-        J = _sampson_jacobian(a, b, c, t, e, s, R, sigma_norm)
-        N = J.T @ J
-        try:
-            step = -np.linalg.solve(N, J.T @ e)
-        except np.linalg.LinAlgError:
-            nan55 = np.full((5, 5), np.nan)
-            return MotionSolution(False, "ill_conditioned", uv, dcm_to_rotvec(R @ R_c.T), nan55, math.inf)
-        lam = 1.0
-        while lam > 1e-3:  # step halving: never accept a step that increases the cost
-            uv_n, R_n = uv + lam * step[:2], rotvec_to_dcm(lam * step[2:]) @ R
-            e_n, c_n, b_n, t_n, s_n = normalized(uv_n, R_n)
-            cost_n = float(e_n @ e_n)
-            if cost_n <= cost:
-                break
-            lam *= 0.5
-        else:
-            break
-        done = np.max(np.abs(lam * step)) < 1e-12 or cost - cost_n <= 1e-12 * cost
-        uv, R, e, c, b, t, s, cost = uv_n, R_n, e_n, c_n, b_n, t_n, s_n, cost_n
-        if done:
-            break
+    got = _gauss_newton(
+        (start.uv_T.copy(), R_c.copy()),
+        lambda x: normalized(*x),
+        lambda x, r: _sampson_jacobian(a, r[2], r[1], r[3], r[0], r[4], x[1], sigma_norm),
+        lambda x, d: (x[0] + d[:2], rotvec_to_dcm(d[2:]) @ x[1]),
+        iterations,
+    )
+    if got is None:
+        nan55 = np.full((5, 5), np.nan)
+        return MotionSolution(False, "ill_conditioned", start.uv_T, np.zeros(3), nan55, math.inf)
+    (uv, R), _, N = got
+    N = np.eye(5) if N is None else N  # no iteration asked for
     theta = dcm_to_rotvec(R @ R_c.T)
     if not np.all(np.isfinite(N)):  # overflowing residuals (a coordinate of 1e28 got this far): NaN steps
         return MotionSolution(False, "ill_conditioned", uv, theta, np.full((5, 5), np.nan), math.inf)
@@ -267,22 +269,77 @@ def refine_motion(
 _EX, _EY = np.eye(3)[0], np.eye(3)[1]
 
 
+def _gauss_newton(x, residuals, jacobian, step_to, iterations: int):
+    """Gauss–Newton from ``x`` on the residual vector ``residuals(x)[0]`` (``residuals`` returns it first, with
+    whatever ``jacobian(x, r)`` needs after it), ``step_to(x, δ)`` applying a step, halving a step that would
+    increase the cost. Returns (x, its residuals' tuple, the last normal matrix JᵀJ), or None when one is
+    singular."""
+    r = residuals(x)
+    cost = float(r[0] @ r[0])
+    N = None
+    for _ in range(iterations):
+        J = jacobian(x, r)
+        N = J.T @ J
+        try:
+            step = -np.linalg.solve(N, J.T @ r[0])
+        except np.linalg.LinAlgError:
+            return None
+        lam = 1.0
+        while lam > 1e-3:  # step halving: never accept a step that increases the cost
+            x_n = step_to(x, lam * step)
+            r_n = residuals(x_n)
+            cost_n = float(r_n[0] @ r_n[0])
+            if cost_n <= cost:
+                break
+            lam *= 0.5
+        else:
+            break
+        done = np.max(np.abs(lam * step)) < 1e-12 or cost - cost_n <= 1e-12 * cost
+        x, r, cost = x_n, r_n, cost_n
+        if done:
+            break
+    return x, r, N
+
+
+def _sampson_minimum(
+    a: Array, b: Array, c: Array, t: Array, R: Array, sigma_norm: float, iterations: int = 8
+) -> tuple[Array, Array] | None:
+    """(u_T, v_T) minimizing the Sampson cost Σ (r_i/σ_i)² over the given tracks with R fixed, by Gauss–Newton
+    from ``t`` with step halving, and the Jacobian ∂e/∂(u_T, v_T, θ) there; None when it is not finite."""
+
+    def errors(t_: Array) -> tuple[Array, Array]:
+        s_ = np.sqrt(_residual_var(a[:, :2], b, R, t_, sigma_norm))
+        return (c @ t_) / s_, s_
+
+    got = _gauss_newton(
+        t, errors, lambda t_, r: _sampson_jacobian(a, b, c, t_, r[0], r[1], R, sigma_norm)[:, :2],
+        lambda t_, d: np.array([t_[0] + d[0], t_[1] + d[1], 1.0]), iterations,
+    )  # fmt: skip
+    if got is None:
+        return None
+    t, (e, s), _ = got
+    J = _sampson_jacobian(a, b, c, t, e, s, R, sigma_norm)
+    if not (np.all(np.isfinite(J)) and np.all(np.isfinite(t))):
+        return None
+    return t[:2].copy(), J
+
+
 def _sampson_jacobian(a: Array, b: Array, c: Array, t: Array, e: Array, s: Array, R: Array, sigma_norm: float) -> Array:
     """∂e/∂(u_T, v_T, θ) (N×5) of the Sampson errors e_i = r_i/σ_i of :func:`refine_motion`, the rotation as a left
     perturbation R ← exp([δθ×]) R; ``a``, ``b``, ``c``, ``t``, ``s`` as there. Derivation: docs/derivations.md
     (refine_motion's Jacobian)."""
-    J_r = np.column_stack([c[:, :2], np.cross(b, np.cross(a, t))])
+    J_r = np.column_stack([c[:, :2], _cross(b, _cross(a, t))])
     # ∂σ_i/∂p from σ² = σ_n²(|P d_a|² + |P d_m|²), d_a = t × b, d_m = Rᵀ(a × t), P the first two rows.
-    w_a = np.cross(t, b)
+    w_a = _cross(t, b)
     w_a[:, 2] = 0.0
-    w_m = np.cross(a, t) @ R
+    w_m = _cross(a, t) @ R
     w_m[:, 2] = 0.0
     Rw_m = w_m @ R.T
     g = np.column_stack(
         [
-            np.sum(w_a * np.cross(_EX, b), axis=1) + np.sum(Rw_m * np.cross(a, _EX), axis=1),
-            np.sum(w_a * np.cross(_EY, b), axis=1) + np.sum(Rw_m * np.cross(a, _EY), axis=1),
-            -np.cross(np.cross(w_a, t), b) + np.cross(Rw_m, np.cross(a, t)),
+            np.sum(w_a * _cross(_EX, b), axis=1) + np.sum(Rw_m * _cross(a, _EX), axis=1),
+            np.sum(w_a * _cross(_EY, b), axis=1) + np.sum(Rw_m * _cross(a, _EY), axis=1),
+            -_cross(_cross(w_a, t), b) + _cross(Rw_m, _cross(a, t)),
         ]
     )
     J_s = (sigma_norm**2) * g / s[:, None]
