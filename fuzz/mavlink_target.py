@@ -248,7 +248,7 @@ def snapshot(svc: CompanionService) -> bytes:
     """The service as bytes, to be restored any number of times by :func:`restore`. Unpickling costs half what
     ``copy.deepcopy`` does."""
     buf = io.BytesIO()
-    _Pickler(buf, {id(svc.conn): "conn", id(svc.ground._mav): "gcs_mav"}).dump(svc)
+    _Pickler(buf, {id(svc.conn): "conn", id(svc.ground.forward.mav): "gcs_mav"}).dump(svc)
     return buf.getvalue()
 
 

@@ -1007,8 +1007,8 @@ def _radio_service(cfg):
     now = [0.0]
     svc = CompanionService(cfg, _Conn())
     radio = _Radio(now)
-    svc.ground = GroundStation(cfg, ParamStore(cfg), endpoint=radio)
-    svc.ground._clock = lambda: now[0]  # the simulated host clock of the budget and the host-timed rates
+    # the simulated host clock of the budget and the host-timed rates
+    svc.ground = GroundStation(cfg, ParamStore(cfg), endpoint=radio, clock=lambda: now[0])
     svc.ground.bind(svc)
     return svc, _Autopilot(svc), radio, now
 
@@ -1125,7 +1125,7 @@ def test_long_statustext_goes_in_chunks(tmp_path: Path, length: int) -> None:
     (one id, chunk_seq 0, 1, ..., ended by a shorter chunk) that reassemble to the whole text, UTF-8 included;
     one that fits is one message with id 0; beyond six chunks the text is cut."""
     from companion.onboard.config import ServiceConfig
-    from companion.onboard.gcs import MAX_STATUSTEXT_CHUNKS
+    from companion.onboard.status import MAX_STATUSTEXT_CHUNKS
 
     cfg = ServiceConfig()
     cfg.state_directory = str(tmp_path)

@@ -120,7 +120,7 @@ def test_ground_station_listens_to_aid_records_without_replacing_the_services_si
     svc.status_sink = mine.append
     ground = GroundStation(svc.cfg, ParamStore(svc.cfg))
     heard: list = []
-    ground._on_status = heard.append  # what the ground station does with a record is test_gcs's business
+    ground.diagnostics.on_status = heard.append  # what the ground station does with a record is test_gcs's business
     ground.bind(svc)
     assert svc.status_sink == mine.append
     svc.ground = None  # the service is not routing through it: only the aid-record interface is under test

@@ -25,8 +25,29 @@ import socket
 import time
 from collections import Counter, OrderedDict
 from collections.abc import Callable
+from enum import StrEnum
 
 from companion.adapters.mavlink_io import mavlink
+
+
+class EndpointCounter(StrEnum):
+    """The endpoint's counters, each after the owner's prefix (the service's ``gcs.``)."""
+
+    CLIENT_CONNECTED = "client_connected"
+    CLIENT_LOST = "client_lost"
+    CLIENT_REFUSED = "client_refused"
+    PEER_REFUSED = "peer_refused"
+    REOPEN_FAILED = "reopen_failed"
+    RX_BYTES = "rx_bytes"
+    RX_ERROR = "rx_error"
+    RX_HANDLER_ERROR = "rx_handler_error"
+    RX_PARSE_ERROR = "rx_parse_error"
+    TX = "tx"
+    TX_BYTES = "tx_bytes"
+    TX_DROPPED = "tx_dropped"
+    TX_NO_PEER = "tx_no_peer"
+    TX_REFUSED = "tx_refused"
+
 
 log = logging.getLogger("companion.onboard.gcs")
 
@@ -60,7 +81,7 @@ class _Stream:
     def send(self, frame: bytes) -> None:
         c, p = self.owner.counters, self.owner.prefix
         if len(self.out) + len(frame) > self.owner.max_queue_bytes:
-            c[p + "tx_dropped"] += 1  # the peer is not keeping up: drop the whole frame
+            c[p + EndpointCounter.TX_DROPPED] += 1  # the peer is not keeping up: drop the whole frame
             return
         self.out += frame
         self.flush()
@@ -75,7 +96,7 @@ class _Stream:
                 self.owner._stream_failed(self, str(e))
                 return
             del self.out[:n]
-            self.owner.counters[self.owner.prefix + "tx_bytes"] += n
+            self.owner.counters[self.owner.prefix + EndpointCounter.TX_BYTES] += n
         want = bool(self.out)
         if want != self.writing and self.owner.loop is not None:
             if want:
@@ -218,14 +239,14 @@ class Endpoint:
         c, p = self.counters, self.prefix
         s = self._sock
         if s is None and self.kind in ("udpout", "udpin"):
-            c[p + "tx_no_peer"] += 1  # closed
+            c[p + EndpointCounter.TX_NO_PEER] += 1  # closed
             return
         if self.kind == "udpout":
             try:
                 s.send(frame)
-                c[p + "tx"] += 1
+                c[p + EndpointCounter.TX] += 1
             except ConnectionRefusedError:
-                c[p + "tx_refused"] += 1  # nobody listens there (yet): the ground station is away
+                c[p + EndpointCounter.TX_REFUSED] += 1  # nobody listens there (yet): the ground station is away
             except OSError as e:
                 c[p + ("tx_dropped" if e.errno in _DROP_ERRNOS else "tx_error")] += 1
             return
@@ -243,26 +264,26 @@ class Endpoint:
             c[p + ("tx" if sent else "tx_no_peer")] += 1
             return
         if not self._streams:
-            c[p + "tx_no_peer"] += 1
+            c[p + EndpointCounter.TX_NO_PEER] += 1
             return
         for st in list(self._streams):
             st.send(frame)
-        c[p + "tx"] += 1
+        c[p + EndpointCounter.TX] += 1
 
     # -- input -----------------------------------------------------------------------------------------
     def _deliver(self, parser, data: bytes, source: str, addr: tuple | None = None) -> None:
-        self.counters[self.prefix + "rx_bytes"] += len(data)
+        self.counters[self.prefix + EndpointCounter.RX_BYTES] += len(data)
         try:
             msgs = parser.parse_buffer(data) or []
         except Exception as e:  # pymavlink raises on some corrupt input even when robust
-            self.counters[self.prefix + "rx_parse_error"] += 1
+            self.counters[self.prefix + EndpointCounter.RX_PARSE_ERROR] += 1
             log.debug("ground station parse error: %s", e)
             return
         for m in msgs:
             try:
                 vouched = self.on_message(m, source) is not False and m.get_type() != "BAD_DATA"
             except Exception:  # one bad request must not stop the link; counted and logged
-                self.counters[self.prefix + "rx_handler_error"] += 1
+                self.counters[self.prefix + EndpointCounter.RX_HANDLER_ERROR] += 1
                 log.exception("ground-station frame %s from %s", m.get_type(), source)
                 continue
             if vouched and addr is not None:
@@ -274,7 +295,7 @@ class Endpoint:
         if addr not in self._peers:
             if len(self._peers) >= MAX_UDP_PEERS:
                 if now - next(iter(self._peers.values())) <= self.peer_timeout_s:  # least recently heard first
-                    self.counters[self.prefix + "peer_refused"] += 1  # every one of them is still heard
+                    self.counters[self.prefix + EndpointCounter.PEER_REFUSED] += 1  # every one of them is still heard
                     return
                 self._peers.popitem(last=False)
             log.info("ground station heard from %s:%d", *addr)
@@ -288,10 +309,10 @@ class Endpoint:
             except (BlockingIOError, InterruptedError):
                 return
             except ConnectionRefusedError:
-                self.counters[self.prefix + "tx_refused"] += 1
+                self.counters[self.prefix + EndpointCounter.TX_REFUSED] += 1
                 continue
             except OSError as e:
-                self.counters[self.prefix + "rx_error"] += 1
+                self.counters[self.prefix + EndpointCounter.RX_ERROR] += 1
                 log.debug("ground station receive error: %s", e)
                 return
             parser = self._udp_parsers.get(addr)
@@ -307,13 +328,13 @@ class Endpoint:
         except OSError:
             return
         if len(self._streams) >= MAX_TCP_CLIENTS:
-            self.counters[self.prefix + "client_refused"] += 1
+            self.counters[self.prefix + EndpointCounter.CLIENT_REFUSED] += 1
             conn.close()
             return
         conn.setblocking(False)
         conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         self._add_stream(_Stream(conn.fileno(), self, f"{addr[0]}:{addr[1]}", sock=conn))
-        self.counters[self.prefix + "client_connected"] += 1
+        self.counters[self.prefix + EndpointCounter.CLIENT_CONNECTED] += 1
         log.info("ground station connected from %s:%d", *addr)
 
     def _add_stream(self, st: _Stream) -> None:
@@ -325,7 +346,7 @@ class Endpoint:
             return
         self._streams.remove(st)
         st.close()
-        self.counters[self.prefix + "client_lost"] += 1
+        self.counters[self.prefix + EndpointCounter.CLIENT_LOST] += 1
         log.info("ground station %s gone (%s)", st.name, why)
         self._next_retry = time.monotonic() + RETRY_S
 
@@ -337,7 +358,7 @@ class Endpoint:
 
                 dev = serial.Serial(self.url, self.baud, timeout=0, write_timeout=0)
             except Exception as e:  # serial.SerialException and OSError: the radio is not there (yet)
-                self.counters[self.prefix + "reopen_failed"] += 1
+                self.counters[self.prefix + EndpointCounter.REOPEN_FAILED] += 1
                 log.debug("cannot open %s: %s", self.url, e)
                 return
             fd = dev.fileno()
@@ -349,7 +370,7 @@ class Endpoint:
         err = s.connect_ex(self.addr)
         if err not in (0, errno.EINPROGRESS):
             s.close()
-            self.counters[self.prefix + "reopen_failed"] += 1
+            self.counters[self.prefix + EndpointCounter.REOPEN_FAILED] += 1
             return
         self._connecting = s
         self.loop.add_writer(s.fileno(), self._connected)
@@ -360,9 +381,9 @@ class Endpoint:
         err = s.getsockopt(socket.SOL_SOCKET, socket.SO_ERROR)
         if err:
             s.close()
-            self.counters[self.prefix + "reopen_failed"] += 1
+            self.counters[self.prefix + EndpointCounter.REOPEN_FAILED] += 1
             return
         s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         self._add_stream(_Stream(s.fileno(), self, self.url, sock=s))
-        self.counters[self.prefix + "client_connected"] += 1
+        self.counters[self.prefix + EndpointCounter.CLIENT_CONNECTED] += 1
         log.info("ground station %s connected", self.url)

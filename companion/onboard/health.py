@@ -56,6 +56,7 @@ class Svc(StrEnum):
     LINK_REOPEN_FAILED = "link.reopen_failed"
     TX_LINK_DOWN = "tx.link_down"
     TX_ERROR = "tx.error"
+    TX_HELD_HEADING = "tx.held_heading"  # an estimate not sent: its heading not known well enough
     TIMESYNC_NO_CLOCK = "timesync.no_clock"
     ORIGIN_INVALID = "origin.invalid"
     IMU_ABSURD = "imu.absurd"  # an ingest reason: the adapter refused the sample's values
@@ -76,6 +77,62 @@ class Svc(StrEnum):
     SD_NOTIFY_FAILED = "sd_notify.failed"
     FLEET_ERROR = "fleet.error"
     FLEET_PUT_ERROR = "fleet.put_error"
+
+
+RX, TX = "rx.", "tx."  # the families of messages received and sent, by type: rx.RAW_IMU, tx.ATTITUDE
+
+
+def rx(mtype: str) -> str:
+    """The service's counter of messages of type ``mtype`` received from the autopilot (:data:`RX` family)."""
+    return RX + mtype
+
+
+def tx(mtype: str) -> str:
+    """The service's counter of messages of type ``mtype`` sent to the autopilot (:data:`TX` family)."""
+    return TX + mtype
+
+
+class Gcs(StrEnum):
+    """The ground station's counters (``health()["service"]``, beside :class:`Svc`): its link (``gcs.*``; the
+    endpoint's own byte and peer counters are ``gcs.`` + ``adapters.gcs_endpoint.EndpointCounter``), the
+    parameter protocol (``params.*``), commands (``command.*``) and MAVLink FTP (``ftp.*``)."""
+
+    RX = "gcs.rx"
+    RX_BAD_DATA = "gcs.rx_bad_data"
+    RX_FOR_US = "gcs.rx_for_us"
+    RX_SIGNED = "gcs.rx_signed"
+    RX_UNSIGNED_ALLOWED = "gcs.rx_unsigned_allowed"
+    RX_REJECTED_UNSIGNED = "gcs.rx_rejected_unsigned"
+    RX_REJECTED_BAD_SIGNATURE = "gcs.rx_rejected_bad_signature"
+    RX_REJECTED_REPLAYED = "gcs.rx_rejected_replayed"
+    FWD_FOR_US = "gcs.fwd_for_us"
+    OWN_AUTOPILOT_ONLY = "gcs.own_autopilot_only"
+    OWN_DECIMATED = "gcs.own_decimated"
+    TX_UNSIGNABLE = "gcs.tx_unsignable"
+    TX_BUDGET_DROPPED_PRIORITY = "gcs.tx_budget_dropped_priority"
+    TX_BUDGET_DROPPED_FORWARDED = "gcs.tx_budget_dropped_forwarded"
+    TX_BUDGET_DROPPED_OWN = "gcs.tx_budget_dropped_own"
+    RELAYED = "gcs.relayed"
+    RELAY_LINK_DOWN = "gcs.relay_link_down"
+    RELAY_UNSIGNABLE = "gcs.relay_unsignable"
+    RELAY_ERROR = "gcs.relay_error"
+    SETUP_SIGNING_IGNORED = "gcs.setup_signing_ignored"
+    PARAMS_LIST = "params.list"
+    PARAMS_READ = "params.read"
+    PARAMS_SET = "params.set"
+    PARAMS_UNKNOWN = "params.unknown"
+    PARAMS_REJECTED = "params.rejected"
+    PARAMS_SAVE_FAILED = "params.save_failed"
+    PARAMS_REFUSED_UNSIGNED = "params.refused_unsigned"
+    PARAMS_REFUSED_SOURCE = "params.refused_source"
+    COMMAND_RESET = "command.reset"
+    COMMAND_UNSUPPORTED = "command.unsupported"
+    COMMAND_REFUSED_UNSIGNED = "command.refused_unsigned"
+    COMMAND_REFUSED_SOURCE = "command.refused_source"
+    FTP_REFUSED = "ftp.refused"
+
+
+GCS_ENDPOINT_PREFIX = "gcs."  # the ground-station endpoint's counters: this + adapters.gcs_endpoint.EndpointCounter
 
 
 class Nav(StrEnum):

@@ -9,10 +9,31 @@ import logging
 import time
 from collections.abc import Callable
 
-from companion.onboard.gcs import statustext_chunks
+from companion.adapters.mavlink_io import mavlink
 from companion.onboard.health import Severity
 
 log = logging.getLogger("companion")
+
+STATUSTEXT_LEN = 50  # bytes of text in one STATUSTEXT
+MAX_STATUSTEXT_CHUNKS = 6  # a longer text is cut (the log has it whole): a radio link is not for essays
+
+
+def statustext_chunks(text: str, severity: int, msg_id: int) -> list:
+    """STATUSTEXT messages carrying ``text`` (UTF-8): one with ``id`` 0 when it fits 50 bytes, else MAVLink 2
+    chunks that a ground station reassembles: ``id`` = ``msg_id`` (1..65535) on each, ``chunk_seq`` 0, 1, 2...,
+    the last one shorter than 50 bytes (an empty one after a text of whole chunks). At most
+    ``MAX_STATUSTEXT_CHUNKS``; the text is cut on a character boundary beyond that."""
+    raw = text.encode()
+    if len(raw) <= STATUSTEXT_LEN:
+        return [mavlink.MAVLink_statustext_message(severity, raw, 0, 0)]
+    limit = STATUSTEXT_LEN * MAX_STATUSTEXT_CHUNKS - 1  # room for the shorter last chunk
+    if len(raw) > limit:
+        raw = raw[:limit].decode(errors="ignore").encode()
+    n = len(raw) // STATUSTEXT_LEN + 1
+    return [
+        mavlink.MAVLink_statustext_message(severity, raw[i * STATUSTEXT_LEN : (i + 1) * STATUSTEXT_LEN], msg_id, i)
+        for i in range(n)
+    ]
 
 
 class StatusText:
