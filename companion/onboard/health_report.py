@@ -121,7 +121,7 @@ class HealthReport:
             "source": hd.source,  # unknown (tilt only), from_vision, from_gsf, from_prior, from_course
             "sd_deg": math.degrees(hd.sd_rad) if math.isfinite(hd.sd_rad) else None,
             "since_s": hd.since_s,
-            "outputs_held": svc.counters["tx.held_heading"],
+            "outputs_held": svc.counters[Svc.TX_HELD_HEADING],
             "gsf_yaw_deg": math.degrees(gsf.yaw_rad) if gsf.started else None,
             "gsf_sd_deg": math.degrees(gsf.sd_rad) if gsf.started else None,
         }

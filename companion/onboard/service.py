@@ -19,7 +19,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from companion.adapters.mavlink_ingest import IMU_AUTO, IMU_MESSAGES, ImuIngest, gps_fix, imu_time_s
+from companion.adapters.mavlink_ingest import IMU_MESSAGES, gps_fix
 from companion.adapters.mavlink_io import mavlink
 from companion.adapters.mavlink_out import IMU_MSG_IDS, MavlinkOut  # noqa: F401  (IMU_MSG_IDS: re-exported)
 from companion.adapters.samples import IngestResult
@@ -29,40 +29,26 @@ from companion.nav.navigator import Navigator
 from companion.nav.types import HEADING_SOURCES, AidStatus, TrackFrame
 from companion.onboard.config import ServiceConfig
 from companion.onboard.fault_watch import FaultWatch
-from companion.onboard.health import HostRate, RateMeter, Severity, VisionActivity, nav_active
+from companion.onboard.health import HostRate, Nav, RateMeter, Severity, Svc, VisionActivity, nav_active, rx, tx
 from companion.onboard.health_report import HealthReport
 from companion.onboard.host_clock import HostClock
+from companion.onboard.imu_choice import ImuChoice
 from companion.onboard.link import AutopilotLink
+from companion.onboard.outputs import OutputGate, heading_usable
 from companion.onboard.reset_counter import ResetCounterStore
 from companion.onboard.status import LimitedWarnings, StatusText
 from companion.onboard.tracks_in import TRACK_GAP_S, TrackInput
 
 log = logging.getLogger("companion")
 
-IMU_BY_AUTOPILOT = {mavlink.MAV_AUTOPILOT_PX4: "HIGHRES_IMU"}  # imu.message "auto"; any other autopilot: RAW_IMU
 HOST_RATE_WINDOW_S = 2.0  # the health rates: over this much host time, so they fall to 0 when a stream stops
 
-
-# ArduPilot's EKF3 drops an external-nav sample that comes less than this after the one it took (extNavIntervalMin).
-EXTNAV_MIN_INTERVAL_S = 0.020
-
-
-def next_vpe_time(scheduled: float, sent: float, hz: float) -> float:
-    """When the VISION_POSITION_ESTIMATE after the one sent at sensor time ``sent`` is due: on the ``hz`` grid,
-    never less than EXTNAV_MIN_INTERVAL_S after ``sent``. Outputs go out on IMU epochs, so after a hole in the IMU
-    stream the late one is followed by the next on the grid; without the floor that one came 10 ms later and
-    EKF3 dropped it."""
-    return max(scheduled + 1.0 / hz, sent + EXTNAV_MIN_INTERVAL_S)
 
 class CompanionService:
     """Reads the autopilot, runs the navigator, writes estimates. See the module docstring."""
 
     TRACK_GAP_S = TRACK_GAP_S  # a longer silence of the camera worker is counted (tracks.gap) and announced
     OTHER_AUTOPILOT_AFTER_S = 5.0  # another system's autopilot HEARTBEAT is followed only after ours is this silent
-    # Another IMU message arriving for this long (its own sensor time, so replay decides alike) while ours never has:
-    # imu.message "auto" takes it, a configured one is warned about.
-    OTHER_IMU_AFTER_S = 3.0
-    OTHER_IMU_MIN_MESSAGES = 10  # ... and at least this many of it
 
     def __init__(self, cfg: ServiceConfig, conn=None, recorder=None, replay: bool = False) -> None:
         """``replay``: fed from a log, not a link (no host-clock bookkeeping; host-time decisions take the time
@@ -79,19 +65,11 @@ class CompanionService:
         # replay, where arrival is not flight time and nothing of it reaches the navigator.
         self.host_clock = not replay
         self.nav = Navigator(cfg.filter)
-        self.imu_auto = cfg.imu.message == IMU_AUTO
-        # Until the autopilot's HEARTBEAT says otherwise, auto means ArduPilot's RAW_IMU.
-        self.ingest = ImuIngest("RAW_IMU" if self.imu_auto else cfg.imu.message, cfg.imu.instance, cfg.imu.rate_hz)
-        self.imu_chosen_by = "default" if self.imu_auto else "config"  # then "heartbeat" or "arrival"
-        # Until our IMU message first arrives: other IMU message → its first sensor time (a message that arrived
-        # and then stops is a stall, said by STATUS= and health, not a wrong choice)
-        self._imu_seen = False
-        self._other_imu: dict[str, tuple[float, int]] = {}  # (first sensor time, messages)
-        self.imu_instead: str | None = None  # the IMU message warned about, arriving instead of the configured
         self.counters: Counter[str] = Counter()
         self.link = AutopilotLink(cfg, conn, self.counters, self._received, self._on_link_lost, self._on_link_up)
         self.out = MavlinkOut(self._mav)
         self.say = StatusText(self.send, self._has_conn)
+        self.imu = ImuChoice(cfg.imu, self.counters, self.say)  # which IMU message: companion/onboard/imu_choice.py
         self._rx_keys: dict[str, str] = {}  # message type → its counter name (not formatted per message)
         self.target_system: int | None = None
         self._target_hb_mono = -math.inf  # host monotonic time of the followed autopilot's last HEARTBEAT
@@ -101,14 +79,13 @@ class CompanionService:
         # Host time, for health: IMU samples and our outputs per second, falling to 0 when they stop
         self.rates = {k: HostRate(HOST_RATE_WINDOW_S) for k in ("imu", "ATTITUDE", "VISION_POSITION_ESTIMATE")}
         self.vision = VisionActivity(cfg.diagnostics.vision_lost_s)
-        self._next_att = -math.inf
-        self._next_vpe = -math.inf
+        self.outputs = OutputGate(cfg.outputs, self, time.monotonic)  # companion/onboard/outputs.py
         self.last_imu_host = -math.inf  # host monotonic time of the last IMU sample [s]
         self.clock = HostClock()  # clock offset and latencies (live only)
         self._last_reset_counter = 0
         self._rate_warned = False
         self.zenoh_open = False  # the daemon's Zenoh session is open
-        self._origin_jumps = 0
+        self.origin_jumps = 0  # origins adopted after the first (positions jump with the origin: reset_counter)
         self._warnings = LimitedWarnings(log)
         self.reset_counter = ResetCounterStore(cfg.state_directory, self.counters, self._warnings.warn, replay)
         if recorder is not None and not replay:  # read from the host: an input of the flight, recorded as one
@@ -127,6 +104,19 @@ class CompanionService:
 
     def _has_conn(self) -> bool:
         return self.link.conn is not None
+
+    @property
+    def ingest(self):
+        """The IMU adapter of the message chosen (``imu.ingest``)."""
+        return self.imu.ingest
+
+    @property
+    def imu_chosen_by(self) -> str:
+        return self.imu.chosen_by
+
+    @property
+    def imu_instead(self) -> str | None:
+        return self.imu.instead
 
     @property
     def conn(self):
@@ -177,7 +167,7 @@ class CompanionService:
             # pymavlink's reason tells a whole frame whose CRC fails ("invalid MAVLink CRC in msgID ...") from
             # bytes that are not a frame at all (bad prefix, length, flags, signature): line noise vs corruption
             crc = "invalid MAVLink CRC" in str(getattr(msg, "reason", ""))
-            c["mavlink.bad_crc" if crc else "mavlink.bad_data"] += 1
+            c[Svc.MAVLINK_BAD_CRC if crc else Svc.MAVLINK_BAD_DATA] += 1
             return
         self._count_rx(mtype)
         if self.ground is not None and self.ground.from_autopilot(msg):  # forwards it; True: a request for us
@@ -189,12 +179,12 @@ class CompanionService:
                     # A second autopilot on the link (or a spoofed heartbeat): keep ours while it is heard; take
                     # the other only once ours has been silent for OTHER_AUTOPILOT_AFTER_S (a SYSID change).
                     if now - self._target_hb_mono < self.OTHER_AUTOPILOT_AFTER_S:
-                        c["rx.other_autopilot"] += 1
+                        c[Svc.RX_OTHER_AUTOPILOT] += 1
                         return
                     log.warning("autopilot system %d silent; now following system %d", self.target_system, src)
                 follow = getattr(self.conn, "follow", None)  # a udpin link: answer the address this came from
                 if follow is not None and not follow(src):
-                    c["link.heartbeat_other_address"] += 1  # our autopilot's id from a second address
+                    c[Svc.LINK_HEARTBEAT_OTHER_ADDRESS] += 1  # our autopilot's id from a second address
                     return
                 self._target_hb_mono = now
                 first = self.target_system != src
@@ -202,24 +192,21 @@ class CompanionService:
                     log.info("autopilot heard: system %d", src)
                 self.target_system = src
                 self.conn.mav.srcSystem = src  # we speak under the vehicle's system id
-                changed = False
-                if self.imu_auto and (first or self.imu_chosen_by == "default"):
-                    changed = self._choose_imu(IMU_BY_AUTOPILOT.get(msg.autopilot, "RAW_IMU"), "heartbeat")
+                changed = self.imu.on_heartbeat(msg.autopilot, first)
                 if first or changed:  # ask at once: until then the autopilot streams at its own (often lower) rate
                     self.request_streams()
             return
         if self._other_system(src):
             return
-        if mtype == self.ingest.message:  # the bulk of the traffic first
-            if not self._imu_seen:
-                self._imu_seen = True
-                self._other_imu.clear()
-                self.imu_instead = None
-            if self.ingest.accepts(msg):
+        imu = self.imu
+        if mtype == imu.ingest.message:  # the bulk of the traffic first
+            imu.ours_arrived()
+            if imu.ingest.accepts(msg):
                 self._on_imu(msg)
             return
         if mtype in IMU_MESSAGES:
-            self._on_other_imu(msg, mtype)
+            if imu.on_other(msg, mtype):
+                self.request_streams()
             return
         if mtype == "TIMESYNC":
             if msg.tc1 == 0:  # a request
@@ -229,14 +216,14 @@ class CompanionService:
                 off = self.clock_offset_ns()
                 tc1 = None if off is None else time.monotonic_ns() + off
                 if tc1 is None or tc1 >= 2**63:  # tc1 is int64: a corrupt IMU time_usec (2^64 − 1) does not fit
-                    c["timesync.no_clock"] += 1
+                    c[Svc.TIMESYNC_NO_CLOCK] += 1
                 else:
                     self.send(self.out.timesync(tc1, msg.ts1))
             return
         if mtype == "GPS_GLOBAL_ORIGIN":
             lat, lon, alt = msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3
             if not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0 and -1e5 < alt < 1e5):
-                c["origin.invalid"] += 1  # int32 degE7 reaches ±214°: a corrupt origin would move every position
+                c[Svc.ORIGIN_INVALID] += 1  # int32 degE7 reaches ±214°: a corrupt origin would move every position
                 return
             self._adopt_origin(lat, lon, alt, "autopilot")
             return
@@ -267,60 +254,17 @@ class CompanionService:
             if mtype.startswith("UNKNOWN_"):
                 # An id outside the dialect (24 bits, and no CRC to fail without its crc_extra): one counter for
                 # all of them, or line noise grows the counters and this cache without bound.
-                key = "rx.unknown"
+                key = Svc.RX_UNKNOWN
             else:
-                key = self._rx_keys[mtype] = f"rx.{mtype}"
+                key = self._rx_keys[mtype] = rx(mtype)
         self.counters[key] += 1
 
     def _other_system(self, src: int) -> bool:
         """A message from another system than the autopilot followed: counted, True (it is then ignored)."""
         if self.target_system is not None and src != self.target_system:
-            self.counters["rx.other_system"] += 1
+            self.counters[Svc.RX_OTHER_SYSTEM] += 1
             return True
         return False
-
-    def _choose_imu(self, message: str, why: str) -> bool:
-        """imu.message "auto": take ``message`` from now on; True if that is a change."""
-        self.imu_chosen_by = why
-        old = self.ingest.message
-        if message == old:
-            return False
-        self.ingest = ImuIngest(message, self.cfg.imu.instance, self.cfg.imu.rate_hz)
-        self._imu_seen = False
-        self._other_imu.clear()
-        self.counters["imu.message_changes"] += 1
-        log.info("IMU message %s (from the %s), was %s", message, why, old)
-        self.say(f"IMU {message} ({why})", mavlink.MAV_SEVERITY_NOTICE, logged=True)
-        return True
-
-    def _on_other_imu(self, msg, mtype: str) -> None:
-        """An IMU message that is not ours: after OTHER_IMU_AFTER_S of it without ours ever, take it (auto) or warn."""
-        if self._imu_seen:
-            return
-        t = imu_time_s(msg)
-        first, n = self._other_imu.get(mtype, (t, 0))
-        if t < first:  # its clock went back (a reboot): count from here
-            first, n = t, 0
-        self._other_imu[mtype] = (first, n + 1)
-        # A stream, not one message with a corrupt time far ahead
-        if t - first < self.OTHER_IMU_AFTER_S or n < self.OTHER_IMU_MIN_MESSAGES:
-            return
-        ours = self.ingest.message
-        if self.imu_auto:
-            if self._choose_imu(mtype, "arrival"):
-                self.request_streams()
-        elif self.imu_instead is None:
-            self.imu_instead = mtype
-            self.counters["imu.configured_absent"] += 1
-            log.warning(
-                "imu.message %s does not arrive while %s does (%.0f s): nothing to navigate with; set imu.message "
-                '= "%s" or "auto"',
-                ours,
-                mtype,
-                t - first,
-                mtype,
-            )
-            self.say(f"no {ours}, {mtype} arrives", mavlink.MAV_SEVERITY_WARNING, logged=True)
 
     def _on_imu(self, msg) -> None:
         self.take("imu", self.ingest.convert(msg))
@@ -376,7 +320,7 @@ class CompanionService:
             # The autopilot echoes the origin we set, rounded to degE7 and mm: that is the same origin.
             if float(np.linalg.norm(earth.ned_offset(*new, *self.origin))) < 0.05:
                 return
-            self._origin_jumps += 1  # positions jump with the origin: consumers see it in reset_counter
+            self.origin_jumps += 1
         self.origin = new
         self.say(f"origin {lat_deg:.7f} {lon_deg:.7f} {alt_m:.1f} m ({how})")
 
@@ -394,9 +338,9 @@ class CompanionService:
         return self.tracks.last_t
 
     def _on_frame(self, frame: TrackFrame) -> None:
-        before = self.nav.counters["vision.fused"]
+        before = self.nav.counters[Nav.VISION_FUSED]
         self.nav.frame(frame)
-        if self.nav.counters["vision.fused"] > before:
+        if self.nav.counters[Nav.VISION_FUSED] > before:
             self.clock.vision_fused(frame.time_s)
         self.drain_events()
 
@@ -417,73 +361,25 @@ class CompanionService:
 
     # -- output ---------------------------------------------------------------------------------------
     def _emit(self, t: float) -> None:
-        """The output gate, on sensor time: ATTITUDE at ``outputs.attitude_hz`` once the filter has an attitude,
-        the estimate (VISION_POSITION_ESTIMATE, VISION_SPEED_ESTIMATE, ODOMETRY) at ``outputs.vision_position_hz``
-        once it has one and an origin. Encoding is ``adapters.mavlink_out``'s."""
-        if not self.mavlink_out:
-            # Nobody reads the MAVLink outputs (a replay without --out): only the estimate at their epochs.
-            if t >= self._next_vpe and self.on_estimate is not None and (est := self.nav.estimate()) is not None:
-                hz = self.cfg.outputs.vision_position_hz
-                self._next_vpe = next_vpe_time(self._next_vpe, t, hz)
-                self.on_estimate(t, est)
-            return
-        out = self.cfg.outputs
-        if t < self._next_att and t < self._next_vpe:
-            return
-        host = time.monotonic() if self.host_clock else None
-        if t >= self._next_att:
-            att = self.nav.attitude()
-            if att is None:
-                return
-            self._next_att = max(self._next_att + 1.0 / out.attitude_hz, t - 0.5 / out.attitude_hz)
-            self.send(self.out.attitude(t, att))
-            if host is not None:
-                self.rates["ATTITUDE"].add(host)
-            self._latency(t)
-        if t < self._next_vpe:
-            return
-        est = self.nav.estimate()
-        if est is None:
-            return
-        self._next_vpe = next_vpe_time(self._next_vpe, t, out.vision_position_hz)
-        if self.on_estimate is not None:
-            self.on_estimate(t, est)
-        if not self.heading_usable(est):
-            self.counters["tx.held_heading"] += 1  # no position or pose with a heading that is not known well
-            return
-        if self.origin is not None:
-            rc = (self.reset_counter.base + est.reset_counter + self._origin_jumps) & 0xFF
-            self.reset_counter.sent(rc)
-            ned, msgs = self.out.estimate(t, est, self.origin, rc, out.odometry)
-            for m in msgs:
-                self.send(m)
-            if host is not None:
-                self.rates["VISION_POSITION_ESTIMATE"].add(host)
-            if self.rec is not None:
-                self.rec.estimate(t, est, ned)
+        self.outputs.emit(t)
 
     def heading_usable(self, est) -> bool:
-        """The heading is known (not tilt only) and its σ below outputs.max_heading_sd_deg: the gate of
-        VISION_POSITION_ESTIMATE, VISION_SPEED_ESTIMATE and ODOMETRY (an EKF using our yaw never gets a wrong one)."""
-        return est.heading_known and float(est.sd_euler_rad[2]) < math.radians(self.cfg.outputs.max_heading_sd_deg)
-
-    def _latency(self, t: float) -> None:
-        if self.host_clock:  # not in replay
-            self.clock.output(t)
+        """The heading is good enough for the position outputs (``outputs.heading_usable``)."""
+        return heading_usable(est, self.cfg.outputs.max_heading_sd_deg)
 
     def send(self, msg) -> None:
         if not self.link.up:
-            self.counters["tx.link_down"] += 1
+            self.counters[Svc.TX_LINK_DOWN] += 1
             if self.ground is not None:
                 self.ground.own(msg)  # the ground station still hears us
             return
         try:
             self.conn.mav.send(msg)
-            self.counters[f"tx.{msg.get_type()}"] += 1
+            self.counters[tx(msg.get_type())] += 1
             if self.rec is not None:
                 self.rec.mavlink_out(bytes(msg.get_msgbuf()), msg)
         except OSError as e:  # a vanished peer must not stop the pipeline
-            self.counters["tx.error"] += 1
+            self.counters[Svc.TX_ERROR] += 1
             log.debug("send failed: %s", e)
         if self.ground is not None:
             self.ground.own(msg)  # to the ground station too, at its rates
@@ -501,11 +397,11 @@ class CompanionService:
             ev = self.nav.events.popleft()
             self.say(ev, Severity(ev.level))  # the navigator's level is MAV_SEVERITY's numbering
         f = self.nav.filter
-        self.vision.update(self.nav.counters["vision.fused"], None if f is None else f.time_s)
+        self.vision.update(self.nav.counters[Nav.VISION_FUSED], None if f is None else f.time_s)
         if self.nav.reset_counter != self._last_reset_counter:
             self._last_reset_counter = self.nav.reset_counter
             self.ingest.reset()
-            self._next_att = self._next_vpe = -math.inf
+            self.outputs.reset()
             self.clock.reset()
 
     # -- periodic tasks ---------------------------------------------------------------------------------
