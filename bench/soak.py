@@ -59,7 +59,7 @@ from benchlib import (  # noqa: E402
 )
 
 from companion.onboard.health import Nav, Svc  # noqa: E402
-from companion.record.recording import recorded_outputs  # noqa: E402
+from companion.record.channels import recorded_outputs  # noqa: E402
 
 PACKAGES = ("companion", "sitl")  # copied to OUT/src at the start of a flight
 RSS_LIMIT_MB_PER_HOUR = 5.0  # the bar: RSS growth after warm-up over one simulated hour

@@ -8,9 +8,9 @@ The rooms (one folder each, docs/layout.md):
   standard library only; no clock, socket, file, logger, thread or process; nothing of ours outside itself.
 - boundary (``companion/adapters/``, ``companion/proto/``): MAVLink, DataFlash, ULog, tracks, Zenoh, sd_notify,
   signing; the only unit conversions. The core and itself only.
-- onboard (``companion/onboard/`` and the recorder ``companion/record/recording.py``): what ``companion run`` loads
-  on the flight computer. Never the simulator, the benches, the fuzzers, the analysis modules, the command line, or
-  the ``[tools]`` extra (plotting, progress bars, MCAP reading, the peer filter).
+- onboard (``companion/onboard/``, the recorder ``companion/record/recording.py`` and its ``channels.py``): what
+  ``companion run`` loads on the flight computer. Never the simulator, the benches, the fuzzers, the analysis
+  modules, the command line, or the ``[tools]`` extra (plotting, progress bars, MCAP reading, the peer filter).
 - camera (``companion/camera/``): the camera worker; the flight rooms and itself.
 - offline (``companion/record/``: replay, recovery): they drive the onboard code and may draw figures.
 - ground (``companion/ground/``): the fleet viewer and router.
@@ -41,8 +41,8 @@ MEMBERS: dict[str, tuple[str, ...]] = {
     "core": ("companion.nav",),
     "boundary": ("companion.adapters", "companion.proto"),
     # the package's __init__, two stdlib-only helpers, and the recorder (it runs onboard; its folder is record/)
-    "onboard": ("companion", "companion.onboard", "companion.record.recording", "companion.extras",
-                "companion.outdir"),
+    "onboard": ("companion", "companion.onboard", "companion.record.recording", "companion.record.channels",
+                "companion.extras", "companion.outdir"),
     "camera": ("companion.camera",),
     "offline": ("companion.record",),
     "ground": ("companion.ground",),
@@ -82,7 +82,7 @@ NO_EXTRAS = frozenset({"core", "boundary", "onboard", "camera"})
 
 # (module, imported top-level name) → why the exception is fine. Each must be a function-level import.
 EXCEPTIONS: dict[tuple[str, str], str] = {
-    ("companion.record.recording", "mcap"): "recorded_outputs() reads a recording back for tests and the soak bench",
+    ("companion.record.channels", "mcap"): "recorded_outputs() reads a recording back for tests and the soak bench",
 }
 
 # Function-level imports in companion/ (a ratchet: they break heavy start-up, e.g. the CLI's subcommands, or the

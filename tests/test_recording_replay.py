@@ -15,7 +15,7 @@ import pytest
 
 from companion.adapters.mavlink_io import mavlink, mavutil
 from companion.onboard.config import load_config
-from companion.record.recording import recorded_outputs
+from companion.record.channels import recorded_outputs
 from companion.record.recover import recover
 from companion.record.replay import Rate, Replayer, ReplayError, summary_lines, write_csv
 
