@@ -2,9 +2,20 @@
 rate meters. The health file, the 5 s health line, systemd's STATUS=, the fleet summary, the GCS, the fault watch
 and ``bench/soak.py`` all read these, so that a word such as "dropped" or "vision active" means one thing.
 
-Two counter namespaces exist and are kept apart by type: :class:`Svc` (the service's: what arrived, what it sent,
-what the adapters refused before the navigator saw it) and :class:`Nav` (the navigator's own, companion/nav).
-Both are ``StrEnum``: a member is its string, so the health JSON and recorded snapshots keep their keys.
+Two counter namespaces exist and are kept apart by type: the service's (``health()["service"]``: :class:`Svc`,
+what arrived, what it sent, what the adapters refused before the navigator saw it; the families :func:`rx` and
+:func:`tx`; :class:`Gcs`, the ground station's) and the navigator's own (``health()["navigator"]``: :class:`Nav`,
+companion/nav). All are ``StrEnum``: a member is its string, so the health JSON and recorded snapshots keep their
+keys.
+
+``imu.malformed`` and ``gps.no_3d_fix`` stand in both namespaces, as ``Svc`` and ``Nav`` members, on purpose: the
+same refusal made at two layers. The adapters (``adapters/samples.py``, the GPS ingests) refuse a reading with a
+non-finite value and a fix without a 3D fix, counted by the service (``<source>.<reason>``,
+``CompanionService.take``); the navigator refuses them again for callers that give it samples directly (the
+simulator's in-process flights, the benches), and also an IMU interval that is not positive, counted as its own.
+A sample refused by the adapter never reaches the navigator, so the two never count the same sample; the readers
+that add them up (:func:`gps_rejected`) read each from its own namespace. The names stay alike because the
+navigator's counters and the simulator's campaign checks (``svc.gps.no_3d_fix``) are read by name elsewhere.
 """
 
 from __future__ import annotations
