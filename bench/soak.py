@@ -58,7 +58,7 @@ from benchlib import (  # noqa: E402
     wait_for_line,
 )
 
-from companion.onboard.health import Nav, Svc  # noqa: E402
+from companion.onboard.health import RX, TX, Nav, Svc, rx, tx  # noqa: E402
 from companion.record.channels import recorded_outputs  # noqa: E402
 
 PACKAGES = ("companion", "sitl")  # copied to OUT/src at the start of a flight
@@ -274,7 +274,7 @@ def buffer_growth(series: list[dict], warmup_s: float, startup_snapshots: int = 
         res["rates_per_sim_s"] = {
             k: (v - h0.get("service", {}).get(k, 0)) / (t1 - t0)
             for k, v in h1.get("service", {}).items()
-            if k.startswith(("rx.", "tx.", "tracks."))
+            if k.startswith((RX, TX, "tracks."))
         }
     return res
 
@@ -489,9 +489,9 @@ def checks(res: dict, duration: float, max_superseded: float = MAX_SUPERSEDED) -
     add("exit", "processes exit 0", res["exit"] == {"sitl": 0, "companion": 0}, res["exit"])
     add("duration", "flew the whole duration", (s.get("duration_s") or 0) >= duration - 0.01, s.get("duration_s"))
     add("drained", "service had read everything before it was stopped", res.get("drained_before_stop"))
-    imu = (sent.get("RAW_IMU"), svc.get("rx.RAW_IMU"), nav.get("imu.received"))
+    imu = (sent.get("RAW_IMU"), svc.get(rx("RAW_IMU")), nav.get(Nav.IMU_RECEIVED))
     add("imu_received", "every RAW_IMU received (sent = service rx = navigator)", imu[0] and len(set(imu)) == 1, imu)
-    gps = (sent.get("GPS_RAW_INT"), svc.get("rx.GPS_RAW_INT"), nav.get("gps.received"))
+    gps = (sent.get("GPS_RAW_INT"), svc.get(rx("GPS_RAW_INT")), nav.get(Nav.GPS_RECEIVED))
     add("gps_received", "every GPS_RAW_INT received", gps[0] and len(set(gps)) == 1, gps)
     link = h.get("link") or {}
     if res["args"]["link"] == "udp":
@@ -675,7 +675,7 @@ def summary(res: dict) -> str:
         ("  RssShmem", _growth(r.get("shmem"))),
         (
             "IMU sent / received / integrated",
-            f"{(s.get('sent') or {}).get('RAW_IMU')} / {svc.get('rx.RAW_IMU')} / {nav.get('imu.received')}",
+            f"{(s.get('sent') or {}).get('RAW_IMU')} / {svc.get(rx('RAW_IMU'))} / {nav.get(Nav.IMU_RECEIVED)}",
         ),
         (
             "GPS received / fused / gated",
@@ -709,7 +709,7 @@ def summary(res: dict) -> str:
         rows.append(("UDP receive buffer / kernel drops", f"{link['rcvbuf_bytes'] // 1024} KiB (asked "
                      f"{link['rcvbuf_requested_bytes'] // 1024} KiB) / {link.get('udp_drops')}"))  # fmt: skip
     if b.get("rates_per_sim_s"):
-        main = ("rx.RAW_IMU", "rx.GPS_RAW_INT", "tracks.received", "tx.ATTITUDE", "tx.VISION_POSITION_ESTIMATE")
+        main = (rx("RAW_IMU"), rx("GPS_RAW_INT"), Svc.TRACKS_RECEIVED, tx("ATTITUDE"), tx("VISION_POSITION_ESTIMATE"))
         per = b["rates_per_sim_s"]
         rows.append(("counters per sim s after warm-up", ", ".join(f"{k} {per[k]:.2f}" for k in main if k in per)))
     if b.get("queues_max_after_warmup"):

@@ -144,3 +144,59 @@ def test_statustext_severity_is_the_navigators_own_level() -> None:
     assert said == [("heading from gsf: 10.0° ± 2.0°", Severity.WARNING),
                     ("reset: commanded by 255:190", Severity.NOTICE),
                     ("reset: filter diverged", Severity.ERROR)]  # fmt: skip
+
+
+def _counter_keys(tree) -> list[tuple[int, object]]:
+    """(line, key) of every ``<...>counters[key]`` and ``c[key]`` subscript in ``tree`` whose key is a string
+    literal or a formatted string."""
+    import ast
+
+    out = []
+    for node in ast.walk(tree):
+        if not isinstance(node, ast.Subscript):
+            continue
+        v = node.value
+        name = v.attr if isinstance(v, ast.Attribute) else v.id if isinstance(v, ast.Name) else ""
+        if (name.endswith("counters") or name == "c") and isinstance(node.slice, ast.Constant | ast.JoinedStr):
+            key = node.slice.value if isinstance(node.slice, ast.Constant) else "<formatted>"
+            out.append((node.lineno, key))
+    return out
+
+
+def test_the_services_counter_names_are_typed_once_in_health() -> None:
+    """Every counter the onboard code and the adapters count is a member of ``Svc``, ``Nav`` or ``Gcs`` (or one of
+    the families formatted from a name given at run time, written in one place each), never a string literal
+    typed at the point of counting: a literal there is a second definition that a reader can miss."""
+    import ast
+    from pathlib import Path
+
+    from companion.adapters.gcs_endpoint import EndpointCounter
+    from companion.onboard.health import GCS_ENDPOINT_PREFIX, Gcs, Nav, Svc
+
+    root = Path(__file__).resolve().parents[1] / "companion"
+    typed = {str(m) for enum in (Svc, Nav, Gcs) for m in enum}
+    families = {  # file → the formatted keys it may count (a family: its name comes from the input)
+        "onboard/service.py": 1,  # <source>.<ingest reason>
+        "onboard/fleet_publisher.py": 1,  # fleet.<kind>
+        "onboard/tracks_in.py": 1,  # tracks.<decode reason>
+    }
+    found = []
+    for path in sorted([*root.glob("onboard/*.py"), *root.glob("adapters/*.py"), root / "record/recording.py"]):
+        rel = path.relative_to(root).as_posix()
+        keys = _counter_keys(ast.parse(path.read_text()))
+        formatted = [line for line, k in keys if k == "<formatted>"]
+        assert len(formatted) <= families.get(rel, 0), f"{rel}:{formatted}: a counter name formatted here"
+        found += [f"{rel}:{line} counts {k!r}" for line, k in keys if k != "<formatted>" and k not in typed]
+    assert not found, "\n".join(found)
+    assert len(typed) > 80  # the enums were read
+    # the endpoint's counters (the boundary's, after the prefix) and the ground station's own: one meaning a name
+    endpoint = {GCS_ENDPOINT_PREFIX + m for m in EndpointCounter}
+    assert endpoint.isdisjoint(typed), sorted(endpoint & typed)
+
+
+def test_the_counter_scan_reports_a_literal() -> None:
+    """The scan above sees a literal counter name and a formatted one (it can fail)."""
+    import ast
+
+    tree = ast.parse('self.counters["gcs.new_thing"] += 1\nc[f"rx.{t}"] += 1\nx["a.b"] = 1\n')
+    assert _counter_keys(tree) == [(1, "gcs.new_thing"), (2, "<formatted>")]

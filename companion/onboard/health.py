@@ -86,6 +86,8 @@ class Svc(StrEnum):
     VISION_BLIND = "vision.blind"
     ZENOH_OPEN_FAILED = "zenoh.open_failed"
     SD_NOTIFY_FAILED = "sd_notify.failed"
+    RESET_COUNTER_FILE_BAD = "reset_counter_file.bad"
+    RESET_COUNTER_FILE_WRITE_FAILED = "reset_counter_file.write_failed"
     FLEET_ERROR = "fleet.error"
     FLEET_PUT_ERROR = "fleet.put_error"
 

@@ -9,6 +9,8 @@ from collections import Counter
 from collections.abc import Callable
 from pathlib import Path
 
+from companion.onboard.health import Svc
+
 log = logging.getLogger(__name__)
 
 RESET_COUNTER_FILE = "vpe_reset_counter"  # in the state directory: the last reset_counter sent
@@ -35,7 +37,7 @@ class ResetCounterStore:
         try:
             return int(self._file.read_text().strip()) & 0xFF
         except (OSError, ValueError) as e:
-            self._counters["reset_counter_file.bad"] += 1
+            self._counters[Svc.RESET_COUNTER_FILE_BAD] += 1
             log.warning("cannot read %s (%s): reset_counter starts at 0", self._file, e)
             return -1
 
@@ -51,5 +53,5 @@ class ResetCounterStore:
             tmp.write_text(f"{rc}\n")
             tmp.replace(self._file)
         except OSError as e:
-            self._counters["reset_counter_file.write_failed"] += 1
+            self._counters[Svc.RESET_COUNTER_FILE_WRITE_FAILED] += 1
             self._warn("reset_counter_file", "cannot write %s: %s", self._file, e)
