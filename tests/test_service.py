@@ -211,17 +211,17 @@ def test_latency_counts_time_queued_before_the_service_reads(monkeypatch) -> Non
         arrival = 22.0 if 20.0 <= t < 22.0 else t  # sensor time 20–22 s read in one burst at 22 s
         clock.ns = round((boot_s + arrival + 0.0005) * 1e9)
         ap.feed_bytes(ap.raw_imu(x) if kind == 0 else ap.gps(x))
-    assert max(svc.latency_ms) == pytest.approx(2000.0, abs=25.0)  # the first queued ATTITUDE waited 2 s
+    assert max(svc.clock.latency_ms) == pytest.approx(2000.0, abs=25.0)  # the first queued ATTITUDE waited 2 s
     h = svc.health()
     assert h["processing_ms"]["p99"] == 0.0  # read → sent: no host time passes in this test
     assert h["latency_ms"]["median"] == pytest.approx(0.0, abs=0.01) and h["latency_ms"]["p99"] > 500.0
     # a reboot: boot time starts again near zero, 31 s later on the host
-    svc.latency_ms.clear()
+    svc.clock.latency_ms.clear()
     for t, kind, x in simulate(make_scenario("paper", duration_s=15.0), 1, camera=False).events():
         clock.ns = round((boot_s + 31.0 + t + 0.0005) * 1e9)
         ap.feed_bytes(ap.raw_imu(x) if kind == 0 else ap.gps(x))
-    assert svc.nav.reset_counter == 1 and len(svc.latency_ms) > 100
-    assert max(svc.latency_ms) == pytest.approx(0.0, abs=0.01)
+    assert svc.nav.reset_counter == 1 and len(svc.clock.latency_ms) > 100
+    assert max(svc.clock.latency_ms) == pytest.approx(0.0, abs=0.01)
 
 
 def test_gps_lost_and_regained_announced() -> None:

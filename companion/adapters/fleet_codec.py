@@ -7,6 +7,7 @@ from __future__ import annotations
 import math
 from typing import Any
 
+from companion.adapters.decode import DecodeError, parse_versioned
 from companion.proto import fleet_pb2
 
 SCHEMA_VERSION = 1
@@ -19,12 +20,8 @@ NavEstimate = fleet_pb2.NavEstimate
 HealthSummary = fleet_pb2.HealthSummary
 
 
-class FleetDecodeError(ValueError):
+class FleetDecodeError(DecodeError):
     """A fleet message that must be dropped; ``reason`` is a counter name."""
-
-    def __init__(self, reason: str) -> None:
-        super().__init__(reason)
-        self.reason = reason
 
 
 # -- encoding -------------------------------------------------------------------------------------------------
@@ -62,12 +59,7 @@ def estimate_message(
 
 
 def _parse(cls, payload: bytes):
-    try:
-        m = cls.FromString(payload)
-    except Exception:  # protobuf raises DecodeError and a few others on garbage
-        raise FleetDecodeError("decode") from None
-    if m.version != SCHEMA_VERSION:
-        raise FleetDecodeError("version")
+    m = parse_versioned(cls, payload, SCHEMA_VERSION, FleetDecodeError)
     if not m.vehicle:
         raise FleetDecodeError("no_vehicle")
     return m

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from companion.adapters.decode import DecodeError, parse_versioned
 from companion.nav.types import TrackFrame
 from companion.proto import tracks_pb2
 
@@ -27,12 +28,8 @@ def max_payload_bytes(max_tracks: int) -> int:
     return HEADER_MAX_BYTES + TRACK_MAX_BYTES * max_tracks
 
 
-class TrackDecodeError(ValueError):
+class TrackDecodeError(DecodeError):
     """A track message that must be dropped; ``reason`` is a counter name."""
-
-    def __init__(self, reason: str) -> None:
-        super().__init__(reason)
-        self.reason = reason
 
 
 def encode_tracks(
@@ -70,12 +67,7 @@ def decode_tracks(payload: bytes, max_tracks: int = DEFAULT_MAX_TRACKS) -> Track
     sigma). More than ``max_tracks`` tracks is ``too_many``, refused by the payload's size where that shows it."""
     if len(payload) > max_payload_bytes(max_tracks):
         raise TrackDecodeError("too_many")
-    try:
-        m = tracks_pb2.FeatureTracks.FromString(payload)
-    except Exception:  # protobuf raises DecodeError and a few others on garbage
-        raise TrackDecodeError("decode") from None
-    if m.version != SCHEMA_VERSION:
-        raise TrackDecodeError("version")
+    m = parse_versioned(tracks_pb2.FeatureTracks, payload, SCHEMA_VERSION, TrackDecodeError)
     n = len(m.track_id)
     if max(n, len(m.u), len(m.v)) > max_tracks:
         raise TrackDecodeError("too_many")
@@ -112,12 +104,7 @@ def encode_image(time_usec: int, seq: int, image: np.ndarray) -> bytes:
 
 def decode_image(payload: bytes) -> tuple[int, int, np.ndarray]:
     """Bytes → (time_usec, seq, image); raises :class:`TrackDecodeError` on a bad message."""
-    try:
-        m = tracks_pb2.CameraImage.FromString(payload)
-    except Exception:
-        raise TrackDecodeError("decode") from None
-    if m.version != SCHEMA_VERSION:
-        raise TrackDecodeError("version")
+    m = parse_versioned(tracks_pb2.CameraImage, payload, SCHEMA_VERSION, TrackDecodeError)
     if m.encoding == "mono8":
         if len(m.data) != m.width * m.height:
             raise TrackDecodeError("shape")

@@ -68,12 +68,18 @@ class FleetState:
         self._v: dict[str, _Vehicle] = {}
         self._lock = threading.Lock()
 
-    def on_estimate(self, payload: bytes, now: float) -> None:
+    def _decoded(self, kind: str, decode, payload: bytes):
+        """``decode(payload)``, or None with the reason counted as ``<kind>.<reason>``."""
         try:
-            m = decode_estimate(payload)
+            return decode(payload)
         except FleetDecodeError as e:
             with self._lock:
-                self.bad[f"estimate.{e.reason}"] += 1
+                self.bad[f"{kind}.{e.reason}"] += 1
+            return None
+
+    def on_estimate(self, payload: bytes, now: float) -> None:
+        m = self._decoded("estimate", decode_estimate, payload)
+        if m is None:
             return
         with self._lock:
             v = self._v.setdefault(m.vehicle, _Vehicle())
@@ -85,11 +91,8 @@ class FleetState:
             v.est, v.est_rx = m, now
 
     def on_health(self, payload: bytes, now: float) -> None:
-        try:
-            m = decode_health(payload)
-        except FleetDecodeError as e:
-            with self._lock:
-                self.bad[f"health.{e.reason}"] += 1
+        m = self._decoded("health", decode_health, payload)
+        if m is None:
             return
         with self._lock:
             v = self._v.setdefault(m.vehicle, _Vehicle())

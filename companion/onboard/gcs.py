@@ -60,17 +60,12 @@ from companion.onboard.status import LimitedWarnings
 log = logging.getLogger("companion.onboard.gcs")
 
 M = mavlink
-HANDLED = frozenset(
-    {
-        M.MAVLINK_MSG_ID_PARAM_REQUEST_LIST,
-        M.MAVLINK_MSG_ID_PARAM_REQUEST_READ,
-        M.MAVLINK_MSG_ID_PARAM_SET,
-        M.MAVLINK_MSG_ID_COMMAND_LONG,
-        M.MAVLINK_MSG_ID_COMMAND_INT,
-        M.MAVLINK_MSG_ID_FILE_TRANSFER_PROTOCOL,
-        M.MAVLINK_MSG_ID_SETUP_SIGNING,
-    }
-)
+# The requests we answer (when addressed to us), by message id
+HANDLED = frozenset({
+    M.MAVLINK_MSG_ID_PARAM_REQUEST_LIST, M.MAVLINK_MSG_ID_PARAM_REQUEST_READ, M.MAVLINK_MSG_ID_PARAM_SET,
+    M.MAVLINK_MSG_ID_COMMAND_LONG, M.MAVLINK_MSG_ID_COMMAND_INT, M.MAVLINK_MSG_ID_FILE_TRANSFER_PROTOCOL,
+    M.MAVLINK_MSG_ID_SETUP_SIGNING,
+})  # fmt: skip
 # A verdict of the ground-station link's signature check → its counter
 _RX_VERDICT = {"signed": Gcs.RX_SIGNED, "unsigned_allowed": Gcs.RX_UNSIGNED_ALLOWED,
                "unsigned": Gcs.RX_REJECTED_UNSIGNED, "bad_signature": Gcs.RX_REJECTED_BAD_SIGNATURE,

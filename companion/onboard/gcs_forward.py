@@ -18,14 +18,8 @@ log = logging.getLogger("companion.onboard.gcs")
 
 M = mavlink
 # What the ground station is given first within the byte budget, whoever sent it.
-PRIORITY = frozenset(
-    {
-        M.MAVLINK_MSG_ID_HEARTBEAT,
-        M.MAVLINK_MSG_ID_STATUSTEXT,
-        M.MAVLINK_MSG_ID_PARAM_VALUE,
-        M.MAVLINK_MSG_ID_COMMAND_ACK,
-    }
-)
+PRIORITY = frozenset({M.MAVLINK_MSG_ID_HEARTBEAT, M.MAVLINK_MSG_ID_STATUSTEXT, M.MAVLINK_MSG_ID_PARAM_VALUE,
+                      M.MAVLINK_MSG_ID_COMMAND_ACK})  # fmt: skip
 FORWARD_SHARE = 0.75  # of gcs.max_bytes_per_s, at most, for forwarded frames outside PRIORITY
 # Ours for the autopilot only: its replies are not forwarded either.
 AUTOPILOT_ONLY = frozenset({M.MAVLINK_MSG_ID_COMMAND_LONG, M.MAVLINK_MSG_ID_COMMAND_INT})

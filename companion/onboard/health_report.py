@@ -50,7 +50,7 @@ class HealthReport:
         c, nc = svc.counters, svc.nav.counters
         f = svc.nav.filter
         rates = self.rates_hz(now)
-        lat = sorted(svc.latency_ms)
+        lat = sorted(svc.clock.latency_ms)
         return Snapshot(
             link_up=svc.link_up,
             autopilot_heard=svc.target_system is not None,
@@ -86,12 +86,12 @@ class HealthReport:
             "service": dict(svc.counters),
             "navigator": dict(svc.nav.counters),
             "imu_rate_hz": self.rates_hz(now)["imu"],
-            "imu_message": {"name": svc.ingest.message, "chosen_by": svc.imu_chosen_by},
+            "imu_message": {"name": svc.ingest.message, "chosen_by": svc.imu.chosen_by},
             "output_rates_hz": {k: v for k, v in self.rates_hz(now).items() if k != "imu"},
             # Host seconds since the last of each (None: never, or a replay)
             "ages_s": self.ages_s(now) if live else None,
-            "latency_ms": _stats(svc.latency_ms),
-            "processing_ms": _stats(svc.processing_ms),
+            "latency_ms": _stats(svc.clock.latency_ms),
+            "processing_ms": _stats(svc.clock.processing_ms),
             "reset_counter": svc.nav.reset_counter,
             "kernel": kernel.STATUS,  # "numba <version>", or "python: <why the compiled one is not in use>"
             "initialized": svc.nav.initialized,
@@ -100,7 +100,7 @@ class HealthReport:
             # Host seconds the IMU has been silent beyond imu.timeout_s (autopilot off?), else None
             "imu_silent_s": svc.imu_silent_s(now) if live else None,
             "sd_yaw_deg": None if est is None else math.degrees(float(est.sd_euler_rad[2])),
-            "vision_latency_ms": _stats(svc.vision_latency_ms),
+            "vision_latency_ms": _stats(svc.clock.vision_latency_ms),
             "vision_active": self.vision_active(),
             "imu_dropped": imu_dropped(svc.counters, svc.nav.counters),
             "aid_sources": {
@@ -168,7 +168,7 @@ class HealthReport:
             age = ages[key]
             return f" (last {age_text(age)})" if age is not None and age > stale else ""
 
-        lat = f"{np.median(svc.latency_ms):.1f}ms" if svc.latency_ms else "-"
+        lat = f"{np.median(svc.clock.latency_ms):.1f}ms" if svc.clock.latency_ms else "-"
         parts = [
             f"imu {rates['imu']:.0f}Hz rx {nc[Nav.IMU_RECEIVED]} drop {imu_dropped(c, nc)}{since('imu')}",
             f"gps fused {nc[Nav.GPS_POS_FUSED]} rej {gps_rejected(c, nc)}",
@@ -204,8 +204,8 @@ class HealthReport:
         if cfg.zenoh.enabled and not svc.zenoh_open:
             return False, False, "Zenoh session not open (see the log)"
         ours = svc.ingest.message
-        if svc.imu_instead is not None:
-            ours += f" ({svc.imu_instead} arrives instead: see imu.message)"
+        if svc.imu.instead is not None:
+            ours += f" ({svc.imu.instead} arrives instead: see imu.message)"
         if not math.isfinite(now - svc.last_imu_host):
             return True, True, f"autopilot heard, waiting for {ours}{link}"
         silent = svc.imu_silent_s(now)

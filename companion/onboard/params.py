@@ -63,37 +63,43 @@ _SWITCH = Spec(0, 1)  # booleans in the configuration, INT32 0/1 here
 
 
 # Index order is the PARAM_VALUE param_index; append only, so that ground stations' caches stay meaningful.
-PARAMS: tuple[ParamDef, ...] = (
-    ParamDef("CMP_GYR_NSD", "filter.imu.gyro_noise_rps_per_sqrt_hz", REAL32, True,
-             "gyro white-noise density"),
-    ParamDef("CMP_ACC_NSD", "filter.imu.accel_noise_mps2_per_sqrt_hz", REAL32, True,
-             "accelerometer white-noise density"),
-    ParamDef("CMP_GYR_BRW", "filter.imu.gyro_bias_rw_rps_per_sqrt_s", REAL32, True,
-             "gyro bias random walk"),
-    ParamDef("CMP_ACC_BRW", "filter.imu.accel_bias_rw_mps2_per_sqrt_s", REAL32, True,
-             "accelerometer bias random walk"),
-    ParamDef("CMP_GPS_GATE", "filter.gps.gate_prob", REAL32, True,
-             "χ² gate of GPS position and velocity"),
-    ParamDef("CMP_GPS_DELAY", "gps.epoch_delay_s", REAL32, True,
-             "assumed age of UNIX-stamped fixes on arrival"),
-    ParamDef("CMP_GPS_HZ", "gps.rate_hz", REAL32, True,
-             "GPS_RAW_INT rate requested (re-requested every request_interval_s)"),
-    ParamDef("CMP_VIS_EN", "filter.vision.enabled", INT32, True, "fuse camera tracks (1) or not (0)"),
-    ParamDef("CMP_VIS_GATE", "filter.vision.gate_prob", REAL32, True,
-             "χ² gate of the vision update"),
-    ParamDef("CMP_VIS_NSCL", "filter.vision.sigma_scale", REAL32, True,
-             "factor on the trackers' pixel noise"),
-    ParamDef("CMP_VIS_MININL", "filter.vision.min_inliers", INT32, True,
-             "fewest RANSAC inliers for a vision update"),
-    ParamDef("CMP_ATT_HZ", "outputs.attitude_hz", REAL32, True, "ATTITUDE rate (sensor time)"),
-    ParamDef("CMP_VPE_HZ", "outputs.vision_position_hz", REAL32, True,
-             "VISION_POSITION/SPEED_ESTIMATE (and ODOMETRY) rate"),
-    ParamDef("CMP_ODOM_EN", "outputs.odometry", INT32, True, "also send ODOMETRY"),
-    ParamDef("CMP_NVAL_HZ", "diagnostics.named_value_hz", REAL32, True,
-             "NAMED_VALUE_FLOAT diagnostics rate, 0 = off"),
-    ParamDef("CMP_IMU_HZ", "imu.rate_hz", REAL32, False,
-             "IMU rate requested from the autopilot (the IMU adapter is built with it at start)"),
-)  # fmt: skip
+# One row a parameter: name, the configuration field it sets, type, "live" or from the next "start", what it is
+# (an indented line goes on with the text above it).
+_TABLE = """
+CMP_GYR_NSD    filter.imu.gyro_noise_rps_per_sqrt_hz      REAL32 live    gyro white-noise density
+CMP_ACC_NSD    filter.imu.accel_noise_mps2_per_sqrt_hz    REAL32 live    accelerometer white-noise density
+CMP_GYR_BRW    filter.imu.gyro_bias_rw_rps_per_sqrt_s     REAL32 live    gyro bias random walk
+CMP_ACC_BRW    filter.imu.accel_bias_rw_mps2_per_sqrt_s   REAL32 live    accelerometer bias random walk
+CMP_GPS_GATE   filter.gps.gate_prob                       REAL32 live    χ² gate of GPS position and velocity
+CMP_GPS_DELAY  gps.epoch_delay_s                          REAL32 live    assumed age of UNIX-stamped fixes on arrival
+CMP_GPS_HZ     gps.rate_hz                                REAL32 live    GPS_RAW_INT rate requested
+                                                                         (re-requested every request_interval_s)
+CMP_VIS_EN     filter.vision.enabled                      INT32  live    fuse camera tracks (1) or not (0)
+CMP_VIS_GATE   filter.vision.gate_prob                    REAL32 live    χ² gate of the vision update
+CMP_VIS_NSCL   filter.vision.sigma_scale                  REAL32 live    factor on the trackers' pixel noise
+CMP_VIS_MININL filter.vision.min_inliers                  INT32  live    fewest RANSAC inliers for a vision update
+CMP_ATT_HZ     outputs.attitude_hz                        REAL32 live    ATTITUDE rate (sensor time)
+CMP_VPE_HZ     outputs.vision_position_hz                 REAL32 live    VISION_POSITION/SPEED_ESTIMATE
+                                                                         (and ODOMETRY) rate
+CMP_ODOM_EN    outputs.odometry                           INT32  live    also send ODOMETRY
+CMP_NVAL_HZ    diagnostics.named_value_hz                 REAL32 live    NAMED_VALUE_FLOAT diagnostics rate, 0 = off
+CMP_IMU_HZ     imu.rate_hz                                REAL32 start   IMU rate requested from the autopilot
+                                                                         (the IMU adapter is built with it at start)
+"""
+
+
+def _rows(table: str) -> tuple[ParamDef, ...]:
+    types = {"REAL32": REAL32, "INT32": INT32}
+    rows: list[list[str]] = []
+    for line in table.strip("\n").splitlines():
+        if line.startswith(" "):
+            rows[-1][4] += " " + line.strip()
+        else:
+            rows.append(line.split(maxsplit=4))
+    return tuple(ParamDef(n, path, types[k], {"live": True, "start": False}[w], doc) for n, path, k, w, doc in rows)
+
+
+PARAMS: tuple[ParamDef, ...] = _rows(_TABLE)
 BY_NAME = {p.name: p for p in PARAMS}
 assert all(len(p.name) <= 16 for p in PARAMS) and len(BY_NAME) == len(PARAMS)
 assert all(p.path in SCHEMA or p.type == INT32 for p in PARAMS)  # only the switches lack a schema entry

@@ -111,14 +111,6 @@ class CompanionService:
         return self.imu.ingest
 
     @property
-    def imu_chosen_by(self) -> str:
-        return self.imu.chosen_by
-
-    @property
-    def imu_instead(self) -> str | None:
-        return self.imu.instead
-
-    @property
     def conn(self):
         """The autopilot connection (``link.conn``)."""
         return self.link.conn
@@ -131,18 +123,6 @@ class CompanionService:
     @loop.setter
     def loop(self, loop) -> None:
         self.link.loop = self.tracks.loop = loop
-
-    @property
-    def latency_ms(self):
-        return self.clock.latency_ms
-
-    @property
-    def processing_ms(self):
-        return self.clock.processing_ms
-
-    @property
-    def vision_latency_ms(self):
-        return self.clock.vision_latency_ms
 
     @property
     def link_up(self) -> bool:
