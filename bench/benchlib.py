@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import argparse
 import contextlib
 import os
+import platform
 import subprocess
 import sys
 import time
@@ -26,6 +28,20 @@ def timed(fn: Callable[[], object], repeat: int = 1) -> dict[str, float]:
         wall = min(wall, time.perf_counter() - t0)
         cpu = min(cpu, time.process_time() - c0)
     return {"wall_s": wall, "cpu_s": cpu}
+
+
+def bench_parser(doc: str, repeat: int = 3, repeat_help: str = "best of this many runs") -> argparse.ArgumentParser:
+    """The command line of a bench script: described by its docstring's first line, with ``--repeat``."""
+    ap = argparse.ArgumentParser(description=doc.splitlines()[0])
+    ap.add_argument("--repeat", type=int, default=repeat, help=f"{repeat_help} (default {repeat})")
+    return ap
+
+
+def machine_line() -> str:
+    """What the figures were measured on, and how loaded it was (the machine may be shared)."""
+    proc = f" {platform.processor()}" if platform.processor() else ""
+    return (f"machine: {platform.machine()}{proc} python {platform.python_version()}, "
+            f"load average {os.getloadavg()[0]:.1f}")  # fmt: skip
 
 
 def rates(n: int, t: dict[str, float]) -> dict[str, float]:

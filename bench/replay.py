@@ -11,9 +11,7 @@ one-core figure.
 
 from __future__ import annotations
 
-import argparse
 import os
-import platform
 import struct
 import sys
 import tempfile
@@ -22,7 +20,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # as `companion` sets it (companion/cli.py), before numpy loads
 
-from benchlib import rates, timed
+from benchlib import bench_parser, machine_line, rates, timed
 
 
 def _simulation(minutes: float):
@@ -124,13 +122,12 @@ def bench(minutes: float = 10.0, repeat: int = 3) -> dict:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = bench_parser(__doc__)
     ap.add_argument("--minutes", type=float, default=10.0)
-    ap.add_argument("--repeat", type=int, default=3, help="best of this many runs (default 3)")
     a = ap.parse_args()
     r = bench(a.minutes, a.repeat)
     rp, nv = r["replay"], r["navigator"]
-    print(f"machine: {platform.machine()} python {platform.python_version()}, load average {os.getloadavg()[0]:.1f}")
+    print(machine_line())
     print(f"tlog: {a.minutes:.0f} min, {r['samples']} RAW_IMU at 100 Hz, {r['gps_fixes']} GPS fixes")
     print(f"IMU samples per second, best of {r['repeat']}   wall clock   per CPU second (one core: the bar's measure)")
     print(f"companion replay (parse, adapters, service, filter): {rp['per_s']:9.0f}   {rp['per_cpu_s']:9.0f}")

@@ -10,16 +10,14 @@ this (single-threaded) process; :func:`core` returns them as a dict (``bench/sui
 
 from __future__ import annotations
 
-import argparse
 import os
-import platform
 import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # as `companion` sets it (companion/cli.py), before numpy loads
 
-from benchlib import rates, timed
+from benchlib import bench_parser, machine_line, rates, timed
 
 
 def core(repeat: int = 3, duration_s: float = 60.0) -> dict:
@@ -79,13 +77,12 @@ def core(repeat: int = 3, duration_s: float = 60.0) -> dict:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--repeat", type=int, default=3)
+    ap = bench_parser(__doc__)
     ap.add_argument("--duration", type=float, default=60.0, help="seconds of the paper scenario (100 Hz IMU)")
     a = ap.parse_args()
     r = core(a.repeat, a.duration)
     m, nav, fp = r["mechanization"], r["navigator_imu_path"], r["filterpy_predict"]
-    print(f"machine: {platform.machine()} {platform.processor() or ''} python {platform.python_version()}")
+    print(machine_line())
     print(f"IMU samples: {r['samples']} (paper scenario, 100 Hz, {a.duration:.0f} s), best of {a.repeat}")
     print("                                      samples/s (wall)   per CPU second")
     print(f"  strapdown mechanization only        {m['per_s']:10.0f}       {m['per_cpu_s']:10.0f}")

@@ -16,11 +16,9 @@ return dicts (``bench/suite.py``).
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import json
 import os
-import platform
 import socket
 import subprocess
 import sys
@@ -31,7 +29,18 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # as `companion` sets it (companion/cli.py), before numpy loads
 
-from benchlib import console, free_port, proc_cpu_s, proc_rss_mb, process, rates, timed, wait_started
+from benchlib import (
+    bench_parser,
+    console,
+    free_port,
+    machine_line,
+    proc_cpu_s,
+    proc_rss_mb,
+    process,
+    rates,
+    timed,
+    wait_started,
+)
 
 
 def throughput(repeat: int = 3, duration_s: float = 60.0) -> dict:
@@ -193,14 +202,13 @@ def resources(
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = bench_parser(__doc__, repeat_help="throughput: best of this many")
     ap.add_argument("--latency-seconds", type=float, default=20.0)
-    ap.add_argument("--repeat", type=int, default=3, help="throughput: best of this many")
     ap.add_argument("--resources-seconds", type=float, default=0.0, help="> 0: CPU/RSS of companion run this long")
     a = ap.parse_args()
     r = throughput(a.repeat)
     sv, nv, po = r["service"], r["navigator"], r["parse_only"]
-    print(f"machine: {platform.machine()} python {platform.python_version()}, load average {os.getloadavg()[0]:.1f}")
+    print(machine_line())
     print(f"IMU samples/s, best of {a.repeat}                             wall clock   per CPU second")
     print(f"ingest + filter (parse, adapter, navigator, outputs): {sv['per_s']:9.0f}   {sv['per_cpu_s']:9.0f}")
     print(f"navigator alone on the same samples (baseline):       {nv['per_s']:9.0f}   {nv['per_cpu_s']:9.0f}"

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from companion.camera.config import load_camera_config
-from companion.onboard.config import ConfigError
+
+from .config_util import config_error
 
 SHIPPED = Path(__file__).resolve().parents[1] / "config" / "camera.toml"
 
@@ -74,11 +75,7 @@ def test_every_key_is_documented_with_a_comment() -> None:
     ],
 )
 def test_bad_config_names_the_key(tmp_path: Path, text: str, fragment: str) -> None:
-    p = tmp_path / "c.toml"
-    p.write_text(text)
-    with pytest.raises(ConfigError) as e:
-        load_camera_config(p)
-    assert fragment in str(e.value)
+    assert fragment in config_error(tmp_path, text, load_camera_config)
 
 
 def test_euroc_style_config_loads(tmp_path: Path) -> None:

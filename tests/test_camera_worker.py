@@ -12,7 +12,7 @@ import socket
 import subprocess
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 
 import cv2
@@ -27,7 +27,7 @@ from companion.camera.sources import CaptureSource, Frame, FrameSource, LatestQu
 from companion.camera.worker import CameraWorker
 from companion.nav.types import TrackFrame
 
-from .e2e_util import BIN, free_port, process
+from .e2e_util import BIN, free_port, process, wait_until
 
 W, H = 640, 480
 N_FRAMES = 120
@@ -101,15 +101,6 @@ def listener() -> Iterator[Listener]:
         lst.close()
 
 
-def wait_for(cond: Callable[[], bool], timeout: float) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if cond():
-            return True
-        time.sleep(0.01)
-    return cond()
-
-
 def stop(p: subprocess.Popen, sig: int = signal.SIGTERM) -> float:
     """Signal the process; the seconds it took to exit with status 0."""
     t = time.monotonic()
@@ -131,7 +122,7 @@ def test_dir_source_publishes_one_valid_message_per_frame(image_dir: Path, tmp_p
         process(camera("--source", f"dir:{image_dir}", "--connect", lst.endpoint, "--wait-subscriber", "10"), log) as p,
     ):
         assert p.wait(timeout=30) == 0  # the source ends, the worker exits by itself
-        assert wait_for(lambda: lst.count() == N_FRAMES, 2.0), lst.count()
+        assert wait_until(lambda: lst.count() == N_FRAMES, 2.0), lst.count()
     text = log.read_text()
     assert "Traceback" not in text and f"frames in {N_FRAMES} out {N_FRAMES}" in text
     times = [round(f.time_s * 1e6) for f in lst.frames]
@@ -156,13 +147,13 @@ def test_reconnects_after_the_service_side_restarts_and_stops_on_sigterm(image_d
             log,
         ) as p,
     ):
-        assert wait_for(lambda: lst.count() >= 5, 10.0)
+        assert wait_until(lambda: lst.count() >= 5, 10.0)
         lst.close()  # the service restarts: its session goes away and comes back on the same port
         time.sleep(0.3)
         before = lst.count()
         lst.open()
         t = time.monotonic()
-        assert wait_for(lambda: lst.count() > before + 3, 8.0), "no tracks after the subscriber side restarted"
+        assert wait_until(lambda: lst.count() > before + 3, 8.0), "no tracks after the subscriber side restarted"
         print(f"\ntracks again {time.monotonic() - t:.2f} s after the restart")
         assert p.poll() is None
         assert stop(p, signal.SIGTERM) < 3.0
@@ -179,12 +170,12 @@ def test_sim_frames_come_back_as_tracks_with_their_time(tmp_path: Path) -> None:
         assert lst.session is not None
         pub = lst.session.declare_publisher(image_key("uav1"))
         with process(camera("--source", "sim", "--connect", lst.endpoint), log) as p:
-            assert wait_for(lambda: pub.matching_status.matching, 10.0), "the worker never subscribed to images"
+            assert wait_until(lambda: pub.matching_status.matching, 10.0), "the worker never subscribed to images"
             sent = [1_000_000 + 100_000 * i for i in range(8)]
             for i, t_usec in enumerate(sent):
                 pub.put(encode_image(t_usec, i, scene(i)))
                 time.sleep(0.05)
-            wait_for(lambda: lst.count() >= len(sent), 5.0)
+            wait_until(lambda: lst.count() >= len(sent), 5.0)
             assert stop(p, signal.SIGINT) < 3.0
         pub.undeclare()
     got = [round(f.time_s * 1e6) for f in lst.frames]

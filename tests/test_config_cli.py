@@ -12,8 +12,9 @@ from pathlib import Path
 
 import pytest
 
-from companion.onboard.config import ConfigError, load_config
+from companion.onboard.config import load_config
 
+from .config_util import config_error
 from .e2e_util import BIN, free_port
 
 
@@ -56,11 +57,8 @@ def test_shipped_config_loads_and_matches_builtin_defaults() -> None:
     ],
 )
 def test_bad_config_names_the_key(tmp_path: Path, text: str, fragment: str) -> None:
-    p = tmp_path / "c.toml"
-    p.write_text(text)
-    with pytest.raises(ConfigError) as e:
-        load_config(p)
-    assert fragment in str(e.value) or "Expected" in str(e.value) or "Invalid" in str(e.value)
+    msg = config_error(tmp_path, text, load_config)
+    assert fragment in msg or "Expected" in msg or "Invalid" in msg
 
 
 def test_config_overrides_apply(tmp_path: Path) -> None:

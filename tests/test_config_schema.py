@@ -16,6 +16,7 @@ from companion.onboard.config import ConfigError, ServiceConfig, config_from_dic
 from companion.onboard.config_schema import SCHEMA
 from companion.onboard.params import PARAMS, load_persisted, normalize
 
+from .config_util import config_error
 from .e2e_util import BIN, free_port
 
 
@@ -49,11 +50,7 @@ def test_every_numeric_key_has_a_spec() -> None:
     ],
 )
 def test_bad_value_refused_naming_the_key(tmp_path: Path, text: str, key: str) -> None:
-    p = tmp_path / "c.toml"
-    p.write_text(text)
-    with pytest.raises(ConfigError) as e:
-        load_config(p)
-    msg = str(e.value)
+    msg = config_error(tmp_path, text, load_config)
     assert f"'{key}'" in msg and "\n" not in msg and len(msg) < 200, msg
 
 
@@ -66,7 +63,7 @@ def test_rotation_close_to_orthonormal_accepted() -> None:
 def test_parameter_ranges_are_the_loader_ranges(p) -> None:
     """At each end of a parameter's range and just beyond it, the loader and PARAM_SET's check say the same."""
     *parents, leaf = p.path.split(".")
-    lo, hi = p.lo, p.hi
+    lo, hi = p.spec.lo, p.spec.hi
     step = 1 if isinstance(lo, int) and isinstance(hi, int) else max(abs(hi), abs(lo), 1e-6) * 1e-3
     for value, ok in ((lo, True), (hi, True), (lo - step, False), (hi + step, False)):
         if isinstance(getattr(_sub(ServiceConfig(), parents), leaf), bool):

@@ -17,6 +17,11 @@ def _scene(rng: np.random.Generator, T: np.ndarray, rv: np.ndarray, n: int = 60)
     return X1[:, :2] / X1[:, 2:], X2[:, :2] / X2[:, 2:], R_c
 
 
+def _noisy(rng: np.random.Generator, m1: np.ndarray, m2: np.ndarray, sigma: float) -> tuple[np.ndarray, np.ndarray]:
+    """Both views' normalized points with white pixel noise of ``sigma`` added."""
+    return m1 + rng.normal(0, sigma, m1.shape), m2 + rng.normal(0, sigma, m2.shape)
+
+
 @pytest.mark.parametrize("seed", range(5))
 def test_noiseless_recovers_direction(seed: int) -> None:
     rng = np.random.default_rng(seed)
@@ -51,8 +56,7 @@ def test_noise_and_covariance_consistent(baseline: float) -> None:
     sigma = 2.0 / 879.0
     nees = []
     for k in range(300):
-        n1 = m1 + rng.normal(0, sigma, m1.shape)
-        n2 = m2 + rng.normal(0, sigma, m2.shape)
+        n1, n2 = _noisy(rng, m1, m2, sigma)
         sol = solve_translation(n1, n2, R_c, sigma, np.random.default_rng(k))
         assert sol.ok
         e = sol.uv_T - T[:2] / T[2]
@@ -78,8 +82,7 @@ def test_zero_baseline_refused() -> None:
     rng = np.random.default_rng(2)
     m1, m2, R_c = _scene(rng, np.array([0.0, 0.0, 1e-6]), np.array([0.0, 0.01, 0.0]))
     sigma = 1.0 / 450
-    m1 = m1 + rng.normal(0, sigma, m1.shape)
-    m2 = m2 + rng.normal(0, sigma, m2.shape)
+    m1, m2 = _noisy(rng, m1, m2, sigma)
     sol = solve_translation(m1, m2, R_c, sigma, np.random.default_rng(0))
     assert not sol.ok and sol.reason == "low_parallax"
 
@@ -129,8 +132,7 @@ def test_joint_refinement_covariance_consistent() -> None:
     sigma = 2.0 / 879.0
     nees = []
     for k in range(200):
-        n1 = m1 + rng.normal(0, sigma, m1.shape)
-        n2 = m2 + rng.normal(0, sigma, m2.shape)
+        n1, n2 = _noisy(rng, m1, m2, sigma)
         start = solve_translation(n1, n2, R_c, sigma, np.random.default_rng(k))
         sol = refine_motion(n1, n2, R_c, sigma, start)
         assert sol.ok
@@ -159,8 +161,7 @@ def test_sampson_jacobian_matches_finite_differences() -> None:
     T = np.array([1.5, -0.8, 5.0])  # well off the optical axis, where ∂σ/∂p is largest
     m1, m2, R0 = _scene(rng, T, np.array([0.01, -0.02, 0.03]), n=40)
     sigma = 2e-3
-    m1 = m1 + rng.normal(0, sigma, m1.shape)
-    m2 = m2 + rng.normal(0, sigma, m2.shape)
+    m1, m2 = _noisy(rng, m1, m2, sigma)
     a = np.column_stack([m1, np.ones(len(m1))])
     h2 = np.column_stack([m2, np.ones(len(m2))])
 

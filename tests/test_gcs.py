@@ -145,7 +145,7 @@ def _health(path: Path) -> dict:
 def test_param_table_encoding_and_ranges() -> None:
     assert all(len(p.name) <= 16 for p in PARAMS) and len(PARAMS) <= 16
     for p in PARAMS:
-        assert p.type in (REAL32, INT32) and p.lo <= p.hi
+        assert p.type in (REAL32, INT32) and p.spec.lo <= p.spec.hi
     vis = BY_NAME["CMP_VIS_EN"]
     # INT32 both ways: ArduPilot's C cast (the integer as a float), PX4's bytewise (the integer's bytes)
     assert encode(vis, 1, bytewise=False) == 1.0
@@ -295,7 +295,7 @@ def _flying_service(cfg, conn=None):
     ap = _Autopilot(svc)
     ap.feed_bytes(ap.frame(_heartbeat()))
     for _t, kind, x in simulate(make_scenario("paper", duration_s=8.0), 0, camera=False).events():
-        ap.feed_bytes(ap.raw_imu(x) if kind == 0 else ap.gps(x))
+        ap.feed(kind, x)
     assert svc.nav.filter is not None
     return svc, ap
 
@@ -1050,7 +1050,7 @@ def test_ground_station_link_fits_a_radio(tmp_path: Path) -> None:
     next_s, n_texts = 1.0, 0
     for t, kind, x in simulate(make_scenario("paper", duration_s=12.0), 0, camera=False).events():
         now[0] = t
-        ap.feed_bytes(ap.raw_imu(x) if kind == 0 else ap.gps(x))
+        ap.feed(kind, x)
         if kind == 0:
             flood = [M.MAVLink_system_time_message(round(t * 1e6), round(t * 1e3)) for _ in range(4)]
             ap.feed_bytes(b"".join(ap.frame(m) for m in flood))

@@ -26,7 +26,7 @@ def _fly(monkeypatch, duration: float = 12.0):
     svc, conn, ap, sim = _gps_ins_service(duration)
     for t, kind, x in sim.events():
         clock.ns = round((1000.0 + t) * 1e9)
-        ap.feed_bytes(ap.raw_imu(x) if kind == 0 else ap.gps(x))
+        ap.feed(kind, x)
     return svc, conn, ap, clock
 
 
@@ -125,7 +125,7 @@ def test_ground_station_listens_to_aid_records_without_replacing_the_services_si
     assert svc.status_sink == mine.append
     svc.ground = None  # the service is not routing through it: only the aid-record interface is under test
     for _, kind, x in sim.events():
-        ap.feed_bytes(ap.raw_imu(x) if kind == 0 else ap.gps(x))
+        ap.feed(kind, x)
     assert mine and heard == mine
 
 

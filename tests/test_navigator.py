@@ -70,25 +70,24 @@ def _index_after_imu(stream: tuple[Event, ...], t: float) -> int:
     raise AssertionError(f"no IMU sample at {t}")
 
 
+def _at(items: Iterable, t: float):
+    """The item of ``items`` stamped ``t`` (its ``time_s``)."""
+    found = next((x for x in items if abs(x.time_s - t) < 1e-9), None)
+    if found is None:
+        raise AssertionError(t)
+    return found
+
+
 def _imu_at(t: float) -> ImuSample:
-    for s in _sim().imu:
-        if abs(s.time_s - t) < 1e-9:
-            return s
-    raise AssertionError(t)
+    return _at(_sim().imu, t)
 
 
 def _gps_at(t: float) -> GpsFix:
-    for _, f in _sim().gps:
-        if abs(f.time_s - t) < 1e-9:
-            return f
-    raise AssertionError(t)
+    return _at((f for _, f in _sim().gps), t)
 
 
 def _frame_at(t: float) -> TrackFrame:
-    for f in _sim().frames:
-        if abs(f.time_s - t) < 1e-9:
-            return f
-    raise AssertionError(t)
+    return _at(_sim().frames, t)
 
 
 def _as_state(e: Estimate) -> NavState:

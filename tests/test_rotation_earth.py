@@ -297,12 +297,16 @@ def test_gravity_partials_wrong_term_is_detected() -> None:
     assert abs(without_h_term - fd) > 1e-8 > abs(dg_dlat - fd)
 
 
+def _place(rng: np.random.Generator, lat_max_deg: float, alt_lo_m: float, alt_hi_m: float) -> tuple[float, ...]:
+    """A random place: latitude within ±``lat_max_deg``, any longitude [rad], altitude in the range [m]."""
+    lat = math.radians(rng.uniform(-lat_max_deg, lat_max_deg))
+    return lat, math.radians(rng.uniform(-180, 180)), rng.uniform(alt_lo_m, alt_hi_m)
+
+
 def test_geodetic_ecef_ned_round_trips() -> None:
     rng = np.random.default_rng(10)
     for _ in range(100):
-        lat = math.radians(rng.uniform(-89.99, 89.99))
-        lon = math.radians(rng.uniform(-180, 180))
-        alt = rng.uniform(-400, 20000)
+        lat, lon, alt = _place(rng, 89.99, -400, 20000)
         r = earth.geodetic_to_ecef(lat, lon, alt)
         lat2, lon2, alt2 = earth.ecef_to_geodetic(r)
         assert abs(lat2 - lat) < 1e-12 and abs(_wrap(lon2 - lon)) < 1e-12 and abs(alt2 - alt) < 1e-6
@@ -355,9 +359,7 @@ def test_earth_rate_is_the_polar_axis_in_ned() -> None:
 def test_ned_offset_and_displace_are_inverse() -> None:
     rng = np.random.default_rng(12)
     for _ in range(200):
-        lat = math.radians(rng.uniform(-85, 85))
-        lon = math.radians(rng.uniform(-180, 180))
-        alt = rng.uniform(-100, 5000)
+        lat, lon, alt = _place(rng, 85, -100, 5000)
         d = rng.normal(0, 200, 3)
         p = earth.displace(lat, lon, alt, d)
         np.testing.assert_allclose(earth.ned_offset(*p, lat, lon, alt), d, atol=1e-7)

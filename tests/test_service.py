@@ -59,6 +59,21 @@ class _Autopilot:
         t = round(fix.time_s * 1e6)
         return self.frame(gps_raw_int(self.enc, t, fix) if fix_type >= 3 else gps_nofix(self.enc, t))
 
+    def feed(self, kind: int, x) -> None:
+        """One simulator event (``kind`` 0: an IMU sample, else a GPS fix) as its MAVLink frame."""
+        self.feed_bytes(self.raw_imu(x) if kind == 0 else self.gps(x))
+
+
+def _service(cfg=None) -> tuple[CompanionService, _Autopilot]:
+    """A service (``cfg``, the defaults when None) over an in-memory link and the test autopilot feeding it."""
+    svc = CompanionService(load_config(None) if cfg is None else cfg, _Conn())
+    return svc, _Autopilot(svc)
+
+
+def _paper(duration_s: float, seed: int):
+    """The paper flight without its camera."""
+    return simulate(make_scenario("paper", duration_s=duration_s), seed, camera=False)
+
 
 def _gps_ins_service(duration: float):
     """A GPS/INS service (vision off) over an in-memory link, its test autopilot already heard (an ArduPilot
@@ -147,13 +162,11 @@ def test_bad_input_counted_not_fatal() -> None:
 
 
 def test_backward_time_jump_resets() -> None:
-    cfg = load_config(None)
-    svc = CompanionService(cfg, _Conn())
-    ap = _Autopilot(svc)
-    sim = simulate(make_scenario("paper", duration_s=12.0), 1, camera=False)
+    svc, ap = _service()
+    sim = _paper(12.0, 1)
     ev = sim.events()
     for _, kind, x in ev:
-        ap.feed_bytes(ap.raw_imu(x) if kind == 0 else ap.gps(x))
+        ap.feed(kind, x)
     assert svc.nav.initialized
     # Reboot: boot time starts again near zero.
     for k, s in enumerate(sim.imu[:300]):
@@ -177,7 +190,7 @@ def test_timesync_answered_on_the_autopilot_clock() -> None:
 
     ap.feed_bytes(ap.frame(mavlink.MAVLink_timesync_message(0, 123456789)))
     assert replies() == [] and svc.counters["timesync.no_clock"] == 1
-    sim = simulate(make_scenario("paper", duration_s=2.0), 0, camera=False)
+    sim = _paper(2.0, 0)
     last_t = 0.0
     for t, kind, x in sim.events():
         if kind == 0:
@@ -204,37 +217,34 @@ def test_latency_counts_time_queued_before_the_service_reads(monkeypatch) -> Non
     monkeypatch.setattr(host_clock_module, "time", clock)
     cfg = load_config(None)
     cfg.filter.vision.enabled = False
-    svc = CompanionService(cfg, _Conn())
-    ap = _Autopilot(svc)
+    svc, ap = _service(cfg)
     boot_s = 1000.0  # host time of the autopilot's boot
-    for t, kind, x in simulate(make_scenario("paper", duration_s=30.0), 0, camera=False).events():
+    for t, kind, x in _paper(30.0, 0).events():
         arrival = 22.0 if 20.0 <= t < 22.0 else t  # sensor time 20–22 s read in one burst at 22 s
         clock.ns = round((boot_s + arrival + 0.0005) * 1e9)
-        ap.feed_bytes(ap.raw_imu(x) if kind == 0 else ap.gps(x))
+        ap.feed(kind, x)
     assert max(svc.clock.latency_ms) == pytest.approx(2000.0, abs=25.0)  # the first queued ATTITUDE waited 2 s
     h = svc.health()
     assert h["processing_ms"]["p99"] == 0.0  # read → sent: no host time passes in this test
     assert h["latency_ms"]["median"] == pytest.approx(0.0, abs=0.01) and h["latency_ms"]["p99"] > 500.0
     # a reboot: boot time starts again near zero, 31 s later on the host
     svc.clock.latency_ms.clear()
-    for t, kind, x in simulate(make_scenario("paper", duration_s=15.0), 1, camera=False).events():
+    for t, kind, x in _paper(15.0, 1).events():
         clock.ns = round((boot_s + 31.0 + t + 0.0005) * 1e9)
-        ap.feed_bytes(ap.raw_imu(x) if kind == 0 else ap.gps(x))
+        ap.feed(kind, x)
     assert svc.nav.reset_counter == 1 and len(svc.clock.latency_ms) > 100
     assert max(svc.clock.latency_ms) == pytest.approx(0.0, abs=0.01)
 
 
 def test_gps_lost_and_regained_announced() -> None:
-    cfg = load_config(None)
-    svc = CompanionService(cfg, _Conn())
-    ap = _Autopilot(svc)
-    sim = simulate(make_scenario("paper", duration_s=25.0), 2, camera=False)
+    svc, ap = _service()
+    sim = _paper(25.0, 2)
     ev = sim.events()
     for t, kind, x in ev:
         if kind == 1 and 8.0 <= t < 14.0:
             ap.feed_bytes(ap.gps(x, fix_type=0))  # six seconds without a 3D fix
         else:
-            ap.feed_bytes(ap.raw_imu(x) if kind == 0 else ap.gps(x))
+            ap.feed(kind, x)
     msgs = mavlink.MAVLink(None).parse_buffer(bytes(svc.conn.sink.buf)) or []
     texts = [m.text for m in msgs if m.get_type() == "STATUSTEXT"]
     assert any("GPS lost" in t for t in texts) and any("GPS regained" in t for t in texts)
@@ -245,12 +255,11 @@ def test_odometry_by_config() -> None:
     cfg = load_config(None)
     cfg.outputs.odometry = True
     cfg.filter.vision.enabled = False
-    svc = CompanionService(cfg, _Conn())
-    ap = _Autopilot(svc)
-    sim = simulate(make_scenario("paper", duration_s=8.0), 4, camera=False)
+    svc, ap = _service(cfg)
+    sim = _paper(8.0, 4)
     ev = sim.events()
     for _, kind, x in ev:
-        ap.feed_bytes(ap.raw_imu(x) if kind == 0 else ap.gps(x))
+        ap.feed(kind, x)
     odo = [m for m in mavlink.MAVLink(None).parse_buffer(bytes(svc.conn.sink.buf)) or [] if m.get_type() == "ODOMETRY"]
     assert len(odo) > 50
     m = odo[-1]
@@ -267,8 +276,7 @@ def _fly_with_tracks(seed: int = 0, duration: float = 60.0, mutate=None):
 
     cfg = load_config(None)
     cfg.zenoh.enabled = False
-    svc = CompanionService(cfg, _Conn())
-    ap = _Autopilot(svc)
+    svc, ap = _service(cfg)
     sc = make_scenario("paper", duration_s=duration)
     sim = simulate(sc, seed, camera=True)
     fx = sc.camera.fx_px
@@ -325,9 +333,8 @@ def test_time_offset_file_for_live_cameras(tmp_path) -> None:
 
     cfg = load_config(None)
     cfg.time_offset_file = str(tmp_path / "run" / "time_offset.json")
-    svc = CompanionService(cfg, _Conn())
-    ap = _Autopilot(svc)
-    sim = simulate(make_scenario("paper", duration_s=2.0), 0, camera=False)
+    svc, ap = _service(cfg)
+    sim = _paper(2.0, 0)
     boot0 = _time.monotonic()
     for s in sim.imu[:100]:
         # Send each sample when its boot time comes, as an autopilot would (boot started at boot0).
@@ -361,9 +368,8 @@ def test_origin_change_bumps_reset_counter() -> None:
     """An autopilot origin arriving after ours moves every position: VISION_POSITION_ESTIMATE says so."""
     cfg = load_config(None)
     cfg.zenoh.enabled = False
-    svc = CompanionService(cfg, _Conn())
-    ap = _Autopilot(svc)
-    sim = simulate(make_scenario("paper", duration_s=12.0), 3, camera=False)
+    svc, ap = _service(cfg)
+    sim = _paper(12.0, 3)
     for t, kind, x in sim.events():
         if kind == sim.GPS and 8.0 <= t < 8.01:
             ap.feed_bytes(ap.frame(mavlink.MAVLink_gps_global_origin_message(300010000, 1140010000, 60000, 0)))
@@ -379,10 +385,9 @@ def _vpe_counters(state_dir, duration_s: float = 12.0) -> list[int]:
     cfg = load_config(None)
     cfg.zenoh.enabled = False
     cfg.state_directory = str(state_dir)
-    svc = CompanionService(cfg, _Conn())
-    ap = _Autopilot(svc)
+    svc, ap = _service(cfg)
     for _, kind, x in simulate(make_scenario("paper", duration_s=duration_s), 3, camera=False).events():
-        ap.feed_bytes(ap.raw_imu(x) if kind == 0 else ap.gps(x))
+        ap.feed(kind, x)
     return [m.reset_counter for m in mavlink.MAVLink(None).parse_buffer(bytes(svc.conn.sink.buf)) or []
             if m.get_type() == "VISION_POSITION_ESTIMATE"]  # fmt: skip
 
@@ -406,8 +411,7 @@ def test_origin_out_of_range_is_counted_and_ignored() -> None:
     """A GPS_GLOBAL_ORIGIN outside the globe (int32 degE7 reaches ±214°) is counted, not adopted."""
     cfg = load_config(None)
     cfg.zenoh.enabled = False
-    svc = CompanionService(cfg, _Conn())
-    ap = _Autopilot(svc)
+    svc, ap = _service(cfg)
     ap.feed_bytes(ap.frame(mavlink.MAVLink_gps_global_origin_message(2_000_000_000, 1140010000, 60000, 0)))
     ap.feed_bytes(ap.frame(mavlink.MAVLink_gps_global_origin_message(300010000, -2_100_000_000, 60000, 0)))
     assert svc.origin is None and svc.counters["origin.invalid"] == 2

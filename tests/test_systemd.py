@@ -18,7 +18,7 @@ import subprocess
 import tempfile
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -30,7 +30,7 @@ from companion.onboard.config import ConfigError, load_config, resolve_directori
 from companion.onboard.install_systemd import render_unit
 from companion.onboard.logsetup import JournalFormatter, priority, setup_logging, under_systemd
 
-from .e2e_util import BIN, free_port, process
+from .e2e_util import BIN, free_port, process, wait_until
 
 ROOT = Path(__file__).resolve().parents[1]
 SYSTEMD_ANALYZE = shutil.which("systemd-analyze")
@@ -334,7 +334,7 @@ def test_service_state_strings() -> None:
     for _, kind, x in sim.events():
         if kind == 1 and n_imu < 20:
             continue  # GPS after 20 IMU samples: the filter is aligning until then
-        ap.feed_bytes(ap.raw_imu(x) if kind == 0 else ap.gps(x))
+        ap.feed(kind, x)
         n_imu += kind == 0
         if n_imu == 20:
             assert svc.systemd_state(now()) == (True, True, "aligning: waiting for a 3D GPS fix with velocity")
@@ -350,15 +350,6 @@ def test_service_state_strings() -> None:
     svc.cfg.zenoh.enabled = True  # enabled but the session never opened: not ready, start-up cannot succeed
     svc.zenoh_open = False
     assert svc.systemd_state(now()) == (False, False, "Zenoh session not open (see the log)")
-
-
-def _wait(cond: Callable[[], bool], timeout: float) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if cond():
-            return True
-        time.sleep(0.02)
-    return cond()
 
 
 @pytest.mark.live
@@ -463,7 +454,7 @@ def test_companion_camera_notifies_systemd(tmp_path: Path, notify_socket: Notify
     try:
         with daemon(args, daemon_env(ns), log) as p:
             t_ready = ns.wait_for("READY=1", timeout=60)
-            assert _wait(lambda: pub.matching_status.matching, 10.0), "the worker never subscribed"
+            assert wait_until(lambda: pub.matching_status.matching, 10.0), "the worker never subscribed"
             ns.wait_for("WATCHDOG=1", since=t_ready, timeout=10)  # no frame yet: the loop is alive all the same
             assert any("waiting for frames" in s for s in ns.statuses())
             sending.set()

@@ -16,7 +16,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from companion.analysis import report
-from companion.analysis.validation.error_grid import draw_error_grid
+from companion.analysis.validation.error_grid import save_error_grid
 from companion.nav import state as st
 from companion.nav.config import FilterConfig, apply_imu_profile
 from companion.nav.filter import initial_covariance
@@ -174,23 +174,14 @@ def _write_csv(path: Path, r: RunResult) -> None:
 
 def plot_errors(r: RunResult, path: Path, vision: bool) -> None:
     """The paper's Fig. 6/7 redrawn: position, velocity and attitude errors with 3σ envelopes."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(3, 3, figsize=(13, 8.5), sharex=True)
     groups = [
         ("position error [m]", [6, 7, 8], ["north", "east", "down"]),
         ("velocity error [m/s]", [3, 4, 5], ["north", "east", "down"]),
         ("attitude error [deg]", [0, 1, 2], ["roll", "pitch", "yaw"]),
     ]
-    draw_error_grid(axes, r.t, r.err, r.sd, groups, lw=1.0)
     title = "Fig. 7 — vision-aided GPS/SINS" if vision else "Fig. 6 — GPS/SINS (no vision)"
-    fig.suptitle(f"{title}: errors against truth, paper scenario (level, 50 m, 11 m/s)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    title += ": errors against truth, paper scenario (level, 50 m, 11 m/s)"
+    save_error_grid(path, r.t, r.err, r.sd, groups, title)
 
 
 def print_summary(m: dict) -> None:

@@ -186,20 +186,10 @@ def _state(r: dict[str, Any]) -> str:
 
 # -- the table -------------------------------------------------------------------------------------------------
 _COLUMNS = (  # title, width, right-aligned
-    ("VEHICLE", 10, False),
-    ("AGE", 6, True),
-    ("LAT", 11, True),
-    ("LON", 12, True),
-    ("ALT m", 7, True),
-    ("SPD m/s", 7, True),
-    ("ROLL", 6, True),
-    ("PITCH", 6, True),
-    ("YAW", 6, True),
-    ("σYAW", 6, True),
-    ("IMU Hz", 6, True),
-    ("LOST", 5, True),
-    ("STATE", 16, False),
-)
+    ("VEHICLE", 10, False), ("AGE", 6, True), ("LAT", 11, True), ("LON", 12, True), ("ALT m", 7, True),
+    ("SPD m/s", 7, True), ("ROLL", 6, True), ("PITCH", 6, True), ("YAW", 6, True), ("σYAW", 6, True),
+    ("IMU Hz", 6, True), ("LOST", 5, True), ("STATE", 16, False),
+)  # fmt: skip
 
 
 def _age(s: float) -> str:

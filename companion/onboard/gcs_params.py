@@ -102,7 +102,7 @@ class ParamsAndCommands:
             refused(msg, "params", why)
         elif v is None:
             c[Gcs.PARAMS_REJECTED] += 1
-            svc.say(f"{p.name} {wire:g} refused: {p.lo:g}..{p.hi:g}", M.MAV_SEVERITY_WARNING)
+            svc.say(f"{p.name} {wire:g} refused: {p.spec.lo:g}..{p.spec.hi:g}", M.MAV_SEVERITY_WARNING)
         elif self.apply_param(p, v):
             c[Gcs.PARAMS_SET] += 1
             try:

@@ -34,7 +34,8 @@ FORMAT = "companion-params/1"
 
 @dataclass(frozen=True)
 class ParamDef:
-    """A MAVLink parameter; its range and unit are those of its configuration key (onboard/config_schema.py)."""
+    """A MAVLink parameter; its range and unit (:attr:`spec`) are those of its configuration key
+    (onboard/config_schema.py)."""
 
     name: str  # ≤ 16 characters (PARAM_VALUE.param_id)
     path: str  # the ServiceConfig field it sets, dotted
@@ -45,18 +46,6 @@ class ParamDef:
     @property
     def spec(self) -> Spec:
         return SCHEMA.get(self.path, _SWITCH)
-
-    @property
-    def lo(self) -> float:
-        return self.spec.lo
-
-    @property
-    def hi(self) -> float:
-        return self.spec.hi
-
-    @property
-    def unit(self) -> str:
-        return self.spec.unit
 
 
 _SWITCH = Spec(0, 1)  # booleans in the configuration, INT32 0/1 here

@@ -1,8 +1,9 @@
 """The 3 × 3 grid of errors against truth with the filter's ±3σ, drawn alike by the paper experiment's figures
-and the validations' (matplotlib axes in, nothing saved here)."""
+and the validations' (:func:`draw_error_grid` on matplotlib axes; :func:`save_error_grid`, the whole figure)."""
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -35,3 +36,19 @@ def draw_error_grid(axes: Any, t: Array, err: Array, sd: Array, groups: Groups, 
         axes[row, 0].legend(loc="upper right", fontsize=7)
     for ax in axes[-1]:
         ax.set_xlabel("time [s]")
+
+
+def save_error_grid(path: Path, t: Array, err: Array, sd: Array, groups: Groups, title: str, lw: float = 1.0,
+                    mark_s: float | None = None) -> None:  # fmt: skip
+    """The grid (:func:`draw_error_grid`) as a PNG figure of its own, titled ``title``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(3, 3, figsize=(13, 8.5), sharex=True)
+    draw_error_grid(axes, t, err, sd, groups, lw=lw, mark_s=mark_s)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

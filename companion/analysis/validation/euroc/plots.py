@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from companion.analysis.validation.error_grid import draw_error_grid
+from companion.analysis.validation.error_grid import save_error_grid
 
 from .data import CHI2_1_95, SCORE_AFTER_S, Array
 from .run import RunResult
@@ -15,26 +15,15 @@ from .scoring import summarize
 
 def plot_run(r: RunResult, path: Path) -> None:
     """Errors against the Vicon truth with the filter's ±3σ (attitude, velocity, position)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(3, 3, figsize=(13, 8.5), sharex=True)
     groups = [
         ("attitude error [deg]", [0, 1, 2], ["roll", "pitch", "heading"]),
         ("velocity error [m/s]", [3, 4, 5], ["north", "east", "down"]),
         ("position error [m]", [6, 7, 8], ["north", "east", "down"]),
     ]
-    draw_error_grid(axes, r.t, r.err, r.sd, groups, lw=0.9, mark_s=SCORE_AFTER_S)
     s = summarize(r)
-    fig.suptitle(
-        f"EuRoC V1_01, real IMU: {r.name} — heading RMS after {SCORE_AFTER_S:.0f} s {s['heading_rms_deg']:.2f}°, "
-        f"roll {s['roll_rms_deg']:.2f}°, pitch {s['pitch_rms_deg']:.2f}°"
-    )
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    title = (f"EuRoC V1_01, real IMU: {r.name} — heading RMS after {SCORE_AFTER_S:.0f} s {s['heading_rms_deg']:.2f}°, "
+             f"roll {s['roll_rms_deg']:.2f}°, pitch {s['pitch_rms_deg']:.2f}°")  # fmt: skip
+    save_error_grid(path, r.t, r.err, r.sd, groups, title, lw=0.9, mark_s=SCORE_AFTER_S)
 
 
 def plot_nees(r: RunResult, path: Path, mc: dict | None, mc_nees: tuple[Array, Array] | None) -> None:
