@@ -405,6 +405,8 @@ def test_reset_counter_changes_across_a_restart(tmp_path) -> None:
     cfg.zenoh.enabled = False
     cfg.state_directory = str(tmp_path)
     assert CompanionService(cfg, _Conn()).counters["reset_counter_file.bad"] == 1
+    cfg.state_directory = str(tmp_path / ("x" * 300))  # a name the system refuses (ENAMETOOLONG): counted, no crash
+    assert CompanionService(cfg, _Conn()).counters["reset_counter_file.bad"] == 1
 
 
 def test_origin_out_of_range_is_counted_and_ignored() -> None:

@@ -32,11 +32,13 @@ class ResetCounterStore:
 
     def _load(self) -> int:
         """The last reset_counter a previous process sent, −1 when none did (or its file is unreadable: counted)."""
-        if self._file is None or not self._file.exists():
+        if self._file is None:
             return -1
         try:
             return int(self._file.read_text().strip()) & 0xFF
-        except (OSError, ValueError) as e:
+        except (FileNotFoundError, NotADirectoryError):
+            return -1  # no previous process (or none that sent one)
+        except (OSError, ValueError) as e:  # a path the system refuses (a name too long) is unreadable too
             self._counters[Svc.RESET_COUNTER_FILE_BAD] += 1
             log.warning("cannot read %s (%s): reset_counter starts at 0", self._file, e)
             return -1
