@@ -36,16 +36,15 @@ class ImuChoice:
         self.chosen_by = "default" if self.auto else "config"
         # Until our IMU message first arrives: other IMU message → (its first sensor time, messages). A message
         # that arrived and then stops is a stall, said by STATUS= and health, not a wrong choice.
-        self._seen = False
+        self.seen = False
         self._other: dict[str, tuple[float, int]] = {}
         self.instead: str | None = None
 
     def ours_arrived(self) -> None:
-        """A message of the chosen type arrived (called for each: the first one settles the choice)."""
-        if not self._seen:
-            self._seen = True
-            self._other.clear()
-            self.instead = None
+        """The first message of the chosen type arrived (``seen``): that settles the choice."""
+        self.seen = True
+        self._other.clear()
+        self.instead = None
 
     def on_heartbeat(self, autopilot: int, first: bool) -> bool:
         """The followed autopilot's HEARTBEAT (``first``: the first from it); True when the choice changed."""
@@ -56,7 +55,7 @@ class ImuChoice:
     def on_other(self, msg, mtype: str) -> bool:
         """An IMU message that is not ours: after OTHER_IMU_AFTER_S of it without ours ever, take it (auto; True
         when that is a change, the streams to ask for change with it) or warn."""
-        if self._seen:
+        if self.seen:
             return False
         t = imu_time_s(msg)
         first, n = self._other.get(mtype, (t, 0))
@@ -90,7 +89,7 @@ class ImuChoice:
         if message == old:
             return False
         self.ingest = ImuIngest(message, self.cfg.instance, self.cfg.rate_hz)
-        self._seen = False
+        self.seen = False
         self._other.clear()
         self.counters[Svc.IMU_MESSAGE_CHANGES] += 1
         log.info("IMU message %s (from the %s), was %s", message, why, old)

@@ -179,10 +179,12 @@ class CompanionService:
         if self._other_system(src):
             return
         imu = self.imu
-        if mtype == imu.ingest.message:  # the bulk of the traffic first
-            imu.ours_arrived()
-            if imu.ingest.accepts(msg):
-                self._on_imu(msg)
+        ingest = imu.ingest
+        if mtype == ingest.message:  # the bulk of the traffic first
+            if not imu.seen:
+                imu.ours_arrived()
+            if ingest.accepts(msg):
+                self.take("imu", ingest.convert(msg))
             return
         if mtype in IMU_MESSAGES:
             if imu.on_other(msg, mtype):
@@ -246,9 +248,6 @@ class CompanionService:
             return True
         return False
 
-    def _on_imu(self, msg) -> None:
-        self.take("imu", self.ingest.convert(msg))
-
     def take(self, source: str, res: IngestResult) -> None:
         """One converted input, ``source`` "imu" or "gps", from any adapter (MAVLink here, a DataFlash or ULog log
         in replay): a dropped one is counted as ``<source>.<reason>``, a sample goes to the filter. The one place
@@ -275,7 +274,7 @@ class CompanionService:
         if advanced:
             if host:
                 self.clock.arrived(s.time_s, wall)
-            self._emit(s.time_s)
+            self.outputs.emit(s.time_s)
 
     def _on_gps(self, msg) -> None:
         self.take("gps", gps_fix(msg, self.nav.filter.time_s if self.nav.filter else None, self.cfg.gps.epoch_delay_s))
@@ -340,9 +339,6 @@ class CompanionService:
             self._warnings.warn("time_offset", "cannot write %s: %s", path, e)
 
     # -- output ---------------------------------------------------------------------------------------
-    def _emit(self, t: float) -> None:
-        self.outputs.emit(t)
-
     def heading_usable(self, est) -> bool:
         """The heading is good enough for the position outputs (``outputs.heading_usable``)."""
         return heading_usable(est, self.cfg.outputs.max_heading_sd_deg)
@@ -407,7 +403,7 @@ class CompanionService:
         read its parameters) on the ground: STANDBY until :meth:`active`, ACTIVE after. ``custom_mode`` is the
         heading's state, its index in HEADING_SOURCES (0 unknown: tilt only, 1 from_vision, 2 from_gsf, 3
         from_prior, 4 from_course). The outputs themselves stay gated on the filter (ATTITUDE) and on the heading
-        (VISION_POSITION_ESTIMATE, ODOMETRY; :meth:`_emit`)."""
+        (VISION_POSITION_ESTIMATE, ODOMETRY; ``outputs.OutputGate``)."""
         self.send(self.out.heartbeat(self.active(), HEADING_SOURCES.index(self.nav.heading.source)))
 
     def request_streams(self) -> None:
