@@ -66,7 +66,8 @@ from soak_checks import (  # noqa: E402  (the verdict and the table; LATE_NAMES 
     summary,
 )
 
-from companion.record.recording import recorded_outputs  # noqa: E402
+from companion.onboard.health import RX, TX  # noqa: E402
+from companion.record.channels import recorded_outputs  # noqa: E402
 
 PACKAGES = ("companion", "sitl")  # copied to OUT/src at the start of a flight
 _SIM_LINE = re.compile(rb"^sim\s+([0-9.]+) s", re.M)
@@ -247,7 +248,7 @@ def buffer_growth(series: list[dict], warmup_s: float, startup_snapshots: int = 
         res["rates_per_sim_s"] = {
             k: (v - h0.get("service", {}).get(k, 0)) / (t1 - t0)
             for k, v in h1.get("service", {}).items()
-            if k.startswith(("rx.", "tx.", "tracks."))
+            if k.startswith((RX, TX, "tracks."))
         }
     return res
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import re
 
-from companion.onboard.health import Nav, Svc
+from companion.onboard.health import Nav, Svc, rx, tx
 
 RSS_LIMIT_MB_PER_HOUR = 5.0  # the bar: RSS growth after warm-up over one simulated hour
 SHMEM_LIMIT_MB = 1.0  # no shared-memory pool mapped into the service (zenoh.shared_memory = false)
@@ -56,9 +56,9 @@ def checks(res: dict, duration: float, max_superseded: float = MAX_SUPERSEDED) -
     add("exit", "processes exit 0", res["exit"] == {"sitl": 0, "companion": 0}, res["exit"])
     add("duration", "flew the whole duration", (s.get("duration_s") or 0) >= duration - 0.01, s.get("duration_s"))
     add("drained", "service had read everything before it was stopped", res.get("drained_before_stop"))
-    imu = (sent.get("RAW_IMU"), svc.get("rx.RAW_IMU"), nav.get("imu.received"))
+    imu = (sent.get("RAW_IMU"), svc.get(rx("RAW_IMU")), nav.get(Nav.IMU_RECEIVED))
     add("imu_received", "every RAW_IMU received (sent = service rx = navigator)", imu[0] and len(set(imu)) == 1, imu)
-    gps = (sent.get("GPS_RAW_INT"), svc.get("rx.GPS_RAW_INT"), nav.get("gps.received"))
+    gps = (sent.get("GPS_RAW_INT"), svc.get(rx("GPS_RAW_INT")), nav.get(Nav.GPS_RECEIVED))
     add("gps_received", "every GPS_RAW_INT received", gps[0] and len(set(gps)) == 1, gps)
     link = h.get("link") or {}
     if res["args"]["link"] == "udp":
@@ -276,7 +276,7 @@ def summary(res: dict) -> str:
         rows.append(("UDP receive buffer / kernel drops", f"{link['rcvbuf_bytes'] // 1024} KiB (asked "
                      f"{link['rcvbuf_requested_bytes'] // 1024} KiB) / {link.get('udp_drops')}"))  # fmt: skip
     if b.get("rates_per_sim_s"):
-        main = ("rx.RAW_IMU", "rx.GPS_RAW_INT", "tracks.received", "tx.ATTITUDE", "tx.VISION_POSITION_ESTIMATE")
+        main = (rx("RAW_IMU"), rx("GPS_RAW_INT"), Svc.TRACKS_RECEIVED, tx("ATTITUDE"), tx("VISION_POSITION_ESTIMATE"))
         per = b["rates_per_sim_s"]
         rows.append(("counters per sim s after warm-up", ", ".join(f"{k} {per[k]:.2f}" for k in main if k in per)))
     if b.get("queues_max_after_warmup"):

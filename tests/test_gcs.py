@@ -145,7 +145,7 @@ def _health(path: Path) -> dict:
 def test_param_table_encoding_and_ranges() -> None:
     assert all(len(p.name) <= 16 for p in PARAMS) and len(PARAMS) <= 16
     for p in PARAMS:
-        assert p.type in (REAL32, INT32) and p.lo <= p.hi
+        assert p.type in (REAL32, INT32) and p.spec.lo <= p.spec.hi
     vis = BY_NAME["CMP_VIS_EN"]
     # INT32 both ways: ArduPilot's C cast (the integer as a float), PX4's bytewise (the integer's bytes)
     assert encode(vis, 1, bytewise=False) == 1.0
@@ -295,7 +295,7 @@ def _flying_service(cfg, conn=None):
     ap = _Autopilot(svc)
     ap.feed_bytes(ap.frame(_heartbeat()))
     for _t, kind, x in simulate(make_scenario("paper", duration_s=8.0), 0, camera=False).events():
-        ap.feed_bytes(ap.raw_imu(x) if kind == 0 else ap.gps(x))
+        ap.feed(kind, x)
     assert svc.nav.filter is not None
     return svc, ap
 
@@ -926,7 +926,7 @@ def test_replay_of_a_flight_with_parameter_changes_and_a_reset_is_identical(tmp_
     ground-station input: 10 Hz live against 50 Hz replayed, and every output after the reset differed."""
     from companion.onboard.config import load_config
     from companion.onboard.gcs import RESET_COMMAND
-    from companion.record.recording import TOPIC_CONTROL_IN, recorded_outputs
+    from companion.record.channels import TOPIC_CONTROL_IN, recorded_outputs
     from companion.record.replay import Replayer
 
     link, gport = free_port(), free_port()
@@ -1007,8 +1007,8 @@ def _radio_service(cfg):
     now = [0.0]
     svc = CompanionService(cfg, _Conn())
     radio = _Radio(now)
-    svc.ground = GroundStation(cfg, ParamStore(cfg), endpoint=radio)
-    svc.ground._clock = lambda: now[0]  # the simulated host clock of the budget and the host-timed rates
+    # the simulated host clock of the budget and the host-timed rates
+    svc.ground = GroundStation(cfg, ParamStore(cfg), endpoint=radio, clock=lambda: now[0])
     svc.ground.bind(svc)
     return svc, _Autopilot(svc), radio, now
 
@@ -1050,7 +1050,7 @@ def test_ground_station_link_fits_a_radio(tmp_path: Path) -> None:
     next_s, n_texts = 1.0, 0
     for t, kind, x in simulate(make_scenario("paper", duration_s=12.0), 0, camera=False).events():
         now[0] = t
-        ap.feed_bytes(ap.raw_imu(x) if kind == 0 else ap.gps(x))
+        ap.feed(kind, x)
         if kind == 0:
             flood = [M.MAVLink_system_time_message(round(t * 1e6), round(t * 1e3)) for _ in range(4)]
             ap.feed_bytes(b"".join(ap.frame(m) for m in flood))
@@ -1125,7 +1125,7 @@ def test_long_statustext_goes_in_chunks(tmp_path: Path, length: int) -> None:
     (one id, chunk_seq 0, 1, ..., ended by a shorter chunk) that reassemble to the whole text, UTF-8 included;
     one that fits is one message with id 0; beyond six chunks the text is cut."""
     from companion.onboard.config import ServiceConfig
-    from companion.onboard.gcs import MAX_STATUSTEXT_CHUNKS
+    from companion.onboard.status import MAX_STATUSTEXT_CHUNKS
 
     cfg = ServiceConfig()
     cfg.state_directory = str(tmp_path)

@@ -68,12 +68,18 @@ class FleetState:
         self._v: dict[str, _Vehicle] = {}
         self._lock = threading.Lock()
 
-    def on_estimate(self, payload: bytes, now: float) -> None:
+    def _decoded(self, kind: str, decode, payload: bytes):
+        """``decode(payload)``, or None with the reason counted as ``<kind>.<reason>``."""
         try:
-            m = decode_estimate(payload)
+            return decode(payload)
         except FleetDecodeError as e:
             with self._lock:
-                self.bad[f"estimate.{e.reason}"] += 1
+                self.bad[f"{kind}.{e.reason}"] += 1
+            return None
+
+    def on_estimate(self, payload: bytes, now: float) -> None:
+        m = self._decoded("estimate", decode_estimate, payload)
+        if m is None:
             return
         with self._lock:
             v = self._v.setdefault(m.vehicle, _Vehicle())
@@ -85,11 +91,8 @@ class FleetState:
             v.est, v.est_rx = m, now
 
     def on_health(self, payload: bytes, now: float) -> None:
-        try:
-            m = decode_health(payload)
-        except FleetDecodeError as e:
-            with self._lock:
-                self.bad[f"health.{e.reason}"] += 1
+        m = self._decoded("health", decode_health, payload)
+        if m is None:
             return
         with self._lock:
             v = self._v.setdefault(m.vehicle, _Vehicle())
@@ -183,20 +186,10 @@ def _state(r: dict[str, Any]) -> str:
 
 # -- the table -------------------------------------------------------------------------------------------------
 _COLUMNS = (  # title, width, right-aligned
-    ("VEHICLE", 10, False),
-    ("AGE", 6, True),
-    ("LAT", 11, True),
-    ("LON", 12, True),
-    ("ALT m", 7, True),
-    ("SPD m/s", 7, True),
-    ("ROLL", 6, True),
-    ("PITCH", 6, True),
-    ("YAW", 6, True),
-    ("σYAW", 6, True),
-    ("IMU Hz", 6, True),
-    ("LOST", 5, True),
-    ("STATE", 16, False),
-)
+    ("VEHICLE", 10, False), ("AGE", 6, True), ("LAT", 11, True), ("LON", 12, True), ("ALT m", 7, True),
+    ("SPD m/s", 7, True), ("ROLL", 6, True), ("PITCH", 6, True), ("YAW", 6, True), ("σYAW", 6, True),
+    ("IMU Hz", 6, True), ("LOST", 5, True), ("STATE", 16, False),
+)  # fmt: skip
 
 
 def _age(s: float) -> str:
