@@ -318,10 +318,14 @@ def _run(args: argparse.Namespace) -> int:
     # The link first, the navigation core on a thread meanwhile (companion/onboard/early.py): the autopilot and
     # systemd hear from us while filterpy, scipy and the compiled kernel load.
     from companion.onboard.early import CoreLoader, EarlyLink, core_modules, open_first_link, wait_for_core
+    from companion.onboard.gcs import make_ground_station
 
     if early_stop.is_set():
         return 0
     try:
+        # The ground station first: its persisted parameters apply onto cfg before anything runs on it, and a port
+        # in use is one line before anything else is logged.
+        ground = make_ground_station(cfg)
         early = EarlyLink(cfg, open_first_link(cfg))
     except ValueError as e:
         print(f"companion: error: {e}", file=sys.stderr, flush=True)
@@ -329,10 +333,11 @@ def _run(args: argparse.Namespace) -> int:
     if not wait_for_core(early, CoreLoader(core_modules(cfg)), early_stop):
         if early.conn is not None:
             early.conn.close()
+        ground.close()
         return 0
     from companion.onboard.daemon import run_service
 
-    return run_service(cfg, args.health_file, early_stop, early)
+    return run_service(cfg, args.health_file, early_stop, early, ground)
 
 
 def _camera(args: argparse.Namespace) -> int:

@@ -105,13 +105,14 @@ def until_first_heartbeat(port: int) -> str:
 
 
 def test_companion_run_waits_for_the_autopilot_before_the_navigation_core_loads() -> None:
-    """The first HEARTBEAT goes out with the link, the configuration and pymavlink loaded: not the service, the
-    filter, filterpy, scipy, numba or the recorder (they load on a thread meanwhile: companion/onboard/early.py)."""
+    """The first HEARTBEAT goes out with the link, the configuration, the ground station and pymavlink loaded: not
+    the service, the navigator, the filter, filterpy, scipy, numba or the recorder (they load on a thread
+    meanwhile: companion/onboard/early.py)."""
     from tests.e2e_util import free_port
 
     modules, _ = import_graph(until_first_heartbeat(free_port()))
     assert "companion.onboard.early" in modules and "pymavlink.mavutil" in modules  # the probe saw the path
-    heavy = {"companion.onboard.service", "companion.nav.filter", "companion.nav.kernel", "companion.onboard.gcs",
+    heavy = {"companion.onboard.service", "companion.nav.navigator", "companion.nav.filter", "companion.nav.kernel",
              "companion.record.recording"}  # fmt: skip
     assert sorted(heavy & modules) == []
     assert sorted({m.split(".")[0] for m in modules} & {"filterpy", "scipy", "numba", "foxglove", "zenoh"}) == []

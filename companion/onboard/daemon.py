@@ -29,7 +29,7 @@ def hand_over(svc: CompanionService, early: EarlyLink) -> None:
     """The frames held while the core loaded, to the service in their order and with their receive times (before
     the loop reads any later frame), and the early counters into the service's."""
     svc.counters.update(early.counters)
-    svc.counters["startup.held"] += len(early.held)
+    svc.counters[Svc.STARTUP_HELD] += len(early.held)
     while early.held:
         msg, recv_s = early.held.popleft()
         svc.handle(msg, recv_s)
@@ -151,20 +151,22 @@ def open_zenoh(svc: CompanionService):
 
 
 def run_service(cfg: ServiceConfig, health_file: str | None = None, early_stop: threading.Event | None = None,
-                early: EarlyLink | None = None) -> int:  # fmt: skip
+                early: EarlyLink | None = None, ground=None) -> int:  # fmt: skip
     """Open the link (or take ``early``'s, opened while the core loaded) and run until SIGINT/SIGTERM. Returns the
     exit status. ``health_file`` receives the final :meth:`CompanionService.health` as JSON; ``early_stop`` is a
-    stop requested before the event loop's own signal handlers exist."""
+    stop requested before the event loop's own signal handlers exist; ``ground`` the ground station already made
+    (:func:`companion.onboard.gcs.make_ground_station`, before ``early``'s link)."""
     early_stop = early_stop or threading.Event()
     if early_stop.is_set():
         return 0
-    from companion.onboard.gcs import make_ground_station
+    if ground is None:
+        from companion.onboard.gcs import make_ground_station
 
-    try:
-        ground = make_ground_station(cfg)  # persisted parameters onto cfg first: what runs is what is logged
-    except ValueError as e:
-        print(f"companion: error: {e}", file=sys.stderr, flush=True)
-        return 2
+        try:
+            ground = make_ground_station(cfg)  # persisted parameters onto cfg first: what runs is what is logged
+        except ValueError as e:
+            print(f"companion: error: {e}", file=sys.stderr, flush=True)
+            return 2
     if early is not None:
         conn = early.conn
     else:

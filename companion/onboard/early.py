@@ -34,9 +34,9 @@ POLL_S = 0.02  # the longest wait for a frame: HEARTBEAT, a stop request and the
 
 
 def core_modules(cfg: ServiceConfig) -> tuple[str, ...]:
-    """What the daemon loads before its loop: the service and its core, the ground station, the recorder."""
-    return ("companion.onboard.daemon", "companion.onboard.gcs",
-            *(("companion.record.recording",) if cfg.recording.enabled else ()))  # fmt: skip
+    """What the daemon loads before its loop: the service and its core, the recorder (the ground station, light,
+    is made before the link)."""
+    return ("companion.onboard.daemon", *(("companion.record.recording",) if cfg.recording.enabled else ()))
 
 
 def open_first_link(cfg: ServiceConfig):
@@ -74,7 +74,7 @@ class EarlyLink:
         self._next_hb = now + 1.0 / self.cfg.outputs.heartbeat_hz
         try:
             self.conn.mav.send(self.out.heartbeat(False, 0))
-            self.counters["startup.tx_heartbeat"] += 1
+            self.counters[Svc.STARTUP_TX_HEARTBEAT] += 1
         except OSError:
             self.counters["tx.error"] += 1
 
@@ -108,10 +108,10 @@ class EarlyLink:
     def take(self, msg, now: float) -> None:
         """Hold one frame; when full, the oldest goes (counted): the service starts on the freshest inputs."""
         if not self.hold:
-            self.counters["startup.unverified"] += 1
+            self.counters[Svc.STARTUP_UNVERIFIED] += 1
             return
         if len(self.held) == self.max_held:
-            self.counters["startup.dropped"] += 1
+            self.counters[Svc.STARTUP_DROPPED] += 1
         self.held.append((msg, now))
 
 

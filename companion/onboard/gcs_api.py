@@ -5,12 +5,14 @@ service's private members."""
 from __future__ import annotations
 
 from collections.abc import Callable, MutableMapping
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
-from companion.nav.navigator import Navigator
 from companion.nav.types import AidStatus
 from companion.onboard.health import VisionActivity
 from companion.onboard.reset_counter import ResetCounterStore
+
+if TYPE_CHECKING:  # the navigator's import is the navigation core's: the ground station loads before it
+    from companion.nav.navigator import Navigator
 
 
 class ServiceHooks(Protocol):

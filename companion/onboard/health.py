@@ -68,6 +68,12 @@ class Svc(StrEnum):
     TX_LINK_DOWN = "tx.link_down"
     TX_ERROR = "tx.error"
     TX_HELD_HEADING = "tx.held_heading"  # an estimate not sent: its heading not known well enough
+    # While the navigation core loads (onboard/early.py): frames held for it, dropped past the bound, not held
+    # from a signed link (parsed before its key was installed), HEARTBEATs sent meanwhile.
+    STARTUP_HELD = "startup.held"
+    STARTUP_DROPPED = "startup.dropped"
+    STARTUP_UNVERIFIED = "startup.unverified"
+    STARTUP_TX_HEARTBEAT = "startup.tx_heartbeat"
     TIMESYNC_NO_CLOCK = "timesync.no_clock"
     ORIGIN_INVALID = "origin.invalid"
     IMU_ABSURD = "imu.absurd"  # an ingest reason: the adapter refused the sample's values
