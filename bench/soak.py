@@ -67,7 +67,7 @@ from soak_checks import (  # noqa: E402  (the verdict and the table; LATE_NAMES 
 )
 
 from companion.onboard.health import RX, TX  # noqa: E402
-from companion.record.channels import recorded_outputs  # noqa: E402
+from companion.onboard.recording_channels import recorded_outputs  # noqa: E402
 
 PACKAGES = ("companion", "sitl")  # copied to OUT/src at the start of a flight
 _SIM_LINE = re.compile(rb"^sim\s+([0-9.]+) s", re.M)

@@ -1,7 +1,7 @@
 """Fuzz target 4: the recorder under write errors, then ``recover`` on the files it left, damaged, with outputs
 that may be the input under another name.
 
-A program drives one :class:`companion.record.recording.Recorder` (fresh directory, a fake monotonic clock, files that
+A program drives one :class:`companion.onboard.recording.Recorder` (fresh directory, a fake monotonic clock, files that
 rotate after 0–2 s): frames in and out, track payloads, log lines and health records of arbitrary bytes; ticks
 after 0 to 70 s; the disk turning full (every file opened from then on is /dev/full, so foxglove's own writer
 fails with ENOSPC; free space 0) and free again. Then one file it left is cut or has bytes flipped and is given
@@ -72,7 +72,7 @@ class _Disk:
 def run_program(prog: Program) -> None:
     import foxglove
 
-    from companion.record import recording
+    from companion.onboard import recording
     from companion.record.recover import recover
 
     work = Path(scratch_dir("companion-fuzz-rec-"))

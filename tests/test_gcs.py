@@ -926,7 +926,7 @@ def test_replay_of_a_flight_with_parameter_changes_and_a_reset_is_identical(tmp_
     ground-station input: 10 Hz live against 50 Hz replayed, and every output after the reset differed."""
     from companion.onboard.config import load_config
     from companion.onboard.gcs import RESET_COMMAND
-    from companion.record.channels import TOPIC_CONTROL_IN, recorded_outputs
+    from companion.onboard.recording_channels import TOPIC_CONTROL_IN, recorded_outputs
     from companion.record.replay import Replayer
 
     link, gport = free_port(), free_port()

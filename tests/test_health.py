@@ -181,7 +181,7 @@ def test_the_services_counter_names_are_typed_once_in_health() -> None:
         "onboard/tracks_in.py": 1,  # tracks.<decode reason>
     }
     found = []
-    for path in sorted([*root.glob("onboard/*.py"), *root.glob("adapters/*.py"), root / "record/recording.py"]):
+    for path in sorted([*root.glob("onboard/*.py"), *root.glob("adapters/*.py"), root / "onboard/recording.py"]):
         rel = path.relative_to(root).as_posix()
         keys = _counter_keys(ast.parse(path.read_text()))
         formatted = [line for line, k in keys if k == "<formatted>"]

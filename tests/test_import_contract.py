@@ -8,7 +8,7 @@ The rooms (one folder each, docs/layout.md):
   standard library only; no clock, socket, file, logger, thread or process; nothing of ours outside itself.
 - boundary (``companion/adapters/``, ``companion/proto/``): MAVLink, DataFlash, ULog, tracks, Zenoh, sd_notify,
   signing; the only unit conversions. The core and itself only.
-- onboard (``companion/onboard/``, the recorder ``companion/record/recording.py`` and its ``channels.py``): what
+- onboard (``companion/onboard/``, the recorder and its channels among them): what
   ``companion run`` loads on the flight computer. Never the simulator, the benches, the fuzzers, the analysis
   modules, the command line, or the ``[tools]`` extra (plotting, progress bars, MCAP reading, the peer filter).
 - camera (``companion/camera/``): the camera worker; the flight rooms and itself.
@@ -40,9 +40,8 @@ SCANNED = ("companion", "sitl", "bench", "fuzz")
 MEMBERS: dict[str, tuple[str, ...]] = {
     "core": ("companion.nav",),
     "boundary": ("companion.adapters", "companion.proto"),
-    # the package's __init__, two stdlib-only helpers, and the recorder (it runs onboard; its folder is record/)
-    "onboard": ("companion", "companion.onboard", "companion.record.recording", "companion.record.channels",
-                "companion.extras", "companion.outdir"),
+    # the package's __init__ and two stdlib-only helpers beside the onboard folder
+    "onboard": ("companion", "companion.onboard", "companion.extras", "companion.outdir"),
     "camera": ("companion.camera",),
     "offline": ("companion.record",),
     "ground": ("companion.ground",),
@@ -83,7 +82,8 @@ NO_EXTRAS = frozenset({"core", "boundary", "onboard", "camera"})
 
 # (module, imported top-level name) → why the exception is fine. Each must be a function-level import.
 EXCEPTIONS: dict[tuple[str, str], str] = {
-    ("companion.record.channels", "mcap"): "recorded_outputs() reads a recording back for tests and the soak bench",
+    ("companion.onboard.recording_channels", "mcap"):
+        "recorded_outputs() reads a recording back for tests and the soak bench",
 }
 
 # Function-level imports in companion/ (a ratchet: they break heavy start-up, e.g. the CLI's subcommands, or the
@@ -300,7 +300,7 @@ def test_the_contract_bites(tmp_path: Path) -> None:
             "import logging\nfrom companion.onboard import config\n\n\ndef f():\n    import tqdm\n"
         ),
         "companion/onboard/gcs.py": "def g():\n    from companion.cli import main\n",
-        "companion/record/recording.py": "import sitl.scenarios\n",
+        "companion/onboard/recording.py": "import sitl.scenarios\n",
         "companion/analysis/experiment.py": "import sitl.scenarios\nimport matplotlib\n",
         "sitl/__init__.py": "",
         "sitl/scenarios.py": "from companion.nav.state import S\n",
@@ -310,7 +310,7 @@ def test_the_contract_bites(tmp_path: Path) -> None:
     assert any(v.startswith("companion.nav.filter:2 imports time: the core imports only") for v in found), found
     starts = ("companion.nav.state:1 imports companion.onboard.config: room 'core'",
               "companion.onboard.service:6 imports tqdm: tqdm is an optional extra",
-              "companion.record.recording:1 imports sitl.scenarios: room 'onboard'")
+              "companion.onboard.recording:1 imports sitl.scenarios: room 'onboard'")
     assert all(any(v.startswith(s) for v in found) for s in starts), found
     assert any(v.startswith("companion.onboard.gcs:2 imports companion.cli: nothing imports") for v in found), found
     assert len(found) == 5, found  # numpy, logging onboard, the analysis module's sitl and matplotlib are allowed

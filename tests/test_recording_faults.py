@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import companion.record.recording as recording
+import companion.onboard.recording as recording
 from companion.onboard.config import load_config
 from companion.record.recover import recover
 from companion.record.replay import Replayer, ReplayError
@@ -115,7 +115,7 @@ def test_write_error_in_flight_is_counted_not_recursed(tmp_path: Path) -> None:
         import json, logging, os, resource
         resource.setrlimit(resource.RLIMIT_FSIZE, (65536, 65536))
         logging.basicConfig(level=logging.INFO)
-        from companion.record.recording import Recorder, RecorderLogHandler, RecordingConfig
+        from companion.onboard.recording import Recorder, RecorderLogHandler, RecordingConfig
         rec = Recorder(RecordingConfig(directory={str(tmp_path)!r}, flush_interval_s=0.0))
         logging.getLogger().addHandler(RecorderLogHandler(rec))
         rng = __import__("random").Random(1)

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from companion.record.recording import Recorder, RecordingConfig
+from companion.onboard.recording import Recorder, RecordingConfig
 
 from .conftest import shared_data
 from .e2e_util import BIN, free_port, process
@@ -99,7 +99,7 @@ def test_flush_margin_keeps_data_older_than_the_interval(tmp_path: Path, monkeyp
     cannot leave data older than the interval unwritten (what `kill -9` recovery relies on)."""
     import types
 
-    import companion.record.recording as recording
+    import companion.onboard.recording as recording
 
     clock = [1000.0]
     fake = types.SimpleNamespace(monotonic=lambda: clock[0], monotonic_ns=time.monotonic_ns, time_ns=time.time_ns,

@@ -15,7 +15,7 @@ import pytest
 
 from companion.adapters.mavlink_io import mavlink, mavutil
 from companion.onboard.config import load_config
-from companion.record.channels import recorded_outputs
+from companion.onboard.recording_channels import recorded_outputs
 from companion.record.recover import recover
 from companion.record.replay import Rate, Replayer, ReplayError, summary_lines, write_csv
 
@@ -272,7 +272,7 @@ def sim_tlog(tmp_path_factory) -> tuple[Path, Path, object]:
     """A 40 s simulated flight as a tlog (RAW_IMU 100 Hz, GPS_RAW_INT 1 Hz) and its feature tracks (10 Hz) in an
     MCAP recording: (tlog, tracks file, the simulation)."""
     from companion.adapters.tracks_codec import encode_tracks
-    from companion.record.recording import Recorder, RecordingConfig
+    from companion.onboard.recording import Recorder, RecordingConfig
     from sitl.mavlink_io import gps_raw_int, heartbeat, imu_message
     from sitl.scenarios import make_scenario, simulate
 
@@ -438,8 +438,8 @@ def test_host_time_decisions_replay_on_the_recorded_receive_times(tmp_path: Path
     ours has been silent 5 s). The receive time that decision used is recorded with the frame, and the replay
     passes it back: system 2 takes over after 6 s of silence of system 1, live and replayed, although the replay
     runs in milliseconds (on the replay's own clock system 2 would be refused)."""
+    from companion.onboard.recording import TOPIC_MAVLINK_IN, Recorder, RecordingConfig
     from companion.onboard.service import CompanionService
-    from companion.record.recording import TOPIC_MAVLINK_IN, Recorder, RecordingConfig
     from companion.record.replay_logs import ReplayResult, raw_frames, read_mcap
 
     def link():  # somewhere to send the stream requests: the discard port on loopback

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import pytest
 
-from companion.record.channels import recorded_outputs
+from companion.onboard.recording_channels import recorded_outputs
 
 pytestmark = pytest.mark.live  # every test here flies the live chain: the serial group
 

@@ -113,7 +113,7 @@ def test_companion_run_waits_for_the_autopilot_before_the_navigation_core_loads(
     modules, _ = import_graph(until_first_heartbeat(free_port()))
     assert "companion.onboard.early" in modules and "pymavlink.mavutil" in modules  # the probe saw the path
     heavy = {"companion.onboard.service", "companion.nav.navigator", "companion.nav.filter", "companion.nav.kernel",
-             "companion.record.recording"}  # fmt: skip
+             "companion.onboard.recording"}  # fmt: skip
     assert sorted(heavy & modules) == []
     assert sorted({m.split(".")[0] for m in modules} & {"filterpy", "scipy", "numba", "foxglove", "zenoh"}) == []
 

@@ -87,7 +87,7 @@ class OutputConfig:
 
 @dataclass
 class RecordingConfig:
-    """``[recording]``: the MCAP recorder (companion/record/recording.py); here so reading a TOML loads no foxglove."""
+    """``[recording]``: the MCAP recorder (companion/onboard/recording.py); here so reading a TOML loads no foxglove."""
 
     enabled: bool = True
     directory: str = "recordings"  # relative: under state_directory (systemd: the StateDirectory)

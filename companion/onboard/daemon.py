@@ -177,7 +177,7 @@ def run_service(cfg: ServiceConfig, health_file: str | None = None, early_stop: 
             return 2
     rec = None
     if cfg.recording.enabled:
-        from companion.record.recording import Recorder, RecorderLogHandler
+        from companion.onboard.recording import Recorder, RecorderLogHandler
 
         try:
             rec = Recorder(cfg.recording, as_json(cfg))

@@ -36,7 +36,7 @@ POLL_S = 0.02  # the longest wait for a frame: HEARTBEAT, a stop request and the
 def core_modules(cfg: ServiceConfig) -> tuple[str, ...]:
     """What the daemon loads before its loop: the service and its core, the recorder (the ground station, light,
     is made before the link)."""
-    return ("companion.onboard.daemon", *(("companion.record.recording",) if cfg.recording.enabled else ()))
+    return ("companion.onboard.daemon", *(("companion.onboard.recording",) if cfg.recording.enabled else ()))
 
 
 def open_first_link(cfg: ServiceConfig):

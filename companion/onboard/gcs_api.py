@@ -18,7 +18,7 @@ if TYPE_CHECKING:  # the navigator's import is the navigation core's: the ground
 class ServiceHooks(Protocol):
     counters: MutableMapping[str, int]
     nav: Navigator  # read, and changed only through its own operations (reset, parameters)
-    rec: Any  # companion.record.recording.Recorder, or None: where the changes to the navigator are recorded
+    rec: Any  # companion.onboard.recording.Recorder, or None: where the changes to the navigator are recorded
     vision: VisionActivity
     reset_counter: ResetCounterStore
     target_system: int | None

@@ -39,7 +39,7 @@ class OutputHooks(Protocol):
     nav: Navigator
     out: MavlinkOut
     counters: Any
-    rec: Any  # companion.record.recording.Recorder, or None
+    rec: Any  # companion.onboard.recording.Recorder, or None
     clock: HostClock
     rates: dict[str, HostRate]
     reset_counter: ResetCounterStore

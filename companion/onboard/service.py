@@ -54,7 +54,7 @@ class CompanionService:
         """``replay``: fed from a log, not a link (no host-clock bookkeeping; host-time decisions take the time
         recorded with each input, see :meth:`handle`)."""
         self.cfg = cfg
-        self.rec = recorder  # companion.record.recording.Recorder, or None
+        self.rec = recorder  # companion.onboard.recording.Recorder, or None
         # False for a connection that drops what it is given unread (replay without --out): no outputs built
         self.mavlink_out: bool = getattr(conn, "mavlink_out", True)
         self.on_estimate = None  # optional callback(t_s, Estimate) at every VISION_POSITION_ESTIMATE epoch (replay)

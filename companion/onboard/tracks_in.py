@@ -17,7 +17,7 @@ TRACK_GAP_S = 1.0  # a longer silence of the camera worker is counted (tracks.ga
 
 class TrackInput:
     """``filter_time()``: the navigator's sensor time (None before it runs); ``say``: the service's StatusText;
-    ``warn(key, fmt, *args)``: a rate-limited log warning; ``recorder``: companion.record.recording.Recorder or None."""
+    ``warn(key, fmt, *args)``: a rate-limited log warning; ``recorder``: the onboard Recorder or None."""
 
     def __init__(
         self,

@@ -135,7 +135,7 @@ class Replayer:
         rec = None
         if self.out_mcap is not None or self.foxglove_port > 0:
             from companion.onboard.config import as_json
-            from companion.record.recording import Recorder, RecordingConfig
+            from companion.onboard.recording import Recorder, RecordingConfig
 
             files = self.out_mcap is not None
             if files:
@@ -223,7 +223,7 @@ class Replayer:
     # -- MCAP (ours) -----------------------------------------------------------------------------------
     def _run_mcap(self, path: Path, res: ReplayResult, tracks: Path | None) -> None:
         from companion.onboard.gcs import GroundStation
-        from companion.record.recording import TOPIC_CONTROL_IN, TOPIC_MAVLINK_IN, TOPIC_TRACKS_IN
+        from companion.onboard.recording import TOPIC_CONTROL_IN, TOPIC_MAVLINK_IN, TOPIC_TRACKS_IN
 
         read = read_mcap(path, (TOPIC_MAVLINK_IN, TOPIC_TRACKS_IN, TOPIC_CONTROL_IN))
         add_cut(res, read.truncated)
@@ -279,7 +279,7 @@ class Replayer:
             res.imu_other_instances[getattr(msg, "id", 0)] += 1
 
     def _tracks_from_mcap(self, path: Path, res: ReplayResult) -> list[bytes]:
-        from companion.record.recording import TOPIC_TRACKS_IN
+        from companion.onboard.recording import TOPIC_TRACKS_IN
 
         read = read_mcap(path, (TOPIC_TRACKS_IN,))
         if read.truncated:

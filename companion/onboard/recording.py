@@ -39,8 +39,7 @@ from foxglove.messages import Log, Timestamp
 from companion.adapters import mavlink_json
 from companion.adapters.mavlink_io import mavlink
 from companion.onboard.config import RecordingConfig
-from companion.proto import recording_pb2
-from companion.record.channels import (
+from companion.onboard.recording_channels import (
     ESTIMATE_SCHEMA,
     HEALTH_SCHEMA,
     RAW_SCHEMA,
@@ -60,8 +59,9 @@ from companion.record.channels import (
     sensor_timestamp,
     status_record,
 )
+from companion.proto import recording_pb2
 
-log = logging.getLogger("companion.record.recording")
+log = logging.getLogger("companion.onboard.recording")
 
 # The service loop calls tick() every 50 ms: flushing this much early keeps every message older than
 # flush_interval_s on disk even when a tick comes late.
