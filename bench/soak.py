@@ -57,12 +57,13 @@ from benchlib import (  # noqa: E402
     process,
     wait_for_line,
 )
-from soak_checks import (  # noqa: E402  (the verdict and the table; LATE_NAMES read by tests/test_soak.py)
+from soak_checks import (  # noqa: E402  (the verdict and the table; LATE_NAMES, queue_caps read by tests/test_soak.py)
     LATE_NAMES,  # noqa: F401
     MAX_SUPERSEDED,
     OUTPUTS,
     RSS_LIMIT_MB_PER_HOUR,
     checks,
+    queue_caps,  # noqa: F401
     summary,
 )
 

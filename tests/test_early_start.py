@@ -131,7 +131,7 @@ def test_a_loader_error_is_raised_and_a_stop_waits_for_the_loader() -> None:
 def test_inputs_before_the_core_is_ready_are_recorded_and_replay_bit_for_bit(tmp_path: Path) -> None:
     """The simulator streams from the moment `companion run` is started: the frames that arrive while the core loads
     are held, handed over, recorded, and the replay of the recording reproduces every output."""
-    from companion.onboard.recording import recorded_outputs
+    from companion.onboard.recording_channels import recorded_outputs
     from companion.record.replay import Replayer
 
     port = free_port()

@@ -48,9 +48,9 @@ def _tiny_run(experiment):
     real = experiment.run_once
     cache: dict = {}
 
-    def run(seed, vision, paper_case=False):
+    def run(seed, vision, paper_case=False, cfg=None, vision_mode=experiment.VISION_MODE):
         if "r" not in cache:
-            cache["r"] = real(seed, vision, paper_case=paper_case)
+            cache["r"] = real(seed, vision, paper_case, cfg, vision_mode)
         return cache["r"]
 
     return run
