@@ -105,13 +105,13 @@ QUICK = (
     Run(
         "tcpin",
         ("link_drop:25:3",),
-        45.0,
+        35.0,
         link="tcpin",
         camera="off",
         speedup=3.0,
         note="TCP, service listening, GPS/INS, 3×",
     ),
-    Run("serial", ("link_drop:25:3",), 45.0, link="serial", camera="off", speedup=3.0, note="serial pty, GPS/INS, 3×"),
+    Run("serial", ("link_drop:25:3",), 35.0, link="serial", camera="off", speedup=3.0, note="serial pty, GPS/INS, 3×"),
 )
 # The full campaign adds the 60 s GPS outage with and without vision (seeds 3–7: the drift depends on the IMU noise
 # drawn) and the rendered-frames loop through the real tracker.
