@@ -14,6 +14,7 @@ from typing import Any
 os.environ["MAVLINK20"] = "1"  # pymavlink picks its wire protocol from the environment when the dialect loads
 from pymavlink import mavutil
 
+from companion.adapters.mavlink_io import check_link_url
 from companion.nav.earth import G0_MPS2  # RAW_IMU's mG
 
 mavutil.set_dialect("ardupilotmega")  # reloads the v2 module if mavutil was imported earlier without MAVLINK20
@@ -22,7 +23,6 @@ mavlink: Any = mavutil.mavlink
 SYSID, COMPID = 1, 1  # as ArduPilot
 DEFAULT_LINK = "udpout:127.0.0.1:14550"
 FAKE_EPOCH_US = 1_704_067_200_000_000  # 2024-01-01T00:00:00Z: SYSTEM_TIME's Unix time at sim time 0
-_NET = ("udpout:", "udpin:", "udp:", "tcpin:", "tcp:")
 _PEER_FIRST = ("udpin:", "udp:", "tcpin:")  # links that can only write once a peer has shown up
 
 Link = Any  # a pymavlink mavfile
@@ -35,17 +35,10 @@ class LinkError(Exception):
 def open_link(url: str, baud: int = 921600, sysid: int = SYSID) -> Link:
     """Open a pymavlink link speaking MAVLink 2 as ``sysid`` (default 1) / compid 1; raises LinkError with a
     one-line reason."""
-    if url.startswith(_NET):
-        hostport = url.split(":", 1)[1]
-        host, _, port = hostport.rpartition(":")
-        if not host or not port.isdigit() or not 0 < int(port) < 65536:
-            raise LinkError(f"bad link {url!r}: expected {url.split(':', 1)[0]}:HOST:PORT")
-        try:
-            socket.getaddrinfo(host, int(port), socket.AF_INET)
-        except OSError as e:
-            raise LinkError(f"bad link {url!r}: cannot resolve {host!r} ({e})") from None
-    elif not os.path.exists(url):
-        raise LinkError(f"bad link {url!r}: neither udpout:/udpin:/tcp:/tcpin:HOST:PORT nor an existing serial device")
+    try:
+        check_link_url(url)  # the same URL rules as the companion's own links
+    except ValueError as e:
+        raise LinkError(str(e)) from None
     try:
         conn = mavutil.mavlink_connection(
             url, source_system=sysid, source_component=COMPID, baud=baud, dialect="ardupilotmega", retries=3

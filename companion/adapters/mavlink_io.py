@@ -28,7 +28,10 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-__all__ = ["UDP_RCVBUF_BYTES", "AutopilotUdp", "mavlink", "mavutil", "open_link", "set_receive_buffer", "udp_drops"]
+__all__ = [
+    "NET_SCHEMES", "UDP_RCVBUF_BYTES", "AutopilotUdp", "check_link_url", "mavlink", "mavutil", "open_link",
+    "set_receive_buffer", "udp_drops",
+]  # fmt: skip
 
 log = logging.getLogger("companion")
 
@@ -188,6 +191,26 @@ class AutopilotUdp(mavutil.mavudp):
                 "udp_peer_moves": self.peer_moves}  # fmt: skip
 
 
+NET_SCHEMES = ("udpout:", "udpin:", "udp:", "tcpin:", "tcp:")  # pymavlink's network links
+
+
+def check_link_url(url: str, device_must_exist: bool = True) -> None:
+    """A link URL as pymavlink spells it, checked before it is opened (by the service and by the simulator): a
+    network link's HOST:PORT, resolvable, or a serial device (``/dev/ttyUSB0``, ``/dev/ttyUSB0,921600``) that exists
+    unless ``device_must_exist`` is off (a daemon waits for its device). Raises ``ValueError`` with one line."""
+    if url.startswith(NET_SCHEMES):
+        scheme, hostport = url.split(":", 1)
+        host, _, port = hostport.rpartition(":")
+        if not host or not port.isdigit() or not 0 < int(port) < 65536:
+            raise ValueError(f"bad link {url!r}: expected {scheme}:HOST:PORT")
+        try:
+            socket.getaddrinfo(host, int(port), socket.AF_INET)
+        except OSError as e:
+            raise ValueError(f"bad link {url!r}: cannot resolve {host!r} ({e})") from None
+    elif device_must_exist and not os.path.exists(url.split(",", 1)[0]):
+        raise ValueError(f"bad link {url!r}: neither udpout:/udpin:/tcp:/tcpin:HOST:PORT nor an existing serial device")
+
+
 def open_link(
     url: str, source_system: int, source_component: int, baud: int = 921600, rcvbuf_bytes: int = UDP_RCVBUF_BYTES
 ) -> mavutil.mavfile:
@@ -195,6 +218,7 @@ def open_link(
     device (``/dev/ttyUSB0`` or ``/dev/ttyUSB0,921600``). Raises ``ValueError`` with one clear line. On a UDP link
     asks for an ``rcvbuf_bytes`` receive buffer (0: the kernel's default) and keeps what was granted as
     ``conn.rcvbuf`` (see :func:`set_receive_buffer`; None on other links)."""
+    check_link_url(url, device_must_exist=False)
     if "," in url and not url.startswith(("udp", "tcp")):
         url, b = url.rsplit(",", 1)
         try:
