@@ -54,7 +54,7 @@ def find_binary(vehicle: str) -> Path:
 
 def write_params(path: Path, params: Mapping[str, float]) -> Path:
     """A parameter file (``NAME VALUE`` per line) as ``--defaults`` reads it."""
-    path.write_text("".join(f"{k} {v!r}\n" for k, v in params.items()))  # repr: :g would round 1835006 to 1.83501e+06
+    path.write_text("".join(f"{k} {v!r}\n" for k, v in params.items()))  # repr: :g would print 1835006 as 1.83501e+06
     return path
 
 
