@@ -30,6 +30,8 @@ from .ardupilot_mission import CANBERRA, NAV_LAND, copter_mission, hand_takeoff,
 from .ardupilot_score import comparison_table, summarize
 from .procs import free_port, process
 
+MAV_STATE_BOOT = mavutil.mavlink.MAV_STATE_BOOT
+
 VEHICLES = {"plane": ("arduplane", "plane", "plane.parm"), "copter": ("arducopter", "+", "copter.parm")}
 
 
@@ -248,8 +250,10 @@ def fly(plan: FlightPlan, workdir: Path, home: Sequence[float] = CANBERRA,
         gcs.rec.mission_cmds = [int(it[0]) for it in mission]
         say("mission uploaded")
         rec = gcs.rec
-        if not rec.companion_heartbeat:  # the companion listens from before take-off
-            gcs.wait_for(lambda m: m.get_type() == "HEARTBEAT" and m.get_srcComponent() == COMPANION_COMPONENT, 90.0)
+        # The companion listens from before take-off: its HEARTBEAT says BOOT while its core loads.
+        if not any(st != MAV_STATE_BOOT for _, st, _ in rec.companion_heartbeat):
+            gcs.wait_for(lambda m: m.get_type() == "HEARTBEAT" and m.get_srcComponent() == COMPANION_COMPONENT
+                         and m.system_status != MAV_STATE_BOOT, 90.0)  # fmt: skip
         say(f"companion heard at {rec.t_boot_s:.1f} s")
         if plan.vehicle == "copter" and plan.extnav:
             hand_takeoff(gcs, say)

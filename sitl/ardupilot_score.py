@@ -111,6 +111,7 @@ def summarize(rec: Recorder, vehicle: str, after_arm_s: float = 60.0) -> dict[st
         "autopilot": score_attitude(rec, "autopilot", lo, hi),
         "companion": score_attitude(rec, "companion", lo, hi),
         "autopilot_texts": [f"{t:.1f} {s}" for t, s in rec.statustext if any(b in s.lower() for b in bad)],
+        "yaw_aligned_s": [t for t, s in rec.statustext if "yaw aligned" in s.lower()],  # EKF3's own alignment
         "armed_s": t_arm,
         "airborne_s": t_air,
         "companion_active_s": t_active,

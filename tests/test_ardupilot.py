@@ -130,14 +130,18 @@ def _fly(tmp_path: Path, plan: ap.FlightPlan) -> tuple[link.Recorder, dict]:
 
 
 def _no_complaints(s: dict) -> None:
-    """Landed; nothing bad said (a lane switch before our first VISION_POSITION_ESTIMATE is EKF3's own: it comes
-    with its "yaw aligned using GPS" without a compass); our messages spaced and TIMESYNC answered."""
+    """Landed; nothing bad said (a lane switch before our first VISION_POSITION_ESTIMATE, or within 2 s of EKF3's
+    "yaw aligned using GPS", is EKF3's own: without a compass one comes with its alignment as it takes off); our
+    messages spaced and TIMESYNC answered."""
     assert s["landed"], s
     ours_from = s["first_vpe_s"] if s["first_vpe_s"] is not None else math.inf
 
+    def ekf3s_own(t: float) -> bool:
+        return t < ours_from or any(abs(t - a) <= 2.0 for a in s["yaw_aligned_s"])
+
     def ours(x: str) -> bool:
         t, text = float(x.split()[0]), x.lower()
-        return "throttle failsafe off" not in text and not ("lane switch" in text and t < ours_from)
+        return "throttle failsafe off" not in text and not ("lane switch" in text and ekf3s_own(t))
 
     assert not [x for x in s["autopilot_texts"] if ours(x)], s["autopilot_texts"]
     assert s["vpe_min_spacing_ms"] is not None and s["vpe_min_spacing_ms"] >= 20.0

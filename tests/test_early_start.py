@@ -112,7 +112,7 @@ def test_heartbeat_before_the_loader_starts_and_while_it_runs() -> None:
     assert wait_for_core(early, Loader(()), threading.Event()) is True
     assert order == ["loader after 1 heartbeats"]
     hb = [mavlink.MAVLink(None).decode(bytearray(b)) for b in conn.sent]
-    assert len(hb) >= 5 and all(m.get_type() == "HEARTBEAT" and m.system_status == mavlink.MAV_STATE_STANDBY
+    assert len(hb) >= 5 and all(m.get_type() == "HEARTBEAT" and m.system_status == mavlink.MAV_STATE_BOOT
                                 for m in hb)  # fmt: skip
 
 

@@ -73,9 +73,14 @@ class MavlinkOut:
             0,
         )
 
-    def heartbeat(self, active: bool, custom_mode: int = 0):
-        """Our HEARTBEAT: ACTIVE or STANDBY; ``custom_mode`` carries the heading's state (see the service)."""
-        status = mavlink.MAV_STATE_ACTIVE if active else mavlink.MAV_STATE_STANDBY
+    def heartbeat(self, active: bool, custom_mode: int = 0, booting: bool = False):
+        """Our HEARTBEAT: ACTIVE or STANDBY; BOOT (``booting``) while the navigation core loads, so that nobody
+        takes the link's early HEARTBEAT for a companion that listens; ``custom_mode`` carries the heading's state
+        (see the service)."""
+        if booting:
+            status = mavlink.MAV_STATE_BOOT
+        else:
+            status = mavlink.MAV_STATE_ACTIVE if active else mavlink.MAV_STATE_STANDBY
         return self.mav.heartbeat_encode(
             mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID, 0, custom_mode, status
         )

@@ -68,12 +68,12 @@ class EarlyLink:
         self._next_hb = -float("inf")
 
     def heartbeat(self, now: float) -> None:
-        """Our HEARTBEAT (STANDBY, heading unknown), as the service sends it, when one is due."""
+        """Our HEARTBEAT (BOOT, heading unknown) when one is due: the service sends STANDBY once it listens."""
         if self.out is None or now < self._next_hb:
             return
         self._next_hb = now + 1.0 / self.cfg.outputs.heartbeat_hz
         try:
-            self.conn.mav.send(self.out.heartbeat(False, 0))
+            self.conn.mav.send(self.out.heartbeat(False, 0, booting=True))
             self.counters[Svc.STARTUP_TX_HEARTBEAT] += 1
         except OSError:
             self.counters["tx.error"] += 1
