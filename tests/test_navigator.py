@@ -177,6 +177,30 @@ def test_initial_yaw_is_course_over_ground() -> None:
     np.testing.assert_allclose(e.vel_n_mps, first_fix.vel_n_mps)
 
 
+def test_a_start_in_flight_on_held_frames_starts_from_a_fresh_fix() -> None:
+    """The frames a late-loading service was handed: 10 s of GPS fixes and only 1 Hz of IMU (the autopilot's
+    default stream, before our rate request), then the full stream. The held fixes are stale by the time the IMU
+    runs: dropped and counted; the filter starts from a fix within gps.max_delay_s of its IMU time, levelled on the
+    IMU after the hole, on the truth's position and velocity (it started on the first fix, 10 s and 400 m back)."""
+    t_live = 10.0
+    nav = _InitNavigator(_cfg(False))
+    held = [(kind, x) for kind, x in _clean_stream() if x.time_s < t_live and (kind == "gps" or (
+        kind == "imu" and abs(x.time_s - round(x.time_s)) < 1e-9))]  # fmt: skip
+    _feed(nav, held)
+    assert not nav.initialized
+    live = [(kind, x) for kind, x in _clean_stream() if x.time_s >= t_live]
+    _feed(nav, live[:200])
+    e = nav.at_init
+    assert e is not None and e.time_s >= t_live
+    n_stale = sum(kind == "gps" and x.time_s < t_live - nav.cfg.gps.max_delay_s for kind, x in held)
+    assert n_stale >= 9 and nav.counters["gps.stale"] == n_stale
+    pos, vel, rp = _errors(e)
+    assert pos < 15.0 and vel < 0.5 and rp < 1.0, (pos, vel, rp)  # the fix's noise: σ 2.5 m N, E, 5 m D
+    _feed(nav, live[200:])
+    _assert_finite(nav)
+    _assert_within_bounds(nav.estimate())
+
+
 @pytest.mark.parametrize("min_speed_mps", [1.0, 3.0])
 def test_configured_min_speed_initializes_with_the_course(min_speed_mps: float) -> None:
     """A flight at 1.5 m/s: with a configured 1.0 m/s the navigator initializes with its heading from the course

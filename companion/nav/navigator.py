@@ -125,7 +125,9 @@ class Navigator:
                 return False
             if step > self.cfg.max_imu_gap_s:
                 c["imu.gap"] += 1
-                if self.filter is not None:
+                if self.filter is None:
+                    self._accel_hist.clear()  # the motion before the gap is not the one to level on
+                else:
                     if step > self.MAX_BRIDGED_GAP_S:
                         # One sample scaled over the whole gap is no dead reckoning: the state becomes garbage that
                         # is still finite (beyond float32 after ~10 days). Start again from GPS, as after a reboot.
@@ -226,7 +228,12 @@ class Navigator:
     def _apply_gps(self, fix: GpsFix) -> None:
         c = self.counters
         f = self.filter
-        if f is None:
+        # Before the filter exists its time is the IMU's: a fix held while the IMU was silent (a start in flight
+        # on frames held while the core loaded) is as stale to start from as to fuse: its position, velocity
+        # and course are where the vehicle was.
+        t_ref = f.time_s if f is not None else self._last_imu_t
+        dt_back = 0.0 if t_ref is None else t_ref - fix.time_s
+        if f is None and dt_back <= self.cfg.gps.max_delay_s:
             if math.isnan(fix.vel_n_mps[0]):  # the velocity is needed for the state (and the yaw estimator)
                 c["gps.waiting_for_velocity"] += 1
                 return
@@ -238,7 +245,6 @@ class Navigator:
                 return
             self._initialize(fix)
             return
-        dt_back = f.time_s - fix.time_s
         if dt_back > self.cfg.gps.max_delay_s:
             c["gps.stale"] += 1
             # One record per source the fix would have fed, as for a fused one.
