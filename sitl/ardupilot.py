@@ -183,11 +183,13 @@ def short_plan(vehicle: str, extnav: bool = False) -> FlightPlan:
     box (50 m, straight from the take-off into the box, the last hover 8 s, the slow final descent from 3 m instead
     of 10 m), the plane's landing (after its scored window) at speed-up 12 and disarmed 2 s after touch-down. The
     flight itself stays at speed-up 4: above it the companion's vision falls behind on a loaded 2-core machine
-    (most frames superseded, EKF3's yaw on ours 0.9–1.1° RMS at 6 and 8)."""
+    (most frames superseded, EKF3's yaw on ours 0.9–1.1° RMS at 6 and 8). The copter flies without the camera:
+    its heading comes from the yaw estimator, and the one or two vision pairs fused on its box (sideways legs, the
+    nose camera) sometimes pull its yaw and tilt off (docs/ardupilot.md); the full box flies with it."""
     if vehicle == "plane":
         return FlightPlan(vehicle, extnav, lap_m=(900.0, 400.0), landing_speedup=12.0,
                           params={"LAND_DISARMDELAY": 2})  # fmt: skip
-    return FlightPlan(vehicle, extnav, box_m=50.0, hover_s=(0.0, 8.0), params={"LAND_ALT_LOW": 300})
+    return FlightPlan(vehicle, extnav, box_m=50.0, hover_s=(0.0, 8.0), camera=False, params={"LAND_ALT_LOW": 300})
 
 
 # A copter's companion: its course is not its heading (the README's multirotor set-up), and the heading comes from
