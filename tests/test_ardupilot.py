@@ -191,9 +191,9 @@ def test_plane_two_laps_companion_restart(tmp_path: Path) -> None:
 @pytest.mark.live
 def test_copter_box_companion_listening(tmp_path: Path) -> None:
     """Configurations 1 and 2 on a copter: take-off, a box with sideways legs, hover, land, no camera (short_plan).
-    Our heading (from the yaw estimator, on the first leg) within 2° RMS and 3° of truth (0.9–1.2° measured),
+    Our heading (from the yaw estimator, on the first leg) within 2° RMS and 3° of truth (0.5–1.2° measured),
     usable by 30 s after take-off (the issue asks 15 s: 16–27 s measured, docs/ardupilot.md), roll and pitch
-    within 0.5° in the hover (0.11–0.13° max)."""
+    within 0.5° in the hover (0.11–0.15° max)."""
     _, s = _fly(tmp_path, ap.short_plan("copter"))
     _no_complaints(s)
     assert s["autopilot"]["yaw_rms_deg"] < 1.5
