@@ -877,7 +877,7 @@ def test_mavproxy_ground_station(tmp_path: Path, mavproxy: Path) -> None:
     cfg = _config(tmp_path, gport, gcs=WIRED)
     comp = [str(BIN / "companion"), "run", "--config", str(cfg), "--link", f"udpin:127.0.0.1:{link}", "--no-zenoh",
             "--no-record"]  # fmt: skip
-    sim = sitl_cmd("--scenario", "paper", "--link", f"udpout:127.0.0.1:{link}", "--speedup", "3", "--duration", "200",
+    sim = sitl_cmd("--scenario", "paper", "--link", f"udpout:127.0.0.1:{link}", "--speedup", "3", "--duration", "400",
                    "--seed", "3")  # fmt: skip
     mlog = tmp_path / "mavproxy.log"
     watch = Peer(f"udpin:127.0.0.1:{outport}", 254, 1)  # MAVProxy's --out: what the ground station receives
