@@ -906,6 +906,11 @@ def test_mavproxy_ground_station(tmp_path: Path, mavproxy: Path) -> None:
                 mpx.stdin.flush()
                 _wait_output(mlog, "companion: reset: commanded by 255:", "our STATUSTEXT for the reset")
             with process(comp, tmp_path / "companion2.log"):
+                # The new process's own HEARTBEAT (not BOOT: its core is up), then its ATTITUDE, not the old one's
+                # still in the socket: a fetch sent before it listens is lost (MAVProxy does not repeat it).
+                watch.skip()
+                watch.wait(lambda m: _is(m, "HEARTBEAT", (1, 197)) and m.system_status != mavlink.MAV_STATE_BOOT,
+                           "the restarted companion's HEARTBEAT", timeout=60)  # fmt: skip
                 assert att_step_ms() == pytest.approx(100, abs=2)  # survived the restart
                 pos = len(mlog.read_text())
                 mpx.stdin.write("param fetch CMP_ATT_HZ\n")
