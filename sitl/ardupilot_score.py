@@ -79,6 +79,23 @@ def gps_stamp_lag_s(rec: Recorder, min_speed_mps: float = 10.0) -> float | None:
     return float(np.median(lags))
 
 
+def horizontal_motion_s(rec: Recorder, after_s: float, min_speed_mps: float = 2.0) -> float | None:
+    """The first boot time after ``after_s`` at which the SIMSTATE track's horizontal speed (over 1 s) exceeds
+    ``min_speed_mps``: where a heading without compass or camera becomes observable (the yaw estimator needs
+    horizontal acceleration). None if it never does."""
+    t_tr = np.array([r[0] for r in rec.truth], float)
+    keep = np.concatenate([[True], np.diff(t_tr) > 0]) if len(t_tr) else np.zeros(0, bool)
+    ll = np.radians(np.array([r[4:6] for r in rec.truth], float).reshape(-1, 2)[keep])
+    t_tr = t_tr[keep]
+    if len(t_tr) < 2:
+        return None
+    n_m = (ll[:, 0] - ll[0, 0]) * 6378137.0
+    e_m = (ll[:, 1] - ll[0, 1]) * 6378137.0 * math.cos(ll[0, 0])
+    later = np.interp(t_tr + 1.0, t_tr, n_m), np.interp(t_tr + 1.0, t_tr, e_m)
+    fast = (np.hypot(later[0] - n_m, later[1] - e_m) > min_speed_mps) & (t_tr > after_s) & (t_tr + 1.0 <= t_tr[-1])
+    return float(t_tr[np.argmax(fast)]) if fast.any() else None
+
+
 def vpe_spacing_ms(rec: Recorder) -> float | None:
     """The smallest interval between the companion's VISION_POSITION_ESTIMATE stamps [ms] (EKF3 drops samples
     < 20 ms apart), within each reset_counter."""
@@ -104,6 +121,7 @@ def summarize(rec: Recorder, vehicle: str, after_arm_s: float = 60.0) -> dict[st
     t_arm = next((t for t, _, armed in rec.modes if armed), math.nan)
     t_air = next((t for t, h in rec.relative_alt_m if t > t_arm and h > 1.0), None)
     t_active = next((t for t, st, _ in rec.companion_heartbeat if st == 4), None)
+    t_motion = None if t_air is None else horizontal_motion_s(rec, t_air)
     t_usable = math.inf if t_active is None else t_active
     hover = [score_attitude(rec, "companion", max(a, t_usable), b) for a, b in _segments(rec, NAV_LOITER_TIME)]
     return {
@@ -116,6 +134,7 @@ def summarize(rec: Recorder, vehicle: str, after_arm_s: float = 60.0) -> dict[st
         "airborne_s": t_air,
         "companion_active_s": t_active,
         "heading_after_takeoff_s": None if t_air is None or t_active is None else t_active - t_air,
+        "heading_after_motion_s": None if t_motion is None or t_active is None else t_active - t_motion,
         "hover": hover,
         "first_vpe_s": rec.vpe[0][0] if rec.vpe else None,
         "vpe_min_spacing_ms": vpe_spacing_ms(rec),

@@ -91,6 +91,18 @@ def test_gps_stamp_lag_from_the_truth_track() -> None:
     assert aps.gps_stamp_lag_s(rec) is None
 
 
+def test_horizontal_motion_starts_where_the_track_first_moves_faster_than_2_mps() -> None:
+    """A climb straight up (no horizontal motion) until 10 s, then east at 1 m/s², from the truth's positions."""
+    rec = link.Recorder()
+    lat0, lon0 = mission.CANBERRA[:2]
+    k_e = math.degrees(1.0 / 6378137.0) / math.cos(math.radians(lat0))
+    rec.truth = [(t, 0.0, 0.0, 0.0, lat0, lon0 + 0.5 * max(t - 10.0, 0.0) ** 2 * k_e, 580.0 + t)
+                 for t in np.arange(0.0, 20.0, 0.02)]  # fmt: skip
+    # speed over the next second > 2 m/s: 0.5 (t + 1 - 10)² - 0.5 (t - 10)² > 2 → t > 11.5
+    assert aps.horizontal_motion_s(rec, 0.0) == pytest.approx(11.5, abs=0.03)
+    assert aps.horizontal_motion_s(rec, 0.0, min_speed_mps=50.0) is None
+
+
 def test_vpe_spacing_within_each_reset() -> None:
     rec = link.Recorder()
     rec.vpe = [(0.0, 1.000, 0), (0.0, 1.033, 0), (0.0, 1.067, 0), (0.0, 1.010, 1), (0.0, 1.043, 1)]
@@ -200,6 +212,9 @@ def test_copter_box_companion_listening(tmp_path: Path) -> None:
     ours = s["companion"]
     assert ours["yaw_rms_deg"] <= 2.0 and ours["yaw_abs_max_deg"] <= 3.0, ours
     assert s["heading_after_takeoff_s"] is not None and s["heading_after_takeoff_s"] <= 30.0, s
+    # The take-off climbs straight up for about 13 s, without which no heading is observable: counted from the
+    # first horizontal motion (> 2 m/s), as in the simulator's multirotor checks, the heading comes within 15 s.
+    assert s["heading_after_motion_s"] is not None and s["heading_after_motion_s"] <= 15.0, s
     hovers = [h for h in s["hover"] if h["n"]]
     assert hovers, s["hover"]  # the hover after the box (the heading comes on its first leg)
     assert all(h["roll_pitch_abs_max_deg"] <= 0.5 for h in hovers), s["hover"]
@@ -215,3 +230,4 @@ def test_copter_box_yaw_from_the_companion(tmp_path: Path) -> None:
     _no_complaints(s)
     assert s["autopilot"]["yaw_abs_max_deg"] <= 3.0 and s["autopilot"]["yaw_rms_deg"] <= 1.0, s["autopilot"]
     assert s["heading_after_takeoff_s"] is not None and s["heading_after_takeoff_s"] <= 30.0, s
+    assert s["heading_after_motion_s"] is not None and s["heading_after_motion_s"] <= 15.0, s
