@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import signal
 import sys
 from pathlib import Path
 
@@ -255,8 +256,6 @@ def _numba_cache(state_directory: str) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
-    import os
-    import signal
     import threading
 
     # A stop request during start-up (imports take a second or more on a Pi) is recorded, not raised: an exception
@@ -341,7 +340,6 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def _camera(args: argparse.Namespace) -> int:
-    import signal
     import threading
 
     # Signals first: config loading imports OpenCV, and a SIGTERM in that second must still exit cleanly.
@@ -453,9 +451,6 @@ def _stop_early(signum, frame) -> None:
 
 
 def _main_entry() -> int:
-    import os
-    import signal
-
     # Our linear algebra is on 15×21 matrices: OpenBLAS worker threads only add synchronisation (and spin on the
     # other core of a Pi-class computer). Set before numpy loads; an explicit setting in the environment wins.
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
@@ -469,8 +464,6 @@ def _main_entry() -> int:
     try:
         return main()
     except BrokenPipeError:  # e.g. `companion replay ... | head`: the reader left; not an error of ours
-        import os
-
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
     except KeyboardInterrupt:  # a stop request before the service's own handlers were installed

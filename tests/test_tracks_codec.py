@@ -71,7 +71,7 @@ def test_oversized_message_refused_unparsed(monkeypatch) -> None:
     assert len(payload) > tracks_codec.max_payload_bytes(1000)
     parsed = []
     real = tracks_pb2.FeatureTracks.FromString
-    monkeypatch.setattr(tracks_codec.tracks_pb2.FeatureTracks, "FromString", lambda b: parsed.append(1) or real(b))
+    monkeypatch.setattr(tracks_pb2.FeatureTracks, "FromString", lambda b: parsed.append(1) or real(b))
     with pytest.raises(TrackDecodeError) as e:
         decode_tracks(payload, max_tracks=1000)
     assert e.value.reason == "too_many" and parsed == []

@@ -26,7 +26,8 @@ from pathlib import Path
 os.environ.setdefault("MAVLINK20", "1")
 
 from pymavlink import mavutil
-from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from companion.adapters.mavlink_dialect import mavlink
 
 __all__ = [
     "NET_SCHEMES", "UDP_RCVBUF_BYTES", "AutopilotUdp", "check_link_url", "mavlink", "mavutil", "open_link",

@@ -4,7 +4,7 @@ stream requests. The one place the outputs' units are converted (ms, µs, degE7,
 
 from __future__ import annotations
 
-from companion.adapters.mavlink_io import mavlink
+from companion.adapters.mavlink_dialect import mavlink
 from companion.nav import earth
 from companion.nav.rotation import dcm_to_quat
 

@@ -5,14 +5,14 @@ ever instead of listening again)."""
 from __future__ import annotations
 
 import socket
-
-from companion.adapters.mavlink_io import mavutil
+import sys
 
 
 def client_closed(conn) -> bool:
     """True when ``conn`` is a tcpin link whose accepted client has closed (EOF) or reset the connection."""
     sock = getattr(conn, "port", None)
-    if not isinstance(conn, mavutil.mavtcpin) or not isinstance(sock, socket.socket):
+    mavutil = sys.modules.get("pymavlink.mavutil")  # not loaded: no link was opened, so none is a tcpin link
+    if mavutil is None or not isinstance(conn, mavutil.mavtcpin) or not isinstance(sock, socket.socket):
         return False
     try:
         return sock.recv(1, socket.MSG_PEEK | socket.MSG_DONTWAIT) == b""

@@ -2,7 +2,8 @@
 
 The one place where track messages become :class:`~companion.nav.types.TrackFrame`: time µs → s, pixel noise
 → normalized-plane σ. Decoding validates and raises :class:`TrackDecodeError` with a short reason, so callers
-can count and drop.
+can count and drop. protobuf's generated module is imported where a message is made or read: a replay without
+tracks, and the service before its first track message, do without protobuf.
 """
 
 from __future__ import annotations
@@ -11,7 +12,6 @@ import numpy as np
 
 from companion.adapters.decode import DecodeError, parse_versioned
 from companion.nav.types import TrackFrame
-from companion.proto import tracks_pb2
 
 SCHEMA_VERSION = 1
 DEFAULT_MAX_TRACKS = 1000  # ServiceConfig.max_tracks
@@ -21,6 +21,13 @@ DEFAULT_MAX_TRACKS = 1000  # ServiceConfig.max_tracks
 # parses (and allocates) it; a shorter one can still hold more, which the count after parsing catches.
 TRACK_MAX_BYTES = 10 + 8 + 8
 HEADER_MAX_BYTES = 1024
+
+
+def _schema():
+    """protobuf's generated module of tracks.proto, loaded at the first message made or read."""
+    from companion.proto import tracks_pb2
+
+    return tracks_pb2
 
 
 def max_payload_bytes(max_tracks: int) -> int:
@@ -44,7 +51,7 @@ def encode_tracks(
     source: str = "",
     capture_mono_ns: int = 0,
 ) -> bytes:
-    m = tracks_pb2.FeatureTracks(
+    m = _schema().FeatureTracks(
         version=SCHEMA_VERSION,
         time_usec=int(time_usec),
         camera_id=camera_id,
@@ -67,7 +74,7 @@ def decode_tracks(payload: bytes, max_tracks: int = DEFAULT_MAX_TRACKS) -> Track
     sigma). More than ``max_tracks`` tracks is ``too_many``, refused by the payload's size where that shows it."""
     if len(payload) > max_payload_bytes(max_tracks):
         raise TrackDecodeError("too_many")
-    m = parse_versioned(tracks_pb2.FeatureTracks, payload, SCHEMA_VERSION, TrackDecodeError)
+    m = parse_versioned(_schema().FeatureTracks, payload, SCHEMA_VERSION, TrackDecodeError)
     n = len(m.track_id)
     if max(n, len(m.u), len(m.v)) > max_tracks:
         raise TrackDecodeError("too_many")
@@ -91,7 +98,7 @@ def encode_image(time_usec: int, seq: int, image: np.ndarray) -> bytes:
     """A mono8 image as raw bytes (lossless, no codec cost on the simulator side)."""
     img = np.ascontiguousarray(image, dtype=np.uint8)
     h, w = img.shape[:2]
-    return tracks_pb2.CameraImage(
+    return _schema().CameraImage(
         version=SCHEMA_VERSION,
         time_usec=int(time_usec),
         seq=seq,
@@ -104,7 +111,7 @@ def encode_image(time_usec: int, seq: int, image: np.ndarray) -> bytes:
 
 def decode_image(payload: bytes) -> tuple[int, int, np.ndarray]:
     """Bytes → (time_usec, seq, image); raises :class:`TrackDecodeError` on a bad message."""
-    m = parse_versioned(tracks_pb2.CameraImage, payload, SCHEMA_VERSION, TrackDecodeError)
+    m = parse_versioned(_schema().CameraImage, payload, SCHEMA_VERSION, TrackDecodeError)
     if m.encoding == "mono8":
         if len(m.data) != m.width * m.height:
             raise TrackDecodeError("shape")

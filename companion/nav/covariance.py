@@ -3,20 +3,25 @@
 :class:`Covariance` is the one owner of P: every change goes through a named operation here (``propagate``,
 ``update``, ``clone``, ``drop_clone``, ``forget``, ``inflate``, ``reset``, ``reset_heading``,
 ``set_process_noise``); ``P`` reads as a read-only view, so no other module or test can write it. filterpy's
-``KalmanFilter`` stays the engine of the update. The caller (:class:`companion.nav.filter.ErrorStateFilter`) owns
-the nominal state and decides when to call which operation; the index layout is :mod:`companion.nav.state`'s.
+``KalmanFilter`` stays the engine of the update, imported at the first update: ``import filterpy`` loads every
+filterpy subpackage and, through ``filterpy.stats``, all of ``scipy.stats``, which nothing before the first
+measurement needs. The caller (:class:`companion.nav.filter.ErrorStateFilter`) owns the nominal state and decides
+when to call which operation; the index layout is :mod:`companion.nav.state`'s.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import TYPE_CHECKING
 
 import numpy as np
-from filterpy.kalman import KalmanFilter
 from numpy.typing import NDArray
 
 from . import state as st
+
+if TYPE_CHECKING:
+    from filterpy.kalman import KalmanFilter
 
 Array = NDArray[np.float64]
 
@@ -31,12 +36,10 @@ class Covariance:
         n = st.n_state(n_clones)
         if P0.shape not in ((st.N_CORE, st.N_CORE), (n, n)):
             raise ValueError(f"P0 must be {st.N_CORE}×{st.N_CORE} or {n}×{n}, not {P0.shape}")
-        kf = KalmanFilter(dim_x=n, dim_z=2)
-        kf.x = np.zeros((n, 1))
         P = np.zeros((n, n))
         P[: P0.shape[0], : P0.shape[1]] = P0
-        kf.P = P
-        self._kf = kf
+        self._P = P
+        self._kf: KalmanFilter | None = None  # made at the first update
         self.n = n
         self._gqg_diag = np.zeros(st.N_CORE)
         self._ok = True
@@ -45,7 +48,7 @@ class Covariance:
     @property
     def P(self) -> Array:
         """A read-only view: P changes only through this class's operations."""
-        v = self._kf.P.view()
+        v = self._P.view()
         v.flags.writeable = False
         return v
 
@@ -65,10 +68,9 @@ class Covariance:
         Phi += F_dt
         Phi.reshape(-1)[:: st.N_CORE + 1] += 1.0  # Φ = I + FΔt + ½(FΔt)²
         half_q = (0.5 * dt) * self._gqg_diag
-        kf = self._kf
-        P = kf.P
+        P = self._P
         if not P.flags.c_contiguous:  # the diagonal view below needs it (every P made here is)
-            P = kf.P = np.ascontiguousarray(P)
+            P = self._P = np.ascontiguousarray(P)
         n = st.N_CORE
         diag = P.reshape(-1)[: n * (self.n + 1) : self.n + 1]  # a view: P is C-contiguous
         diag += half_q
@@ -87,7 +89,7 @@ class Covariance:
 
     def innovation(self, y: Array, H: Array, R: Array) -> tuple[Array, float]:
         """S = H P Hᵀ + R and the normalized innovation squared yᵀ S⁻¹ y (inf when S is singular)."""
-        S = H @ self._kf.P @ H.T + R
+        S = H @ self._P @ H.T + R
         try:
             nis = float(y @ np.linalg.solve(S, y))
         except np.linalg.LinAlgError:
@@ -96,15 +98,21 @@ class Covariance:
 
     def gain_times(self, y: Array, H: Array, R: Array) -> Array:
         """K y = P Hᵀ (H P Hᵀ + R)⁻¹ y without changing P (an iterate of the iterated update)."""
-        P = self._kf.P
+        P = self._P
         return P @ H.T @ np.linalg.solve(H @ P @ H.T + R, y)
 
     def update(self, y: Array, H: Array, R: Array) -> Array:
         """Kalman update with the innovation ``y``; returns the estimated error δx̂ (21). The caller removes it
         from the nominal state and then calls :meth:`reset`."""
         kf = self._kf
+        if kf is None:
+            from filterpy.kalman import KalmanFilter
+
+            kf = self._kf = KalmanFilter(dim_x=self.n, dim_z=2)
         kf.x = np.zeros((self.n, 1))
+        kf.P = self._P
         kf.update(y.reshape(-1, 1), R=R, H=H)
+        self._P = kf.P
         return kf.x.ravel()
 
     def reset(self, dx: Array, clones: Sequence[int]) -> None:
@@ -112,47 +120,46 @@ class Covariance:
         attitude blocks (:func:`state.reset_jacobian`; the core's and those of the present ``clones``; no heading
         term in the tilt rows while the heading is a placeholder, variance ≥ ``state.PLACEHOLDER_HEADING_VAR``),
         applied to those rows and columns only."""
-        P = self._kf.P.copy()
+        P = self._P.copy()
         atts = [st.ATT] + [st.clone_slices(k)[1] for k in clones]
         blocks = [(b, st.reset_jacobian(dx[b], P[b.stop - 1, b.stop - 1] >= st.PLACEHOLDER_HEADING_VAR)) for b in atts]
         for b, Gb in blocks:  # the blocks are disjoint: G P Gᵀ one block at a time
             P[b, :] = Gb @ P[b, :]
             P[:, b] = P[:, b] @ Gb.T
-        self._kf.P = 0.5 * (P + P.T)
-        self._kf.x = np.zeros((self.n, 1))
+        self._P = 0.5 * (P + P.T)
 
     def clone(self, dt_back: float, slot: int = 0) -> None:
         """Stochastic clone of the position and attitude errors ``dt_back`` before now into ``slot``: P⁺ = J P Jᵀ
         with the slot's rows of J picking δr − δv·dt_back and φ (replacing what the slot held; with one slot,
         any earlier clone is dropped)."""
         c = slice(st.clone_slices(slot)[0].start, st.n_state(slot + 1))
-        P = self._kf.P.copy()
+        P = self._P.copy()
         rows = np.vstack([P[st.POS] - dt_back * P[st.VEL], P[st.ATT]])  # the slot's rows of J P (6 × n)
         P[c, :] = rows
         P[:, c] = rows.T
         P[c, c] = np.hstack([rows[:, st.POS] - dt_back * rows[:, st.VEL], rows[:, st.ATT]])  # J P Jᵀ's block
-        self._kf.P = P
+        self._P = P
 
     def drop_clone(self, slot: int | None = None) -> None:
         """Marginalize clone ``slot`` (None: every clone): its rows and columns zero."""
         b = slice(st.N_CORE, self.n) if slot is None else slice(st.clone_slices(slot)[0].start, st.n_state(slot + 1))
-        P = self._kf.P
+        P = self._P
         P[b, :] = 0.0
         P[:, b] = 0.0
 
     def forget(self, idx: list[int], sd: list[float]) -> None:
         """States ``idx`` uncorrelated with every other, with 1σ ``sd``: their rows and columns cleared."""
-        P = self._kf.P.copy()
+        P = self._P.copy()
         P[idx, :] = 0.0
         P[:, idx] = 0.0
         P[idx, idx] = np.square(sd)
-        self._kf.P = P
+        self._P = P
 
     def inflate(self, idx: list[int], var: list[float]) -> None:
         """Variance ``var`` added to states ``idx`` (a model error the process noise does not hold)."""
-        P = self._kf.P.copy()
+        P = self._P.copy()
         P[idx, idx] += np.asarray(var, float)
-        self._kf.P = P
+        self._P = P
 
     def reset_heading(self, dpsi: float, sd: float, clones: Sequence[int]) -> None:
         """After the nominal attitude (and the present ``clones``') was rotated by ``dpsi`` about down,
@@ -160,21 +167,21 @@ class Covariance:
         1σ ``sd``, uncorrelated with every other state (what the filter knew of it is replaced)."""
         c, s_ = math.cos(dpsi), math.sin(dpsi)
         Rz = np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]])
-        P = self._kf.P.copy()
+        P = self._P.copy()
         for b in [st.ATT] + [st.clone_slices(k)[1] for k in clones]:
             P[b, :] = Rz @ P[b, :]
             P[:, b] = P[:, b] @ Rz.T
-        self._kf.P = 0.5 * (P + P.T)
+        self._P = 0.5 * (P + P.T)
         self.forget([st.HEADING], [sd])
 
     def healthy(self) -> bool:
         """A finite P with a non-negative diagonal (checked once per change of P: this runs per IMU sample)."""
-        if self._checked is not self._kf.P:  # P is replaced, not mutated in place, except by propagate()
+        if self._checked is not self._P:  # P is replaced, not mutated in place, except by propagate()
             self._ok = self._check()
-            self._checked = self._kf.P
+            self._checked = self._P
         return self._ok
 
     def _check(self) -> bool:
-        P = self._kf.P
+        P = self._P
         # The ufuncs' reduce directly: P.sum() and .min() go through numpy's Python wrappers (per covariance step).
         return bool(math.isfinite(float(np.add.reduce(P, None))) and float(np.minimum.reduce(P.diagonal())) >= 0.0)

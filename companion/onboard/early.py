@@ -1,13 +1,13 @@
 """`companion run` while its navigation core loads: the autopilot link open, our HEARTBEAT sent and every frame that
 arrives held, in order, with its host receive time, until the service exists to take them.
 
-The core (the service, filterpy and scipy under it, the compiled per-sample kernel) is imported on a background
-thread; this thread imports nothing meanwhile, so the two never wait on each other's import locks. The frames held
-are handed to :meth:`CompanionService.handle` with the receive time read here, before any frame read later: the
-service records and uses them exactly as if it had read them itself, so the recording replays as the flight ran.
-The hold is bounded (:data:`MAX_HELD`): past it the oldest frame is dropped and counted (``startup.dropped``), never
-queued without limit. On a signed autopilot link the frames are not held (they were parsed before the key was installed,
-so unverified) but dropped and counted (``startup.unverified``).
+The core (the service, the compiled per-sample kernel, filterpy and scipy) is imported on a background thread; this
+thread imports nothing meanwhile, so the two never wait on each other's import locks. The frames held are handed to
+:meth:`CompanionService.handle` with the receive time read here, before any frame read later: the service records
+and uses them exactly as if it had read them itself, so the recording replays as the flight ran. The hold is bounded
+(:data:`MAX_HELD`): past it the oldest frame is dropped and counted (``startup.dropped``), never queued without
+limit. On a signed autopilot link the frames are not held (they were parsed before the key was installed, so
+unverified) but dropped and counted (``startup.unverified``).
 """
 
 from __future__ import annotations
@@ -35,8 +35,12 @@ POLL_S = 0.02  # the longest wait for a frame: HEARTBEAT, a stop request and the
 
 def core_modules(cfg: ServiceConfig) -> tuple[str, ...]:
     """What the daemon loads before its loop: the service and its core, the recorder (the ground station, light,
-    is made before the link)."""
-    return ("companion.onboard.daemon", *(("companion.onboard.recording",) if cfg.recording.enabled else ()))
+    is made before the link), and what the core imports only at first use (filterpy's Kalman filter at the first
+    update, protobuf's track schema at the first track message): loaded here, the first GPS fix and the first
+    camera frame in flight do not wait for an import."""
+    return ("companion.onboard.daemon", "filterpy.kalman",
+            *(("companion.proto.tracks_pb2",) if cfg.zenoh.enabled else ()),
+            *(("companion.onboard.recording",) if cfg.recording.enabled else ()))  # fmt: skip
 
 
 def open_first_link(cfg: ServiceConfig):

@@ -11,7 +11,6 @@ import time
 
 import numpy as np
 
-from companion.adapters.mavlink_io import udp_drops
 from companion.nav import kernel
 from companion.onboard.health import (
     Nav,
@@ -146,7 +145,9 @@ class HealthReport:
         conn = svc.conn
         rcvbuf = getattr(conn, "rcvbuf", None)
         out: dict = {"url": svc.cfg.link.url, "up": svc.link_up}
-        if rcvbuf is not None:
+        if rcvbuf is not None:  # a link opened by mavlink_io.open_link
+            from companion.adapters.mavlink_io import udp_drops
+
             drops = udp_drops(conn.port) if svc.link_up else None
             out |= {"rcvbuf_bytes": rcvbuf["granted"], "rcvbuf_requested_bytes": rcvbuf["requested"]}
             out |= {"rcvbuf_capped": rcvbuf["capped"], "udp_drops": drops}

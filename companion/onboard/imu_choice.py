@@ -9,8 +9,8 @@ from __future__ import annotations
 import logging
 from collections.abc import Callable, MutableMapping
 
+from companion.adapters.mavlink_dialect import mavlink
 from companion.adapters.mavlink_ingest import IMU_AUTO, ImuIngest, imu_time_s
-from companion.adapters.mavlink_io import mavlink
 from companion.onboard.health import Svc
 
 log = logging.getLogger("companion")

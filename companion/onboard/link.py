@@ -12,7 +12,6 @@ from collections import Counter
 from collections.abc import Callable
 
 from companion.adapters import tcpin
-from companion.adapters.mavlink_io import open_link
 from companion.onboard.config import ServiceConfig
 from companion.onboard.health import Svc
 
@@ -23,6 +22,8 @@ REOPEN_EVERY_S = 1.0
 
 def open_autopilot_link(cfg: ServiceConfig):
     """The configured autopilot link (first open and every reopen); raises ValueError with one clear line."""
+    from companion.adapters.mavlink_io import open_link  # pymavlink's links: not loaded by a replay
+
     return open_link(
         cfg.link.url,
         source_system=1,

@@ -19,8 +19,8 @@ from collections.abc import Callable
 
 import numpy as np
 
+from companion.adapters.mavlink_dialect import mavlink
 from companion.adapters.mavlink_ingest import IMU_MESSAGES, gps_fix
-from companion.adapters.mavlink_io import mavlink
 from companion.adapters.mavlink_out import IMU_MSG_IDS, MavlinkOut  # noqa: F401  (IMU_MSG_IDS: re-exported)
 from companion.adapters.samples import IngestResult
 from companion.adapters.tracks_codec import TrackDecodeError

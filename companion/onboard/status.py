@@ -9,7 +9,7 @@ import logging
 import time
 from collections.abc import Callable
 
-from companion.adapters.mavlink_io import mavlink
+from companion.adapters.mavlink_dialect import mavlink
 from companion.onboard.health import Severity
 
 log = logging.getLogger("companion")

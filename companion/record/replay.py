@@ -30,8 +30,8 @@ from collections.abc import Iterable, Iterator
 from pathlib import Path
 
 from companion.adapters import ulog_ingest
+from companion.adapters.mavlink_dialect import mavlink
 from companion.adapters.mavlink_ingest import imu_time_s
-from companion.adapters.mavlink_io import mavlink
 from companion.extras import missing, need
 from companion.onboard.config import ServiceConfig, config_from_dict
 from companion.record.recover import same_file

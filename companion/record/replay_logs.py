@@ -10,7 +10,7 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from companion.adapters.mavlink_io import mavlink
+from companion.adapters.mavlink_dialect import mavlink
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 DATAFLASH_MAGIC = b"\xa3\x95"
