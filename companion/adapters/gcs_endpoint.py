@@ -27,7 +27,7 @@ from collections import Counter, OrderedDict
 from collections.abc import Callable
 from enum import StrEnum
 
-from companion.adapters.mavlink_io import mavlink
+from companion.adapters.mavlink_dialect import mavlink
 
 
 class EndpointCounter(StrEnum):

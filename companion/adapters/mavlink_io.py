@@ -1,4 +1,5 @@
-"""pymavlink set up once: MAVLink 2 must be selected before pymavlink is first imported.
+"""pymavlink's links set up once: MAVLink 2 must be selected before ``pymavlink.mavutil`` is first imported (the
+dialect alone, for building and parsing frames without a link, is :mod:`companion.adapters.mavlink_dialect`).
 
 UDP receive buffer: a UDP socket holds what its reader has not read yet up to SO_RCVBUF, then the kernel drops
 datagrams without a word. Linux's default (net.core.rmem_default, 212,992 bytes, charged per datagram with its

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import math
 
-from companion.adapters.mavlink_io import mavlink
+from companion.adapters.mavlink_dialect import mavlink
 
 # Received messages worth a channel of their own: what the navigator reads, the references a flight is compared
 # with, and what tells the autopilot's state. Anything else stays in the raw frames only (so a flood of unusual

@@ -46,7 +46,7 @@ import time
 from collections.abc import Callable
 
 from companion.adapters.gcs_endpoint import Endpoint
-from companion.adapters.mavlink_io import mavlink
+from companion.adapters.mavlink_dialect import mavlink
 from companion.adapters.signing import LinkSigning, load_key, message_ids
 from companion.onboard.gcs_api import ServiceHooks
 from companion.onboard.gcs_config import parse_ids

@@ -108,7 +108,7 @@ def validate(cfg: Any) -> None:
     if s.enabled and not s.key_file:
         raise ConfigError("'signing.key_file' is required when 'signing.enabled' is true")
     if s.allow_unsigned:
-        from companion.adapters.mavlink_io import mavlink
+        from companion.adapters.mavlink_dialect import mavlink
 
         names = {c.msgname for c in mavlink.mavlink_map.values()}
         for n in s.allow_unsigned:

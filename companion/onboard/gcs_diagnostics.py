@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import math
 
-from companion.adapters.mavlink_io import mavlink
+from companion.adapters.mavlink_dialect import mavlink
 from companion.nav.types import AidStatus
 from companion.onboard.gcs_api import ServiceHooks
 

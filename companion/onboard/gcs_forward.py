@@ -10,7 +10,7 @@ from collections import deque
 from collections.abc import Callable, MutableMapping
 
 from companion.adapters.gcs_endpoint import Endpoint
-from companion.adapters.mavlink_io import mavlink
+from companion.adapters.mavlink_dialect import mavlink
 from companion.adapters.signing import LinkSigning
 from companion.onboard.health import Gcs
 

@@ -12,7 +12,7 @@ import time
 from collections.abc import Callable
 from importlib import metadata
 
-from companion.adapters.mavlink_io import mavlink
+from companion.adapters.mavlink_dialect import mavlink
 from companion.nav.types import EventLevel
 from companion.onboard.gcs_api import ServiceHooks
 from companion.onboard.health import Gcs

@@ -37,7 +37,7 @@ from foxglove.mcap import MCAPWriteOptions
 from foxglove.messages import Log, Timestamp
 
 from companion.adapters import mavlink_json
-from companion.adapters.mavlink_io import mavlink
+from companion.adapters.mavlink_dialect import mavlink
 from companion.onboard.config import RecordingConfig
 from companion.onboard.recording_channels import (
     ESTIMATE_SCHEMA,

@@ -20,7 +20,7 @@ from foxglove import Schema
 from foxglove.messages import FrameTransform, LocationFix, LogLevel, Pose, PoseInFrame, Quaternion, Timestamp, Vector3
 from google.protobuf import descriptor_pb2
 
-from companion.adapters.mavlink_io import mavlink
+from companion.adapters.mavlink_dialect import mavlink
 from companion.nav.rotation import dcm_to_quat
 from companion.proto import recording_pb2, tracks_pb2
 
