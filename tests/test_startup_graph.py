@@ -77,34 +77,31 @@ def test_replay_of_a_tlog_runs_its_loop_without_the_heavy_modules() -> None:
     assert "filterpy" in heavy_in(out["end"])
 
 
-def test_the_first_update_is_filterpys_and_loads_it() -> None:
-    """Covariance imports filterpy at its first update, and the update is filterpy's KalmanFilter.update exactly
-    (the same P and correction, to the bit, as the engine run directly)."""
+def test_the_first_update_loads_filterpy_and_is_the_kalman_update() -> None:
+    """Covariance imports filterpy at its first update (not before), and each update, the first and the next on the
+    same engine, is the Kalman update in Joseph form: K = P Hᵀ S⁻¹, δx = K y, P⁺ = (I − KH) P (I − KH)ᵀ + K R Kᵀ."""
     code = r"""
 import json, sys
 import numpy as np
 from companion.nav.covariance import Covariance
 rng = np.random.default_rng(3)
 A = rng.normal(size=(21, 21))
-P0 = A @ A.T + np.eye(21)
+P = A @ A.T + np.eye(21)
 H, R = rng.normal(size=(2, 21)), np.diag([0.5, 0.7])
-cov = Covariance(P0)
+cov = Covariance(P)
 before = "filterpy" in sys.modules
-same = []
-for y in (rng.normal(size=2), rng.normal(size=2)):  # the first update makes the engine, the second reuses it
+ok = []
+for y in (rng.normal(size=2), rng.normal(size=2)):
     dx = cov.update(y, H, R)
-    from filterpy.kalman import KalmanFilter
-    if len(same) == 0:
-        kf = KalmanFilter(dim_x=21, dim_z=2)
-        kf.P = P0.copy()
-    kf.x = np.zeros((21, 1))
-    kf.update(y.reshape(-1, 1), R=R, H=H)
-    same.append(bool(np.array_equal(dx, kf.x.ravel()) and np.array_equal(cov.P, kf.P) and np.any(dx)))
-print(json.dumps({"before": before, "same": same}))
+    K = P @ H.T @ np.linalg.inv(H @ P @ H.T + R)
+    IKH = np.eye(21) - K @ H
+    P = IKH @ P @ IKH.T + K @ R @ K.T
+    ok.append(bool(np.allclose(dx, K @ y, rtol=1e-10, atol=0) and np.allclose(cov.P, P, rtol=1e-10, atol=1e-12)))
+print(json.dumps({"before": before, "after": "filterpy.kalman.kalman_filter" in sys.modules, "ok": ok}))
 """
     out = _python(code)
-    assert out["before"] is False
-    assert out["same"] == [True, True]
+    assert out["before"] is False and out["after"] is True
+    assert out["ok"] == [True, True]
 
 
 def test_companion_run_loads_the_deferred_modules_on_its_core_thread() -> None:
