@@ -6,8 +6,9 @@ Each figure is the best of ``--repeat`` fresh interpreters, wall clock and CPU (
 is printed as a ratio against ``python -c pass`` measured in the same run: on a shared machine the absolute
 seconds move with the load, the ratio much less. Then `companion run` itself from exec: to its first HEARTBEAT on
 a loopback UDP link (it waits for the autopilot from then on, the navigation core loading on a thread) and to its
-loop. The last rows split the run path's import (``-X importtime``, cumulative microseconds of one import) into
-its heaviest parts.
+loop; and `companion replay` itself from exec to its loop (its first Kalman update: every IMU sample before it
+integrated, filterpy not yet imported) on a 30 s simulated tlog. The last rows split the run path's import
+(``-X importtime``, cumulative microseconds of one import) into its heaviest parts.
 """
 
 from __future__ import annotations
@@ -33,21 +34,32 @@ PATHS: dict[str, str] = {
     "companion replay path (cli, replay, service)": (
         "import companion.cli, companion.record.replay, companion.onboard.service"
     ),
-    # What-if, for the design decision only: filterpy replaced by a stub before the import (the figure a
-    # numpy-only Kalman update in companion/nav/covariance.py would give; nothing runs with the stub).
-    "run path, filterpy stubbed (what-if)": (
-        "import sys, types; sys.modules['filterpy'] = types.ModuleType('filterpy'); "
-        "sys.modules['filterpy.kalman'] = types.SimpleNamespace(KalmanFilter=object); "
-        "import companion.cli, companion.onboard.config, companion.onboard.logsetup, companion.onboard.service; "
-        "assert 'scipy.stats' not in sys.modules, 'scipy.stats loaded without filterpy'"
-    ),
+    # The compiled per-sample kernel: numba, its CPU target (which imports scipy.linalg for its BLAS check) and the
+    # kernel loaded from its cache
+    "the compiled kernel (import companion.nav.strapdown)": "import companion.nav.strapdown",
+    "import numba (alone)": "import numba",
+    "import scipy.linalg (alone)": "import scipy.linalg",
     "import filterpy.kalman (alone)": "import filterpy.kalman",
     "import scipy.stats (alone)": "import scipy.stats",
 }
 
 # -X importtime rows of the run path reported as parts of it (cumulative: each includes what it imports first).
-PARTS = ("companion.onboard.service", "companion.nav.navigator", "filterpy", "scipy.stats", "pymavlink.mavutil",
-         "numpy", "companion.adapters.tracks_codec", "companion.nav.strapdown", "numba")  # fmt: skip
+PARTS = ("companion.onboard.service", "companion.nav.navigator", "filterpy", "scipy.stats", "scipy.linalg",
+         "pymavlink.mavutil", "pymavlink.dialects.v20.ardupilotmega", "numpy", "companion.adapters.tracks_codec",
+         "google.protobuf", "companion.nav.strapdown", "numba")  # fmt: skip
+
+# `companion replay LOG` in-process, stopped at its first Kalman update: prints the CPU seconds of the process by then
+REPLAY_LOOP = r"""
+import os, sys
+import companion.nav.covariance as cov
+def first_update(self, *args):
+    t = os.times()
+    print(t.user + t.system, flush=True)
+    os._exit(0)
+cov.Covariance.update = first_update
+import companion.cli
+sys.exit(companion.cli.main(["replay", sys.argv[1], "--quiet", "--imu-profile", "paper-raw-imu"]))
+"""
 
 
 def _env() -> dict[str, str]:
@@ -114,10 +126,28 @@ def run_start(repeat: int) -> dict[str, float]:
     return {"first_heartbeat_s": first_hb, "first_heartbeat_cpu_s": hb_cpu, "loop_s": loop, "loop_cpu_s": loop_cpu}
 
 
+def replay_start(repeat: int) -> dict[str, float]:
+    """``companion replay`` from exec to its loop (its first Kalman update) on a 30 s simulated tlog, the best of
+    ``repeat`` starts: wall clock from outside, CPU seconds of the process by then."""
+    from replay import write_tlog
+
+    wall = cpu = float("inf")
+    with tempfile.TemporaryDirectory() as d:
+        tlog = Path(d) / "flight.tlog"
+        write_tlog(tlog, 0.5)
+        for _ in range(max(1, repeat)):
+            t0 = time.perf_counter()
+            r = subprocess.run([sys.executable, "-c", REPLAY_LOOP, str(tlog)], env=_env(), cwd=ROOT, check=True,
+                               capture_output=True, text=True)  # fmt: skip
+            wall = min(wall, time.perf_counter() - t0)
+            cpu = min(cpu, float(r.stdout.split()[-1]))
+    return {"loop_s": wall, "loop_cpu_s": cpu}
+
+
 def bench(repeat: int = 5) -> dict:
     times = {name: fresh(code, repeat) for name, code in PATHS.items()}
     return {"repeat": repeat, "times": times, "parts": import_parts(PATHS["companion run path (cli, config, service)"]),
-            "run": run_start(repeat)}  # fmt: skip
+            "run": run_start(repeat), "replay": replay_start(repeat)}  # fmt: skip
 
 
 def main() -> None:
@@ -135,6 +165,9 @@ def main() -> None:
           f"wall, {run['first_heartbeat_cpu_s']:5.2f} CPU s (target ≤ 0.7 s)")
     print(f"companion run, exec → its loop (the navigation core loaded):           {run['loop_s']:5.2f} s "
           f"wall, {run['loop_cpu_s']:5.2f} CPU s")
+    rp = r["replay"]
+    print(f"companion replay, exec → its loop (first Kalman update, 30 s tlog):   {rp['loop_s']:5.2f} s "
+          f"wall, {rp['loop_cpu_s']:5.2f} CPU s (target ≤ 0.5 s)")
     print("parts of the run path's import (-X importtime, cumulative, one run):")
     total = r["parts"].get("companion.onboard.service", float("nan"))
     for name, s in sorted(r["parts"].items(), key=lambda kv: -kv[1]):

@@ -18,8 +18,8 @@ Rows (each with the baseline or peer measured in the same run where there is one
   8. the whole `companion replay FLIGHT.tlog --csv` process on a 200 s flight at 400 Hz IMU, start-up included,
      against pyins' filter alone on the same flight (bench/replay_process.py);
   9. `companion replay DIR` on an archive of 50 logs, --jobs 2 against serial, whole processes (bench/batch.py);
- 10. start-up: `companion run` from exec to its first HEARTBEAT and to its loop, and the replay path's import,
-     against `python -c pass` (bench/startup.py).
+ 10. start-up: `companion run` from exec to its first HEARTBEAT and to its loop, the replay path's import, and
+     `companion replay` from exec to its loop, against `python -c pass` (bench/startup.py).
 In-process figures (1, 2, 6) are per CPU second of this process where said: the machine is shared and wall-clock
 figures move with its load; OpenBLAS runs one thread, as `companion` sets it. The full run takes about 7 minutes
 (2 of them row 7's two real-time flights) before rows 8–10, which add several minutes (pyins' filter on 80,000
@@ -308,6 +308,13 @@ def rows_from(res: dict[str, Any], sz: Sizes) -> list[dict[str, Any]]:
             "CPU", rp["cpu_s"], "CPU s", "`python -c pass`", base["cpu_s"],
             f"wall {rp['wall_s']:.2f} s; target: the loop within 0.5 s",
         ))  # fmt: skip
+        if "replay" in st:
+            lp = st["replay"]
+            out.append(row(
+                "10d", "`companion replay` from exec to its loop (its first Kalman update, a 30 s tlog), wall",
+                lp["loop_s"], "s", "`python -c pass`", base["wall_s"],
+                f"{lp['loop_cpu_s']:.2f} CPU s by then; target ≤ 0.5 s; best of {st['repeat']}",
+            ))  # fmt: skip
     return out
 
 

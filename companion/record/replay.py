@@ -170,7 +170,9 @@ class Replayer:
         if why is not None:
             raise ReplayError(why)
         res = ReplayResult(kind)
-        import companion.onboard.service  # noqa: F401  (its imports, scipy's among them, are start-up: not on the clock)
+        # The service's imports are start-up, not on the clock; filterpy's Kalman filter is imported at the first
+        # update, in the loop (companion/nav/covariance.py), and so is on it.
+        import companion.onboard.service  # noqa: F401
 
         if self.progress and not missing("tqdm"):
             import tqdm  # noqa: F401
