@@ -76,8 +76,8 @@ def scipy_importers(edges: set[tuple[str, str]]) -> set[str]:
 
 def _check(modules: set[str], edges: set[tuple[str, str]]) -> None:
     assert sorted({m.split(".")[0] for m in modules} & NEVER) == []
-    # None of our modules imports scipy: it still loads through filterpy (filterpy/__init__ imports filterpy.stats,
-    # which imports scipy.stats; docs/benchmarks.md has the figures).
+    # None of our modules imports scipy: numba's CPU target loads scipy.linalg (its BLAS check), and filterpy, imported
+    # at the first Kalman update, scipy.stats (filterpy/__init__ imports filterpy.stats; docs/benchmarks.md).
     importers = scipy_importers(edges)
     assert {m for m in importers if m.split(".")[0] == "companion"} == set(), importers
 
