@@ -30,8 +30,8 @@ from collections.abc import Iterable, Iterator
 from pathlib import Path
 
 from companion.adapters import ulog_ingest
+from companion.adapters.mavlink_dialect import mavlink
 from companion.adapters.mavlink_ingest import imu_time_s
-from companion.adapters.mavlink_io import mavlink
 from companion.extras import missing, need
 from companion.onboard.config import ServiceConfig, config_from_dict
 from companion.record.recover import same_file
@@ -170,7 +170,9 @@ class Replayer:
         if why is not None:
             raise ReplayError(why)
         res = ReplayResult(kind)
-        import companion.onboard.service  # noqa: F401  (its imports, scipy's among them, are start-up: not on the clock)
+        # The service's imports are start-up, not on the clock; filterpy's Kalman filter is imported at the first
+        # update, in the loop (companion/nav/covariance.py), and so is on it.
+        import companion.onboard.service  # noqa: F401
 
         if self.progress and not missing("tqdm"):
             import tqdm  # noqa: F401
