@@ -70,8 +70,11 @@ class DataflashImu:
 
 
 def gps_time_s(msg, delay_s: float = 0.2) -> float | None:
-    """The time of a GPS record's fix [s, boot]: the record is stamped when the autopilot received it, the fix is
-    ``delay_s`` older (ArduPilot's GPS_DELAY_MS is 220 ms for u-blox receivers). None: the record has no time."""
+    """The time of a GPS record's fix [s, boot]: the record is stamped with the autopilot's clock when it was
+    written, once a new fix had arrived (ArduPilot 3.3's ``Log_Write_GPS``: ``apm_time = millis()``, in the main
+    loop), so the fix is the receiver's latency older, ``delay_s`` (the log's EKF_POS_DELAY / EKF_VEL_DELAY in
+    ArduPilot 3.3, GPS_DELAY_MS or GPS1_DELAY_MS later; 220 ms for u-blox receivers). None: the record has no
+    time."""
     t = boot_time_s(msg)
     return None if t is None else t - delay_s
 
