@@ -294,3 +294,31 @@ def test_antimeridian_fix() -> None:
     np.testing.assert_allclose(meas.y, 0.0, atol=1e-6)
     fd = _fd_jacobian(lambda d: _y_pos(truth, wrapped, d, 0.0), 3)
     _assert_H(fd, meas.H, "gps_pos antimeridian", _metric_tol(truth, wrapped))
+
+
+def test_time_uncertainty_makes_time_shifted_fixes_consistent() -> None:
+    """A fix whose real time is off its stamp by δt ~ N(0, σ_t), in flight at velocity v with acceleration a, is
+    off by v δt and a δt: with ``time_sd_s`` = σ_t the mean NIS (no filter uncertainty) is the measurement's
+    dimension; without it, several times that."""
+    rng = np.random.default_rng(11)
+    truth = random_state(rng)
+    truth.vel_n_mps = np.array([6.0, -4.0, 1.0])
+    accel_n = np.array([3.0, 4.5, -1.0])  # a turn's centripetal acceleration and a climb
+    s_pos, s_vel, s_t = 0.5, 0.1, 0.1
+    nis: dict[float, list[float]] = {0.0: [], s_t: []}
+    for _ in range(4000):
+        dt = rng.normal(0.0, s_t)
+        dr = truth.vel_n_mps * dt + rng.normal(0.0, s_pos, 3)
+        lat, lon, alt = earth.displace(truth.lat_rad, truth.lon_rad, truth.alt_m, dr)
+        vel = truth.vel_n_mps + accel_n * dt + rng.normal(0.0, s_vel, 3)
+        fix = GpsFix(truth.time_s, lat, lon, alt, vel, 3, s_pos, s_pos, s_vel)
+        for sd in nis:
+            cfg = GpsConfig(min_sigma_pos_m=0.0, min_sigma_vel_mps=0.0, time_sd_s=sd)
+            for m in (gps_position(truth, fix, cfg, 0.0), gps_velocity(truth, fix, cfg, 0.0, np.zeros(3), accel_n)):
+                nis[sd].append(float(m.y @ np.linalg.solve(m.R, m.y)))
+    assert np.mean(nis[s_t]) == pytest.approx(3.0, rel=0.06)
+    assert np.mean(nis[0.0]) > 5 * 3.0
+    # σ_t = 0 leaves R as the receiver's alone
+    cfg = GpsConfig(time_sd_s=0.0)
+    fix = GpsFix(truth.time_s, truth.lat_rad, truth.lon_rad, truth.alt_m, truth.vel_n_mps, 3, 2.0, 3.0, 0.2)
+    np.testing.assert_array_equal(gps_velocity(truth, fix, cfg, 0.0, np.zeros(3), accel_n).R, 0.2**2 * np.eye(3))

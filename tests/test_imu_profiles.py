@@ -170,11 +170,11 @@ def _figures(res) -> tuple[dict[str, float], dict[str, tuple[int, int]]]:
 
 def test_real_arducopter_flight_with_the_default_profile(real_default_replay) -> None:
     """The real ArduCopter flight with the built-in defaults (pixhawk, its three IMUs blended): roll and pitch
-    within 1° RMS of ATT and fewer than 5% of the GPS fixes gated before the crash; yaw within 6.5° (not the 3°
-    target: docs/results.md says what limits it)."""
+    within 1° RMS of ATT and fewer than 5% of the GPS fixes gated before the crash; yaw within 4.5° (not the 3°
+    target: docs/results.md says what limits it; 5.8° without the fixes' time σ, gps.time_sd_s)."""
     d, gated = _figures(real_default_replay)
     assert d["roll_rms_deg"] < 1.0 and d["pitch_rms_deg"] < 1.0, d
-    assert d["yaw_rms_deg"] < 6.5, d
+    assert d["yaw_rms_deg"] < 4.5, d
     for src, (n_gated, n) in gated.items():
         assert n > 700 and n_gated < 0.05 * n, (src, n_gated, n)
 
@@ -191,7 +191,7 @@ def test_real_arducopter_flight_first_imu_alone_misses_the_roll_target() -> None
     assert d["roll_rms_deg"] > 1.5, d
 
 
-@pytest.mark.xfail(strict=True, reason="yaw 5.8° RMS vs ATT with the defaults, no compass (docs/results.md)")
+@pytest.mark.xfail(strict=True, reason="yaw 4.2° RMS vs ATT with the defaults, no compass (docs/results.md)")
 def test_real_arducopter_flight_meets_the_yaw_target(real_default_replay) -> None:
     d, _ = _figures(real_default_replay)
     assert d["yaw_rms_deg"] < 3.0, d

@@ -59,6 +59,9 @@ class GpsConfig:
     gate_prob: float = 0.9999  # χ² gate probability for position and velocity
     max_delay_s: float = 0.5  # older fixes are rejected as stale
     gate_timeout_s: float = 3.0  # after this long rejected, fuse with inflated noise
+    # 1σ of the fix's time [s]: the receiver's latency is known only this well (0: exact, as simulated). Adds
+    # the motion over it to R (companion/nav/gps.py): σ_t² v vᵀ to the position's, σ_t² a aᵀ to the velocity's.
+    time_sd_s: float = 0.0
 
 
 VISION_MODES = ("window", "pair")

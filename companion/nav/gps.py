@@ -2,6 +2,9 @@
 
 y is predicted minus measured, so y ≈ H δx + noise with δx the filter's error (estimate minus truth).
 A fix valid ``dt_back`` seconds before the current state is predicted by extrapolating back along the velocity.
+A fix whose time is known only to 1σ ``GpsConfig.time_sd_s`` (a receiver's latency is not known exactly) is off by
+the motion over that time: R gains σ_t² v vᵀ for the position and σ_t² a aᵀ for the velocity (a: the kinematic
+acceleration), so a turn's velocities weigh as little as their time is worth.
 """
 
 from __future__ import annotations
@@ -41,7 +44,10 @@ def gps_position(nav: NavState, fix: GpsFix, cfg: GpsConfig, dt_back: float) -> 
     H[:, ATT] = skew(lever_n)  # (Ĉ − C) l = [(C l)×] φ
     s_ne = cfg.sigma_pos_ne_m if fix.h_acc_m is None else max(fix.h_acc_m, cfg.min_sigma_pos_m)
     s_d = cfg.sigma_pos_d_m if fix.v_acc_m is None else max(fix.v_acc_m, cfg.min_sigma_pos_m)
-    return Measurement("gps_pos", fix.time_s, y, H, np.diag([s_ne**2, s_ne**2, s_d**2]))
+    R = np.diag([s_ne**2, s_ne**2, s_d**2])
+    if cfg.time_sd_s > 0.0:
+        R += cfg.time_sd_s**2 * np.outer(nav.vel_n_mps, nav.vel_n_mps)
+    return Measurement("gps_pos", fix.time_s, y, H, R)
 
 
 def gps_velocity(
@@ -63,4 +69,8 @@ def gps_velocity(
     s = cfg.sigma_vel_mps if fix.vel_acc_mps is None else max(fix.vel_acc_mps, cfg.min_sigma_vel_mps)
     y = pred - fix.vel_n_mps
     rows = [0, 1, 2] if fix.has_vel_d else [0, 1]
-    return Measurement("gps_vel", fix.time_s, y[rows], H[rows], EYE3[: len(rows), : len(rows)] * s**2)
+    R = EYE3[: len(rows), : len(rows)] * s**2
+    if cfg.time_sd_s > 0.0:
+        a = accel_n_mps2[rows]
+        R = R + cfg.time_sd_s**2 * np.outer(a, a)
+    return Measurement("gps_vel", fix.time_s, y[rows], H[rows], R)

@@ -106,6 +106,9 @@ def _service_filter() -> FilterConfig:
     f.gps.sigma_pos_ne_m = 2.5
     f.gps.sigma_pos_d_m = 5.0
     f.gps.sigma_vel_mps = 0.3
+    # A receiver's latency is known to about 0.1 s unless measured: ArduPilot assumes 0.2-0.22 s for a u-blox, the
+    # real ArduCopter log's GPS velocities fit the IMU best 0.28-0.30 s late (docs/results.md).
+    f.gps.time_sd_s = 0.1
     return f
 
 

@@ -136,6 +136,7 @@ SCHEMA: dict[str, Spec] = {
     "filter.gps.gate_prob": SIGMA_PROB,
     "filter.gps.max_delay_s": Spec(0.0, 10.0, "s"),
     "filter.gps.gate_timeout_s": Spec(0.0, 3600.0, "s"),
+    "filter.gps.time_sd_s": Spec(0.0, 1.0, "s"),
     "filter.vision.C_b_c": Spec(-1.0, 1.0, "", rotation=True),
     "filter.vision.lever_arm_b_m": LEVER_ARM,
     "filter.vision.min_tracks": Spec(2, 100_000, "tracks"),
