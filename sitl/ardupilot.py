@@ -209,7 +209,10 @@ def companion_cmd(link_port: int, zenoh_port: int, workdir: Path, vehicle: str =
     exe = Path(sys.executable).parent / "companion"
     base = [str(exe)] if exe.exists() else [sys.executable, "-m", "companion.cli"]
     conf = workdir / "companion.toml"
-    text = f"state_directory = {json.dumps(str(workdir / 'state'))}\n\n[gps]\ndelay_s = {gps_delay_s!r}\n"
+    # The receiver's latency is measured here (ardupilot_score.gps_stamp_lag_s, checked in the plane tests), so the
+    # fix's time is known: no time σ (filter.gps.time_sd_s) as for a receiver whose latency is a guess.
+    text = (f"state_directory = {json.dumps(str(workdir / 'state'))}\n\n[gps]\ndelay_s = {gps_delay_s!r}\n\n"
+            "[filter.gps]\ntime_sd_s = 0.0\n")
     head = {**(MULTIROTOR_HEADING if vehicle == "copter" else {}), **(heading or {})}
     if head:
         text += "\n[filter.heading]\n" + "".join(f"{k} = {str(v).lower()}\n" for k, v in head.items())

@@ -18,10 +18,12 @@ import pytest
 from companion.analysis.data import paths
 
 ROOT = Path(__file__).resolve().parents[1]
-ROWS = ("1a", "1b", "2a", "2b", "3a", "3b", "4a", "4b", "5a", "5b", "6", "7a", "7b")
+ROWS = ("1a", "1b", "2a", "2b", "3a", "3b", "4a", "4b", "5a", "5b", "6", "7a", "7b", "8", "9", "10a", "10b", "10c",
+        "10d")
 TINY = {
     "repeat": 1, "core_s": 10, "replay_min": 0.2, "latency_s": 4, "latency_after_s": 1, "camera_frames": 15,
     "camera_repeat": 1, "resources_s": 2, "resources_warmup_s": 3, "peer_s": 46, "vision_s": 6, "vision_speedup": 2,
+    "process_s": 5, "process_peer_s": 2, "batch_logs": 3, "batch_s": 5,
 }  # fmt: skip
 
 
