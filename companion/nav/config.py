@@ -82,6 +82,9 @@ class VisionConfig:
     max_baseline_m: float = 60.0  # window: pairs longer than this are refused (tracks lost, the scene changed)
     max_off_axis_deg: float = 60.0  # refuse when the translation is this far from the optical axis (T_z ≈ 0)
     min_parallax: float = 1e-3
+    # Refuse a solved direction whose 1σ exceeds this: past a few degrees the first-order covariance of
+    # (u_T, v_T) no longer describes the errors (heavy tails on EuRoC's short pairs, docs/vision_window.md).
+    max_direction_sd_deg: float = 90.0
     min_flow_sigmas: float = 5.0  # tracks whose flow is below this many noise σ carry no direction
     estimate_rotation: bool = True  # 5-DOF joint solve (beyond the paper); False: eq. 3 with the gyro R_c
     ransac_iters: int = 64

@@ -51,6 +51,12 @@ def predict_geometry(key: NavState, cur: NavState, cfg: VisionConfig) -> VisionG
     return VisionGeometry(T_n1, C_n_c1 @ T_n1, R_c, C_n_c1)
 
 
+def direction_sd_rad(uv_T: Array, cov_uv: Array) -> float:
+    """Largest 1σ of the translation direction's angle [rad] from the covariance of (u_T, v_T): the direction
+    t = (u_T, v_T, 1) moves by at most |δuv| / |t| radians."""
+    return math.sqrt(max(float(np.linalg.eigvalsh(cov_uv)[-1]), 0.0) / (1.0 + float(uv_T @ uv_T)))
+
+
 def vision_measurement(
     key: NavState,
     cur: NavState,
@@ -100,6 +106,9 @@ def vision_measurement(
         if not motion.ok:
             return None, motion.reason, sol, geo
 
+    cov_uv = sol.cov if motion is None else motion.cov[:2, :2]
+    if direction_sd_rad(sol.uv_T if motion is None else motion.uv_T, cov_uv) > math.radians(cfg.max_direction_sd_deg):
+        return None, "low_parallax", sol, geo
     Tx, Ty, Tz = T_c
     z_pred = np.array([Tx / Tz, Ty / Tz])  # eq. 10
     M = np.array([[1.0 / Tz, 0.0, -Tx / Tz**2], [0.0, 1.0 / Tz, -Ty / Tz**2]])  # eq. 17

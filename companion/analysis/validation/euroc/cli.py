@@ -44,6 +44,14 @@ def generators(seed: int) -> dict[str, np.random.Generator]:
     return {n: np.random.default_rng(np.random.SeedSequence([seed, i])) for i, n in enumerate(names)}
 
 
+VISION_MODES = ("pair", "window")  # the single keyframe pair (the paper's), the sliding window of clones
+
+
+def vision_run_name(mode: str) -> str:
+    """The results row of our filter with vision in ``mode`` ("ours, vision" is the pair's, as it always was)."""
+    return "ours, vision" if mode == "pair" else f"ours, vision ({mode})"
+
+
 def run_validation(
     out: Path,
     seed: int = 0,
@@ -52,8 +60,10 @@ def run_validation(
     runs: int = 1,
     data_dir: Path | None = None,
     progress: bool = True,
+    modes: tuple[str, ...] = VISION_MODES,
 ) -> dict:
-    """Everything the command reports: writes ``metrics.json`` and the figures into ``out``."""
+    """Everything the command reports: writes ``metrics.json`` and the figures into ``out``. ``modes``: the
+    vision modes flown, each on the same synthesized data (one results row and one Monte Carlo each)."""
     out.mkdir(parents=True, exist_ok=True)
     seq = load_sequence(data_dir)
     t_end = float(seq.t_s[-1]) if duration_s is None else min(float(duration_s), float(seq.t_s[-1]))
@@ -69,31 +79,35 @@ def run_validation(
     log(f"synthesized {len(gps)} GPS fixes, {len(tracks.frames)} frames ({synth_s:.1f} s)")
 
     results = [
-        run_navigator(seq, validation_config(seq, True), gps, tracks.frames, t_end, yaw0, "ours, vision"),
-        run_navigator(seq, validation_config(seq, False), gps, tracks.frames, t_end, yaw0, "ours, no vision"),
+        run_navigator(seq, validation_config(seq, True, mode), gps, tracks.frames, t_end, yaw0, vision_run_name(mode))
+        for mode in modes
     ]
-    log(f"ours: vision {results[0].runtime_s:.1f} s, no vision {results[1].runtime_s:.1f} s")
+    no_vision = validation_config(seq, False)
+    results.append(run_navigator(seq, no_vision, gps, tracks.frames, t_end, yaw0, "ours, no vision"))
+    log("ours: " + ", ".join(f"{r.name} {r.runtime_s:.1f} s" for r in results))
     if peer:
         for vel in (False, True):
             results.append(run_pyins(seq, validation_config(seq, False), gps, t_end, yaw0, vel))
             log(f"{results[-1].name}: {results[-1].runtime_s:.1f} s")
 
-    mc = None
-    mc_nees = None
+    mc_by_mode: dict[str, dict] = {}
+    mc_nees: dict[str, tuple[np.ndarray, np.ndarray]] = {}
     if runs > 1:
-        mc_results = [results[0]]
+        mc_results = {mode: [results[i]] for i, mode in enumerate(modes)}
         for k in range(1, runs):
             gk = generators(seed + k)
             yaw_k = float(gk["initial"].normal(0.0, INITIAL_YAW_SIGMA_RAD))
             gps_k = synthesize_gps(seq, gk["gps"], t_end)
             tr_k = synthesize_tracks(seq, room_landmarks(gk["landmarks"]), gk["pixels"], t_end)
-            mc_results.append(
-                run_navigator(seq, validation_config(seq, True), gps_k, tr_k.frames, t_end, yaw_k, f"run {k}")
-            )
-            log(f"monte carlo run {k}/{runs - 1}: heading RMS {summarize(mc_results[-1])['heading_rms_deg']:.2f}°")
-        mc = monte_carlo_anees(mc_results)
-        n = min(len(r.t) for r in mc_results)
-        mc_nees = (mc_results[0].t[:n], np.mean([r.heading_nees[:n] for r in mc_results], axis=0))
+            for mode in modes:
+                cfg_k = validation_config(seq, True, mode)
+                mc_results[mode].append(run_navigator(seq, cfg_k, gps_k, tr_k.frames, t_end, yaw_k, f"run {k}"))
+            log(f"monte carlo run {k}/{runs - 1}: heading RMS "
+                + ", ".join(f"{m} {summarize(mc_results[m][-1])['heading_rms_deg']:.2f}°" for m in modes))  # fmt: skip
+        for mode, rs in mc_results.items():
+            mc_by_mode[mode] = {"vision_mode": mode, **monte_carlo_anees(rs)}
+            n = min(len(r.t) for r in rs)
+            mc_nees[mode] = (rs[0].t[:n], np.mean([r.heading_nees[:n] for r in rs], axis=0))
 
     real = run_real_frames(seq, g["real_gps"], data_dir)
     real_vision = [s for s in real.statuses if s.source == "vision"]
@@ -122,9 +136,12 @@ def run_validation(
             "synthesis_s": synth_s,
         },
         "heading_rms_bar_deg": HEADING_RMS_BAR_DEG,
-        "bar_met": bool(summaries[0]["heading_rms_deg"] <= HEADING_RMS_BAR_DEG),
+        "vision_modes": list(modes),
+        "bar_met": all(s["heading_rms_deg"] <= HEADING_RMS_BAR_DEG for s in summaries[: len(modes)]),
         "runs": summaries,
-        "monte_carlo": mc,
+        # The first mode's Monte Carlo (the pair's by default), and every mode's.
+        "monte_carlo": mc_by_mode.get(modes[0]) if mc_by_mode else None,
+        "monte_carlo_by_mode": mc_by_mode or None,
         "real_frames": {
             "frames": sum(1 for s in real_vision),
             "fused": sum(1 for s in real_vision if s.fused),
@@ -137,7 +154,9 @@ def run_validation(
     for r in results:
         slug = r.name.replace(",", "").replace("(", "").replace(")", "").replace("+", "").replace(" ", "_")
         plot_run(r, out / f"{'_'.join(filter(None, slug.split('_')))}.png")
-    plot_nees(results[0], out / "heading_nees.png", mc, mc_nees)
+    for i, mode in enumerate(modes):
+        name = "heading_nees.png" if i == 0 else f"heading_nees_{mode}.png"
+        plot_nees(results[i], out / name, mc_by_mode.get(mode), mc_nees.get(mode))
     return metrics
 
 
@@ -154,13 +173,13 @@ def print_table(m: dict) -> None:
             f"  {s['name']:<34} {s['heading_rms_deg']:8.2f} {s['roll_rms_deg']:7.2f} {s['pitch_rms_deg']:7.2f} "
             f"{s['heading_nees_mean']:9.2f} {s['heading_nees_frac_below_chi2_95']:6.2f} {s['runtime_s']:7.1f}"
         )
-    mc = m.get("monte_carlo")
-    if mc:
+    for mode, mc in (m.get("monte_carlo_by_mode") or {}).items():
         lo, hi = mc["heading_anees_bounds_95"]
+        per_run = mc["heading_rms_deg_per_run"]
         print(
-            f"  heading ANEES over {mc['runs']} runs: {mc['heading_anees']:.2f} (95% bounds [{lo:.2f}, {hi:.2f}], "
-            f"{mc['heading_anees_frac_in_bounds']:.0%} of epochs inside); heading RMS per run "
-            + " ".join(f"{x:.2f}" for x in mc["heading_rms_deg_per_run"])
+            f"  {mode}: heading ANEES over {mc['runs']} runs {mc['heading_anees']:.2f} (95% bounds [{lo:.2f}, "
+            f"{hi:.2f}], {mc['heading_anees_frac_in_bounds']:.0%} of epochs inside); heading RMS median "
+            f"{np.median(per_run):.2f}°, max {max(per_run):.2f}°; per run " + " ".join(f"{x:.2f}" for x in per_run)
         )
     rf = m["real_frames"]
     print(
@@ -178,6 +197,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--duration", type=float, default=None, metavar="S", help="use the first S seconds only")
     p.add_argument("--no-peer", action="store_true", help="do not run pyins")
     p.add_argument("--runs", type=int, default=1, help="Monte Carlo runs with vision for the heading ANEES")
+    p.add_argument("--vision-mode", choices=(*VISION_MODES, "both"), default="both",
+                   help="vision: the single keyframe pair, the window of clones, or both (default)")  # fmt: skip
     p.add_argument("--data", type=Path, default=None, help="the euroc_v1_01 folder (default: `companion data where`)")
     p.add_argument("--report", type=Path, default=None, metavar="DIR",
                    help="also write a self-contained HTML page of the run (metrics, figures) into DIR")  # fmt: skip
@@ -202,13 +223,15 @@ def run_args(args: argparse.Namespace) -> int:
         except ImportError:
             print("companion: error: pyins (python-ins) is not installed; use --no-peer", file=sys.stderr)
             return 2
-    m = run_validation(args.out, args.seed, args.duration, peer, args.runs, args.data)
+    modes = VISION_MODES if args.vision_mode == "both" else (args.vision_mode,)
+    m = run_validation(args.out, args.seed, args.duration, peer, args.runs, args.data, modes=modes)
     print_table(m)
     print(f"wrote {args.out / 'metrics.json'} and figures")
     if getattr(args, "report", None) is not None:
         page = report.metrics_report(args.report, "validate_euroc", "companion validate euroc: EuRoC V1_01", m,
                                      sorted(args.out.glob("*.png")), facts=[("data", str(args.data)),
-                                     ("seed", args.seed), ("runs", args.runs)])  # fmt: skip
+                                     ("seed", args.seed), ("runs", args.runs),
+                                     ("vision modes", ", ".join(modes))])  # fmt: skip
         print(f"wrote {page}")
     return 0
 

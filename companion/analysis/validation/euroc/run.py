@@ -34,8 +34,9 @@ from .data import (
 
 
 # -- filters ------------------------------------------------------------------------------------------------
-def validation_config(seq: Sequence, vision: bool) -> FilterConfig:
-    """FilterConfig for this dataset (see the module docstring for why the defaults do not fit)."""
+def validation_config(seq: Sequence, vision: bool, mode: str = "pair") -> FilterConfig:
+    """FilterConfig for this dataset (see the module docstring for why the defaults do not fit); ``mode``: the
+    vision mode, "pair" (the single keyframe pair) or "window" (the sliding window of clones)."""
     # imu0_sensor.yaml (continuous-time densities).
     gyro_nd, gyro_rw, accel_nd, accel_rw = 1.6968e-4, 1.9393e-5, 2.0e-3, 3.0e-3
     return FilterConfig(
@@ -63,6 +64,7 @@ def validation_config(seq: Sequence, vision: bool) -> FilterConfig:
         ),
         vision=VisionConfig(
             enabled=vision,
+            mode=mode,
             C_b_c=seq.cam0.C_b_c,
             lever_arm_b_m=tuple(float(x) for x in seq.cam0.lever_arm_b_m),
             min_baseline_m=VISION_MIN_BASELINE_M,
