@@ -20,7 +20,7 @@ from companion.record.recover import recover
 from companion.record.replay import Rate, Replayer, ReplayError, summary_lines, write_csv
 
 from .conftest import shared_data
-from .e2e_util import BIN, free_port, process
+from .e2e_util import BIN, free_port, process, wait_for_line
 
 
 def _attitudes_from_recording(path: Path) -> list[tuple]:
@@ -89,20 +89,27 @@ def test_replay_cli_on_recording(live_recording: Path, tmp_path: Path) -> None:
 
 
 @pytest.mark.live
-def test_replay_of_live_recording_with_vision_is_identical(tmp_path: Path) -> None:
+@pytest.mark.parametrize("mode", ["pair", "window"])
+def test_replay_of_live_recording_with_vision_is_identical(tmp_path: Path, mode: str) -> None:
     """Determinism with vision: a live run with ideal feature tracks over Zenoh (companion-sitl --camera tracks,
-    25 simulated seconds at 4×) replays to the very same ATTITUDE and VISION_POSITION_ESTIMATE, vision fused."""
+    25 simulated seconds at 4×) replays to the very same ATTITUDE and VISION_POSITION_ESTIMATE, vision fused; in
+    the single-pair mode (the service's default) and with the sliding window of clones (``filter.vision.mode =
+    "window"`` from the service's configuration file, which the recording carries and the replay uses)."""
     import socket
 
     mport, zport, sport = free_port(), free_port(socket.SOCK_STREAM), free_port(socket.SOCK_STREAM)
-    comp = [str(BIN / "companion"), "run", "--link", f"udpin:127.0.0.1:{mport}", "--zenoh-listen",
-            f"tcp/127.0.0.1:{zport}", "--record-dir", str(tmp_path / "rec"),
+    cfg = tmp_path / "companion.toml"
+    cfg.write_text(f'[filter.vision]\nmode = "{mode}"\n')
+    comp = [str(BIN / "companion"), "run", "--config", str(cfg), "--link", f"udpin:127.0.0.1:{mport}",
+            "--zenoh-listen", f"tcp/127.0.0.1:{zport}", "--record-dir", str(tmp_path / "rec"),
             "--health-file", str(tmp_path / "health.json")]  # fmt: skip
     sim = [str(BIN / "companion-sitl"), "--scenario", "paper", "--link", f"udpout:127.0.0.1:{mport}", "--speedup",
            "4", "--duration", "25", "--seed", "2", "--camera", "tracks", "--zenoh-connect", f"tcp/127.0.0.1:{zport}",
            "--zenoh-listen", f"tcp/127.0.0.1:{sport}"]  # fmt: skip
-    with process(comp, tmp_path / "comp.log"):
-        time.sleep(1.5)
+    with process(comp, tmp_path / "comp.log") as proc:
+        # The service's own word that its Zenoh endpoint is up: a simulator started before it sends its first
+        # tracks into nothing, and on a loaded machine the service's start-up takes seconds.
+        wait_for_line(tmp_path / "comp.log", "; tracks on ", proc)
         r = subprocess.run(sim, capture_output=True, timeout=120)
         assert r.returncode == 0, r.stdout[-2000:]
         time.sleep(0.5)
@@ -111,10 +118,15 @@ def test_replay_of_live_recording_with_vision_is_identical(tmp_path: Path) -> No
     out = tmp_path / "replay.mcap"
     res = Replayer(load_config(None), progress=False, out_mcap=out).run(rec)
     nav = res.service.nav
-    assert res.links["tracks"] > 150 and nav.counters["vision.fused"] > 5, (res.links, dict(nav.counters))
+    assert nav.cfg.vision.mode == mode  # the recorded configuration, not the default given to the Replayer
+    c = nav.counters
+    assert res.links["tracks"] > 150 and c["vision.fused"] > 5, (res.links, dict(c))
+    if mode == "window":
+        # The window pairs every other frame (the single pair about one frame in eight here), and clones the rest.
+        assert c["vision.fused"] > 40 and c["vision.keyframe"] > 40, dict(c)
     assert sum(t == "VISION_POSITION_ESTIMATE" for t, _ in live) > 300
-    print(f"\nvision replay: {len(live)} outputs, {res.links['tracks']} track messages, "
-          f"{nav.counters['vision.fused']} vision updates fused")  # fmt: skip
+    print(f"\nvision replay ({mode}): {len(live)} outputs, {res.links['tracks']} track messages, "
+          f"{c['vision.fused']} vision updates fused")  # fmt: skip
     assert _attitudes_from_recording(out) == live  # every field, bit for bit, vision updates included
 
 
