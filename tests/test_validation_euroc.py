@@ -140,6 +140,23 @@ def test_heading_nees_finite_and_consistent(v, window) -> None:
     assert s["heading_nees_frac_below_chi2_95"] >= 0.9
 
 
+def test_the_window_on_the_same_data(v, seq, window) -> None:
+    """The sliding window of clones on the same 60 s: every frame's tracks in a fused measurement or a clone, so
+    several times the single pair's updates, the heading bar met and its NEES as consistent as the pair's bound."""
+    gps, tracks, runs = window
+    r = v.run_navigator(seq, v.validation_config(seq, True, "window"), gps, tracks.frames, WINDOW_S,
+                        math.radians(v.INITIAL_YAW_ERROR_DEG), "window")  # fmt: skip
+    s, s_pair = v.summarize(r), v.summarize(runs[True])
+    c, c_pair = s["counters"], s_pair["counters"]
+    print(f"\nwindow 0–{WINDOW_S:.0f} s: heading RMS {s['heading_rms_deg']:.2f}° "
+          f"(pair {s_pair['heading_rms_deg']:.2f}°), NEES mean {s['heading_nees_mean']:.2f}, "
+          f"fused {c['vision.fused']} (pair {c_pair['vision.fused']})")  # fmt: skip
+    assert c["vision.fused"] >= 4 * c_pair["vision.fused"]
+    assert c["vision.keyframe"] >= c["vision.fused"]  # the other frames became clones
+    assert s["heading_rms_deg"] <= v.HEADING_RMS_BAR_DEG
+    assert 0.1 <= s["heading_nees_mean"] <= v.CHI2_1_95
+
+
 @pytest.mark.parametrize("mistake", ["yaw_10deg", "inverse"])
 def test_a_wrong_camera_mounting_breaks_the_heading_bar(v, seq, window, mistake: str) -> None:
     """The negative control: the same tracks with the filter told a wrong C_b_c. A 10° error about the camera's
@@ -214,24 +231,52 @@ def test_command_line_on_a_short_window(v, tmp_path: Path) -> None:
     shared_data("euroc_v1_01", "imu0.csv")  # the command finds the data as the fixture does
     assert main(["validate", "euroc", "--out", str(tmp_path), "--duration", "25", "--no-peer"]) == 0
     m = json.loads((tmp_path / "metrics.json").read_text())
-    assert [r["name"] for r in m["runs"]] == ["ours, vision", "ours, no vision"]
+    assert [r["name"] for r in m["runs"]] == ["ours, vision", "ours, vision (window)", "ours, no vision"]
+    assert m["vision_modes"] == ["pair", "window"]
     assert m["real_frames"]["fused"] == 0 and m["duration_s"] == pytest.approx(25.0, abs=0.05)
-    for name in ("ours_vision.png", "ours_no_vision.png", "heading_nees.png"):
+    for name in ("ours_vision.png", "ours_vision_window.png", "ours_no_vision.png", "heading_nees.png",
+                 "heading_nees_window.png"):  # fmt: skip
         assert (tmp_path / name).stat().st_size > 10_000
+    one = tmp_path / "window"
+    assert main(["validate", "euroc", "--out", str(one), "--duration", "25", "--no-peer",
+                 "--vision-mode", "window"]) == 0  # fmt: skip
+    assert [r["name"] for r in json.loads((one / "metrics.json").read_text())["runs"]] == [
+        "ours, vision (window)",
+        "ours, no vision",
+    ]
     assert main(["validate", "euroc", "--out", str(tmp_path), "--duration", "10"]) == 2
     with pytest.raises(SystemExit) as e:  # argparse: --out is required
         main(["validate", "euroc", "--duration", "30"])
     assert e.value.code == 2
 
 
-@pytest.mark.slow
-def test_full_sequence_with_peer_and_monte_carlo(v, tmp_path: Path) -> None:
-    """The whole 145 s, pyins as peer (position only, and position + velocity), 10 Monte Carlo runs."""
-    m = v.run_validation(tmp_path, seed=SEED, runs=10, data_dir=shared_data("euroc_v1_01"), progress=False)
+@pytest.fixture(scope="module")
+def full(v, tmp_path_factory):
+    """The whole 145 s, pyins as peer (position only, and position + velocity), 10 Monte Carlo runs of each vision
+    mode (the single pair, the window): `companion validate euroc --runs 10`."""
+    out = tmp_path_factory.mktemp("full")
+    m = v.run_validation(out, seed=SEED, runs=10, data_dir=shared_data("euroc_v1_01"), progress=False)
     v.print_table(m)
-    ours, no_vision, pyins_pos = m["runs"][:3]
-    assert m["bar_met"] and ours["heading_rms_deg"] <= v.HEADING_RMS_BAR_DEG
-    assert no_vision["heading_rms_deg"] > ours["heading_rms_deg"]
+    return m
+
+
+@pytest.mark.slow
+def test_full_sequence_with_peer_and_monte_carlo(v, full) -> None:
+    m = full
+    pair, window, no_vision, pyins_pos = m["runs"][:4]
+    assert m["bar_met"] and max(pair["heading_rms_deg"], window["heading_rms_deg"]) <= v.HEADING_RMS_BAR_DEG
+    assert no_vision["heading_rms_deg"] > max(pair["heading_rms_deg"], window["heading_rms_deg"])
     assert pyins_pos["heading_rms_deg"] > 10.0  # position-only aiding leaves the heading poorly observable here
-    _, hi = m["monte_carlo"]["heading_anees_bounds_95"]
-    assert m["monte_carlo"]["heading_anees"] < hi
+    for mode in ("pair", "window"):
+        mc = m["monte_carlo_by_mode"][mode]
+        lo, hi = mc["heading_anees_bounds_95"]
+        assert lo < mc["heading_anees"] < hi, (mode, mc["heading_anees"])
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="held by the GPS velocity, not by the tracks (docs/vision_window.md)")
+def test_window_meets_the_one_degree_heading_target(full) -> None:
+    """The window's target on 10 seeds: heading RMS median ≤ 1.0°, every run ≤ 1.5° (docs/vision_window.md has
+    the measured figures and why the tracks cannot reach it here)."""
+    per_run = full["monte_carlo_by_mode"]["window"]["heading_rms_deg_per_run"]
+    assert np.median(per_run) <= 1.0 and max(per_run) <= 1.5
