@@ -184,3 +184,37 @@ def test_monte_carlo_transient_with_the_window(mc50: dict) -> None:
     s = mc50["summary"]
     lo, hi = s["anees_att_bounds"]
     assert lo <= s["anees_att_10_20"] <= hi, s
+
+
+def test_a_direction_less_certain_than_the_limit_is_refused() -> None:
+    """``max_direction_sd_deg``: a solved pair whose direction's 1σ exceeds it is refused as ``low_parallax``, one
+    just inside it is measured; the σ is the angle a 1σ step of (u_T, v_T) turns t = (u_T, v_T, 1) by, at most."""
+    from companion.nav.vision import direction_sd_rad
+
+    # On the axis a step δu turns t by δu; at u_T = 1 by at most δu / √2 (exactly, to first order, for δv).
+    assert direction_sd_rad(np.zeros(2), np.diag([1e-6, 4e-6])) == pytest.approx(2e-3)
+    assert direction_sd_rad(np.array([1.0, 0.0]), np.diag([1e-6, 4e-6])) == pytest.approx(2e-3 / math.sqrt(2.0))
+    rng = np.random.default_rng(5)
+    uv, cov = np.array([0.4, -0.2]), np.array([[4e-6, 1e-6], [1e-6, 2e-6]])
+    t0 = np.array([*uv, 1.0]) / math.hypot(1.0, *uv)
+    draws = rng.multivariate_normal(uv, cov, 20_000)
+    t = np.column_stack([draws, np.ones(len(draws))])
+    angles = np.arccos(np.clip((t / np.linalg.norm(t, axis=1)[:, None]) @ t0, -1.0, 1.0))
+    assert math.sqrt(np.mean(angles**2) / 2.0) <= direction_sd_rad(uv, cov) * 1.02  # the bound holds per axis
+
+    key, cur, f1, f2, cfg = _pair(np.random.default_rng(3), 0.4, 0.05, 11.0)
+    m, reason, _, _ = vision_measurement(key, cur, f1, f2, 0.0, cfg, np.random.default_rng(0))
+    assert m is not None, reason
+    sd_deg = math.degrees(direction_sd_rad(_measured_uv(m, key, cur, cfg), m.R[:2, :2]))
+    for limit, verdict in ((sd_deg * 1.01, "ok"), (sd_deg * 0.99, "low_parallax")):
+        cfg.max_direction_sd_deg = limit
+        m_l, reason, _, _ = vision_measurement(key, cur, f1, f2, 0.0, cfg, np.random.default_rng(0))
+        assert reason == verdict and (m_l is None) == (verdict != "ok"), (limit, sd_deg)
+
+
+def _measured_uv(m: Measurement, key, cur, cfg: VisionConfig) -> np.ndarray:
+    """The measured (u_T, v_T) back from the innovation y = predicted − measured."""
+    from companion.nav.vision import predict_geometry
+
+    T = predict_geometry(key, cur, cfg).T_c1
+    return T[:2] / T[2] - m.y[:2]

@@ -147,6 +147,7 @@ SCHEMA: dict[str, Spec] = {
     "filter.vision.max_interval_s": _pos(3600.0, "s"),
     "filter.vision.max_off_axis_deg": Spec(0.0, 90.0, "deg"),
     "filter.vision.min_parallax": Spec(0.0, 1.0, ""),
+    "filter.vision.max_direction_sd_deg": Spec(0.0, 90.0, "deg", lo_open=True),
     "filter.vision.min_flow_sigmas": Spec(0.0, 1e3, "σ"),
     "filter.vision.ransac_iters": Spec(1, 10_000, "iterations"),
     "filter.vision.inlier_chi2": _pos(1e4, ""),
