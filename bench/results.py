@@ -26,7 +26,8 @@ DOC = ROOT / "docs" / "results.md"
 DATAFLASH_LOG = ("mavlink", "arducopter_real_log171.bin")
 DATAFLASH_COMPARE_S = (45.0, 238.0)  # from 45 s after the heading was known to the crash at 239 s
 EUROC_NAMES = {
-    "ours, vision": "ours, GPS + vision",
+    "ours, vision": "ours, GPS + vision (single pair)",
+    "ours, vision (window)": "ours, GPS + vision (window)",
     "ours, no vision": "ours, GPS only",
     "pyins (GPS position)": "pyins, GPS position",
     "pyins (GPS position + velocity)": "pyins, GPS position + velocity",
@@ -94,6 +95,21 @@ def euroc_table(m: dict[str, Any]) -> str:
             f"| {EUROC_NAMES.get(s['name'], s['name'])} | {hdg} | {s['roll_rms_deg']:.2f}° | {s['pitch_rms_deg']:.2f}° "
             f"| {_fig(s['heading_nees_mean'])} | {s['heading_nees_frac_below_chi2_95']:.0%} | {_seconds(t)} |"
         )
+    mcs = m.get("monte_carlo_by_mode") or {}
+    if mcs:  # the Monte Carlo of each vision mode, as a second table
+        lines += ["", "| Monte Carlo | heading RMS median | max | runs ≤ 1.5° | heading ANEES (95% bounds) |",
+                  "|---|---|---|---|---|"]  # fmt: skip
+        for mode, mc in mcs.items():
+            per_run = sorted(mc["heading_rms_deg_per_run"])
+            n = len(per_run)
+            median = (per_run[(n - 1) // 2] + per_run[n // 2]) / 2.0
+            lo, hi = mc["heading_anees_bounds_95"]
+            inside = "inside" if lo <= mc["heading_anees"] <= hi else "outside"
+            label = "window" if mode == "window" else "single pair"
+            lines.append(
+                f"| {label}, {n} runs | {median:.2f}° | {per_run[-1]:.2f}° | {sum(x <= 1.5 for x in per_run)} of {n} "
+                f"| {mc['heading_anees']:.2f} ({inside} [{lo:.2f}, {hi:.2f}]) |"
+            )
     return "\n".join(lines)
 
 

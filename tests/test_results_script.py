@@ -35,7 +35,10 @@ def test_a_table_is_replaced_and_the_prose_kept(results) -> None:
                    "runtime_s": 58.2}]}  # fmt: skip
     new = results.replace_tables(doc, {"euroc": results.euroc_table(m)})
     assert new.startswith("intro\n<!-- results:euroc -->\n| run |") and new.endswith("<!-- /results:euroc -->\nafter\n")
-    assert "| ours, GPS + vision | **1.38°** | 0.30° | 0.15° | 0.68 | 100% | 2.8 s |" in new
+    assert "| ours, GPS + vision (single pair) | **1.38°** | 0.30° | 0.15° | 0.68 | 100% | 2.8 s |" in new
     assert "| pyins, GPS position | 48.7° | 0.43° | 0.35° | 37.8 | 0% | 58 s |" in new
+    mc = {"heading_rms_deg_per_run": [1.2, 0.9, 1.6, 1.0], "heading_anees": 1.1, "heading_anees_bounds_95": [0.5, 1.7]}
+    table = results.euroc_table({**m, "monte_carlo_by_mode": {"window": mc}})
+    assert table.endswith("| window, 4 runs | 1.10° | 1.60° | 3 of 4 | 1.10 (inside [0.50, 1.70]) |")
     with pytest.raises(SystemExit, match="no <!-- results:rtk -->"):
         results.replace_tables(doc, {"rtk": "| x |"})
