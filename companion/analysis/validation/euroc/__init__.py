@@ -55,6 +55,11 @@ Filter configuration (:func:`validation_config`)
       averages 11.8 at the published σ (5 expected: the undistortion stretch, and the errors-in-variables bias
       of the 2-point start at room depths) and 4.5 at 2σ. The joint 5-DOF solve (``estimate_rotation``, the
       default) is kept: its rotation part calibrates the 0.077 rad/s gyro bias within seconds.
+    - the sliding window (``mode = "window"``) refuses a pair whose direction's 1σ exceeds
+      :data:`VISION_WINDOW_MAX_DIRECTION_SD_DEG` = 5°: past a few degrees the first-order covariance no longer
+      describes the error (the NIS at the truth poses has heavy tails), and the window, pairing every other
+      frame, would fuse ten times the pair's count of them. The single pair keeps every pair (refusing them there
+      loses the few it has: median 2.08° instead of 1.46° on seeds 0–4).
 
 Initial state (:func:`initial_state`), the same for every filter
     At t = 0 (the vehicle stands still): position from the first GPS fix (σ 0.5 m), velocity zero (σ 0.1 m/s),
@@ -101,6 +106,7 @@ from .data import (
     VISION_INTERVAL_S,
     VISION_MIN_BASELINE_M,
     VISION_SIGMA_SCALE,
+    VISION_WINDOW_MAX_DIRECTION_SD_DEG,
     Array,
     Cam0,
     Sequence,
@@ -153,6 +159,7 @@ __all__ = [
     "VISION_INTERVAL_S",
     "VISION_MIN_BASELINE_M",
     "VISION_SIGMA_SCALE",
+    "VISION_WINDOW_MAX_DIRECTION_SD_DEG",
     "Array",
     "Cam0",
     "RunResult",

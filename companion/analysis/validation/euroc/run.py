@@ -27,6 +27,7 @@ from .data import (
     VISION_INTERVAL_S,
     VISION_MIN_BASELINE_M,
     VISION_SIGMA_SCALE,
+    VISION_WINDOW_MAX_DIRECTION_SD_DEG,
     Array,
     Sequence,
     imu_samples,
@@ -71,6 +72,7 @@ def validation_config(seq: Sequence, vision: bool, mode: str = "pair") -> Filter
             target_baseline_m=1.0,
             max_interval_s=VISION_INTERVAL_S,
             sigma_scale=VISION_SIGMA_SCALE,
+            max_direction_sd_deg=VISION_WINDOW_MAX_DIRECTION_SD_DEG if mode == "window" else 90.0,
         ),
     )
 
