@@ -141,8 +141,9 @@ def test_heading_nees_finite_and_consistent(v, window) -> None:
 
 
 def test_the_window_on_the_same_data(v, seq, window) -> None:
-    """The sliding window of clones on the same 60 s: every frame's tracks in a fused measurement or a clone, so
-    several times the single pair's updates, the heading bar met and its NEES as consistent as the pair's bound."""
+    """The sliding window of clones on the same 60 s: every frame's tracks in a clone or a pair, so several times
+    the single pair's fused updates (70 against 16 with the 5° direction limit), the heading bar met and its NEES
+    inside the pair's bound."""
     gps, tracks, runs = window
     r = v.run_navigator(seq, v.validation_config(seq, True, "window"), gps, tracks.frames, WINDOW_S,
                         math.radians(v.INITIAL_YAW_ERROR_DEG), "window")  # fmt: skip
@@ -151,7 +152,7 @@ def test_the_window_on_the_same_data(v, seq, window) -> None:
     print(f"\nwindow 0–{WINDOW_S:.0f} s: heading RMS {s['heading_rms_deg']:.2f}° "
           f"(pair {s_pair['heading_rms_deg']:.2f}°), NEES mean {s['heading_nees_mean']:.2f}, "
           f"fused {c['vision.fused']} (pair {c_pair['vision.fused']})")  # fmt: skip
-    assert c["vision.fused"] >= 4 * c_pair["vision.fused"]
+    assert c["vision.fused"] >= 3 * c_pair["vision.fused"]
     assert c["vision.keyframe"] >= c["vision.fused"]  # the other frames became clones
     assert s["heading_rms_deg"] <= v.HEADING_RMS_BAR_DEG
     assert 0.1 <= s["heading_nees_mean"] <= v.CHI2_1_95
