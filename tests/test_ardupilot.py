@@ -170,7 +170,7 @@ def test_plane_mission_companion_listening(tmp_path: Path) -> None:
     ekf, ours = s["autopilot"], s["companion"]
     assert ekf["n"] > 1000 and ours["n"] > 2000
     assert ekf["yaw_rms_deg"] < 1.0
-    # The issue's bounds: roll and pitch ≤ max(EKF3's, 0.3°) hold; yaw ≤ EKF3's is within 0.01–0.02° of holding
+    # The bounds: roll and pitch ≤ max(EKF3's, 0.3°) hold; yaw ≤ EKF3's is within 0.01–0.02° of holding
     # (0.379° against 0.369°, docs/ardupilot.md), so what is asserted is EKF3's plus 0.1°.
     assert ours["roll_rms_deg"] <= max(ekf["roll_rms_deg"], 0.3), (ours, ekf)
     assert ours["pitch_rms_deg"] <= max(ekf["pitch_rms_deg"], 0.3), (ours, ekf)
@@ -204,7 +204,7 @@ def test_plane_two_laps_companion_restart(tmp_path: Path) -> None:
 def test_copter_box_companion_listening(tmp_path: Path) -> None:
     """Configurations 1 and 2 on a copter: take-off, a box with sideways legs, hover, land, no camera (short_plan).
     Our heading (from the yaw estimator, on the first leg) within 2° RMS and 3° of truth (0.5–1.2° measured),
-    usable by 30 s after take-off (the issue asks 15 s: 16–27 s measured, docs/ardupilot.md), roll and pitch
+    usable by 30 s after take-off (the target is 15 s: 16–27 s measured, docs/ardupilot.md), roll and pitch
     within 0.5° in the hover (0.11–0.15° max)."""
     _, s = _fly(tmp_path, ap.short_plan("copter"))
     _no_complaints(s)
@@ -225,7 +225,7 @@ def test_copter_box_companion_listening(tmp_path: Path) -> None:
 def test_copter_box_yaw_from_the_companion(tmp_path: Path) -> None:
     """Configuration 3 on a copter: no compass, so EKF3 has no position on the ground; a hand take-off in ALT_HOLD
     (GSF yaw) hands over to AUTO, EKF3 then takes its yaw from us. The mission completes, nothing complains, its
-    yaw error vs truth ≤ 1° RMS, ≤ 3° max; ours is usable within 30 s of take-off (the issue asks 15 s)."""
+    yaw error vs truth ≤ 1° RMS, ≤ 3° max; ours is usable within 30 s of take-off (the target is 15 s)."""
     _, s = _fly(tmp_path, ap.FlightPlan("copter", extnav=True))
     _no_complaints(s)
     assert s["autopilot"]["yaw_abs_max_deg"] <= 3.0 and s["autopilot"]["yaw_rms_deg"] <= 1.0, s["autopilot"]
