@@ -173,8 +173,11 @@ def _propagated_alike(a, b, seconds: float = 2.0) -> None:
         b.propagate(ImuSample(smp.time_s, smp.dt_s, smp.dtheta_b_rad.copy(), smp.dvel_b_mps.copy()))
     a.flush()
     b.flush()
-    # The live filter carries a clone and its strapdown's previous sample: equal to rounding, not bit for bit.
-    np.testing.assert_allclose(a.P[:15, :15], b.P[:15, :15], rtol=1e-5, atol=1e-15)
+    # The live filter carries a clone and its strapdown's previous sample: equal to rounding, not bit for bit,
+    # each element against the scale of its row and column (a small cross term carries the rounding of both).
+    pa, pb = a.P[:15, :15], b.P[:15, :15]
+    d = np.sqrt(np.diag(pb))
+    np.testing.assert_array_less(np.abs(pa - pb), 1e-5 * np.outer(d, d) + 1e-15)
 
 
 def test_config_refuses_loops_and_missing_keys() -> None:
