@@ -51,6 +51,31 @@ def _clock(times: list[float]):
     return lambda: next(it)
 
 
+@pytest.mark.parametrize("autopilot, imu", [(mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, mavlink.MAVLINK_MSG_ID_RAW_IMU),
+                                             (mavlink.MAV_AUTOPILOT_PX4, mavlink.MAVLINK_MSG_ID_HIGHRES_IMU)])
+def test_the_autopilots_first_heartbeat_asks_for_our_streams(autopilot: int, imu: int) -> None:
+    """Held frames are only worth the rate they come at: at the autopilot's first HEARTBEAT the early link asks for
+    our IMU message (the autopilot's flavour) and GPS at the configured rates, once, under the vehicle's id; a
+    HEARTBEAT of another component or of no autopilot asks nothing."""
+    cfg = load_config(None)
+    conn = _Conn()
+    early = EarlyLink(cfg, conn)
+    gimbal = mavlink.MAVLink_heartbeat_message(26, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 4, 3)
+    gimbal._header.srcComponent = 154
+    early.take(gimbal, 1.0)
+    assert not conn.sent
+    hb = mavlink.MAVLink_heartbeat_message(1, autopilot, 0, 0, 4, 3)
+    hb._header.srcSystem, hb._header.srcComponent = 7, 1
+    early.take(hb, 2.0)
+    early.take(hb, 3.0)
+    sent = [mavlink.MAVLink(None).decode(bytearray(b)) for b in conn.sent]
+    asks = {(m.param1, m.param2) for m in sent if m.get_type() == "COMMAND_LONG"
+            and m.command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL}  # fmt: skip
+    assert asks == {(imu, 1e6 / cfg.imu.rate_hz), (mavlink.MAVLINK_MSG_ID_GPS_RAW_INT, 1e6 / cfg.gps.rate_hz)}
+    assert all(m.target_system == 7 and m.get_srcSystem() == 7 for m in sent if m.get_type() == "COMMAND_LONG")
+    assert early.counters[Svc.STARTUP_TX_STREAM_REQUEST] == 1 and len(early.held) == 3
+
+
 def test_frames_are_held_in_order_with_their_receive_times() -> None:
     frames = [_hb(1), ValueError("corrupt"), _hb(2), _hb(3)]
     early = EarlyLink(load_config(None), _Conn(frames), clock=_clock([10.0, 10.5, 11.0]))

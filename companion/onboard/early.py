@@ -6,8 +6,10 @@ thread imports nothing meanwhile, so the two never wait on each other's import l
 :meth:`CompanionService.handle` with the receive time read here, before any frame read later: the service records
 and uses them exactly as if it had read them itself, so the recording replays as the flight ran. The hold is bounded
 (:data:`MAX_HELD`): past it the oldest frame is dropped and counted (``startup.dropped``), never queued without
-limit. On a signed autopilot link the frames are not held (they were parsed before the key was installed, so
-unverified) but dropped and counted (``startup.unverified``).
+limit. At the autopilot's first HEARTBEAT our IMU and GPS rates are asked for, as the service asks for them: the
+frames held are then the stream the navigator needs, not the autopilot's default (often 1 Hz) one, and a core that
+comes up in flight starts on a dense IMU history. On a signed autopilot link the frames are not held (they were
+parsed before the key was installed, so unverified) but dropped and counted (``startup.unverified``).
 """
 
 from __future__ import annotations
@@ -20,10 +22,13 @@ import time
 from collections import Counter, deque
 from collections.abc import Callable
 
+from companion.adapters.mavlink_dialect import mavlink
+from companion.adapters.mavlink_ingest import IMU_AUTO
 from companion.adapters.mavlink_out import MavlinkOut
 from companion.adapters.sdnotify import SdNotify, SystemdReporter
 from companion.onboard.config import ServiceConfig
 from companion.onboard.health import Svc
+from companion.onboard.imu_choice import IMU_BY_AUTOPILOT
 from companion.onboard.link import open_autopilot_link
 
 log = logging.getLogger("companion")
@@ -70,6 +75,7 @@ class EarlyLink:
         self.hold = not (cfg.signing.enabled and cfg.signing.autopilot)
         self.out = MavlinkOut(lambda: self.conn.mav) if conn is not None else None
         self._next_hb = -float("inf")
+        self.asked_streams = False
 
     def heartbeat(self, now: float) -> None:
         """Our HEARTBEAT (BOOT, heading unknown) when one is due: the service sends STANDBY once it listens."""
@@ -80,7 +86,7 @@ class EarlyLink:
             self.conn.mav.send(self.out.heartbeat(False, 0, booting=True))
             self.counters[Svc.STARTUP_TX_HEARTBEAT] += 1
         except OSError:
-            self.counters["tx.error"] += 1
+            self.counters[Svc.TX_ERROR] += 1
 
     def read(self, wait_s: float) -> None:
         """What the link has, waiting up to ``wait_s`` for it (a descriptor: select; otherwise a short sleep)."""
@@ -109,11 +115,32 @@ class EarlyLink:
                 return
             self.take(msg, self.clock())
 
+    def ask_streams(self, system: int, autopilot: int) -> None:
+        """SET_MESSAGE_INTERVAL for our IMU message (the configured one; with "auto" the autopilot's flavour, as
+        :class:`companion.onboard.imu_choice.ImuChoice` chooses) and GPS, under the vehicle's system id."""
+        self.asked_streams = True
+        if self.out is None:
+            return
+        cfg = self.cfg
+        name = IMU_BY_AUTOPILOT.get(autopilot, "RAW_IMU") if cfg.imu.message == IMU_AUTO else cfg.imu.message
+        self.conn.mav.srcSystem = system
+        try:
+            for m in self.out.stream_requests(system, name, cfg.imu.rate_hz, cfg.gps.rate_hz, True):
+                self.conn.mav.send(m)
+            self.counters[Svc.STARTUP_TX_STREAM_REQUEST] += 1
+        except OSError:
+            self.counters[Svc.TX_ERROR] += 1
+
     def take(self, msg, now: float) -> None:
-        """Hold one frame; when full, the oldest goes (counted): the service starts on the freshest inputs."""
+        """Hold one frame; when full, the oldest goes (counted): the service starts on the freshest inputs. The
+        autopilot's first HEARTBEAT asks for our streams (:meth:`ask_streams`; not on a signed link, where it is
+        unverified)."""
         if not self.hold:
             self.counters[Svc.STARTUP_UNVERIFIED] += 1
             return
+        if (not self.asked_streams and msg.get_type() == "HEARTBEAT" and msg.get_srcComponent() == 1
+                and msg.autopilot != mavlink.MAV_AUTOPILOT_INVALID):  # fmt: skip
+            self.ask_streams(msg.get_srcSystem(), msg.autopilot)
         if len(self.held) == self.max_held:
             self.counters[Svc.STARTUP_DROPPED] += 1
         self.held.append((msg, now))

@@ -74,6 +74,7 @@ class Svc(StrEnum):
     STARTUP_DROPPED = "startup.dropped"
     STARTUP_UNVERIFIED = "startup.unverified"
     STARTUP_TX_HEARTBEAT = "startup.tx_heartbeat"
+    STARTUP_TX_STREAM_REQUEST = "startup.tx_stream_request"
     TIMESYNC_NO_CLOCK = "timesync.no_clock"
     ORIGIN_INVALID = "origin.invalid"
     IMU_ABSURD = "imu.absurd"  # an ingest reason: the adapter refused the sample's values
