@@ -23,6 +23,13 @@ def truth_arrays(rec: Recorder) -> tuple[np.ndarray, np.ndarray]:
     return a[keep, 0], a[keep, 1:4]
 
 
+def truth_track(rec: Recorder) -> tuple[np.ndarray, np.ndarray]:
+    """(t, [lat, lon] in degrees) of the SIMSTATE truth, t strictly increasing (repeats of one stamp dropped)."""
+    t = np.array([r[0] for r in rec.truth], float)
+    keep = np.concatenate([[True], np.diff(t) > 0]) if len(t) else np.zeros(0, bool)
+    return t[keep], np.array([r[4:6] for r in rec.truth], float).reshape(-1, 2)[keep]
+
+
 def score_attitude(rec: Recorder, which: str, after_s: float, end_s: float = math.inf) -> dict[str, Any]:
     """Roll/pitch/yaw RMS and max |yaw| of ``which`` ("autopilot" or "companion") vs truth over [after, end]."""
     rows = rec.autopilot_att if which == "autopilot" else rec.companion_att
@@ -62,10 +69,7 @@ def gps_stamp_lag_s(rec: Recorder, min_speed_mps: float = 10.0) -> float | None:
     """How long before its GPS_RAW_INT stamp the SITL's receiver measured its position [s], the median over the
     fixes faster than ``min_speed_mps``: the time at which the SIMSTATE track (interpolated on a 1 ms grid) comes
     closest to each fix, within 0.5 s before to 0.2 s after its stamp. None without such fixes."""
-    t_tr = np.array([r[0] for r in rec.truth], float)
-    keep = np.concatenate([[True], np.diff(t_tr) > 0]) if len(t_tr) else np.zeros(0, bool)
-    tr = np.array([r[4:6] for r in rec.truth], float).reshape(-1, 2)[keep]
-    t_tr = t_tr[keep]
+    t_tr, tr = truth_track(rec)
     fixes = [g for g in rec.gps if g[3] >= min_speed_mps and len(t_tr) and t_tr[0] + 0.5 <= g[0] <= t_tr[-1]]
     if not fixes:
         return None
@@ -83,10 +87,8 @@ def horizontal_motion_s(rec: Recorder, after_s: float, min_speed_mps: float = 2.
     """The first boot time after ``after_s`` at which the SIMSTATE track's horizontal speed (over 1 s) exceeds
     ``min_speed_mps``: where a heading without compass or camera becomes observable (the yaw estimator needs
     horizontal acceleration). None if it never does."""
-    t_tr = np.array([r[0] for r in rec.truth], float)
-    keep = np.concatenate([[True], np.diff(t_tr) > 0]) if len(t_tr) else np.zeros(0, bool)
-    ll = np.radians(np.array([r[4:6] for r in rec.truth], float).reshape(-1, 2)[keep])
-    t_tr = t_tr[keep]
+    t_tr, ll_deg = truth_track(rec)
+    ll = np.radians(ll_deg)
     if len(t_tr) < 2:
         return None
     n_m = (ll[:, 0] - ll[0, 0]) * 6378137.0

@@ -106,8 +106,8 @@ def vision_measurement(
         if not motion.ok:
             return None, motion.reason, sol, geo
 
-    cov_uv = sol.cov if motion is None else motion.cov[:2, :2]
-    if direction_sd_rad(sol.uv_T if motion is None else motion.uv_T, cov_uv) > math.radians(cfg.max_direction_sd_deg):
+    uv_T, cov_uv = (sol.uv_T, sol.cov) if motion is None else (motion.uv_T, motion.cov[:2, :2])
+    if direction_sd_rad(uv_T, cov_uv) > math.radians(cfg.max_direction_sd_deg):
         return None, "low_parallax", sol, geo
     Tx, Ty, Tz = T_c
     z_pred = np.array([Tx / Tz, Ty / Tz])  # eq. 10

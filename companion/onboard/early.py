@@ -23,12 +23,11 @@ from collections import Counter, deque
 from collections.abc import Callable
 
 from companion.adapters.mavlink_dialect import mavlink
-from companion.adapters.mavlink_ingest import IMU_AUTO
 from companion.adapters.mavlink_out import MavlinkOut
 from companion.adapters.sdnotify import SdNotify, SystemdReporter
 from companion.onboard.config import ServiceConfig
 from companion.onboard.health import Svc
-from companion.onboard.imu_choice import IMU_BY_AUTOPILOT
+from companion.onboard.imu_choice import imu_for_autopilot
 from companion.onboard.link import open_autopilot_link
 
 log = logging.getLogger("companion")
@@ -116,13 +115,13 @@ class EarlyLink:
             self.take(msg, self.clock())
 
     def ask_streams(self, system: int, autopilot: int) -> None:
-        """SET_MESSAGE_INTERVAL for our IMU message (the configured one; with "auto" the autopilot's flavour, as
-        :class:`companion.onboard.imu_choice.ImuChoice` chooses) and GPS, under the vehicle's system id."""
+        """SET_MESSAGE_INTERVAL for our IMU message (:func:`companion.onboard.imu_choice.imu_for_autopilot`, as the
+        service chooses it) and GPS, under the vehicle's system id."""
         self.asked_streams = True
         if self.out is None:
             return
         cfg = self.cfg
-        name = IMU_BY_AUTOPILOT.get(autopilot, "RAW_IMU") if cfg.imu.message == IMU_AUTO else cfg.imu.message
+        name = imu_for_autopilot(cfg.imu, autopilot)
         self.conn.mav.srcSystem = system
         try:
             for m in self.out.stream_requests(system, name, cfg.imu.rate_hz, cfg.gps.rate_hz, True):

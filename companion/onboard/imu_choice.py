@@ -16,6 +16,12 @@ from companion.onboard.health import Svc
 log = logging.getLogger("companion")
 
 IMU_BY_AUTOPILOT = {mavlink.MAV_AUTOPILOT_PX4: "HIGHRES_IMU"}  # imu.message "auto"; any other autopilot: RAW_IMU
+
+
+def imu_for_autopilot(imu_cfg, autopilot: int) -> str:
+    """The IMU message to navigate with, and to ask for, once an autopilot's HEARTBEAT says its ``autopilot``
+    type: the configured message, or with "auto" the autopilot's flavour."""
+    return IMU_BY_AUTOPILOT.get(autopilot, "RAW_IMU") if imu_cfg.message == IMU_AUTO else imu_cfg.message
 # Another IMU message arriving for this long (its own sensor time) while ours never has: imu.message "auto" takes
 # it, a configured one is warned about.
 OTHER_IMU_AFTER_S = 3.0
@@ -49,7 +55,7 @@ class ImuChoice:
     def on_heartbeat(self, autopilot: int, first: bool) -> bool:
         """The followed autopilot's HEARTBEAT (``first``: the first from it); True when the choice changed."""
         if self.auto and (first or self.chosen_by == "default"):
-            return self._choose(IMU_BY_AUTOPILOT.get(autopilot, "RAW_IMU"), "heartbeat")
+            return self._choose(imu_for_autopilot(self.cfg, autopilot), "heartbeat")
         return False
 
     def on_other(self, msg, mtype: str) -> bool:
